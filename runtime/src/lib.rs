@@ -1,0 +1,15 @@
+//! The tasktokens runtime: load a frozen MaskedMimic-family behavior foundation model (BFM) and
+//! Task Tokens encoders from self-describing safetensors files, build observations and tokens from
+//! body states, and produce actions for many characters.
+//!
+//! - [`config`]: the model's self-description (skeleton, token kinds, sizes).
+//! - [`observation`]: self observation, history, target-pose and task-encoder inputs, shared by
+//!   the trainer and the C ABI.
+#![warn(missing_docs)]
+
+pub mod config;
+pub mod error;
+pub mod observation;
+
+pub use config::{BfmConfig, Skeleton, TaskEncoderConfig, TokenKind, TokenSpec};
+pub use error::{Error, Result};

@@ -1,0 +1,1 @@
+//! Observations and tokens (in progress).

@@ -1,0 +1,1 @@
+//! The tasktokens trainer: checkpoint conversion now; simulator, tasks and PPO to come.
