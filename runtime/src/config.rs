@@ -10,6 +10,7 @@ use crate::error::{Error, Result};
 
 /// One rigid body of the skeleton.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct BodySpec {
     /// Body name, unique within the skeleton (e.g. `"L_Ankle"`).
     pub name: String,
@@ -21,6 +22,7 @@ pub struct BodySpec {
 
 /// The character's bodies in observation order, and the bodies the target-pose token uses.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Skeleton {
     /// Bodies in depth-first order; every per-body array follows this order.
     pub bodies: Vec<BodySpec>,
@@ -236,6 +238,7 @@ impl TokenKind {
 
 /// One group of tokens sharing an input encoder, at its place in the sequence.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct TokenSpec {
     /// What the input is.
     pub kind: TokenKind,
@@ -253,6 +256,7 @@ pub struct TokenSpec {
 
 /// Transformer trunk sizes (post-norm encoder, no positional embedding).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct TransformerSpec {
     /// Token width.
     pub d_model: usize,
@@ -278,6 +282,7 @@ pub enum OutputActivation {
 
 /// Everything needed to run a BFM, stored in its file.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct BfmConfig {
     /// The character.
     pub skeleton: Skeleton,
@@ -482,6 +487,7 @@ impl BfmConfig {
 
 /// Configuration of a task encoder (one Task Tokens file).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct TaskEncoderConfig {
     /// Task name (e.g. `"direction"`).
     pub task: String,

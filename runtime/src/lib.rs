@@ -9,7 +9,10 @@
 
 pub mod config;
 pub mod error;
+pub mod format;
+pub mod model;
 pub mod observation;
 
 pub use config::{BfmConfig, Skeleton, TaskEncoderConfig, TokenKind, TokenSpec};
 pub use error::{Error, Result};
+pub use format::{BfmFile, TaskEncoderFile};

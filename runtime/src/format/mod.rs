@@ -1,0 +1,274 @@
+//! The two self-describing safetensors file kinds (see `docs/FORMAT.md`): a BFM file and a
+//! task-encoder file. Loading validates every tensor against the configuration in the metadata.
+
+mod weights;
+
+pub use weights::{
+    read_safetensors, write_atomically, StorageType, Weight, WeightData, Weights, FORMAT_VERSION,
+    META_CONFIG, META_FORMAT, META_VERSION,
+};
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use crate::config::{BfmConfig, TaskEncoderConfig, TokenKind};
+use crate::error::{Error, Result};
+use weights::{check_metadata, read_file, to_safetensors, Expected};
+
+/// Metadata value of `tasktokens.format` for a BFM file.
+pub const KIND_BFM: &str = "bfm";
+/// Metadata value of `tasktokens.format` for a task-encoder file.
+pub const KIND_TASK_ENCODER: &str = "task_encoder";
+
+/// Name prefix of the tensors of token group `kind`.
+pub fn token_prefix(kind: TokenKind) -> String {
+    format!("tokens.{}", kind.as_str())
+}
+
+/// `prefix.name`, or `name` alone for an empty prefix (task-encoder tensors have none).
+pub fn scoped(prefix: &str, name: &str) -> String {
+    if prefix.is_empty() {
+        name.to_string()
+    } else {
+        format!("{prefix}.{name}")
+    }
+}
+
+/// The tensors of an MLP `prefix.mlp.{i}` with the given input size and output widths.
+fn expect_mlp(out: &mut Vec<Expected>, prefix: &str, input: usize, widths: &[usize]) {
+    let mut fan_in = input;
+    for (i, &w) in widths.iter().enumerate() {
+        out.push(Expected::float(scoped(prefix, &format!("mlp.{i}.weight")), vec![w, fan_in]));
+        out.push(Expected::float(scoped(prefix, &format!("mlp.{i}.bias")), vec![w]));
+        fan_in = w;
+    }
+}
+
+/// The tensors of running statistics `prefix.norm.*` over `size` features.
+fn expect_norm(out: &mut Vec<Expected>, prefix: &str, size: usize) {
+    out.push(Expected::float(scoped(prefix, "norm.mean"), vec![size]));
+    out.push(Expected::float(scoped(prefix, "norm.var"), vec![size]));
+    out.push(Expected::count(scoped(prefix, "norm.count")));
+}
+
+fn expected_bfm_tensors(c: &BfmConfig) -> Vec<Expected> {
+    let mut out = Vec::new();
+    for t in c.tokens.iter().filter(|t| t.kind != TokenKind::Task) {
+        let p = token_prefix(t.kind);
+        if t.normalized {
+            expect_norm(&mut out, &p, t.input_size);
+        }
+        expect_mlp(&mut out, &p, t.input_size, &t.widths);
+    }
+    let tr = &c.transformer;
+    let (d, ff) = (tr.d_model, tr.feed_forward);
+    for l in 0..tr.layers {
+        let p = format!("trunk.layers.{l}");
+        let mut lin = |name: &str, o: usize, i: usize| {
+            out.push(Expected::float(format!("{p}.{name}.weight"), vec![o, i]));
+            out.push(Expected::float(format!("{p}.{name}.bias"), vec![o]));
+        };
+        lin("self_attn.in_proj", 3 * d, d);
+        lin("self_attn.out_proj", d, d);
+        lin("ff.0", ff, d);
+        lin("ff.1", d, ff);
+        for n in ["norm1", "norm2"] {
+            out.push(Expected::float(format!("{p}.{n}.weight"), vec![d]));
+            out.push(Expected::float(format!("{p}.{n}.bias"), vec![d]));
+        }
+    }
+    expect_mlp(&mut out, "prior", d, &c.prior_widths);
+    expect_mlp(&mut out, "latent_embed", c.latent_size(), &c.latent_embed_widths);
+    expect_norm(&mut out, "decoder", c.self_obs_size());
+    let mut dec = c.decoder_widths.clone();
+    dec.push(c.action_size);
+    expect_mlp(&mut out, "decoder", c.decoder_input_size(), &dec);
+    out
+}
+
+fn expected_encoder_tensors(c: &TaskEncoderConfig) -> Vec<Expected> {
+    let mut out = Vec::new();
+    expect_norm(&mut out, "", c.input_size);
+    expect_mlp(&mut out, "", c.input_size, &c.widths);
+    out
+}
+
+fn metadata_for(kind: &str, config_json: String, extra: &HashMap<String, String>) -> HashMap<String, String> {
+    let mut m = extra.clone();
+    m.insert(META_FORMAT.into(), kind.into());
+    m.insert(META_VERSION.into(), FORMAT_VERSION.into());
+    m.insert(META_CONFIG.into(), config_json);
+    m
+}
+
+/// A BFM file in memory: its configuration, validated weights and content hash.
+#[derive(Clone, Debug)]
+pub struct BfmFile {
+    /// The model's self-description.
+    pub config: BfmConfig,
+    /// Every tensor, validated against `config`.
+    pub weights: Weights,
+    /// Metadata other than the format keys (provenance), kept on save.
+    pub extra_metadata: HashMap<String, String>,
+    hash: String,
+}
+
+impl BfmFile {
+    /// Builds a BFM file from a configuration and weights, validating both.
+    pub fn new(config: BfmConfig, weights: Weights) -> Result<Self> {
+        config.validate()?;
+        weights.validate(&expected_bfm_tensors(&config))?;
+        let hash = weights.content_hash("tasktokens-bfm-v1", &config_json(&config)?.into_bytes());
+        Ok(BfmFile {
+            config,
+            weights,
+            extra_metadata: HashMap::new(),
+            hash,
+        })
+    }
+
+    /// Loads and validates a BFM file.
+    pub fn load(path: impl AsRef<Path>) -> Result<Self> {
+        let path = path.as_ref();
+        Self::from_bytes(&read_file(path)?).map_err(|e| with_path(e, path))
+    }
+
+    /// Parses and validates a BFM file held in memory.
+    pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
+        let (mut metadata, weights) = read_safetensors(bytes)?;
+        let json = check_metadata(&metadata, KIND_BFM)?;
+        let config: BfmConfig = serde_json::from_str(json)
+            .map_err(|e| Error::metadata(format!("`{META_CONFIG}` is not a valid BFM configuration: {e}")))?;
+        for k in [META_FORMAT, META_VERSION, META_CONFIG] {
+            metadata.remove(k);
+        }
+        let mut file = Self::new(config, weights)?;
+        file.extra_metadata = metadata;
+        Ok(file)
+    }
+
+    /// Serialises to safetensors bytes.
+    pub fn to_bytes(&self) -> Result<Vec<u8>> {
+        to_safetensors(
+            &self.weights,
+            metadata_for(KIND_BFM, config_json(&self.config)?, &self.extra_metadata),
+        )
+    }
+
+    /// Writes the file atomically (temporary name, then rename).
+    pub fn save(&self, path: impl AsRef<Path>) -> Result<()> {
+        write_atomically(path.as_ref(), &self.to_bytes()?)
+    }
+
+    /// The content hash (lowercase hex SHA-256) that task encoders record.
+    pub fn content_hash(&self) -> &str {
+        &self.hash
+    }
+
+    /// Rounds every weight to `storage` (e.g. f16 for a smaller file). The hash changes with it.
+    pub fn with_storage(mut self, storage: StorageType) -> Result<Self> {
+        self.weights.set_storage(storage);
+        let extra = std::mem::take(&mut self.extra_metadata);
+        let mut f = Self::new(self.config, self.weights)?;
+        f.extra_metadata = extra;
+        Ok(f)
+    }
+}
+
+/// A task-encoder file in memory.
+#[derive(Clone, Debug)]
+pub struct TaskEncoderFile {
+    /// Task name, sizes and the BFM it belongs to.
+    pub config: TaskEncoderConfig,
+    /// `norm.*` and `mlp.{i}.*` tensors, validated against `config`.
+    pub weights: Weights,
+}
+
+impl TaskEncoderFile {
+    /// Builds a task-encoder file, validating the weights against the configuration.
+    pub fn new(config: TaskEncoderConfig, weights: Weights) -> Result<Self> {
+        let task = config.task.clone();
+        let bad = |p: String| Error::Incompatible { task: task.clone(), problem: p };
+        if config.input_size == 0 {
+            return Err(bad("input size is 0".into()));
+        }
+        if config.widths.is_empty() {
+            return Err(bad("no MLP widths".into()));
+        }
+        if !(config.norm_eps > 0.0) {
+            return Err(bad(format!("norm_eps must be > 0, got {}", config.norm_eps)));
+        }
+        weights.validate(&expected_encoder_tensors(&config))?;
+        Ok(TaskEncoderFile { config, weights })
+    }
+
+    /// Loads and validates a task-encoder file.
+    pub fn load(path: impl AsRef<Path>) -> Result<Self> {
+        let path = path.as_ref();
+        Self::from_bytes(&read_file(path)?).map_err(|e| with_path(e, path))
+    }
+
+    /// Parses and validates a task-encoder file held in memory.
+    pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
+        let (metadata, weights) = read_safetensors(bytes)?;
+        let json = check_metadata(&metadata, KIND_TASK_ENCODER)?;
+        let config: TaskEncoderConfig = serde_json::from_str(json).map_err(|e| {
+            Error::metadata(format!("`{META_CONFIG}` is not a valid task-encoder configuration: {e}"))
+        })?;
+        Self::new(config, weights)
+    }
+
+    /// Serialises to safetensors bytes.
+    pub fn to_bytes(&self) -> Result<Vec<u8>> {
+        let json = serde_json::to_string(&self.config).map_err(|e| Error::metadata(e.to_string()))?;
+        to_safetensors(&self.weights, metadata_for(KIND_TASK_ENCODER, json, &HashMap::new()))
+    }
+
+    /// Writes the file atomically (temporary name, then rename).
+    pub fn save(&self, path: impl AsRef<Path>) -> Result<()> {
+        write_atomically(path.as_ref(), &self.to_bytes()?)
+    }
+
+    /// Checks that this encoder was trained for `bfm` and produces its token width.
+    pub fn check_compatible(&self, bfm: &BfmFile) -> Result<()> {
+        let bad = |p: String| Error::Incompatible {
+            task: self.config.task.clone(),
+            problem: p,
+        };
+        if bfm.config.token(TokenKind::Task).is_none() {
+            return Err(bad("the BFM has no task-token slot".into()));
+        }
+        let d = bfm.config.transformer.d_model;
+        if self.config.widths.last() != Some(&d) {
+            return Err(bad(format!(
+                "encoder output width {:?} does not match the BFM's d_model {d}",
+                self.config.widths.last()
+            )));
+        }
+        if self.config.bfm_hash != bfm.content_hash() {
+            return Err(bad(format!(
+                "trained for BFM {} but this BFM is {}",
+                short(&self.config.bfm_hash),
+                short(bfm.content_hash())
+            )));
+        }
+        Ok(())
+    }
+}
+
+fn short(h: &str) -> &str {
+    &h[..h.len().min(12)]
+}
+
+fn config_json(c: &BfmConfig) -> Result<String> {
+    serde_json::to_string(c).map_err(|e| Error::metadata(e.to_string()))
+}
+
+fn with_path(e: Error, path: &Path) -> Error {
+    match e {
+        Error::Io { .. } => e,
+        Error::Safetensors(m) => Error::Safetensors(format!("{}: {m}", path.display())),
+        Error::Metadata(m) => Error::Metadata(format!("{}: {m}", path.display())),
+        other => other,
+    }
+}

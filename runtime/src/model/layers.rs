@@ -1,0 +1,179 @@
+//! Building blocks of the differentiable model: parameters, Linear, MLP, running-statistics
+//! normalisation and LayerNorm. Only composed candle ops are used, so gradients flow through every
+//! block (candle's fused layer norm and softmax have no backward pass).
+
+use candle_core::{DType, Device, Tensor, Var};
+
+use crate::error::{Error, Result};
+use crate::format::{scoped, Weights};
+
+/// Where a model's parameters come from: frozen constants, or trainable `Var`s collected for an
+/// optimiser.
+pub struct Params<'a> {
+    weights: &'a Weights,
+    device: Device,
+    trainable: bool,
+    vars: Vec<(String, Var)>,
+}
+
+impl<'a> Params<'a> {
+    /// Parameters read from `weights`; `trainable` turns them into `Var`s (normalisation
+    /// statistics always stay constant).
+    pub fn new(weights: &'a Weights, device: &Device, trainable: bool) -> Self {
+        Params {
+            weights,
+            device: device.clone(),
+            trainable,
+            vars: Vec::new(),
+        }
+    }
+
+    /// The device tensors are created on.
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// A constant tensor with the stored shape.
+    pub fn constant(&self, name: &str) -> Result<Tensor> {
+        let w = self.weights.get(name).ok_or_else(|| Error::tensor(name, "missing"))?;
+        let v = self.weights.values(name)?;
+        Ok(Tensor::from_slice(v, w.shape.as_slice(), &self.device)?)
+    }
+
+    /// A parameter: a `Var` when trainable, else a constant.
+    pub fn param(&mut self, name: &str) -> Result<(Tensor, bool)> {
+        let t = self.constant(name)?;
+        if self.trainable {
+            let var = Var::from_tensor(&t)?;
+            let tensor = var.as_tensor().clone();
+            self.vars.push((name.to_string(), var));
+            Ok((tensor, true))
+        } else {
+            Ok((t, false))
+        }
+    }
+
+    /// The trainable variables created so far, with their tensor names.
+    pub fn into_vars(self) -> Vec<(String, Var)> {
+        self.vars
+    }
+}
+
+/// `y = x W^T + b` with `W` stored `[out, in]`.
+#[derive(Clone, Debug)]
+pub struct Linear {
+    /// `W^T`, `[in, out]`: contiguous for frozen weights, a transposed view of the `Var` otherwise.
+    weight_t: Tensor,
+    bias: Tensor,
+}
+
+impl Linear {
+    /// Loads `{prefix}.weight` and `{prefix}.bias`.
+    pub fn new(p: &mut Params, prefix: &str) -> Result<Self> {
+        let (w, is_var) = p.param(&format!("{prefix}.weight"))?;
+        let (bias, _) = p.param(&format!("{prefix}.bias"))?;
+        // A view keeps sharing the Var's storage, so optimiser updates stay visible.
+        let weight_t = if is_var { w.t()? } else { w.t()?.contiguous()? };
+        Ok(Linear { weight_t, bias })
+    }
+
+    /// Applies the layer to `[..., in]`.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let y = if x.rank() == 2 {
+            x.matmul(&self.weight_t)?
+        } else {
+            x.broadcast_matmul(&self.weight_t)?
+        };
+        Ok(y.broadcast_add(&self.bias)?)
+    }
+}
+
+/// Linear layers with ReLU between them (none after the last).
+#[derive(Clone, Debug)]
+pub struct Mlp {
+    layers: Vec<Linear>,
+}
+
+impl Mlp {
+    /// Loads `{prefix}.mlp.{i}` for `i < layers`.
+    pub fn new(p: &mut Params, prefix: &str, layers: usize) -> Result<Self> {
+        let layers = (0..layers)
+            .map(|i| Linear::new(p, &scoped(prefix, &format!("mlp.{i}"))))
+            .collect::<Result<_>>()?;
+        Ok(Mlp { layers })
+    }
+
+    /// Applies the MLP to `[..., in]`.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mut h = x.clone();
+        for (i, l) in self.layers.iter().enumerate() {
+            h = l.forward(&h)?;
+            if i + 1 < self.layers.len() {
+                h = h.relu()?;
+            }
+        }
+        Ok(h)
+    }
+}
+
+/// Frozen running-statistics normalisation: `clamp((x - mean) / sqrt(var + eps), ±clamp)`.
+#[derive(Clone, Debug)]
+pub struct RunningNorm {
+    mean: Tensor,
+    std: Tensor,
+    clamp: Option<f32>,
+}
+
+impl RunningNorm {
+    /// Loads `{prefix}.norm.mean` and `.var` (always constants).
+    pub fn new(p: &Params, prefix: &str, eps: f32, clamp: Option<f32>) -> Result<Self> {
+        let mean = p.constant(&scoped(prefix, "norm.mean"))?;
+        let std = (p.constant(&scoped(prefix, "norm.var"))? + eps as f64)?.sqrt()?;
+        Ok(RunningNorm { mean, std, clamp })
+    }
+
+    /// Normalises `[..., n]`.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let y = x.broadcast_sub(&self.mean)?.broadcast_div(&self.std)?;
+        Ok(match self.clamp {
+            Some(c) => y.clamp(-c, c)?,
+            None => y,
+        })
+    }
+}
+
+/// LayerNorm over the last dimension, composed from differentiable ops.
+#[derive(Clone, Debug)]
+pub struct LayerNorm {
+    weight: Tensor,
+    bias: Tensor,
+    eps: f64,
+}
+
+impl LayerNorm {
+    /// Loads `{prefix}.weight` and `{prefix}.bias`.
+    pub fn new(p: &mut Params, prefix: &str, eps: f64) -> Result<Self> {
+        let (weight, _) = p.param(&format!("{prefix}.weight"))?;
+        let (bias, _) = p.param(&format!("{prefix}.bias"))?;
+        Ok(LayerNorm { weight, bias, eps })
+    }
+
+    /// Normalises `[..., d]`.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let last = x.rank() - 1;
+        let mean = x.mean_keepdim(last)?;
+        let centered = x.broadcast_sub(&mean)?;
+        let var = centered.sqr()?.mean_keepdim(last)?;
+        let y = centered.broadcast_div(&(var + self.eps)?.sqrt()?)?;
+        Ok(y.broadcast_mul(&self.weight)?.broadcast_add(&self.bias)?)
+    }
+}
+
+/// Converts a `[B, n]` visibility tensor (1 = visible, 0 = masked; any dtype) into an additive
+/// attention bias (0 or -inf) in f32.
+pub fn visibility_bias(visible: &Tensor) -> Result<Tensor> {
+    let v = visible.to_dtype(DType::F32)?;
+    let zeros = v.zeros_like()?;
+    let ninf = Tensor::full(f32::NEG_INFINITY, v.shape(), v.device())?;
+    Ok(v.gt(0.5)?.where_cond(&zeros, &ninf)?)
+}
