@@ -8,6 +8,8 @@
 #![warn(missing_docs)]
 
 pub mod config;
+pub mod controller;
+pub mod convert;
 pub mod error;
 pub mod format;
 pub mod model;

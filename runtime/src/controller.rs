@@ -1,0 +1,387 @@
+//! The Rust controller API: one frozen BFM, any number of task encoders, and per-character state
+//! (active task, prompt, history, random stream). [`Controller::step`] runs a batch of characters.
+//!
+//! This path runs the differentiable candle model; it is exact but allocates per step.
+
+use candle_core::{Device, Tensor};
+use rand::rngs::StdRng;
+use rand::SeedableRng;
+use rand_distr::{Distribution, StandardNormal};
+
+use crate::config::TokenKind;
+use crate::error::{Error, Result};
+use crate::format::{BfmFile, TaskEncoderFile};
+use crate::model::{Bfm, BfmInputs, TaskEncoder};
+use crate::observation::{
+    self_observation, task_encoder_input, write_flat_terrain, write_text_token, BodyState, History,
+    JointTarget, PoseTarget, TargetPoseLayout,
+};
+
+/// Identifies a task encoder loaded into a [`Controller`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct TaskId(pub usize);
+
+/// Identifies a character of a [`Controller`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct CharacterId(pub usize);
+
+/// One future pose of a joint-conditioning prompt (owned form of [`PoseTarget`]).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct PromptTarget {
+    /// Seconds from now until the pose should be reached.
+    pub time_offset: f32,
+    /// Per-body targets (conditioning bodies only).
+    pub bodies: Vec<JointTarget>,
+    /// Target root yaw (rad), if constrained.
+    pub root_heading: Option<f32>,
+    /// Target root world xy velocity (m/s), if constrained.
+    pub root_velocity: Option<[f32; 2]>,
+}
+
+impl PromptTarget {
+    fn as_pose_target(&self) -> PoseTarget<'_> {
+        PoseTarget {
+            time_offset: self.time_offset,
+            bodies: &self.bodies,
+            root_heading: self.root_heading,
+            root_velocity: self.root_velocity,
+        }
+    }
+}
+
+/// A character's prior prompt: joint-conditioning targets and an optional text embedding.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Prompt {
+    /// Up to as many targets as the model has target-pose tokens; the rest are masked.
+    pub targets: Vec<PromptTarget>,
+    /// A text embedding of the model's text input size.
+    pub text: Option<Vec<f32>>,
+}
+
+/// What the engine supplies for one character at one control step.
+#[derive(Clone, Copy, Debug)]
+pub struct CharacterInput<'a> {
+    /// The character.
+    pub id: CharacterId,
+    /// World states of all bodies, in skeleton order.
+    pub bodies: &'a [BodyState],
+    /// Ground height under the root.
+    pub ground_height: f32,
+    /// The active task's observation (task encoder input without the 6 root/head values); empty
+    /// when no task is active.
+    pub task_obs: &'a [f32],
+}
+
+struct LoadedTask {
+    encoder: TaskEncoder,
+    obs_size: usize,
+}
+
+struct Character {
+    task: Option<TaskId>,
+    prompt: Prompt,
+    history: History,
+    rng: StdRng,
+}
+
+/// A frozen BFM with task encoders and characters.
+pub struct Controller {
+    file: BfmFile,
+    model: Bfm,
+    device: Device,
+    tasks: Vec<LoadedTask>,
+    characters: Vec<Option<Character>>,
+    layout: Option<TargetPoseLayout>,
+    head: usize,
+}
+
+impl Controller {
+    /// A controller for a loaded BFM file (runs on the CPU).
+    pub fn new(file: BfmFile) -> Result<Self> {
+        let device = Device::Cpu;
+        let model = Bfm::new(&file, &device, false)?;
+        let layout = match file.config.token(TokenKind::TargetPose) {
+            Some(_) => Some(TargetPoseLayout::new(&file.config.skeleton)?),
+            None => None,
+        };
+        let head = file.config.skeleton.head_index()?;
+        Ok(Controller {
+            file,
+            model,
+            device,
+            tasks: Vec::new(),
+            characters: Vec::new(),
+            layout,
+            head,
+        })
+    }
+
+    /// The loaded BFM file.
+    pub fn bfm(&self) -> &BfmFile {
+        &self.file
+    }
+
+    /// Adds a task encoder, checking that it was trained for this BFM.
+    pub fn add_task(&mut self, encoder: &TaskEncoderFile) -> Result<TaskId> {
+        encoder.check_compatible(&self.file)?;
+        if encoder.config.input_size < 6 {
+            return Err(Error::Incompatible {
+                task: encoder.config.task.clone(),
+                problem: format!(
+                    "input size {} is below the 6 root/head values every task input ends with",
+                    encoder.config.input_size
+                ),
+            });
+        }
+        self.tasks.push(LoadedTask {
+            encoder: TaskEncoder::new(encoder, &self.device, false)?,
+            obs_size: encoder.config.input_size - 6,
+        });
+        Ok(TaskId(self.tasks.len() - 1))
+    }
+
+    /// The task named `name`, if loaded.
+    pub fn task_by_name(&self, name: &str) -> Option<TaskId> {
+        self.tasks.iter().position(|t| t.encoder.config().task == name).map(TaskId)
+    }
+
+    /// Size of the task observation a character with `task` must supply.
+    pub fn task_obs_size(&self, task: TaskId) -> Result<usize> {
+        Ok(self.task(task)?.obs_size)
+    }
+
+    fn task(&self, id: TaskId) -> Result<&LoadedTask> {
+        self.tasks
+            .get(id.0)
+            .ok_or_else(|| Error::argument("task", format!("no task {} (loaded: {})", id.0, self.tasks.len())))
+    }
+
+    /// Adds a character standing in `pose` (its history is filled with it); `seed` drives its
+    /// sampled actions.
+    pub fn add_character(&mut self, pose: &[BodyState], seed: u64) -> Result<CharacterId> {
+        let mut history = History::from_config(&self.file.config)?;
+        history.reset(pose)?;
+        let c = Character {
+            task: None,
+            prompt: Prompt::default(),
+            history,
+            rng: StdRng::seed_from_u64(seed),
+        };
+        let slot = match self.characters.iter().position(Option::is_none) {
+            Some(i) => {
+                self.characters[i] = Some(c);
+                i
+            }
+            None => {
+                self.characters.push(Some(c));
+                self.characters.len() - 1
+            }
+        };
+        Ok(CharacterId(slot))
+    }
+
+    /// Removes a character; its id may be reused.
+    pub fn remove_character(&mut self, id: CharacterId) -> Result<()> {
+        self.character_mut(id)?;
+        self.characters[id.0] = None;
+        Ok(())
+    }
+
+    /// Restarts a character's history from `pose` (e.g. after a teleport or respawn).
+    pub fn reset_character(&mut self, id: CharacterId, pose: &[BodyState]) -> Result<()> {
+        self.character_mut(id)?.history.reset(pose)
+    }
+
+    /// Sets (or clears) the character's task; it takes effect on the next step.
+    pub fn set_task(&mut self, id: CharacterId, task: Option<TaskId>) -> Result<()> {
+        if let Some(t) = task {
+            self.task(t)?;
+        }
+        self.character_mut(id)?.task = task;
+        Ok(())
+    }
+
+    /// The character's active task.
+    pub fn active_task(&self, id: CharacterId) -> Result<Option<TaskId>> {
+        Ok(self.character(id)?.task)
+    }
+
+    /// Sets the character's prior prompt (checked against the model's token counts and sizes).
+    pub fn set_prompt(&mut self, id: CharacterId, prompt: Prompt) -> Result<()> {
+        let c = &self.file.config;
+        let max = c.token(TokenKind::TargetPose).map_or(0, |t| t.count);
+        if prompt.targets.len() > max {
+            return Err(Error::argument(
+                "prompt.targets",
+                format!("{} targets given, the model has {max} target-pose tokens", prompt.targets.len()),
+            ));
+        }
+        if let Some(text) = &prompt.text {
+            let size = c
+                .token(TokenKind::Text)
+                .ok_or_else(|| Error::argument("prompt.text", "the model has no text token"))?
+                .input_size;
+            if text.len() != size {
+                return Err(Error::argument(
+                    "prompt.text",
+                    format!("expected {size} values, found {}", text.len()),
+                ));
+            }
+        }
+        self.character_mut(id)?.prompt = prompt;
+        Ok(())
+    }
+
+    fn character(&self, id: CharacterId) -> Result<&Character> {
+        self.characters
+            .get(id.0)
+            .and_then(Option::as_ref)
+            .ok_or_else(|| Error::argument("character", format!("no character {}", id.0)))
+    }
+
+    fn character_mut(&mut self, id: CharacterId) -> Result<&mut Character> {
+        self.characters
+            .get_mut(id.0)
+            .and_then(Option::as_mut)
+            .ok_or_else(|| Error::argument("character", format!("no character {}", id.0)))
+    }
+
+    /// One control step for a batch of characters: writes `inputs.len() x action_size` action
+    /// means into `means`, and, if given, actions sampled from `Normal(mean, sigma)` with each
+    /// character's own random stream into `sampled`. Each character's history advances by one
+    /// frame. Nothing changes when an error is returned.
+    pub fn step(&mut self, inputs: &[CharacterInput<'_>], means: &mut [f32], sampled: Option<&mut [f32]>) -> Result<()> {
+        let c = self.file.config.clone();
+        let b = inputs.len();
+        let a = c.action_size;
+        if means.len() != b * a {
+            return Err(Error::argument("means", format!("expected {} values, found {}", b * a, means.len())));
+        }
+        if let Some(s) = &sampled {
+            if s.len() != b * a {
+                return Err(Error::argument("sampled", format!("expected {} values, found {}", b * a, s.len())));
+            }
+        }
+        if b == 0 {
+            return Ok(());
+        }
+        for (i, inp) in inputs.iter().enumerate() {
+            self.character(inp.id)?;
+            if inputs[..i].iter().any(|o| o.id == inp.id) {
+                return Err(Error::argument("inputs", format!("character {} appears twice", inp.id.0)));
+            }
+        }
+        let s_size = c.self_obs_size();
+        let mut self_obs = vec![0f32; b * s_size];
+        let mut inputs_b = BfmInputs::new(Tensor::zeros((1, 1), candle_core::DType::F32, &self.device)?);
+        let mut group_bufs: Vec<(TokenKind, usize, usize, Vec<f32>, Vec<f32>)> = c
+            .tokens
+            .iter()
+            .filter(|t| !matches!(t.kind, TokenKind::State | TokenKind::Task | TokenKind::Object))
+            .map(|t| (t.kind, t.count, t.input_size, vec![0f32; b * t.count * t.input_size], vec![0f32; b * t.count]))
+            .collect();
+        let mut task_rows: Vec<Vec<(usize, Vec<f32>)>> = (0..self.tasks.len()).map(|_| Vec::new()).collect();
+        for (row, inp) in inputs.iter().enumerate() {
+            let ch = self.character(inp.id)?;
+            self_observation(&c.skeleton, inp.bodies, inp.ground_height, &mut self_obs[row * s_size..(row + 1) * s_size])?;
+            for (kind, count, size, vals, vis) in group_bufs.iter_mut() {
+                let n = *count * *size;
+                let vals = &mut vals[row * n..(row + 1) * n];
+                let vis = &mut vis[row * *count..(row + 1) * *count];
+                match kind {
+                    TokenKind::History => {
+                        ch.history.write_tokens(inp.bodies, vals)?;
+                        vis.fill(1.0);
+                    }
+                    TokenKind::TargetPose => {
+                        let layout = self.layout.as_ref().expect("layout exists with a target-pose token");
+                        for (k, t) in ch.prompt.targets.iter().enumerate() {
+                            let visible = layout.write(inp.bodies, &t.as_pose_target(), &mut vals[k * *size..(k + 1) * *size])?;
+                            vis[k] = if visible { 1.0 } else { 0.0 };
+                        }
+                    }
+                    TokenKind::Text => {
+                        if let Some(text) = &ch.prompt.text {
+                            write_text_token(text, vals)?;
+                            vis[0] = 1.0;
+                        }
+                    }
+                    TokenKind::Terrain => {
+                        write_flat_terrain(inp.bodies, inp.ground_height, vals)?;
+                        vis.fill(1.0);
+                    }
+                    _ => unreachable!("filtered above"),
+                }
+            }
+            match ch.task {
+                Some(t) => {
+                    let task = &self.tasks[t.0];
+                    if inp.task_obs.len() != task.obs_size {
+                        return Err(Error::argument(
+                            "task_obs",
+                            format!(
+                                "character {}: task `{}` takes {} values, found {}",
+                                inp.id.0,
+                                task.encoder.config().task,
+                                task.obs_size,
+                                inp.task_obs.len()
+                            ),
+                        ));
+                    }
+                    let mut x = vec![0f32; task.obs_size + 6];
+                    task_encoder_input(inp.task_obs, inp.bodies, self.head, &mut x)?;
+                    task_rows[t.0].push((row, x));
+                }
+                None if !inp.task_obs.is_empty() => {
+                    return Err(Error::argument(
+                        "task_obs",
+                        format!("character {} has no active task but {} task values were given", inp.id.0, inp.task_obs.len()),
+                    ))
+                }
+                None => {}
+            }
+        }
+        inputs_b.self_obs = Tensor::from_vec(self_obs, (b, s_size), &self.device)?;
+        for (kind, count, size, vals, vis) in group_bufs {
+            let spec = c.token(kind).expect("group from config");
+            let visible = spec.maskable.then(|| Tensor::from_vec(vis, (b, count), &self.device)).transpose()?;
+            inputs_b = inputs_b.with(kind, Tensor::from_vec(vals, (b, count, size), &self.device)?, visible);
+        }
+        if c.token(TokenKind::Task).is_some() && task_rows.iter().any(|r| !r.is_empty()) {
+            let d = c.transformer.d_model;
+            let mut token = vec![0f32; b * d];
+            let mut vis = vec![0f32; b];
+            for (t, rows) in task_rows.iter().enumerate().filter(|(_, r)| !r.is_empty()) {
+                let enc = &self.tasks[t].encoder;
+                let n = enc.config().input_size;
+                let flat: Vec<f32> = rows.iter().flat_map(|(_, x)| x.iter().copied()).collect();
+                let out: Vec<f32> = enc.forward(&Tensor::from_vec(flat, (rows.len(), n), &self.device)?)?.flatten_all()?.to_vec1()?;
+                for (k, (row, _)) in rows.iter().enumerate() {
+                    token[row * d..(row + 1) * d].copy_from_slice(&out[k * d..(k + 1) * d]);
+                    vis[*row] = 1.0;
+                }
+            }
+            let visible = vis.iter().any(|v| *v == 0.0).then(|| Tensor::from_vec(vis, (b, 1), &self.device)).transpose()?;
+            inputs_b = inputs_b.with(TokenKind::Task, Tensor::from_vec(token, (b, 1, d), &self.device)?, visible);
+        }
+        let mu: Vec<f32> = self.model.forward(&inputs_b)?.mu.flatten_all()?.to_vec1()?;
+        if let Some(i) = mu.iter().position(|v| !v.is_finite()) {
+            return Err(Error::argument("inputs", format!("the model produced a non-finite action for row {}", i / a)));
+        }
+        // Everything that can fail has been checked: commit the step.
+        means.copy_from_slice(&mu);
+        let sigma = c.action_log_sigma.exp();
+        let mut sampled = sampled;
+        for (row, inp) in inputs.iter().enumerate() {
+            let ch = self.characters[inp.id.0].as_mut().expect("checked above");
+            ch.history.push(inp.bodies)?;
+            if let Some(s) = sampled.as_deref_mut() {
+                for j in 0..a {
+                    let n: f32 = StandardNormal.sample(&mut ch.rng);
+                    s[row * a + j] = mu[row * a + j] + sigma * n;
+                }
+            }
+        }
+        Ok(())
+    }
+}

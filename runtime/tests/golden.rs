@@ -1,0 +1,198 @@
+//! Golden tests: the PyTorch reference (`tools/reference/bfm_reference.py`) wrote a small
+//! MaskedMimic-v1-named checkpoint and inputs/outputs; the converter and the candle model must
+//! reproduce them.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+use tasktokens_runtime::config::{BfmConfig, TokenKind};
+use tasktokens_runtime::convert::{convert_masked_mimic_v1, read_state_dict, Converted};
+use tasktokens_runtime::model::{Bfm, BfmInputs, TaskEncoder};
+use tasktokens_runtime::{BfmFile, TaskEncoderFile};
+
+const TOLERANCE: f32 = 1e-5;
+
+fn fixture_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/bfm_small")
+}
+
+fn convert_fixture(dir: &Path) -> Converted {
+    let config: BfmConfig =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("config.json")).unwrap()).unwrap();
+    let state = read_state_dict(&dir.join("checkpoint.safetensors")).unwrap();
+    convert_masked_mimic_v1(&state, config, "test_task").unwrap()
+}
+
+fn cases(dir: &Path) -> HashMap<String, Tensor> {
+    candle_core::safetensors::load(dir.join("cases.safetensors"), &Device::Cpu).unwrap()
+}
+
+/// Builds the model inputs of case `c`; `flip` replaces every masked token's contents.
+fn inputs_for(
+    cases: &HashMap<String, Tensor>,
+    c: &str,
+    bfm: &BfmFile,
+    task: Option<&TaskEncoder>,
+    flip: bool,
+) -> BfmInputs {
+    let get = |f: &str| cases.get(&format!("{c}.{f}")).cloned();
+    let mut inputs = BfmInputs::new(get("self_obs").unwrap());
+    for (kind, name) in [
+        (TokenKind::History, "history"),
+        (TokenKind::TargetPose, "target_pose"),
+        (TokenKind::Text, "text"),
+        (TokenKind::Object, "object"),
+        (TokenKind::Terrain, "terrain"),
+    ] {
+        let spec = bfm.config.token(kind).unwrap();
+        let mut values = get(name).unwrap();
+        if values.rank() == 2 {
+            values = values.unsqueeze(1).unwrap();
+        }
+        let visible = get(&format!("{name}_visible"))
+            .map(|v| v.to_dtype(DType::F32).unwrap().reshape((values.dim(0).unwrap(), spec.count)).unwrap());
+        if flip {
+            if let Some(v) = &visible {
+                // Masked rows become large noise; visible rows keep their values.
+                let noise = values.randn_like(0.0, 100.0).unwrap();
+                let keep = v.unsqueeze(2).unwrap().broadcast_as(values.shape()).unwrap();
+                values = keep.gt(0.5).unwrap().where_cond(&values, &noise).unwrap();
+            }
+        }
+        inputs = inputs.with(kind, values, visible);
+    }
+    if let (Some(enc), Some(x)) = (task, get("task_input")) {
+        inputs = inputs.with(TokenKind::Task, enc.forward(&x).unwrap(), None);
+    }
+    inputs
+}
+
+fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
+}
+
+#[test]
+fn converted_model_matches_pytorch_reference_in_every_case() {
+    let dir = fixture_dir();
+    let conv = convert_fixture(&dir);
+    let enc_file = conv.task_encoder.as_ref().expect("the checkpoint holds an inversion_obs encoder");
+    let model = Bfm::new(&conv.bfm, &Device::Cpu, false).unwrap();
+    let enc = TaskEncoder::new(enc_file, &Device::Cpu, false).unwrap();
+    let cases = cases(&dir);
+    for c in ["full_task", "masked_task", "full_notask", "masked_notask"] {
+        let task = c.ends_with("_task").then_some(&enc);
+        let out = model.forward(&inputs_for(&cases, c, &conv.bfm, task, false)).unwrap();
+        let mu_diff = max_abs_diff(&out.mu, &cases[&format!("{c}.mu")]);
+        let z_diff = max_abs_diff(&out.latent, &cases[&format!("{c}.latent")]);
+        assert!(mu_diff <= TOLERANCE, "{c}: action means differ by {mu_diff}");
+        assert!(z_diff <= TOLERANCE, "{c}: latents differ by {z_diff}");
+        let lp = model.log_prob(&cases[&format!("{c}.mu")], &cases[&format!("{c}.action")]).unwrap();
+        let lp_diff = max_abs_diff(&lp, &cases[&format!("{c}.log_prob")]);
+        assert!(lp_diff <= 1e-3, "{c}: log-probabilities differ by {lp_diff}");
+    }
+}
+
+#[test]
+fn task_token_changes_the_output() {
+    let dir = fixture_dir();
+    let conv = convert_fixture(&dir);
+    let model = Bfm::new(&conv.bfm, &Device::Cpu, false).unwrap();
+    let enc = TaskEncoder::new(conv.task_encoder.as_ref().unwrap(), &Device::Cpu, false).unwrap();
+    let cases = cases(&dir);
+    let with = model.forward(&inputs_for(&cases, "full_task", &conv.bfm, Some(&enc), false)).unwrap();
+    let without = model.forward(&inputs_for(&cases, "full_task", &conv.bfm, None, false)).unwrap();
+    assert!(max_abs_diff(&with.mu, &without.mu) > 1e-3);
+}
+
+#[test]
+fn masked_tokens_do_not_change_the_output() {
+    let dir = fixture_dir();
+    let conv = convert_fixture(&dir);
+    let model = Bfm::new(&conv.bfm, &Device::Cpu, false).unwrap();
+    let enc = TaskEncoder::new(conv.task_encoder.as_ref().unwrap(), &Device::Cpu, false).unwrap();
+    let cases = cases(&dir);
+    for c in ["masked_task", "masked_notask"] {
+        let task = c.ends_with("_task").then_some(&enc);
+        let plain = model.forward(&inputs_for(&cases, c, &conv.bfm, task, false)).unwrap();
+        let flipped_inputs = inputs_for(&cases, c, &conv.bfm, task, true);
+        // The flip really changed the inputs...
+        let orig = inputs_for(&cases, c, &conv.bfm, task, false);
+        let h0 = &orig.groups[&TokenKind::History].values;
+        let h1 = &flipped_inputs.groups[&TokenKind::History].values;
+        assert!(max_abs_diff(h0, h1) > 1.0, "{c}: the flip did not change the masked history tokens");
+        // ...but not the output, bit for bit.
+        let flipped = model.forward(&flipped_inputs).unwrap();
+        let a: Vec<f32> = plain.mu.flatten_all().unwrap().to_vec1().unwrap();
+        let b: Vec<f32> = flipped.mu.flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(a, b, "{c}: masked token contents leaked into the action");
+    }
+}
+
+#[test]
+fn pytorch_pickle_and_safetensors_dump_convert_identically() {
+    let dir = fixture_dir();
+    let from_st = read_state_dict(&dir.join("checkpoint.safetensors")).unwrap();
+    let from_pt = read_state_dict(&dir.join("checkpoint.pt")).unwrap();
+    assert_eq!(from_st.len(), from_pt.len());
+    for (name, w) in from_st.iter() {
+        assert_eq!(Some(w), from_pt.get(name), "tensor {name} differs between .pt and .safetensors");
+    }
+}
+
+#[test]
+fn converter_reports_unused_tensors_and_reads_log_sigma() {
+    let conv = convert_fixture(&fixture_dir());
+    assert!(conv.unused.iter().any(|n| n.contains("sequence_pos_encoder")), "{:?}", conv.unused);
+    assert!(!conv.unused.iter().any(|n| n.contains("inversion_obs")));
+    assert!((conv.bfm.config.action_log_sigma - -2.9).abs() < 1e-6);
+    let enc = conv.task_encoder.unwrap();
+    let expected: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(fixture_dir().join("task_encoder.json")).unwrap()).unwrap();
+    assert_eq!(enc.config.input_size as u64, expected["input_size"].as_u64().unwrap());
+    assert_eq!(serde_json::to_value(&enc.config.widths).unwrap(), expected["widths"]);
+    assert_eq!(enc.config.bfm_hash, conv.bfm.content_hash());
+}
+
+#[test]
+fn files_round_trip_through_bytes_and_disk() {
+    let conv = convert_fixture(&fixture_dir());
+    let bytes = conv.bfm.to_bytes().unwrap();
+    let back = BfmFile::from_bytes(&bytes).unwrap();
+    assert_eq!(back.config, conv.bfm.config);
+    assert_eq!(back.weights, conv.bfm.weights);
+    assert_eq!(back.content_hash(), conv.bfm.content_hash());
+
+    let tmp = tempfile::tempdir().unwrap();
+    let enc = conv.task_encoder.unwrap();
+    enc.save(tmp.path().join("task.safetensors")).unwrap();
+    conv.bfm.save(tmp.path().join("bfm.safetensors")).unwrap();
+    let enc_back = TaskEncoderFile::load(tmp.path().join("task.safetensors")).unwrap();
+    assert_eq!(enc_back.config, enc.config);
+    enc_back.check_compatible(&BfmFile::load(tmp.path().join("bfm.safetensors")).unwrap()).unwrap();
+    // Only the two final files exist: no temporary left behind.
+    assert_eq!(std::fs::read_dir(tmp.path()).unwrap().count(), 2);
+}
+
+/// Opt-in v1-sized check: set `TASKTOKENS_V1_REFERENCE` to a folder written by
+/// `python tools/reference/bfm_reference.py --config v1 --out DIR`.
+#[test]
+fn v1_sized_reference_when_requested() {
+    let Ok(dir) = std::env::var("TASKTOKENS_V1_REFERENCE") else {
+        eprintln!("skipped: TASKTOKENS_V1_REFERENCE is not set");
+        return;
+    };
+    let dir = PathBuf::from(dir);
+    let conv = convert_fixture(&dir);
+    assert_eq!(conv.bfm.config, BfmConfig::masked_mimic_v1());
+    let model = Bfm::new(&conv.bfm, &Device::Cpu, false).unwrap();
+    let enc = TaskEncoder::new(conv.task_encoder.as_ref().unwrap(), &Device::Cpu, false).unwrap();
+    let cases = cases(&dir);
+    for c in ["full_task", "masked_task", "full_notask", "masked_notask"] {
+        let task = c.ends_with("_task").then_some(&enc);
+        let out = model.forward(&inputs_for(&cases, c, &conv.bfm, task, false)).unwrap();
+        let d = max_abs_diff(&out.mu, &cases[&format!("{c}.mu")]);
+        eprintln!("v1 {c}: max abs diff of action means {d:e}");
+        assert!(d <= TOLERANCE, "{c}: {d}");
+    }
+}
