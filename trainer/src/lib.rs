@@ -1,1 +1,3 @@
-//! The tasktokens trainer: checkpoint conversion now; simulator, tasks and PPO to come.
+//! The tasktokens trainer: the rapier3d simulator and the five tasks; PPO to come.
+
+pub mod sim;

@@ -1,1 +1,92 @@
-fn main() {}
+//! The `tasktokens` trainer command-line program.
+
+use clap::{Parser, Subcommand};
+use tasktokens_trainer::sim::bench::{bench, BenchOptions};
+use tasktokens_trainer::sim::PdMode;
+
+#[derive(Parser)]
+#[command(
+    name = "tasktokens",
+    about = "Task Tokens trainer: simulator, training, export"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Simulator throughput (control steps/s per core at N = 1, 16, 64) and PD-tracking figures.
+    BenchSim {
+        /// Control steps per throughput measurement.
+        #[arg(long, default_value_t = 3000)]
+        steps: usize,
+        /// rapier solver iterations (TGS substeps) per physics step.
+        #[arg(long)]
+        solver_iterations: Option<usize>,
+        /// rapier internal PGS iterations.
+        #[arg(long)]
+        pgs_iterations: Option<usize>,
+        /// Disable rapier's joint warm-starting.
+        #[arg(long)]
+        no_warmstart: bool,
+        /// Use rapier's stock position motors instead of our implicit PD.
+        #[arg(long)]
+        stock_motors: bool,
+        /// Disable our feed-forward warm start of the PD motors.
+        #[arg(long)]
+        no_feedforward: bool,
+        /// Do not add joint armature to body inertia.
+        #[arg(long)]
+        no_armature: bool,
+        /// Skip the PD-quality figures.
+        #[arg(long)]
+        skip_pd: bool,
+        /// Skip the multi-threaded measurements.
+        #[arg(long)]
+        no_parallel: bool,
+        /// Batch sizes (comma separated).
+        #[arg(long, value_delimiter = ',', default_value = "1,16,64")]
+        sizes: Vec<usize>,
+    },
+}
+
+fn main() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    match cli.command {
+        Command::BenchSim {
+            steps,
+            solver_iterations,
+            pgs_iterations,
+            no_warmstart,
+            stock_motors,
+            no_feedforward,
+            no_armature,
+            skip_pd,
+            no_parallel,
+            sizes,
+        } => {
+            let mut opts = BenchOptions {
+                control_steps: steps,
+                sizes,
+                parallel: !no_parallel,
+                skip_pd,
+                ..BenchOptions::default()
+            };
+            if let Some(n) = solver_iterations {
+                opts.cfg.solver_iterations = n;
+            }
+            if let Some(n) = pgs_iterations {
+                opts.cfg.pgs_iterations = n;
+            }
+            opts.cfg.warmstart_joints = !no_warmstart;
+            opts.cfg.armature_as_inertia = !no_armature;
+            opts.cfg.feedforward = !no_feedforward;
+            if stock_motors {
+                opts.cfg.pd_mode = PdMode::StockPositionMotor;
+            }
+            bench(&opts);
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,478 @@
+//! One simulated world: the ground, one character and the task's scene objects, stepped by
+//! rapier at 120 Hz under 30 Hz control.
+
+use std::sync::Arc;
+
+use rapier3d::glamx::{Quat, Vec3};
+use rapier3d::prelude::*;
+use tasktokens_runtime::observation::BodyState;
+
+use super::character::{Character, CharacterModel, SimConfig, GROUND_TAG, OBJECT_TAG_BASE};
+
+/// Scene objects a task asks its world to hold.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum SceneObject {
+    /// A dynamic box standing on the ground (Strike's target): half extents and density.
+    Box {
+        /// Half extents (m).
+        half_extents: [f32; 3],
+        /// Density (kg/m^3).
+        density: f32,
+    },
+    /// A line across the ground at this x (Long Jump's jump line); no collider.
+    Line {
+        /// The line's x coordinate (m).
+        x: f32,
+    },
+}
+
+/// World state of a dynamic scene object.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct ObjectState {
+    /// The body's state (position = box centre).
+    pub body: BodyState,
+    /// Net contact force on the object from the character (N), last physics step.
+    pub character_force: [f32; 3],
+    /// Bit `i` set when character body `i` touched the object in the last control step.
+    pub touching_bodies: u32,
+}
+
+#[derive(Clone)]
+struct Snapshot {
+    bodies: RigidBodySet,
+    colliders: ColliderSet,
+    joints: ImpulseJointSet,
+    islands: IslandManager,
+    broad_phase: BroadPhaseBvh,
+    narrow_phase: NarrowPhase,
+}
+
+/// A rapier world holding one character.
+pub struct World {
+    /// The character description.
+    pub model: Arc<CharacterModel>,
+    /// Simulation settings (friction, gravity, solver settings).
+    pub cfg: SimConfig,
+    /// The character's handles and PD targets.
+    pub character: Character,
+    params: IntegrationParameters,
+    pipeline: PhysicsPipeline,
+    bodies: RigidBodySet,
+    colliders: ColliderSet,
+    joints: ImpulseJointSet,
+    multibody: MultibodyJointSet,
+    soft: SoftBodySet,
+    islands: IslandManager,
+    broad_phase: BroadPhaseBvh,
+    narrow_phase: NarrowPhase,
+    ccd: CCDSolver,
+    ground: ColliderHandle,
+    objects: Vec<(SceneObject, Option<RigidBodyHandle>)>,
+    snapshot: Option<Box<Snapshot>>,
+    contact_forces: Vec<Vec3>,
+    object_states: Vec<ObjectState>,
+    states: Vec<BodyState>,
+    control_steps: u64,
+}
+
+impl World {
+    /// Builds a world with the character at its rest pose (root at the file's position).
+    pub fn new(model: Arc<CharacterModel>, cfg: SimConfig, objects: &[SceneObject]) -> Self {
+        let mut params = IntegrationParameters::default();
+        params.dt = cfg.dt;
+        params.num_solver_iterations = cfg.solver_iterations;
+        params.num_internal_pgs_iterations = cfg.pgs_iterations;
+        params.warmstart_joints = cfg.warmstart_joints;
+        params.max_ccd_substeps = 0;
+        let mut bodies = RigidBodySet::new();
+        let mut colliders = ColliderSet::new();
+        let mut joints = ImpulseJointSet::new();
+        let ground_rb = bodies.insert(RigidBodyBuilder::fixed().build());
+        let ground = colliders.insert_with_parent(
+            ColliderBuilder::new(SharedShape::halfspace(Vec3::Z))
+                .friction(cfg.ground_friction)
+                .friction_combine_rule(CoefficientCombineRule::Multiply)
+                .restitution(cfg.ground_restitution)
+                .restitution_combine_rule(CoefficientCombineRule::Max)
+                .user_data(GROUND_TAG)
+                .build(),
+            ground_rb,
+            &mut bodies,
+        );
+        let character = Character::spawn(
+            &model,
+            &cfg,
+            Pose::IDENTITY,
+            &mut bodies,
+            &mut colliders,
+            &mut joints,
+        );
+        let mut objs = Vec::new();
+        for (k, o) in objects.iter().enumerate() {
+            match *o {
+                SceneObject::Box {
+                    half_extents: e,
+                    density,
+                } => {
+                    // Parked far away until the task places it.
+                    let rb = bodies.insert(
+                        RigidBodyBuilder::dynamic()
+                            .translation(Vec3::new(100.0 + 10.0 * k as f32, 100.0, e[2]))
+                            .can_sleep(false)
+                            .build(),
+                    );
+                    colliders.insert_with_parent(
+                        ColliderBuilder::cuboid(e[0], e[1], e[2])
+                            .density(density)
+                            .friction(1.0)
+                            .friction_combine_rule(CoefficientCombineRule::Multiply)
+                            .restitution(0.0)
+                            .restitution_combine_rule(CoefficientCombineRule::Max)
+                            .user_data(OBJECT_TAG_BASE + k as u128)
+                            .build(),
+                        rb,
+                        &mut bodies,
+                    );
+                    objs.push((*o, Some(rb)));
+                }
+                SceneObject::Line { .. } => objs.push((*o, None)),
+            }
+        }
+        let n = model.num_bodies();
+        let mut w = World {
+            model,
+            character,
+            params,
+            pipeline: PhysicsPipeline::new(),
+            bodies,
+            colliders,
+            joints,
+            multibody: MultibodyJointSet::new(),
+            soft: SoftBodySet::new(),
+            islands: IslandManager::new(),
+            broad_phase: BroadPhaseBvh::new(),
+            narrow_phase: NarrowPhase::new(),
+            ccd: CCDSolver::new(),
+            ground,
+            object_states: vec![ObjectState::default(); objs.len()],
+            objects: objs,
+            snapshot: None,
+            contact_forces: vec![Vec3::ZERO; n],
+            states: vec![BodyState::default(); n],
+            control_steps: 0,
+            cfg,
+        };
+        w.refresh_states();
+        w
+    }
+
+    /// Records the current state as the reset state (called once the world is built and the
+    /// character settled where it should start).
+    pub fn save_snapshot(&mut self) {
+        self.snapshot = Some(Box::new(Snapshot {
+            bodies: self.bodies.clone(),
+            colliders: self.colliders.clone(),
+            joints: self.joints.clone(),
+            islands: self.islands.clone(),
+            broad_phase: self.broad_phase.clone(),
+            narrow_phase: self.narrow_phase.clone(),
+        }));
+    }
+
+    /// Restores the snapshot (the rest pose if none was saved), then places the character with
+    /// its root at `xy` and rotated by `yaw` about world z, with zero PD targets.
+    pub fn reset(&mut self, xy: [f32; 2], yaw: f32) {
+        if self.snapshot.is_none() {
+            self.save_snapshot();
+        }
+        let s = self.snapshot.as_ref().expect("snapshot");
+        self.bodies.clone_from(&s.bodies);
+        self.colliders.clone_from(&s.colliders);
+        self.joints.clone_from(&s.joints);
+        self.islands.clone_from(&s.islands);
+        self.broad_phase.clone_from(&s.broad_phase);
+        self.narrow_phase.clone_from(&s.narrow_phase);
+        // A fresh pipeline: no cached solver state survives a reset (determinism).
+        self.pipeline = PhysicsPipeline::new();
+        let root = self.bodies[self.character.bodies[0]].translation();
+        let offset = Pose::from_parts(Vec3::new(xy[0], xy[1], 0.0), Quat::from_rotation_z(yaw))
+            * Pose::from_translation(Vec3::new(-root.x, -root.y, 0.0));
+        if xy != [0.0, 0.0] || root.x != 0.0 || root.y != 0.0 || yaw != 0.0 {
+            for &h in &self.character.bodies {
+                let rb = &mut self.bodies[h];
+                let p = offset * *rb.position();
+                let lin = offset.rotation * rb.linvel();
+                let ang = offset.rotation * rb.angvel();
+                rb.set_position(p, true);
+                rb.set_linvel(lin, true);
+                rb.set_angvel(ang, true);
+            }
+        }
+        self.character.targets.fill(Quat::IDENTITY);
+        self.character.target_angles.fill(0.0);
+        self.character.feedforward.fill(Vec3::ZERO);
+        self.contact_forces.fill(Vec3::ZERO);
+        self.object_states.fill(ObjectState::default());
+        self.control_steps = 0;
+        self.refresh_states();
+    }
+
+    /// Moves the whole character up by `dz` (m), e.g. to hang a pinned character in the air.
+    pub fn lift(&mut self, dz: f32) {
+        for &h in &self.character.bodies {
+            let rb = &mut self.bodies[h];
+            let mut p = *rb.position();
+            p.translation.z += dz;
+            rb.set_position(p, true);
+        }
+        self.refresh_states();
+    }
+
+    /// Places scene object `k` (a box) at `center` with yaw `yaw`, at rest.
+    pub fn place_object(&mut self, k: usize, center: [f32; 3], yaw: f32) {
+        if let Some((_, Some(h))) = self.objects.get(k) {
+            let rb = &mut self.bodies[*h];
+            rb.set_position(
+                Pose::from_parts(Vec3::from_array(center), Quat::from_rotation_z(yaw)),
+                true,
+            );
+            rb.set_linvel(Vec3::ZERO, true);
+            rb.set_angvel(Vec3::ZERO, true);
+        }
+        self.refresh_states();
+    }
+
+    /// The scene objects and their kinds.
+    pub fn objects(&self) -> impl Iterator<Item = &SceneObject> {
+        self.objects.iter().map(|(o, _)| o)
+    }
+
+    /// State of scene object `k` (zeros for objects without a body).
+    pub fn object_state(&self, k: usize) -> &ObjectState {
+        &self.object_states[k]
+    }
+
+    /// Sets the ground friction coefficient (takes effect at the next step).
+    pub fn set_ground_friction(&mut self, friction: f32) {
+        self.cfg.ground_friction = friction;
+        if let Some(c) = self.colliders.get_mut(self.ground) {
+            c.set_friction(friction);
+        }
+    }
+
+    /// Sets the ground restitution (takes effect at the next step).
+    pub fn set_ground_restitution(&mut self, restitution: f32) {
+        self.cfg.ground_restitution = restitution;
+        if let Some(c) = self.colliders.get_mut(self.ground) {
+            c.set_restitution(restitution);
+        }
+    }
+
+    /// Sets gravity (m/s^2, z up).
+    pub fn set_gravity(&mut self, gravity: [f32; 3]) {
+        self.cfg.gravity = gravity;
+    }
+
+    /// Applies an action (69 values in [-1, 1]) and advances one control step (4 physics steps).
+    pub fn step_control(&mut self, action: &[f32]) {
+        self.character.set_action(&self.model, action);
+        self.step_control_with_targets();
+    }
+
+    /// Advances one control step with the PD targets already set on [`Self::character`].
+    pub fn step_control_with_targets(&mut self) {
+        for _ in 0..self.cfg.steps_per_control {
+            self.step_physics();
+        }
+        self.control_steps += 1;
+        self.refresh_states();
+    }
+
+    /// One physics step: PD motor commands, rapier step, contact forces.
+    pub fn step_physics(&mut self) {
+        self.character
+            .apply_pd(&self.model, &self.cfg, &mut self.bodies, &mut self.joints);
+        let g = self.cfg.gravity;
+        self.pipeline.step(
+            Vec3::new(g[0], g[1], g[2]),
+            &self.params,
+            &mut self.islands,
+            &mut self.broad_phase,
+            &mut self.narrow_phase,
+            &mut self.bodies,
+            &mut self.colliders,
+            &mut self.joints,
+            &mut self.multibody,
+            &mut self.soft,
+            &mut self.ccd,
+            &(),
+            &(),
+        );
+        self.character.update_feedforward(&self.cfg, &self.joints);
+        self.collect_contacts();
+    }
+
+    fn collect_contacts(&mut self) {
+        self.contact_forces.fill(Vec3::ZERO);
+        for o in &mut self.object_states {
+            o.character_force = [0.0; 3];
+        }
+        let inv_dt = 1.0 / self.cfg.dt;
+        let nb = self.model.num_bodies() as u128;
+        for pair in self.narrow_phase.contact_pairs() {
+            if !pair.has_any_active_contact() {
+                continue;
+            }
+            let imp = pair.total_impulse();
+            if imp == Vec3::ZERO {
+                continue;
+            }
+            let (Some(c1), Some(c2)) = (
+                self.colliders.get(pair.collider1),
+                self.colliders.get(pair.collider2),
+            ) else {
+                continue;
+            };
+            let (t1, t2) = (c1.user_data, c2.user_data);
+            // The impulse pushes collider2 along +normal and collider1 along -normal.
+            let f = imp * inv_dt;
+            if (1..=nb).contains(&t1) {
+                self.contact_forces[(t1 - 1) as usize] -= f;
+            }
+            if (1..=nb).contains(&t2) {
+                self.contact_forces[(t2 - 1) as usize] += f;
+            }
+            for (ta, tb, sign) in [(t1, t2, 1.0f32), (t2, t1, -1.0)] {
+                if ta >= OBJECT_TAG_BASE && (1..=nb).contains(&tb) {
+                    let k = (ta - OBJECT_TAG_BASE) as usize;
+                    if let Some(o) = self.object_states.get_mut(k) {
+                        // Force on the object (collider a): -normal side when it is collider1.
+                        let fo = -f * sign;
+                        o.character_force[0] += fo.x;
+                        o.character_force[1] += fo.y;
+                        o.character_force[2] += fo.z;
+                        o.touching_bodies |= 1 << (tb - 1);
+                    }
+                }
+            }
+        }
+    }
+
+    fn refresh_states(&mut self) {
+        for (i, &h) in self.character.bodies.iter().enumerate() {
+            self.states[i] = body_state(&self.bodies[h]);
+        }
+        for (k, (_, h)) in self.objects.iter().enumerate() {
+            if let Some(h) = h {
+                self.object_states[k].body = body_state(&self.bodies[*h]);
+            }
+        }
+    }
+
+    /// Clears the per-control-step contact bookkeeping of the scene objects.
+    pub fn clear_object_touches(&mut self) {
+        for o in &mut self.object_states {
+            o.touching_bodies = 0;
+        }
+    }
+
+    /// The 24 body states after the last step (world frame, z up; linear velocity at the COM).
+    pub fn body_states(&self) -> &[BodyState] {
+        &self.states
+    }
+
+    /// Net contact force on each body in the last physics step (N, world frame).
+    pub fn contact_forces(&self) -> &[Vec3] {
+        &self.contact_forces
+    }
+
+    /// Ground height under the root (flat ground: 0).
+    pub fn ground_height(&self) -> f32 {
+        0.0
+    }
+
+    /// Control steps since the last reset.
+    pub fn control_steps(&self) -> u64 {
+        self.control_steps
+    }
+
+    /// HUMANOID.md §4: after the first step, some non-foot body has a contact force component
+    /// above 0.1 N and some non-foot body is below its termination height (0.15 m, Head 0.3 m).
+    pub fn has_fallen(&self) -> bool {
+        self.has_fallen_with(0.1)
+    }
+
+    /// [`Self::has_fallen`] with another contact force threshold (Long Jump uses 50 N).
+    pub fn has_fallen_with(&self, force_threshold: f32) -> bool {
+        if self.control_steps == 0 {
+            return false;
+        }
+        let m = &self.model;
+        let contact = (0..m.num_bodies())
+            .any(|i| !m.is_foot[i] && self.contact_forces[i].abs().max_element() > force_threshold);
+        let low = (0..m.num_bodies()).any(|i| {
+            !m.is_foot[i] && self.states[i].position[2] - self.ground_height() < m.fall_height[i]
+        });
+        contact && low
+    }
+
+    /// The joint angles (69) of the character.
+    pub fn joint_angles(&self) -> Vec<f32> {
+        self.character.joint_angles(&self.model, &self.bodies)
+    }
+
+    /// Per-joint rotation angle between each joint and its PD target (radians).
+    pub fn tracking_errors(&self) -> Vec<f32> {
+        self.character.tracking_errors(&self.model, &self.bodies)
+    }
+
+    /// Largest distance between the two anchor points of any joint (m): joint separation.
+    pub fn max_joint_separation(&self) -> f32 {
+        let mut worst = 0.0f32;
+        for j in &self.model.joints {
+            let p = self.bodies[self.character.bodies[j.parent]].position();
+            let c = self.bodies[self.character.bodies[j.child]].position();
+            let a1 = *p * j.frame1;
+            let a2 = *c * j.frame2;
+            worst = worst.max((a1.translation - a2.translation).length());
+        }
+        worst
+    }
+
+    /// Largest linear speed of any character body (m/s).
+    pub fn max_body_speed(&self) -> f32 {
+        self.character
+            .bodies
+            .iter()
+            .map(|h| self.bodies[*h].linvel().length())
+            .fold(0.0, f32::max)
+    }
+
+    /// Read access to rapier's rigid bodies (for tests and tools).
+    pub fn rigid_bodies(&self) -> &RigidBodySet {
+        &self.bodies
+    }
+
+    /// Mutable access to rapier's rigid bodies (tests and tools that set states directly).
+    pub fn rigid_bodies_mut(&mut self) -> &mut RigidBodySet {
+        &mut self.bodies
+    }
+
+    /// Recomputes the cached body states after direct edits through [`Self::rigid_bodies_mut`].
+    pub fn refresh(&mut self) {
+        self.refresh_states();
+    }
+}
+
+fn body_state(rb: &RigidBody) -> BodyState {
+    let t = rb.translation();
+    let r = rb.rotation();
+    let v = rb.linvel();
+    let w = rb.angvel();
+    BodyState {
+        position: [t.x, t.y, t.z],
+        rotation: [r.x, r.y, r.z, r.w],
+        linear_velocity: [v.x, v.y, v.z],
+        angular_velocity: [w.x, w.y, w.z],
+    }
+}
