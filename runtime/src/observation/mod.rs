@@ -16,3 +16,18 @@ pub struct BodyState {
     /// World angular velocity (rad/s).
     pub angular_velocity: [f32; 3],
 }
+
+pub mod history;
+pub mod math;
+pub mod self_obs;
+pub mod target_pose;
+pub mod task_input;
+
+pub use history::{History, HISTORY_VALUES_PER_BODY};
+pub use math::{heading_angle, heading_quat, inverse_heading_quat, tan_norm};
+pub use self_obs::self_observation;
+pub use target_pose::{write_target_pose_token, JointTarget, PoseTarget, TargetPoseLayout};
+pub use task_input::{
+    task_encoder_input, write_flat_terrain, write_object_token, write_text_token, ObjectBox,
+    OBJECT_CLASSES, OBJECT_TOKEN_SIZE,
+};
