@@ -28,7 +28,7 @@ pub fn try_normalize_xyzw(q: [f32; 4]) -> Option<Quat> {
         return None;
     }
     let n2 = q.iter().map(|v| v * v).sum::<f32>();
-    if !(n2 >= MIN_QUAT_NORM_SQUARED) || !n2.is_finite() {
+    if !n2.is_finite() || n2 < MIN_QUAT_NORM_SQUARED {
         return None;
     }
     Some(quat_from_xyzw(q) * (1.0 / n2.sqrt()))
