@@ -142,7 +142,10 @@ impl Skeleton {
     /// Index of the head body.
     pub fn head_index(&self) -> Result<usize> {
         self.body_index(&self.head).ok_or_else(|| {
-            Error::config(format!("head body {:?} is not a body of the skeleton", self.head))
+            Error::config(format!(
+                "head body {:?} is not a body of the skeleton",
+                self.head
+            ))
         })
     }
 
@@ -192,7 +195,10 @@ impl Skeleton {
                 _ => {}
             }
             if self.bodies[..i].iter().any(|o| o.name == b.name) {
-                return Err(Error::config(format!("body name {:?} appears twice", b.name)));
+                return Err(Error::config(format!(
+                    "body name {:?} appears twice",
+                    b.name
+                )));
             }
         }
         self.conditioning_indices()?;
@@ -370,6 +376,26 @@ impl BfmConfig {
         }
     }
 
+    /// A compact configuration on the SMPL skeleton: every v1 token kind and input size, with a
+    /// narrower, shallower network (d_model 128, 2 layers). Small enough to train on a CPU.
+    pub fn compact_smpl() -> Self {
+        let mut c = Self::masked_mimic_v1();
+        for t in c.tokens.iter_mut().filter(|t| t.kind != TokenKind::Task) {
+            t.widths = vec![128, 128];
+        }
+        c.transformer = TransformerSpec {
+            d_model: 128,
+            heads: 4,
+            layers: 2,
+            feed_forward: 256,
+            layer_norm_eps: 1e-5,
+        };
+        c.prior_widths = vec![128, 32];
+        c.latent_embed_widths = vec![64, 32];
+        c.decoder_widths = vec![256, 256];
+        c
+    }
+
     /// The token group of `kind`, if the model has one.
     pub fn token(&self, kind: TokenKind) -> Option<&TokenSpec> {
         self.tokens.iter().find(|t| t.kind == kind)
@@ -411,11 +437,17 @@ impl BfmConfig {
             )));
         }
         if t.layers == 0 || t.feed_forward == 0 {
-            return Err(Error::config("transformer needs at least one layer and a feed-forward width"));
+            return Err(Error::config(
+                "transformer needs at least one layer and a feed-forward width",
+            ));
         }
         match self.tokens.first() {
             Some(s) if s.kind == TokenKind::State && s.count == 1 => {}
-            _ => return Err(Error::config("the first token group must be one `state` token")),
+            _ => {
+                return Err(Error::config(
+                    "the first token group must be one `state` token",
+                ))
+            }
         }
         for (i, spec) in self.tokens.iter().enumerate() {
             let k = spec.kind.as_str();
@@ -427,7 +459,9 @@ impl BfmConfig {
             }
             if spec.kind == TokenKind::Task {
                 if spec.count != 1 || spec.maskable {
-                    return Err(Error::config("the `task` token must be a single unmaskable token"));
+                    return Err(Error::config(
+                        "the `task` token must be a single unmaskable token",
+                    ));
                 }
                 continue;
             }
@@ -468,17 +502,23 @@ impl BfmConfig {
             }
         }
         if self.prior_widths.is_empty() || self.latent_embed_widths.is_empty() {
-            return Err(Error::config("prior and latent-embedding widths must not be empty"));
+            return Err(Error::config(
+                "prior and latent-embedding widths must not be empty",
+            ));
         }
         if self.action_size == 0 {
             return Err(Error::config("action size is 0"));
         }
-        if !(self.norm_eps > 0.0) || !self.action_log_sigma.is_finite() {
-            return Err(Error::config("norm_eps must be > 0 and action_log_sigma finite"));
+        if self.norm_eps.is_nan() || self.norm_eps <= 0.0 || !self.action_log_sigma.is_finite() {
+            return Err(Error::config(
+                "norm_eps must be > 0 and action_log_sigma finite",
+            ));
         }
         if let Some(c) = self.obs_clamp {
-            if !(c > 0.0) {
-                return Err(Error::config(format!("obs_clamp must be positive, got {c}")));
+            if c.is_nan() || c <= 0.0 {
+                return Err(Error::config(format!(
+                    "obs_clamp must be positive, got {c}"
+                )));
             }
         }
         Ok(())

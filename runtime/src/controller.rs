@@ -72,6 +72,25 @@ pub struct CharacterInput<'a> {
     pub task_obs: &'a [f32],
 }
 
+/// One token group's flat inputs for a batch: `[B, count, size]` values and `[B, count]`
+/// visibility (1 visible, 0 masked).
+struct GroupBuffer {
+    kind: TokenKind,
+    count: usize,
+    size: usize,
+    values: Vec<f32>,
+    visible: Vec<f32>,
+}
+
+/// The flat inputs of one step: self observations, token groups, and per task the rows using it
+/// with their encoder inputs.
+struct StepBuffers {
+    batch: usize,
+    self_obs: Vec<f32>,
+    groups: Vec<GroupBuffer>,
+    task_rows: Vec<Vec<(usize, Vec<f32>)>>,
+}
+
 struct LoadedTask {
     encoder: TaskEncoder,
     obs_size: usize,
@@ -142,7 +161,10 @@ impl Controller {
 
     /// The task named `name`, if loaded.
     pub fn task_by_name(&self, name: &str) -> Option<TaskId> {
-        self.tasks.iter().position(|t| t.encoder.config().task == name).map(TaskId)
+        self.tasks
+            .iter()
+            .position(|t| t.encoder.config().task == name)
+            .map(TaskId)
     }
 
     /// Size of the task observation a character with `task` must supply.
@@ -151,9 +173,12 @@ impl Controller {
     }
 
     fn task(&self, id: TaskId) -> Result<&LoadedTask> {
-        self.tasks
-            .get(id.0)
-            .ok_or_else(|| Error::argument("task", format!("no task {} (loaded: {})", id.0, self.tasks.len())))
+        self.tasks.get(id.0).ok_or_else(|| {
+            Error::argument(
+                "task",
+                format!("no task {} (loaded: {})", id.0, self.tasks.len()),
+            )
+        })
     }
 
     /// Adds a character standing in `pose` (its history is filled with it); `seed` drives its
@@ -213,7 +238,10 @@ impl Controller {
         if prompt.targets.len() > max {
             return Err(Error::argument(
                 "prompt.targets",
-                format!("{} targets given, the model has {max} target-pose tokens", prompt.targets.len()),
+                format!(
+                    "{} targets given, the model has {max} target-pose tokens",
+                    prompt.targets.len()
+                ),
             ));
         }
         if let Some(text) = &prompt.text {
@@ -250,16 +278,27 @@ impl Controller {
     /// means into `means`, and, if given, actions sampled from `Normal(mean, sigma)` with each
     /// character's own random stream into `sampled`. Each character's history advances by one
     /// frame. Nothing changes when an error is returned.
-    pub fn step(&mut self, inputs: &[CharacterInput<'_>], means: &mut [f32], sampled: Option<&mut [f32]>) -> Result<()> {
+    pub fn step(
+        &mut self,
+        inputs: &[CharacterInput<'_>],
+        means: &mut [f32],
+        sampled: Option<&mut [f32]>,
+    ) -> Result<()> {
         let c = self.file.config.clone();
         let b = inputs.len();
         let a = c.action_size;
         if means.len() != b * a {
-            return Err(Error::argument("means", format!("expected {} values, found {}", b * a, means.len())));
+            return Err(Error::argument(
+                "means",
+                format!("expected {} values, found {}", b * a, means.len()),
+            ));
         }
         if let Some(s) = &sampled {
             if s.len() != b * a {
-                return Err(Error::argument("sampled", format!("expected {} values, found {}", b * a, s.len())));
+                return Err(Error::argument(
+                    "sampled",
+                    format!("expected {} values, found {}", b * a, s.len()),
+                ));
             }
         }
         if b == 0 {
@@ -268,35 +307,90 @@ impl Controller {
         for (i, inp) in inputs.iter().enumerate() {
             self.character(inp.id)?;
             if inputs[..i].iter().any(|o| o.id == inp.id) {
-                return Err(Error::argument("inputs", format!("character {} appears twice", inp.id.0)));
+                return Err(Error::argument(
+                    "inputs",
+                    format!("character {} appears twice", inp.id.0),
+                ));
             }
         }
+        let buffers = self.build_inputs(inputs)?;
+        let mu = self.forward_candle(buffers)?;
+        if let Some(i) = mu.iter().position(|v| !v.is_finite()) {
+            return Err(Error::argument(
+                "inputs",
+                format!("the model produced a non-finite action for row {}", i / a),
+            ));
+        }
+        // Everything that can fail has been checked: commit the step.
+        means.copy_from_slice(&mu);
+        let sigma = c.action_log_sigma.exp();
+        let mut sampled = sampled;
+        for (row, inp) in inputs.iter().enumerate() {
+            let ch = self.characters[inp.id.0].as_mut().expect("checked above");
+            ch.history.push(inp.bodies)?;
+            if let Some(s) = sampled.as_deref_mut() {
+                for j in 0..a {
+                    let n: f32 = StandardNormal.sample(&mut ch.rng);
+                    s[row * a + j] = mu[row * a + j] + sigma * n;
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Builds the flat token inputs of a batch from the characters' state (validating them).
+    fn build_inputs(&self, inputs: &[CharacterInput<'_>]) -> Result<StepBuffers> {
+        let c = &self.file.config;
+        let b = inputs.len();
         let s_size = c.self_obs_size();
         let mut self_obs = vec![0f32; b * s_size];
-        let mut inputs_b = BfmInputs::new(Tensor::zeros((1, 1), candle_core::DType::F32, &self.device)?);
-        let mut group_bufs: Vec<(TokenKind, usize, usize, Vec<f32>, Vec<f32>)> = c
+        let mut groups: Vec<GroupBuffer> = c
             .tokens
             .iter()
-            .filter(|t| !matches!(t.kind, TokenKind::State | TokenKind::Task | TokenKind::Object))
-            .map(|t| (t.kind, t.count, t.input_size, vec![0f32; b * t.count * t.input_size], vec![0f32; b * t.count]))
+            .filter(|t| {
+                !matches!(
+                    t.kind,
+                    TokenKind::State | TokenKind::Task | TokenKind::Object
+                )
+            })
+            .map(|t| GroupBuffer {
+                kind: t.kind,
+                count: t.count,
+                size: t.input_size,
+                values: vec![0f32; b * t.count * t.input_size],
+                visible: vec![0f32; b * t.count],
+            })
             .collect();
-        let mut task_rows: Vec<Vec<(usize, Vec<f32>)>> = (0..self.tasks.len()).map(|_| Vec::new()).collect();
+        let mut task_rows: Vec<Vec<(usize, Vec<f32>)>> =
+            (0..self.tasks.len()).map(|_| Vec::new()).collect();
         for (row, inp) in inputs.iter().enumerate() {
             let ch = self.character(inp.id)?;
-            self_observation(&c.skeleton, inp.bodies, inp.ground_height, &mut self_obs[row * s_size..(row + 1) * s_size])?;
-            for (kind, count, size, vals, vis) in group_bufs.iter_mut() {
-                let n = *count * *size;
-                let vals = &mut vals[row * n..(row + 1) * n];
-                let vis = &mut vis[row * *count..(row + 1) * *count];
-                match kind {
+            self_observation(
+                &c.skeleton,
+                inp.bodies,
+                inp.ground_height,
+                &mut self_obs[row * s_size..(row + 1) * s_size],
+            )?;
+            for g in groups.iter_mut() {
+                let (count, size) = (g.count, g.size);
+                let vals = &mut g.values[row * count * size..(row + 1) * count * size];
+                let vis = &mut g.visible[row * count..(row + 1) * count];
+                match g.kind {
                     TokenKind::History => {
                         ch.history.write_tokens(inp.bodies, vals)?;
                         vis.fill(1.0);
                     }
                     TokenKind::TargetPose => {
-                        let layout = self.layout.as_ref().expect("layout exists with a target-pose token");
+                        let layout = self
+                            .layout
+                            .as_ref()
+                            .expect("layout exists with a target-pose token");
                         for (k, t) in ch.prompt.targets.iter().enumerate() {
-                            let visible = layout.write(inp.bodies, &t.as_pose_target(), &mut vals[k * *size..(k + 1) * *size])?;
+                            let visible = layout.write(
+                                inp.bodies,
+                                &t.as_pose_target(),
+                                &mut vals[k * size..(k + 1) * size],
+                            )?;
                             vis[k] = if visible { 1.0 } else { 0.0 };
                         }
                     }
@@ -335,17 +429,53 @@ impl Controller {
                 None if !inp.task_obs.is_empty() => {
                     return Err(Error::argument(
                         "task_obs",
-                        format!("character {} has no active task but {} task values were given", inp.id.0, inp.task_obs.len()),
+                        format!(
+                            "character {} has no active task but {} task values were given",
+                            inp.id.0,
+                            inp.task_obs.len()
+                        ),
                     ))
                 }
                 None => {}
             }
         }
-        inputs_b.self_obs = Tensor::from_vec(self_obs, (b, s_size), &self.device)?;
-        for (kind, count, size, vals, vis) in group_bufs {
+        Ok(StepBuffers {
+            batch: b,
+            self_obs,
+            groups,
+            task_rows,
+        })
+    }
+
+    /// Runs the candle model on built inputs: `[B, action_size]` action means.
+    fn forward_candle(&self, buffers: StepBuffers) -> Result<Vec<f32>> {
+        let c = &self.file.config;
+        let StepBuffers {
+            batch: b,
+            self_obs,
+            groups,
+            task_rows,
+        } = buffers;
+        let s_size = c.self_obs_size();
+        let mut inputs_b = BfmInputs::new(Tensor::from_vec(self_obs, (b, s_size), &self.device)?);
+        for GroupBuffer {
+            kind,
+            count,
+            size,
+            values: vals,
+            visible: vis,
+        } in groups
+        {
             let spec = c.token(kind).expect("group from config");
-            let visible = spec.maskable.then(|| Tensor::from_vec(vis, (b, count), &self.device)).transpose()?;
-            inputs_b = inputs_b.with(kind, Tensor::from_vec(vals, (b, count, size), &self.device)?, visible);
+            let visible = spec
+                .maskable
+                .then(|| Tensor::from_vec(vis, (b, count), &self.device))
+                .transpose()?;
+            inputs_b = inputs_b.with(
+                kind,
+                Tensor::from_vec(vals, (b, count, size), &self.device)?,
+                visible,
+            );
         }
         if c.token(TokenKind::Task).is_some() && task_rows.iter().any(|r| !r.is_empty()) {
             let d = c.transformer.d_model;
@@ -355,33 +485,25 @@ impl Controller {
                 let enc = &self.tasks[t].encoder;
                 let n = enc.config().input_size;
                 let flat: Vec<f32> = rows.iter().flat_map(|(_, x)| x.iter().copied()).collect();
-                let out: Vec<f32> = enc.forward(&Tensor::from_vec(flat, (rows.len(), n), &self.device)?)?.flatten_all()?.to_vec1()?;
+                let out: Vec<f32> = enc
+                    .forward(&Tensor::from_vec(flat, (rows.len(), n), &self.device)?)?
+                    .flatten_all()?
+                    .to_vec1()?;
                 for (k, (row, _)) in rows.iter().enumerate() {
                     token[row * d..(row + 1) * d].copy_from_slice(&out[k * d..(k + 1) * d]);
                     vis[*row] = 1.0;
                 }
             }
-            let visible = vis.iter().any(|v| *v == 0.0).then(|| Tensor::from_vec(vis, (b, 1), &self.device)).transpose()?;
-            inputs_b = inputs_b.with(TokenKind::Task, Tensor::from_vec(token, (b, 1, d), &self.device)?, visible);
+            let visible = vis
+                .contains(&0.0)
+                .then(|| Tensor::from_vec(vis, (b, 1), &self.device))
+                .transpose()?;
+            inputs_b = inputs_b.with(
+                TokenKind::Task,
+                Tensor::from_vec(token, (b, 1, d), &self.device)?,
+                visible,
+            );
         }
-        let mu: Vec<f32> = self.model.forward(&inputs_b)?.mu.flatten_all()?.to_vec1()?;
-        if let Some(i) = mu.iter().position(|v| !v.is_finite()) {
-            return Err(Error::argument("inputs", format!("the model produced a non-finite action for row {}", i / a)));
-        }
-        // Everything that can fail has been checked: commit the step.
-        means.copy_from_slice(&mu);
-        let sigma = c.action_log_sigma.exp();
-        let mut sampled = sampled;
-        for (row, inp) in inputs.iter().enumerate() {
-            let ch = self.characters[inp.id.0].as_mut().expect("checked above");
-            ch.history.push(inp.bodies)?;
-            if let Some(s) = sampled.as_deref_mut() {
-                for j in 0..a {
-                    let n: f32 = StandardNormal.sample(&mut ch.rng);
-                    s[row * a + j] = mu[row * a + j] + sigma * n;
-                }
-            }
-        }
-        Ok(())
+        Ok(self.model.forward(&inputs_b)?.mu.flatten_all()?.to_vec1()?)
     }
 }

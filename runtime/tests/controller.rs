@@ -3,7 +3,9 @@
 use std::path::Path;
 
 use tasktokens_runtime::config::BfmConfig;
-use tasktokens_runtime::controller::{CharacterId, CharacterInput, Controller, Prompt, PromptTarget, TaskId};
+use tasktokens_runtime::controller::{
+    CharacterId, CharacterInput, Controller, Prompt, PromptTarget, TaskId,
+};
 use tasktokens_runtime::convert::{convert_masked_mimic_v1, read_state_dict};
 use tasktokens_runtime::format::{Weight, WeightData};
 use tasktokens_runtime::observation::{BodyState, JointTarget};
@@ -13,8 +15,12 @@ fn fixture() -> (BfmFile, TaskEncoderFile) {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/bfm_small");
     let config: BfmConfig =
         serde_json::from_str(&std::fs::read_to_string(dir.join("config.json")).unwrap()).unwrap();
-    let c = convert_masked_mimic_v1(&read_state_dict(&dir.join("checkpoint.safetensors")).unwrap(), config, "a")
-        .unwrap();
+    let c = convert_masked_mimic_v1(
+        &read_state_dict(&dir.join("checkpoint.safetensors")).unwrap(),
+        config,
+        "a",
+    )
+    .unwrap();
     (c.bfm, c.task_encoder.unwrap())
 }
 
@@ -26,8 +32,23 @@ fn other_encoder(enc: &TaskEncoderFile, name: &str) -> TaskEncoderFile {
     let names: Vec<String> = w.iter().map(|(n, _)| n.to_string()).collect();
     for n in names.iter().filter(|n| n.starts_with("mlp.")) {
         let old = w.get(n).unwrap().clone();
-        let vals: Vec<f32> = old.values().unwrap().iter().enumerate().map(|(i, v)| -1.3 * v + 0.01 * (i % 7) as f32).collect();
-        w.insert(n.clone(), Weight { shape: old.shape.clone(), data: WeightData::Float { values: vals, storage: tasktokens_runtime::format::StorageType::F32 } });
+        let vals: Vec<f32> = old
+            .values()
+            .unwrap()
+            .iter()
+            .enumerate()
+            .map(|(i, v)| -1.3 * v + 0.01 * (i % 7) as f32)
+            .collect();
+        w.insert(
+            n.clone(),
+            Weight {
+                shape: old.shape.clone(),
+                data: WeightData::Float {
+                    values: vals,
+                    storage: tasktokens_runtime::format::StorageType::F32,
+                },
+            },
+        );
     }
     TaskEncoderFile::new(e.config, w).unwrap()
 }
@@ -37,7 +58,13 @@ fn pose(t: usize, shift: f32) -> Vec<BodyState> {
     let x = 0.05 * t as f32 + shift;
     let yaw = 0.1 * (t as f32 * 0.3).sin();
     let q = [0.0, 0.0, (yaw / 2.0).sin(), (yaw / 2.0).cos()];
-    let offsets = [[0.0, 0.0, 0.9], [0.0, 0.1, 0.1], [0.0, -0.1, 0.1], [0.0, 0.0, 1.6], [0.3, -0.2, 1.0]];
+    let offsets = [
+        [0.0, 0.0, 0.9],
+        [0.0, 0.1, 0.1],
+        [0.0, -0.1, 0.1],
+        [0.0, 0.0, 1.6],
+        [0.3, -0.2, 1.0],
+    ];
     offsets
         .iter()
         .enumerate()
@@ -69,7 +96,17 @@ fn rig() -> Rig {
 fn step_one(ctl: &mut Controller, id: CharacterId, t: usize, task_obs: &[f32]) -> Vec<f32> {
     let bodies = pose(t, 0.0);
     let mut mu = vec![0.0; ctl.bfm().config.action_size];
-    ctl.step(&[CharacterInput { id, bodies: &bodies, ground_height: 0.0, task_obs }], &mut mu, None).unwrap();
+    ctl.step(
+        &[CharacterInput {
+            id,
+            bodies: &bodies,
+            ground_height: 0.0,
+            task_obs,
+        }],
+        &mut mu,
+        None,
+    )
+    .unwrap();
     mu
 }
 
@@ -105,8 +142,12 @@ fn task_switch_takes_effect_on_the_next_step() {
 fn batched_step_equals_one_character_at_a_time() {
     let mut batched = rig();
     let mut single = rig();
-    let ids: Vec<CharacterId> = (0..3).map(|i| batched.ctl.add_character(&pose(0, i as f32), i).unwrap()).collect();
-    let sids: Vec<CharacterId> = (0..3).map(|i| single.ctl.add_character(&pose(0, i as f32), i).unwrap()).collect();
+    let ids: Vec<CharacterId> = (0..3)
+        .map(|i| batched.ctl.add_character(&pose(0, i as f32), i).unwrap())
+        .collect();
+    let sids: Vec<CharacterId> = (0..3)
+        .map(|i| single.ctl.add_character(&pose(0, i as f32), i).unwrap())
+        .collect();
     let tasks = [Some(batched.a), None, Some(batched.b)];
     for (k, t) in tasks.iter().enumerate() {
         batched.ctl.set_task(ids[k], *t).unwrap();
@@ -115,18 +156,37 @@ fn batched_step_equals_one_character_at_a_time() {
     let a = batched.ctl.bfm().config.action_size;
     for t in 0..4 {
         let poses: Vec<Vec<BodyState>> = (0..3).map(|i| pose(t, i as f32)).collect();
-        let obs = |k: usize| if tasks[k].is_some() { &TASK_OBS[..] } else { &[][..] };
+        let obs = |k: usize| {
+            if tasks[k].is_some() {
+                &TASK_OBS[..]
+            } else {
+                &[][..]
+            }
+        };
         let inputs: Vec<CharacterInput> = (0..3)
-            .map(|k| CharacterInput { id: ids[k], bodies: &poses[k], ground_height: 0.0, task_obs: obs(k) })
+            .map(|k| CharacterInput {
+                id: ids[k],
+                bodies: &poses[k],
+                ground_height: 0.0,
+                task_obs: obs(k),
+            })
             .collect();
         let mut mu = vec![0.0; 3 * a];
         batched.ctl.step(&inputs, &mut mu, None).unwrap();
         for k in 0..3 {
             let mut one = vec![0.0; a];
-            let inp = CharacterInput { id: sids[k], bodies: &poses[k], ground_height: 0.0, task_obs: obs(k) };
+            let inp = CharacterInput {
+                id: sids[k],
+                bodies: &poses[k],
+                ground_height: 0.0,
+                task_obs: obs(k),
+            };
             single.ctl.step(&[inp], &mut one, None).unwrap();
             for j in 0..a {
-                assert!((mu[k * a + j] - one[j]).abs() <= 1e-6, "step {t} character {k} action {j}");
+                assert!(
+                    (mu[k * a + j] - one[j]).abs() <= 1e-6,
+                    "step {t} character {k} action {j}"
+                );
             }
         }
     }
@@ -142,8 +202,14 @@ fn sampled_actions_follow_the_fixed_sigma_and_the_seed() {
     let (mut dev, mut dev2, mut n) = (0.0f64, 0.0f64, 0usize);
     for t in 0..50 {
         let bodies = pose(t, 0.0);
-        let (mut mu1, mut s1, mut mu2, mut s2) = (vec![0.0; a], vec![0.0; a], vec![0.0; a], vec![0.0; a]);
-        let inp1 = CharacterInput { id: id1, bodies: &bodies, ground_height: 0.0, task_obs: &[] };
+        let (mut mu1, mut s1, mut mu2, mut s2) =
+            (vec![0.0; a], vec![0.0; a], vec![0.0; a], vec![0.0; a]);
+        let inp1 = CharacterInput {
+            id: id1,
+            bodies: &bodies,
+            ground_height: 0.0,
+            task_obs: &[],
+        };
         let inp2 = CharacterInput { id: id2, ..inp1 };
         r1.ctl.step(&[inp1], &mut mu1, Some(&mut s1)).unwrap();
         r2.ctl.step(&[inp2], &mut mu2, Some(&mut s2)).unwrap();
@@ -158,8 +224,14 @@ fn sampled_actions_follow_the_fixed_sigma_and_the_seed() {
     let sigma = (-2.9f64).exp();
     let mean = dev / n as f64;
     let std = (dev2 / n as f64 - mean * mean).sqrt();
-    assert!(mean.abs() < 3.0 * sigma / (n as f64).sqrt() + 1e-4, "mean deviation {mean}");
-    assert!((std / sigma - 1.0).abs() < 0.1, "sample std {std} vs sigma {sigma}");
+    assert!(
+        mean.abs() < 3.0 * sigma / (n as f64).sqrt() + 1e-4,
+        "mean deviation {mean}"
+    );
+    assert!(
+        (std / sigma - 1.0).abs() < 0.1,
+        "sample std {std} vs sigma {sigma}"
+    );
 }
 
 #[test]
@@ -172,26 +244,49 @@ fn prompts_change_the_action_and_are_validated() {
     let prompt = Prompt {
         targets: vec![PromptTarget {
             time_offset: 1.0,
-            bodies: vec![JointTarget { body: head, position: Some([1.0, 0.0, 1.6]), rotation: None }],
+            bodies: vec![JointTarget {
+                body: head,
+                position: Some([1.0, 0.0, 1.6]),
+                rotation: None,
+            }],
             root_heading: Some(0.5),
             root_velocity: Some([1.0, 0.0]),
         }],
         text: Some(vec![0.1; 16]),
     };
     r.ctl.set_prompt(id, prompt.clone()).unwrap();
-    assert_ne!(step_one(&mut r.ctl, id, 0, &[]), step_one(&mut reference.ctl, rid, 0, &[]));
+    assert_ne!(
+        step_one(&mut r.ctl, id, 0, &[]),
+        step_one(&mut reference.ctl, rid, 0, &[])
+    );
 
-    let too_many = Prompt { targets: vec![PromptTarget::default(); 4], text: None };
+    let too_many = Prompt {
+        targets: vec![PromptTarget::default(); 4],
+        text: None,
+    };
     let e = r.ctl.set_prompt(id, too_many).unwrap_err().to_string();
-    assert!(e.contains("prompt.targets") && e.contains("3 target-pose tokens"), "{e}");
-    let bad_text = Prompt { targets: vec![], text: Some(vec![0.0; 5]) };
+    assert!(
+        e.contains("prompt.targets") && e.contains("3 target-pose tokens"),
+        "{e}"
+    );
+    let bad_text = Prompt {
+        targets: vec![],
+        text: Some(vec![0.0; 5]),
+    };
     let e = r.ctl.set_prompt(id, bad_text).unwrap_err().to_string();
-    assert!(e.contains("prompt.text") && e.contains("expected 16"), "{e}");
+    assert!(
+        e.contains("prompt.text") && e.contains("expected 16"),
+        "{e}"
+    );
     // A target on a body that is not a conditioning body fails at the step, naming the body.
     let not_conditioning = Prompt {
         targets: vec![PromptTarget {
             time_offset: 0.1,
-            bodies: vec![JointTarget { body: 2, position: Some([0.0; 3]), rotation: None }],
+            bodies: vec![JointTarget {
+                body: 2,
+                position: Some([0.0; 3]),
+                rotation: None,
+            }],
             ..Default::default()
         }],
         text: None,
@@ -199,7 +294,16 @@ fn prompts_change_the_action_and_are_validated() {
     r.ctl.set_prompt(id, not_conditioning).unwrap();
     let bodies = pose(1, 0.0);
     let mut mu = vec![0.0; 12];
-    let e = r.ctl.step(&[CharacterInput { id, bodies: &bodies, ground_height: 0.0, task_obs: &[] }], &mut mu, None);
+    let e = r.ctl.step(
+        &[CharacterInput {
+            id,
+            bodies: &bodies,
+            ground_height: 0.0,
+            task_obs: &[],
+        }],
+        &mut mu,
+        None,
+    );
     assert!(e.unwrap_err().to_string().contains("R_Ankle"));
 }
 
@@ -221,17 +325,36 @@ fn a_failed_step_changes_nothing() {
         .ctl
         .step(
             &[
-                CharacterInput { id, bodies: &b0, ground_height: 0.0, task_obs: &[] },
-                CharacterInput { id: other, bodies: &b1, ground_height: 0.0, task_obs: &[1.0, 2.0] },
+                CharacterInput {
+                    id,
+                    bodies: &b0,
+                    ground_height: 0.0,
+                    task_obs: &[],
+                },
+                CharacterInput {
+                    id: other,
+                    bodies: &b1,
+                    ground_height: 0.0,
+                    task_obs: &[1.0, 2.0],
+                },
             ],
             &mut mu,
             None,
         )
         .unwrap_err()
         .to_string();
-    assert!(err.contains("task_obs") && err.contains("takes 1 values, found 2"), "{err}");
-    assert!(mu.iter().all(|v| *v == 9.0), "outputs were written by a failed step");
-    assert_eq!(step_one(&mut r.ctl, id, 1, &[]), step_one(&mut reference.ctl, rid, 1, &[]));
+    assert!(
+        err.contains("task_obs") && err.contains("takes 1 values, found 2"),
+        "{err}"
+    );
+    assert!(
+        mu.iter().all(|v| *v == 9.0),
+        "outputs were written by a failed step"
+    );
+    assert_eq!(
+        step_one(&mut r.ctl, id, 1, &[]),
+        step_one(&mut reference.ctl, rid, 1, &[])
+    );
 }
 
 #[test]
@@ -239,15 +362,39 @@ fn misuse_is_reported_with_the_argument_name() {
     let mut r = rig();
     let id = r.ctl.add_character(&pose(0, 0.0), 0).unwrap();
     let bodies = pose(0, 0.0);
-    let inp = CharacterInput { id, bodies: &bodies, ground_height: 0.0, task_obs: &[] };
+    let inp = CharacterInput {
+        id,
+        bodies: &bodies,
+        ground_height: 0.0,
+        task_obs: &[],
+    };
     let mut mu = vec![0.0; 12];
-    let e = r.ctl.step(&[inp, inp], &mut vec![0.0; 24], None).unwrap_err().to_string();
+    let e = r
+        .ctl
+        .step(&[inp, inp], &mut [0.0; 24], None)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("appears twice"), "{e}");
-    let e = r.ctl.step(&[inp], &mut vec![0.0; 5], None).unwrap_err().to_string();
+    let e = r
+        .ctl
+        .step(&[inp], &mut [0.0; 5], None)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("means") && e.contains("expected 12"), "{e}");
     let e = r.ctl.set_task(id, Some(TaskId(9))).unwrap_err().to_string();
     assert!(e.contains("task") && e.contains("no task 9"), "{e}");
-    let e = r.ctl.step(&[CharacterInput { task_obs: &[1.0], ..inp }], &mut mu, None).unwrap_err().to_string();
+    let e = r
+        .ctl
+        .step(
+            &[CharacterInput {
+                task_obs: &[1.0],
+                ..inp
+            }],
+            &mut mu,
+            None,
+        )
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("no active task"), "{e}");
     r.ctl.remove_character(id).unwrap();
     let e = r.ctl.step(&[inp], &mut mu, None).unwrap_err().to_string();
@@ -255,7 +402,19 @@ fn misuse_is_reported_with_the_argument_name() {
     let short = &bodies[..3];
     let id2 = r.ctl.add_character(&bodies, 0).unwrap();
     assert_eq!(id2, id, "the freed slot is reused");
-    let e = r.ctl.step(&[CharacterInput { id: id2, bodies: short, ..inp }], &mut mu, None).unwrap_err().to_string();
+    let e = r
+        .ctl
+        .step(
+            &[CharacterInput {
+                id: id2,
+                bodies: short,
+                ..inp
+            }],
+            &mut mu,
+            None,
+        )
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("bodies"), "{e}");
     // An encoder for another BFM is refused by add_task.
     let (_, enc) = fixture();

@@ -13,7 +13,12 @@ fn fixture() -> Converted {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/bfm_small");
     let config: BfmConfig =
         serde_json::from_str(&std::fs::read_to_string(dir.join("config.json")).unwrap()).unwrap();
-    convert_masked_mimic_v1(&read_state_dict(&dir.join("checkpoint.safetensors")).unwrap(), config, "t").unwrap()
+    convert_masked_mimic_v1(
+        &read_state_dict(&dir.join("checkpoint.safetensors")).unwrap(),
+        config,
+        "t",
+    )
+    .unwrap()
 }
 
 /// Raw tensors of a file: name -> (dtype, shape, bytes).
@@ -24,7 +29,14 @@ fn raw_parts(bytes: &[u8]) -> (HashMap<String, String>, Raw) {
     let (_, meta) = safetensors::SafeTensors::read_metadata(bytes).unwrap();
     let raw = st
         .iter()
-        .map(|(n, v)| (n.to_string(), v.dtype(), v.shape().to_vec(), v.data().to_vec()))
+        .map(|(n, v)| {
+            (
+                n.to_string(),
+                v.dtype(),
+                v.shape().to_vec(),
+                v.data().to_vec(),
+            )
+        })
         .collect();
     (meta.metadata().clone().unwrap(), raw)
 }
@@ -40,7 +52,9 @@ fn assemble(meta: HashMap<String, String>, raw: &Raw) -> Vec<u8> {
 fn bfm_error(edit: impl FnOnce(&mut HashMap<String, String>, &mut Raw)) -> String {
     let (mut meta, mut raw) = raw_parts(&fixture().bfm.to_bytes().unwrap());
     edit(&mut meta, &mut raw);
-    BfmFile::from_bytes(&assemble(meta, &raw)).unwrap_err().to_string()
+    BfmFile::from_bytes(&assemble(meta, &raw))
+        .unwrap_err()
+        .to_string()
 }
 
 fn assert_mentions(msg: &str, parts: &[&str]) {
@@ -97,24 +111,38 @@ fn inconsistent_configuration_is_refused() {
 #[test]
 fn wrong_shape_names_tensor_expected_and_found() {
     let m = bfm_error(|_, raw| {
-        let t = raw.iter_mut().find(|t| t.0 == "trunk.layers.1.ff.0.weight").unwrap();
+        let t = raw
+            .iter_mut()
+            .find(|t| t.0 == "trunk.layers.1.ff.0.weight")
+            .unwrap();
         t.2 = vec![t.2[1], t.2[0]];
     });
-    assert_mentions(&m, &["trunk.layers.1.ff.0.weight", "expected shape [48, 32]", "found [32, 48]"]);
+    assert_mentions(
+        &m,
+        &[
+            "trunk.layers.1.ff.0.weight",
+            "expected shape [48, 32]",
+            "found [32, 48]",
+        ],
+    );
 }
 
 #[test]
 fn missing_and_extra_tensors_are_named() {
     let m = bfm_error(|_, raw| raw.retain(|t| t.0 != "prior.mlp.2.bias"));
     assert_mentions(&m, &["prior.mlp.2.bias", "missing"]);
-    let m = bfm_error(|_, raw| raw.push(("prior.mlp.3.bias".into(), Dtype::F32, vec![1], vec![0; 4])));
+    let m =
+        bfm_error(|_, raw| raw.push(("prior.mlp.3.bias".into(), Dtype::F32, vec![1], vec![0; 4])));
     assert_mentions(&m, &["prior.mlp.3.bias", "not part of this configuration"]);
 }
 
 #[test]
 fn wrong_dtype_is_named() {
     let m = bfm_error(|_, raw| {
-        let t = raw.iter_mut().find(|t| t.0 == "decoder.mlp.0.bias").unwrap();
+        let t = raw
+            .iter_mut()
+            .find(|t| t.0 == "decoder.mlp.0.bias")
+            .unwrap();
         t.1 = Dtype::I32;
     });
     assert_mentions(&m, &["decoder.mlp.0.bias", "I32"]);
@@ -124,10 +152,16 @@ fn wrong_dtype_is_named() {
 fn non_finite_weights_are_refused() {
     for bad in [f32::NAN, f32::INFINITY] {
         let m = bfm_error(|_, raw| {
-            let t = raw.iter_mut().find(|t| t.0 == "tokens.history.mlp.0.weight").unwrap();
+            let t = raw
+                .iter_mut()
+                .find(|t| t.0 == "tokens.history.mlp.0.weight")
+                .unwrap();
             t.3[8..12].copy_from_slice(&bad.to_le_bytes());
         });
-        assert_mentions(&m, &["tokens.history.mlp.0.weight", "non-finite", "flat index 2"]);
+        assert_mentions(
+            &m,
+            &["tokens.history.mlp.0.weight", "non-finite", "flat index 2"],
+        );
     }
 }
 
@@ -143,7 +177,9 @@ fn truncated_files_are_refused() {
 
 #[test]
 fn missing_file_names_the_path() {
-    let m = BfmFile::load("/nonexistent/bfm.safetensors").unwrap_err().to_string();
+    let m = BfmFile::load("/nonexistent/bfm.safetensors")
+        .unwrap_err()
+        .to_string();
     assert_mentions(&m, &["/nonexistent/bfm.safetensors"]);
 }
 
@@ -162,7 +198,9 @@ fn task_encoder_with_wrong_width_is_refused() {
     let enc = conv.task_encoder.unwrap();
     let (meta, mut raw) = raw_parts(&enc.to_bytes().unwrap());
     raw.retain(|t| !t.0.starts_with("mlp.1"));
-    let m = TaskEncoderFile::from_bytes(&assemble(meta, &raw)).unwrap_err().to_string();
+    let m = TaskEncoderFile::from_bytes(&assemble(meta, &raw))
+        .unwrap_err()
+        .to_string();
     assert_mentions(&m, &["mlp.1.weight", "missing"]);
     let _ = read_safetensors(&enc.to_bytes().unwrap()).unwrap();
 }

@@ -50,13 +50,21 @@ fn inputs_for(
         if values.rank() == 2 {
             values = values.unsqueeze(1).unwrap();
         }
-        let visible = get(&format!("{name}_visible"))
-            .map(|v| v.to_dtype(DType::F32).unwrap().reshape((values.dim(0).unwrap(), spec.count)).unwrap());
+        let visible = get(&format!("{name}_visible")).map(|v| {
+            v.to_dtype(DType::F32)
+                .unwrap()
+                .reshape((values.dim(0).unwrap(), spec.count))
+                .unwrap()
+        });
         if flip {
             if let Some(v) = &visible {
                 // Masked rows become large noise; visible rows keep their values.
                 let noise = values.randn_like(0.0, 100.0).unwrap();
-                let keep = v.unsqueeze(2).unwrap().broadcast_as(values.shape()).unwrap();
+                let keep = v
+                    .unsqueeze(2)
+                    .unwrap()
+                    .broadcast_as(values.shape())
+                    .unwrap();
                 values = keep.gt(0.5).unwrap().where_cond(&values, &noise).unwrap();
             }
         }
@@ -69,27 +77,49 @@ fn inputs_for(
 }
 
 fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-    (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
 }
 
 #[test]
 fn converted_model_matches_pytorch_reference_in_every_case() {
     let dir = fixture_dir();
     let conv = convert_fixture(&dir);
-    let enc_file = conv.task_encoder.as_ref().expect("the checkpoint holds an inversion_obs encoder");
+    let enc_file = conv
+        .task_encoder
+        .as_ref()
+        .expect("the checkpoint holds an inversion_obs encoder");
     let model = Bfm::new(&conv.bfm, &Device::Cpu, false).unwrap();
     let enc = TaskEncoder::new(enc_file, &Device::Cpu, false).unwrap();
     let cases = cases(&dir);
     for c in ["full_task", "masked_task", "full_notask", "masked_notask"] {
         let task = c.ends_with("_task").then_some(&enc);
-        let out = model.forward(&inputs_for(&cases, c, &conv.bfm, task, false)).unwrap();
+        let out = model
+            .forward(&inputs_for(&cases, c, &conv.bfm, task, false))
+            .unwrap();
         let mu_diff = max_abs_diff(&out.mu, &cases[&format!("{c}.mu")]);
         let z_diff = max_abs_diff(&out.latent, &cases[&format!("{c}.latent")]);
-        assert!(mu_diff <= TOLERANCE, "{c}: action means differ by {mu_diff}");
+        assert!(
+            mu_diff <= TOLERANCE,
+            "{c}: action means differ by {mu_diff}"
+        );
         assert!(z_diff <= TOLERANCE, "{c}: latents differ by {z_diff}");
-        let lp = model.log_prob(&cases[&format!("{c}.mu")], &cases[&format!("{c}.action")]).unwrap();
+        let lp = model
+            .log_prob(&cases[&format!("{c}.mu")], &cases[&format!("{c}.action")])
+            .unwrap();
         let lp_diff = max_abs_diff(&lp, &cases[&format!("{c}.log_prob")]);
-        assert!(lp_diff <= 1e-3, "{c}: log-probabilities differ by {lp_diff}");
+        assert!(
+            lp_diff <= 1e-3,
+            "{c}: log-probabilities differ by {lp_diff}"
+        );
     }
 }
 
@@ -100,8 +130,18 @@ fn task_token_changes_the_output() {
     let model = Bfm::new(&conv.bfm, &Device::Cpu, false).unwrap();
     let enc = TaskEncoder::new(conv.task_encoder.as_ref().unwrap(), &Device::Cpu, false).unwrap();
     let cases = cases(&dir);
-    let with = model.forward(&inputs_for(&cases, "full_task", &conv.bfm, Some(&enc), false)).unwrap();
-    let without = model.forward(&inputs_for(&cases, "full_task", &conv.bfm, None, false)).unwrap();
+    let with = model
+        .forward(&inputs_for(
+            &cases,
+            "full_task",
+            &conv.bfm,
+            Some(&enc),
+            false,
+        ))
+        .unwrap();
+    let without = model
+        .forward(&inputs_for(&cases, "full_task", &conv.bfm, None, false))
+        .unwrap();
     assert!(max_abs_diff(&with.mu, &without.mu) > 1e-3);
 }
 
@@ -114,13 +154,18 @@ fn masked_tokens_do_not_change_the_output() {
     let cases = cases(&dir);
     for c in ["masked_task", "masked_notask"] {
         let task = c.ends_with("_task").then_some(&enc);
-        let plain = model.forward(&inputs_for(&cases, c, &conv.bfm, task, false)).unwrap();
+        let plain = model
+            .forward(&inputs_for(&cases, c, &conv.bfm, task, false))
+            .unwrap();
         let flipped_inputs = inputs_for(&cases, c, &conv.bfm, task, true);
         // The flip really changed the inputs...
         let orig = inputs_for(&cases, c, &conv.bfm, task, false);
         let h0 = &orig.groups[&TokenKind::History].values;
         let h1 = &flipped_inputs.groups[&TokenKind::History].values;
-        assert!(max_abs_diff(h0, h1) > 1.0, "{c}: the flip did not change the masked history tokens");
+        assert!(
+            max_abs_diff(h0, h1) > 1.0,
+            "{c}: the flip did not change the masked history tokens"
+        );
         // ...but not the output, bit for bit.
         let flipped = model.forward(&flipped_inputs).unwrap();
         let a: Vec<f32> = plain.mu.flatten_all().unwrap().to_vec1().unwrap();
@@ -136,21 +181,39 @@ fn pytorch_pickle_and_safetensors_dump_convert_identically() {
     let from_pt = read_state_dict(&dir.join("checkpoint.pt")).unwrap();
     assert_eq!(from_st.len(), from_pt.len());
     for (name, w) in from_st.iter() {
-        assert_eq!(Some(w), from_pt.get(name), "tensor {name} differs between .pt and .safetensors");
+        assert_eq!(
+            Some(w),
+            from_pt.get(name),
+            "tensor {name} differs between .pt and .safetensors"
+        );
     }
 }
 
 #[test]
 fn converter_reports_unused_tensors_and_reads_log_sigma() {
     let conv = convert_fixture(&fixture_dir());
-    assert!(conv.unused.iter().any(|n| n.contains("sequence_pos_encoder")), "{:?}", conv.unused);
+    assert!(
+        conv.unused
+            .iter()
+            .any(|n| n.contains("sequence_pos_encoder")),
+        "{:?}",
+        conv.unused
+    );
     assert!(!conv.unused.iter().any(|n| n.contains("inversion_obs")));
     assert!((conv.bfm.config.action_log_sigma - -2.9).abs() < 1e-6);
     let enc = conv.task_encoder.unwrap();
-    let expected: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(fixture_dir().join("task_encoder.json")).unwrap()).unwrap();
-    assert_eq!(enc.config.input_size as u64, expected["input_size"].as_u64().unwrap());
-    assert_eq!(serde_json::to_value(&enc.config.widths).unwrap(), expected["widths"]);
+    let expected: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(fixture_dir().join("task_encoder.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(
+        enc.config.input_size as u64,
+        expected["input_size"].as_u64().unwrap()
+    );
+    assert_eq!(
+        serde_json::to_value(&enc.config.widths).unwrap(),
+        expected["widths"]
+    );
     assert_eq!(enc.config.bfm_hash, conv.bfm.content_hash());
 }
 
@@ -169,7 +232,9 @@ fn files_round_trip_through_bytes_and_disk() {
     conv.bfm.save(tmp.path().join("bfm.safetensors")).unwrap();
     let enc_back = TaskEncoderFile::load(tmp.path().join("task.safetensors")).unwrap();
     assert_eq!(enc_back.config, enc.config);
-    enc_back.check_compatible(&BfmFile::load(tmp.path().join("bfm.safetensors")).unwrap()).unwrap();
+    enc_back
+        .check_compatible(&BfmFile::load(tmp.path().join("bfm.safetensors")).unwrap())
+        .unwrap();
     // Only the two final files exist: no temporary left behind.
     assert_eq!(std::fs::read_dir(tmp.path()).unwrap().count(), 2);
 }
@@ -190,7 +255,9 @@ fn v1_sized_reference_when_requested() {
     let cases = cases(&dir);
     for c in ["full_task", "masked_task", "full_notask", "masked_notask"] {
         let task = c.ends_with("_task").then_some(&enc);
-        let out = model.forward(&inputs_for(&cases, c, &conv.bfm, task, false)).unwrap();
+        let out = model
+            .forward(&inputs_for(&cases, c, &conv.bfm, task, false))
+            .unwrap();
         let d = max_abs_diff(&out.mu, &cases[&format!("{c}.mu")]);
         eprintln!("v1 {c}: max abs diff of action means {d:e}");
         assert!(d <= TOLERANCE, "{c}: {d}");

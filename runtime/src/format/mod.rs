@@ -1,6 +1,7 @@
 //! The two self-describing safetensors file kinds (see `docs/FORMAT.md`): a BFM file and a
 //! task-encoder file. Loading validates every tensor against the configuration in the metadata.
 
+mod random;
 mod weights;
 
 pub use weights::{
@@ -38,8 +39,14 @@ pub fn scoped(prefix: &str, name: &str) -> String {
 fn expect_mlp(out: &mut Vec<Expected>, prefix: &str, input: usize, widths: &[usize]) {
     let mut fan_in = input;
     for (i, &w) in widths.iter().enumerate() {
-        out.push(Expected::float(scoped(prefix, &format!("mlp.{i}.weight")), vec![w, fan_in]));
-        out.push(Expected::float(scoped(prefix, &format!("mlp.{i}.bias")), vec![w]));
+        out.push(Expected::float(
+            scoped(prefix, &format!("mlp.{i}.weight")),
+            vec![w, fan_in],
+        ));
+        out.push(Expected::float(
+            scoped(prefix, &format!("mlp.{i}.bias")),
+            vec![w],
+        ));
         fan_in = w;
     }
 }
@@ -78,7 +85,12 @@ fn expected_bfm_tensors(c: &BfmConfig) -> Vec<Expected> {
         }
     }
     expect_mlp(&mut out, "prior", d, &c.prior_widths);
-    expect_mlp(&mut out, "latent_embed", c.latent_size(), &c.latent_embed_widths);
+    expect_mlp(
+        &mut out,
+        "latent_embed",
+        c.latent_size(),
+        &c.latent_embed_widths,
+    );
     expect_norm(&mut out, "decoder", c.self_obs_size());
     let mut dec = c.decoder_widths.clone();
     dec.push(c.action_size);
@@ -93,7 +105,11 @@ fn expected_encoder_tensors(c: &TaskEncoderConfig) -> Vec<Expected> {
     out
 }
 
-fn metadata_for(kind: &str, config_json: String, extra: &HashMap<String, String>) -> HashMap<String, String> {
+fn metadata_for(
+    kind: &str,
+    config_json: String,
+    extra: &HashMap<String, String>,
+) -> HashMap<String, String> {
     let mut m = extra.clone();
     m.insert(META_FORMAT.into(), kind.into());
     m.insert(META_VERSION.into(), FORMAT_VERSION.into());
@@ -137,8 +153,11 @@ impl BfmFile {
     pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
         let (mut metadata, weights) = read_safetensors(bytes)?;
         let json = check_metadata(&metadata, KIND_BFM)?;
-        let config: BfmConfig = serde_json::from_str(json)
-            .map_err(|e| Error::metadata(format!("`{META_CONFIG}` is not a valid BFM configuration: {e}")))?;
+        let config: BfmConfig = serde_json::from_str(json).map_err(|e| {
+            Error::metadata(format!(
+                "`{META_CONFIG}` is not a valid BFM configuration: {e}"
+            ))
+        })?;
         for k in [META_FORMAT, META_VERSION, META_CONFIG] {
             metadata.remove(k);
         }
@@ -188,15 +207,21 @@ impl TaskEncoderFile {
     /// Builds a task-encoder file, validating the weights against the configuration.
     pub fn new(config: TaskEncoderConfig, weights: Weights) -> Result<Self> {
         let task = config.task.clone();
-        let bad = |p: String| Error::Incompatible { task: task.clone(), problem: p };
+        let bad = |p: String| Error::Incompatible {
+            task: task.clone(),
+            problem: p,
+        };
         if config.input_size == 0 {
             return Err(bad("input size is 0".into()));
         }
         if config.widths.is_empty() {
             return Err(bad("no MLP widths".into()));
         }
-        if !(config.norm_eps > 0.0) {
-            return Err(bad(format!("norm_eps must be > 0, got {}", config.norm_eps)));
+        if config.norm_eps.is_nan() || config.norm_eps <= 0.0 {
+            return Err(bad(format!(
+                "norm_eps must be > 0, got {}",
+                config.norm_eps
+            )));
         }
         weights.validate(&expected_encoder_tensors(&config))?;
         Ok(TaskEncoderFile { config, weights })
@@ -213,15 +238,21 @@ impl TaskEncoderFile {
         let (metadata, weights) = read_safetensors(bytes)?;
         let json = check_metadata(&metadata, KIND_TASK_ENCODER)?;
         let config: TaskEncoderConfig = serde_json::from_str(json).map_err(|e| {
-            Error::metadata(format!("`{META_CONFIG}` is not a valid task-encoder configuration: {e}"))
+            Error::metadata(format!(
+                "`{META_CONFIG}` is not a valid task-encoder configuration: {e}"
+            ))
         })?;
         Self::new(config, weights)
     }
 
     /// Serialises to safetensors bytes.
     pub fn to_bytes(&self) -> Result<Vec<u8>> {
-        let json = serde_json::to_string(&self.config).map_err(|e| Error::metadata(e.to_string()))?;
-        to_safetensors(&self.weights, metadata_for(KIND_TASK_ENCODER, json, &HashMap::new()))
+        let json =
+            serde_json::to_string(&self.config).map_err(|e| Error::metadata(e.to_string()))?;
+        to_safetensors(
+            &self.weights,
+            metadata_for(KIND_TASK_ENCODER, json, &HashMap::new()),
+        )
     }
 
     /// Writes the file atomically (temporary name, then rename).

@@ -205,9 +205,9 @@ impl Weights {
     /// and that every float value is finite.
     pub(crate) fn validate(&self, expected: &[Expected]) -> Result<()> {
         for e in expected {
-            let w = self
-                .get(&e.name)
-                .ok_or_else(|| Error::tensor(&e.name, format!("missing (expected shape {:?})", e.shape)))?;
+            let w = self.get(&e.name).ok_or_else(|| {
+                Error::tensor(&e.name, format!("missing (expected shape {:?})", e.shape))
+            })?;
             match (&w.data, e.float) {
                 (WeightData::Float { values, .. }, true) => {
                     if let Some(i) = values.iter().position(|v| !v.is_finite()) {
@@ -219,10 +219,16 @@ impl Weights {
                 }
                 (WeightData::I64(_), false) => {}
                 (WeightData::I64(_), true) => {
-                    return Err(Error::tensor(&e.name, "expected a float tensor (F32, F16 or BF16), found I64"))
+                    return Err(Error::tensor(
+                        &e.name,
+                        "expected a float tensor (F32, F16 or BF16), found I64",
+                    ))
                 }
                 (WeightData::Float { storage, .. }, false) => {
-                    return Err(Error::tensor(&e.name, format!("expected an I64 count, found {storage:?}")))
+                    return Err(Error::tensor(
+                        &e.name,
+                        format!("expected an I64 count, found {storage:?}"),
+                    ))
                 }
             }
             if w.shape != e.shape {
@@ -274,7 +280,8 @@ pub const FORMAT_VERSION: &str = "1";
 
 /// Parses safetensors bytes into metadata and weights (any names, no validation against a config).
 pub fn read_safetensors(bytes: &[u8]) -> Result<(HashMap<String, String>, Weights)> {
-    let (_, meta) = SafeTensors::read_metadata(bytes).map_err(|e| Error::Safetensors(e.to_string()))?;
+    let (_, meta) =
+        SafeTensors::read_metadata(bytes).map_err(|e| Error::Safetensors(e.to_string()))?;
     let metadata = meta.metadata().clone().unwrap_or_default();
     let st = SafeTensors::deserialize(bytes).map_err(|e| Error::Safetensors(e.to_string()))?;
     let mut weights = Weights::new();
@@ -289,7 +296,10 @@ fn weight_from_view(name: &str, view: &TensorView<'_>) -> Result<Weight> {
     let raw = view.data();
     let data = match view.dtype() {
         Dtype::F32 => WeightData::Float {
-            values: raw.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
+            values: raw
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect(),
             storage: StorageType::F32,
         },
         Dtype::F16 => WeightData::Float {
@@ -340,14 +350,16 @@ pub(crate) fn check_metadata<'m>(
         ))
     })?;
     if found != kind {
-        return Err(Error::metadata(format!("this is a `{found}` file, expected `{kind}`")));
+        return Err(Error::metadata(format!(
+            "this is a `{found}` file, expected `{kind}`"
+        )));
     }
     match metadata.get(META_VERSION) {
         Some(v) if v == FORMAT_VERSION => {}
         Some(v) => {
             return Err(Error::metadata(format!(
-                "format version {v:?} is not supported (this runtime reads version {FORMAT_VERSION})"
-            )))
+            "format version {v:?} is not supported (this runtime reads version {FORMAT_VERSION})"
+        )))
         }
         None => return Err(Error::metadata(format!("no `{META_VERSION}` key"))),
     }
@@ -358,7 +370,10 @@ pub(crate) fn check_metadata<'m>(
 }
 
 /// Serialises weights and metadata into safetensors bytes.
-pub(crate) fn to_safetensors(weights: &Weights, metadata: HashMap<String, String>) -> Result<Vec<u8>> {
+pub(crate) fn to_safetensors(
+    weights: &Weights,
+    metadata: HashMap<String, String>,
+) -> Result<Vec<u8>> {
     let stored: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = weights
         .iter()
         .map(|(n, w)| {
@@ -385,7 +400,10 @@ pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
         path: path.display().to_string(),
         source,
     };
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
     let file_name = path
         .file_name()
         .ok_or_else(|| Error::argument("path", format!("{} has no file name", path.display())))?;
