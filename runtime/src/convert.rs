@@ -8,7 +8,9 @@ use candle_core::{DType, Tensor};
 
 use crate::config::{BfmConfig, TaskEncoderConfig, TokenKind};
 use crate::error::{Error, Result};
-use crate::format::{read_safetensors, scoped, token_prefix, BfmFile, TaskEncoderFile, Weight, Weights};
+use crate::format::{
+    read_safetensors, scoped, token_prefix, BfmFile, TaskEncoderFile, Weight, Weights,
+};
 
 /// The v1 name of each token group's encoder under `vae_prior.trunk.extra_input_models`
 /// (the state token is `vae_prior.trunk.obs_encoder`).
@@ -46,7 +48,10 @@ pub struct Converted {
 /// `state_dict["actor"]`, `["actor"]` or at the top level) or a safetensors dump.
 pub fn read_state_dict(path: &Path) -> Result<Weights> {
     let io_path = path.display().to_string();
-    let bytes = std::fs::read(path).map_err(|source| Error::Io { path: io_path.clone(), source })?;
+    let bytes = std::fs::read(path).map_err(|source| Error::Io {
+        path: io_path.clone(),
+        source,
+    })?;
     if bytes.starts_with(b"PK") {
         let mut last_err = None;
         for key in [Some("actor"), Some("state_dict.actor"), None] {
@@ -71,7 +76,9 @@ fn weights_from_candle(list: Vec<(String, Tensor)>) -> Result<Weights> {
         let weight = match t.dtype() {
             DType::I64 | DType::U32 | DType::U8 => Weight {
                 shape,
-                data: crate::format::WeightData::I64(t.to_dtype(DType::I64)?.flatten_all()?.to_vec1()?),
+                data: crate::format::WeightData::I64(
+                    t.to_dtype(DType::I64)?.flatten_all()?.to_vec1()?,
+                ),
             },
             _ => Weight::f32(shape, t.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?),
         };
@@ -99,17 +106,27 @@ impl Mapper<'_> {
         let w = self.take(name)?;
         let n = match &w.data {
             crate::format::WeightData::I64(v) => v.first().copied(),
-            crate::format::WeightData::Float { values, .. } => values.first().map(|v| v.round() as i64),
+            crate::format::WeightData::Float { values, .. } => {
+                values.first().map(|v| v.round() as i64)
+            }
         };
-        Ok(Weight::count(n.ok_or_else(|| Error::tensor(name, "is empty"))?))
+        Ok(Weight::count(
+            n.ok_or_else(|| Error::tensor(name, "is empty"))?,
+        ))
     }
 
     /// Copies `src.running_obs_norm.*` to `dst.norm.*`.
     fn norm(&mut self, out: &mut Weights, src: &str, dst: &str) -> Result<()> {
         for s in ["mean", "var"] {
-            out.insert(scoped(dst, &format!("norm.{s}")), self.take(&format!("{src}.running_obs_norm.{s}"))?);
+            out.insert(
+                scoped(dst, &format!("norm.{s}")),
+                self.take(&format!("{src}.running_obs_norm.{s}"))?,
+            );
         }
-        out.insert(scoped(dst, "norm.count"), self.take_count(&format!("{src}.running_obs_norm.count"))?);
+        out.insert(
+            scoped(dst, "norm.count"),
+            self.take_count(&format!("{src}.running_obs_norm.count"))?,
+        );
         Ok(())
     }
 
@@ -118,7 +135,10 @@ impl Mapper<'_> {
     fn mlp(&mut self, out: &mut Weights, src: &str, dst: &str, layers: usize) -> Result<()> {
         for i in 0..layers {
             for p in ["weight", "bias"] {
-                out.insert(scoped(dst, &format!("mlp.{i}.{p}")), self.take(&format!("{src}.{}.{p}", 2 * i))?);
+                out.insert(
+                    scoped(dst, &format!("mlp.{i}.{p}")),
+                    self.take(&format!("{src}.{}.{p}", 2 * i))?,
+                );
             }
         }
         Ok(())
@@ -126,14 +146,20 @@ impl Mapper<'_> {
 
     /// Number of Linear layers at `src.{0, 2, 4, ...}`.
     fn count_layers(&self, src: &str) -> usize {
-        (0..).take_while(|i| self.src.get(&format!("{src}.{}.weight", 2 * i)).is_some()).count()
+        (0..)
+            .take_while(|i| self.src.get(&format!("{src}.{}.weight", 2 * i)).is_some())
+            .count()
     }
 }
 
 /// Converts a v1 actor state dict. `config` describes the model (e.g.
 /// [`BfmConfig::masked_mimic_v1`]); every tensor is checked against it, and the action log-sigma is
 /// taken from the checkpoint's `logstd`. `task_name` names the task encoder, if there is one.
-pub fn convert_masked_mimic_v1(state: &Weights, mut config: BfmConfig, task_name: &str) -> Result<Converted> {
+pub fn convert_masked_mimic_v1(
+    state: &Weights,
+    mut config: BfmConfig,
+    task_name: &str,
+) -> Result<Converted> {
     let mut m = Mapper {
         src: state,
         used: Default::default(),
@@ -150,7 +176,10 @@ pub fn convert_masked_mimic_v1(state: &Weights, mut config: BfmConfig, task_name
         m.mlp(&mut out, &format!("{src}.trunk"), &dst, spec.widths.len())?;
     }
     for l in 0..config.transformer.layers {
-        let (src, dst) = (format!("vae_prior.trunk.seqTransEncoder.layers.{l}"), format!("trunk.layers.{l}"));
+        let (src, dst) = (
+            format!("vae_prior.trunk.seqTransEncoder.layers.{l}"),
+            format!("trunk.layers.{l}"),
+        );
         for (s, d) in [
             ("self_attn.in_proj_weight", "self_attn.in_proj.weight"),
             ("self_attn.in_proj_bias", "self_attn.in_proj.bias"),
@@ -168,7 +197,12 @@ pub fn convert_masked_mimic_v1(state: &Weights, mut config: BfmConfig, task_name
             out.insert(format!("{dst}.{d}"), m.take(&format!("{src}.{s}"))?);
         }
     }
-    m.mlp(&mut out, "vae_prior.output_models.mu.trunk", "prior", config.prior_widths.len())?;
+    m.mlp(
+        &mut out,
+        "vae_prior.output_models.mu.trunk",
+        "prior",
+        config.prior_widths.len(),
+    )?;
     m.mlp(
         &mut out,
         "mu_model.extra_input_models.vae_latent.trunk",
@@ -176,12 +210,24 @@ pub fn convert_masked_mimic_v1(state: &Weights, mut config: BfmConfig, task_name
         config.latent_embed_widths.len(),
     )?;
     m.norm(&mut out, "mu_model", "decoder")?;
-    m.mlp(&mut out, "mu_model.trunk", "decoder", config.decoder_widths.len() + 1)?;
+    m.mlp(
+        &mut out,
+        "mu_model.trunk",
+        "decoder",
+        config.decoder_widths.len() + 1,
+    )?;
     if let Ok(logstd) = m.take("logstd") {
-        let v = logstd.values().ok_or_else(|| Error::tensor("logstd", "is not a float tensor"))?;
-        let first = *v.first().ok_or_else(|| Error::tensor("logstd", "is empty"))?;
+        let v = logstd
+            .values()
+            .ok_or_else(|| Error::tensor("logstd", "is not a float tensor"))?;
+        let first = *v
+            .first()
+            .ok_or_else(|| Error::tensor("logstd", "is empty"))?;
         if v.iter().any(|x| (x - first).abs() > 1e-6) {
-            return Err(Error::tensor("logstd", "differs between action dimensions; only one fixed sigma is supported"));
+            return Err(Error::tensor(
+                "logstd",
+                "differs between action dimensions; only one fixed sigma is supported",
+            ));
         }
         config.action_log_sigma = first;
     }
@@ -194,9 +240,16 @@ pub fn convert_masked_mimic_v1(state: &Weights, mut config: BfmConfig, task_name
         m.norm(&mut w, &task_src, "")?;
         m.mlp(&mut w, &format!("{task_src}.trunk"), "", layers)?;
         let widths = (0..layers)
-            .map(|i| w.get(&format!("mlp.{i}.bias")).map(|b| b.shape[0]).unwrap_or(0))
+            .map(|i| {
+                w.get(&format!("mlp.{i}.bias"))
+                    .map(|b| b.shape[0])
+                    .unwrap_or(0)
+            })
             .collect();
-        let input_size = w.get("norm.mean").map(|t| t.shape.first().copied().unwrap_or(0)).unwrap_or(0);
+        let input_size = w
+            .get("norm.mean")
+            .map(|t| t.shape.first().copied().unwrap_or(0))
+            .unwrap_or(0);
         let cfg = TaskEncoderConfig {
             task: task_name.to_string(),
             input_size,
@@ -204,9 +257,12 @@ pub fn convert_masked_mimic_v1(state: &Weights, mut config: BfmConfig, task_name
             obs_clamp: bfm.config.obs_clamp,
             norm_eps: bfm.config.norm_eps,
             bfm_hash: bfm.content_hash().to_string(),
-            provenance: [("converted_from".to_string(), "masked_mimic_v1 inversion_obs".into())]
-                .into_iter()
-                .collect(),
+            provenance: [(
+                "converted_from".to_string(),
+                "masked_mimic_v1 inversion_obs".into(),
+            )]
+            .into_iter()
+            .collect(),
         };
         let enc = TaskEncoderFile::new(cfg, w)?;
         enc.check_compatible(&bfm)?;
@@ -214,7 +270,12 @@ pub fn convert_masked_mimic_v1(state: &Weights, mut config: BfmConfig, task_name
     } else {
         None
     };
-    let unused = state.iter().map(|(n, _)| n).filter(|n| !m.used.contains(*n)).map(String::from).collect();
+    let unused = state
+        .iter()
+        .map(|(n, _)| n)
+        .filter(|n| !m.used.contains(*n))
+        .map(String::from)
+        .collect();
     Ok(Converted {
         bfm,
         task_encoder,

@@ -100,10 +100,7 @@ impl Bfm {
                 None
             };
             let mlp = Mlp::new(&mut p, &pre, spec.widths.len())?;
-            encoders.push(Some(TokenEncoder {
-                norm,
-                mlp,
-            }));
+            encoders.push(Some(TokenEncoder { norm, mlp }));
         }
         let trunk = Transformer::new(&mut p, &c.transformer)?;
         let prior = Mlp::new(&mut p, "prior", c.prior_widths.len())?;
@@ -137,12 +134,23 @@ impl Bfm {
         let c = &self.config;
         let s = &inputs.self_obs;
         let (b, s_size) = s.dims2().map_err(|_| {
-            Error::argument("self_obs", format!("expected [batch, {}], found {:?}", c.self_obs_size(), s.dims()))
+            Error::argument(
+                "self_obs",
+                format!(
+                    "expected [batch, {}], found {:?}",
+                    c.self_obs_size(),
+                    s.dims()
+                ),
+            )
         })?;
         if s_size != c.self_obs_size() {
             return Err(Error::argument(
                 "self_obs",
-                format!("expected [batch, {}], found {:?}", c.self_obs_size(), s.dims()),
+                format!(
+                    "expected [batch, {}], found {:?}",
+                    c.self_obs_size(),
+                    s.dims()
+                ),
             ));
         }
         for kind in inputs.groups.keys() {
@@ -166,15 +174,26 @@ impl Bfm {
                     Some(g) => (g.values.clone(), g.visible.clone()),
                     None if spec.maskable || spec.kind == TokenKind::Task => continue,
                     None => {
-                        return Err(Error::argument(name, "this token group is never masked and must be given"))
+                        return Err(Error::argument(
+                            name,
+                            "this token group is never masked and must be given",
+                        ))
                     }
                 }
             };
-            let width = if spec.kind == TokenKind::Task { c.transformer.d_model } else { spec.input_size };
+            let width = if spec.kind == TokenKind::Task {
+                c.transformer.d_model
+            } else {
+                spec.input_size
+            };
             if x.dims() != [b, spec.count, width] {
                 return Err(Error::argument(
                     name,
-                    format!("expected shape [{b}, {}, {width}], found {:?}", spec.count, x.dims()),
+                    format!(
+                        "expected shape [{b}, {}, {width}], found {:?}",
+                        spec.count,
+                        x.dims()
+                    ),
                 ));
             }
             if spec.kind == TokenKind::Terrain {
@@ -193,7 +212,10 @@ impl Bfm {
                         ));
                     }
                     if !spec.maskable && spec.kind != TokenKind::Task {
-                        return Err(Error::argument(format!("{name}.visible"), "this token can never be masked"));
+                        return Err(Error::argument(
+                            format!("{name}.visible"),
+                            "this token can never be masked",
+                        ));
                     }
                     any_mask = true;
                     visibility_bias(&v)?
@@ -204,7 +226,11 @@ impl Bfm {
             biases.push(bias);
         }
         let seq = Tensor::cat(&tokens, 1)?;
-        let bias = if any_mask { Some(Tensor::cat(&biases, 1)?) } else { None };
+        let bias = if any_mask {
+            Some(Tensor::cat(&biases, 1)?)
+        } else {
+            None
+        };
         let h = self.trunk.forward(&seq, bias.as_ref())?;
         let latent = self.prior.forward(&h.narrow(1, 0, 1)?.squeeze(1)?)?;
         let mut dec_in = vec![self.decoder_norm.forward(s)?];

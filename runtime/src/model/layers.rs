@@ -35,7 +35,10 @@ impl<'a> Params<'a> {
 
     /// A constant tensor with the stored shape.
     pub fn constant(&self, name: &str) -> Result<Tensor> {
-        let w = self.weights.get(name).ok_or_else(|| Error::tensor(name, "missing"))?;
+        let w = self
+            .weights
+            .get(name)
+            .ok_or_else(|| Error::tensor(name, "missing"))?;
         let v = self.weights.values(name)?;
         Ok(Tensor::from_slice(v, w.shape.as_slice(), &self.device)?)
     }
