@@ -423,3 +423,93 @@ fn misuse_is_reported_with_the_argument_name() {
     let e = r.ctl.add_task(&foreign).unwrap_err().to_string();
     assert!(e.contains("trained for BFM"), "{e}");
 }
+
+#[test]
+fn saved_character_state_restores_exactly() {
+    let mut r = rig();
+    let id = r.ctl.add_character(&pose(0, 0.0), 11).unwrap();
+    r.ctl.set_task(id, Some(r.b)).unwrap();
+    let head = r.ctl.bfm().config.skeleton.body_index("Head").unwrap();
+    r.ctl
+        .set_prompt(
+            id,
+            Prompt {
+                targets: vec![PromptTarget {
+                    time_offset: 0.5,
+                    bodies: vec![JointTarget {
+                        body: head,
+                        position: Some([1.0, 0.0, 1.5]),
+                        rotation: Some([0.0, 0.0, 0.0, 1.0]),
+                    }],
+                    root_heading: None,
+                    root_velocity: Some([0.5, 0.0]),
+                }],
+                text: Some(vec![0.2; 16]),
+            },
+        )
+        .unwrap();
+    let a = r.ctl.bfm().config.action_size;
+    let run = |ctl: &mut Controller, id: CharacterId, from: usize| -> Vec<Vec<f32>> {
+        (from..from + 3)
+            .map(|t| {
+                let bodies = pose(t, 0.0);
+                let (mut mu, mut s) = (vec![0.0; a], vec![0.0; a]);
+                ctl.step(
+                    &[CharacterInput {
+                        id,
+                        bodies: &bodies,
+                        ground_height: 0.0,
+                        task_obs: &TASK_OBS,
+                    }],
+                    &mut mu,
+                    Some(&mut s),
+                )
+                .unwrap();
+                [mu, s].concat()
+            })
+            .collect()
+    };
+    run(&mut r.ctl, id, 0);
+    let mut buf = vec![0u8; r.ctl.character_state_size()];
+    let n = r.ctl.save_character(id, &mut buf).unwrap();
+    let first = run(&mut r.ctl, id, 3);
+    r.ctl.restore_character(id, &buf[..n]).unwrap();
+    assert_eq!(
+        run(&mut r.ctl, id, 3),
+        first,
+        "restore in the same controller"
+    );
+
+    // Into another controller with the same BFM and tasks loaded in another order.
+    let (bfm, enc) = fixture();
+    let mut other = Controller::new(bfm).unwrap();
+    other.add_task(&other_encoder(&enc, "b")).unwrap();
+    other.add_task(&enc).unwrap();
+    let oid = other.add_character(&pose(0, 5.0), 0).unwrap();
+    other.restore_character(oid, &buf[..n]).unwrap();
+    assert_eq!(
+        run(&mut other, oid, 3),
+        first,
+        "restore in another controller"
+    );
+
+    // Damaged buffers are refused and change nothing.
+    let e = other
+        .restore_character(oid, &buf[..n - 1])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("truncated"), "{e}");
+    let mut bad = buf[..n].to_vec();
+    bad[0] = b'X';
+    assert!(other
+        .restore_character(oid, &bad)
+        .unwrap_err()
+        .to_string()
+        .contains("not a saved character state"));
+    let e = r
+        .ctl
+        .save_character(id, &mut [0u8; 10])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("buffer") && e.contains("too small"), "{e}");
+}

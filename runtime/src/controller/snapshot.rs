@@ -1,0 +1,263 @@
+//! Saving and restoring one character's state (task, prompt, history, random stream) into a
+//! caller's byte buffer, e.g. for rollback netcode or save games.
+//!
+//! Layout (little-endian): `b"TTCS"`, version `u32` (1), the first 16 hex characters of the BFM
+//! hash, the task name (`u8` length, bytes; 0 = no task), the 32-byte RNG seed, the RNG word
+//! position (`u128`), the history cursor (`u32`) and frames (`f32` each), then the prompt: target
+//! count (`u8`), per target `time_offset`, optional root heading, optional root velocity, body
+//! count (`u8`), per body its index (`u16`) and optional position and rotation (each optional is a
+//! `u8` flag then its `f32`s); finally an optional text embedding.
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use super::{CharacterId, Controller, Prompt, PromptTarget};
+use crate::config::TokenKind;
+use crate::error::{Error, Result};
+use crate::observation::{History, JointTarget};
+
+const MAGIC: &[u8; 4] = b"TTCS";
+const VERSION: u32 = 1;
+const HASH_PREFIX: usize = 16;
+const MAX_TASK_NAME: usize = 255;
+
+struct Writer<'a> {
+    out: &'a mut [u8],
+    pos: usize,
+}
+
+impl Writer<'_> {
+    fn put(&mut self, bytes: &[u8]) -> Result<()> {
+        let end = self.pos + bytes.len();
+        if end > self.out.len() {
+            return Err(Error::argument(
+                "buffer",
+                format!(
+                    "too small for the character state ({} bytes needed so far, {} given)",
+                    end,
+                    self.out.len()
+                ),
+            ));
+        }
+        self.out[self.pos..end].copy_from_slice(bytes);
+        self.pos = end;
+        Ok(())
+    }
+    fn f32s(&mut self, v: &[f32]) -> Result<()> {
+        v.iter().try_for_each(|x| self.put(&x.to_le_bytes()))
+    }
+    fn opt(&mut self, v: Option<&[f32]>) -> Result<()> {
+        match v {
+            Some(v) => {
+                self.put(&[1])?;
+                self.f32s(v)
+            }
+            None => self.put(&[0]),
+        }
+    }
+}
+
+struct Reader<'a> {
+    data: &'a [u8],
+    pos: usize,
+}
+
+impl Reader<'_> {
+    fn take(&mut self, n: usize) -> Result<&[u8]> {
+        let end = self.pos + n;
+        if end > self.data.len() {
+            return Err(Error::argument(
+                "buffer",
+                "the character state is truncated",
+            ));
+        }
+        let s = &self.data[self.pos..end];
+        self.pos = end;
+        Ok(s)
+    }
+    fn u8(&mut self) -> Result<u8> {
+        Ok(self.take(1)?[0])
+    }
+    fn f32(&mut self) -> Result<f32> {
+        Ok(f32::from_le_bytes(
+            self.take(4)?.try_into().expect("4 bytes"),
+        ))
+    }
+    fn f32s<const N: usize>(&mut self) -> Result<[f32; N]> {
+        let mut a = [0.0; N];
+        for v in a.iter_mut() {
+            *v = self.f32()?;
+        }
+        Ok(a)
+    }
+    fn opt<const N: usize>(&mut self) -> Result<Option<[f32; N]>> {
+        match self.u8()? {
+            0 => Ok(None),
+            1 => Ok(Some(self.f32s::<N>()?)),
+            f => Err(Error::argument(
+                "buffer",
+                format!("corrupt character state (flag {f})"),
+            )),
+        }
+    }
+}
+
+impl Controller {
+    /// The largest number of bytes [`Controller::save_character`] can write for this model.
+    pub fn character_state_size(&self) -> usize {
+        let c = &self.bfm.file.config;
+        let frames = c.history_frames
+            * c.skeleton.num_bodies()
+            * crate::observation::history::HISTORY_VALUES_PER_BODY;
+        let targets = c.token(TokenKind::TargetPose).map_or(0, |t| t.count);
+        let bodies = c.skeleton.conditioning_bodies.len();
+        let per_target = 4 + 5 + 9 + 1 + bodies * (2 + 13 + 17);
+        let text = c.token(TokenKind::Text).map_or(0, |t| t.input_size);
+        4 + 4
+            + HASH_PREFIX
+            + 1
+            + MAX_TASK_NAME
+            + 32
+            + 16
+            + 4
+            + 4 * frames
+            + 1
+            + targets * per_target
+            + 1
+            + 4 * text
+    }
+
+    /// Writes the character's state into `buffer` and returns the number of bytes written.
+    pub fn save_character(&self, id: CharacterId, buffer: &mut [u8]) -> Result<usize> {
+        let ch = self.character(id)?;
+        let mut w = Writer {
+            out: buffer,
+            pos: 0,
+        };
+        w.put(MAGIC)?;
+        w.put(&VERSION.to_le_bytes())?;
+        w.put(&self.bfm.file.content_hash().as_bytes()[..HASH_PREFIX])?;
+        match ch.task {
+            Some(t) => {
+                let name = self.tasks[t.0].task().as_bytes();
+                let name = &name[..name.len().min(MAX_TASK_NAME)];
+                w.put(&[name.len() as u8])?;
+                w.put(name)?;
+            }
+            None => w.put(&[0])?,
+        }
+        w.put(&ch.rng.get_seed())?;
+        w.put(&ch.rng.get_word_pos().to_le_bytes())?;
+        w.put(&(ch.history.cursor() as u32).to_le_bytes())?;
+        w.f32s(ch.history.raw_frames())?;
+        w.put(&[ch.prompt.targets.len() as u8])?;
+        for t in &ch.prompt.targets {
+            w.f32s(&[t.time_offset])?;
+            w.opt(t.root_heading.as_ref().map(std::slice::from_ref))?;
+            w.opt(t.root_velocity.as_ref().map(|v| &v[..]))?;
+            w.put(&[t.bodies.len() as u8])?;
+            for b in &t.bodies {
+                w.put(&(b.body as u16).to_le_bytes())?;
+                w.opt(b.position.as_ref().map(|v| &v[..]))?;
+                w.opt(b.rotation.as_ref().map(|v| &v[..]))?;
+            }
+        }
+        w.opt(ch.prompt.text.as_deref())?;
+        Ok(w.pos)
+    }
+
+    /// Restores a state written by [`Controller::save_character`] (of this BFM; its task must be
+    /// loaded in this controller) into character `id`. Nothing changes on error.
+    pub fn restore_character(&mut self, id: CharacterId, state: &[u8]) -> Result<()> {
+        self.character(id)?;
+        let mut r = Reader {
+            data: state,
+            pos: 0,
+        };
+        if r.take(4)? != MAGIC {
+            return Err(Error::argument("buffer", "not a saved character state"));
+        }
+        let version = u32::from_le_bytes(r.take(4)?.try_into().expect("4 bytes"));
+        if version != VERSION {
+            return Err(Error::argument(
+                "buffer",
+                format!("character state version {version} is not supported"),
+            ));
+        }
+        if r.take(HASH_PREFIX)? != &self.bfm.file.content_hash().as_bytes()[..HASH_PREFIX] {
+            return Err(Error::argument(
+                "buffer",
+                "the character state was saved with another BFM",
+            ));
+        }
+        let name_len = r.u8()? as usize;
+        let task = if name_len == 0 {
+            None
+        } else {
+            let name = std::str::from_utf8(r.take(name_len)?)
+                .map_err(|_| Error::argument("buffer", "corrupt task name"))?;
+            Some(self.task_by_name(name).ok_or_else(|| {
+                Error::argument(
+                    "buffer",
+                    format!("the saved task `{name}` is not loaded in this controller"),
+                )
+            })?)
+        };
+        let seed: [u8; 32] = r.take(32)?.try_into().expect("32 bytes");
+        let word_pos = u128::from_le_bytes(r.take(16)?.try_into().expect("16 bytes"));
+        let cursor = u32::from_le_bytes(r.take(4)?.try_into().expect("4 bytes")) as usize;
+        let mut history = History::from_config(&self.bfm.file.config)?;
+        let frames: Vec<f32> = (0..history.raw_frames().len())
+            .map(|_| r.f32())
+            .collect::<Result<_>>()?;
+        history.load(&frames, cursor)?;
+        let mut prompt = Prompt::default();
+        for _ in 0..r.u8()? {
+            let time_offset = r.f32()?;
+            let root_heading = r.opt::<1>()?.map(|v| v[0]);
+            let root_velocity = r.opt::<2>()?;
+            let mut bodies = Vec::new();
+            for _ in 0..r.u8()? {
+                let body = u16::from_le_bytes(r.take(2)?.try_into().expect("2 bytes")) as usize;
+                bodies.push(JointTarget {
+                    body,
+                    position: r.opt::<3>()?,
+                    rotation: r.opt::<4>()?,
+                });
+            }
+            prompt.targets.push(PromptTarget {
+                time_offset,
+                bodies,
+                root_heading,
+                root_velocity,
+            });
+        }
+        prompt.text = match r.u8()? {
+            0 => None,
+            1 => {
+                let n = self
+                    .bfm
+                    .file
+                    .config
+                    .token(TokenKind::Text)
+                    .map_or(0, |t| t.input_size);
+                Some((0..n).map(|_| r.f32()).collect::<Result<_>>()?)
+            }
+            f => {
+                return Err(Error::argument(
+                    "buffer",
+                    format!("corrupt character state (flag {f})"),
+                ))
+            }
+        };
+        let mut rng = ChaCha8Rng::from_seed(seed);
+        rng.set_word_pos(word_pos);
+        // Validate the prompt as `set_prompt` would, then commit everything at once.
+        self.set_prompt(id, prompt)?;
+        let ch = self.character_mut(id)?;
+        ch.task = task;
+        ch.history = history;
+        ch.rng = rng;
+        Ok(())
+    }
+}
