@@ -1,0 +1,153 @@
+//! C programs built against the static and the shared library: the game-loop example, the misuse
+//! test and the threads test, also under AddressSanitizer + UndefinedBehaviorSanitizer (and
+//! valgrind, when `TT_VALGRIND=1`, as `.ci/run` sets).
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::OnceLock;
+
+use common::{compile_c, run_ok, sanitizer_env, scratch, write_models, Link, Models};
+
+fn models() -> &'static Models {
+    static M: OnceLock<Models> = OnceLock::new();
+    M.get_or_init(|| write_models(&scratch("models")))
+}
+
+fn example_source() -> PathBuf {
+    common::repo_root().join("examples/c/game_loop.c")
+}
+
+fn test_source(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/c").join(name)
+}
+
+fn build(name: &str, src: PathBuf, link: Link) -> PathBuf {
+    let dir = scratch(&format!("{name}-{link:?}"));
+    let exe = dir.join(name);
+    compile_c(&[src], &exe, link);
+    exe
+}
+
+fn game_loop_args(cmd: &mut Command) -> &mut Command {
+    let m = models();
+    cmd.arg(&m.bfm).arg(&m.direction).arg(&m.reach)
+}
+
+fn misuse_args(cmd: &mut Command) -> &mut Command {
+    let m = models();
+    cmd.arg(&m.bfm)
+        .arg(&m.direction)
+        .arg(&m.truncated)
+        .arg(&m.wrong_shape)
+        .arg(&m.other_bfm)
+}
+
+fn threads_args(cmd: &mut Command) -> &mut Command {
+    let m = models();
+    cmd.arg(&m.bfm).arg(&m.direction).arg("4").arg("12")
+}
+
+fn check_game_loop_output(stdout: &[u8]) {
+    let out = String::from_utf8_lossy(stdout);
+    for needle in [
+        "BFM: 24 bodies (root Pelvis), 69 actions",
+        "4 characters at 30 Hz",
+        "frame 45: character 0 switches to task reach",
+        "frame  89: step",
+        "restored it into character 1",
+        "step time over 90 frames, 4 characters: median",
+        "done",
+    ] {
+        assert!(out.contains(needle), "missing {needle:?} in:\n{out}");
+    }
+    let frames = out.lines().filter(|l| l.starts_with("frame ") && l.contains(" ms,")).count();
+    assert_eq!(frames, 90, "one line per frame:\n{out}");
+}
+
+#[test]
+fn game_loop_example_shared() {
+    let exe = build("game_loop", example_source(), Link::Shared);
+    let o = run_ok(game_loop_args(&mut Command::new(exe)));
+    check_game_loop_output(&o.stdout);
+}
+
+#[test]
+fn game_loop_example_static() {
+    let exe = build("game_loop", example_source(), Link::Static);
+    let o = run_ok(game_loop_args(&mut Command::new(exe)));
+    check_game_loop_output(&o.stdout);
+}
+
+#[test]
+fn misuse_shared() {
+    let exe = build("misuse", test_source("misuse.c"), Link::Shared);
+    let o = run_ok(misuse_args(&mut Command::new(exe)));
+    assert!(String::from_utf8_lossy(&o.stdout).contains(" 0 failures"));
+}
+
+#[test]
+fn misuse_static() {
+    let exe = build("misuse", test_source("misuse.c"), Link::Static);
+    let o = run_ok(misuse_args(&mut Command::new(exe)));
+    assert!(String::from_utf8_lossy(&o.stdout).contains(" 0 failures"));
+}
+
+#[test]
+fn threads_share_one_bfm_bitwise() {
+    let exe = build("threads", test_source("threads.c"), Link::Shared);
+    let o = run_ok(threads_args(&mut Command::new(exe)));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("bitwise equal"));
+}
+
+// ---- sanitizers ----
+
+#[test]
+fn misuse_under_asan_ubsan() {
+    let exe = build("misuse", test_source("misuse.c"), Link::Sanitized);
+    let o = run_ok(sanitizer_env(misuse_args(&mut Command::new(exe))));
+    assert!(String::from_utf8_lossy(&o.stdout).contains(" 0 failures"));
+}
+
+#[test]
+fn game_loop_under_asan_ubsan() {
+    let exe = build("game_loop", example_source(), Link::Sanitized);
+    let o = run_ok(sanitizer_env(game_loop_args(&mut Command::new(exe))));
+    check_game_loop_output(&o.stdout);
+}
+
+#[test]
+fn threads_under_asan_ubsan() {
+    let exe = build("threads", test_source("threads.c"), Link::Sanitized);
+    let o = run_ok(sanitizer_env(threads_args(&mut Command::new(exe))));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("bitwise equal"));
+}
+
+/// Runs `exe` under valgrind (memcheck, full leak check, any error fails) when `TT_VALGRIND=1`.
+fn valgrind(name: &str, src: PathBuf, args: fn(&mut Command) -> &mut Command) {
+    if std::env::var("TT_VALGRIND").as_deref() != Ok("1") {
+        eprintln!("skipping valgrind (set TT_VALGRIND=1; .ci/run does)");
+        return;
+    }
+    let exe = build(name, src, Link::Shared);
+    let mut cmd = Command::new("valgrind");
+    cmd.args([
+        "--error-exitcode=1",
+        "--leak-check=full",
+        "--errors-for-leak-kinds=definite,indirect",
+        "--quiet",
+    ])
+    .arg(exe);
+    run_ok(args(&mut cmd));
+}
+
+#[test]
+fn misuse_under_valgrind() {
+    valgrind("misuse", test_source("misuse.c"), misuse_args);
+}
+
+#[test]
+fn game_loop_under_valgrind() {
+    valgrind("game_loop", example_source(), game_loop_args);
+}
