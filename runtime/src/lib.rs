@@ -10,6 +10,7 @@
 pub mod config;
 pub mod controller;
 pub mod convert;
+pub mod engine;
 pub mod error;
 pub mod format;
 pub mod model;
