@@ -73,12 +73,7 @@ pub fn pendulum(cfg: &SimConfig, kp: f32, kd: f32, seconds: f32) -> PendulumResu
             .motor_max_force(axis, f32::MAX);
     }
     let jh = joints.insert(base, bob, builder.build(), true);
-    let mut params = IntegrationParameters::default();
-    params.dt = cfg.dt;
-    params.num_solver_iterations = cfg.solver_iterations;
-    params.num_internal_pgs_iterations = cfg.pgs_iterations;
-    params.warmstart_joints = cfg.warmstart_joints;
-    params.max_ccd_substeps = 0;
+    let params = cfg.integration_parameters();
     let mut pipeline = PhysicsPipeline::new();
     let mut islands = IslandManager::new();
     let mut bp = BroadPhaseBvh::new();
@@ -90,7 +85,7 @@ pub fn pendulum(cfg: &SimConfig, kp: f32, kd: f32, seconds: f32) -> PendulumResu
     let mut ff = Vec3::ZERO;
     for _ in 0..steps {
         let r = *bodies[bob].rotation();
-        let fff = if cfg.feedforward { ff } else { Vec3::ZERO };
+        let fff = if cfg.uses_feedforward() { ff } else { Vec3::ZERO };
         if let Some(j) = joints.get_mut(jh, false) {
             drive_joint(&mut j.data, &jm, cfg, r, Quat::IDENTITY, fff);
         }
@@ -111,7 +106,7 @@ pub fn pendulum(cfg: &SimConfig, kp: f32, kd: f32, seconds: f32) -> PendulumResu
             &(),
             &(),
         );
-        if cfg.feedforward {
+        if cfg.uses_feedforward() {
             let m = &joints.get(jh).expect("joint").data.motors;
             // A positive motor impulse turns the child about -axis (see `update_feedforward`).
             ff -= Vec3::new(m[3].impulse, m[4].impulse, m[5].impulse)

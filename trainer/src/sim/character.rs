@@ -82,6 +82,25 @@ impl Default for SimConfig {
     }
 }
 
+impl SimConfig {
+    /// rapier's integration parameters for these settings (CCD off).
+    pub fn integration_parameters(&self) -> IntegrationParameters {
+        IntegrationParameters {
+            dt: self.dt,
+            num_solver_iterations: self.solver_iterations,
+            num_internal_pgs_iterations: self.pgs_iterations,
+            warmstart_joints: self.warmstart_joints,
+            max_ccd_substeps: 0,
+            ..IntegrationParameters::default()
+        }
+    }
+
+    /// Whether the feed-forward warm start is active (only with our implicit PD).
+    pub fn uses_feedforward(&self) -> bool {
+        self.feedforward && self.pd_mode == PdMode::ImplicitVelocityMotor
+    }
+}
+
 /// One joint of the character model (between body `child` and its parent).
 #[derive(Clone, Debug)]
 pub struct JointModel {
@@ -379,14 +398,14 @@ impl Character {
         bodies: &mut RigidBodySet,
         joints: &mut ImpulseJointSet,
     ) {
-        if cfg.feedforward {
+        if cfg.uses_feedforward() {
             for &h in &self.bodies {
                 bodies[h].reset_torques(false);
             }
         }
         for (k, j) in model.joints.iter().enumerate() {
             let r = self.joint_rotation(model, bodies, k);
-            let ff = if cfg.feedforward {
+            let ff = if cfg.uses_feedforward() {
                 self.feedforward[k]
             } else {
                 Vec3::ZERO
@@ -394,7 +413,7 @@ impl Character {
             if let Some(joint) = joints.get_mut(self.joints[k], false) {
                 drive_joint(&mut joint.data, j, cfg, r, self.targets[k], ff);
             }
-            if cfg.feedforward && ff != Vec3::ZERO {
+            if cfg.uses_feedforward() && ff != Vec3::ZERO {
                 let f1 = *bodies[self.bodies[j.parent]].rotation() * j.frame1.rotation;
                 let t = f1 * ff;
                 bodies[self.bodies[j.child]].add_torque(t, false);
@@ -405,7 +424,7 @@ impl Character {
 
     /// After a physics step: adds the motors' torques to the feed-forward torques.
     pub fn update_feedforward(&mut self, cfg: &SimConfig, joints: &ImpulseJointSet) {
-        if !cfg.feedforward {
+        if !cfg.uses_feedforward() {
             return;
         }
         let inv_dt_sub = cfg.solver_iterations.max(1) as f32 / cfg.dt;

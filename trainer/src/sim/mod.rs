@@ -4,6 +4,7 @@
 pub mod bench;
 pub mod character;
 pub mod mjcf;
+pub mod tasks;
 pub mod vec_env;
 pub mod world;
 

@@ -1,4 +1,6 @@
-//! Vectorised environments: N worlds stepped in parallel with rayon.
+//! Vectorised environments: N worlds, each with its task, stepped in parallel with rayon,
+//! auto-reset, seeded per environment so that a seed gives bitwise the same trajectories
+//! whatever the number of threads.
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -6,11 +8,275 @@ use std::time::Instant;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
+use tasktokens_runtime::observation::BodyState;
 
 use super::character::{CharacterModel, SimConfig};
+use super::tasks::{Prompt, Task, TaskKind};
 use super::world::World;
 
-/// Control steps per second of `n` bare worlds stepped in parallel on the global rayon pool.
+/// Settings of a [`VecEnv`].
+#[derive(Clone, Debug)]
+pub struct VecEnvConfig {
+    /// Number of environments.
+    pub num_envs: usize,
+    /// The task every environment runs.
+    pub task: TaskKind,
+    /// Seed; environment `i` draws from stream `i` of a ChaCha8 generator seeded with it.
+    pub seed: u64,
+    /// Episode length in control steps (TASKS.md: 1000 for training, 300 for evaluation).
+    pub max_episode_steps: usize,
+    /// Simulation settings.
+    pub sim: SimConfig,
+}
+
+impl Default for VecEnvConfig {
+    fn default() -> Self {
+        VecEnvConfig {
+            num_envs: 16,
+            task: TaskKind::Direction,
+            seed: 0,
+            max_episode_steps: 1000,
+            sim: SimConfig::default(),
+        }
+    }
+}
+
+/// How an episode ended (reported on the step that ended it).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct EpisodeEnd {
+    /// The task's success verdict.
+    pub success: bool,
+    /// Ended by a fall or the task's own termination (not by the step limit).
+    pub terminated: bool,
+    /// Sum of rewards over the episode.
+    pub episode_return: f32,
+    /// Length in control steps.
+    pub length: usize,
+}
+
+struct Env {
+    world: World,
+    task: Box<dyn Task>,
+    rng: ChaCha8Rng,
+    steps: usize,
+    episode_return: f32,
+    reward: f32,
+    end: Option<EpisodeEnd>,
+}
+
+impl Env {
+    fn reset(&mut self) {
+        self.task.reset(&mut self.world, &mut self.rng);
+        self.world.clear_object_touches();
+        self.steps = 0;
+        self.episode_return = 0.0;
+    }
+
+    fn step(&mut self, action: &[f32], max_steps: usize) {
+        self.world.clear_object_touches();
+        self.world.step_control(action);
+        let t = self.task.step(&self.world, &mut self.rng);
+        self.steps += 1;
+        self.reward = t.reward;
+        self.episode_return += t.reward;
+        let fell = self.task.uses_standard_fall() && self.world.has_fallen();
+        let terminated = fell || t.terminate;
+        self.end = if terminated || self.steps >= max_steps {
+            let end = EpisodeEnd {
+                success: self.task.success() && !fell,
+                terminated,
+                episode_return: self.episode_return,
+                length: self.steps,
+            };
+            self.reset();
+            Some(end)
+        } else {
+            None
+        };
+    }
+}
+
+/// N environments of one task, stepped together.
+pub struct VecEnv {
+    /// Settings.
+    pub cfg: VecEnvConfig,
+    envs: Vec<Env>,
+    obs_size: usize,
+    input_size: usize,
+    obs: Vec<f32>,
+    states: Vec<BodyState>,
+    rewards: Vec<f32>,
+    dones: Vec<bool>,
+    ends: Vec<Option<EpisodeEnd>>,
+}
+
+impl VecEnv {
+    /// Builds and resets `cfg.num_envs` environments of the default humanoid.
+    pub fn new(cfg: VecEnvConfig) -> Self {
+        Self::with_model(cfg, CharacterModel::default_humanoid())
+    }
+
+    /// Builds and resets the environments for a given character.
+    pub fn with_model(cfg: VecEnvConfig, model: Arc<CharacterModel>) -> Self {
+        let envs: Vec<Env> = (0..cfg.num_envs)
+            .map(|i| {
+                let task = cfg.task.build();
+                let world = World::new(model.clone(), cfg.sim.clone(), &task.scene());
+                let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+                rng.set_stream(i as u64);
+                Env {
+                    world,
+                    task,
+                    rng,
+                    steps: 0,
+                    episode_return: 0.0,
+                    reward: 0.0,
+                    end: None,
+                }
+            })
+            .collect();
+        let obs_size = envs.first().map_or(0, |e| e.task.obs_size());
+        let n = cfg.num_envs;
+        let nb = model.num_bodies();
+        let mut v = VecEnv {
+            input_size: obs_size + 6,
+            obs_size,
+            obs: vec![0.0; n * (obs_size + 6)],
+            states: vec![BodyState::default(); n * nb],
+            rewards: vec![0.0; n],
+            dones: vec![false; n],
+            ends: vec![None; n],
+            envs,
+            cfg,
+        };
+        v.reset_all();
+        v
+    }
+
+    /// Resets every environment (new episodes) and refreshes the buffers.
+    pub fn reset_all(&mut self) {
+        self.envs.par_iter_mut().for_each(|e| e.reset());
+        self.rewards.fill(0.0);
+        self.dones.fill(false);
+        self.ends.fill(None);
+        self.gather();
+    }
+
+    /// Applies one action per environment (`num_envs x 69`, row-major) and advances one control
+    /// step. Environments whose episode ended are reset at once: their observations and body
+    /// states are the new episode's, and [`Self::episode_ends`] reports how the old one ended.
+    pub fn step(&mut self, actions: &[f32]) {
+        let dofs = actions.len() / self.envs.len().max(1);
+        assert_eq!(
+            dofs * self.envs.len(),
+            actions.len(),
+            "actions must be num_envs x dofs"
+        );
+        let max = self.cfg.max_episode_steps;
+        self.envs
+            .par_iter_mut()
+            .zip(actions.par_chunks(dofs))
+            .for_each(|(e, a)| e.step(a, max));
+        for (i, e) in self.envs.iter().enumerate() {
+            self.rewards[i] = e.reward;
+            self.dones[i] = e.end.is_some();
+            self.ends[i] = e.end;
+        }
+        self.gather();
+    }
+
+    fn gather(&mut self) {
+        let input = self.input_size;
+        let nb = self.states.len() / self.envs.len().max(1);
+        for (i, e) in self.envs.iter().enumerate() {
+            e.task
+                .encoder_input(&e.world, &mut self.obs[i * input..(i + 1) * input]);
+            self.states[i * nb..(i + 1) * nb].copy_from_slice(e.world.body_states());
+        }
+    }
+
+    /// Number of environments.
+    pub fn num_envs(&self) -> usize {
+        self.envs.len()
+    }
+
+    /// Action size per environment (69).
+    pub fn action_size(&self) -> usize {
+        self.envs.first().map_or(0, |e| e.world.model.num_dofs())
+    }
+
+    /// Task observation size per environment (without the 6 Pelvis/Head coordinates).
+    pub fn obs_size(&self) -> usize {
+        self.obs_size
+    }
+
+    /// Task encoder input size per environment (task observation + Pelvis and Head xyz).
+    pub fn encoder_input_size(&self) -> usize {
+        self.input_size
+    }
+
+    /// Task encoder inputs, `num_envs x encoder_input_size`, row-major.
+    pub fn encoder_inputs(&self) -> &[f32] {
+        &self.obs
+    }
+
+    /// Body states, `num_envs x 24`, for the runtime's self observation.
+    pub fn body_states(&self) -> &[BodyState] {
+        &self.states
+    }
+
+    /// Ground height under each root (flat ground: zeros).
+    pub fn ground_heights(&self) -> Vec<f32> {
+        self.envs.iter().map(|e| e.world.ground_height()).collect()
+    }
+
+    /// Rewards of the last step.
+    pub fn rewards(&self) -> &[f32] {
+        &self.rewards
+    }
+
+    /// Whether each environment's episode ended at the last step (it has been reset since).
+    pub fn dones(&self) -> &[bool] {
+        &self.dones
+    }
+
+    /// How each episode that ended at the last step ended.
+    pub fn episode_ends(&self) -> &[Option<EpisodeEnd>] {
+        &self.ends
+    }
+
+    /// Control steps into the current episode of each environment.
+    pub fn episode_steps(&self) -> Vec<usize> {
+        self.envs.iter().map(|e| e.steps).collect()
+    }
+
+    /// The joint-conditioning prompt of environment `i` for its current state.
+    pub fn prompt(&self, i: usize) -> Option<Prompt> {
+        let e = &self.envs[i];
+        e.task.prompt(&e.world)
+    }
+
+    /// Sets the ground friction of every world (e.g. out-of-distribution evaluation).
+    pub fn set_ground_friction(&mut self, friction: f32) {
+        for e in &mut self.envs {
+            e.world.set_ground_friction(friction);
+        }
+    }
+
+    /// Sets gravity of every world (m/s^2, z up).
+    pub fn set_gravity(&mut self, gravity: [f32; 3]) {
+        for e in &mut self.envs {
+            e.world.set_gravity(gravity);
+        }
+    }
+
+    /// The world of environment `i` (read only).
+    pub fn world(&self, i: usize) -> &World {
+        &self.envs[i].world
+    }
+}
+
+/// Control steps per second of `n` bare worlds stepped in parallel on the current rayon pool.
 pub fn throughput(
     model: &Arc<CharacterModel>,
     cfg: &SimConfig,

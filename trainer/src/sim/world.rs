@@ -78,12 +78,7 @@ pub struct World {
 impl World {
     /// Builds a world with the character at its rest pose (root at the file's position).
     pub fn new(model: Arc<CharacterModel>, cfg: SimConfig, objects: &[SceneObject]) -> Self {
-        let mut params = IntegrationParameters::default();
-        params.dt = cfg.dt;
-        params.num_solver_iterations = cfg.solver_iterations;
-        params.num_internal_pgs_iterations = cfg.pgs_iterations;
-        params.warmstart_joints = cfg.warmstart_joints;
-        params.max_ccd_substeps = 0;
+        let params = cfg.integration_parameters();
         let mut bodies = RigidBodySet::new();
         let mut colliders = ColliderSet::new();
         let mut joints = ImpulseJointSet::new();

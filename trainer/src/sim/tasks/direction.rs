@@ -1,0 +1,305 @@
+//! Direction: walk in a target direction at a target speed.
+
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use rapier3d::glamx::{Vec2, Vec3};
+
+use super::{
+    dir2, heading_of, pos, rot, to_heading, yaw_quat, Prompt, PromptTarget, Task, TaskStep,
+    CONTROL_DT, PELVIS,
+};
+use crate::sim::world::World;
+
+/// Direction's numbers (TASKS.md).
+#[derive(Clone, Debug, PartialEq)]
+pub struct DirectionConfig {
+    /// Steps between target changes.
+    pub change_every: usize,
+    /// Probability that a change is a fresh draw.
+    pub fresh_probability: f32,
+    /// Speed range (m/s).
+    pub speed_range: [f32; 2],
+    /// Largest angle change of a non-fresh change (rad).
+    pub angle_change: f32,
+    /// Largest speed change of a non-fresh change (m/s).
+    pub speed_change: f32,
+    /// Probability that the speed is 0.
+    pub zero_speed_probability: f32,
+    /// Steps at the start of each segment in which errors are not counted.
+    pub grace_steps: usize,
+    /// Largest relative speed error |e| that still counts as success.
+    pub max_error: f32,
+    /// Weight of e^2 in the reward.
+    pub error_weight: f32,
+    /// Weight of s^2 in the reward.
+    pub perpendicular_weight: f32,
+    /// Reward is 0 when the velocity along the target direction is below this (m/s).
+    pub min_parallel_velocity: f32,
+    /// Pelvis height of prompt poses (m).
+    pub prompt_pelvis_height: f32,
+    /// Near prompt step offset.
+    pub prompt_near_steps: usize,
+    /// Far prompt time offset (s).
+    pub prompt_far_seconds: f32,
+}
+
+impl Default for DirectionConfig {
+    fn default() -> Self {
+        DirectionConfig {
+            change_every: 199,
+            fresh_probability: 0.2,
+            speed_range: [1.2, 6.0],
+            angle_change: 1.57,
+            speed_change: 0.3,
+            zero_speed_probability: 0.05,
+            grace_steps: 60,
+            max_error: 0.2,
+            error_weight: 10.0,
+            perpendicular_weight: 0.1,
+            min_parallel_velocity: -0.5,
+            prompt_pelvis_height: 0.88,
+            prompt_near_steps: 10,
+            prompt_far_seconds: 1.0,
+        }
+    }
+}
+
+/// Shared direction/speed target state (Direction, and Steering's walking part).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub(crate) struct DirectionTarget {
+    pub angle: f32,
+    pub speed: f32,
+    pub prev_root: Vec2,
+    pub segment_step: usize,
+    pub step: usize,
+}
+
+/// The reward terms of one step.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(crate) struct DirectionTerms {
+    pub reward: f32,
+    pub error: f32,
+}
+
+impl DirectionTarget {
+    pub fn sample(&mut self, cfg: &DirectionConfig, rng: &mut ChaCha8Rng, fresh: bool) {
+        let pi = std::f32::consts::PI;
+        if fresh || rng.random::<f32>() < cfg.fresh_probability {
+            self.angle = rng.random_range(-pi..pi);
+            self.speed = rng.random_range(cfg.speed_range[0]..cfg.speed_range[1]);
+        } else {
+            self.angle =
+                super::wrap(self.angle + rng.random_range(-cfg.angle_change..cfg.angle_change));
+            self.speed = (self.speed + rng.random_range(-cfg.speed_change..cfg.speed_change))
+                .clamp(cfg.speed_range[0], cfg.speed_range[1]);
+        }
+        if rng.random::<f32>() < cfg.zero_speed_probability {
+            self.speed = 0.0;
+        }
+        self.segment_step = 0;
+    }
+
+    /// Reward and error for a root xy velocity.
+    pub fn terms(&self, cfg: &DirectionConfig, velocity: Vec2) -> DirectionTerms {
+        let d = dir2(self.angle);
+        let v_par = velocity.dot(d);
+        let error = if self.speed <= 1e-4 {
+            self.speed - v_par
+        } else {
+            (self.speed - v_par) / self.speed
+        };
+        let perp = velocity - v_par * d;
+        let s = perp.x + perp.y;
+        let reward = if v_par < cfg.min_parallel_velocity {
+            0.0
+        } else {
+            (-(cfg.error_weight * error * error + cfg.perpendicular_weight * s * s)).exp()
+        };
+        DirectionTerms { reward, error }
+    }
+
+    /// Root xy velocity by finite differences, and advance the previous position.
+    pub fn velocity(&mut self, world: &World) -> Vec2 {
+        let p = pos(&world.body_states()[PELVIS]).truncate();
+        let v = (p - self.prev_root) / CONTROL_DT;
+        self.prev_root = p;
+        v
+    }
+
+    pub fn observe(&self, world: &World, out: &mut [f32]) {
+        let h = heading_of(rot(&world.body_states()[PELVIS]));
+        let d = to_heading(h, dir2(self.angle).extend(0.0));
+        out[0] = d.x;
+        out[1] = d.y;
+        out[2] = self.speed;
+    }
+}
+
+/// Random yaw and reset of the character at the origin.
+pub(crate) fn reset_character(world: &mut World, rng: &mut ChaCha8Rng) -> f32 {
+    let yaw = rng.random_range(-std::f32::consts::PI..std::f32::consts::PI);
+    world.reset([0.0, 0.0], yaw);
+    yaw
+}
+
+/// The Direction task.
+#[derive(Clone, Debug)]
+pub struct Direction {
+    /// Numbers.
+    pub cfg: DirectionConfig,
+    pub(crate) target: DirectionTarget,
+    success: bool,
+}
+
+impl Direction {
+    /// A Direction task with these numbers.
+    pub fn new(cfg: DirectionConfig) -> Self {
+        Direction {
+            cfg,
+            target: DirectionTarget::default(),
+            success: true,
+        }
+    }
+
+    /// Sets the target direction (world angle, rad) and speed (m/s) of the current segment.
+    pub fn set_target(&mut self, angle: f32, speed: f32) {
+        self.target.angle = angle;
+        self.target.speed = speed;
+    }
+}
+
+impl Task for Direction {
+    fn name(&self) -> &'static str {
+        "Direction"
+    }
+
+    fn obs_size(&self) -> usize {
+        3
+    }
+
+    fn reset(&mut self, world: &mut World, rng: &mut ChaCha8Rng) {
+        reset_character(world, rng);
+        self.target = DirectionTarget {
+            prev_root: pos(&world.body_states()[PELVIS]).truncate(),
+            ..Default::default()
+        };
+        self.target.sample(&self.cfg, rng, true);
+        self.success = true;
+    }
+
+    fn step(&mut self, world: &World, rng: &mut ChaCha8Rng) -> TaskStep {
+        let v = self.target.velocity(world);
+        let t = self.target.terms(&self.cfg, v);
+        if self.target.segment_step >= self.cfg.grace_steps && t.error.abs() > self.cfg.max_error {
+            self.success = false;
+        }
+        self.target.step += 1;
+        self.target.segment_step += 1;
+        if self.target.step.is_multiple_of(self.cfg.change_every) {
+            self.target.sample(&self.cfg, rng, false);
+        }
+        TaskStep {
+            reward: t.reward,
+            terminate: false,
+        }
+    }
+
+    fn observe(&self, world: &World, out: &mut [f32]) {
+        self.target.observe(world, out);
+    }
+
+    fn success(&self) -> bool {
+        self.success
+    }
+
+    fn prompt(&self, world: &World) -> Option<Prompt> {
+        let root = pos(&world.body_states()[PELVIS]);
+        let d = dir2(self.target.angle);
+        let v = d * self.target.speed;
+        let near = self.cfg.prompt_near_steps as f32 * CONTROL_DT;
+        let targets = [near, self.cfg.prompt_far_seconds]
+            .into_iter()
+            .map(|t| {
+                let xy = root.truncate() + v * t;
+                PromptTarget {
+                    time_offset: t,
+                    body: "Pelvis",
+                    position: Some(Vec3::new(xy.x, xy.y, self.cfg.prompt_pelvis_height).to_array()),
+                    rotation: Some(yaw_quat(self.target.angle)),
+                    root_heading: Some(self.target.angle),
+                    root_velocity: Some(v.to_array()),
+                }
+            })
+            .collect();
+        Some(Prompt {
+            targets,
+            text: None,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sim::tasks::test_util::{shift_character, world_for};
+
+    #[test]
+    fn reward_on_constructed_velocities() {
+        let cfg = DirectionConfig::default();
+        let t = DirectionTarget {
+            angle: 0.0,
+            speed: 2.0,
+            ..Default::default()
+        };
+        // Exactly on target: reward 1, error 0.
+        let r = t.terms(&cfg, Vec2::new(2.0, 0.0));
+        assert!((r.reward - 1.0).abs() < 1e-6 && r.error.abs() < 1e-6);
+        // Half speed: e = 0.5, s = 0: exp(-2.5).
+        let r = t.terms(&cfg, Vec2::new(1.0, 0.0));
+        assert!((r.reward - (-2.5f32).exp()).abs() < 1e-6, "{r:?}");
+        // On speed with 1 m/s sideways: s = 1: exp(-0.1).
+        let r = t.terms(&cfg, Vec2::new(2.0, 1.0));
+        assert!((r.reward - (-0.1f32).exp()).abs() < 1e-6);
+        // Backwards faster than 0.5 m/s: 0.
+        assert_eq!(t.terms(&cfg, Vec2::new(-0.6, 0.0)).reward, 0.0);
+        // Zero target speed: e = v* - v_par = -0.3.
+        let z = DirectionTarget { speed: 0.0, ..t };
+        let r = z.terms(&cfg, Vec2::new(0.3, 0.0));
+        assert!((r.error + 0.3).abs() < 1e-6);
+        assert!((r.reward - (-0.9f32).exp()).abs() < 1e-6);
+    }
+
+    #[test]
+    fn step_uses_finite_differences_and_tracks_success() {
+        let mut task = Direction::new(DirectionConfig::default());
+        let (mut world, mut rng) = world_for(&mut task);
+        task.set_target(std::f32::consts::FRAC_PI_2, 1.5);
+        // Move the character 1.5 m/s * dt along +y: reward 1.
+        shift_character(&mut world, [0.0, 1.5 * CONTROL_DT, 0.0], [0.0; 3]);
+        let s = task.step(&world, &mut rng);
+        assert!((s.reward - 1.0).abs() < 1e-3, "{s:?}");
+        // Standing still within the grace period does not fail; after it, it does.
+        for _ in 0..59 {
+            task.step(&world, &mut rng);
+        }
+        assert!(task.success());
+        task.step(&world, &mut rng);
+        assert!(!task.success());
+    }
+
+    #[test]
+    fn observation_is_in_heading_frame() {
+        let mut task = Direction::new(DirectionConfig::default());
+        let (world, _) = world_for(&mut task);
+        let yaw = heading_of(rot(&world.body_states()[PELVIS]));
+        task.set_target(yaw + 0.5, 3.0);
+        let mut o = [0.0; 3];
+        task.observe(&world, &mut o);
+        assert!((o[0] - 0.5f32.cos()).abs() < 1e-4 && (o[1] - 0.5f32.sin()).abs() < 1e-4);
+        assert_eq!(o[2], 3.0);
+        assert_eq!(task.encoder_input_size(), 9);
+        let p = task.prompt(&world).unwrap();
+        assert_eq!(p.targets.len(), 2);
+        assert_eq!(p.targets[1].time_offset, 1.0);
+    }
+}

@@ -1,0 +1,248 @@
+//! The five downstream tasks of the Task Tokens paper (TASKS.md) behind one trait.
+//!
+//! Each task owns its per-episode state (targets, segment counters, success flag) and its
+//! numbers in one `...Config` struct with the paper's values as `Default`. The heading-frame
+//! helpers here are small private glam versions; they will give way to the runtime's
+//! observation functions once those land (runtime/src/observation/).
+
+mod direction;
+mod long_jump;
+mod reach;
+mod steering;
+mod strike;
+
+pub use direction::{Direction, DirectionConfig};
+pub use long_jump::{LongJump, LongJumpConfig};
+pub use reach::{Reach, ReachConfig};
+pub use steering::{Steering, SteeringConfig};
+pub use strike::{Strike, StrikeConfig};
+
+use rand_chacha::ChaCha8Rng;
+use rapier3d::glamx::{Quat, Vec2, Vec3};
+use tasktokens_runtime::observation::BodyState;
+
+use super::world::{SceneObject, World};
+
+/// Control time step (s): TASKS.md dt = 1/30.
+pub const CONTROL_DT: f32 = 1.0 / 30.0;
+
+/// Index of the pelvis (root) body.
+pub const PELVIS: usize = 0;
+/// Index of the head body.
+pub const HEAD: usize = 13;
+/// Index of the right hand body.
+pub const R_HAND: usize = 23;
+
+/// What a task reports after one control step.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct TaskStep {
+    /// The task reward of this step.
+    pub reward: f32,
+    /// The task ends the episode (its own failure or completion rule).
+    pub terminate: bool,
+}
+
+/// One target of a joint-conditioning prompt: where a body should be, some time ahead.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PromptTarget {
+    /// Time offset from now (s).
+    pub time_offset: f32,
+    /// Body name (SMPL name).
+    pub body: &'static str,
+    /// Target world position, if constrained.
+    pub position: Option<[f32; 3]>,
+    /// Target world rotation (x, y, z, w), if constrained.
+    pub rotation: Option<[f32; 4]>,
+    /// Target root heading (yaw about world z, rad), if constrained.
+    pub root_heading: Option<f32>,
+    /// Target root xy velocity (m/s), if constrained.
+    pub root_velocity: Option<[f32; 2]>,
+}
+
+/// A joint-conditioning prompt: pose targets plus an optional text prompt.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Prompt {
+    /// Pose targets.
+    pub targets: Vec<PromptTarget>,
+    /// Text prompt, where the task uses one (Strike near the box).
+    pub text: Option<&'static str>,
+}
+
+/// One of the five tasks: observation, reward, success, resampling, termination, prompt.
+pub trait Task: Send {
+    /// Task name as in the paper.
+    fn name(&self) -> &'static str;
+    /// Size of the task observation (without the 6 Pelvis/Head coordinates).
+    fn obs_size(&self) -> usize;
+    /// Size of the task encoder input: observation + Pelvis and Head world xyz.
+    fn encoder_input_size(&self) -> usize {
+        self.obs_size() + 6
+    }
+    /// Scene objects the task's world must hold.
+    fn scene(&self) -> Vec<SceneObject> {
+        Vec::new()
+    }
+    /// Starts an episode: places the character (the world was just reset to the rest pose)
+    /// and the scene objects, samples the first targets.
+    fn reset(&mut self, world: &mut World, rng: &mut ChaCha8Rng);
+    /// After a control step: reward, task termination, success bookkeeping, then resampling of
+    /// targets whose time has come.
+    fn step(&mut self, world: &World, rng: &mut ChaCha8Rng) -> TaskStep;
+    /// Writes the task observation (`obs_size` floats).
+    fn observe(&self, world: &World, out: &mut [f32]);
+    /// Whether the episode counts as a success so far (read at the episode's end).
+    fn success(&self) -> bool;
+    /// The joint-conditioning prompt for the current state (`None` where the task has none).
+    fn prompt(&self, world: &World) -> Option<Prompt>;
+    /// Whether the standard fall rule (HUMANOID.md §4) ends the episode (Long Jump has its own).
+    fn uses_standard_fall(&self) -> bool {
+        true
+    }
+
+    /// Writes the task encoder input: observation, then Pelvis xyz and Head xyz (world).
+    fn encoder_input(&self, world: &World, out: &mut [f32]) {
+        let n = self.obs_size();
+        self.observe(world, &mut out[..n]);
+        let s = world.body_states();
+        out[n..n + 3].copy_from_slice(&s[PELVIS].position);
+        out[n + 3..n + 6].copy_from_slice(&s[HEAD].position);
+    }
+}
+
+/// The five tasks by name.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum TaskKind {
+    /// Walk in a target direction at a target speed.
+    Direction,
+    /// Walk in one direction while facing another.
+    Steering,
+    /// Touch a point with the right hand.
+    Reach,
+    /// Walk to a standing box and knock it over.
+    Strike,
+    /// Run down a corridor and jump past a line.
+    LongJump,
+}
+
+impl TaskKind {
+    /// All five, in the paper's table order.
+    pub const ALL: [TaskKind; 5] = [
+        TaskKind::Reach,
+        TaskKind::Direction,
+        TaskKind::Steering,
+        TaskKind::LongJump,
+        TaskKind::Strike,
+    ];
+
+    /// A fresh task with the paper's numbers.
+    pub fn build(self) -> Box<dyn Task> {
+        match self {
+            TaskKind::Direction => Box::new(Direction::new(DirectionConfig::default())),
+            TaskKind::Steering => Box::new(Steering::new(SteeringConfig::default())),
+            TaskKind::Reach => Box::new(Reach::new(ReachConfig::default())),
+            TaskKind::Strike => Box::new(Strike::new(StrikeConfig::default())),
+            TaskKind::LongJump => Box::new(LongJump::new(LongJumpConfig::default())),
+        }
+    }
+
+    /// Parses a task name (case-insensitive; "long_jump" or "longjump").
+    pub fn parse(name: &str) -> Option<Self> {
+        match name
+            .to_ascii_lowercase()
+            .replace(['_', '-', ' '], "")
+            .as_str()
+        {
+            "direction" => Some(TaskKind::Direction),
+            "steering" => Some(TaskKind::Steering),
+            "reach" => Some(TaskKind::Reach),
+            "strike" => Some(TaskKind::Strike),
+            "longjump" => Some(TaskKind::LongJump),
+            _ => None,
+        }
+    }
+}
+
+// ---- small glam helpers (to be replaced by the runtime's observation functions) ----
+
+pub(crate) fn pos(b: &BodyState) -> Vec3 {
+    Vec3::from_array(b.position)
+}
+
+pub(crate) fn rot(b: &BodyState) -> Quat {
+    Quat::from_array(b.rotation)
+}
+
+/// Heading (yaw) of a rotation: the angle of its x axis projected on the ground plane.
+pub(crate) fn heading_of(q: Quat) -> f32 {
+    let x = q * Vec3::X;
+    x.y.atan2(x.x)
+}
+
+/// Rotates a world vector into the heading frame of yaw `heading`.
+pub(crate) fn to_heading(heading: f32, v: Vec3) -> Vec3 {
+    Quat::from_rotation_z(-heading) * v
+}
+
+/// Unit vector of a ground-plane angle.
+pub(crate) fn dir2(angle: f32) -> Vec2 {
+    Vec2::new(angle.cos(), angle.sin())
+}
+
+/// Tangent-normal 6-D of a rotation: [R*(1,0,0), R*(0,0,1)].
+pub(crate) fn tan_norm(q: Quat) -> [f32; 6] {
+    let t = q * Vec3::X;
+    let n = q * Vec3::Z;
+    [t.x, t.y, t.z, n.x, n.y, n.z]
+}
+
+/// Rotation about world z by `yaw` as x, y, z, w.
+pub(crate) fn yaw_quat(yaw: f32) -> [f32; 4] {
+    Quat::from_rotation_z(yaw).to_array()
+}
+
+/// Wraps an angle to [-pi, pi].
+pub(crate) fn wrap(a: f32) -> f32 {
+    let two_pi = 2.0 * std::f32::consts::PI;
+    let mut a = (a + std::f32::consts::PI) % two_pi;
+    if a < 0.0 {
+        a += two_pi;
+    }
+    a - std::f32::consts::PI
+}
+
+#[cfg(test)]
+pub(crate) mod test_util {
+    use std::sync::Arc;
+
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+
+    use crate::sim::character::{CharacterModel, SimConfig};
+    use crate::sim::world::World;
+
+    use super::Task;
+
+    /// A world for `task`, reset and with the task reset, and its rng.
+    pub fn world_for(task: &mut dyn Task) -> (World, ChaCha8Rng) {
+        let model: Arc<CharacterModel> = CharacterModel::default_humanoid();
+        let mut world = World::new(model, SimConfig::default(), &task.scene());
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        world.reset([0.0, 0.0], 0.0);
+        task.reset(&mut world, &mut rng);
+        (world, rng)
+    }
+
+    /// Moves the whole character rigidly by `dxyz` and sets every body's linear velocity.
+    pub fn shift_character(world: &mut World, d: [f32; 3], vel: [f32; 3]) {
+        use rapier3d::glamx::Vec3;
+        let handles = world.character.bodies.clone();
+        for h in handles {
+            let rb = &mut world.rigid_bodies_mut()[h];
+            let mut p = *rb.position();
+            p.translation += Vec3::from_array(d);
+            rb.set_position(p, true);
+            rb.set_linvel(Vec3::from_array(vel), true);
+        }
+        world.refresh();
+    }
+}

@@ -1,0 +1,217 @@
+//! Steering: walk in one direction while facing another.
+
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use rapier3d::glamx::{Quat, Vec2, Vec3};
+
+use super::direction::{reset_character, DirectionConfig, DirectionTarget};
+use super::{
+    dir2, heading_of, pos, rot, to_heading, yaw_quat, Prompt, PromptTarget, Task, TaskStep,
+    CONTROL_DT, PELVIS,
+};
+use crate::sim::world::World;
+
+/// Steering's numbers (TASKS.md).
+#[derive(Clone, Debug, PartialEq)]
+pub struct SteeringConfig {
+    /// The walking part (schedule, speeds, reward shape); its grace period is replaced below.
+    pub direction: DirectionConfig,
+    /// Grace steps at the start of each segment.
+    pub grace_steps: usize,
+    /// Weight of the direction reward.
+    pub direction_weight: f32,
+    /// Weight of the facing reward.
+    pub facing_weight: f32,
+    /// Largest facing error that still counts as success (rad).
+    pub max_facing_error: f32,
+    /// Head height of prompt poses (m).
+    pub prompt_head_height: f32,
+    /// First and last near prompt step offsets.
+    pub prompt_near_steps: [usize; 2],
+}
+
+impl Default for SteeringConfig {
+    fn default() -> Self {
+        SteeringConfig {
+            direction: DirectionConfig::default(),
+            grace_steps: 80,
+            direction_weight: 0.7,
+            facing_weight: 0.3,
+            max_facing_error: std::f32::consts::FRAC_PI_4,
+            prompt_head_height: 1.5,
+            prompt_near_steps: [4, 10],
+        }
+    }
+}
+
+/// The Steering task.
+#[derive(Clone, Debug)]
+pub struct Steering {
+    /// Numbers.
+    pub cfg: SteeringConfig,
+    target: DirectionTarget,
+    facing: f32,
+    success: bool,
+}
+
+impl Steering {
+    /// A Steering task with these numbers.
+    pub fn new(cfg: SteeringConfig) -> Self {
+        Steering {
+            cfg,
+            target: DirectionTarget::default(),
+            facing: 0.0,
+            success: true,
+        }
+    }
+
+    /// Sets the walking direction and speed and the facing direction (world angles, rad).
+    pub fn set_target(&mut self, angle: f32, speed: f32, facing: f32) {
+        self.target.angle = angle;
+        self.target.speed = speed;
+        self.facing = facing;
+    }
+
+    /// Reward, walking error and facing error (rad) for a root velocity and heading.
+    pub fn terms(&self, velocity: Vec2, heading: f32) -> (f32, f32, f32) {
+        let d = self.target.terms(&self.cfg.direction, velocity);
+        let f = dir2(self.facing).dot(dir2(heading));
+        let reward = self.cfg.direction_weight * d.reward + self.cfg.facing_weight * f.max(0.0);
+        (reward, d.error, f.clamp(-1.0, 1.0).acos())
+    }
+
+    fn sample_facing(&mut self, rng: &mut ChaCha8Rng) {
+        self.facing = rng.random_range(-std::f32::consts::PI..std::f32::consts::PI);
+    }
+}
+
+impl Task for Steering {
+    fn name(&self) -> &'static str {
+        "Steering"
+    }
+
+    fn obs_size(&self) -> usize {
+        5
+    }
+
+    fn reset(&mut self, world: &mut World, rng: &mut ChaCha8Rng) {
+        reset_character(world, rng);
+        self.target = DirectionTarget {
+            prev_root: pos(&world.body_states()[PELVIS]).truncate(),
+            ..Default::default()
+        };
+        self.target.sample(&self.cfg.direction, rng, true);
+        self.sample_facing(rng);
+        self.success = true;
+    }
+
+    fn step(&mut self, world: &World, rng: &mut ChaCha8Rng) -> TaskStep {
+        let v = self.target.velocity(world);
+        let heading = heading_of(rot(&world.body_states()[PELVIS]));
+        let (reward, error, facing_error) = self.terms(v, heading);
+        if self.target.segment_step >= self.cfg.grace_steps
+            && (error.abs() > self.cfg.direction.max_error
+                || facing_error > self.cfg.max_facing_error)
+        {
+            self.success = false;
+        }
+        self.target.step += 1;
+        self.target.segment_step += 1;
+        if self
+            .target
+            .step
+            .is_multiple_of(self.cfg.direction.change_every)
+        {
+            self.target.sample(&self.cfg.direction, rng, false);
+            self.sample_facing(rng);
+        }
+        TaskStep {
+            reward,
+            terminate: false,
+        }
+    }
+
+    fn observe(&self, world: &World, out: &mut [f32]) {
+        self.target.observe(world, &mut out[..3]);
+        let h = heading_of(rot(&world.body_states()[PELVIS]));
+        let f = to_heading(h, dir2(self.facing).extend(0.0));
+        out[3] = f.x;
+        out[4] = f.y;
+    }
+
+    fn success(&self) -> bool {
+        self.success
+    }
+
+    fn prompt(&self, world: &World) -> Option<Prompt> {
+        let root = pos(&world.body_states()[PELVIS]);
+        let v = dir2(self.target.angle) * self.target.speed;
+        let q = yaw_quat(self.facing);
+        let mut targets = Vec::new();
+        for s in self.cfg.prompt_near_steps[0]..=self.cfg.prompt_near_steps[1] {
+            let t = s as f32 * CONTROL_DT;
+            let xy = root.truncate() + v * t;
+            targets.push(PromptTarget {
+                time_offset: t,
+                body: "Pelvis",
+                position: Some(
+                    Vec3::new(xy.x, xy.y, self.cfg.direction.prompt_pelvis_height).to_array(),
+                ),
+                rotation: Some(q),
+                root_heading: Some(self.facing),
+                root_velocity: Some(v.to_array()),
+            });
+        }
+        let t = self.cfg.direction.prompt_far_seconds;
+        let xy = root.truncate() + v * t;
+        targets.push(PromptTarget {
+            time_offset: t,
+            body: "Head",
+            position: Some(Vec3::new(xy.x, xy.y, self.cfg.prompt_head_height).to_array()),
+            rotation: Some((Quat::from_rotation_z(self.facing)).to_array()),
+            root_heading: None,
+            root_velocity: None,
+        });
+        Some(Prompt {
+            targets,
+            text: None,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sim::tasks::test_util::world_for;
+
+    #[test]
+    fn reward_mixes_direction_and_facing() {
+        let mut s = Steering::new(SteeringConfig::default());
+        s.set_target(0.0, 2.0, std::f32::consts::FRAC_PI_2);
+        // On speed, facing the target: 0.7 + 0.3.
+        let (r, e, f) = s.terms(Vec2::new(2.0, 0.0), std::f32::consts::FRAC_PI_2);
+        assert!((r - 1.0).abs() < 1e-6 && e.abs() < 1e-6 && f.abs() < 1e-3);
+        // On speed, facing the walking direction (90 deg off): 0.7 + 0.
+        let (r, _, f) = s.terms(Vec2::new(2.0, 0.0), 0.0);
+        assert!((r - 0.7).abs() < 1e-6 && (f - std::f32::consts::FRAC_PI_2).abs() < 1e-3);
+        // Standing still, facing 60 deg off: 0.7 exp(-10) + 0.3 cos 60.
+        let (r, _, _) = s.terms(
+            Vec2::ZERO,
+            std::f32::consts::FRAC_PI_2 - std::f32::consts::FRAC_PI_3,
+        );
+        assert!((r - (0.7 * (-10f32).exp() + 0.15)).abs() < 1e-5, "{r}");
+    }
+
+    #[test]
+    fn observation_size_and_prompt() {
+        let mut s = Steering::new(SteeringConfig::default());
+        let (world, _) = world_for(&mut s);
+        let mut o = [0.0; 5];
+        s.observe(&world, &mut o);
+        assert!((o[3].hypot(o[4]) - 1.0).abs() < 1e-5);
+        assert_eq!(s.encoder_input_size(), 11);
+        let p = s.prompt(&world).unwrap();
+        assert_eq!(p.targets.len(), 8);
+        assert_eq!(p.targets.last().unwrap().body, "Head");
+    }
+}
