@@ -1,0 +1,447 @@
+//! PPO (clipped surrogate, clipped value loss, GAE, bounds loss, gradient clipping, per-minibatch
+//! advantage normalisation, value normalisation, Adam with separate learning rates), readable top
+//! to bottom in the manner of CleanRL.
+
+use anyhow::{bail, Result};
+use candle_core::{Device, Tensor, Var, D};
+use serde::{Deserialize, Serialize};
+use tasktokens_runtime::model::gaussian_log_prob;
+
+use super::adam::Adam;
+use super::env::{ObsSpec, VecEnv};
+use super::normalizer::RunningMeanStd;
+use super::policy::{mlp_forward, Policy};
+use super::rng::SplitMix;
+
+/// Every PPO setting (PPO.md), with the public values noted; the defaults are CPU-sized.
+#[derive(clap::Args, Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PpoConfig {
+    /// Steps per environment per update (public: 32).
+    #[arg(long, default_value_t = 32)]
+    pub horizon: usize,
+    /// Minibatch size (public: 4096). Default 1024: four minibatches per epoch at 128 envs.
+    #[arg(long, default_value_t = 1024)]
+    pub minibatch: usize,
+    /// Epochs over each rollout (public: 6).
+    #[arg(long, default_value_t = 6)]
+    pub epochs: usize,
+    /// Learning rate of the actor's trainable weights (public: 2e-5). Default 1e-4: the CPU budget
+    /// allows about 100x fewer updates than the paper's 4000, so steps are larger.
+    #[arg(long, default_value_t = 1e-4)]
+    pub actor_lr: f64,
+    /// Learning rate of the critic (public: 1e-4). Default 3e-4, for the same reason.
+    #[arg(long, default_value_t = 3e-4)]
+    pub critic_lr: f64,
+    /// Discount (public: 0.99).
+    #[arg(long, default_value_t = 0.99)]
+    pub gamma: f64,
+    /// GAE lambda (public: 0.95).
+    #[arg(long, default_value_t = 0.95)]
+    pub gae_lambda: f64,
+    /// Clip range of the surrogate and the value loss (public: 0.2).
+    #[arg(long, default_value_t = 0.2)]
+    pub clip: f64,
+    /// Weight of the action-mean bounds loss (public: 10).
+    #[arg(long, default_value_t = 10.0)]
+    pub bounds_coef: f64,
+    /// Gradient norm clip, per optimiser (public: 50).
+    #[arg(long, default_value_t = 50.0)]
+    pub max_grad_norm: f64,
+    /// Critic hidden widths (public: 1024,1024,1024). Default 512,512,512 for CPU speed.
+    #[arg(long, value_delimiter = ',', default_value = "512,512,512")]
+    pub critic_widths: Vec<usize>,
+    /// Seed of sampling, minibatch order and critic initialisation.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+impl Default for PpoConfig {
+    fn default() -> Self {
+        use clap::Parser;
+        #[derive(Parser)]
+        struct Wrapper {
+            #[command(flatten)]
+            cfg: PpoConfig,
+        }
+        Wrapper::parse_from(["ppo"]).cfg
+    }
+}
+
+/// Quantities that tell whether training is healthy, per update.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct UpdateStats {
+    /// Update index (1-based).
+    pub update: u64,
+    /// Environment steps so far.
+    pub env_steps: u64,
+    /// Mean reward per step in the rollout.
+    pub mean_reward: f64,
+    /// Episodes that ended in the rollout.
+    pub episodes: usize,
+    /// Fraction of the ended episodes that succeeded.
+    pub success_rate: f64,
+    /// Mean clipped-surrogate loss.
+    pub policy_loss: f64,
+    /// Mean value loss (normalised space).
+    pub value_loss: f64,
+    /// Mean bounds loss.
+    pub bounds_loss: f64,
+    /// Approximate KL divergence between the old and new policy.
+    pub approx_kl: f64,
+    /// Fraction of samples whose ratio was clipped.
+    pub clip_fraction: f64,
+    /// Explained variance of the value predictions.
+    pub explained_variance: f64,
+    /// Mean actor gradient norm before clipping.
+    pub actor_grad_norm: f64,
+    /// Seconds spent collecting the rollout.
+    pub rollout_seconds: f64,
+    /// Seconds spent in the update.
+    pub learn_seconds: f64,
+}
+
+/// The critic: an MLP on the normalised critic input, predicting the normalised value.
+pub struct Critic {
+    /// `(weight [in, out], bias)` per layer.
+    pub layers: Vec<(Var, Var)>,
+}
+
+impl Critic {
+    /// A freshly initialised critic.
+    pub fn new(input: usize, widths: &[usize], seed: u64) -> Result<Self> {
+        let mut rng = SplitMix::new(seed ^ 0xC817_1C00);
+        let mut fan_in = input;
+        let mut layers = Vec::new();
+        for &out in widths.iter().chain(std::iter::once(&1)) {
+            let bound = 1.0 / (fan_in as f32).sqrt();
+            let w: Vec<f32> = (0..fan_in * out)
+                .map(|_| rng.uniform(-bound, bound))
+                .collect();
+            let b: Vec<f32> = (0..out).map(|_| rng.uniform(-bound, bound)).collect();
+            layers.push((
+                Var::from_vec(w, (fan_in, out), &Device::Cpu)?,
+                Var::from_vec(b, out, &Device::Cpu)?,
+            ));
+            fan_in = out;
+        }
+        Ok(Critic { layers })
+    }
+
+    /// Values `[rows]` for normalised inputs `[rows, in]`.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        Ok(mlp_forward(&self.layers, x)?.squeeze(1)?)
+    }
+
+    fn vars(&self) -> Vec<Var> {
+        self.layers
+            .iter()
+            .flat_map(|(w, b)| [w.clone(), b.clone()])
+            .collect()
+    }
+}
+
+/// One rollout: observation fields and what happened, `horizon x num_envs` rows.
+struct Rollout {
+    fields: Vec<Vec<f32>>,
+    critic_inputs: Vec<f32>,
+    actions: Vec<f32>,
+    log_probs: Vec<f32>,
+    values: Vec<f32>,
+    rewards: Vec<f32>,
+    dones: Vec<bool>,
+    last_values: Vec<f32>,
+    episodes: usize,
+    successes: usize,
+}
+
+/// A PPO learner for one policy.
+pub struct Ppo<P: Policy> {
+    /// Settings.
+    pub config: PpoConfig,
+    /// The policy being trained.
+    pub policy: P,
+    /// The critic.
+    pub critic: Critic,
+    /// Actor optimiser (the policy's trainable variables).
+    pub actor_opt: Adam,
+    /// Critic optimiser.
+    pub critic_opt: Adam,
+    /// Running statistics of the critic input.
+    pub critic_norm: RunningMeanStd,
+    /// Running statistics of the returns (value normalisation).
+    pub value_norm: RunningMeanStd,
+    /// Sampling and shuffling generator.
+    pub rng: SplitMix,
+    /// Updates done.
+    pub updates: u64,
+    /// Environment steps done.
+    pub env_steps: u64,
+    spec: ObsSpec,
+    critic_fields: Vec<usize>,
+}
+
+impl<P: Policy> Ppo<P> {
+    /// A learner for `policy` on environments with observation layout `spec`.
+    pub fn new(policy: P, spec: ObsSpec, config: PpoConfig) -> Result<Self> {
+        let critic_fields: Vec<usize> = spec
+            .critic
+            .iter()
+            .map(|n| {
+                spec.index(n)
+                    .ok_or_else(|| anyhow::anyhow!("critic field `{n}` is not provided"))
+            })
+            .collect::<Result<_>>()?;
+        if critic_fields.is_empty() {
+            bail!("the critic needs at least one observation field");
+        }
+        let critic = Critic::new(spec.critic_size(), &config.critic_widths, config.seed)?;
+        let actor_vars = policy.trainable();
+        if actor_vars.is_empty() {
+            bail!("the policy has no trainable weights");
+        }
+        Ok(Ppo {
+            actor_opt: Adam::new(actor_vars, config.actor_lr)?,
+            critic_opt: Adam::new(critic.vars(), config.critic_lr)?,
+            critic_norm: RunningMeanStd::new(spec.critic_size()),
+            value_norm: RunningMeanStd::new(1),
+            rng: SplitMix::new(config.seed),
+            critic,
+            policy,
+            config,
+            updates: 0,
+            env_steps: 0,
+            spec,
+            critic_fields,
+        })
+    }
+
+    fn critic_input(&self, fields: &[Vec<f32>], rows: usize) -> Vec<f32> {
+        let mut out = Vec::with_capacity(rows * self.spec.critic_size());
+        for r in 0..rows {
+            for &i in &self.critic_fields {
+                let n = self.spec.fields[i].1;
+                out.extend_from_slice(&fields[i][r * n..(r + 1) * n]);
+            }
+        }
+        out
+    }
+
+    fn values(&self, critic_inputs: &[f32], rows: usize) -> Result<Vec<f32>> {
+        let mut x = critic_inputs.to_vec();
+        self.critic_norm.normalize(&mut x, 5.0);
+        let x = Tensor::from_vec(x, (rows, self.spec.critic_size()), &Device::Cpu)?;
+        let mut v: Vec<f32> = self.critic.forward(&x)?.to_vec1()?;
+        self.value_norm.denormalize(&mut v);
+        Ok(v)
+    }
+
+    fn field_tensors(&self, fields: &[Vec<f32>], rows: usize) -> Result<Vec<Tensor>> {
+        fields
+            .iter()
+            .zip(&self.spec.fields)
+            .map(|(f, (_, n))| Ok(Tensor::from_slice(f, (rows, *n), &Device::Cpu)?))
+            .collect()
+    }
+
+    fn collect(&mut self, env: &mut dyn VecEnv) -> Result<Rollout> {
+        let (n, a) = (env.num_envs(), env.action_size());
+        let horizon = self.config.horizon;
+        let sigma = self.policy.log_sigma().exp();
+        let mut r = Rollout {
+            fields: vec![Vec::new(); self.spec.fields.len()],
+            critic_inputs: Vec::new(),
+            actions: Vec::new(),
+            log_probs: Vec::new(),
+            values: Vec::new(),
+            rewards: Vec::new(),
+            dones: Vec::new(),
+            last_values: Vec::new(),
+            episodes: 0,
+            successes: 0,
+        };
+        for _ in 0..horizon {
+            let obs = env.observe()?;
+            let ci = self.critic_input(&obs, n);
+            self.critic_norm.update(&ci);
+            let mu: Vec<f32> = self
+                .policy
+                .mean(&self.field_tensors(&obs, n)?)?
+                .flatten_all()?
+                .to_vec1()?;
+            let actions: Vec<f32> = mu.iter().map(|m| m + sigma * self.rng.normal()).collect();
+            let lp: Vec<f32> = gaussian_log_prob(
+                &Tensor::from_slice(&mu, (n, a), &Device::Cpu)?,
+                &Tensor::from_slice(&actions, (n, a), &Device::Cpu)?,
+                self.policy.log_sigma(),
+            )?
+            .to_vec1()?;
+            r.values.extend(self.values(&ci, n)?);
+            let out = env.step(&actions)?;
+            for (k, f) in obs.into_iter().enumerate() {
+                r.fields[k].extend(f);
+            }
+            r.critic_inputs.extend(ci);
+            r.actions.extend(actions);
+            r.log_probs.extend(lp);
+            r.rewards.extend(&out.rewards);
+            for (i, d) in out.dones.iter().enumerate() {
+                if *d {
+                    r.episodes += 1;
+                    r.successes += out.successes.get(i).copied().unwrap_or(false) as usize;
+                }
+            }
+            r.dones.extend(out.dones);
+        }
+        let obs = env.observe()?;
+        let ci = self.critic_input(&obs, n);
+        r.last_values = self.values(&ci, n)?;
+        self.env_steps += (horizon * n) as u64;
+        Ok(r)
+    }
+
+    /// Collects one rollout from `env` and updates the policy and critic on it.
+    pub fn iteration(&mut self, env: &mut dyn VecEnv) -> Result<UpdateStats> {
+        let t0 = std::time::Instant::now();
+        let r = self.collect(env)?;
+        let rollout_seconds = t0.elapsed().as_secs_f64();
+        let t1 = std::time::Instant::now();
+        let mut stats = self.learn(&r, env.num_envs())?;
+        stats.rollout_seconds = rollout_seconds;
+        stats.learn_seconds = t1.elapsed().as_secs_f64();
+        Ok(stats)
+    }
+
+    fn learn(&mut self, r: &Rollout, n: usize) -> Result<UpdateStats> {
+        let cfg = self.config.clone();
+        let rows = r.rewards.len();
+        let horizon = rows / n;
+        // GAE over each environment's sequence; `dones[t]` means the episode ended after step t.
+        let mut adv = vec![0f32; rows];
+        for e in 0..n {
+            let mut last = 0f64;
+            for t in (0..horizon).rev() {
+                let i = t * n + e;
+                let next_value = if t + 1 == horizon {
+                    r.last_values[e]
+                } else {
+                    r.values[i + n]
+                } as f64;
+                let live = if r.dones[i] { 0.0 } else { 1.0 };
+                let delta =
+                    r.rewards[i] as f64 + cfg.gamma * next_value * live - r.values[i] as f64;
+                last = delta + cfg.gamma * cfg.gae_lambda * live * last;
+                adv[i] = last as f32;
+            }
+        }
+        let returns: Vec<f32> = adv.iter().zip(&r.values).map(|(a, v)| a + v).collect();
+        self.value_norm.update(&returns);
+        let mut ret_n = returns.clone();
+        self.value_norm.normalize(&mut ret_n, f32::MAX);
+        let mut old_v_n = r.values.clone();
+        self.value_norm.normalize(&mut old_v_n, f32::MAX);
+        let mut ci = r.critic_inputs.clone();
+        self.critic_norm.normalize(&mut ci, 5.0);
+
+        let dev = Device::Cpu;
+        let a = r.actions.len() / rows;
+        let fields = self.field_tensors(&r.fields, rows)?;
+        let actions = Tensor::from_slice(&r.actions, (rows, a), &dev)?;
+        let old_lp = Tensor::from_slice(&r.log_probs, rows, &dev)?;
+        let adv_t = Tensor::from_slice(&adv, rows, &dev)?;
+        let ret_t = Tensor::from_slice(&ret_n, rows, &dev)?;
+        let old_v_t = Tensor::from_slice(&old_v_n, rows, &dev)?;
+        let ci_t = Tensor::from_slice(&ci, (rows, self.spec.critic_size()), &dev)?;
+
+        let mb = cfg.minibatch.clamp(1, rows);
+        let (mut pl, mut vl, mut bl, mut kl, mut cf, mut gn, mut count) =
+            (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+        let mut order: Vec<u32> = (0..rows as u32).collect();
+        for _ in 0..cfg.epochs {
+            for i in (1..rows).rev() {
+                let j = (self.rng.next_u64() % (i as u64 + 1)) as usize;
+                order.swap(i, j);
+            }
+            for chunk in order.chunks(mb) {
+                let idx = Tensor::from_slice(chunk, chunk.len(), &dev)?;
+                let pick = |t: &Tensor| t.index_select(&idx, 0);
+                let f: Vec<Tensor> = fields
+                    .iter()
+                    .map(pick)
+                    .collect::<candle_core::Result<_>>()?;
+                let mu = self.policy.mean(&f)?;
+                let lp = gaussian_log_prob(&mu, &pick(&actions)?, self.policy.log_sigma())?;
+                let log_ratio = (&lp - pick(&old_lp)?)?;
+                let ratio = log_ratio.exp()?;
+                let adv_mb = pick(&adv_t)?;
+                let mean = adv_mb.mean_all()?.to_scalar::<f32>()? as f64;
+                let std = (adv_mb.var(0)?.to_scalar::<f32>()? as f64).sqrt();
+                let adv_mb = ((adv_mb - mean)? / (std + 1e-8))?;
+                let s1 = (&ratio * &adv_mb)?;
+                let s2 = (ratio.clamp(1.0 - cfg.clip, 1.0 + cfg.clip)? * &adv_mb)?;
+                let policy_loss = s1.minimum(&s2)?.mean_all()?.neg()?;
+                let bounds = ((&mu - 1.0)?.relu()?.sqr()? + (mu.neg()? - 1.0)?.relu()?.sqr()?)?
+                    .sum(D::Minus1)?
+                    .mean_all()?;
+                let actor_loss = (&policy_loss + (&bounds * cfg.bounds_coef)?)?;
+                let grads = actor_loss.backward()?;
+                gn += self.actor_opt.step(&grads, cfg.max_grad_norm)?;
+
+                let v = self.critic.forward(&pick(&ci_t)?)?;
+                let old_v = pick(&old_v_t)?;
+                let ret = pick(&ret_t)?;
+                let v_clipped = (&old_v + (&v - &old_v)?.clamp(-cfg.clip, cfg.clip)?)?;
+                let value_loss = ((&v - &ret)?
+                    .sqr()?
+                    .maximum(&(&v_clipped - &ret)?.sqr()?)?
+                    .mean_all()?
+                    * 0.5)?;
+                let grads = value_loss.backward()?;
+                self.critic_opt.step(&grads, cfg.max_grad_norm)?;
+
+                let lr: Vec<f32> = log_ratio.to_vec1()?;
+                kl +=
+                    lr.iter().map(|x| ((x.exp() - 1.0) - x) as f64).sum::<f64>() / lr.len() as f64;
+                cf += lr
+                    .iter()
+                    .filter(|x| (x.exp() as f64 - 1.0).abs() > cfg.clip)
+                    .count() as f64
+                    / lr.len() as f64;
+                pl += policy_loss.to_scalar::<f32>()? as f64;
+                vl += value_loss.to_scalar::<f32>()? as f64;
+                bl += bounds.to_scalar::<f32>()? as f64;
+                count += 1.0;
+            }
+        }
+        self.updates += 1;
+        let var = |x: &[f32]| {
+            let m = x.iter().map(|v| *v as f64).sum::<f64>() / x.len() as f64;
+            x.iter().map(|v| (*v as f64 - m).powi(2)).sum::<f64>() / x.len() as f64
+        };
+        let resid: Vec<f32> = returns.iter().zip(&r.values).map(|(a, b)| a - b).collect();
+        let ret_var = var(&returns);
+        Ok(UpdateStats {
+            update: self.updates,
+            env_steps: self.env_steps,
+            mean_reward: r.rewards.iter().map(|v| *v as f64).sum::<f64>() / rows as f64,
+            episodes: r.episodes,
+            success_rate: if r.episodes > 0 {
+                r.successes as f64 / r.episodes as f64
+            } else {
+                0.0
+            },
+            policy_loss: pl / count,
+            value_loss: vl / count,
+            bounds_loss: bl / count,
+            approx_kl: kl / count,
+            clip_fraction: cf / count,
+            explained_variance: if ret_var > 0.0 {
+                1.0 - var(&resid) / ret_var
+            } else {
+                0.0
+            },
+            actor_grad_norm: gn / count,
+            rollout_seconds: 0.0,
+            learn_seconds: 0.0,
+        })
+    }
+}

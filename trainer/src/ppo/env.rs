@@ -1,0 +1,56 @@
+//! What PPO needs from a vectorised environment.
+
+use anyhow::Result;
+
+/// Names and per-row sizes of the observation fields an environment provides, e.g.
+/// `self_obs` (358), `history` (15 x 217), `task_input` (9), `terrain` (256), `task_obs`.
+/// Fields named after a BFM token kind (`history`, `target_pose`, `text`, `terrain`) feed that
+/// token; `task_input` feeds the task encoder.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ObsSpec {
+    /// `(name, values per row)` in a fixed order.
+    pub fields: Vec<(String, usize)>,
+    /// Names of the fields the critic sees (concatenated, normalised by running statistics).
+    pub critic: Vec<String>,
+}
+
+impl ObsSpec {
+    /// Position of the field `name`.
+    pub fn index(&self, name: &str) -> Option<usize> {
+        self.fields.iter().position(|(n, _)| n == name)
+    }
+
+    /// Values per row of the critic's input.
+    pub fn critic_size(&self) -> usize {
+        self.critic
+            .iter()
+            .filter_map(|n| self.index(n))
+            .map(|i| self.fields[i].1)
+            .sum()
+    }
+}
+
+/// Outcome of one vectorised step.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct StepOutcome {
+    /// Reward per environment.
+    pub rewards: Vec<f32>,
+    /// Whether the episode ended (it was reset automatically).
+    pub dones: Vec<bool>,
+    /// For ended episodes, whether the task succeeded.
+    pub successes: Vec<bool>,
+}
+
+/// N environments stepped together, reset automatically when an episode ends.
+pub trait VecEnv {
+    /// Number of environments.
+    fn num_envs(&self) -> usize;
+    /// Action values per environment.
+    fn action_size(&self) -> usize;
+    /// The observation layout.
+    fn obs_spec(&self) -> ObsSpec;
+    /// The current observation, one flat `num_envs x size` vector per field.
+    fn observe(&mut self) -> Result<Vec<Vec<f32>>>;
+    /// Applies `num_envs x action_size` actions.
+    fn step(&mut self, actions: &[f32]) -> Result<StepOutcome>;
+}

@@ -1,0 +1,14 @@
+//! PPO training of task encoders through the frozen BFM (and the paper's baselines).
+
+pub mod adam;
+pub mod algorithm;
+pub mod env;
+pub mod normalizer;
+pub mod policy;
+pub mod rng;
+#[cfg(test)]
+mod tests;
+
+pub use algorithm::{Critic, Ppo, PpoConfig, UpdateStats};
+pub use env::{ObsSpec, StepOutcome, VecEnv};
+pub use policy::{FrozenBfmPolicy, MlpPolicy, Policy, TaskTokensPolicy};

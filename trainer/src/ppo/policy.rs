@@ -1,0 +1,275 @@
+//! Policies PPO can train: Task Tokens (frozen BFM + trainable encoder), fine-tuning (the whole
+//! BFM trainable) and an MLP from scratch. Each maps observation fields to action means; the
+//! action distribution is a fixed-sigma Gaussian around them.
+
+use anyhow::{bail, Result};
+use candle_core::{Device, Tensor, Var};
+use tasktokens_runtime::config::{BfmConfig, TokenKind};
+use tasktokens_runtime::format::{Weight, Weights};
+use tasktokens_runtime::model::{Bfm, BfmInputs, TaskEncoder};
+use tasktokens_runtime::{BfmFile, TaskEncoderFile};
+
+use super::env::ObsSpec;
+
+/// A differentiable policy.
+pub trait Policy {
+    /// Action means `[rows, action_size]` for observation fields laid out as the env's [`ObsSpec`].
+    fn mean(&self, fields: &[Tensor]) -> Result<Tensor>;
+    /// Log standard deviation of every action dimension.
+    fn log_sigma(&self) -> f32;
+    /// The variables PPO updates.
+    fn trainable(&self) -> Vec<Var>;
+}
+
+/// The paper's method: a frozen BFM and a trainable task encoder.
+pub struct TaskTokensPolicy {
+    bfm: Bfm,
+    encoder: TaskEncoder,
+    fields: BfmFields,
+}
+
+/// Which observation field feeds which model input.
+struct BfmFields {
+    self_obs: usize,
+    task_input: usize,
+    groups: Vec<(TokenKind, usize)>,
+}
+
+impl BfmFields {
+    fn new(spec: &ObsSpec, bfm: &BfmFile) -> Result<Self> {
+        let mut groups = Vec::new();
+        for t in &bfm.config.tokens {
+            let name = match t.kind {
+                TokenKind::State | TokenKind::Task => continue,
+                k => k.as_str(),
+            };
+            match spec.index(name) {
+                Some(i) => groups.push((t.kind, i)),
+                None if t.maskable => {}
+                None => {
+                    bail!("the environment provides no `{name}` field, which this BFM always needs")
+                }
+            }
+        }
+        let need = |n: &str| {
+            spec.index(n)
+                .ok_or_else(|| anyhow::anyhow!("the environment provides no `{n}` field"))
+        };
+        let self_obs = need("self_obs")?;
+        if spec.fields[self_obs].1 != bfm.config.self_obs_size() {
+            bail!(
+                "the environment's self observation has {} values but the BFM expects {} (different skeleton?)",
+                spec.fields[self_obs].1,
+                bfm.config.self_obs_size()
+            );
+        }
+        Ok(BfmFields {
+            self_obs,
+            task_input: need("task_input")?,
+            groups,
+        })
+    }
+
+    fn inputs(
+        &self,
+        config: &BfmConfig,
+        fields: &[Tensor],
+        task: Option<Tensor>,
+    ) -> Result<BfmInputs> {
+        let rows = fields[self.self_obs].dim(0)?;
+        let mut inputs = BfmInputs::new(fields[self.self_obs].clone());
+        for (kind, i) in &self.groups {
+            let spec = config.token(*kind).expect("group from config");
+            let x = fields[*i].reshape((rows, spec.count, spec.input_size))?;
+            inputs = inputs.with(*kind, x, None);
+        }
+        if let Some(t) = task {
+            inputs = inputs.with(TokenKind::Task, t, None);
+        }
+        Ok(inputs)
+    }
+}
+
+impl TaskTokensPolicy {
+    /// The frozen `bfm` with `encoder` trainable (`finetune` also makes every BFM weight
+    /// trainable: the paper's fine-tuning baseline).
+    pub fn new(
+        bfm_file: &BfmFile,
+        encoder: &TaskEncoderFile,
+        spec: &ObsSpec,
+        finetune: bool,
+    ) -> Result<Self> {
+        encoder.check_compatible(bfm_file)?;
+        let fields = BfmFields::new(spec, bfm_file)?;
+        if spec.fields[fields.task_input].1 != encoder.config.input_size {
+            bail!(
+                "the task provides {} encoder inputs but the encoder takes {}",
+                spec.fields[fields.task_input].1,
+                encoder.config.input_size
+            );
+        }
+        Ok(TaskTokensPolicy {
+            bfm: Bfm::new(bfm_file, &Device::Cpu, finetune)?,
+            encoder: TaskEncoder::new(encoder, &Device::Cpu, true)?,
+            fields,
+        })
+    }
+
+    /// The BFM inside (for tests).
+    pub fn bfm(&self) -> &Bfm {
+        &self.bfm
+    }
+
+    /// The encoder's current weights as a task-encoder file (normalisation unchanged).
+    pub fn encoder_file(&self, template: &TaskEncoderFile) -> Result<TaskEncoderFile> {
+        let mut w = template.weights.clone();
+        overwrite(&mut w, self.encoder.vars())?;
+        Ok(TaskEncoderFile::new(template.config.clone(), w)?)
+    }
+}
+
+/// Replaces the named tensors of `w` with the current values of `vars`.
+pub fn overwrite(w: &mut Weights, vars: &[(String, Var)]) -> Result<()> {
+    for (name, var) in vars {
+        let t = var.as_tensor();
+        w.insert(
+            name.clone(),
+            Weight::f32(t.dims().to_vec(), t.flatten_all()?.to_vec1()?),
+        );
+    }
+    Ok(())
+}
+
+impl Policy for TaskTokensPolicy {
+    fn mean(&self, fields: &[Tensor]) -> Result<Tensor> {
+        let token = self.encoder.forward(&fields[self.fields.task_input])?;
+        let inputs = self.fields.inputs(self.bfm.config(), fields, Some(token))?;
+        Ok(self.bfm.forward(&inputs)?.mu)
+    }
+
+    fn log_sigma(&self) -> f32 {
+        self.bfm.config().action_log_sigma
+    }
+
+    fn trainable(&self) -> Vec<Var> {
+        self.encoder
+            .vars()
+            .iter()
+            .chain(self.bfm.vars())
+            .map(|(_, v)| v.clone())
+            .collect()
+    }
+}
+
+/// The "J.C. only" baseline and the frozen model without a task token: no trainable weights.
+pub struct FrozenBfmPolicy {
+    bfm: Bfm,
+    fields: BfmFields,
+}
+
+impl FrozenBfmPolicy {
+    /// The frozen `bfm` on the environment's fields (any prompt fields it provides).
+    pub fn new(bfm_file: &BfmFile, spec: &ObsSpec) -> Result<Self> {
+        Ok(FrozenBfmPolicy {
+            bfm: Bfm::new(bfm_file, &Device::Cpu, false)?,
+            fields: BfmFields::new(spec, bfm_file)?,
+        })
+    }
+}
+
+impl Policy for FrozenBfmPolicy {
+    fn mean(&self, fields: &[Tensor]) -> Result<Tensor> {
+        Ok(self
+            .bfm
+            .forward(&self.fields.inputs(self.bfm.config(), fields, None)?)?
+            .mu)
+    }
+    fn log_sigma(&self) -> f32 {
+        self.bfm.config().action_log_sigma
+    }
+    fn trainable(&self) -> Vec<Var> {
+        Vec::new()
+    }
+}
+
+/// A plain MLP policy (the "PPO from scratch" baseline): ReLU hidden layers on the concatenation
+/// of chosen fields.
+pub struct MlpPolicy {
+    inputs: Vec<usize>,
+    layers: Vec<(Var, Var)>,
+    log_sigma: f32,
+}
+
+impl MlpPolicy {
+    /// An MLP on the fields named `inputs`, hidden `widths`, `action_size` outputs, initialised as
+    /// PyTorch does (uniform in ±1/sqrt(fan_in)), last layer scaled by 0.01.
+    pub fn new(
+        spec: &ObsSpec,
+        inputs: &[&str],
+        widths: &[usize],
+        action_size: usize,
+        log_sigma: f32,
+        seed: u64,
+    ) -> Result<Self> {
+        let idx: Vec<usize> = inputs
+            .iter()
+            .map(|n| {
+                spec.index(n)
+                    .ok_or_else(|| anyhow::anyhow!("the environment provides no `{n}` field"))
+            })
+            .collect::<Result<_>>()?;
+        let mut fan_in: usize = idx.iter().map(|i| spec.fields[*i].1).sum();
+        let mut rng = super::rng::SplitMix::new(seed);
+        let mut layers = Vec::new();
+        let mut sizes = widths.to_vec();
+        sizes.push(action_size);
+        for (k, &out) in sizes.iter().enumerate() {
+            let bound = 1.0 / (fan_in as f32).sqrt();
+            let scale = if k + 1 == sizes.len() { 0.01 } else { 1.0 };
+            let w: Vec<f32> = (0..out * fan_in)
+                .map(|_| rng.uniform(-bound, bound) * scale)
+                .collect();
+            let b: Vec<f32> = (0..out)
+                .map(|_| rng.uniform(-bound, bound) * scale)
+                .collect();
+            layers.push((
+                Var::from_vec(w, (fan_in, out), &Device::Cpu)?,
+                Var::from_vec(b, out, &Device::Cpu)?,
+            ));
+            fan_in = out;
+        }
+        Ok(MlpPolicy {
+            inputs: idx,
+            layers,
+            log_sigma,
+        })
+    }
+}
+
+/// `relu(x W1 + b1) ... W_last + b_last` over `[rows, in]` with weights stored `[in, out]`.
+pub fn mlp_forward(layers: &[(Var, Var)], x: &Tensor) -> Result<Tensor> {
+    let mut h = x.clone();
+    for (k, (w, b)) in layers.iter().enumerate() {
+        h = h.matmul(w.as_tensor())?.broadcast_add(b.as_tensor())?;
+        if k + 1 < layers.len() {
+            h = h.relu()?;
+        }
+    }
+    Ok(h)
+}
+
+impl Policy for MlpPolicy {
+    fn mean(&self, fields: &[Tensor]) -> Result<Tensor> {
+        let parts: Vec<Tensor> = self.inputs.iter().map(|i| fields[*i].clone()).collect();
+        mlp_forward(&self.layers, &Tensor::cat(&parts, 1)?)
+    }
+    fn log_sigma(&self) -> f32 {
+        self.log_sigma
+    }
+    fn trainable(&self) -> Vec<Var> {
+        self.layers
+            .iter()
+            .flat_map(|(w, b)| [w.clone(), b.clone()])
+            .collect()
+    }
+}

@@ -1,0 +1,279 @@
+//! PPO correctness on a problem with a known optimum, and gradient flow through the frozen BFM.
+
+use std::path::Path;
+
+use anyhow::Result;
+use candle_core::{Device, Tensor};
+use tasktokens_runtime::config::BfmConfig;
+use tasktokens_runtime::convert::{convert_masked_mimic_v1, read_state_dict};
+use tasktokens_runtime::{BfmFile, TaskEncoderFile};
+
+use super::rng::SplitMix;
+use super::*;
+
+/// Contextual target reaching: each episode draws a target `x` in [-0.8, 0.8]^2 and lasts 4 steps;
+/// the reward is `-|a - x|^2`. The optimal policy mean is `a = x`.
+struct TargetEnv {
+    targets: Vec<[f32; 2]>,
+    t: Vec<usize>,
+    rng: SplitMix,
+}
+
+impl TargetEnv {
+    fn new(n: usize, seed: u64) -> Self {
+        let mut rng = SplitMix::new(seed);
+        let targets = (0..n)
+            .map(|_| [rng.uniform(-0.8, 0.8), rng.uniform(-0.8, 0.8)])
+            .collect();
+        TargetEnv {
+            targets,
+            t: vec![0; n],
+            rng,
+        }
+    }
+}
+
+impl VecEnv for TargetEnv {
+    fn num_envs(&self) -> usize {
+        self.targets.len()
+    }
+    fn action_size(&self) -> usize {
+        2
+    }
+    fn obs_spec(&self) -> ObsSpec {
+        ObsSpec {
+            fields: vec![("task_obs".into(), 2)],
+            critic: vec!["task_obs".into()],
+        }
+    }
+    fn observe(&mut self) -> Result<Vec<Vec<f32>>> {
+        Ok(vec![self.targets.iter().flatten().copied().collect()])
+    }
+    fn step(&mut self, actions: &[f32]) -> Result<StepOutcome> {
+        let mut out = StepOutcome::default();
+        for (e, x) in self.targets.iter_mut().enumerate() {
+            let d = (actions[2 * e] - x[0]).powi(2) + (actions[2 * e + 1] - x[1]).powi(2);
+            out.rewards.push(-d);
+            self.t[e] += 1;
+            let done = self.t[e] == 4;
+            out.dones.push(done);
+            out.successes.push(d < 0.1);
+            if done {
+                self.t[e] = 0;
+                *x = [self.rng.uniform(-0.8, 0.8), self.rng.uniform(-0.8, 0.8)];
+            }
+        }
+        Ok(out)
+    }
+}
+
+fn mean_error(policy: &MlpPolicy, env: &mut TargetEnv) -> f32 {
+    let obs = env.observe().unwrap();
+    let n = env.num_envs();
+    let mu: Vec<f32> = policy
+        .mean(&[Tensor::from_slice(&obs[0], (n, 2), &Device::Cpu).unwrap()])
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    mu.iter()
+        .zip(&obs[0])
+        .map(|(m, x)| (m - x).abs())
+        .sum::<f32>()
+        / mu.len() as f32
+}
+
+#[test]
+fn ppo_reaches_the_known_optimum_within_a_bounded_number_of_updates() {
+    let mut env = TargetEnv::new(64, 1);
+    let policy = MlpPolicy::new(&env.obs_spec(), &["task_obs"], &[64, 64], 2, -1.6, 3).unwrap();
+    let before = mean_error(&policy, &mut env);
+    let config = PpoConfig {
+        horizon: 16,
+        minibatch: 256,
+        epochs: 4,
+        actor_lr: 3e-3,
+        critic_lr: 3e-3,
+        critic_widths: vec![64, 64],
+        seed: 5,
+        ..PpoConfig::default()
+    };
+    let mut ppo = Ppo::new(policy, env.obs_spec(), config).unwrap();
+    let mut reached = None;
+    for u in 0..80 {
+        let s = ppo.iteration(&mut env).unwrap();
+        assert!(s.approx_kl.is_finite() && s.value_loss.is_finite());
+        if mean_error(&ppo.policy, &mut env) < 0.08 {
+            reached = Some(u);
+            break;
+        }
+    }
+    let after = mean_error(&ppo.policy, &mut env);
+    assert!(
+        before > 0.3,
+        "the untrained policy should be far from the optimum ({before})"
+    );
+    assert!(
+        reached.is_some(),
+        "PPO did not reach the optimum in 80 updates: mean error {after}"
+    );
+}
+
+fn small_bfm() -> (BfmFile, TaskEncoderFile) {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../runtime/tests/fixtures/bfm_small");
+    let config: BfmConfig =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("config.json")).unwrap()).unwrap();
+    let c = convert_masked_mimic_v1(
+        &read_state_dict(&dir.join("checkpoint.safetensors")).unwrap(),
+        config,
+        "t",
+    )
+    .unwrap();
+    (c.bfm, c.task_encoder.unwrap())
+}
+
+/// Random BFM-shaped observations; reward favours a positive first action.
+struct BfmShapedEnv {
+    rng: SplitMix,
+    n: usize,
+}
+
+impl VecEnv for BfmShapedEnv {
+    fn num_envs(&self) -> usize {
+        self.n
+    }
+    fn action_size(&self) -> usize {
+        12
+    }
+    fn obs_spec(&self) -> ObsSpec {
+        ObsSpec {
+            fields: vec![
+                ("self_obs".into(), 73),
+                ("history".into(), 3 * 46),
+                ("terrain".into(), 16),
+                ("task_input".into(), 7),
+            ],
+            critic: vec!["self_obs".into(), "task_input".into()],
+        }
+    }
+    fn observe(&mut self) -> Result<Vec<Vec<f32>>> {
+        Ok(self
+            .obs_spec()
+            .fields
+            .iter()
+            .map(|(_, k)| (0..self.n * k).map(|_| self.rng.normal()).collect())
+            .collect())
+    }
+    fn step(&mut self, actions: &[f32]) -> Result<StepOutcome> {
+        Ok(StepOutcome {
+            rewards: actions.chunks(12).map(|a| a[0]).collect(),
+            dones: vec![false; self.n],
+            successes: vec![false; self.n],
+        })
+    }
+}
+
+#[test]
+fn encoder_gradients_flow_through_the_frozen_bfm_and_only_the_encoder_changes() {
+    let (bfm, enc) = small_bfm();
+    let mut env = BfmShapedEnv {
+        rng: SplitMix::new(2),
+        n: 16,
+    };
+    let spec = env.obs_spec();
+    let policy = TaskTokensPolicy::new(&bfm, &enc, &spec, false).unwrap();
+    // Gradient of a loss on the action mean reaches every encoder tensor.
+    let obs = env.observe().unwrap();
+    let fields: Vec<Tensor> = obs
+        .iter()
+        .zip(&spec.fields)
+        .map(|(f, (_, k))| Tensor::from_slice(f, (16, *k), &Device::Cpu).unwrap())
+        .collect();
+    let loss = policy
+        .mean(&fields)
+        .unwrap()
+        .sqr()
+        .unwrap()
+        .sum_all()
+        .unwrap();
+    let grads = loss.backward().unwrap();
+    let trainable = policy.trainable();
+    assert_eq!(
+        trainable.len(),
+        2 * enc.config.widths.len(),
+        "only the encoder is trainable"
+    );
+    for v in &trainable {
+        let g = grads
+            .get(v.as_tensor())
+            .expect("every encoder weight gets a gradient");
+        let norm = g
+            .sqr()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(norm > 0.0, "zero gradient for an encoder weight");
+    }
+    // One PPO update changes the encoder and leaves the frozen model bit for bit unchanged.
+    let frozen_before = FrozenBfmPolicy::new(&bfm, &spec)
+        .unwrap()
+        .mean(&fields)
+        .unwrap();
+    let enc_before: Vec<Vec<f32>> = trainable
+        .iter()
+        .map(|v| v.flatten_all().unwrap().to_vec1().unwrap())
+        .collect();
+    let config = PpoConfig {
+        horizon: 4,
+        minibatch: 32,
+        epochs: 2,
+        critic_widths: vec![32],
+        ..PpoConfig::default()
+    };
+    let mut ppo = Ppo::new(policy, spec.clone(), config).unwrap();
+    ppo.iteration(&mut env).unwrap();
+    let enc_after: Vec<Vec<f32>> = ppo
+        .policy
+        .trainable()
+        .iter()
+        .map(|v| v.flatten_all().unwrap().to_vec1().unwrap())
+        .collect();
+    assert_ne!(enc_before, enc_after, "the encoder did not change");
+    let new_file = ppo.policy.encoder_file(&enc).unwrap();
+    new_file.check_compatible(&bfm).unwrap();
+    let frozen_after = ppo
+        .policy
+        .bfm()
+        .forward(
+            &tasktokens_runtime::model::BfmInputs::new(fields[0].clone())
+                .with(
+                    tasktokens_runtime::config::TokenKind::History,
+                    fields[1].reshape((16, 3, 46)).unwrap(),
+                    None,
+                )
+                .with(
+                    tasktokens_runtime::config::TokenKind::Terrain,
+                    fields[2].reshape((16, 1, 16)).unwrap(),
+                    None,
+                ),
+        )
+        .unwrap()
+        .mu;
+    let a: Vec<f32> = frozen_before.flatten_all().unwrap().to_vec1().unwrap();
+    let b: Vec<f32> = frozen_after.flatten_all().unwrap().to_vec1().unwrap();
+    assert_eq!(a, b, "the frozen BFM changed");
+}
+
+#[test]
+fn finetuning_makes_the_bfm_weights_trainable() {
+    let (bfm, enc) = small_bfm();
+    let env = BfmShapedEnv {
+        rng: SplitMix::new(2),
+        n: 4,
+    };
+    let policy = TaskTokensPolicy::new(&bfm, &enc, &env.obs_spec(), true).unwrap();
+    assert!(policy.trainable().len() > 2 * enc.config.widths.len() + 20);
+}
