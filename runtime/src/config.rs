@@ -430,7 +430,7 @@ impl BfmConfig {
     pub fn validate(&self) -> Result<()> {
         self.skeleton.validate()?;
         let t = &self.transformer;
-        if t.d_model == 0 || t.heads == 0 || t.d_model % t.heads != 0 {
+        if t.d_model == 0 || t.heads == 0 || !t.d_model.is_multiple_of(t.heads) {
             return Err(Error::config(format!(
                 "transformer d_model {} is not divisible by heads {}",
                 t.d_model, t.heads
