@@ -122,3 +122,14 @@ where
         drop(unsafe { Box::from_raw(ptr.cast::<C::RustType>()) });
     }
 }
+
+/// The thread-safety the header promises, checked at compile time: the shared objects are
+/// `Send + Sync` (used from many threads at once), a session is `Send` (it may move between
+/// threads between calls).
+const _: () = {
+    const fn shared<T: Send + Sync>() {}
+    const fn movable<T: Send>() {}
+    shared::<<crate::model::tt_bfm as Castable>::RustType>();
+    shared::<<crate::model::tt_task_encoder as Castable>::RustType>();
+    movable::<<crate::session::tt_session as Castable>::RustType>();
+};

@@ -36,10 +36,10 @@ pub const TT_VERSION_PATCH: u32 = 0;
 /// `TT_VERSION_MAJOR * 10000 + TT_VERSION_MINOR * 100 + TT_VERSION_PATCH`.
 pub const TT_VERSION_NUMBER: u32 = 100;
 
-// ---------------------------------------------------------------------------------------------
-// Version and errors
-// ---------------------------------------------------------------------------------------------
-
+/// --------------------------------------------------------------------------------------------
+/// Version and errors
+/// --------------------------------------------------------------------------------------------
+///
 /// The library's version as a static NUL-terminated string, e.g. `"0.1.0"` (never freed).
 /// Thread-safety: any thread.
 #[no_mangle]

@@ -107,10 +107,10 @@ fn publish<C: Castable<Ownership = OwnershipArc>>(
     Ok(())
 }
 
-// ---------------------------------------------------------------------------------------------
-// Loading the BFM
-// ---------------------------------------------------------------------------------------------
-
+/// --------------------------------------------------------------------------------------------
+/// Loading the BFM
+/// --------------------------------------------------------------------------------------------
+///
 /// Loads a BFM file (UTF-8 `path`) and builds its model.
 ///
 /// On success `*out_bfm` holds a new reference that the caller releases with `tt_bfm_free`; on
@@ -172,10 +172,10 @@ pub unsafe extern "C" fn tt_bfm_free(bfm: *const tt_bfm) {
     crate::error::guard_value((), || unsafe { arc_free(bfm) })
 }
 
-// ---------------------------------------------------------------------------------------------
-// Querying the BFM
-// ---------------------------------------------------------------------------------------------
-
+/// --------------------------------------------------------------------------------------------
+/// Querying the BFM
+/// --------------------------------------------------------------------------------------------
+///
 /// Fills `*out_info` with the BFM's sizes. The caller sets `out_info->size` to
 /// `sizeof(tt_bfm_info)` first; on failure `*out_info` is unchanged.
 /// Thread-safety: any thread, concurrently with any other call on the BFM.
@@ -312,17 +312,17 @@ pub unsafe extern "C" fn tt_bfm_content_hash(
     })
 }
 
-// ---------------------------------------------------------------------------------------------
-// Task encoders
-// ---------------------------------------------------------------------------------------------
-
+/// --------------------------------------------------------------------------------------------
+/// Task encoders
+/// --------------------------------------------------------------------------------------------
+///
 /// Loads a task-encoder file (UTF-8 `path`) for `bfm`, checking that it was trained for this BFM
 /// (content hash, token width, input size).
 ///
 /// On success `*out_encoder` holds a new reference that the caller releases with
 /// `tt_task_encoder_free`; on failure it is set to NULL (`TT_ERROR_INCOMPATIBLE` for an encoder
-/// of another BFM, `TT_ERROR_INVALID_FILE` for a corrupt or inconsistent file). The encoder keeps
-/// its own reference to nothing but its weights; `bfm` may be released independently.
+/// of another BFM, `TT_ERROR_INVALID_FILE` for a corrupt or inconsistent file). The encoder does
+/// not refer to `bfm`: either may be released first.
 /// Thread-safety: may be called from any thread.
 ///
 /// # Safety

@@ -411,10 +411,10 @@ fn session<'a>(s: *mut tt_session) -> FfiResult<&'a mut Session> {
     unsafe { box_mut(s, "session") }
 }
 
-// ---------------------------------------------------------------------------------------------
-// Sessions
-// ---------------------------------------------------------------------------------------------
-
+/// --------------------------------------------------------------------------------------------
+/// Sessions
+/// --------------------------------------------------------------------------------------------
+///
 /// The default session options (`size` set, 16 character slots).
 /// Thread-safety: any thread.
 #[no_mangle]
@@ -514,6 +514,10 @@ pub unsafe extern "C" fn tt_session_add_task(
     })
 }
 
+/// --------------------------------------------------------------------------------------------
+/// Characters: add, remove, reset, task, prompt
+/// --------------------------------------------------------------------------------------------
+///
 /// Adds a character standing in `bodies` (`body_count` states in skeleton order; its history is
 /// filled with this pose), with `seed` for its sampled actions. `*out_character` receives its
 /// slot (the lowest free one), which is its row in step outputs.
@@ -670,6 +674,10 @@ pub unsafe extern "C" fn tt_session_set_prompt(
     })
 }
 
+/// --------------------------------------------------------------------------------------------
+/// Each frame: input and step
+/// --------------------------------------------------------------------------------------------
+///
 /// Gives a character its input for the next step: the world states of its `body_count` bodies
 /// (skeleton order), the ground height under its root, and its task observation (`task_obs_len`
 /// values, the active task's `obs_size`; NULL with 0 when it has no task).
@@ -792,10 +800,10 @@ pub unsafe extern "C" fn tt_session_step(
     })
 }
 
-// ---------------------------------------------------------------------------------------------
-// Saving and restoring characters
-// ---------------------------------------------------------------------------------------------
-
+/// --------------------------------------------------------------------------------------------
+/// Saving and restoring characters
+/// --------------------------------------------------------------------------------------------
+///
 /// `*out_size` receives the number of bytes a saved character state can take with this session's
 /// BFM (the buffer size `tt_session_save_character` needs).
 /// Thread-safety: the session's thread.
@@ -877,10 +885,10 @@ pub unsafe extern "C" fn tt_session_restore_character(
     })
 }
 
-// ---------------------------------------------------------------------------------------------
-// Utilities
-// ---------------------------------------------------------------------------------------------
-
+/// --------------------------------------------------------------------------------------------
+/// Utilities
+/// --------------------------------------------------------------------------------------------
+///
 /// Converts `len` actions to PD target angles: `out[i] = pi * clamp(actions[i], -1, 1)` (rad),
 /// per degree of freedom in skeleton order. `actions` and `out` may be the same array.
 /// Thread-safety: any thread.

@@ -80,7 +80,7 @@ fn header_compiles_alone_as_cxx() {
 }
 
 #[test]
-fn header_compiles_alone_as_c11_with_clang_if_present() {
+fn header_compiles_alone_with_clang_if_present() {
     if Command::new("clang").arg("--version").output().is_ok() {
         compile_alone("clang", "-std=c99", "c");
     }

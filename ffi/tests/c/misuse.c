@@ -472,7 +472,8 @@ int main(int argc, char **argv) {
     EXPECT(tt_test_force_panic(), TT_ERROR_PANIC);
     EXPECT(tt_bfm_get_info(bfm, &info), TT_OK);
     EXPECT(tt_session_set_input(s, c0, bodies, n, 0.0f, obs, 3), TT_OK);
-    EXPECT(tt_session_set_input(s, c1, bodies, n, 0.0f, NULL, 0), TT_OK);
+    /* Character 1 was restored from character 0's state: it now has task `direction`. */
+    EXPECT(tt_session_set_input(s, c1, bodies, n, 0.0f, obs, 3), TT_OK);
     EXPECT(tt_session_step(s, NULL, means, NULL, NULL, buffer_len), TT_OK);
 
     free(means);

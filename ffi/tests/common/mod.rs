@@ -18,21 +18,20 @@ pub fn include_dir() -> PathBuf {
     repo_root().join("include")
 }
 
-/// The directory holding `libtasktokens.so` and `libtasktokens.a`: the profile directory of this
-/// test binary (`<target>/<profile>/deps/<test>` -> `<target>/<profile>`), so CARGO_TARGET_DIR
-/// and the profile are respected.
+/// The directory holding `libtasktokens.so` and `libtasktokens.a` as built for this test binary:
+/// `cargo test` leaves them next to it in `<target>/<profile>/deps` (a `cargo build` copies them
+/// up to `<target>/<profile>`), so CARGO_TARGET_DIR and the profile are respected.
 pub fn lib_dir() -> PathBuf {
     let exe = std::env::current_exe().unwrap();
-    let dir = exe.parent().unwrap();
-    let dir = if dir.ends_with("deps") { dir.parent().unwrap() } else { dir };
-    for lib in ["libtasktokens.so", "libtasktokens.a"] {
-        assert!(
-            dir.join(lib).exists(),
-            "{} not found next to the test binary (built by cargo with the ffi crate)",
-            dir.join(lib).display()
-        );
-    }
-    dir.to_path_buf()
+    let deps = exe.parent().unwrap();
+    let candidates = [deps.to_path_buf(), deps.parent().unwrap().to_path_buf()];
+    candidates
+        .iter()
+        .find(|d| d.join("libtasktokens.so").exists() && d.join("libtasktokens.a").exists())
+        .unwrap_or_else(|| {
+            panic!("libtasktokens.so and libtasktokens.a not found in {candidates:?}")
+        })
+        .clone()
 }
 
 /// A scratch directory for one test, under the target's tmp dir.
