@@ -16,6 +16,10 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// PPO training of a task encoder through the frozen BFM (or a baseline).
+    Train(Box<tasktokens_trainer::train::TrainArgs>),
+    /// Convert a ProtoMotions MaskedMimic v1 actor checkpoint (.pt or safetensors dump).
+    Convert(tasktokens_trainer::convert_cmd::ConvertArgs),
     /// Simulator throughput (control steps/s per core at N = 1, 16, 64) and PD-tracking figures.
     BenchSim {
         /// Control steps per throughput measurement.
@@ -54,6 +58,8 @@ enum Command {
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.command {
+        Command::Train(args) => tasktokens_trainer::train::run(*args)?,
+        Command::Convert(args) => tasktokens_trainer::convert_cmd::run(args)?,
         Command::BenchSim {
             steps,
             solver_iterations,

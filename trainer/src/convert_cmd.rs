@@ -1,0 +1,62 @@
+//! The `convert` command: a ProtoMotions MaskedMimic v1 actor into this project's files.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use tasktokens_runtime::config::BfmConfig;
+use tasktokens_runtime::convert::{convert_masked_mimic_v1, read_state_dict};
+
+/// Arguments of `tasktokens convert`.
+#[derive(clap::Args, Clone, Debug)]
+pub struct ConvertArgs {
+    /// The checkpoint: a PyTorch pickle (actor under `actor`) or a safetensors dump of the state dict.
+    pub checkpoint: PathBuf,
+    /// The model's configuration as JSON (`docs/FORMAT.md`); default: MaskedMimic v1.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Where to write the BFM file.
+    #[arg(long, default_value = "bfm.safetensors")]
+    pub out: PathBuf,
+    /// Where to write the task encoder, if the checkpoint holds one (`inversion_obs`).
+    #[arg(long, default_value = "task_encoder.safetensors")]
+    pub encoder_out: PathBuf,
+    /// Task name recorded in the task encoder.
+    #[arg(long, default_value = "task")]
+    pub task: String,
+}
+
+/// Runs `tasktokens convert`.
+pub fn run(args: ConvertArgs) -> Result<()> {
+    let config = match &args.config {
+        Some(p) => serde_json::from_str(
+            &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+        )
+        .with_context(|| format!("{} is not a BFM configuration", p.display()))?,
+        None => BfmConfig::masked_mimic_v1(),
+    };
+    let state = read_state_dict(&args.checkpoint)?;
+    let conv = convert_masked_mimic_v1(&state, config, &args.task)?;
+    conv.bfm.save(&args.out)?;
+    println!(
+        "wrote {} (hash {})",
+        args.out.display(),
+        conv.bfm.content_hash()
+    );
+    if let Some(enc) = &conv.task_encoder {
+        enc.save(&args.encoder_out)?;
+        println!(
+            "wrote {} (task `{}`, input {})",
+            args.encoder_out.display(),
+            enc.config.task,
+            enc.config.input_size
+        );
+    }
+    if !conv.unused.is_empty() {
+        println!(
+            "{} checkpoint tensors were not needed, e.g. {}",
+            conv.unused.len(),
+            conv.unused[0]
+        );
+    }
+    Ok(())
+}
