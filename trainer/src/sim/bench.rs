@@ -85,7 +85,11 @@ pub fn pendulum(cfg: &SimConfig, kp: f32, kd: f32, seconds: f32) -> PendulumResu
     let mut ff = Vec3::ZERO;
     for _ in 0..steps {
         let r = *bodies[bob].rotation();
-        let fff = if cfg.uses_feedforward() { ff } else { Vec3::ZERO };
+        let fff = if cfg.uses_feedforward() {
+            ff
+        } else {
+            Vec3::ZERO
+        };
         if let Some(j) = joints.get_mut(jh, false) {
             drive_joint(&mut j.data, &jm, cfg, r, Quat::IDENTITY, fff);
         }
