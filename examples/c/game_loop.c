@@ -1,6 +1,7 @@
 /*
  * A 30 Hz game loop against the tasktokens C API: one BFM, two task encoders, several
- * characters stepped in one batch per frame, a task switch mid-run, per-frame step time.
+ * characters stepped in one batch per frame, a task switch mid-run (at FRAMES / 2, default 90
+ * frames), per-frame step time.
  *
  * The "physics" is a trivial kinematic stand-in: each frame every body moves with the root's
  * velocity and the root turns a little with the mean PD target, where a real engine would drive
@@ -23,8 +24,7 @@
 #include <time.h>
 
 #define CHARACTERS 4
-#define FRAMES 90
-#define SWITCH_AT 45
+#define MAX_FRAMES 1000
 #define MAX_BODIES 64
 #define TASK_OBS 3
 
@@ -117,16 +117,22 @@ int main(int argc, char **argv) {
     uint32_t ids[CHARACTERS], dir_task, reach_task, c, i;
     float *means, *pd, *sampled;
     uint32_t buffer_len;
-    double times[FRAMES];
+    static double times[MAX_FRAMES];
     unsigned char *reach_bytes, *state;
     size_t reach_len, state_size, written;
     char name[64];
-    int frame;
+    int frame, frames, switch_at;
 
     if (argc < 4) {
-        fprintf(stderr, "usage: %s BFM DIRECTION_ENCODER REACH_ENCODER\n", argv[0]);
+        fprintf(stderr, "usage: %s BFM DIRECTION_ENCODER REACH_ENCODER [FRAMES]\n", argv[0]);
         return 2;
     }
+    frames = argc > 4 ? atoi(argv[4]) : 90;
+    if (frames < 2 || frames > MAX_FRAMES) {
+        fprintf(stderr, "FRAMES must be 2 to %d\n", MAX_FRAMES);
+        return 2;
+    }
+    switch_at = frames / 2;
     if (tt_version_number() != TT_VERSION_NUMBER) {
         fprintf(stderr, "header %d and library %u disagree\n", TT_VERSION_NUMBER,
                 tt_version_number());
@@ -198,11 +204,11 @@ int main(int argc, char **argv) {
     sampled = (float *)calloc(buffer_len, sizeof(float));
     step_opts.pd_source = TT_PD_FROM_SAMPLED;
     printf("%d characters at 30 Hz, task direction; character 0 switches to reach at frame %d\n",
-           CHARACTERS, SWITCH_AT);
+           CHARACTERS, switch_at);
 
-    for (frame = 0; frame < FRAMES; frame++) {
+    for (frame = 0; frame < frames; frame++) {
         double t0, t1, rms = 0.0;
-        if (frame == SWITCH_AT) {
+        if (frame == switch_at) {
             check(tt_session_set_task(session, ids[0], (int32_t)reach_task),
                   "tt_session_set_task");
             printf("frame %d: character 0 switches to task reach\n", frame);
@@ -210,7 +216,7 @@ int main(int argc, char **argv) {
         for (c = 0; c < CHARACTERS; c++) {
             /* direction: heading-frame direction xy and speed; reach: a target offset. */
             float obs[TASK_OBS] = {1.0f, 0.0f, 1.5f};
-            if (c == 0 && frame >= SWITCH_AT) {
+            if (c == 0 && frame >= switch_at) {
                 obs[0] = 0.5f;
                 obs[1] = -0.2f;
                 obs[2] = 0.4f;
@@ -251,9 +257,9 @@ int main(int argc, char **argv) {
            state_size);
     free(state);
 
-    qsort(times, FRAMES, sizeof times[0], cmp_double);
-    printf("step time over %d frames, %d characters: median %.3f ms, max %.3f ms\n", FRAMES,
-           CHARACTERS, times[FRAMES / 2], times[FRAMES - 1]);
+    qsort(times, (size_t)frames, sizeof times[0], cmp_double);
+    printf("step time over %d frames, %d characters: median %.3f ms, max %.3f ms\n", frames,
+           CHARACTERS, times[frames / 2], times[frames - 1]);
 
     free(means);
     free(pd);

@@ -41,8 +41,13 @@ pub(crate) fn in_slice<'a, T>(ptr: *const T, len: usize, name: &'static str) -> 
     if !ptr.is_aligned() {
         return Err(FfiError::invalid(format!("`{name}` is misaligned")));
     }
-    if len.checked_mul(size_of::<T>()).is_none_or(|b| b > isize::MAX as usize) {
-        return Err(FfiError::invalid(format!("`{name}`: length {len} is too large")));
+    if len
+        .checked_mul(size_of::<T>())
+        .is_none_or(|b| b > isize::MAX as usize)
+    {
+        return Err(FfiError::invalid(format!(
+            "`{name}`: length {len} is too large"
+        )));
     }
     // SAFETY: non-NULL, aligned, size in range; the caller promises `len` readable elements.
     Ok(unsafe { std::slice::from_raw_parts(ptr, len) })
@@ -60,8 +65,13 @@ pub(crate) fn out_slice_opt<'a, T>(
     if !ptr.is_aligned() {
         return Err(FfiError::invalid(format!("`{name}` is misaligned")));
     }
-    if len.checked_mul(size_of::<T>()).is_none_or(|b| b > isize::MAX as usize) {
-        return Err(FfiError::invalid(format!("`{name}`: length {len} is too large")));
+    if len
+        .checked_mul(size_of::<T>())
+        .is_none_or(|b| b > isize::MAX as usize)
+    {
+        return Err(FfiError::invalid(format!(
+            "`{name}`: length {len} is too large"
+        )));
     }
     // SAFETY: non-NULL, aligned, size in range; the caller promises `len` writable elements.
     Ok(Some(unsafe { std::slice::from_raw_parts_mut(ptr, len) }))
@@ -83,7 +93,9 @@ pub(crate) fn flag(v: u8, name: &str) -> FfiResult<bool> {
     match v {
         0 => Ok(false),
         1 => Ok(true),
-        _ => Err(FfiError::invalid(format!("`{name}` must be 0 or 1, found {v}"))),
+        _ => Err(FfiError::invalid(format!(
+            "`{name}` must be 0 or 1, found {v}"
+        ))),
     }
 }
 
@@ -127,7 +139,10 @@ pub(crate) fn read_sized<T: SizedStruct + Copy>(ptr: *const T, name: &'static st
 }
 
 /// An output info struct after checking the size the caller set.
-pub(crate) fn write_sized<'a, T: SizedStruct>(ptr: *mut T, name: &'static str) -> FfiResult<&'a mut T> {
+pub(crate) fn write_sized<'a, T: SizedStruct>(
+    ptr: *mut T,
+    name: &'static str,
+) -> FfiResult<&'a mut T> {
     let size = in_ref(ptr.cast_const().cast::<u32>(), name)?;
     checked_size::<T>(*size)?;
     out_ptr(ptr, name)

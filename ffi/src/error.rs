@@ -68,9 +68,10 @@ impl From<Error> for FfiError {
     fn from(e: Error) -> Self {
         let code = match &e {
             Error::Io { .. } => TT_ERROR_IO,
-            Error::Safetensors(_) | Error::Metadata(_) | Error::Config(_) | Error::Tensor { .. } => {
-                TT_ERROR_INVALID_FILE
-            }
+            Error::Safetensors(_)
+            | Error::Metadata(_)
+            | Error::Config(_)
+            | Error::Tensor { .. } => TT_ERROR_INVALID_FILE,
             Error::Incompatible { .. } => TT_ERROR_INCOMPATIBLE,
             Error::Argument { .. } => TT_ERROR_INVALID_ARGUMENT,
             Error::Candle(_) => TT_ERROR_INTERNAL,

@@ -35,7 +35,10 @@ where
 ///
 /// # Safety
 /// `ptr` is NULL or came from [`arc_into_raw`] for `C` and has not been released.
-pub(crate) unsafe fn arc_ref<'a, C>(ptr: *const C, name: &'static str) -> Result<&'a C::RustType, FfiError>
+pub(crate) unsafe fn arc_ref<'a, C>(
+    ptr: *const C,
+    name: &'static str,
+) -> Result<&'a C::RustType, FfiError>
 where
     C: Castable<Ownership = OwnershipArc>,
 {
@@ -47,7 +50,10 @@ where
 ///
 /// # Safety
 /// As for [`arc_ref`].
-pub(crate) unsafe fn arc_clone<C>(ptr: *const C, name: &'static str) -> Result<Arc<C::RustType>, FfiError>
+pub(crate) unsafe fn arc_clone<C>(
+    ptr: *const C,
+    name: &'static str,
+) -> Result<Arc<C::RustType>, FfiError>
 where
     C: Castable<Ownership = OwnershipArc>,
 {
@@ -89,7 +95,10 @@ where
 /// # Safety
 /// `ptr` is NULL or came from [`box_into_raw`] for `C`, has not been released, and no other call
 /// uses it at the same time (the documented one-thread-at-a-time rule of sessions).
-pub(crate) unsafe fn box_mut<'a, C>(ptr: *mut C, name: &'static str) -> Result<&'a mut C::RustType, FfiError>
+pub(crate) unsafe fn box_mut<'a, C>(
+    ptr: *mut C,
+    name: &'static str,
+) -> Result<&'a mut C::RustType, FfiError>
 where
     C: Castable<Ownership = OwnershipBox>,
 {
@@ -101,7 +110,10 @@ where
 ///
 /// # Safety
 /// As for [`box_mut`].
-pub(crate) unsafe fn box_ref<'a, C>(ptr: *const C, name: &'static str) -> Result<&'a C::RustType, FfiError>
+pub(crate) unsafe fn box_ref<'a, C>(
+    ptr: *const C,
+    name: &'static str,
+) -> Result<&'a C::RustType, FfiError>
 where
     C: Castable<Ownership = OwnershipBox>,
 {

@@ -11,9 +11,7 @@ use tasktokens_runtime::observation::{
     write_target_pose_token, BodyState, JointTarget, PoseTarget, TargetPoseLayout,
 };
 
-use crate::args::{
-    flag, in_slice, in_str, out_ptr, out_slice_opt, read_sized, SizedStruct,
-};
+use crate::args::{flag, in_slice, in_str, out_ptr, out_slice_opt, read_sized, SizedStruct};
 use crate::error::{
     guard, guard_value, tt_status, FfiError, FfiResult, TT_ERROR_BUFFER_TOO_SMALL,
     TT_ERROR_MISSING_INPUT, TT_ERROR_SESSION_FULL,
@@ -231,7 +229,9 @@ impl Session {
         let i = character as usize;
         match self.slots.get(i) {
             Some(s) if s.live => Ok(i),
-            Some(_) => Err(FfiError::range(format!("character slot {character} is empty"))),
+            Some(_) => Err(FfiError::range(format!(
+                "character slot {character} is empty"
+            ))),
             None => Err(FfiError::range(format!(
                 "character slot {character} (the session has {} slots)",
                 self.capacity
@@ -394,7 +394,9 @@ fn check_bodies(bodies: &[tt_body_state], expected: usize) -> FfiResult {
             .chain(&b.linear_velocity)
             .chain(&b.angular_velocity);
         if !all.into_iter().all(|v| v.is_finite()) {
-            return Err(FfiError::invalid(format!("body {i} has a non-finite value")));
+            return Err(FfiError::invalid(format!(
+                "body {i} has a non-finite value"
+            )));
         }
         if try_normalize_xyzw(b.rotation).is_none() {
             return Err(FfiError::invalid(format!(
@@ -921,4 +923,26 @@ pub unsafe extern "C" fn tt_pd_targets(actions: *const f32, out: *mut f32, len: 
         }
         Ok(())
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn recycle_keeps_the_allocation() {
+        let bodies = [BodyState::default()];
+        let mut v: Vec<CharacterInput<'_>> = Vec::with_capacity(8);
+        v.push(CharacterInput {
+            id: CharacterId(0),
+            bodies: &bodies,
+            ground_height: 0.0,
+            task_obs: &[],
+        });
+        let ptr = v.as_ptr() as usize;
+        let r: Vec<CharacterInput<'static>> = recycle(v);
+        assert!(r.is_empty());
+        assert_eq!(r.capacity(), 8);
+        assert_eq!(r.as_ptr() as usize, ptr);
+    }
 }

@@ -66,8 +66,16 @@ fn allocations_per_frame_after_warm_up() {
         let mut bfm = std::ptr::null();
         ok(tt_bfm_load_file(path(&m.bfm).as_ptr(), &mut bfm));
         let (mut dir_enc, mut reach_enc) = (std::ptr::null(), std::ptr::null());
-        ok(tt_task_encoder_load_file(bfm, path(&m.direction).as_ptr(), &mut dir_enc));
-        ok(tt_task_encoder_load_file(bfm, path(&m.reach).as_ptr(), &mut reach_enc));
+        ok(tt_task_encoder_load_file(
+            bfm,
+            path(&m.direction).as_ptr(),
+            &mut dir_enc,
+        ));
+        ok(tt_task_encoder_load_file(
+            bfm,
+            path(&m.reach).as_ptr(),
+            &mut reach_enc,
+        ));
         let mut info = tt_bfm_info {
             size: size_of::<tt_bfm_info>() as u32,
             ..Default::default()
@@ -91,7 +99,13 @@ fn allocations_per_frame_after_warm_up() {
             .collect();
         let mut ids = [0u32; CHARS as usize];
         for (c, id) in ids.iter_mut().enumerate() {
-            ok(tt_session_add_character(s, bodies.as_ptr(), n as u32, c as u64, id));
+            ok(tt_session_add_character(
+                s,
+                bodies.as_ptr(),
+                n as u32,
+                c as u64,
+                id,
+            ));
             ok(tt_session_set_task(s, *id, t0 as i32));
         }
         let len = CHARS * info.action_size;

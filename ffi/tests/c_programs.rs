@@ -20,7 +20,9 @@ fn example_source() -> PathBuf {
 }
 
 fn test_source(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/c").join(name)
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/c")
+        .join(name)
 }
 
 fn build(name: &str, src: PathBuf, link: Link) -> PathBuf {
@@ -34,6 +36,13 @@ fn game_loop_args(cmd: &mut Command) -> &mut Command {
     let m = models();
     cmd.arg(&m.bfm).arg(&m.direction).arg(&m.reach)
 }
+
+/// A shorter run for valgrind (which is ~50x slower).
+fn short_game_loop_args(cmd: &mut Command) -> &mut Command {
+    game_loop_args(cmd).arg(VALGRIND_FRAMES.to_string())
+}
+
+const VALGRIND_FRAMES: usize = 8;
 
 fn misuse_args(cmd: &mut Command) -> &mut Command {
     let m = models();
@@ -49,35 +58,39 @@ fn threads_args(cmd: &mut Command) -> &mut Command {
     cmd.arg(&m.bfm).arg(&m.direction).arg("4").arg("12")
 }
 
-fn check_game_loop_output(stdout: &[u8]) {
+/// Checks the example's output for a run of `frames` frames.
+fn check_game_loop_output(stdout: &[u8], frames: usize) {
     let out = String::from_utf8_lossy(stdout);
     for needle in [
-        "BFM: 24 bodies (root Pelvis), 69 actions",
-        "4 characters at 30 Hz",
-        "frame 45: character 0 switches to task reach",
-        "frame  89: step",
-        "restored it into character 1",
-        "step time over 90 frames, 4 characters: median",
-        "done",
+        "BFM: 24 bodies (root Pelvis), 69 actions".to_string(),
+        "4 characters at 30 Hz".to_string(),
+        format!("frame {}: character 0 switches to task reach", frames / 2),
+        format!("frame {:3}: step", frames - 1),
+        "restored it into character 1".to_string(),
+        format!("step time over {frames} frames, 4 characters: median"),
+        "done".to_string(),
     ] {
-        assert!(out.contains(needle), "missing {needle:?} in:\n{out}");
+        assert!(out.contains(&needle), "missing {needle:?} in:\n{out}");
     }
-    let frames = out.lines().filter(|l| l.starts_with("frame ") && l.contains(" ms,")).count();
-    assert_eq!(frames, 90, "one line per frame:\n{out}");
+    let lines = out
+        .lines()
+        .filter(|l| l.starts_with("frame ") && l.contains(" ms,"))
+        .count();
+    assert_eq!(lines, frames, "one line per frame:\n{out}");
 }
 
 #[test]
 fn game_loop_example_shared() {
     let exe = build("game_loop", example_source(), Link::Shared);
     let o = run_ok(game_loop_args(&mut Command::new(exe)));
-    check_game_loop_output(&o.stdout);
+    check_game_loop_output(&o.stdout, 90);
 }
 
 #[test]
 fn game_loop_example_static() {
     let exe = build("game_loop", example_source(), Link::Static);
     let o = run_ok(game_loop_args(&mut Command::new(exe)));
-    check_game_loop_output(&o.stdout);
+    check_game_loop_output(&o.stdout, 90);
 }
 
 #[test]
@@ -114,7 +127,7 @@ fn misuse_under_asan_ubsan() {
 fn game_loop_under_asan_ubsan() {
     let exe = build("game_loop", example_source(), Link::Sanitized);
     let o = run_ok(sanitizer_env(game_loop_args(&mut Command::new(exe))));
-    check_game_loop_output(&o.stdout);
+    check_game_loop_output(&o.stdout, 90);
 }
 
 #[test]
@@ -125,10 +138,17 @@ fn threads_under_asan_ubsan() {
 }
 
 /// Runs `exe` under valgrind (memcheck, full leak check, any error fails) when `TT_VALGRIND=1`.
-fn valgrind(name: &str, src: PathBuf, args: fn(&mut Command) -> &mut Command) {
+///
+/// Definite and indirect leaks fail; "possibly lost" blocks do not: they are the thread stacks of
+/// the rayon pool that candle's CPU matrix products start once per process and never join.
+fn valgrind(
+    name: &str,
+    src: PathBuf,
+    args: fn(&mut Command) -> &mut Command,
+) -> Option<std::process::Output> {
     if std::env::var("TT_VALGRIND").as_deref() != Ok("1") {
         eprintln!("skipping valgrind (set TT_VALGRIND=1; .ci/run does)");
-        return;
+        return None;
     }
     let exe = build(name, src, Link::Shared);
     let mut cmd = Command::new("valgrind");
@@ -139,15 +159,19 @@ fn valgrind(name: &str, src: PathBuf, args: fn(&mut Command) -> &mut Command) {
         "--quiet",
     ])
     .arg(exe);
-    run_ok(args(&mut cmd));
+    Some(run_ok(args(&mut cmd)))
 }
 
 #[test]
 fn misuse_under_valgrind() {
-    valgrind("misuse", test_source("misuse.c"), misuse_args);
+    if let Some(o) = valgrind("misuse", test_source("misuse.c"), misuse_args) {
+        assert!(String::from_utf8_lossy(&o.stdout).contains(" 0 failures"));
+    }
 }
 
 #[test]
 fn game_loop_under_valgrind() {
-    valgrind("game_loop", example_source(), game_loop_args);
+    if let Some(o) = valgrind("game_loop", example_source(), short_game_loop_args) {
+        check_game_loop_output(&o.stdout, VALGRIND_FRAMES);
+    }
 }

@@ -56,7 +56,14 @@ fn compile_alone(compiler: &str, std: &str, ext: &str) {
     )
     .unwrap();
     let o = Command::new(compiler)
-        .args([std, "-Wall", "-Wextra", "-Wpedantic", "-Werror", "-fsyntax-only"])
+        .args([
+            std,
+            "-Wall",
+            "-Wextra",
+            "-Wpedantic",
+            "-Werror",
+            "-fsyntax-only",
+        ])
         .arg("-I")
         .arg(include_dir())
         .arg(&src)

@@ -10,7 +10,10 @@ use tasktokens_runtime::{BfmFile, TaskEncoderFile};
 
 /// The workspace root.
 pub fn repo_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .unwrap()
+        .to_path_buf()
 }
 
 /// `include/`.
@@ -36,7 +39,9 @@ pub fn lib_dir() -> PathBuf {
 
 /// A scratch directory for one test, under the target's tmp dir.
 pub fn scratch(name: &str) -> PathBuf {
-    let d = Path::new(env!("CARGO_TARGET_TMPDIR")).join("tt-ffi").join(name);
+    let d = Path::new(env!("CARGO_TARGET_TMPDIR"))
+        .join("tt-ffi")
+        .join(name);
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();
     d
@@ -57,13 +62,21 @@ pub enum Link {
 pub fn compile_c(sources: &[PathBuf], out: &Path, link: Link) {
     let lib = lib_dir();
     let mut cmd = Command::new(std::env::var("CC").unwrap_or_else(|_| "cc".into()));
-    cmd.args(["-std=c99", "-Wall", "-Wextra", "-Wpedantic", "-Werror", "-g", "-O1"])
-        .arg("-D_POSIX_C_SOURCE=200809L")
-        .arg("-I")
-        .arg(include_dir())
-        .args(sources)
-        .arg("-o")
-        .arg(out);
+    cmd.args([
+        "-std=c99",
+        "-Wall",
+        "-Wextra",
+        "-Wpedantic",
+        "-Werror",
+        "-g",
+        "-O1",
+    ])
+    .arg("-D_POSIX_C_SOURCE=200809L")
+    .arg("-I")
+    .arg(include_dir())
+    .args(sources)
+    .arg("-o")
+    .arg(out);
     match link {
         Link::Shared | Link::Sanitized => {
             if link == Link::Sanitized {
@@ -114,7 +127,10 @@ pub fn sanitizer_env(cmd: &mut Command) -> &mut Command {
         "ASAN_OPTIONS",
         "detect_leaks=1:halt_on_error=1:abort_on_error=0:exitcode=23",
     )
-    .env("UBSAN_OPTIONS", "halt_on_error=1:print_stacktrace=1:exitcode=24")
+    .env(
+        "UBSAN_OPTIONS",
+        "halt_on_error=1:print_stacktrace=1:exitcode=24",
+    )
     .env("LSAN_OPTIONS", "exitcode=25")
 }
 
