@@ -427,8 +427,9 @@ struct tt_session_options tt_session_default_options(void);
 
 // Creates a session over `bfm` with `options` (NULL: the defaults).
 //
-// The session holds its own reference to the BFM (the caller may release `bfm` at any time),
-// allocates all its slots' scratch up front, and starts no thread. On success `*out_session` is
+// The session holds its own reference to the BFM (the caller may release `bfm` at any time) and
+// allocates the step's scratch up front (a slot's input buffers on the slot's first use). The C
+// layer starts no thread (see docs/C_API.md about the runtime's current CPU backend). On success `*out_session` is
 // a session the caller destroys with `tt_session_free`; on failure it is set to NULL.
 // Thread-safety: any thread; one BFM may back any number of sessions on any threads.
 //

@@ -15,6 +15,9 @@
  * Run:
  *   ./game_loop /tmp/tt/bfm.safetensors /tmp/tt/direction.safetensors /tmp/tt/reach.safetensors
  */
+#ifndef _POSIX_C_SOURCE
+#define _POSIX_C_SOURCE 200809L /* clock_gettime under -std=c99 */
+#endif
 #include "tasktokens.h"
 
 #include <math.h>
@@ -241,7 +244,7 @@ int main(int argc, char **argv) {
             }
             rms += (double)means[i] * (double)means[i];
         }
-        printf("frame %3d: step %7.3f ms, rms action %.4f, character 0 at x = %.3f\n", frame,
+        printf("frame %3d: step %7.3f ms, rms action %.6f, character 0 at x = %.3f\n", frame,
                times[frame], sqrt(rms / buffer_len), bodies[0][0].position[0]);
     }
 

@@ -193,6 +193,7 @@ int main(int argc, char **argv) {
            TT_ERROR_OUT_OF_RANGE);
     EXPECT(tt_bfm_conditioning_body(bfm, 0, &u), TT_OK);
     EXPECT(tt_bfm_content_hash(NULL, buf, sizeof buf, &len), TT_ERROR_NULL_ARGUMENT);
+    EXPECT(tt_bfm_content_hash(bfm, NULL, 10, &len), TT_ERROR_NULL_ARGUMENT);
     EXPECT(tt_bfm_content_hash(bfm, buf, 10, &len), TT_ERROR_BUFFER_TOO_SMALL);
     EXPECT(tt_bfm_content_hash(bfm, buf, sizeof buf, &len), TT_OK);
     CHECK(len == 64 && strlen(buf) == 64);
