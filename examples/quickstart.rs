@@ -106,7 +106,7 @@ fn main() -> tasktokens::Result<()> {
     }
     times.sort_by(|x, y| x.partial_cmp(y).unwrap());
     println!(
-        "step latency over {FRAMES} frames ({CHARACTERS} characters, candle path): median {:.2} ms, p99 {:.2} ms",
+        "step latency over {FRAMES} frames ({CHARACTERS} characters): median {:.2} ms, p99 {:.2} ms",
         times[FRAMES / 2],
         times[(FRAMES * 99) / 100]
     );

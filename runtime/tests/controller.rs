@@ -139,7 +139,7 @@ fn task_switch_takes_effect_on_the_next_step() {
 }
 
 #[test]
-fn batched_step_equals_one_character_at_a_time() {
+fn batched_step_equals_one_character_at_a_time_bit_for_bit() {
     let mut batched = rig();
     let mut single = rig();
     let ids: Vec<CharacterId> = (0..3)
@@ -182,12 +182,11 @@ fn batched_step_equals_one_character_at_a_time() {
                 task_obs: obs(k),
             };
             single.ctl.step(&[inp], &mut one, None).unwrap();
-            for j in 0..a {
-                assert!(
-                    (mu[k * a + j] - one[j]).abs() <= 1e-6,
-                    "step {t} character {k} action {j}"
-                );
-            }
+            assert_eq!(
+                &mu[k * a..(k + 1) * a],
+                &one[..],
+                "step {t} character {k}: batched and single steps differ"
+            );
         }
     }
 }

@@ -1,9 +1,9 @@
 //! The Rust controller API: one frozen BFM, any number of task encoders, and per-character state
 //! (active task, prompt, history, random stream). [`Controller::step`] runs a batch of characters.
 //!
-//! This path runs the differentiable candle model; it is exact but allocates per step.
+//! Steps run on the lean [`crate::engine`]: after warm-up (the first step at a given batch size
+//! and set of tasks) a step performs no heap allocation.
 
-use candle_core::{Device, Tensor};
 use std::sync::Arc;
 
 use rand::SeedableRng;
@@ -11,9 +11,9 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 
 use crate::config::TokenKind;
+use crate::engine::{Engine, GroupInput, Session, StepInput};
 use crate::error::{Error, Result};
 use crate::format::{BfmFile, TaskEncoderFile};
-use crate::model::{Bfm, BfmInputs, TaskEncoder};
 mod snapshot;
 
 use crate::observation::{
@@ -76,38 +76,19 @@ pub struct CharacterInput<'a> {
     pub task_obs: &'a [f32],
 }
 
-/// One token group's flat inputs for a batch: `[B, count, size]` values and `[B, count]`
-/// visibility (1 visible, 0 masked).
-struct GroupBuffer {
-    kind: TokenKind,
-    count: usize,
-    size: usize,
-    values: Vec<f32>,
-    visible: Vec<f32>,
-}
-
-/// The flat inputs of one step: self observations, token groups, and per task the rows using it
-/// with their encoder inputs.
-struct StepBuffers {
-    batch: usize,
-    self_obs: Vec<f32>,
-    groups: Vec<GroupBuffer>,
-    task_rows: Vec<Vec<(usize, Vec<f32>)>>,
-}
-
-/// A BFM ready to run: the file and its model, immutable and shareable between controllers
-/// (one per thread) through an `Arc`.
+/// A BFM ready to run: the file and its packed inference engine, immutable and shareable between
+/// controllers (one per thread) through an `Arc`.
 pub struct LoadedBfm {
     file: BfmFile,
-    model: Bfm,
+    engine: Engine,
     layout: Option<TargetPoseLayout>,
     head: usize,
 }
 
 impl LoadedBfm {
-    /// Builds the model of a validated file (CPU).
+    /// Packs the model of a validated file.
     pub fn new(file: BfmFile) -> Result<Arc<Self>> {
-        let model = Bfm::new(&file, &Device::Cpu, false)?;
+        let engine = Engine::new(&file, &[])?;
         let layout = match file.config.token(TokenKind::TargetPose) {
             Some(_) => Some(TargetPoseLayout::new(&file.config.skeleton)?),
             None => None,
@@ -115,7 +96,7 @@ impl LoadedBfm {
         let head = file.config.skeleton.head_index()?;
         Ok(Arc::new(LoadedBfm {
             file,
-            model,
+            engine,
             layout,
             head,
         }))
@@ -127,16 +108,14 @@ impl LoadedBfm {
     }
 }
 
-/// A task encoder ready to run, checked against the BFM it was built for; shareable through an
-/// `Arc`.
+/// A task encoder checked against the BFM it is used with; shareable through an `Arc`.
 pub struct LoadedTaskEncoder {
     file: TaskEncoderFile,
-    model: TaskEncoder,
     bfm_hash: String,
 }
 
 impl LoadedTaskEncoder {
-    /// Checks `file` against `bfm` (hash, token width, input size) and builds its model.
+    /// Checks `file` against `bfm` (hash, token width, input size).
     pub fn new(bfm: &LoadedBfm, file: TaskEncoderFile) -> Result<Arc<Self>> {
         file.check_compatible(&bfm.file)?;
         if file.config.input_size < 6 {
@@ -148,11 +127,9 @@ impl LoadedTaskEncoder {
                 ),
             });
         }
-        let model = TaskEncoder::new(&file, &Device::Cpu, false)?;
         Ok(Arc::new(LoadedTaskEncoder {
             bfm_hash: bfm.file.content_hash().to_string(),
             file,
-            model,
         }))
     }
 
@@ -172,6 +149,30 @@ impl LoadedTaskEncoder {
     }
 }
 
+/// One token group's flat inputs for a batch: `[B, count, size]` values and `[B, count]`
+/// visibility (1 visible, 0 masked).
+struct GroupBuffer {
+    kind: TokenKind,
+    count: usize,
+    size: usize,
+    maskable: bool,
+    values: Vec<f32>,
+    visible: Vec<u8>,
+}
+
+/// Preallocated flat inputs of one step, sized for `capacity` characters.
+#[derive(Default)]
+struct StepBuffers {
+    capacity: usize,
+    self_obs: Vec<f32>,
+    groups: Vec<GroupBuffer>,
+    tasks: Vec<Option<usize>>,
+    task_inputs: Vec<f32>,
+    task_stride: usize,
+    /// Per character slot, the step number it was last seen in (duplicate detection).
+    seen: Vec<u64>,
+}
+
 struct Character {
     task: Option<TaskId>,
     prompt: Prompt,
@@ -179,17 +180,22 @@ struct Character {
     rng: ChaCha8Rng,
 }
 
-/// Per-thread controller state over a shared BFM: task encoders and character slots.
+/// Per-thread controller state over a shared BFM: task encoders, character slots, and the
+/// engine session with its scratch memory.
 pub struct Controller {
     bfm: Arc<LoadedBfm>,
-    device: Device,
+    engine: Engine,
+    session: Option<Session>,
+    buffers: StepBuffers,
     tasks: Vec<Arc<LoadedTaskEncoder>>,
     characters: Vec<Option<Character>>,
     max_characters: usize,
+    steps: u64,
+    means: Vec<f32>,
 }
 
 impl Controller {
-    /// A controller for a BFM file with no limit on characters (runs on the CPU).
+    /// A controller for a BFM file with no limit on characters.
     pub fn new(file: BfmFile) -> Result<Self> {
         Ok(Self::with_shared(LoadedBfm::new(file)?, usize::MAX))
     }
@@ -197,12 +203,66 @@ impl Controller {
     /// A controller over a shared BFM holding at most `max_characters` characters.
     pub fn with_shared(bfm: Arc<LoadedBfm>, max_characters: usize) -> Self {
         Controller {
+            engine: bfm.engine.clone(),
             bfm,
-            device: Device::Cpu,
+            session: None,
+            buffers: StepBuffers::default(),
             tasks: Vec::new(),
             characters: Vec::new(),
             max_characters,
+            steps: 0,
+            means: Vec::new(),
         }
+    }
+
+    /// Makes sure the session and the step buffers hold every character slot and task (called
+    /// when characters or tasks are added, so that `step` never allocates).
+    fn ensure_capacity(&mut self) {
+        let slots = self.characters.len().max(1);
+        self.buffers.seen.resize(self.characters.len(), 0);
+        let fits = self
+            .session
+            .as_ref()
+            .is_some_and(|s| s.max_characters() >= slots);
+        if fits && self.buffers.capacity >= slots {
+            return;
+        }
+        let cap = slots.next_power_of_two().min(self.max_characters.max(1));
+        let c = &self.bfm.file.config;
+        self.session = Some(Session::new(&self.engine, cap));
+        let stride = self
+            .tasks
+            .iter()
+            .map(|t| t.file.config.input_size)
+            .max()
+            .unwrap_or(0);
+        self.buffers = StepBuffers {
+            capacity: cap,
+            self_obs: vec![0.0; cap * c.self_obs_size()],
+            groups: c
+                .tokens
+                .iter()
+                .filter(|t| {
+                    !matches!(
+                        t.kind,
+                        TokenKind::State | TokenKind::Task | TokenKind::Object
+                    )
+                })
+                .map(|t| GroupBuffer {
+                    kind: t.kind,
+                    count: t.count,
+                    size: t.input_size,
+                    maskable: t.maskable,
+                    values: vec![0.0; cap * t.count * t.input_size],
+                    visible: vec![0; cap * t.count],
+                })
+                .collect(),
+            tasks: vec![None; cap],
+            task_inputs: vec![0.0; cap * stride],
+            task_stride: stride,
+            seen: std::mem::take(&mut self.buffers.seen),
+        };
+        self.means = vec![0.0; cap * c.action_size];
     }
 
     /// The shared BFM.
@@ -232,7 +292,12 @@ impl Controller {
         if let Some(i) = self.tasks.iter().position(|t| Arc::ptr_eq(t, &encoder)) {
             return Ok(TaskId(i));
         }
+        let index = self.engine.add_task(&self.bfm.file, &encoder.file)?;
+        debug_assert_eq!(index, self.tasks.len());
         self.tasks.push(encoder);
+        // The session's scratch depends on the encoders: rebuild it on the next capacity check.
+        self.session = None;
+        self.ensure_capacity();
         Ok(TaskId(self.tasks.len() - 1))
     }
 
@@ -285,6 +350,7 @@ impl Controller {
                 ))
             }
         };
+        self.ensure_capacity();
         Ok(CharacterId(slot))
     }
 
@@ -360,16 +426,16 @@ impl Controller {
     /// One control step for a batch of characters: writes `inputs.len() x action_size` action
     /// means into `means`, and, if given, actions sampled from `Normal(mean, sigma)` with each
     /// character's own random stream into `sampled`. Each character's history advances by one
-    /// frame. Nothing changes when an error is returned.
+    /// frame. Nothing changes when an error is returned. A character's actions are bitwise the
+    /// same whatever the batch size and the other characters in the batch.
     pub fn step(
         &mut self,
         inputs: &[CharacterInput<'_>],
         means: &mut [f32],
         sampled: Option<&mut [f32]>,
     ) -> Result<()> {
-        let c = self.bfm.file.config.clone();
         let b = inputs.len();
-        let a = c.action_size;
+        let a = self.bfm.file.config.action_size;
         if means.len() != b * a {
             return Err(Error::argument(
                 "means",
@@ -387,17 +453,30 @@ impl Controller {
         if b == 0 {
             return Ok(());
         }
-        for (i, inp) in inputs.iter().enumerate() {
+        self.steps += 1;
+        for inp in inputs {
             self.character(inp.id)?;
-            if inputs[..i].iter().any(|o| o.id == inp.id) {
+            let seen = &mut self.buffers.seen[inp.id.0];
+            if *seen == self.steps {
                 return Err(Error::argument(
                     "inputs",
                     format!("character {} appears twice", inp.id.0),
                 ));
             }
+            *seen = self.steps;
         }
-        let buffers = self.build_inputs(inputs)?;
-        let mu = self.forward_candle(buffers)?;
+        if b > self.buffers.capacity {
+            return Err(Error::argument(
+                "inputs",
+                format!(
+                    "{b} characters, more than the controller holds ({})",
+                    self.buffers.capacity
+                ),
+            ));
+        }
+        self.build_inputs(inputs)?;
+        self.run_engine(b)?;
+        let mu = &self.means[..b * a];
         if let Some(i) = mu.iter().position(|v| !v.is_finite()) {
             return Err(Error::argument(
                 "inputs",
@@ -405,8 +484,8 @@ impl Controller {
             ));
         }
         // Everything that can fail has been checked: commit the step.
-        means.copy_from_slice(&mu);
-        let sigma = c.action_log_sigma.exp();
+        means.copy_from_slice(mu);
+        let sigma = self.bfm.file.config.action_log_sigma.exp();
         let mut sampled = sampled;
         for (row, inp) in inputs.iter().enumerate() {
             let ch = self.characters[inp.id.0].as_mut().expect("checked above");
@@ -414,54 +493,35 @@ impl Controller {
             if let Some(s) = sampled.as_deref_mut() {
                 for j in 0..a {
                     let n: f32 = StandardNormal.sample(&mut ch.rng);
-                    s[row * a + j] = mu[row * a + j] + sigma * n;
+                    s[row * a + j] = means[row * a + j] + sigma * n;
                 }
             }
         }
         Ok(())
     }
 
-    /// Builds the flat token inputs of a batch from the characters' state (validating them).
-    fn build_inputs(&self, inputs: &[CharacterInput<'_>]) -> Result<StepBuffers> {
+    /// Builds the flat token inputs of a batch into the preallocated buffers (validating them).
+    fn build_inputs(&mut self, inputs: &[CharacterInput<'_>]) -> Result<()> {
         let c = &self.bfm.file.config;
-        let b = inputs.len();
         let s_size = c.self_obs_size();
-        let mut self_obs = vec![0f32; b * s_size];
-        let mut groups: Vec<GroupBuffer> = c
-            .tokens
-            .iter()
-            .filter(|t| {
-                !matches!(
-                    t.kind,
-                    TokenKind::State | TokenKind::Task | TokenKind::Object
-                )
-            })
-            .map(|t| GroupBuffer {
-                kind: t.kind,
-                count: t.count,
-                size: t.input_size,
-                values: vec![0f32; b * t.count * t.input_size],
-                visible: vec![0f32; b * t.count],
-            })
-            .collect();
-        let mut task_rows: Vec<Vec<(usize, Vec<f32>)>> =
-            (0..self.tasks.len()).map(|_| Vec::new()).collect();
+        let buf = &mut self.buffers;
         for (row, inp) in inputs.iter().enumerate() {
-            let ch = self.character(inp.id)?;
+            let ch = self.characters[inp.id.0].as_ref().expect("checked by step");
             self_observation(
                 &c.skeleton,
                 inp.bodies,
                 inp.ground_height,
-                &mut self_obs[row * s_size..(row + 1) * s_size],
+                &mut buf.self_obs[row * s_size..(row + 1) * s_size],
             )?;
-            for g in groups.iter_mut() {
+            for g in buf.groups.iter_mut() {
                 let (count, size) = (g.count, g.size);
                 let vals = &mut g.values[row * count * size..(row + 1) * count * size];
                 let vis = &mut g.visible[row * count..(row + 1) * count];
+                vis.fill(0);
                 match g.kind {
                     TokenKind::History => {
                         ch.history.write_tokens(inp.bodies, vals)?;
-                        vis.fill(1.0);
+                        vis.fill(1);
                     }
                     TokenKind::TargetPose => {
                         let layout = self
@@ -475,22 +535,23 @@ impl Controller {
                                 &t.as_pose_target(),
                                 &mut vals[k * size..(k + 1) * size],
                             )?;
-                            vis[k] = if visible { 1.0 } else { 0.0 };
+                            vis[k] = visible as u8;
                         }
                     }
                     TokenKind::Text => {
                         if let Some(text) = &ch.prompt.text {
                             write_text_token(text, vals)?;
-                            vis[0] = 1.0;
+                            vis[0] = 1;
                         }
                     }
                     TokenKind::Terrain => {
                         write_flat_terrain(inp.bodies, inp.ground_height, vals)?;
-                        vis.fill(1.0);
+                        vis.fill(1);
                     }
-                    _ => unreachable!("filtered above"),
+                    _ => unreachable!("only these groups are buffered"),
                 }
             }
+            buf.tasks[row] = None;
             match ch.task {
                 Some(t) => {
                     let task = &self.tasks[t.0];
@@ -506,9 +567,9 @@ impl Controller {
                             ),
                         ));
                     }
-                    let mut x = vec![0f32; task.obs_size() + 6];
-                    task_encoder_input(inp.task_obs, inp.bodies, self.bfm.head, &mut x)?;
-                    task_rows[t.0].push((row, x));
+                    let x = &mut buf.task_inputs[row * buf.task_stride..][..task.obs_size() + 6];
+                    task_encoder_input(inp.task_obs, inp.bodies, self.bfm.head, x)?;
+                    buf.tasks[row] = Some(t.0);
                 }
                 None if !inp.task_obs.is_empty() => {
                     return Err(Error::argument(
@@ -523,78 +584,40 @@ impl Controller {
                 None => {}
             }
         }
-        Ok(StepBuffers {
-            batch: b,
-            self_obs,
-            groups,
-            task_rows,
-        })
+        Ok(())
     }
 
-    /// Runs the candle model on built inputs: `[B, action_size]` action means.
-    fn forward_candle(&self, buffers: StepBuffers) -> Result<Vec<f32>> {
-        let c = &self.bfm.file.config;
-        let StepBuffers {
+    /// Runs the engine on the first `b` rows of the built inputs into `self.means`.
+    fn run_engine(&mut self, b: usize) -> Result<()> {
+        let buf = &self.buffers;
+        // At most one buffered group per token kind: a fixed-size array keeps this allocation-free.
+        let mut list = [GroupInput {
+            kind: TokenKind::Terrain,
+            values: &[],
+            visible: None,
+        }; 8];
+        let n = buf.groups.len();
+        for (slot, g) in list.iter_mut().zip(&buf.groups) {
+            *slot = GroupInput {
+                kind: g.kind,
+                values: &g.values[..b * g.count * g.size],
+                visible: g.maskable.then(|| &g.visible[..b * g.count]),
+            };
+        }
+        let input = StepInput {
             batch: b,
-            self_obs,
-            groups,
-            task_rows,
-        } = buffers;
-        let s_size = c.self_obs_size();
-        let mut inputs_b = BfmInputs::new(Tensor::from_vec(self_obs, (b, s_size), &self.device)?);
-        for GroupBuffer {
-            kind,
-            count,
-            size,
-            values: vals,
-            visible: vis,
-        } in groups
-        {
-            let spec = c.token(kind).expect("group from config");
-            let visible = spec
-                .maskable
-                .then(|| Tensor::from_vec(vis, (b, count), &self.device))
-                .transpose()?;
-            inputs_b = inputs_b.with(
-                kind,
-                Tensor::from_vec(vals, (b, count, size), &self.device)?,
-                visible,
-            );
-        }
-        if c.token(TokenKind::Task).is_some() && task_rows.iter().any(|r| !r.is_empty()) {
-            let d = c.transformer.d_model;
-            let mut token = vec![0f32; b * d];
-            let mut vis = vec![0f32; b];
-            for (t, rows) in task_rows.iter().enumerate().filter(|(_, r)| !r.is_empty()) {
-                let enc = &self.tasks[t].model;
-                let n = enc.config().input_size;
-                let flat: Vec<f32> = rows.iter().flat_map(|(_, x)| x.iter().copied()).collect();
-                let out: Vec<f32> = enc
-                    .forward(&Tensor::from_vec(flat, (rows.len(), n), &self.device)?)?
-                    .flatten_all()?
-                    .to_vec1()?;
-                for (k, (row, _)) in rows.iter().enumerate() {
-                    token[row * d..(row + 1) * d].copy_from_slice(&out[k * d..(k + 1) * d]);
-                    vis[*row] = 1.0;
-                }
-            }
-            let visible = vis
-                .contains(&0.0)
-                .then(|| Tensor::from_vec(vis, (b, 1), &self.device))
-                .transpose()?;
-            inputs_b = inputs_b.with(
-                TokenKind::Task,
-                Tensor::from_vec(token, (b, 1, d), &self.device)?,
-                visible,
-            );
-        }
-        Ok(self
-            .bfm
-            .model
-            .forward(&inputs_b)?
-            .mu
-            .flatten_all()?
-            .to_vec1()?)
+            self_obs: &buf.self_obs[..b * self.bfm.file.config.self_obs_size()],
+            groups: &list[..n],
+            tasks: &buf.tasks[..b],
+            task_inputs: &buf.task_inputs[..b * buf.task_stride],
+            task_input_stride: buf.task_stride,
+        };
+        let a = self.bfm.file.config.action_size;
+        let session = self
+            .session
+            .as_mut()
+            .expect("ensure_capacity creates the session");
+        session.step(&self.engine, &input, &mut self.means[..b * a])
     }
 }
 
