@@ -1,10 +1,8 @@
 //! Heap allocations of the per-frame C entry points after warm-up, counted by a global allocator
 //! around calls of the `extern "C"` functions (the same symbols a C program calls).
 //!
-//! `tt_session_set_input` and `tt_session_set_task` must not allocate. `tt_session_step` adds
-//! no allocation of its own in the C layer; the runtime's current candle path allocates per step,
-//! so the step count is reported, and required to be zero only with `TT_REQUIRE_ZERO_ALLOC=1`
-//! (for when the lean engine lands).
+//! After warm-up, `tt_session_set_input`, `tt_session_set_task` and `tt_session_step` must not
+//! allocate (the controller runs on the runtime's preallocated lean engine).
 
 mod common;
 
@@ -171,8 +169,6 @@ fn allocations_per_frame_after_warm_up() {
         );
         assert_eq!(task_allocs, 0, "tt_session_set_task allocates");
         assert_eq!(input_allocs, 0, "tt_session_set_input allocates");
-        if std::env::var("TT_REQUIRE_ZERO_ALLOC").as_deref() == Ok("1") {
-            assert_eq!(total, 0, "tt_session_step allocates");
-        }
+        assert_eq!(total, 0, "tt_session_step allocates");
     }
 }
