@@ -1,6 +1,8 @@
-//! The tasktokens trainer: the rapier3d simulator and the five tasks; PPO to come.
+//! The tasktokens trainer: the rapier3d simulator and the five tasks, PPO training, checkpoints and evaluation.
 
+pub mod checkpoint;
 pub mod convert_cmd;
+pub mod eval;
 pub mod ppo;
 pub mod sim;
 pub mod sim_env;

@@ -18,6 +18,9 @@ struct Cli {
 enum Command {
     /// PPO training of a task encoder through the frozen BFM (or a baseline).
     Train(Box<tasktokens_trainer::train::TrainArgs>),
+    /// Success rate, mean return and episode length of a trained encoder (or a baseline), with
+    /// optional friction and gravity sweeps (the paper's Figure 4).
+    Eval(Box<tasktokens_trainer::eval::EvalArgs>),
     /// Convert a ProtoMotions MaskedMimic v1 actor checkpoint (.pt or safetensors dump).
     Convert(tasktokens_trainer::convert_cmd::ConvertArgs),
     /// Simulator throughput (control steps/s per core at N = 1, 16, 64) and PD-tracking figures.
@@ -59,6 +62,7 @@ fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.command {
         Command::Train(args) => tasktokens_trainer::train::run(*args)?,
+        Command::Eval(args) => tasktokens_trainer::eval::run(*args)?,
         Command::Convert(args) => tasktokens_trainer::convert_cmd::run(args)?,
         Command::BenchSim {
             steps,

@@ -1,6 +1,11 @@
 //! The `train` command: PPO of a task encoder through the frozen BFM on a simulator task (or the
 //! fine-tune and from-scratch baselines), with a JSON-lines log and the encoder saved after every
-//! update in the runtime's task-encoder format.
+//! update in the runtime's task-encoder format, plus a training checkpoint
+//! (`checkpoint.safetensors`, see [`crate::checkpoint`]) from which `--resume` continues.
+//!
+//! On resume the optimiser, critic, normalisers, generator and counts continue exactly; the
+//! simulator state is not checkpointed, so every environment starts a fresh episode (seeded from
+//! the run's seed and the update count, so a resumed run does not replay the first episodes).
 
 use std::io::Write;
 use std::path::PathBuf;
@@ -10,10 +15,14 @@ use anyhow::{bail, Context, Result};
 use tasktokens_runtime::config::BfmConfig;
 use tasktokens_runtime::{BfmFile, TaskEncoderFile};
 
+use crate::checkpoint;
 use crate::ppo::{MlpPolicy, Policy, Ppo, PpoConfig, TaskTokensPolicy, UpdateStats, VecEnv as _};
 use crate::sim::tasks::TaskKind;
 use crate::sim::vec_env::VecEnvConfig;
 use crate::sim_env::SimTaskEnv;
+
+/// Hidden widths of the from-scratch MLP policy.
+pub const SCRATCH_WIDTHS: [usize; 3] = [1024, 1024, 512];
 
 /// Arguments of `tasktokens train`.
 #[derive(clap::Args, Clone, Debug)]
@@ -46,9 +55,13 @@ pub struct TrainArgs {
     /// Episode length in control steps (TASKS.md: 1000 in training).
     #[arg(long, default_value_t = 1000)]
     pub episode_steps: usize,
-    /// Output folder: `encoder.safetensors` and `log.jsonl`.
+    /// Output folder: `encoder.safetensors`, `checkpoint.safetensors` and `log.jsonl`.
     #[arg(long, default_value = "runs/train")]
     pub out: PathBuf,
+    /// Continue the run in `--out` from its `checkpoint.safetensors` until `--updates` updates
+    /// in all (the log is appended to; the environments restart with fresh episodes).
+    #[arg(long)]
+    pub resume: bool,
     /// PPO settings.
     #[command(flatten)]
     pub ppo: PpoConfig,
@@ -59,30 +72,81 @@ fn log_line(log: &mut std::fs::File, s: &UpdateStats) -> Result<()> {
     Ok(())
 }
 
+/// Drops the log lines of updates after `updates` (written before a kill, not checkpointed).
+fn truncate_log(path: &std::path::Path, updates: u64) -> Result<()> {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Ok(());
+    };
+    let kept: String = text
+        .lines()
+        .filter(|l| serde_json::from_str::<UpdateStats>(l).is_ok_and(|s| s.update <= updates))
+        .map(|l| format!("{l}\n"))
+        .collect();
+    tasktokens_runtime::format::write_atomically(path, kept.as_bytes())?;
+    Ok(())
+}
+
+/// Path of the training checkpoint in an output folder.
+pub fn checkpoint_path(out: &std::path::Path) -> PathBuf {
+    out.join("checkpoint.safetensors")
+}
+
 fn run_loop<P: Policy>(
     ppo: &mut Ppo<P>,
     env: &mut SimTaskEnv,
     args: &TrainArgs,
+    extra: serde_json::Value,
     mut after_update: impl FnMut(&Ppo<P>) -> Result<()>,
 ) -> Result<()> {
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
+    let ckpt = checkpoint_path(&args.out);
+    if args.resume {
+        let meta = checkpoint::load(ppo, &ckpt)?;
+        if meta.extra != extra {
+            bail!(
+                "{} was written by a different run ({}); this run is {}",
+                ckpt.display(),
+                meta.extra,
+                extra
+            );
+        }
+        if meta.config != ppo.config {
+            println!("note: PPO settings differ from the checkpoint's; using this command's");
+        }
+        println!(
+            "resumed from {} at update {} ({} env steps); environments restart with fresh episodes",
+            ckpt.display(),
+            ppo.updates,
+            ppo.env_steps
+        );
+    }
     let log_path = args.out.join("log.jsonl");
-    let mut log = std::fs::File::create(&log_path)
-        .with_context(|| format!("creating {}", log_path.display()))?;
+    if args.resume {
+        truncate_log(&log_path, ppo.updates)?;
+    }
+    let mut log = std::fs::OpenOptions::new()
+        .create(true)
+        .write(true)
+        .append(args.resume)
+        .truncate(!args.resume)
+        .open(&log_path)
+        .with_context(|| format!("opening {}", log_path.display()))?;
     let start = Instant::now();
+    let first_steps = ppo.env_steps;
     let (mut sim_s, mut learn_s) = (0.0, 0.0);
-    for _ in 0..args.updates {
+    while ppo.updates < args.updates {
         let s = ppo.iteration(env)?;
         sim_s += s.rollout_seconds;
         learn_s += s.learn_seconds;
         log_line(&mut log, &s)?;
         after_update(ppo)?;
+        checkpoint::save(ppo, &ckpt, extra.clone())?;
         println!(
             "update {:4}  steps {:8}  {:6.0} steps/s  reward {:.4}  episodes {:4}  success {:.2}  kl {:.4}  clip {:.3}  ev {:.2}",
             s.update,
             s.env_steps,
-            s.env_steps as f64 / start.elapsed().as_secs_f64(),
+            (s.env_steps - first_steps) as f64 / start.elapsed().as_secs_f64(),
             s.mean_reward,
             s.episodes,
             s.success_rate,
@@ -93,9 +157,11 @@ fn run_loop<P: Policy>(
     }
     let total = start.elapsed().as_secs_f64();
     println!(
-        "done: {} env steps in {total:.1} s; rollout (simulation + policy forward) {sim_s:.1} s, learning {learn_s:.1} s ({:.0}% of wall time)",
+        "done: {} updates, {} env steps ({} this session in {total:.1} s); rollout (simulation + policy forward) {sim_s:.1} s, learning {learn_s:.1} s ({:.0}% of wall time)",
+        ppo.updates,
         ppo.env_steps,
-        100.0 * learn_s / total
+        ppo.env_steps - first_steps,
+        100.0 * learn_s / total.max(1e-9)
     );
     Ok(())
 }
@@ -115,10 +181,43 @@ pub fn run(args: TrainArgs) -> Result<()> {
         (None, false) if args.from_scratch => BfmFile::random(BfmConfig::compact_smpl(), 0)?,
         (None, false) => bail!("--bfm PATH is required (or --random-bfm for a pipeline check)"),
     };
+    let ckpt = checkpoint_path(&args.out);
+    let env_seed = if args.resume {
+        let done = checkpoint::read_meta(&ckpt)
+            .with_context(|| format!("--resume needs {}", ckpt.display()))?
+            .updates;
+        if done >= args.updates {
+            println!(
+                "{} already holds {done} updates (--updates {}): nothing to do",
+                ckpt.display(),
+                args.updates
+            );
+            return Ok(());
+        }
+        args.ppo
+            .seed
+            .wrapping_add(done.wrapping_mul(0x9E37_79B9_7F4A_7C15))
+    } else {
+        args.ppo.seed
+    };
+    let mode = if args.from_scratch {
+        "from-scratch"
+    } else if args.finetune {
+        "fine-tune"
+    } else {
+        "task-tokens"
+    };
+    let extra = serde_json::json!({
+        "mode": mode,
+        "task": args.task,
+        "bfm_hash": bfm.content_hash(),
+        "num_envs": args.num_envs,
+        "encoder_widths": args.encoder_widths,
+    });
     let env_cfg = VecEnvConfig {
         num_envs: args.num_envs,
         task,
-        seed: args.ppo.seed,
+        seed: env_seed,
         max_episode_steps: args.episode_steps,
         ..VecEnvConfig::default()
     };
@@ -127,27 +226,19 @@ pub fn run(args: TrainArgs) -> Result<()> {
     let input = spec.fields[spec.index("task_input").expect("always provided")].1;
     println!(
         "task {} ({} envs, encoder input {input}), {} mode",
-        args.task,
-        args.num_envs,
-        if args.from_scratch {
-            "from-scratch"
-        } else if args.finetune {
-            "fine-tune"
-        } else {
-            "task-tokens"
-        }
+        args.task, args.num_envs, mode
     );
     if args.from_scratch {
         let policy = MlpPolicy::new(
             &spec,
             &["self_obs", "task_input"],
-            &[1024, 1024, 512],
+            &SCRATCH_WIDTHS,
             env.action_size(),
             bfm.config.action_log_sigma,
             args.ppo.seed,
         )?;
         let mut ppo = Ppo::new(policy, spec, args.ppo.clone())?;
-        return run_loop(&mut ppo, &mut env, &args, |_| Ok(()));
+        return run_loop(&mut ppo, &mut env, &args, extra, |_| Ok(()));
     }
     let mut template =
         TaskEncoderFile::random(&bfm, &args.task, input, &args.encoder_widths, args.ppo.seed)?;
@@ -160,7 +251,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
     println!("trainable actor parameters: {trainable}");
     let mut ppo = Ppo::new(policy, spec, args.ppo.clone())?;
     let out = args.out.join("encoder.safetensors");
-    run_loop(&mut ppo, &mut env, &args, |p| {
+    run_loop(&mut ppo, &mut env, &args, extra, |p| {
         let mut f = p.policy.encoder_file(&template)?;
         f.config
             .provenance

@@ -277,3 +277,157 @@ fn finetuning_makes_the_bfm_weights_trainable() {
     let policy = TaskTokensPolicy::new(&bfm, &enc, &env.obs_spec(), true).unwrap();
     assert!(policy.trainable().len() > 2 * enc.config.widths.len() + 20);
 }
+
+fn bits(t: &Tensor) -> Vec<u32> {
+    t.flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap()
+        .iter()
+        .map(|v| v.to_bits())
+        .collect()
+}
+
+fn target_ppo(policy_seed: u64) -> Ppo<MlpPolicy> {
+    let env = TargetEnv::new(16, 1);
+    let policy = MlpPolicy::new(
+        &env.obs_spec(),
+        &["task_obs"],
+        &[32, 32],
+        2,
+        -1.6,
+        policy_seed,
+    )
+    .unwrap();
+    let config = PpoConfig {
+        horizon: 8,
+        minibatch: 64,
+        epochs: 2,
+        actor_lr: 3e-3,
+        critic_lr: 3e-3,
+        critic_widths: vec![32],
+        seed: 5,
+        ..PpoConfig::default()
+    };
+    Ppo::new(policy, env.obs_spec(), config).unwrap()
+}
+
+/// Every tensor, optimiser moment and step count, normaliser, generator state and count, bit for bit.
+fn assert_same_state(a: &Ppo<MlpPolicy>, b: &Ppo<MlpPolicy>) {
+    for (oa, ob) in [(&a.actor_opt, &b.actor_opt), (&a.critic_opt, &b.critic_opt)] {
+        assert_eq!(oa.vars().len(), ob.vars().len());
+        for i in 0..oa.vars().len() {
+            assert_eq!(
+                bits(oa.vars()[i].as_tensor()),
+                bits(ob.vars()[i].as_tensor())
+            );
+            assert_eq!(bits(&oa.m[i]), bits(&ob.m[i]), "Adam m {i}");
+            assert_eq!(bits(&oa.v[i]), bits(&ob.v[i]), "Adam v {i}");
+        }
+        assert_eq!(oa.t, ob.t);
+    }
+    let f64_bits = |x: &[f64]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+    for (na, nb) in [
+        (&a.critic_norm, &b.critic_norm),
+        (&a.value_norm, &b.value_norm),
+    ] {
+        assert_eq!(f64_bits(&na.mean), f64_bits(&nb.mean));
+        assert_eq!(f64_bits(&na.var), f64_bits(&nb.var));
+        assert_eq!(na.count.to_bits(), nb.count.to_bits());
+    }
+    assert_eq!(a.rng, b.rng);
+    assert_eq!(a.updates, b.updates);
+    assert_eq!(a.env_steps, b.env_steps);
+}
+
+#[test]
+fn training_checkpoint_round_trips_bit_for_bit_and_resume_loses_no_update() {
+    use crate::checkpoint;
+    let dir = std::env::temp_dir().join(format!("tt-ckpt-test-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("checkpoint.safetensors");
+    let extra = serde_json::json!({"mode": "test"});
+
+    // Run A: 3 updates without interruption.
+    let mut env_a = TargetEnv::new(16, 1);
+    let mut a = target_ppo(3);
+    for _ in 0..3 {
+        a.iteration(&mut env_a).unwrap();
+    }
+
+    // Run B: 2 updates, checkpoint, "killed"; a fresh learner (other initial weights) resumes.
+    let mut env_b = TargetEnv::new(16, 1);
+    let mut b = target_ppo(3);
+    for _ in 0..2 {
+        b.iteration(&mut env_b).unwrap();
+    }
+    checkpoint::save(&b, &path, extra.clone()).unwrap();
+    let mut resumed = target_ppo(99);
+    let meta = checkpoint::load(&mut resumed, &path).unwrap();
+    assert_eq!(meta.updates, 2);
+    assert_eq!(meta.extra, extra);
+    assert_same_state(&b, &resumed);
+    // Saving the restored learner gives the same bytes.
+    assert_eq!(
+        checkpoint::to_bytes(&b, extra.clone()).unwrap(),
+        checkpoint::to_bytes(&resumed, extra.clone()).unwrap()
+    );
+
+    // The update count continues, and with the environment's own state kept (the test env is
+    // not restarted) the resumed run is bitwise the uninterrupted one.
+    let s = resumed.iteration(&mut env_b).unwrap();
+    assert_eq!(s.update, 3);
+    assert_eq!(s.env_steps, 3 * 8 * 16);
+    assert_same_state(&a, &resumed);
+
+    // A checkpoint of another shape is refused without touching the learner.
+    let mut other = {
+        let env = TargetEnv::new(16, 1);
+        let policy = MlpPolicy::new(&env.obs_spec(), &["task_obs"], &[8], 2, -1.6, 0).unwrap();
+        Ppo::new(policy, env.obs_spec(), target_ppo(0).config.clone()).unwrap()
+    };
+    assert!(checkpoint::load(&mut other, &path).is_err());
+    assert_eq!(other.updates, 0);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn task_tokens_checkpoint_restores_the_encoder() {
+    use crate::checkpoint;
+    let (bfm, enc) = small_bfm();
+    let mut env = BfmShapedEnv {
+        rng: SplitMix::new(2),
+        n: 8,
+    };
+    let spec = env.obs_spec();
+    let config = PpoConfig {
+        horizon: 2,
+        minibatch: 16,
+        epochs: 1,
+        critic_widths: vec![16],
+        ..PpoConfig::default()
+    };
+    let mut ppo = Ppo::new(
+        TaskTokensPolicy::new(&bfm, &enc, &spec, false).unwrap(),
+        spec.clone(),
+        config.clone(),
+    )
+    .unwrap();
+    ppo.iteration(&mut env).unwrap();
+    let bytes = checkpoint::to_bytes(&ppo, serde_json::Value::Null).unwrap();
+    let mut fresh = Ppo::new(
+        TaskTokensPolicy::new(&bfm, &enc, &spec, false).unwrap(),
+        spec,
+        config,
+    )
+    .unwrap();
+    checkpoint::restore_bytes(&mut fresh, &bytes).unwrap();
+    let a: Vec<Vec<u32>> = ppo.policy.trainable().iter().map(|v| bits(v)).collect();
+    let b: Vec<Vec<u32>> = fresh.policy.trainable().iter().map(|v| bits(v)).collect();
+    assert_eq!(a, b);
+    assert_eq!(fresh.updates, 1);
+    assert_eq!(
+        checkpoint::to_bytes(&fresh, serde_json::Value::Null).unwrap(),
+        bytes
+    );
+}

@@ -1,0 +1,460 @@
+//! The `eval` command: success rate, mean return and mean episode length of a policy over N
+//! seeded episodes of 300 steps with deterministic actions (the action means), and the paper's
+//! out-of-distribution sweeps (Figure 4: success as ground friction and gravity are scaled).
+//!
+//! Policies: a trained task encoder through the frozen BFM (`--encoder`), the frozen BFM with no
+//! task token (`--prompt-only`, the "J.C. only" row; the simulator environments provide no
+//! joint-conditioning prompt fields yet, so this runs the BFM on its self observation and history
+//! alone), or a from-scratch MLP restored from a training checkpoint (`--mlp-checkpoint`).
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use candle_core::{Device, Tensor};
+use serde::Serialize;
+use tasktokens_runtime::config::BfmConfig;
+use tasktokens_runtime::{BfmFile, TaskEncoderFile};
+
+use crate::checkpoint;
+use crate::ppo::{FrozenBfmPolicy, MlpPolicy, ObsSpec, Policy, TaskTokensPolicy, VecEnv as _};
+use crate::sim::tasks::TaskKind;
+use crate::sim::vec_env::VecEnvConfig;
+use crate::sim::SimConfig;
+use crate::sim_env::SimTaskEnv;
+use crate::train::SCRATCH_WIDTHS;
+
+/// Arguments of `tasktokens eval`.
+#[derive(clap::Args, Clone, Debug)]
+pub struct EvalArgs {
+    /// Task: direction, steering, reach, strike or long_jump (the paper's Figure 4 is steering).
+    #[arg(long, default_value = "direction")]
+    pub task: String,
+    /// The frozen BFM file. Without it, `--random-bfm` must be given.
+    #[arg(long)]
+    pub bfm: Option<PathBuf>,
+    /// Use a freshly initialised compact SMPL BFM (seeded with `--bfm-seed`; pipeline checks only).
+    #[arg(long)]
+    pub random_bfm: bool,
+    /// Seed of the random BFM (`train --random-bfm` uses its `--seed`).
+    #[arg(long, default_value_t = 0)]
+    pub bfm_seed: u64,
+    /// The trained task encoder (runtime task-encoder format, e.g. `runs/train/encoder.safetensors`).
+    #[arg(long)]
+    pub encoder: Option<PathBuf>,
+    /// With `--encoder`: the fine-tune baseline, every BFM weight (and the encoder) restored from
+    /// this `train --finetune` checkpoint.
+    #[arg(long)]
+    pub finetune_checkpoint: Option<PathBuf>,
+    /// No task encoder: the frozen BFM alone (the "J.C. only" baseline).
+    #[arg(long)]
+    pub prompt_only: bool,
+    /// A from-scratch MLP policy restored from this training checkpoint.
+    #[arg(long)]
+    pub mlp_checkpoint: Option<PathBuf>,
+    /// Episodes per setting.
+    #[arg(long, default_value_t = 64)]
+    pub episodes: usize,
+    /// Environments simulated together (episodes run in rounds of this many).
+    #[arg(long, default_value_t = 32)]
+    pub num_envs: usize,
+    /// Steps per episode (TASKS.md: 300 in evaluation).
+    #[arg(long, default_value_t = 300)]
+    pub episode_steps: usize,
+    /// Seed of the episodes (round `r` seeds its environments with `seed + r`).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Ground-friction scales to sweep (comma separated), gravity unchanged.
+    #[arg(long, value_delimiter = ',')]
+    pub friction_scale: Vec<f32>,
+    /// Gravity scales to sweep (comma separated), friction unchanged.
+    #[arg(long, value_delimiter = ',')]
+    pub gravity_scale: Vec<f32>,
+    /// Also write every result as JSON to this file.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+/// What an evaluation measured.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct EvalResult {
+    /// Episodes run.
+    pub episodes: usize,
+    /// Fraction of episodes the task judged successful.
+    pub success_rate: f64,
+    /// Mean undiscounted return.
+    pub mean_return: f64,
+    /// Mean length in control steps.
+    pub mean_length: f64,
+    /// Fraction of episodes that ended early (fall or task termination).
+    pub terminated_rate: f64,
+}
+
+/// One row of a sweep.
+#[derive(Clone, Debug, Serialize)]
+pub struct SweepRow {
+    /// `friction` or `gravity`.
+    pub parameter: String,
+    /// Scale of the default value.
+    pub scale: f32,
+    /// The result at that scale.
+    pub result: EvalResult,
+}
+
+/// Settings of [`evaluate`].
+#[derive(Clone, Debug)]
+pub struct EvalOptions {
+    /// The task.
+    pub task: TaskKind,
+    /// Episodes to run.
+    pub episodes: usize,
+    /// Environments per round.
+    pub num_envs: usize,
+    /// Steps per episode.
+    pub episode_steps: usize,
+    /// Seed.
+    pub seed: u64,
+    /// Simulation settings (friction, gravity).
+    pub sim: SimConfig,
+}
+
+fn env_config(o: &EvalOptions, n: usize, round: u64) -> VecEnvConfig {
+    VecEnvConfig {
+        num_envs: n,
+        task: o.task,
+        seed: o.seed.wrapping_add(round),
+        max_episode_steps: o.episode_steps,
+        sim: o.sim.clone(),
+    }
+}
+
+/// The observation layout the simulator gives `config`'s model on `task`.
+pub fn obs_spec(task: TaskKind, config: &BfmConfig) -> Result<(ObsSpec, usize)> {
+    let env = SimTaskEnv::new(
+        VecEnvConfig {
+            num_envs: 1,
+            task,
+            ..VecEnvConfig::default()
+        },
+        config,
+    )?;
+    Ok((env.obs_spec(), env.action_size()))
+}
+
+/// Runs `o.episodes` episodes of `policy` with deterministic actions; each environment's first
+/// episode counts (the paper's "1024 envs x 1 episode").
+pub fn evaluate(policy: &dyn Policy, config: &BfmConfig, o: &EvalOptions) -> Result<EvalResult> {
+    if o.episodes == 0 || o.num_envs == 0 {
+        bail!("--episodes and --num-envs must be positive");
+    }
+    let (mut succ, mut ret, mut len, mut term, mut count) = (0usize, 0f64, 0f64, 0usize, 0usize);
+    let mut round = 0u64;
+    while count < o.episodes {
+        let n = o.num_envs.min(o.episodes - count);
+        let mut env = SimTaskEnv::new(env_config(o, n, round), config)?;
+        let spec = env.obs_spec();
+        let mut recorded = vec![false; n];
+        let mut left = n;
+        while left > 0 {
+            let obs = env.observe()?;
+            let fields = obs
+                .iter()
+                .zip(&spec.fields)
+                .map(|(f, (_, k))| Ok(Tensor::from_slice(f, (n, *k), &Device::Cpu)?))
+                .collect::<Result<Vec<_>>>()?;
+            let mu: Vec<f32> = policy.mean(&fields)?.flatten_all()?.to_vec1()?;
+            env.step(&mu)?;
+            for (i, end) in env.sim().episode_ends().iter().enumerate() {
+                if let (Some(e), false) = (end, recorded[i]) {
+                    recorded[i] = true;
+                    left -= 1;
+                    succ += e.success as usize;
+                    term += e.terminated as usize;
+                    ret += e.episode_return as f64;
+                    len += e.length as f64;
+                }
+            }
+        }
+        count += n;
+        round += 1;
+    }
+    let c = count as f64;
+    Ok(EvalResult {
+        episodes: count,
+        success_rate: succ as f64 / c,
+        mean_return: ret / c,
+        mean_length: len / c,
+        terminated_rate: term as f64 / c,
+    })
+}
+
+fn print_table(parameter: &str, rows: &[SweepRow]) {
+    println!();
+    println!(
+        "| {parameter} scale | episodes | success % | mean return | mean length | ended early % |"
+    );
+    println!("|---|---|---|---|---|---|");
+    for r in rows {
+        println!(
+            "| {:.2} | {} | {:.1} | {:.2} | {:.1} | {:.1} |",
+            r.scale,
+            r.result.episodes,
+            100.0 * r.result.success_rate,
+            r.result.mean_return,
+            r.result.mean_length,
+            100.0 * r.result.terminated_rate
+        );
+    }
+}
+
+/// Runs `tasktokens eval`.
+pub fn run(args: EvalArgs) -> Result<()> {
+    let Some(task) = TaskKind::parse(&args.task) else {
+        bail!(
+            "unknown task `{}` (direction, steering, reach, strike, long_jump)",
+            args.task
+        )
+    };
+    let chosen =
+        args.encoder.is_some() as u8 + args.prompt_only as u8 + args.mlp_checkpoint.is_some() as u8;
+    if chosen != 1 {
+        bail!("give exactly one of --encoder PATH, --prompt-only or --mlp-checkpoint PATH");
+    }
+    if args.finetune_checkpoint.is_some() && args.encoder.is_none() {
+        bail!("--finetune-checkpoint needs the run's --encoder too");
+    }
+    let bfm = match (&args.bfm, args.random_bfm) {
+        (Some(p), false) => BfmFile::load(p)?,
+        (None, true) => BfmFile::random(BfmConfig::compact_smpl(), args.bfm_seed)?,
+        (Some(_), true) => bail!("give either --bfm or --random-bfm, not both"),
+        // `train --from-scratch` without a BFM uses this configuration for the observations.
+        (None, false) if args.mlp_checkpoint.is_some() => {
+            BfmFile::random(BfmConfig::compact_smpl(), 0)?
+        }
+        (None, false) => bail!("--bfm PATH is required (or --random-bfm for a pipeline check)"),
+    };
+    let (spec, action_size) = obs_spec(task, &bfm.config)?;
+    let policy: Box<dyn Policy> = if let Some(p) = &args.encoder {
+        let enc = TaskEncoderFile::load(p)
+            .with_context(|| format!("loading the task encoder {}", p.display()))?;
+        if TaskKind::parse(&enc.config.task) != Some(task) {
+            bail!(
+                "{} is an encoder for task `{}`, not `{}`",
+                p.display(),
+                enc.config.task,
+                args.task
+            );
+        }
+        let finetune = args.finetune_checkpoint.is_some();
+        let policy = TaskTokensPolicy::new(&bfm, &enc, &spec, finetune)?;
+        if let Some(c) = &args.finetune_checkpoint {
+            let meta = checkpoint::load_actor(&policy.trainable(), c)?;
+            if meta.extra["mode"] != "fine-tune" || meta.extra["bfm_hash"] != bfm.content_hash() {
+                bail!(
+                    "{} is not a fine-tune checkpoint of this BFM ({})",
+                    c.display(),
+                    meta.extra
+                );
+            }
+            println!(
+                "fine-tuned BFM from {} (update {})",
+                c.display(),
+                meta.updates
+            );
+        }
+        Box::new(policy)
+    } else if let Some(p) = &args.mlp_checkpoint {
+        let policy = MlpPolicy::new(
+            &spec,
+            &["self_obs", "task_input"],
+            &SCRATCH_WIDTHS,
+            action_size,
+            bfm.config.action_log_sigma,
+            0,
+        )?;
+        let meta = checkpoint::load_actor(&policy.trainable(), p)?;
+        println!("MLP policy from {} (update {})", p.display(), meta.updates);
+        Box::new(policy)
+    } else {
+        Box::new(FrozenBfmPolicy::new(&bfm, &spec)?)
+    };
+    let base = SimConfig::default();
+    let opts = |sim: SimConfig| EvalOptions {
+        task,
+        episodes: args.episodes,
+        num_envs: args.num_envs,
+        episode_steps: args.episode_steps,
+        seed: args.seed,
+        sim,
+    };
+    println!(
+        "task {} ({} episodes of {} steps, seed {}, deterministic actions)",
+        args.task, args.episodes, args.episode_steps, args.seed
+    );
+    let mut rows = Vec::new();
+    if args.friction_scale.is_empty() && args.gravity_scale.is_empty() {
+        let r = evaluate(policy.as_ref(), &bfm.config, &opts(base.clone()))?;
+        println!(
+            "success {:.1}%  mean return {:.3}  mean length {:.1}  ended early {:.1}%",
+            100.0 * r.success_rate,
+            r.mean_return,
+            r.mean_length,
+            100.0 * r.terminated_rate
+        );
+        rows.push(SweepRow {
+            parameter: "none".into(),
+            scale: 1.0,
+            result: r,
+        });
+    }
+    for (parameter, scales) in [
+        ("friction", &args.friction_scale),
+        ("gravity", &args.gravity_scale),
+    ] {
+        if scales.is_empty() {
+            continue;
+        }
+        let mut table = Vec::new();
+        for &s in scales {
+            let mut sim = base.clone();
+            if parameter == "friction" {
+                sim.ground_friction = base.ground_friction * s;
+            } else {
+                sim.gravity = base.gravity.map(|g| g * s);
+            }
+            let result = evaluate(policy.as_ref(), &bfm.config, &opts(sim))?;
+            println!(
+                "{parameter} x{s:.2}: success {:.1}%",
+                100.0 * result.success_rate
+            );
+            table.push(SweepRow {
+                parameter: parameter.into(),
+                scale: s,
+                result,
+            });
+        }
+        print_table(parameter, &table);
+        rows.extend(table);
+    }
+    if let Some(p) = &args.json {
+        tasktokens_runtime::format::write_atomically(p, &serde_json::to_vec_pretty(&rows)?)?;
+        println!("wrote {}", p.display());
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::train::{checkpoint_path, TrainArgs};
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli<T: clap::Args> {
+        #[command(flatten)]
+        args: T,
+    }
+
+    fn parse<T: clap::Args>(args: &[&str]) -> T {
+        Cli::<T>::parse_from(std::iter::once("t").chain(args.iter().copied())).args
+    }
+
+    #[test]
+    fn train_resume_then_evaluate_the_encoder() {
+        let dir = std::env::temp_dir().join(format!("tt-train-eval-{}", std::process::id()));
+        let out = dir.to_str().unwrap();
+        let train = |updates: &str, resume: bool| {
+            let mut a = vec![
+                "--random-bfm",
+                "--task",
+                "steering",
+                "--num-envs",
+                "2",
+                "--horizon",
+                "3",
+                "--minibatch",
+                "6",
+                "--epochs",
+                "1",
+                "--encoder-widths",
+                "16",
+                "--critic-widths",
+                "16",
+                "--updates",
+                updates,
+                "--out",
+                out,
+            ];
+            if resume {
+                a.push("--resume");
+            }
+            crate::train::run(parse::<TrainArgs>(&a)).unwrap();
+        };
+        train("1", false);
+        // A log line of an update that was never checkpointed (killed in between) is dropped.
+        let log = dir.join("log.jsonl");
+        let mut text = std::fs::read_to_string(&log).unwrap();
+        text.push_str(&text.replace("\"update\":1", "\"update\":2"));
+        std::fs::write(&log, text).unwrap();
+        train("3", true);
+        let meta = checkpoint::read_meta(&checkpoint_path(&dir)).unwrap();
+        assert_eq!((meta.updates, meta.env_steps), (3, 3 * 3 * 2));
+        let updates: Vec<u64> = std::fs::read_to_string(&log)
+            .unwrap()
+            .lines()
+            .map(|l| {
+                serde_json::from_str::<crate::ppo::UpdateStats>(l)
+                    .unwrap()
+                    .update
+            })
+            .collect();
+        assert_eq!(updates, [1, 2, 3]);
+        // Resuming a finished run does nothing.
+        train("3", true);
+
+        let enc = dir.join("encoder.safetensors");
+        let json = dir.join("eval.json");
+        run(parse::<EvalArgs>(&[
+            "--random-bfm",
+            "--task",
+            "steering",
+            "--encoder",
+            enc.to_str().unwrap(),
+            "--episodes",
+            "3",
+            "--num-envs",
+            "2",
+            "--episode-steps",
+            "8",
+            "--friction-scale",
+            "0.4,1",
+            "--json",
+            json.to_str().unwrap(),
+        ]))
+        .unwrap();
+        let rows: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+        assert_eq!(rows.as_array().unwrap().len(), 2);
+        assert_eq!(rows[0]["result"]["episodes"], 3);
+        assert_eq!(rows[0]["result"]["mean_length"], 8.0);
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn evaluation_is_seeded() {
+        let bfm = BfmFile::random(BfmConfig::compact_smpl(), 1).unwrap();
+        let (spec, _) = obs_spec(TaskKind::Direction, &bfm.config).unwrap();
+        let policy = FrozenBfmPolicy::new(&bfm, &spec).unwrap();
+        let o = EvalOptions {
+            task: TaskKind::Direction,
+            episodes: 2,
+            num_envs: 2,
+            episode_steps: 6,
+            seed: 4,
+            sim: SimConfig::default(),
+        };
+        let a = evaluate(&policy, &bfm.config, &o).unwrap();
+        let b = evaluate(&policy, &bfm.config, &o).unwrap();
+        assert_eq!(a, b);
+        assert_eq!(a.episodes, 2);
+    }
+}
