@@ -3,9 +3,10 @@
 //! out-of-distribution sweeps (Figure 4: success as ground friction and gravity are scaled).
 //!
 //! Policies: a trained task encoder through the frozen BFM (`--encoder`), the frozen BFM with no
-//! task token (`--prompt-only`, the "J.C. only" row; the simulator environments provide no
-//! joint-conditioning prompt fields yet, so this runs the BFM on its self observation and history
-//! alone), or a from-scratch MLP restored from a training checkpoint (`--mlp-checkpoint`).
+//! task token fed the task's joint-conditioning prompt through its target-pose tokens
+//! (`--prompt-only`, the "J.C. only" row), or a from-scratch MLP restored from a training
+//! checkpoint (`--mlp-checkpoint`). With `--encoder`, `--prompt` also feeds the prompt (an encoder
+//! trained with `train --prompt`, the "+ J.C." rows).
 
 use std::path::PathBuf;
 
@@ -45,9 +46,14 @@ pub struct EvalArgs {
     /// this `train --finetune` checkpoint.
     #[arg(long)]
     pub finetune_checkpoint: Option<PathBuf>,
-    /// No task encoder: the frozen BFM alone (the "J.C. only" baseline).
+    /// No task encoder: the frozen BFM with the task's joint-conditioning prompt (the "J.C. only"
+    /// baseline).
     #[arg(long)]
     pub prompt_only: bool,
+    /// With `--encoder`: also feed the task's joint-conditioning prompt to the BFM (for encoders
+    /// trained with `train --prompt`).
+    #[arg(long)]
+    pub prompt: bool,
     /// A from-scratch MLP policy restored from this training checkpoint.
     #[arg(long)]
     pub mlp_checkpoint: Option<PathBuf>,
@@ -115,6 +121,8 @@ pub struct EvalOptions {
     pub seed: u64,
     /// Simulation settings (friction, gravity).
     pub sim: SimConfig,
+    /// Observe the task's joint-conditioning prompt (`target_pose` fields).
+    pub prompt: bool,
 }
 
 fn env_config(o: &EvalOptions, n: usize, round: u64) -> VecEnvConfig {
@@ -127,8 +135,9 @@ fn env_config(o: &EvalOptions, n: usize, round: u64) -> VecEnvConfig {
     }
 }
 
-/// The observation layout the simulator gives `config`'s model on `task`.
-pub fn obs_spec(task: TaskKind, config: &BfmConfig) -> Result<(ObsSpec, usize)> {
+/// The observation layout the simulator gives `config`'s model on `task` (with the prompt fields
+/// when `prompt`).
+pub fn obs_spec(task: TaskKind, config: &BfmConfig, prompt: bool) -> Result<(ObsSpec, usize)> {
     let env = SimTaskEnv::new(
         VecEnvConfig {
             num_envs: 1,
@@ -136,7 +145,8 @@ pub fn obs_spec(task: TaskKind, config: &BfmConfig) -> Result<(ObsSpec, usize)> 
             ..VecEnvConfig::default()
         },
         config,
-    )?;
+    )?
+    .with_prompt(prompt)?;
     Ok((env.obs_spec(), env.action_size()))
 }
 
@@ -150,7 +160,7 @@ pub fn evaluate(policy: &dyn Policy, config: &BfmConfig, o: &EvalOptions) -> Res
     let mut round = 0u64;
     while count < o.episodes {
         let n = o.num_envs.min(o.episodes - count);
-        let mut env = SimTaskEnv::new(env_config(o, n, round), config)?;
+        let mut env = SimTaskEnv::new(env_config(o, n, round), config)?.with_prompt(o.prompt)?;
         let spec = env.obs_spec();
         let mut recorded = vec![false; n];
         let mut left = n;
@@ -232,10 +242,29 @@ pub fn run(args: EvalArgs) -> Result<()> {
         }
         (None, false) => bail!("--bfm PATH is required (or --random-bfm for a pipeline check)"),
     };
-    let (spec, action_size) = obs_spec(task, &bfm.config)?;
+    if args.prompt && args.encoder.is_none() {
+        bail!("--prompt goes with --encoder (--prompt-only always feeds the prompt)");
+    }
+    let prompt = args.prompt || args.prompt_only;
+    let (spec, action_size) = obs_spec(task, &bfm.config, prompt)?;
     let policy: Box<dyn Policy> = if let Some(p) = &args.encoder {
         let enc = TaskEncoderFile::load(p)
             .with_context(|| format!("loading the task encoder {}", p.display()))?;
+        if let Some(trained) = enc
+            .config
+            .provenance
+            .get("prompt")
+            .and_then(|v| v.as_bool())
+        {
+            if trained != args.prompt {
+                println!(
+                    "note: {} was trained {} the prompt but is evaluated {} it",
+                    p.display(),
+                    if trained { "with" } else { "without" },
+                    if args.prompt { "with" } else { "without" }
+                );
+            }
+        }
         if TaskKind::parse(&enc.config.task) != Some(task) {
             bail!(
                 "{} is an encoder for task `{}`, not `{}`",
@@ -285,10 +314,15 @@ pub fn run(args: EvalArgs) -> Result<()> {
         episode_steps: args.episode_steps,
         seed: args.seed,
         sim,
+        prompt,
     };
     println!(
-        "task {} ({} episodes of {} steps, seed {}, deterministic actions)",
-        args.task, args.episodes, args.episode_steps, args.seed
+        "task {} ({} episodes of {} steps, seed {}, deterministic actions{})",
+        args.task,
+        args.episodes,
+        args.episode_steps,
+        args.seed,
+        if prompt { ", with the prompt" } else { "" }
     );
     let mut rows = Vec::new();
     if args.friction_scale.is_empty() && args.gravity_scale.is_empty() {
@@ -440,9 +474,60 @@ mod tests {
     }
 
     #[test]
+    fn train_and_evaluate_with_the_prompt() {
+        let dir = std::env::temp_dir().join(format!("tt-train-prompt-{}", std::process::id()));
+        let out = dir.to_str().unwrap();
+        crate::train::run(parse::<TrainArgs>(&[
+            "--random-bfm",
+            "--prompt",
+            "--task",
+            "direction",
+            "--num-envs",
+            "2",
+            "--horizon",
+            "2",
+            "--minibatch",
+            "4",
+            "--epochs",
+            "1",
+            "--encoder-widths",
+            "8",
+            "--critic-widths",
+            "8",
+            "--updates",
+            "1",
+            "--out",
+            out,
+        ]))
+        .unwrap();
+        let meta = checkpoint::read_meta(&checkpoint_path(&dir)).unwrap();
+        assert_eq!(meta.extra["prompt"], true);
+        let enc = dir.join("encoder.safetensors");
+        let eval = |extra: &[&str]| {
+            let mut a = vec![
+                "--random-bfm",
+                "--task",
+                "direction",
+                "--episodes",
+                "2",
+                "--num-envs",
+                "2",
+                "--episode-steps",
+                "3",
+            ];
+            a.extend_from_slice(extra);
+            run(parse::<EvalArgs>(&a))
+        };
+        eval(&["--encoder", enc.to_str().unwrap(), "--prompt"]).unwrap();
+        eval(&["--prompt-only"]).unwrap();
+        assert!(eval(&["--prompt-only", "--prompt"]).is_err());
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
     fn evaluation_is_seeded() {
         let bfm = BfmFile::random(BfmConfig::compact_smpl(), 1).unwrap();
-        let (spec, _) = obs_spec(TaskKind::Direction, &bfm.config).unwrap();
+        let (spec, _) = obs_spec(TaskKind::Direction, &bfm.config, true).unwrap();
         let policy = FrozenBfmPolicy::new(&bfm, &spec).unwrap();
         let o = EvalOptions {
             task: TaskKind::Direction,
@@ -451,6 +536,7 @@ mod tests {
             episode_steps: 6,
             seed: 4,
             sim: SimConfig::default(),
+            prompt: true,
         };
         let a = evaluate(&policy, &bfm.config, &o).unwrap();
         let b = evaluate(&policy, &bfm.config, &o).unwrap();

@@ -1,13 +1,95 @@
 //! The simulator's vectorised environments seen through the runtime's observation code: the
 //! fields a BFM policy and the critic consume (self observation, history tokens, terrain, task
 //! encoder input), built by exactly the functions the runtime and the C ABI use.
+//!
+//! With [`SimTaskEnv::with_prompt`] and a BFM that has a `target_pose` token group, the task's
+//! joint-conditioning prompt ([`VecEnv::prompt`]) is also observed: `target_pose`
+//! (`count x input_size` per environment, built by the runtime's [`TargetPoseLayout`]) and
+//! `target_pose_visible` (`count` per environment, 1.0 visible / 0.0 masked). Prompt targets with
+//! the same time offset form one token; tasks without a prompt (Long Jump) give all-masked tokens.
 
 use anyhow::{bail, Result};
 use tasktokens_runtime::config::{BfmConfig, TokenKind};
-use tasktokens_runtime::observation::{self_observation, write_flat_terrain, History};
+use tasktokens_runtime::observation::{
+    self_observation, write_flat_terrain, BodyState, History, JointTarget, PoseTarget,
+    TargetPoseLayout,
+};
 
 use crate::ppo::{ObsSpec, StepOutcome, VecEnv as PpoVecEnv};
+use crate::sim::tasks::{Prompt, TaskKind};
 use crate::sim::vec_env::{VecEnv, VecEnvConfig};
+
+/// Name of the target-pose observation field (the BFM's token group name).
+pub const TARGET_POSE: &str = "target_pose";
+/// Name of the target-pose visibility field (`count` values per environment, 1.0 / 0.0).
+pub const TARGET_POSE_VISIBLE: &str = "target_pose_visible";
+
+/// The target-pose token group observed from the task's prompt.
+struct PromptFields {
+    layout: TargetPoseLayout,
+    count: usize,
+    size: usize,
+}
+
+/// One target-pose token being assembled from prompt targets of one time offset.
+struct PendingPose {
+    time_offset: f32,
+    bodies: Vec<JointTarget>,
+    root_heading: Option<f32>,
+    root_velocity: Option<[f32; 2]>,
+}
+
+/// Groups a task's prompt targets into pose targets (one per distinct time offset, in order of
+/// first appearance), with body names resolved to skeleton indices.
+fn pose_targets(
+    config: &BfmConfig,
+    task: TaskKind,
+    prompt: &Prompt,
+    count: usize,
+) -> Result<Vec<PendingPose>> {
+    let mut poses: Vec<PendingPose> = Vec::new();
+    for t in &prompt.targets {
+        let Some(body) = config.skeleton.body_index(t.body) else {
+            bail!(
+                "task {task:?}: prompt body `{}` is not a body of the BFM's skeleton",
+                t.body
+            );
+        };
+        let k = match poses.iter().position(|p| p.time_offset == t.time_offset) {
+            Some(k) => k,
+            None => {
+                poses.push(PendingPose {
+                    time_offset: t.time_offset,
+                    bodies: Vec::new(),
+                    root_heading: None,
+                    root_velocity: None,
+                });
+                poses.len() - 1
+            }
+        };
+        let pose = &mut poses[k];
+        match pose.bodies.iter_mut().find(|b| b.body == body) {
+            Some(b) => {
+                b.position = t.position.or(b.position);
+                b.rotation = t.rotation.or(b.rotation);
+            }
+            None => pose.bodies.push(JointTarget {
+                body,
+                position: t.position,
+                rotation: t.rotation,
+            }),
+        }
+        pose.root_heading = t.root_heading.or(pose.root_heading);
+        pose.root_velocity = t.root_velocity.or(pose.root_velocity);
+    }
+    if poses.len() > count {
+        bail!(
+            "task {task:?}: the prompt has {} target poses (distinct time offsets) but the BFM has {count} target-pose tokens",
+            poses.len()
+        );
+    }
+    Ok(poses)
+}
 
 /// A simulator task as a PPO environment.
 pub struct SimTaskEnv {
@@ -17,12 +99,15 @@ pub struct SimTaskEnv {
     has_history: bool,
     terrain: usize,
     bodies: usize,
+    task: TaskKind,
+    prompt: Option<PromptFields>,
 }
 
 impl SimTaskEnv {
     /// Vectorised simulator environments observed as `config`'s model expects. Fails when the
     /// model's skeleton does not match the simulated character.
     pub fn new(cfg: VecEnvConfig, config: &BfmConfig) -> Result<Self> {
+        let task = cfg.task;
         let mut env = VecEnv::new(cfg);
         env.reset_all();
         let bodies = config.skeleton.num_bodies();
@@ -41,6 +126,8 @@ impl SimTaskEnv {
             histories.push(h);
         }
         Ok(SimTaskEnv {
+            task,
+            prompt: None,
             terrain: config.token(TokenKind::Terrain).map_or(0, |t| t.input_size),
             env,
             config: config.clone(),
@@ -48,6 +135,71 @@ impl SimTaskEnv {
             has_history,
             bodies,
         })
+    }
+
+    /// Also observes the task's joint-conditioning prompt as the `target_pose` and
+    /// `target_pose_visible` fields (`on`), or not. Fails when asked for a prompt and the BFM has
+    /// no target-pose token group.
+    pub fn with_prompt(mut self, on: bool) -> Result<Self> {
+        self.prompt = if on {
+            let Some(t) = self.config.token(TokenKind::TargetPose) else {
+                bail!("the BFM has no `target_pose` token group, so it cannot take a prompt");
+            };
+            let layout = TargetPoseLayout::new(&self.config.skeleton)?;
+            if layout.token_size() != t.input_size {
+                bail!(
+                    "the BFM's target-pose tokens take {} values but its skeleton's layout writes {}",
+                    t.input_size,
+                    layout.token_size()
+                );
+            }
+            Some(PromptFields {
+                layout,
+                count: t.count,
+                size: t.input_size,
+            })
+        } else {
+            None
+        };
+        Ok(self)
+    }
+
+    /// Whether the prompt fields are observed.
+    pub fn has_prompt(&self) -> bool {
+        self.prompt.is_some()
+    }
+
+    /// Writes environment `i`'s target-pose tokens and visibility.
+    fn write_prompt(
+        &self,
+        p: &PromptFields,
+        i: usize,
+        bodies: &[BodyState],
+        values: &mut [f32],
+        visible: &mut [f32],
+    ) -> Result<()> {
+        values.fill(0.0);
+        visible.fill(0.0);
+        let Some(prompt) = self.env.prompt(i) else {
+            return Ok(());
+        };
+        for (k, pose) in pose_targets(&self.config, self.task, &prompt, p.count)?
+            .iter()
+            .enumerate()
+        {
+            let target = PoseTarget {
+                time_offset: pose.time_offset,
+                bodies: &pose.bodies,
+                root_heading: pose.root_heading,
+                root_velocity: pose.root_velocity,
+            };
+            let v = p
+                .layout
+                .write(bodies, &target, &mut values[k * p.size..(k + 1) * p.size])
+                .map_err(|e| anyhow::anyhow!("task {:?}: prompt target {k}: {e}", self.task))?;
+            visible[k] = if v { 1.0 } else { 0.0 };
+        }
+        Ok(())
     }
 
     /// The underlying simulator environments.
@@ -73,6 +225,10 @@ impl PpoVecEnv for SimTaskEnv {
         if self.terrain > 0 {
             fields.push(("terrain".into(), self.terrain));
         }
+        if let Some(p) = &self.prompt {
+            fields.push((TARGET_POSE.into(), p.count * p.size));
+            fields.push((TARGET_POSE_VISIBLE.into(), p.count));
+        }
         fields.push(("task_input".into(), self.env.encoder_input_size()));
         ObsSpec {
             fields,
@@ -93,6 +249,9 @@ impl PpoVecEnv for SimTaskEnv {
         };
         let mut history = vec![0f32; n * hsize];
         let mut terrain = vec![0f32; n * self.terrain];
+        let (pc, ps) = self.prompt.as_ref().map_or((0, 0), |p| (p.count, p.size));
+        let mut target_pose = vec![0f32; n * pc * ps];
+        let mut target_visible = vec![0f32; n * pc];
         for i in 0..n {
             let bodies = &states[i * self.bodies..(i + 1) * self.bodies];
             self_observation(
@@ -111,6 +270,15 @@ impl PpoVecEnv for SimTaskEnv {
                     &mut terrain[i * self.terrain..(i + 1) * self.terrain],
                 )?;
             }
+            if let Some(p) = &self.prompt {
+                self.write_prompt(
+                    p,
+                    i,
+                    bodies,
+                    &mut target_pose[i * pc * ps..(i + 1) * pc * ps],
+                    &mut target_visible[i * pc..(i + 1) * pc],
+                )?;
+            }
         }
         let mut out = vec![self_obs];
         if self.has_history {
@@ -118,6 +286,10 @@ impl PpoVecEnv for SimTaskEnv {
         }
         if self.terrain > 0 {
             out.push(terrain);
+        }
+        if self.prompt.is_some() {
+            out.push(target_pose);
+            out.push(target_visible);
         }
         out.push(self.env.encoder_inputs().to_vec());
         Ok(out)
@@ -146,5 +318,59 @@ impl PpoVecEnv for SimTaskEnv {
                 .collect(),
             dones,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sim::tasks::PromptTarget;
+
+    fn target(time_offset: f32, body: &'static str) -> PromptTarget {
+        PromptTarget {
+            time_offset,
+            body,
+            position: Some([1.0, 0.0, 0.9]),
+            rotation: None,
+            root_heading: None,
+            root_velocity: None,
+        }
+    }
+
+    #[test]
+    fn prompt_targets_group_by_time_and_too_many_is_an_error_naming_the_task() {
+        let config = BfmConfig::compact_smpl();
+        let mut p = Prompt {
+            targets: vec![target(0.1, "Pelvis"), target(1.0, "Head")],
+            text: None,
+        };
+        p.targets.push(PromptTarget {
+            rotation: Some([0.0, 0.0, 0.0, 1.0]),
+            root_heading: Some(0.5),
+            ..target(0.1, "Head")
+        });
+        let poses = pose_targets(&config, TaskKind::Steering, &p, 11).unwrap();
+        assert_eq!(poses.len(), 2);
+        assert_eq!(poses[0].bodies.len(), 2);
+        assert_eq!(poses[0].root_heading, Some(0.5));
+        assert_eq!(
+            poses[1].bodies[0].body,
+            config.skeleton.body_index("Head").unwrap()
+        );
+
+        let many = Prompt {
+            targets: (0..12).map(|k| target(k as f32 * 0.1, "Pelvis")).collect(),
+            text: None,
+        };
+        let e = pose_targets(&config, TaskKind::Reach, &many, 11)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("Reach") && e.contains("12"), "{e}");
+        let bad = Prompt {
+            targets: vec![target(0.1, "Tail")],
+            text: None,
+        };
+        assert!(pose_targets(&config, TaskKind::Reach, &bad, 11).is_err());
     }
 }

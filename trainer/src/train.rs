@@ -43,6 +43,11 @@ pub struct TrainArgs {
     /// Train an MLP policy on [self observation, task input] with no BFM (the from-scratch baseline).
     #[arg(long)]
     pub from_scratch: bool,
+    /// Also feed the task's joint-conditioning prompt to the BFM's target-pose tokens (the
+    /// paper's "+ J.C." rows: Task Tokens with the prompt). Needs a BFM with target-pose tokens;
+    /// not with `--from-scratch`.
+    #[arg(long)]
+    pub prompt: bool,
     /// Task encoder hidden widths (the last layer to d_model is added).
     #[arg(long, value_delimiter = ',', default_value = "512,512,512")]
     pub encoder_widths: Vec<usize>,
@@ -207,13 +212,20 @@ pub fn run(args: TrainArgs) -> Result<()> {
     } else {
         "task-tokens"
     };
-    let extra = serde_json::json!({
+    if args.prompt && args.from_scratch {
+        bail!("--prompt feeds the BFM's target-pose tokens; the from-scratch MLP has no BFM");
+    }
+    let mut extra = serde_json::json!({
         "mode": mode,
         "task": args.task,
         "bfm_hash": bfm.content_hash(),
         "num_envs": args.num_envs,
         "encoder_widths": args.encoder_widths,
     });
+    // Only recorded when on, so that checkpoints of runs without a prompt stay resumable.
+    if args.prompt {
+        extra["prompt"] = true.into();
+    }
     let env_cfg = VecEnvConfig {
         num_envs: args.num_envs,
         task,
@@ -221,12 +233,19 @@ pub fn run(args: TrainArgs) -> Result<()> {
         max_episode_steps: args.episode_steps,
         ..VecEnvConfig::default()
     };
-    let mut env = SimTaskEnv::new(env_cfg, &bfm.config)?;
+    let mut env = SimTaskEnv::new(env_cfg, &bfm.config)?.with_prompt(args.prompt)?;
     let spec = env.obs_spec();
     let input = spec.fields[spec.index("task_input").expect("always provided")].1;
     println!(
-        "task {} ({} envs, encoder input {input}), {} mode",
-        args.task, args.num_envs, mode
+        "task {} ({} envs, encoder input {input}), {} mode{}",
+        args.task,
+        args.num_envs,
+        mode,
+        if args.prompt {
+            " with the joint-conditioning prompt"
+        } else {
+            ""
+        }
     );
     if args.from_scratch {
         let policy = MlpPolicy::new(
@@ -246,6 +265,10 @@ pub fn run(args: TrainArgs) -> Result<()> {
         "command".into(),
         std::env::args().collect::<Vec<_>>().join(" ").into(),
     );
+    template
+        .config
+        .provenance
+        .insert("prompt".into(), args.prompt.into());
     let policy = TaskTokensPolicy::new(&bfm, &template, &spec, args.finetune)?;
     let trainable: usize = policy.trainable().iter().map(|v| v.elem_count()).sum();
     println!("trainable actor parameters: {trainable}");

@@ -28,11 +28,13 @@ pub struct TaskTokensPolicy {
     fields: BfmFields,
 }
 
-/// Which observation field feeds which model input.
+/// Which observation field feeds which model input: per token group its values field and, where
+/// the environment provides a `{group}_visible` field (`count` values per row, 1 visible / 0
+/// masked), its visibility mask.
 struct BfmFields {
     self_obs: usize,
     task_input: usize,
-    groups: Vec<(TokenKind, usize)>,
+    groups: Vec<(TokenKind, usize, Option<usize>)>,
 }
 
 impl BfmFields {
@@ -43,8 +45,24 @@ impl BfmFields {
                 TokenKind::State | TokenKind::Task => continue,
                 k => k.as_str(),
             };
+            let visible = format!("{name}_visible");
             match spec.index(name) {
-                Some(i) => groups.push((t.kind, i)),
+                Some(i) => {
+                    let v = spec.index(&visible);
+                    if let Some(v) = v {
+                        if spec.fields[v].1 != t.count {
+                            bail!(
+                                "the environment's `{visible}` field has {} values but the BFM has {} `{name}` tokens",
+                                spec.fields[v].1,
+                                t.count
+                            );
+                        }
+                    }
+                    groups.push((t.kind, i, v))
+                }
+                None if spec.index(&visible).is_some() => {
+                    bail!("the environment provides `{visible}` but no `{name}` field")
+                }
                 None if t.maskable => {}
                 None => {
                     bail!("the environment provides no `{name}` field, which this BFM always needs")
@@ -78,10 +96,14 @@ impl BfmFields {
     ) -> Result<BfmInputs> {
         let rows = fields[self.self_obs].dim(0)?;
         let mut inputs = BfmInputs::new(fields[self.self_obs].clone());
-        for (kind, i) in &self.groups {
+        for (kind, i, v) in &self.groups {
             let spec = config.token(*kind).expect("group from config");
             let x = fields[*i].reshape((rows, spec.count, spec.input_size))?;
-            inputs = inputs.with(*kind, x, None);
+            let visible = match v {
+                Some(v) => Some(fields[*v].reshape((rows, spec.count))?),
+                None => None,
+            };
+            inputs = inputs.with(*kind, x, visible);
         }
         if let Some(t) = task {
             inputs = inputs.with(TokenKind::Task, t, None);
