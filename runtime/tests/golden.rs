@@ -89,17 +89,17 @@ fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
         .unwrap()
 }
 
-#[test]
-fn converted_model_matches_pytorch_reference_in_every_case() {
-    let dir = fixture_dir();
-    let conv = convert_fixture(&dir);
+/// Converts the reference checkpoint in `dir` and checks action means, latents and
+/// log-probabilities of all four cases against the reference outputs.
+fn assert_matches_reference(dir: &Path) -> Converted {
+    let conv = convert_fixture(dir);
     let enc_file = conv
         .task_encoder
         .as_ref()
         .expect("the checkpoint holds an inversion_obs encoder");
     let model = Bfm::new(&conv.bfm, &Device::Cpu, false).unwrap();
     let enc = TaskEncoder::new(enc_file, &Device::Cpu, false).unwrap();
-    let cases = cases(&dir);
+    let cases = cases(dir);
     for c in ["full_task", "masked_task", "full_notask", "masked_notask"] {
         let task = c.ends_with("_task").then_some(&enc);
         let out = model
@@ -107,6 +107,7 @@ fn converted_model_matches_pytorch_reference_in_every_case() {
             .unwrap();
         let mu_diff = max_abs_diff(&out.mu, &cases[&format!("{c}.mu")]);
         let z_diff = max_abs_diff(&out.latent, &cases[&format!("{c}.latent")]);
+        eprintln!("{c}: max abs diff of action means {mu_diff:e}, of latents {z_diff:e}");
         assert!(
             mu_diff <= TOLERANCE,
             "{c}: action means differ by {mu_diff}"
@@ -121,6 +122,12 @@ fn converted_model_matches_pytorch_reference_in_every_case() {
             "{c}: log-probabilities differ by {lp_diff}"
         );
     }
+    conv
+}
+
+#[test]
+fn converted_model_matches_pytorch_reference_in_every_case() {
+    assert_matches_reference(&fixture_dir());
 }
 
 #[test]
@@ -247,19 +254,6 @@ fn v1_sized_reference_when_requested() {
         eprintln!("skipped: TASKTOKENS_V1_REFERENCE is not set");
         return;
     };
-    let dir = PathBuf::from(dir);
-    let conv = convert_fixture(&dir);
+    let conv = assert_matches_reference(&PathBuf::from(dir));
     assert_eq!(conv.bfm.config, BfmConfig::masked_mimic_v1());
-    let model = Bfm::new(&conv.bfm, &Device::Cpu, false).unwrap();
-    let enc = TaskEncoder::new(conv.task_encoder.as_ref().unwrap(), &Device::Cpu, false).unwrap();
-    let cases = cases(&dir);
-    for c in ["full_task", "masked_task", "full_notask", "masked_notask"] {
-        let task = c.ends_with("_task").then_some(&enc);
-        let out = model
-            .forward(&inputs_for(&cases, c, &conv.bfm, task, false))
-            .unwrap();
-        let d = max_abs_diff(&out.mu, &cases[&format!("{c}.mu")]);
-        eprintln!("v1 {c}: max abs diff of action means {d:e}");
-        assert!(d <= TOLERANCE, "{c}: {d}");
-    }
 }
