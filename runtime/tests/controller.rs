@@ -1,26 +1,16 @@
 //! The controller: task switching, prompts, sampling, batching and error atomicity.
 
-use std::path::Path;
+mod common;
 
-use tasktokens_runtime::config::BfmConfig;
 use tasktokens_runtime::controller::{
     CharacterId, CharacterInput, Controller, Prompt, PromptTarget, TaskId,
 };
-use tasktokens_runtime::convert::{convert_masked_mimic_v1, read_state_dict};
 use tasktokens_runtime::format::{Weight, WeightData};
 use tasktokens_runtime::observation::{BodyState, JointTarget};
 use tasktokens_runtime::{BfmFile, TaskEncoderFile};
 
 fn fixture() -> (BfmFile, TaskEncoderFile) {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/bfm_small");
-    let config: BfmConfig =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("config.json")).unwrap()).unwrap();
-    let c = convert_masked_mimic_v1(
-        &read_state_dict(&dir.join("checkpoint.safetensors")).unwrap(),
-        config,
-        "a",
-    )
-    .unwrap();
+    let c = common::convert_reference(&common::fixture_dir(), "a");
     (c.bfm, c.task_encoder.unwrap())
 }
 

@@ -1,11 +1,14 @@
 //! The lean engine against the candle model and the PyTorch golden fixtures, its determinism
 //! across batch sizes and compositions, and its input checks.
 
-use std::path::{Path, PathBuf};
+mod common;
+
+use std::path::Path;
 
 use candle_core::{DType, Device, Tensor};
+use common::{convert_reference, fixture_dir, reference_config};
 use tasktokens_runtime::config::{BfmConfig, TokenKind};
-use tasktokens_runtime::convert::{convert_masked_mimic_v1, read_state_dict, Converted};
+use tasktokens_runtime::convert::Converted;
 use tasktokens_runtime::engine::random::{random_bfm, random_task_encoder, random_values};
 use tasktokens_runtime::engine::{
     Engine, EngineOptions, GroupInput, Session, StepInput, WeightStorage,
@@ -210,19 +213,11 @@ fn random_batch(c: &BfmConfig, b: usize, tasks: &[usize], seed: u64) -> Batch {
 }
 
 fn small_config() -> BfmConfig {
-    let dir = fixture_dir();
-    serde_json::from_str(&std::fs::read_to_string(dir.join("config.json")).unwrap()).unwrap()
-}
-
-fn fixture_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/bfm_small")
+    reference_config(&fixture_dir())
 }
 
 fn convert_fixture(dir: &Path) -> Converted {
-    let config: BfmConfig =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("config.json")).unwrap()).unwrap();
-    let state = read_state_dict(&dir.join("checkpoint.safetensors")).unwrap();
-    convert_masked_mimic_v1(&state, config, "test_task").unwrap()
+    convert_reference(dir, "test_task")
 }
 
 /// Case `case` of a golden `cases.safetensors` as a batch (task 0 when the case has a task).

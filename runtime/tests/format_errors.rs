@@ -1,24 +1,16 @@
 //! Bad files produce errors that name the problem.
 
+mod common;
+
 use std::collections::HashMap;
-use std::path::Path;
 
 use safetensors::tensor::{Dtype, TensorView};
-use tasktokens_runtime::config::BfmConfig;
-use tasktokens_runtime::convert::{convert_masked_mimic_v1, read_state_dict, Converted};
+use tasktokens_runtime::convert::Converted;
 use tasktokens_runtime::format::{read_safetensors, META_CONFIG, META_FORMAT, META_VERSION};
 use tasktokens_runtime::{BfmFile, Error, TaskEncoderFile};
 
 fn fixture() -> Converted {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/bfm_small");
-    let config: BfmConfig =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("config.json")).unwrap()).unwrap();
-    convert_masked_mimic_v1(
-        &read_state_dict(&dir.join("checkpoint.safetensors")).unwrap(),
-        config,
-        "t",
-    )
-    .unwrap()
+    common::convert_reference(&common::fixture_dir(), "t")
 }
 
 /// Raw tensors of a file: name -> (dtype, shape, bytes).

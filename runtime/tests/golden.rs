@@ -2,26 +2,22 @@
 //! MaskedMimic-v1-named checkpoint and inputs/outputs; the converter and the candle model must
 //! reproduce them.
 
+mod common;
+
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
+use common::{convert_reference, fixture_dir};
 use tasktokens_runtime::config::{BfmConfig, TokenKind};
-use tasktokens_runtime::convert::{convert_masked_mimic_v1, read_state_dict, Converted};
+use tasktokens_runtime::convert::{read_state_dict, Converted};
 use tasktokens_runtime::model::{Bfm, BfmInputs, TaskEncoder};
 use tasktokens_runtime::{BfmFile, TaskEncoderFile};
 
 const TOLERANCE: f32 = 1e-5;
 
-fn fixture_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/bfm_small")
-}
-
 fn convert_fixture(dir: &Path) -> Converted {
-    let config: BfmConfig =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("config.json")).unwrap()).unwrap();
-    let state = read_state_dict(&dir.join("checkpoint.safetensors")).unwrap();
-    convert_masked_mimic_v1(&state, config, "test_task").unwrap()
+    convert_reference(dir, "test_task")
 }
 
 fn cases(dir: &Path) -> HashMap<String, Tensor> {
