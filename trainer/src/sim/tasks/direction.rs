@@ -82,6 +82,17 @@ pub(crate) struct DirectionTerms {
 }
 
 impl DirectionTarget {
+    /// The target of a new episode: a fresh draw, with the root's current position as the
+    /// reference for the first velocity estimate.
+    pub fn at_episode_start(world: &World, cfg: &DirectionConfig, rng: &mut ChaCha8Rng) -> Self {
+        let mut t = DirectionTarget {
+            prev_root: pos(&world.body_states()[PELVIS]).truncate(),
+            ..Default::default()
+        };
+        t.sample(cfg, rng, true);
+        t
+    }
+
     pub fn sample(&mut self, cfg: &DirectionConfig, rng: &mut ChaCha8Rng, fresh: bool) {
         let pi = std::f32::consts::PI;
         if fresh || rng.random::<f32>() < cfg.fresh_probability {
@@ -179,11 +190,7 @@ impl Task for Direction {
 
     fn reset(&mut self, world: &mut World, rng: &mut ChaCha8Rng) {
         reset_character(world, rng);
-        self.target = DirectionTarget {
-            prev_root: pos(&world.body_states()[PELVIS]).truncate(),
-            ..Default::default()
-        };
-        self.target.sample(&self.cfg, rng, true);
+        self.target = DirectionTarget::at_episode_start(world, &self.cfg, rng);
         self.success = true;
     }
 

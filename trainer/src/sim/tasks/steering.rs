@@ -96,11 +96,7 @@ impl Task for Steering {
 
     fn reset(&mut self, world: &mut World, rng: &mut ChaCha8Rng) {
         reset_character(world, rng);
-        self.target = DirectionTarget {
-            prev_root: pos(&world.body_states()[PELVIS]).truncate(),
-            ..Default::default()
-        };
-        self.target.sample(&self.cfg.direction, rng, true);
+        self.target = DirectionTarget::at_episode_start(world, &self.cfg.direction, rng);
         self.sample_facing(rng);
         self.success = true;
     }
