@@ -17,12 +17,11 @@ use tasktokens_runtime::config::BfmConfig;
 use tasktokens_runtime::{BfmFile, TaskEncoderFile};
 
 use crate::checkpoint;
-use crate::ppo::{FrozenBfmPolicy, MlpPolicy, ObsSpec, Policy, TaskTokensPolicy, VecEnv as _};
+use crate::ppo::{FrozenBfmPolicy, ObsSpec, Policy, TaskTokensPolicy, VecEnv as _};
 use crate::sim::tasks::TaskKind;
 use crate::sim::vec_env::VecEnvConfig;
 use crate::sim::SimConfig;
 use crate::sim_env::SimTaskEnv;
-use crate::train::SCRATCH_WIDTHS;
 
 /// Arguments of `tasktokens eval`.
 #[derive(clap::Args, Clone, Debug)]
@@ -292,14 +291,9 @@ pub fn run(args: EvalArgs) -> Result<()> {
         }
         Box::new(policy)
     } else if let Some(p) = &args.mlp_checkpoint {
-        let policy = MlpPolicy::new(
-            &spec,
-            &["self_obs", "task_input"],
-            &SCRATCH_WIDTHS,
-            action_size,
-            bfm.config.action_log_sigma,
-            0,
-        )?;
+        let widths = crate::train::mlp_widths_of(&checkpoint::read_meta(p)?)?;
+        let policy =
+            crate::train::mlp_policy(&spec, &widths, action_size, bfm.config.action_log_sigma, 0)?;
         let meta = checkpoint::load_actor(&policy.trainable(), p)?;
         println!("MLP policy from {} (update {})", p.display(), meta.updates);
         Box::new(policy)

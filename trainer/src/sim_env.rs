@@ -21,6 +21,9 @@ use crate::sim::vec_env::{VecEnv, VecEnvConfig};
 
 /// Name of the target-pose observation field (the BFM's token group name).
 pub const TARGET_POSE: &str = "target_pose";
+/// Name of the task observation field (the task encoder input without the world Pelvis and
+/// Head coordinates: translation invariant, for policies that see no normalisation).
+pub const TASK_OBS: &str = "task_obs";
 /// Name of the target-pose visibility field (`count` values per environment, 1.0 / 0.0).
 pub const TARGET_POSE_VISIBLE: &str = "target_pose_visible";
 
@@ -229,6 +232,7 @@ impl PpoVecEnv for SimTaskEnv {
             fields.push((TARGET_POSE.into(), p.count * p.size));
             fields.push((TARGET_POSE_VISIBLE.into(), p.count));
         }
+        fields.push((TASK_OBS.into(), self.env.obs_size()));
         fields.push(("task_input".into(), self.env.encoder_input_size()));
         ObsSpec {
             fields,
@@ -291,7 +295,16 @@ impl PpoVecEnv for SimTaskEnv {
             out.push(target_pose);
             out.push(target_visible);
         }
-        out.push(self.env.encoder_inputs().to_vec());
+        let (obs, input) = (self.env.obs_size(), self.env.encoder_input_size());
+        let inputs = self.env.encoder_inputs();
+        out.push(
+            inputs
+                .chunks(input)
+                .flat_map(|row| &row[..obs])
+                .copied()
+                .collect(),
+        );
+        out.push(inputs.to_vec());
         Ok(out)
     }
 

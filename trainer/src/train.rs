@@ -21,8 +21,27 @@ use crate::sim::tasks::TaskKind;
 use crate::sim::vec_env::VecEnvConfig;
 use crate::sim_env::SimTaskEnv;
 
-/// Hidden widths of the from-scratch MLP policy.
-pub const SCRATCH_WIDTHS: [usize; 3] = [1024, 1024, 512];
+/// Observation fields of the MLP policy (from-scratch baseline and pretraining expert): the
+/// self observation and the translation-invariant task observation (an MLP has no input
+/// normalisation, so world coordinates would grow without bound as the character walks).
+pub const MLP_INPUTS: [&str; 2] = ["self_obs", crate::sim_env::TASK_OBS];
+
+/// The MLP policy for an environment's fields.
+pub fn mlp_policy(
+    spec: &crate::ppo::ObsSpec,
+    widths: &[usize],
+    action_size: usize,
+    log_sigma: f32,
+    seed: u64,
+) -> Result<MlpPolicy> {
+    MlpPolicy::new(spec, &MLP_INPUTS, widths, action_size, log_sigma, seed)
+}
+
+/// The MLP hidden widths a from-scratch training checkpoint records.
+pub fn mlp_widths_of(meta: &checkpoint::CheckpointMeta) -> Result<Vec<usize>> {
+    serde_json::from_value(meta.extra["mlp_widths"].clone())
+        .context("the checkpoint records no `mlp_widths` (not a from-scratch MLP run?)")
+}
 
 /// Arguments of `tasktokens train`.
 #[derive(clap::Args, Clone, Debug)]
@@ -48,6 +67,9 @@ pub struct TrainArgs {
     /// not with `--from-scratch`.
     #[arg(long)]
     pub prompt: bool,
+    /// Hidden widths of the MLP policy of `--from-scratch` (the paper's: 1024,1024,512).
+    #[arg(long, value_delimiter = ',', default_value = "1024,1024,512")]
+    pub mlp_widths: Vec<usize>,
     /// Task encoder hidden widths (the last layer to d_model is added).
     #[arg(long, value_delimiter = ',', default_value = "512,512,512")]
     pub encoder_widths: Vec<usize>,
@@ -222,6 +244,9 @@ pub fn run(args: TrainArgs) -> Result<()> {
         "num_envs": args.num_envs,
         "encoder_widths": args.encoder_widths,
     });
+    if args.from_scratch {
+        extra["mlp_widths"] = serde_json::json!(args.mlp_widths);
+    }
     // Only recorded when on, so that checkpoints of runs without a prompt stay resumable.
     if args.prompt {
         extra["prompt"] = true.into();
@@ -248,10 +273,9 @@ pub fn run(args: TrainArgs) -> Result<()> {
         }
     );
     if args.from_scratch {
-        let policy = MlpPolicy::new(
+        let policy = mlp_policy(
             &spec,
-            &["self_obs", "task_input"],
-            &SCRATCH_WIDTHS,
+            &args.mlp_widths,
             env.action_size(),
             bfm.config.action_log_sigma,
             args.ppo.seed,

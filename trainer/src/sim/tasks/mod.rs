@@ -6,12 +6,14 @@
 //! observation functions once those land (runtime/src/observation/).
 
 mod direction;
+mod goals;
 mod long_jump;
 mod reach;
 mod steering;
 mod strike;
 
 pub use direction::{Direction, DirectionConfig};
+pub use goals::{Goals, GoalsConfig};
 pub use long_jump::{LongJump, LongJumpConfig};
 pub use reach::{Reach, ReachConfig};
 pub use steering::{Steering, SteeringConfig};
@@ -122,6 +124,9 @@ pub enum TaskKind {
     Strike,
     /// Run down a corridor and jump past a line.
     LongJump,
+    /// Follow random stand / walk-and-face goals: the pretraining task of our BFM (not one of
+    /// the paper's five).
+    Goals,
 }
 
 impl TaskKind {
@@ -142,10 +147,12 @@ impl TaskKind {
             TaskKind::Reach => Box::new(Reach::new(ReachConfig::default())),
             TaskKind::Strike => Box::new(Strike::new(StrikeConfig::default())),
             TaskKind::LongJump => Box::new(LongJump::new(LongJumpConfig::default())),
+            TaskKind::Goals => Box::new(Goals::new(GoalsConfig::default())),
         }
     }
 
-    /// Parses a task name (case-insensitive; "long_jump" or "longjump").
+    /// Parses a task name (case-insensitive; "long_jump" or "longjump"; "goals" for the
+    /// pretraining task).
     pub fn parse(name: &str) -> Option<Self> {
         match name
             .to_ascii_lowercase()
@@ -157,6 +164,7 @@ impl TaskKind {
             "reach" => Some(TaskKind::Reach),
             "strike" => Some(TaskKind::Strike),
             "longjump" => Some(TaskKind::LongJump),
+            "goals" => Some(TaskKind::Goals),
             _ => None,
         }
     }
