@@ -3,6 +3,7 @@
 pub mod checkpoint;
 pub mod convert_cmd;
 pub mod eval;
+pub mod export;
 pub mod ppo;
 pub mod sim;
 pub mod sim_env;
