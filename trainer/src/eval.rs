@@ -49,6 +49,10 @@ pub struct EvalArgs {
     /// baseline).
     #[arg(long)]
     pub prompt_only: bool,
+    /// No task encoder and no prompt: the frozen BFM on its own (every optional token masked).
+    /// "ended early %" is then the share of episodes in which the character did not stay up.
+    #[arg(long)]
+    pub empty_prompt: bool,
     /// With `--encoder`: also feed the task's joint-conditioning prompt to the BFM (for encoders
     /// trained with `train --prompt`).
     #[arg(long)]
@@ -219,14 +223,18 @@ fn print_table(parameter: &str, rows: &[SweepRow]) {
 pub fn run(args: EvalArgs) -> Result<()> {
     let Some(task) = TaskKind::parse(&args.task) else {
         bail!(
-            "unknown task `{}` (direction, steering, reach, strike, long_jump)",
+            "unknown task `{}` (direction, steering, reach, strike, long_jump, or goals for pretraining)",
             args.task
         )
     };
-    let chosen =
-        args.encoder.is_some() as u8 + args.prompt_only as u8 + args.mlp_checkpoint.is_some() as u8;
+    let chosen = args.encoder.is_some() as u8
+        + args.prompt_only as u8
+        + args.empty_prompt as u8
+        + args.mlp_checkpoint.is_some() as u8;
     if chosen != 1 {
-        bail!("give exactly one of --encoder PATH, --prompt-only or --mlp-checkpoint PATH");
+        bail!(
+            "give exactly one of --encoder PATH, --prompt-only, --empty-prompt or --mlp-checkpoint PATH"
+        );
     }
     if args.finetune_checkpoint.is_some() && args.encoder.is_none() {
         bail!("--finetune-checkpoint needs the run's --encoder too");

@@ -2,9 +2,11 @@
 
 pub mod checkpoint;
 pub mod convert_cmd;
+pub mod demo;
 pub mod eval;
 pub mod export;
 pub mod ppo;
+pub mod pretrain;
 pub mod sim;
 pub mod sim_env;
 pub mod train;

@@ -21,6 +21,14 @@ enum Command {
     /// Success rate, mean return and episode length of a trained encoder (or a baseline), with
     /// optional friction and gravity sweeps (the paper's Figure 4).
     Eval(Box<tasktokens_trainer::eval::EvalArgs>),
+    /// Pretrain our own BFM: an MLP expert on the Goals task, then DAgger distillation into the
+    /// masked-token transformer.
+    #[command(subcommand)]
+    Pretrain(tasktokens_trainer::pretrain::PretrainCommand),
+    /// Write a recorded rollout as BVH (Y up, centimetres) and/or a PNG of its path.
+    Export(tasktokens_trainer::export::ExportArgs),
+    /// Plot learning curves (mean reward, success) of training logs into one PNG.
+    Plot(tasktokens_trainer::export::PlotArgs),
     /// Convert a ProtoMotions MaskedMimic v1 actor checkpoint (.pt or safetensors dump).
     Convert(tasktokens_trainer::convert_cmd::ConvertArgs),
     /// Simulator throughput (control steps/s per core at N = 1, 16, 64) and PD-tracking figures.
@@ -63,6 +71,9 @@ fn main() -> anyhow::Result<()> {
     match cli.command {
         Command::Train(args) => tasktokens_trainer::train::run(*args)?,
         Command::Eval(args) => tasktokens_trainer::eval::run(*args)?,
+        Command::Pretrain(cmd) => tasktokens_trainer::pretrain::run(cmd)?,
+        Command::Export(args) => tasktokens_trainer::export::run_export(args)?,
+        Command::Plot(args) => tasktokens_trainer::export::run_plot(args)?,
         Command::Convert(args) => tasktokens_trainer::convert_cmd::run(args)?,
         Command::BenchSim {
             steps,

@@ -197,7 +197,7 @@ fn run_loop<P: Policy>(
 pub fn run(args: TrainArgs) -> Result<()> {
     let Some(task) = TaskKind::parse(&args.task) else {
         bail!(
-            "unknown task `{}` (direction, steering, reach, strike, long_jump)",
+            "unknown task `{}` (direction, steering, reach, strike, long_jump, or goals for pretraining)",
             args.task
         )
     };

@@ -75,7 +75,9 @@ impl Adam {
             let Some(g) = grads.get(var.as_tensor()) else {
                 continue;
             };
-            let g = (g * scale)?;
+            // Detached: gradients carry the backward graph, and moments built from them would
+            // chain every step's graph into the next (unbounded memory).
+            let g = (g.detach() * scale)?;
             let m = ((&self.m[i] * self.beta1)? + (&g * (1.0 - self.beta1))?)?;
             let v = ((&self.v[i] * self.beta2)? + (g.sqr()? * (1.0 - self.beta2))?)?;
             let update = ((&m / bc1)? / ((&v / bc2)?.sqrt()? + self.eps)?)?;
@@ -84,5 +86,28 @@ impl Adam {
             self.v[i] = v;
         }
         Ok(norm)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn moments_keep_no_backward_graph() {
+        let w = Var::from_vec(vec![1f32, -2.0, 3.0], 3, &Device::Cpu).unwrap();
+        let mut opt = Adam::new(vec![w.clone()], 0.1).unwrap();
+        for _ in 0..3 {
+            let loss = (w.as_tensor() * w.as_tensor()).unwrap().sum_all().unwrap();
+            opt.step(&loss.backward().unwrap(), 10.0).unwrap();
+        }
+        // A moment that tracked its ops would hold every step's graph alive.
+        assert!(!opt.m[0].track_op() && !opt.v[0].track_op());
+        let after = w.as_tensor().to_vec1::<f32>().unwrap();
+        assert!(
+            after[0] < 1.0 && after[1] > -2.0 && after[2] < 3.0,
+            "{after:?}"
+        );
     }
 }

@@ -31,14 +31,14 @@ pub struct TaskTokensPolicy {
 /// Which observation field feeds which model input: per token group its values field and, where
 /// the environment provides a `{group}_visible` field (`count` values per row, 1 visible / 0
 /// masked), its visibility mask.
-struct BfmFields {
+pub(crate) struct BfmFields {
     self_obs: usize,
     task_input: usize,
     groups: Vec<(TokenKind, usize, Option<usize>)>,
 }
 
 impl BfmFields {
-    fn new(spec: &ObsSpec, bfm: &BfmFile) -> Result<Self> {
+    pub(crate) fn new(spec: &ObsSpec, bfm: &BfmFile) -> Result<Self> {
         let mut groups = Vec::new();
         for t in &bfm.config.tokens {
             let name = match t.kind {
@@ -88,7 +88,7 @@ impl BfmFields {
         })
     }
 
-    fn inputs(
+    pub(crate) fn inputs(
         &self,
         config: &BfmConfig,
         fields: &[Tensor],

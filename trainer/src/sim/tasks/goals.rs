@@ -168,6 +168,10 @@ impl Task for Goals {
 
     fn reset(&mut self, world: &mut World, rng: &mut ChaCha8Rng) {
         reset_character(world, rng);
+        self.begin(world, rng);
+    }
+
+    fn begin(&mut self, world: &mut World, rng: &mut ChaCha8Rng) {
         self.target = DirectionTarget {
             prev_root: pos(&world.body_states()[PELVIS]).truncate(),
             ..Default::default()

@@ -87,6 +87,12 @@ pub trait Task: Send {
     /// Starts an episode: places the character (the world was just reset to the rest pose)
     /// and the scene objects, samples the first targets.
     fn reset(&mut self, world: &mut World, rng: &mut ChaCha8Rng);
+    /// Starts the task on a character already moving in the world (a task switch at run time):
+    /// samples targets and places scene objects relative to where the character is, without
+    /// moving it. Tasks tied to a fixed layout (Long Jump's corridor) reset instead.
+    fn begin(&mut self, world: &mut World, rng: &mut ChaCha8Rng) {
+        self.reset(world, rng);
+    }
     /// After a control step: reward, task termination, success bookkeeping, then resampling of
     /// targets whose time has come.
     fn step(&mut self, world: &World, rng: &mut ChaCha8Rng) -> TaskStep;

@@ -109,6 +109,10 @@ impl Task for Reach {
 
     fn reset(&mut self, world: &mut World, rng: &mut ChaCha8Rng) {
         reset_character(world, rng);
+        self.begin(world, rng);
+    }
+
+    fn begin(&mut self, world: &mut World, rng: &mut ChaCha8Rng) {
         self.sample(world, rng);
         self.success = true;
     }

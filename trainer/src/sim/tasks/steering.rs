@@ -96,6 +96,10 @@ impl Task for Steering {
 
     fn reset(&mut self, world: &mut World, rng: &mut ChaCha8Rng) {
         reset_character(world, rng);
+        self.begin(world, rng);
+    }
+
+    fn begin(&mut self, world: &mut World, rng: &mut ChaCha8Rng) {
         self.target = DirectionTarget::at_episode_start(world, &self.cfg.direction, rng);
         self.sample_facing(rng);
         self.success = true;

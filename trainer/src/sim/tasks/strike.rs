@@ -122,6 +122,10 @@ impl Task for Strike {
 
     fn reset(&mut self, world: &mut World, rng: &mut ChaCha8Rng) {
         reset_character(world, rng);
+        self.begin(world, rng);
+    }
+
+    fn begin(&mut self, world: &mut World, rng: &mut ChaCha8Rng) {
         let root = pos(&world.body_states()[PELVIS]).truncate();
         let d_max = if rng.random::<f32>() < self.cfg.near_probability {
             self.cfg.max_distance[0]

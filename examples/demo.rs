@@ -1,0 +1,44 @@
+//! The first command: one simulated humanoid driven by the bundled models through the runtime,
+//! switching tasks on a schedule (Direction, then Steering, then Reach). Prints the step latency
+//! of the runtime and each segment's outcome, and writes the motion as BVH, a PNG picture of the
+//! path and the raw recording (`tasktokens export` turns recordings into BVH/PNG).
+//!
+//! Run: `cargo run --release --example demo [-- --models models --out demo_out --seconds 10]`
+//!
+//! The models in `models/` were made by the project's own commands (docs/RESULTS.md, "Bundled
+//! models"); how well the character does is whatever those models can do, printed as measured.
+
+use anyhow::{bail, Context, Result};
+use tasktokens_trainer::demo::{run_demo, DemoOptions};
+
+fn options() -> Result<DemoOptions> {
+    let mut o = DemoOptions {
+        models: "models".into(),
+        out: "demo_out".into(),
+        seconds: 10.0,
+        seed: 0,
+    };
+    let mut args = std::env::args().skip(1);
+    while let Some(a) = args.next() {
+        let mut value = || args.next().with_context(|| format!("`{a}` needs a value"));
+        match a.as_str() {
+            "--models" => o.models = value()?.into(),
+            "--out" => o.out = value()?.into(),
+            "--seconds" => o.seconds = value()?.parse().context("--seconds")?,
+            "--seed" => o.seed = value()?.parse().context("--seed")?,
+            "-h" | "--help" => {
+                println!("demo [--models DIR] [--out DIR] [--seconds PER_TASK] [--seed N]");
+                std::process::exit(0);
+            }
+            other => bail!("unknown argument `{other}` (try --help)"),
+        }
+    }
+    Ok(o)
+}
+
+fn main() -> Result<()> {
+    let o = options()?;
+    run_demo(&o, |line| println!("{line}"))
+        .context("(run from the repository root, or pass --models DIR)")?;
+    Ok(())
+}

@@ -1,0 +1,759 @@
+//! `tasktokens pretrain`: our own BFM by the MaskedMimic recipe, at the scale of a CPU.
+//!
+//! 1. `pretrain expert`: PPO of an MLP expert on the Goals task ([`crate::sim::tasks::Goals`]:
+//!    stand still, or walk at a velocity while facing a heading), which sees the goal as a task
+//!    observation. It is `train --from-scratch --task goals` with this recipe's settings.
+//! 2. `pretrain distill`: online distillation (DAgger) of the expert into the masked-token
+//!    transformer ([`BfmConfig::compact_smpl`]). The student sees the goal only through the
+//!    joint-conditioning prompt (target-pose tokens), with tokens masked at random, and is trained
+//!    to reproduce the expert's action means on the states it visits itself (the expert drives a
+//!    decreasing share of the environments during the first iterations). Standing goals carry no
+//!    prompt, so the student learns that an empty prompt means "stand still".
+//!
+//! Outputs of `distill` in `--out`: `bfm.safetensors` (the runtime's BFM format, rewritten
+//! atomically after every iteration, provenance in its metadata), `distill_state.safetensors`
+//! (Adam moments, counters, generator: `--resume` continues from it; the sample buffer is not
+//! kept, so a resumed run first refills it) and `log.jsonl` (one line per iteration).
+
+use std::collections::HashMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use candle_core::{Device, Tensor, Var};
+use clap::Parser;
+use safetensors::tensor::{Dtype, TensorView};
+use safetensors::SafeTensors;
+use serde::{Deserialize, Serialize};
+use tasktokens_runtime::config::{BfmConfig, TokenKind};
+use tasktokens_runtime::format::{scoped, token_prefix, write_atomically, Weight};
+use tasktokens_runtime::model::Bfm;
+use tasktokens_runtime::BfmFile;
+
+use crate::checkpoint;
+use crate::ppo::adam::Adam;
+use crate::ppo::policy::{overwrite, BfmFields};
+use crate::ppo::rng::SplitMix;
+use crate::ppo::{ObsSpec, Policy, VecEnv as _};
+use crate::sim::tasks::TaskKind;
+use crate::sim::vec_env::VecEnvConfig;
+use crate::sim_env::{SimTaskEnv, TARGET_POSE, TARGET_POSE_VISIBLE};
+use crate::train::{mlp_policy, mlp_widths_of, TrainArgs};
+
+/// The two stages of pretraining.
+#[derive(clap::Subcommand, Clone, Debug)]
+pub enum PretrainCommand {
+    /// Stage 1: PPO of the MLP expert on the Goals task.
+    Expert(ExpertArgs),
+    /// Stage 2: DAgger distillation of the expert into the masked-token BFM.
+    Distill(DistillArgs),
+}
+
+/// Arguments of `tasktokens pretrain expert`.
+#[derive(clap::Args, Clone, Debug)]
+pub struct ExpertArgs {
+    /// Output folder (as `train --out`).
+    #[arg(long, default_value = "runs/expert")]
+    pub out: PathBuf,
+    /// PPO updates in all (4096 environment steps each).
+    #[arg(long, default_value_t = 3000)]
+    pub updates: u64,
+    /// Seed.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Continue the run in `--out`.
+    #[arg(long)]
+    pub resume: bool,
+}
+
+impl ExpertArgs {
+    /// The `train` arguments of this recipe: a 256-256 MLP and critic, 128 environments x 32
+    /// steps per update, 4 epochs of 1024-sample minibatches, actor learning rate 3e-5 (the
+    /// expert's fixed sigma of e^-2.9 makes larger steps overshoot: clip fractions above 0.3).
+    pub fn train_args(&self) -> TrainArgs {
+        #[derive(Parser)]
+        struct Wrapper {
+            #[command(flatten)]
+            args: TrainArgs,
+        }
+        let (updates, seed) = (self.updates.to_string(), self.seed.to_string());
+        let out = self.out.to_string_lossy().into_owned();
+        let mut argv = vec![
+            "train",
+            "--from-scratch",
+            "--task",
+            "goals",
+            "--mlp-widths",
+            "256,256",
+            "--critic-widths",
+            "256,256",
+            "--num-envs",
+            "128",
+            "--horizon",
+            "32",
+            "--minibatch",
+            "1024",
+            "--epochs",
+            "4",
+            "--actor-lr",
+            "3e-5",
+            "--critic-lr",
+            "3e-4",
+            "--updates",
+            &updates,
+            "--seed",
+            &seed,
+            "--out",
+            &out,
+        ];
+        if self.resume {
+            argv.push("--resume");
+        }
+        Wrapper::parse_from(argv).args
+    }
+}
+
+/// Arguments of `tasktokens pretrain distill`.
+#[derive(clap::Args, Clone, Debug)]
+pub struct DistillArgs {
+    /// The expert's training checkpoint (`pretrain expert`'s `checkpoint.safetensors`).
+    #[arg(long)]
+    pub expert: PathBuf,
+    /// Output folder: `bfm.safetensors`, `distill_state.safetensors`, `log.jsonl`.
+    #[arg(long, default_value = "runs/bfm")]
+    pub out: PathBuf,
+    /// Distillation iterations in all.
+    #[arg(long, default_value_t = 300)]
+    pub iterations: u64,
+    /// Parallel simulated environments.
+    #[arg(long, default_value_t = 64)]
+    pub num_envs: usize,
+    /// Steps per environment per iteration.
+    #[arg(long, default_value_t = 32)]
+    pub horizon: usize,
+    /// Episode length in control steps.
+    #[arg(long, default_value_t = 1000)]
+    pub episode_steps: usize,
+    /// Samples kept (the newest; DAgger's aggregated data set, bounded).
+    #[arg(long, default_value_t = 32768)]
+    pub buffer: usize,
+    /// Minibatch size.
+    #[arg(long, default_value_t = 512)]
+    pub minibatch: usize,
+    /// Minibatches per iteration, as a multiple of the new samples per iteration.
+    #[arg(long, default_value_t = 1.0)]
+    pub epochs: f64,
+    /// Adam learning rate.
+    #[arg(long, default_value_t = 3e-4)]
+    pub lr: f64,
+    /// Gradient norm clip.
+    #[arg(long, default_value_t = 1.0)]
+    pub max_grad_norm: f64,
+    /// Iterations over which the expert's share of driving falls from 1 to 0 (DAgger's beta).
+    #[arg(long, default_value_t = 20)]
+    pub expert_iterations: u64,
+    /// Probability that each prompt token stays visible (at least one always does).
+    #[arg(long, default_value_t = 0.5)]
+    pub visible_probability: f32,
+    /// Steps per environment of the expert-driven warm-up rollout whose samples set the
+    /// student's normalisation statistics.
+    #[arg(long, default_value_t = 64)]
+    pub stats_steps: usize,
+    /// Seed (student initialisation, environments, masking, noise).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Continue the run in `--out`.
+    #[arg(long)]
+    pub resume: bool,
+}
+
+/// What one distillation iteration measured (a line of `log.jsonl`).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct DistillStats {
+    /// Iteration (1-based).
+    pub iteration: u64,
+    /// Environment steps so far.
+    pub env_steps: u64,
+    /// Share of environments the expert drove.
+    pub beta: f64,
+    /// Mean squared error of the student's action means against the expert's (last minibatch).
+    pub loss: f64,
+    /// Mean reward per step of the student-driven environments (NaN if none).
+    pub student_reward: f64,
+    /// Mean reward per step of the expert-driven environments (NaN if none).
+    pub expert_reward: f64,
+    /// Episodes that ended in this iteration (student-driven environments).
+    pub student_episodes: u64,
+    /// Success rate of those episodes.
+    pub student_success: f64,
+    /// Samples in the buffer.
+    pub buffer: usize,
+    /// Seconds spent in rollouts (simulation, both policies).
+    pub rollout_seconds: f64,
+    /// Seconds spent learning.
+    pub learn_seconds: f64,
+}
+
+/// What `distill_state.safetensors` records besides Adam's moments.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+struct DistillMeta {
+    iterations: u64,
+    env_steps: u64,
+    adam_t: u64,
+    rng_state: String,
+    expert: String,
+    seed: u64,
+}
+
+const STATE_KEY: &str = "tasktokens.distill_state";
+
+/// Samples for the student: every observation field, the expert's action mean.
+struct Buffer {
+    sizes: Vec<usize>,
+    fields: Vec<Vec<f32>>,
+    labels: Vec<f32>,
+    action: usize,
+    capacity: usize,
+    len: usize,
+    next: usize,
+}
+
+impl Buffer {
+    fn new(spec: &ObsSpec, action: usize, capacity: usize) -> Self {
+        let sizes: Vec<usize> = spec.fields.iter().map(|f| f.1).collect();
+        Buffer {
+            fields: sizes.iter().map(|s| vec![0.0; s * capacity]).collect(),
+            sizes,
+            labels: vec![0.0; action * capacity],
+            action,
+            capacity,
+            len: 0,
+            next: 0,
+        }
+    }
+
+    fn push(&mut self, fields: &[Vec<f32>], labels: &[f32]) {
+        let rows = labels.len() / self.action;
+        for r in 0..rows {
+            let k = self.next;
+            for (f, s) in self.sizes.iter().enumerate() {
+                self.fields[f][k * s..(k + 1) * s].copy_from_slice(&fields[f][r * s..(r + 1) * s]);
+            }
+            let a = self.action;
+            self.labels[k * a..(k + 1) * a].copy_from_slice(&labels[r * a..(r + 1) * a]);
+            self.next = (self.next + 1) % self.capacity;
+            self.len = (self.len + 1).min(self.capacity);
+        }
+    }
+
+    /// Tensors of the rows `idx` (one per field) and their labels.
+    fn batch(&self, idx: &[usize]) -> Result<(Vec<Tensor>, Tensor)> {
+        let cpu = &Device::Cpu;
+        let mut out = Vec::with_capacity(self.sizes.len());
+        for (f, &s) in self.sizes.iter().enumerate() {
+            let mut v = Vec::with_capacity(idx.len() * s);
+            for &k in idx {
+                v.extend_from_slice(&self.fields[f][k * s..(k + 1) * s]);
+            }
+            out.push(Tensor::from_vec(v, (idx.len(), s), cpu)?);
+        }
+        let a = self.action;
+        let mut l = Vec::with_capacity(idx.len() * a);
+        for &k in idx {
+            l.extend_from_slice(&self.labels[k * a..(k + 1) * a]);
+        }
+        Ok((out, Tensor::from_vec(l, (idx.len(), a), cpu)?))
+    }
+}
+
+fn tensors(spec: &ObsSpec, obs: &[Vec<f32>]) -> Result<Vec<Tensor>> {
+    let n = obs[0].len() / spec.fields[0].1;
+    spec.fields
+        .iter()
+        .zip(obs)
+        .map(|((_, s), v)| Ok(Tensor::from_vec(v.clone(), (n, *s), &Device::Cpu)?))
+        .collect()
+}
+
+/// Masks prompt tokens at random: each visible token stays visible with probability `p`, and
+/// at least one does (a walking goal must stay observable).
+fn mask_prompt(visible: &mut [f32], count: usize, p: f32, rng: &mut SplitMix) {
+    for row in visible.chunks_mut(count) {
+        let shown: Vec<usize> = (0..count).filter(|&k| row[k] > 0.5).collect();
+        if shown.is_empty() {
+            continue;
+        }
+        let keep = shown[(rng.next_u64() % shown.len() as u64) as usize];
+        for &k in &shown {
+            if k != keep && rng.uniform(0.0, 1.0) >= p {
+                row[k] = 0.0;
+            }
+        }
+    }
+}
+
+/// Mean and variance per column of `rows x size` values, over the rows where `take` holds.
+fn column_stats(values: &[f32], size: usize, take: impl Fn(usize) -> bool) -> (Vec<f32>, Vec<f32>) {
+    let mut sum = vec![0f64; size];
+    let mut sq = vec![0f64; size];
+    let mut n = 0f64;
+    for (r, row) in values.chunks(size).enumerate() {
+        if !take(r) {
+            continue;
+        }
+        n += 1.0;
+        for (j, &x) in row.iter().enumerate() {
+            sum[j] += x as f64;
+            sq[j] += (x as f64) * (x as f64);
+        }
+    }
+    let n = n.max(1.0);
+    let mean: Vec<f32> = sum.iter().map(|s| (s / n) as f32).collect();
+    // Constant features (flat terrain, fixed offsets) keep a unit-scale variance floor so that a
+    // small change at run time is not blown up.
+    let var = sum
+        .iter()
+        .zip(&sq)
+        .map(|(s, q)| ((q / n - (s / n).powi(2)).max(0.0) as f32).max(1e-4))
+        .collect();
+    (mean, var)
+}
+
+/// Sets the student's normalisation statistics from observed samples.
+fn set_statistics(file: &mut BfmFile, spec: &ObsSpec, obs: &[Vec<f32>]) -> Result<()> {
+    let cfg = file.config.clone();
+    let field = |name: &str| spec.index(name).map(|i| (&obs[i], spec.fields[i].1));
+    let mut put = |prefix: &str, (mean, var): (Vec<f32>, Vec<f32>)| {
+        let n = mean.len();
+        file.weights
+            .insert(scoped(prefix, "norm.mean"), Weight::f32(vec![n], mean));
+        file.weights
+            .insert(scoped(prefix, "norm.var"), Weight::f32(vec![n], var));
+    };
+    let (self_obs, s) = field("self_obs").context("no self_obs field")?;
+    put(
+        &token_prefix(TokenKind::State),
+        column_stats(self_obs, s, |_| true),
+    );
+    put("decoder", column_stats(self_obs, s, |_| true));
+    for t in cfg.tokens.iter().filter(|t| t.normalized) {
+        let (values, visible) = match t.kind {
+            TokenKind::State | TokenKind::Task => continue,
+            TokenKind::TargetPose => (field(TARGET_POSE), field(TARGET_POSE_VISIBLE)),
+            k => (field(k.as_str()), None),
+        };
+        let Some((values, _)) = values else { continue };
+        let stats = match visible {
+            Some((v, _)) => column_stats(values, t.input_size, |r| v[r] > 0.5),
+            None => column_stats(values, t.input_size, |_| true),
+        };
+        put(&token_prefix(t.kind), stats);
+    }
+    *file = BfmFile::new(file.config.clone(), file.weights.clone())?;
+    Ok(())
+}
+
+fn save_state(path: &Path, opt: &Adam, meta: &DistillMeta) -> Result<()> {
+    let mut bytes = Vec::new();
+    for (i, (m, v)) in opt.m.iter().zip(&opt.v).enumerate() {
+        for (name, t) in [(format!("m.{i}"), m), (format!("v.{i}"), v)] {
+            let data: Vec<u8> = t
+                .flatten_all()?
+                .to_vec1::<f32>()?
+                .iter()
+                .flat_map(|x| x.to_le_bytes())
+                .collect();
+            bytes.push((name, t.dims().to_vec(), data));
+        }
+    }
+    let views = bytes
+        .iter()
+        .map(|(n, s, b)| Ok((n.clone(), TensorView::new(Dtype::F32, s.clone(), b)?)))
+        .collect::<Result<Vec<_>>>()?;
+    let metadata = HashMap::from([(STATE_KEY.to_string(), serde_json::to_string(meta)?)]);
+    write_atomically(path, &safetensors::serialize(views, Some(metadata))?)
+        .with_context(|| format!("writing {}", path.display()))?;
+    Ok(())
+}
+
+fn load_state(path: &Path, opt: &mut Adam) -> Result<DistillMeta> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let st = SafeTensors::deserialize(&bytes).with_context(|| format!("in {}", path.display()))?;
+    let (_, header) = SafeTensors::read_metadata(&bytes)?;
+    let Some(json) = header.metadata().as_ref().and_then(|m| m.get(STATE_KEY)) else {
+        bail!(
+            "{} is not a distillation state (no `{STATE_KEY}`)",
+            path.display()
+        );
+    };
+    let meta: DistillMeta = serde_json::from_str(json)?;
+    for i in 0..opt.m.len() {
+        for (name, slot) in [
+            (format!("m.{i}"), &mut opt.m[i]),
+            (format!("v.{i}"), &mut opt.v[i]),
+        ] {
+            let view = st
+                .tensor(&name)
+                .with_context(|| format!("{}: missing `{name}`", path.display()))?;
+            if view.shape() != slot.dims() {
+                bail!(
+                    "{}: `{name}` has shape {:?}, the student's variable {:?}",
+                    path.display(),
+                    view.shape(),
+                    slot.dims()
+                );
+            }
+            let v: Vec<f32> = view
+                .data()
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect();
+            *slot = Tensor::from_vec(v, view.shape(), &Device::Cpu)?;
+        }
+    }
+    opt.t = meta.adam_t;
+    Ok(meta)
+}
+
+/// The student: the BFM with every weight trainable, fed by the environment's fields.
+struct Student {
+    bfm: Bfm,
+    fields: BfmFields,
+}
+
+impl Student {
+    fn mean(&self, fields: &[Tensor]) -> Result<Tensor> {
+        let inputs = self.fields.inputs(self.bfm.config(), fields, None)?;
+        Ok(self.bfm.forward(&inputs)?.mu)
+    }
+}
+
+/// Runs `tasktokens pretrain`.
+pub fn run(cmd: PretrainCommand) -> Result<()> {
+    match cmd {
+        PretrainCommand::Expert(a) => crate::train::run(a.train_args()),
+        PretrainCommand::Distill(a) => distill(a),
+    }
+}
+
+/// Stage 2: DAgger distillation of the expert into the masked-token BFM.
+pub fn distill(args: DistillArgs) -> Result<()> {
+    if !(0.0..=1.0).contains(&args.visible_probability) {
+        bail!(
+            "--visible-probability must be in [0, 1], got {}",
+            args.visible_probability
+        );
+    }
+    if args.minibatch == 0 || args.buffer < args.minibatch {
+        bail!(
+            "--buffer ({}) must hold at least one --minibatch ({}) of samples",
+            args.buffer,
+            args.minibatch
+        );
+    }
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    let bfm_path = args.out.join("bfm.safetensors");
+    let state_path = args.out.join("distill_state.safetensors");
+    let expert_meta = checkpoint::read_meta(&args.expert)
+        .with_context(|| format!("--expert {}", args.expert.display()))?;
+    if expert_meta.extra["task"] != "goals" || expert_meta.extra["mode"] != "from-scratch" {
+        bail!(
+            "--expert {} is not a `pretrain expert` checkpoint (it records {})",
+            args.expert.display(),
+            expert_meta.extra
+        );
+    }
+    let config = BfmConfig::compact_smpl();
+    let resumed = if args.resume {
+        let meta = read_state_meta(&state_path)?;
+        if meta.iterations >= args.iterations {
+            println!(
+                "{} already holds {} iterations (--iterations {}): nothing to do",
+                state_path.display(),
+                meta.iterations,
+                args.iterations
+            );
+            return Ok(());
+        }
+        Some(meta)
+    } else {
+        None
+    };
+    let env_seed = args.seed.wrapping_add(
+        resumed
+            .as_ref()
+            .map_or(0, |m| m.iterations.wrapping_mul(0x9E37_79B9_7F4A_7C15)),
+    );
+    let env_cfg = VecEnvConfig {
+        num_envs: args.num_envs,
+        task: TaskKind::Goals,
+        seed: env_seed,
+        max_episode_steps: args.episode_steps,
+        ..VecEnvConfig::default()
+    };
+    let mut env = SimTaskEnv::new(env_cfg, &config)?.with_prompt(true)?;
+    let spec = env.obs_spec();
+    let action = env.action_size();
+    let visible_field = spec.index(TARGET_POSE_VISIBLE).expect("prompt on");
+    let prompt_count = spec.fields[visible_field].1;
+    let expert = mlp_policy(
+        &spec,
+        &mlp_widths_of(&expert_meta)?,
+        action,
+        config.action_log_sigma,
+        0,
+    )?;
+    checkpoint::load_actor(&expert.trainable(), &args.expert)?;
+    let sigma = config.action_log_sigma.exp();
+    let mut rng = SplitMix::new(args.seed ^ 0xD1B5_4A32_D192_ED03);
+    let n = args.num_envs;
+
+    // The student's file: resumed, or fresh with statistics from an expert-driven warm-up.
+    let mut file = if resumed.is_some() {
+        let f = BfmFile::load(&bfm_path)?;
+        if f.config != config {
+            bail!(
+                "{} has another configuration than this recipe's",
+                bfm_path.display()
+            );
+        }
+        f
+    } else {
+        let mut f = BfmFile::random(config.clone(), args.seed)?;
+        let mut warm: Vec<Vec<f32>> = vec![Vec::new(); spec.fields.len()];
+        for _ in 0..args.stats_steps {
+            let obs = env.observe()?;
+            let mu = expert.mean(&tensors(&spec, &obs)?)?;
+            let mut a: Vec<f32> = mu.flatten_all()?.to_vec1()?;
+            for x in &mut a {
+                *x += sigma * rng.normal();
+            }
+            for (w, o) in warm.iter_mut().zip(obs) {
+                w.extend(o);
+            }
+            env.step(&a)?;
+        }
+        set_statistics(&mut f, &spec, &warm)?;
+        f
+    };
+    let student = Student {
+        bfm: Bfm::new(&file, &Device::Cpu, true)?,
+        fields: BfmFields::new(&spec, &file)?,
+    };
+    let vars: Vec<Var> = student.bfm.vars().iter().map(|(_, v)| v.clone()).collect();
+    let mut opt = Adam::new(vars, args.lr)?;
+    let (mut iterations, mut env_steps) = (0u64, 0u64);
+    if let Some(_m) = &resumed {
+        let m = load_state(&state_path, &mut opt)?;
+        if m.expert != args.expert.display().to_string() || m.seed != args.seed {
+            println!(
+                "note: the run was started with --expert {} --seed {}; continuing with this command's",
+                m.expert, m.seed
+            );
+        }
+        iterations = m.iterations;
+        env_steps = m.env_steps;
+        rng.state = m.rng_state.parse().context("generator state")?;
+        println!(
+            "resumed from {} at iteration {iterations} ({env_steps} env steps); the sample buffer restarts empty",
+            state_path.display()
+        );
+    }
+    let trainable: usize = student.bfm.vars().iter().map(|(_, v)| v.elem_count()).sum();
+    println!(
+        "distilling {} into a compact BFM ({trainable} parameters), {n} envs x {} steps per iteration",
+        args.expert.display(),
+        args.horizon
+    );
+
+    let log_path = args.out.join("log.jsonl");
+    let mut log = std::fs::OpenOptions::new()
+        .create(true)
+        .write(true)
+        .append(args.resume)
+        .truncate(!args.resume)
+        .open(&log_path)
+        .with_context(|| format!("opening {}", log_path.display()))?;
+    let mut buffer = Buffer::new(&spec, action, args.buffer);
+    let command = std::env::args().collect::<Vec<_>>().join(" ");
+    while iterations < args.iterations {
+        let beta = if args.expert_iterations == 0 {
+            0.0
+        } else {
+            (1.0 - iterations as f64 / args.expert_iterations as f64).max(0.0)
+        };
+        let expert_driven = |i: usize| ((i as f64 + 0.5) / n as f64) < beta;
+        let t0 = Instant::now();
+        let mut stats = DistillStats {
+            iteration: iterations + 1,
+            beta,
+            ..Default::default()
+        };
+        let (mut rs, mut ns, mut re, mut ne, mut succ) = (0f64, 0u64, 0f64, 0u64, 0u64);
+        for _ in 0..args.horizon {
+            let mut obs = env.observe()?;
+            mask_prompt(
+                &mut obs[visible_field],
+                prompt_count,
+                args.visible_probability,
+                &mut rng,
+            );
+            let fields = tensors(&spec, &obs)?;
+            let labels: Vec<f32> = expert.mean(&fields)?.flatten_all()?.to_vec1()?;
+            let own: Vec<f32> = student.mean(&fields)?.detach().flatten_all()?.to_vec1()?;
+            let mut a = vec![0f32; n * action];
+            for i in 0..n {
+                let src = if expert_driven(i) { &labels } else { &own };
+                for j in 0..action {
+                    a[i * action + j] = src[i * action + j] + sigma * rng.normal();
+                }
+            }
+            buffer.push(&obs, &labels);
+            let out = env.step(&a)?;
+            for i in 0..n {
+                if expert_driven(i) {
+                    re += out.rewards[i] as f64;
+                    ne += 1;
+                } else {
+                    rs += out.rewards[i] as f64;
+                    ns += 1;
+                    if out.dones[i] {
+                        stats.student_episodes += 1;
+                        succ += out.successes[i] as u64;
+                    }
+                }
+            }
+        }
+        env_steps += (n * args.horizon) as u64;
+        stats.rollout_seconds = t0.elapsed().as_secs_f64();
+        let t1 = Instant::now();
+        let batches = ((n * args.horizon) as f64 * args.epochs / args.minibatch as f64)
+            .ceil()
+            .max(1.0) as usize;
+        for _ in 0..batches {
+            let idx: Vec<usize> = (0..args.minibatch)
+                .map(|_| (rng.next_u64() % buffer.len as u64) as usize)
+                .collect();
+            let (fields, labels) = buffer.batch(&idx)?;
+            let loss = (student.mean(&fields)? - labels)?.sqr()?.mean_all()?;
+            stats.loss = loss.to_scalar::<f32>()? as f64;
+            let grads = loss.backward()?;
+            opt.step(&grads, args.max_grad_norm)?;
+        }
+        stats.learn_seconds = t1.elapsed().as_secs_f64();
+        iterations += 1;
+        stats.env_steps = env_steps;
+        stats.buffer = buffer.len;
+        stats.student_reward = if ns > 0 { rs / ns as f64 } else { f64::NAN };
+        stats.expert_reward = if ne > 0 { re / ne as f64 } else { f64::NAN };
+        stats.student_success = if stats.student_episodes > 0 {
+            succ as f64 / stats.student_episodes as f64
+        } else {
+            f64::NAN
+        };
+
+        overwrite(&mut file.weights, student.bfm.vars())?;
+        let mut out = BfmFile::new(config.clone(), file.weights.clone())?;
+        out.extra_metadata = provenance(&command, &args, iterations, env_steps);
+        out.save(&bfm_path)?;
+        let meta = DistillMeta {
+            iterations,
+            env_steps,
+            adam_t: opt.t,
+            rng_state: rng.state.to_string(),
+            expert: args.expert.display().to_string(),
+            seed: args.seed,
+        };
+        save_state(&state_path, &opt, &meta)?;
+        writeln!(log, "{}", serde_json::to_string(&stats)?)?;
+        println!(
+            "iter {:4}  steps {:8}  beta {:.2}  loss {:.5}  reward student {:.3} expert {:.3}  episodes {:3}  success {:.2}  rollout {:.1}s learn {:.1}s",
+            stats.iteration,
+            env_steps,
+            beta,
+            stats.loss,
+            stats.student_reward,
+            stats.expert_reward,
+            stats.student_episodes,
+            stats.student_success,
+            stats.rollout_seconds,
+            stats.learn_seconds
+        );
+    }
+    Ok(())
+}
+
+fn read_state_meta(path: &Path) -> Result<DistillMeta> {
+    let bytes =
+        std::fs::read(path).with_context(|| format!("--resume needs {}", path.display()))?;
+    let (_, header) = SafeTensors::read_metadata(&bytes)?;
+    let Some(json) = header.metadata().as_ref().and_then(|m| m.get(STATE_KEY)) else {
+        bail!(
+            "{} is not a distillation state (no `{STATE_KEY}`)",
+            path.display()
+        );
+    };
+    Ok(serde_json::from_str(json)?)
+}
+
+/// The provenance recorded in the distilled BFM's metadata.
+fn provenance(
+    command: &str,
+    args: &DistillArgs,
+    iterations: u64,
+    env_steps: u64,
+) -> HashMap<String, String> {
+    HashMap::from([
+        ("tasktokens.provenance.command".into(), command.to_string()),
+        (
+            "tasktokens.provenance.recipe".into(),
+            "pretrain distill (DAgger of a Goals expert)".into(),
+        ),
+        (
+            "tasktokens.provenance.expert".into(),
+            args.expert.display().to_string(),
+        ),
+        ("tasktokens.provenance.seed".into(), args.seed.to_string()),
+        (
+            "tasktokens.provenance.iterations".into(),
+            iterations.to_string(),
+        ),
+        (
+            "tasktokens.provenance.env_steps".into(),
+            env_steps.to_string(),
+        ),
+    ])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn masking_keeps_one_visible_token_and_leaves_empty_prompts_empty() {
+        let mut rng = SplitMix::new(7);
+        let mut v = vec![1.0, 1.0, 1.0, 0.0, /* */ 0.0, 0.0, 0.0, 0.0];
+        for _ in 0..200 {
+            let mut w = v.clone();
+            mask_prompt(&mut w, 4, 0.0, &mut rng);
+            assert_eq!(w[..4].iter().sum::<f32>(), 1.0, "{w:?}");
+            assert_eq!(w[3], 0.0);
+            assert!(w[4..].iter().all(|x| *x == 0.0));
+        }
+        mask_prompt(&mut v, 4, 1.0, &mut rng);
+        assert_eq!(v, vec![1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+    }
+
+    #[test]
+    fn column_statistics_skip_rows_and_floor_the_variance() {
+        let values = [1.0, 5.0, 3.0, 5.0, 100.0, 0.0];
+        let (m, v) = column_stats(&values, 2, |r| r < 2);
+        assert_eq!(m, vec![2.0, 5.0]);
+        assert!(
+            (v[0] - 1.0).abs() < 1e-6 && (v[1] - 1e-4).abs() < 1e-9,
+            "{v:?}"
+        );
+    }
+}
