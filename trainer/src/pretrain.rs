@@ -179,14 +179,14 @@ pub struct DistillStats {
     pub beta: f64,
     /// Mean squared error of the student's action means against the expert's (last minibatch).
     pub loss: f64,
-    /// Mean reward per step of the student-driven environments (NaN if none).
-    pub student_reward: f64,
-    /// Mean reward per step of the expert-driven environments (NaN if none).
-    pub expert_reward: f64,
+    /// Mean reward per step of the student-driven environments (none if the expert drove all).
+    pub student_reward: Option<f64>,
+    /// Mean reward per step of the expert-driven environments (none if the student drove all).
+    pub expert_reward: Option<f64>,
     /// Episodes that ended in this iteration (student-driven environments).
     pub student_episodes: u64,
-    /// Success rate of those episodes.
-    pub student_success: f64,
+    /// Success rate of those episodes (none if no episode ended).
+    pub student_success: Option<f64>,
     /// Samples in the buffer.
     pub buffer: usize,
     /// Seconds spent in rollouts (simulation, both policies).
@@ -646,13 +646,10 @@ pub fn distill(args: DistillArgs) -> Result<()> {
         iterations += 1;
         stats.env_steps = env_steps;
         stats.buffer = buffer.len;
-        stats.student_reward = if ns > 0 { rs / ns as f64 } else { f64::NAN };
-        stats.expert_reward = if ne > 0 { re / ne as f64 } else { f64::NAN };
-        stats.student_success = if stats.student_episodes > 0 {
-            succ as f64 / stats.student_episodes as f64
-        } else {
-            f64::NAN
-        };
+        stats.student_reward = (ns > 0).then(|| rs / ns as f64);
+        stats.expert_reward = (ne > 0).then(|| re / ne as f64);
+        stats.student_success =
+            (stats.student_episodes > 0).then(|| succ as f64 / stats.student_episodes as f64);
 
         overwrite(&mut file.weights, student.bfm.vars())?;
         let mut out = BfmFile::new(config.clone(), file.weights.clone())?;
@@ -674,10 +671,10 @@ pub fn distill(args: DistillArgs) -> Result<()> {
             env_steps,
             beta,
             stats.loss,
-            stats.student_reward,
-            stats.expert_reward,
+            stats.student_reward.unwrap_or(f64::NAN),
+            stats.expert_reward.unwrap_or(f64::NAN),
             stats.student_episodes,
-            stats.student_success,
+            stats.student_success.unwrap_or(f64::NAN),
             stats.rollout_seconds,
             stats.learn_seconds
         );

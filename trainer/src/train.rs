@@ -1,6 +1,7 @@
 //! The `train` command: PPO of a task encoder through the frozen BFM on a simulator task (or the
 //! fine-tune and from-scratch baselines), with a JSON-lines log and the encoder saved after every
-//! update in the runtime's task-encoder format, plus a training checkpoint
+//! update in the runtime's task-encoder format, a learning-curve PNG (`curve.png`) at the end,
+//! plus a training checkpoint
 //! (`checkpoint.safetensors`, see [`crate::checkpoint`]) from which `--resume` continues.
 //!
 //! On resume the optimiser, critic, normalisers, generator and counts continue exactly; the
@@ -182,6 +183,14 @@ fn run_loop<P: Policy>(
             s.explained_variance
         );
     }
+    drop(log);
+    let curve = args.out.join("curve.png");
+    let named = crate::export::NamedLog {
+        name: args.task.clone(),
+        path: log_path.clone(),
+    };
+    crate::export::learning_curve_png(&[named], &curve)?;
+    println!("learning curve: {}", curve.display());
     let total = start.elapsed().as_secs_f64();
     println!(
         "done: {} updates, {} env steps ({} this session in {total:.1} s); rollout (simulation + policy forward) {sim_s:.1} s, learning {learn_s:.1} s ({:.0}% of wall time)",

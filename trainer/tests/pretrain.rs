@@ -1,0 +1,132 @@
+//! The pretraining pipeline end to end at toy size: an expert checkpoint from `pretrain expert`'s
+//! PPO, then `pretrain distill` into a BFM file the runtime loads, killed and resumed.
+
+use std::path::Path;
+
+use clap::Parser;
+use tasktokens_runtime::controller::Controller;
+use tasktokens_runtime::BfmFile;
+use tasktokens_trainer::pretrain::{distill, DistillArgs, DistillStats};
+use tasktokens_trainer::train::{self, TrainArgs};
+
+#[derive(Parser)]
+struct TrainCli {
+    #[command(flatten)]
+    args: TrainArgs,
+}
+
+#[derive(Parser)]
+struct DistillCli {
+    #[command(flatten)]
+    args: DistillArgs,
+}
+
+fn log_lines(dir: &Path) -> Vec<DistillStats> {
+    std::fs::read_to_string(dir.join("log.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+#[test]
+fn distill_writes_a_loadable_bfm_and_resumes() {
+    let root = std::env::temp_dir().join(format!("tasktokens-pretrain-{}", std::process::id()));
+    let expert = root.join("expert");
+    let out = root.join("bfm");
+    let e = expert.to_string_lossy().to_string();
+    train::run(
+        TrainCli::parse_from([
+            "t",
+            "--from-scratch",
+            "--task",
+            "goals",
+            "--mlp-widths",
+            "32",
+            "--critic-widths",
+            "32",
+            "--num-envs",
+            "4",
+            "--horizon",
+            "8",
+            "--minibatch",
+            "16",
+            "--epochs",
+            "1",
+            "--updates",
+            "1",
+            "--out",
+            &e,
+        ])
+        .args,
+    )
+    .unwrap();
+    let ckpt = expert.join("checkpoint.safetensors");
+    let c = ckpt.to_string_lossy().to_string();
+    let o = out.to_string_lossy().to_string();
+    let args = |iterations: &str, resume: bool| {
+        let mut v = vec![
+            "d",
+            "--expert",
+            &c,
+            "--out",
+            &o,
+            "--iterations",
+            iterations,
+            "--num-envs",
+            "4",
+            "--horizon",
+            "4",
+            "--minibatch",
+            "8",
+            "--buffer",
+            "64",
+            "--stats-steps",
+            "4",
+            "--expert-iterations",
+            "1",
+        ];
+        if resume {
+            v.push("--resume");
+        }
+        DistillCli::parse_from(v).args
+    };
+    distill(args("2", false)).unwrap();
+    assert_eq!(log_lines(&out).len(), 2);
+    let first = BfmFile::load(out.join("bfm.safetensors")).unwrap();
+    distill(args("3", true)).unwrap();
+    let log = log_lines(&out);
+    assert_eq!(
+        log.iter().map(|s| s.iteration).collect::<Vec<_>>(),
+        vec![1, 2, 3]
+    );
+    assert_eq!(log[2].env_steps, 3 * 4 * 4);
+    assert_eq!(log[0].beta, 1.0);
+    assert_eq!(log[2].beta, 0.0);
+    let bfm = BfmFile::load(out.join("bfm.safetensors")).unwrap();
+    assert_ne!(
+        bfm.content_hash(),
+        first.content_hash(),
+        "the resumed iteration trained"
+    );
+    assert_eq!(
+        bfm.extra_metadata
+            .get("tasktokens.provenance.iterations")
+            .map(String::as_str),
+        Some("3")
+    );
+    // The student's statistics came from data, not the identity initialisation.
+    let var = bfm.weights.values("tokens.state.norm.var").unwrap();
+    assert!(var.iter().any(|v| (v - 1.0).abs() > 1e-3));
+    // The runtime (and so the C ABI) runs it.
+    Controller::new(bfm).unwrap();
+
+    // A run that is already complete does nothing; a non-expert checkpoint is refused.
+    distill(args("3", true)).unwrap();
+    assert_eq!(log_lines(&out).len(), 3);
+    let mut bad = args("1", false);
+    bad.expert = out.join("distill_state.safetensors");
+    let err = format!("{:#}", distill(bad).unwrap_err());
+    assert!(err.contains("--expert"), "{err}");
+    std::fs::remove_dir_all(root).ok();
+}
