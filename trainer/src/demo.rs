@@ -116,7 +116,7 @@ fn load_models(models: &Path) -> Result<(Controller, Vec<tasktokens_runtime::con
 
 /// Runs the schedule and writes the motion; `progress` receives one line per event.
 pub fn run_demo(o: &DemoOptions, mut progress: impl FnMut(&str)) -> Result<DemoReport> {
-    if !(o.seconds > 0.0) {
+    if o.seconds.is_nan() || o.seconds <= 0.0 {
         anyhow::bail!("seconds per task must be positive, got {}", o.seconds);
     }
     let (mut ctl, task_ids) = load_models(&o.models)?;
