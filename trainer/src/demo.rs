@@ -14,7 +14,7 @@ use tasktokens_runtime::controller::{CharacterInput, Controller};
 use tasktokens_runtime::{BfmFile, TaskEncoderFile};
 
 use crate::export::{trajectory_png, write_bvh, Recording};
-use crate::sim::tasks::{Reach, ReachConfig, Task, TaskKind};
+use crate::sim::tasks::{heading_of, rot, Reach, ReachConfig, Task, TaskKind};
 use crate::sim::{CharacterModel, SimConfig, World};
 
 /// The schedule: encoder file stem (`{models}/{stem}.safetensors`) and task, in order.
@@ -166,8 +166,9 @@ pub fn run_demo(o: &DemoOptions, mut progress: impl FnMut(&str)) -> Result<DemoR
             if world.has_fallen() {
                 // Stand the character up where it fell and carry on with the same task.
                 falls += 1;
-                let p = world.body_states()[0].position;
-                world.reset([p[0], p[1]], 0.0);
+                let pelvis = &world.body_states()[0];
+                let (p, yaw) = (pelvis.position, heading_of(rot(pelvis)));
+                world.reset([p[0], p[1]], yaw);
                 ctl.reset_character(id, world.body_states())?;
                 active.task().begin(&mut world, &mut rng);
             }
