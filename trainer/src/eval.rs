@@ -49,6 +49,9 @@ pub struct EvalArgs {
     /// baseline).
     #[arg(long)]
     pub prompt_only: bool,
+    /// A text embedding for the text token (see `train --text-embedding`).
+    #[arg(long)]
+    pub text_embedding: Option<PathBuf>,
     /// No task encoder and no prompt: the frozen BFM on its own (every optional token masked).
     /// "ended early %" is then the share of episodes in which the character did not stay up.
     #[arg(long)]
@@ -126,6 +129,8 @@ pub struct EvalOptions {
     pub sim: SimConfig,
     /// Observe the task's joint-conditioning prompt (`target_pose` fields).
     pub prompt: bool,
+    /// A text embedding for the text token (see `train --text-embedding`).
+    pub text: Option<Vec<f32>>,
 }
 
 fn env_config(o: &EvalOptions, n: usize, round: u64) -> VecEnvConfig {
@@ -140,7 +145,12 @@ fn env_config(o: &EvalOptions, n: usize, round: u64) -> VecEnvConfig {
 
 /// The observation layout the simulator gives `config`'s model on `task` (with the prompt fields
 /// when `prompt`).
-pub fn obs_spec(task: TaskKind, config: &BfmConfig, prompt: bool) -> Result<(ObsSpec, usize)> {
+pub fn obs_spec(
+    task: TaskKind,
+    config: &BfmConfig,
+    prompt: bool,
+    text: Option<Vec<f32>>,
+) -> Result<(ObsSpec, usize)> {
     let env = SimTaskEnv::new(
         VecEnvConfig {
             num_envs: 1,
@@ -149,7 +159,8 @@ pub fn obs_spec(task: TaskKind, config: &BfmConfig, prompt: bool) -> Result<(Obs
         },
         config,
     )?
-    .with_prompt(prompt)?;
+    .with_prompt(prompt)?
+    .with_text(text)?;
     Ok((env.obs_spec(), env.action_size()))
 }
 
@@ -163,7 +174,9 @@ pub fn evaluate(policy: &dyn Policy, config: &BfmConfig, o: &EvalOptions) -> Res
     let mut round = 0u64;
     while count < o.episodes {
         let n = o.num_envs.min(o.episodes - count);
-        let mut env = SimTaskEnv::new(env_config(o, n, round), config)?.with_prompt(o.prompt)?;
+        let mut env = SimTaskEnv::new(env_config(o, n, round), config)?
+            .with_prompt(o.prompt)?
+            .with_text(o.text.clone())?;
         let spec = env.obs_spec();
         let mut recorded = vec![false; n];
         let mut left = n;
@@ -253,7 +266,11 @@ pub fn run(args: EvalArgs) -> Result<()> {
         bail!("--prompt goes with --encoder (--prompt-only always feeds the prompt)");
     }
     let prompt = args.prompt || args.prompt_only;
-    let (spec, action_size) = obs_spec(task, &bfm.config, prompt)?;
+    let text = match &args.text_embedding {
+        Some(p) => Some(crate::sim_env::read_text_embedding(p)?),
+        None => None,
+    };
+    let (spec, action_size) = obs_spec(task, &bfm.config, prompt, text.clone())?;
     let policy: Box<dyn Policy> = if let Some(p) = &args.encoder {
         let enc = TaskEncoderFile::load(p)
             .with_context(|| format!("loading the task encoder {}", p.display()))?;
@@ -317,6 +334,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         seed: args.seed,
         sim,
         prompt,
+        text: text.clone(),
     };
     println!(
         "task {} ({} episodes of {} steps, seed {}, deterministic actions{})",
@@ -529,7 +547,7 @@ mod tests {
     #[test]
     fn evaluation_is_seeded() {
         let bfm = BfmFile::random(BfmConfig::compact_smpl(), 1).unwrap();
-        let (spec, _) = obs_spec(TaskKind::Direction, &bfm.config, true).unwrap();
+        let (spec, _) = obs_spec(TaskKind::Direction, &bfm.config, true, None).unwrap();
         let policy = FrozenBfmPolicy::new(&bfm, &spec).unwrap();
         let o = EvalOptions {
             task: TaskKind::Direction,
@@ -539,6 +557,7 @@ mod tests {
             seed: 4,
             sim: SimConfig::default(),
             prompt: true,
+            text: None,
         };
         let a = evaluate(&policy, &bfm.config, &o).unwrap();
         let b = evaluate(&policy, &bfm.config, &o).unwrap();

@@ -21,6 +21,24 @@ use crate::sim::vec_env::{VecEnv, VecEnvConfig};
 
 /// Name of the target-pose observation field (the BFM's token group name).
 pub const TARGET_POSE: &str = "target_pose";
+/// Name of the text-token field (the BFM's text input size per environment).
+pub const TEXT: &str = "text";
+/// Name of the text-token visibility field (1 value per environment: 1.0 when the task's
+/// current prompt has a text, else 0.0).
+pub const TEXT_VISIBLE: &str = "text_visible";
+/// Reads a text embedding (e.g. a CLIP embedding of a task's text prompt) from a JSON file
+/// holding one array of numbers.
+pub fn read_text_embedding(path: &std::path::Path) -> Result<Vec<f32>> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| anyhow::anyhow!("reading the text embedding {}: {e}", path.display()))?;
+    serde_json::from_str(&text).map_err(|e| {
+        anyhow::anyhow!(
+            "{}: expected a JSON array of numbers (the text embedding): {e}",
+            path.display()
+        )
+    })
+}
+
 /// Name of the task observation field (the task encoder input without the world Pelvis and
 /// Head coordinates: translation invariant, for policies that see no normalisation).
 pub const TASK_OBS: &str = "task_obs";
@@ -104,6 +122,7 @@ pub struct SimTaskEnv {
     bodies: usize,
     task: TaskKind,
     prompt: Option<PromptFields>,
+    text: Option<Vec<f32>>,
 }
 
 impl SimTaskEnv {
@@ -131,6 +150,7 @@ impl SimTaskEnv {
         Ok(SimTaskEnv {
             task,
             prompt: None,
+            text: None,
             terrain: config.token(TokenKind::Terrain).map_or(0, |t| t.input_size),
             env,
             config: config.clone(),
@@ -164,6 +184,30 @@ impl SimTaskEnv {
         } else {
             None
         };
+        Ok(self)
+    }
+
+    /// Also observes the text token (`on` with an embedding of the BFM's text input size, e.g.
+    /// a CLIP embedding of the task's text prompt, Strike's "a person performs a kick"): the
+    /// token is visible while the task's current prompt has a text. Fails when the BFM has no
+    /// text token or the embedding has another size.
+    pub fn with_text(mut self, embedding: Option<Vec<f32>>) -> Result<Self> {
+        if let Some(e) = &embedding {
+            let Some(t) = self.config.token(TokenKind::Text) else {
+                bail!("the BFM has no `text` token group, so it cannot take a text embedding");
+            };
+            if e.len() != t.input_size {
+                bail!(
+                    "the text embedding has {} values but the BFM's text token takes {}",
+                    e.len(),
+                    t.input_size
+                );
+            }
+            if e.iter().any(|v| !v.is_finite()) {
+                bail!("the text embedding has non-finite values");
+            }
+        }
+        self.text = embedding;
         Ok(self)
     }
 
@@ -232,6 +276,10 @@ impl PpoVecEnv for SimTaskEnv {
             fields.push((TARGET_POSE.into(), p.count * p.size));
             fields.push((TARGET_POSE_VISIBLE.into(), p.count));
         }
+        if let Some(e) = &self.text {
+            fields.push((TEXT.into(), e.len()));
+            fields.push((TEXT_VISIBLE.into(), 1));
+        }
         fields.push((TASK_OBS.into(), self.env.obs_size()));
         fields.push(("task_input".into(), self.env.encoder_input_size()));
         ObsSpec {
@@ -294,6 +342,17 @@ impl PpoVecEnv for SimTaskEnv {
         if self.prompt.is_some() {
             out.push(target_pose);
             out.push(target_visible);
+        }
+        if let Some(e) = &self.text {
+            let mut values = Vec::with_capacity(n * e.len());
+            let mut visible = Vec::with_capacity(n);
+            for i in 0..n {
+                let on = self.env.prompt(i).is_some_and(|p| p.text.is_some());
+                visible.push(if on { 1.0 } else { 0.0 });
+                values.extend_from_slice(e);
+            }
+            out.push(values);
+            out.push(visible);
         }
         let (obs, input) = (self.env.obs_size(), self.env.encoder_input_size());
         let inputs = self.env.encoder_inputs();
@@ -385,5 +444,40 @@ mod tests {
             text: None,
         };
         assert!(pose_targets(&config, TaskKind::Reach, &bad, 11).is_err());
+    }
+
+    #[test]
+    fn text_embedding_is_observed_while_the_prompt_has_a_text_and_checked() {
+        let config = BfmConfig::compact_smpl();
+        let cfg = || VecEnvConfig {
+            num_envs: 3,
+            task: TaskKind::Strike,
+            ..VecEnvConfig::default()
+        };
+        let size = config.token(TokenKind::Text).unwrap().input_size;
+        let mut env = SimTaskEnv::new(cfg(), &config)
+            .unwrap()
+            .with_text(Some(vec![0.25; size]))
+            .unwrap();
+        let spec = env.obs_spec();
+        let obs = env.observe().unwrap();
+        let t = spec.index(TEXT).unwrap();
+        let v = spec.index(TEXT_VISIBLE).unwrap();
+        assert_eq!(obs[t].len(), 3 * size);
+        assert!(obs[t].iter().all(|x| *x == 0.25));
+        for (i, vis) in obs[v].iter().enumerate() {
+            let has_text = env.env.prompt(i).is_some_and(|p| p.text.is_some());
+            assert_eq!(*vis, if has_text { 1.0 } else { 0.0 });
+        }
+        let e = SimTaskEnv::new(cfg(), &config)
+            .unwrap()
+            .with_text(Some(vec![0.0; 3]))
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(
+            e.contains("3 values") && e.contains(&size.to_string()),
+            "{e}"
+        );
     }
 }

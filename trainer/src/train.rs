@@ -68,6 +68,11 @@ pub struct TrainArgs {
     /// not with `--from-scratch`.
     #[arg(long)]
     pub prompt: bool,
+    /// A text embedding (JSON array of the BFM's text input size, e.g. a CLIP embedding of the
+    /// task's text prompt) fed as the text token while the task's prompt has a text (Strike near
+    /// the box). Not with `--from-scratch`.
+    #[arg(long)]
+    pub text_embedding: Option<PathBuf>,
     /// Hidden widths of the MLP policy of `--from-scratch` (the paper's: 1024,1024,512).
     #[arg(long, value_delimiter = ',', default_value = "1024,1024,512")]
     pub mlp_widths: Vec<usize>,
@@ -253,6 +258,9 @@ pub fn run(args: TrainArgs) -> Result<()> {
         "num_envs": args.num_envs,
         "encoder_widths": args.encoder_widths,
     });
+    if let Some(p) = &args.text_embedding {
+        extra["text_embedding"] = p.display().to_string().into();
+    }
     if args.from_scratch {
         extra["mlp_widths"] = serde_json::json!(args.mlp_widths);
     }
@@ -267,7 +275,19 @@ pub fn run(args: TrainArgs) -> Result<()> {
         max_episode_steps: args.episode_steps,
         ..VecEnvConfig::default()
     };
-    let mut env = SimTaskEnv::new(env_cfg, &bfm.config)?.with_prompt(args.prompt)?;
+    let text = match &args.text_embedding {
+        Some(p) if args.from_scratch => {
+            bail!(
+                "--text-embedding {} feeds the BFM's text token; the from-scratch MLP has no BFM",
+                p.display()
+            )
+        }
+        Some(p) => Some(crate::sim_env::read_text_embedding(p)?),
+        None => None,
+    };
+    let mut env = SimTaskEnv::new(env_cfg, &bfm.config)?
+        .with_prompt(args.prompt)?
+        .with_text(text)?;
     let spec = env.obs_spec();
     let input = spec.fields[spec.index("task_input").expect("always provided")].1;
     println!(
