@@ -17,7 +17,7 @@ $TT pretrain expert --out "$RUNS/expert" --updates 563 --seed 1 "${resume[@]}"
 # 2. DAgger distillation into the compact masked-token BFM.
 resume=(); [ -f "$RUNS/bfm/distill_state.safetensors" ] && resume=(--resume)
 $TT pretrain distill --expert "$RUNS/expert/checkpoint.safetensors" --out "$RUNS/bfm" \
-  --iterations "${DISTILL_ITERATIONS:-300}" --num-envs 64 --horizon 32 --minibatch 256 --epochs 1.0 \
+  --iterations "${DISTILL_ITERATIONS:-399}" --num-envs 64 --horizon 32 --minibatch 256 --epochs 1.0 \
   --seed 0 "${resume[@]}"
 cp "$RUNS/bfm/bfm.safetensors" models/bfm.safetensors
 
@@ -25,7 +25,7 @@ cp "$RUNS/bfm/bfm.safetensors" models/bfm.safetensors
 for task in direction steering reach strike long_jump; do
   resume=(); [ -f "$RUNS/tt-$task/checkpoint.safetensors" ] && resume=(--resume)
   $TT train --bfm models/bfm.safetensors --task "$task" --num-envs 32 --horizon 32 \
-    --minibatch 512 --epochs 2 --updates "${TT_UPDATES:-20}" --encoder-widths 256,256 --seed 0 \
+    --minibatch 512 --epochs 2 --updates "${TT_UPDATES:-50}" --encoder-widths 256,256 --actor-lr 1e-3 --seed 0 \
     --out "$RUNS/tt-$task" "${resume[@]}"
   cp "$RUNS/tt-$task/encoder.safetensors" "models/$task.safetensors"
 done
