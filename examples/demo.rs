@@ -5,8 +5,8 @@
 //!
 //! Run: `cargo run --release --example demo [-- --models models --out demo_out --seconds 10]`
 //!
-//! The models in `models/` were made by the project's own commands (docs/RESULTS.md, "Bundled
-//! models"); how well the character does is whatever those models can do, printed as measured.
+//! The models in `models/` were made by the project's own commands (docs/RESULTS.md, "Our own
+//! BFM"); how well the character does is whatever those models can do, printed as measured.
 
 use anyhow::{bail, Context, Result};
 use tasktokens_trainer::demo::{run_demo, DemoOptions};
