@@ -569,13 +569,7 @@ pub fn distill(args: DistillArgs) -> Result<()> {
     );
 
     let log_path = args.out.join("log.jsonl");
-    let mut log = std::fs::OpenOptions::new()
-        .create(true)
-        .write(true)
-        .append(args.resume)
-        .truncate(!args.resume)
-        .open(&log_path)
-        .with_context(|| format!("opening {}", log_path.display()))?;
+    let mut log = crate::train::open_log(&log_path, args.resume)?;
     let mut buffer = Buffer::new(&spec, action, args.buffer);
     let command = std::env::args().collect::<Vec<_>>().join(" ");
     while iterations < args.iterations {

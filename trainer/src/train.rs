@@ -119,6 +119,17 @@ fn truncate_log(path: &std::path::Path, updates: u64) -> Result<()> {
     Ok(())
 }
 
+/// Opens a run's JSON-lines log: appended to when resuming, else started afresh.
+pub fn open_log(path: &std::path::Path, resume: bool) -> Result<std::fs::File> {
+    std::fs::OpenOptions::new()
+        .create(true)
+        .write(true)
+        .append(resume)
+        .truncate(!resume)
+        .open(path)
+        .with_context(|| format!("opening {}", path.display()))
+}
+
 /// Path of the training checkpoint in an output folder.
 pub fn checkpoint_path(out: &std::path::Path) -> PathBuf {
     out.join("checkpoint.safetensors")
@@ -158,13 +169,7 @@ fn run_loop<P: Policy>(
     if args.resume {
         truncate_log(&log_path, ppo.updates)?;
     }
-    let mut log = std::fs::OpenOptions::new()
-        .create(true)
-        .write(true)
-        .append(args.resume)
-        .truncate(!args.resume)
-        .open(&log_path)
-        .with_context(|| format!("opening {}", log_path.display()))?;
+    let mut log = open_log(&log_path, args.resume)?;
     let start = Instant::now();
     let first_steps = ppo.env_steps;
     let (mut sim_s, mut learn_s) = (0.0, 0.0);

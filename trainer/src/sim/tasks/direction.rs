@@ -137,6 +137,16 @@ impl DirectionTarget {
         v
     }
 
+    /// Steering's observation layout (also Goals'): [`Self::observe`], then the world heading
+    /// `facing` in the character's heading frame (2).
+    pub fn observe_facing(&self, world: &World, facing: f32, out: &mut [f32]) {
+        self.observe(world, &mut out[..3]);
+        let h = heading_of(rot(&world.body_states()[PELVIS]));
+        let f = to_heading(h, dir2(facing).extend(0.0));
+        out[3] = f.x;
+        out[4] = f.y;
+    }
+
     pub fn observe(&self, world: &World, out: &mut [f32]) {
         let h = heading_of(rot(&world.body_states()[PELVIS]));
         let d = to_heading(h, dir2(self.angle).extend(0.0));

@@ -13,8 +13,8 @@ use rapier3d::glamx::{Vec2, Vec3};
 
 use super::direction::{reset_character, DirectionTarget};
 use super::{
-    dir2, heading_of, pos, rot, to_heading, wrap, yaw_quat, Prompt, PromptTarget, Task, TaskStep,
-    CONTROL_DT, PELVIS,
+    dir2, heading_of, pos, rot, wrap, yaw_quat, Prompt, PromptTarget, Task, TaskStep, CONTROL_DT,
+    PELVIS,
 };
 use crate::sim::world::World;
 
@@ -204,11 +204,7 @@ impl Task for Goals {
     /// Walking direction in the heading frame (2), speed, facing in the heading frame (2): the
     /// layout of Steering's observation.
     fn observe(&self, world: &World, out: &mut [f32]) {
-        self.target.observe(world, &mut out[..3]);
-        let h = heading_of(rot(&world.body_states()[PELVIS]));
-        let f = to_heading(h, dir2(self.facing).extend(0.0));
-        out[3] = f.x;
-        out[4] = f.y;
+        self.target.observe_facing(world, self.facing, out);
     }
 
     fn success(&self) -> bool {
