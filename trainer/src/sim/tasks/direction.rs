@@ -198,11 +198,6 @@ impl Task for Direction {
         3
     }
 
-    fn reset(&mut self, world: &mut World, rng: &mut ChaCha8Rng) {
-        reset_character(world, rng);
-        self.begin(world, rng);
-    }
-
     fn begin(&mut self, world: &mut World, rng: &mut ChaCha8Rng) {
         self.target = DirectionTarget::at_episode_start(world, &self.cfg, rng);
         self.success = true;

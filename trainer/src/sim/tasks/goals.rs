@@ -11,7 +11,7 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rapier3d::glamx::{Vec2, Vec3};
 
-use super::direction::{reset_character, DirectionTarget};
+use super::direction::DirectionTarget;
 use super::{
     dir2, heading_of, pos, rot, wrap, yaw_quat, Prompt, PromptTarget, Task, TaskStep, CONTROL_DT,
     PELVIS,
@@ -164,11 +164,6 @@ impl Task for Goals {
 
     fn obs_size(&self) -> usize {
         5
-    }
-
-    fn reset(&mut self, world: &mut World, rng: &mut ChaCha8Rng) {
-        reset_character(world, rng);
-        self.begin(world, rng);
     }
 
     fn begin(&mut self, world: &mut World, rng: &mut ChaCha8Rng) {

@@ -123,6 +123,10 @@ impl Task for LongJump {
         self.failed = false;
     }
 
+    fn begin(&mut self, world: &mut World, rng: &mut ChaCha8Rng) {
+        self.reset(world, rng);
+    }
+
     fn step(&mut self, world: &World, _rng: &mut ChaCha8Rng) -> TaskStep {
         let states = world.body_states();
         let root = pos(&states[PELVIS]);

@@ -85,14 +85,16 @@ pub trait Task: Send {
         Vec::new()
     }
     /// Starts an episode: places the character (the world was just reset to the rest pose)
-    /// and the scene objects, samples the first targets.
-    fn reset(&mut self, world: &mut World, rng: &mut ChaCha8Rng);
+    /// and the scene objects, samples the first targets. By default the character stands at the
+    /// origin with a random yaw and the task [`Task::begin`]s there.
+    fn reset(&mut self, world: &mut World, rng: &mut ChaCha8Rng) {
+        direction::reset_character(world, rng);
+        self.begin(world, rng);
+    }
     /// Starts the task on a character already moving in the world (a task switch at run time):
     /// samples targets and places scene objects relative to where the character is, without
     /// moving it. Tasks tied to a fixed layout (Long Jump's corridor) reset instead.
-    fn begin(&mut self, world: &mut World, rng: &mut ChaCha8Rng) {
-        self.reset(world, rng);
-    }
+    fn begin(&mut self, world: &mut World, rng: &mut ChaCha8Rng);
     /// After a control step: reward, task termination, success bookkeeping, then resampling of
     /// targets whose time has come.
     fn step(&mut self, world: &World, rng: &mut ChaCha8Rng) -> TaskStep;

@@ -4,7 +4,6 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rapier3d::glamx::Vec3;
 
-use super::direction::reset_character;
 use super::{
     heading_of, pos, rot, to_heading, Prompt, PromptTarget, Task, TaskStep, CONTROL_DT, PELVIS,
     R_HAND,
@@ -105,11 +104,6 @@ impl Task for Reach {
 
     fn obs_size(&self) -> usize {
         3
-    }
-
-    fn reset(&mut self, world: &mut World, rng: &mut ChaCha8Rng) {
-        reset_character(world, rng);
-        self.begin(world, rng);
     }
 
     fn begin(&mut self, world: &mut World, rng: &mut ChaCha8Rng) {

@@ -4,7 +4,7 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rapier3d::glamx::{Quat, Vec2, Vec3};
 
-use super::direction::{reset_character, DirectionConfig, DirectionTarget};
+use super::direction::{DirectionConfig, DirectionTarget};
 use super::{
     dir2, heading_of, pos, rot, yaw_quat, Prompt, PromptTarget, Task, TaskStep, CONTROL_DT, PELVIS,
 };
@@ -91,11 +91,6 @@ impl Task for Steering {
 
     fn obs_size(&self) -> usize {
         5
-    }
-
-    fn reset(&mut self, world: &mut World, rng: &mut ChaCha8Rng) {
-        reset_character(world, rng);
-        self.begin(world, rng);
     }
 
     fn begin(&mut self, world: &mut World, rng: &mut ChaCha8Rng) {

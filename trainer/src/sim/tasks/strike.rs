@@ -4,7 +4,6 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rapier3d::glamx::{Vec2, Vec3};
 
-use super::direction::reset_character;
 use super::{
     dir2, heading_of, pos, rot, tan_norm, to_heading, yaw_quat, Prompt, PromptTarget, Task,
     TaskStep, CONTROL_DT, HEAD, PELVIS,
@@ -118,11 +117,6 @@ impl Task for Strike {
             half_extents: [s[0] / 2.0, s[1] / 2.0, s[2] / 2.0],
             density: self.cfg.box_density,
         }]
-    }
-
-    fn reset(&mut self, world: &mut World, rng: &mut ChaCha8Rng) {
-        reset_character(world, rng);
-        self.begin(world, rng);
     }
 
     fn begin(&mut self, world: &mut World, rng: &mut ChaCha8Rng) {
