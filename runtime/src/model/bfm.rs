@@ -45,6 +45,21 @@ impl BfmInputs {
     }
 }
 
+/// The inputs of the transformer and the decoder that do not depend on the transformer: what
+/// [`Bfm::context`] computes, e.g. once per batch for a hand-written pass over the trunk.
+#[derive(Clone, Debug)]
+pub struct BfmContext {
+    /// Embedded tokens `[B, T, d_model]`, the state token first.
+    pub tokens: Tensor,
+    /// Additive attention bias `[B, T]` (0 visible, -inf masked), `None` when nothing is masked.
+    pub bias: Option<Tensor>,
+    /// Decoder inputs before the latent embedding `[B, n]` (normalised self observation, then
+    /// the terrain where the decoder reads it).
+    pub decoder_input: Tensor,
+    /// Row of the task token in `tokens`, where one is given.
+    pub task_row: Option<usize>,
+}
+
 /// What the model outputs for a batch.
 #[derive(Clone, Debug)]
 pub struct BfmOutput {
@@ -131,6 +146,22 @@ impl Bfm {
 
     /// Runs the model on a batch.
     pub fn forward(&self, inputs: &BfmInputs) -> Result<BfmOutput> {
+        let ctx = self.context(inputs)?;
+        let h = self.trunk.forward(&ctx.tokens, ctx.bias.as_ref())?;
+        let latent = self.prior.forward(&h.narrow(1, 0, 1)?.squeeze(1)?)?;
+        let le = self.latent_embed.forward(&latent)?;
+        let mut mu = self
+            .decoder
+            .forward(&Tensor::cat(&[ctx.decoder_input, le], D::Minus1)?)?;
+        if self.config.output_activation == OutputActivation::Tanh {
+            mu = mu.tanh()?;
+        }
+        Ok(BfmOutput { mu, latent })
+    }
+
+    /// The part of the forward pass before the transformer: the embedded tokens, their visibility
+    /// bias and the decoder's inputs other than the latent embedding (checks every input's shape).
+    pub fn context(&self, inputs: &BfmInputs) -> Result<BfmContext> {
         let c = &self.config;
         let s = &inputs.self_obs;
         let (b, s_size) = s.dims2().map_err(|_| {
@@ -165,6 +196,7 @@ impl Bfm {
         let mut biases = Vec::new();
         let mut any_mask = false;
         let mut terrain = None;
+        let (mut rows, mut task_row) = (0, None);
         for (spec, enc) in c.tokens.iter().zip(&self.encoders) {
             let name = spec.kind.as_str();
             let (x, visible) = if spec.kind == TokenKind::State {
@@ -222,6 +254,10 @@ impl Bfm {
                 }
                 None => Tensor::zeros((b, spec.count), DType::F32, s.device())?,
             };
+            if spec.kind == TokenKind::Task {
+                task_row = Some(rows);
+            }
+            rows += spec.count;
             tokens.push(token);
             biases.push(bias);
         }
@@ -231,20 +267,18 @@ impl Bfm {
         } else {
             None
         };
-        let h = self.trunk.forward(&seq, bias.as_ref())?;
-        let latent = self.prior.forward(&h.narrow(1, 0, 1)?.squeeze(1)?)?;
         let mut dec_in = vec![self.decoder_norm.forward(s)?];
         if c.decoder_uses_terrain {
             if let Some(t) = terrain {
                 dec_in.push(t);
             }
         }
-        dec_in.push(self.latent_embed.forward(&latent)?);
-        let mut mu = self.decoder.forward(&Tensor::cat(&dec_in, D::Minus1)?)?;
-        if c.output_activation == OutputActivation::Tanh {
-            mu = mu.tanh()?;
-        }
-        Ok(BfmOutput { mu, latent })
+        Ok(BfmContext {
+            tokens: seq,
+            bias,
+            decoder_input: Tensor::cat(&dec_in, D::Minus1)?,
+            task_row,
+        })
     }
 
     /// Log-density of `action` under `Normal(mu, exp(action_log_sigma))`, summed over the action

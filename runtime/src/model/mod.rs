@@ -5,4 +5,4 @@ pub mod bfm;
 pub mod layers;
 pub mod transformer;
 
-pub use bfm::{gaussian_log_prob, Bfm, BfmInputs, BfmOutput, GroupInput, TaskEncoder};
+pub use bfm::{gaussian_log_prob, Bfm, BfmContext, BfmInputs, BfmOutput, GroupInput, TaskEncoder};

@@ -8,6 +8,7 @@ pub mod policy;
 pub mod rng;
 #[cfg(test)]
 mod tests;
+pub mod token_grad;
 
 pub use algorithm::{Critic, Ppo, PpoConfig, UpdateStats};
 pub use env::{ObsSpec, StepOutcome, VecEnv};
