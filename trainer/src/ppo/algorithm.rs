@@ -12,6 +12,7 @@ use super::env::{ObsSpec, VecEnv};
 use super::normalizer::RunningMeanStd;
 use super::policy::{mlp_forward, Policy};
 use super::rng::SplitMix;
+use super::token_grad::Prepared;
 
 /// Every PPO setting (PPO.md), with the public values noted; the defaults are CPU-sized.
 #[derive(clap::Args, Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -152,6 +153,9 @@ struct Rollout {
     last_values: Vec<f32>,
     episodes: usize,
     successes: usize,
+    /// The policy's constant part of every step (where it has a hand-written pass), reused by
+    /// the learning phase.
+    prepared: Vec<Prepared>,
 }
 
 /// A PPO learner for one policy.
@@ -258,16 +262,22 @@ impl<P: Policy> Ppo<P> {
             last_values: Vec::new(),
             episodes: 0,
             successes: 0,
+            prepared: Vec::new(),
         };
         for _ in 0..horizon {
             let obs = env.observe()?;
             let ci = self.critic_input(&obs, n);
             self.critic_norm.update(&ci);
-            let mu: Vec<f32> = self
-                .policy
-                .mean(&self.field_tensors(&obs, n)?)?
-                .flatten_all()?
-                .to_vec1()?;
+            let fields = self.field_tensors(&obs, n)?;
+            let mu = match self.policy.prepare(&fields)? {
+                Some(p) => {
+                    let rows: Vec<u32> = (0..n as u32).collect();
+                    let (mu, _) = self.policy.detached_mean(&p, &rows, &fields)?;
+                    r.prepared.push(p);
+                    mu
+                }
+                None => self.policy.mean_values(&fields)?,
+            };
             let actions: Vec<f32> = mu.iter().map(|m| m + sigma * self.rng.normal()).collect();
             let lp: Vec<f32> = gaussian_log_prob(
                 &Tensor::from_slice(&mu, (n, a), &Device::Cpu)?,
@@ -302,16 +312,17 @@ impl<P: Policy> Ppo<P> {
     /// Collects one rollout from `env` and updates the policy and critic on it.
     pub fn iteration(&mut self, env: &mut dyn VecEnv) -> Result<UpdateStats> {
         let t0 = std::time::Instant::now();
-        let r = self.collect(env)?;
+        let mut r = self.collect(env)?;
         let rollout_seconds = t0.elapsed().as_secs_f64();
         let t1 = std::time::Instant::now();
-        let mut stats = self.learn(&r, env.num_envs())?;
+        let prepared = std::mem::take(&mut r.prepared);
+        let mut stats = self.learn(&r, prepared, env.num_envs())?;
         stats.rollout_seconds = rollout_seconds;
         stats.learn_seconds = t1.elapsed().as_secs_f64();
         Ok(stats)
     }
 
-    fn learn(&mut self, r: &Rollout, n: usize) -> Result<UpdateStats> {
+    fn learn(&mut self, r: &Rollout, prepared: Vec<Prepared>, n: usize) -> Result<UpdateStats> {
         let cfg = self.config.clone();
         let rows = r.rewards.len();
         let horizon = rows / n;
@@ -352,6 +363,11 @@ impl<P: Policy> Ppo<P> {
         let old_v_t = Tensor::from_slice(&old_v_n, rows, &dev)?;
         let ci_t = Tensor::from_slice(&ci, (rows, self.spec.critic_size()), &dev)?;
 
+        let prepared = if prepared.len() == horizon {
+            Some(Prepared::concat(prepared)?)
+        } else {
+            self.policy.prepare(&fields)?
+        };
         let mb = cfg.minibatch.clamp(1, rows);
         let (mut pl, mut vl, mut bl, mut kl, mut cf, mut gn, mut count) =
             (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
@@ -368,7 +384,16 @@ impl<P: Policy> Ppo<P> {
                     .iter()
                     .map(pick)
                     .collect::<candle_core::Result<_>>()?;
-                let mu = self.policy.mean(&f)?;
+                // The frozen model's hand-written pass where the policy has one: the means enter
+                // candle's graph as a leaf whose gradient the policy carries on by hand.
+                let (mu, detached) = match &prepared {
+                    Some(p) => {
+                        let (values, tape) = self.policy.detached_mean(p, chunk, &f)?;
+                        let leaf = Var::from_vec(values, (chunk.len(), a), &dev)?;
+                        (leaf.as_tensor().clone(), Some((leaf, tape)))
+                    }
+                    None => (self.policy.mean(&f)?, None),
+                };
                 let lp = gaussian_log_prob(&mu, &pick(&actions)?, self.policy.log_sigma())?;
                 let log_ratio = (&lp - pick(&old_lp)?)?;
                 let ratio = log_ratio.exp()?;
@@ -383,7 +408,15 @@ impl<P: Policy> Ppo<P> {
                     .sum(D::Minus1)?
                     .mean_all()?;
                 let actor_loss = (&policy_loss + (&bounds * cfg.bounds_coef)?)?;
-                let grads = actor_loss.backward()?;
+                let mut grads = actor_loss.backward()?;
+                if let Some((leaf, tape)) = detached {
+                    let g = grads.get(&leaf).ok_or_else(|| {
+                        anyhow::anyhow!("the actor loss does not reach the means")
+                    })?;
+                    grads = self
+                        .policy
+                        .detached_gradients(tape, &g.flatten_all()?.to_vec1()?)?;
+                }
                 gn += self.actor_opt.step(&grads, cfg.max_grad_norm)?;
 
                 let v = self.critic.forward(&pick(&ci_t)?)?;

@@ -3,13 +3,15 @@
 //! action distribution is a fixed-sigma Gaussian around them.
 
 use anyhow::{bail, Result};
-use candle_core::{Device, Tensor, Var};
+use candle_core::backprop::GradStore;
+use candle_core::{DType, Device, Tensor, Var};
 use tasktokens_runtime::config::{BfmConfig, TokenKind};
 use tasktokens_runtime::format::{Weight, Weights};
 use tasktokens_runtime::model::{Bfm, BfmInputs, TaskEncoder};
 use tasktokens_runtime::{BfmFile, TaskEncoderFile};
 
 use super::env::ObsSpec;
+use super::token_grad::{self, Prepared, TokenGradModel};
 
 /// A differentiable policy.
 pub trait Policy {
@@ -19,6 +21,42 @@ pub trait Policy {
     fn log_sigma(&self) -> f32;
     /// The variables PPO updates.
     fn trainable(&self) -> Vec<Var>;
+
+    /// Action means `[rows * action_size]` as values (rollouts need no gradient).
+    fn mean_values(&self, fields: &[Tensor]) -> Result<Vec<f32>> {
+        Ok(self.mean(fields)?.flatten_all()?.to_vec1()?)
+    }
+
+    /// The part of a batch (`fields` of every row) that stays constant while PPO learns from it,
+    /// for [`Policy::detached_mean`]; `None` where the policy has no hand-written backward pass
+    /// (PPO then differentiates [`Policy::mean`] with candle's autograd).
+    fn prepare(&self, _fields: &[Tensor]) -> Result<Option<Prepared>> {
+        Ok(None)
+    }
+
+    /// Action means of the samples `rows` of `prepared` (`fields` holds those rows), computed
+    /// outside candle's graph, and what [`Policy::detached_gradients`] needs.
+    fn detached_mean(
+        &self,
+        _prepared: &Prepared,
+        _rows: &[u32],
+        _fields: &[Tensor],
+    ) -> Result<(Vec<f32>, DetachedTape)> {
+        bail!("this policy has no hand-written backward pass")
+    }
+
+    /// Gradients of the trainable variables from a loss's gradient `grad_mu` with respect to
+    /// the means of [`Policy::detached_mean`].
+    fn detached_gradients(&self, _tape: DetachedTape, _grad_mu: &[f32]) -> Result<GradStore> {
+        bail!("this policy has no hand-written backward pass")
+    }
+}
+
+/// The forward state of a minibatch under [`Policy::detached_mean`]: the frozen model's tape and
+/// the encoder's task tokens, still in candle's graph.
+pub struct DetachedTape {
+    tape: token_grad::Tape,
+    token: Tensor,
 }
 
 /// The paper's method: a frozen BFM and a trainable task encoder.
@@ -26,6 +64,8 @@ pub struct TaskTokensPolicy {
     bfm: Bfm,
     encoder: TaskEncoder,
     fields: BfmFields,
+    /// The hand-written pass over the frozen model (`None` when fine-tuning).
+    frozen: Option<TokenGradModel>,
 }
 
 /// Which observation field feeds which model input: per token group its values field and, where
@@ -88,6 +128,23 @@ impl BfmFields {
         })
     }
 
+    /// Length of the token sequence these fields make with a task token, and the task row.
+    pub(crate) fn sequence(&self, config: &BfmConfig) -> (usize, usize) {
+        let (mut rows, mut task_row) = (0, 0);
+        for t in &config.tokens {
+            match t.kind {
+                TokenKind::State => rows += t.count,
+                TokenKind::Task => {
+                    task_row = rows;
+                    rows += t.count;
+                }
+                k if self.groups.iter().any(|(g, _, _)| *g == k) => rows += t.count,
+                _ => {}
+            }
+        }
+        (rows, task_row)
+    }
+
     pub(crate) fn inputs(
         &self,
         config: &BfmConfig,
@@ -130,10 +187,17 @@ impl TaskTokensPolicy {
                 encoder.config.input_size
             );
         }
+        let frozen = if finetune {
+            None
+        } else {
+            let (tokens, task_row) = fields.sequence(&bfm_file.config);
+            Some(TokenGradModel::new(bfm_file, tokens, task_row)?)
+        };
         Ok(TaskTokensPolicy {
             bfm: Bfm::new(bfm_file, &Device::Cpu, finetune)?,
             encoder: TaskEncoder::new(encoder, &Device::Cpu, true)?,
             fields,
+            frozen,
         })
     }
 
@@ -180,6 +244,55 @@ impl Policy for TaskTokensPolicy {
             .chain(self.bfm.vars())
             .map(|(_, v)| v.clone())
             .collect()
+    }
+
+    fn mean_values(&self, fields: &[Tensor]) -> Result<Vec<f32>> {
+        match self.prepare(fields)? {
+            Some(p) => {
+                let rows: Vec<u32> = (0..p.rows() as u32).collect();
+                Ok(self.detached_mean(&p, &rows, fields)?.0)
+            }
+            None => Ok(self.mean(fields)?.flatten_all()?.to_vec1()?),
+        }
+    }
+
+    fn prepare(&self, fields: &[Tensor]) -> Result<Option<Prepared>> {
+        let Some(frozen) = &self.frozen else {
+            return Ok(None);
+        };
+        let rows = fields[self.fields.self_obs].dim(0)?;
+        let placeholder = Tensor::zeros((rows, 1, frozen.token_size()), DType::F32, &Device::Cpu)?;
+        let inputs = self
+            .fields
+            .inputs(self.bfm.config(), fields, Some(placeholder))?;
+        Ok(Some(frozen.prepare(&self.bfm.context(&inputs)?)?))
+    }
+
+    fn detached_mean(
+        &self,
+        prepared: &Prepared,
+        rows: &[u32],
+        fields: &[Tensor],
+    ) -> Result<(Vec<f32>, DetachedTape)> {
+        let Some(frozen) = &self.frozen else {
+            bail!("a fine-tuned BFM has no hand-written backward pass");
+        };
+        let token = self
+            .encoder
+            .forward(&fields[self.fields.task_input])?
+            .squeeze(1)?;
+        let (mu, tape) = frozen.forward(prepared, rows, &token_grad::values(&token)?)?;
+        Ok((mu, DetachedTape { tape, token }))
+    }
+
+    fn detached_gradients(&self, tape: DetachedTape, grad_mu: &[f32]) -> Result<GradStore> {
+        let Some(frozen) = &self.frozen else {
+            bail!("a fine-tuned BFM has no hand-written backward pass");
+        };
+        let g = frozen.backward(&tape.tape, grad_mu)?;
+        let g = Tensor::from_vec(g, tape.token.shape(), &Device::Cpu)?;
+        // d/dθ sum(token(θ) * g) = (d token / d θ)^T g: the encoder's share of the chain rule.
+        Ok((&tape.token * g)?.sum_all()?.backward()?)
     }
 }
 

@@ -431,3 +431,84 @@ fn task_tokens_checkpoint_restores_the_encoder() {
         bytes
     );
 }
+
+/// Task Tokens through candle's autograd only (the policy's hand-written pass hidden).
+struct AutogradOnly(TaskTokensPolicy);
+
+impl Policy for AutogradOnly {
+    fn mean(&self, fields: &[Tensor]) -> Result<Tensor> {
+        self.0.mean(fields)
+    }
+    fn log_sigma(&self) -> f32 {
+        self.0.log_sigma()
+    }
+    fn trainable(&self) -> Vec<candle_core::Var> {
+        self.0.trainable()
+    }
+}
+
+#[test]
+fn hand_written_learning_takes_the_same_updates_as_autograd() {
+    let (bfm, enc) = small_bfm();
+    let config = PpoConfig {
+        horizon: 4,
+        minibatch: 24,
+        epochs: 2,
+        critic_widths: vec![32],
+        actor_lr: 1e-3,
+        ..PpoConfig::default()
+    };
+    let run = |hand: bool| -> Vec<Vec<f32>> {
+        let mut env = BfmShapedEnv {
+            rng: SplitMix::new(5),
+            n: 16,
+        };
+        let spec = env.obs_spec();
+        let policy = TaskTokensPolicy::new(&bfm, &enc, &spec, false).unwrap();
+        let weights = |p: &dyn Policy| -> Vec<Vec<f32>> {
+            p.trainable()
+                .iter()
+                .map(|v| v.flatten_all().unwrap().to_vec1().unwrap())
+                .collect()
+        };
+        if hand {
+            let mut ppo = Ppo::new(policy, spec, config.clone()).unwrap();
+            for _ in 0..3 {
+                ppo.iteration(&mut env).unwrap();
+            }
+            weights(&ppo.policy)
+        } else {
+            let mut ppo = Ppo::new(AutogradOnly(policy), spec, config.clone()).unwrap();
+            for _ in 0..3 {
+                ppo.iteration(&mut env).unwrap();
+            }
+            weights(&ppo.policy)
+        }
+    };
+    let (before, hand, auto) = {
+        let spec = BfmShapedEnv {
+            rng: SplitMix::new(5),
+            n: 16,
+        }
+        .obs_spec();
+        let p = TaskTokensPolicy::new(&bfm, &enc, &spec, false).unwrap();
+        let before: Vec<Vec<f32>> = p
+            .trainable()
+            .iter()
+            .map(|v| v.flatten_all().unwrap().to_vec1().unwrap())
+            .collect();
+        (before, run(true), run(false))
+    };
+    let (mut moved, mut diff) = (0f32, 0f32);
+    for ((b, h), a) in before.iter().zip(&hand).zip(&auto) {
+        for ((b, h), a) in b.iter().zip(h).zip(a) {
+            moved = moved.max((a - b).abs());
+            diff = diff.max((h - a).abs());
+        }
+    }
+    assert!(moved > 1e-4, "the encoder barely moved ({moved})");
+    assert!(
+        diff < 1e-3 * moved,
+        "hand-written and autograd updates differ by {diff} (the encoder moved {moved})"
+    );
+}

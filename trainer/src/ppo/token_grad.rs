@@ -360,6 +360,36 @@ pub struct Prepared {
 }
 
 impl Prepared {
+    /// The samples of `parts` in order (e.g. a rollout's steps), all from one model.
+    pub fn concat(parts: Vec<Prepared>) -> Result<Prepared> {
+        let rows: usize = parts.iter().map(|p| p.rows).sum();
+        let mut it = parts.into_iter();
+        let Some(mut all) = it.next() else {
+            bail!("no prepared batches to concatenate");
+        };
+        let scale = |n: usize| n / all.rows.max(1) * rows;
+        all.tokens.reserve(scale(all.tokens.len()));
+        all.bias.reserve(scale(all.bias.len()));
+        all.qkv0.reserve(scale(all.qkv0.len()));
+        all.decoder0.reserve(scale(all.decoder0.len()));
+        let per_row = |p: &Prepared| {
+            let r = p.rows.max(1);
+            [p.tokens.len() / r, p.qkv0.len() / r, p.decoder0.len() / r]
+        };
+        let shape = per_row(&all);
+        for p in it {
+            if per_row(&p) != shape && p.rows > 0 {
+                bail!("prepared batches of different models");
+            }
+            all.rows += p.rows;
+            all.tokens.extend(p.tokens);
+            all.bias.extend(p.bias);
+            all.qkv0.extend(p.qkv0);
+            all.decoder0.extend(p.decoder0);
+        }
+        Ok(all)
+    }
+
     /// Number of samples.
     pub fn rows(&self) -> usize {
         self.rows
@@ -389,7 +419,7 @@ impl TokenGradModel {
         let c: &BfmConfig = &file.config;
         let w = &file.weights;
         let t = &c.transformer;
-        if t.layers == 0 || t.d_model % t.heads != 0 {
+        if t.layers == 0 || !t.d_model.is_multiple_of(t.heads) {
             bail!(
                 "unsupported transformer: {} layers, {} heads",
                 t.layers,
@@ -828,8 +858,24 @@ impl TokenGradModel {
     }
 }
 
+/// Dot product with eight independent accumulators (a plain f32 sum is not vectorised: its
+/// order is fixed).
 fn dot(a: &[f32], b: &[f32]) -> f32 {
-    a.iter().zip(b).map(|(x, y)| x * y).sum()
+    let n = a.len().min(b.len());
+    let mut acc = [0f32; 8];
+    let (ac, bc) = (a[..n].chunks_exact(8), b[..n].chunks_exact(8));
+    let tail: f32 = ac
+        .remainder()
+        .iter()
+        .zip(bc.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in ac.zip(bc) {
+        for k in 0..8 {
+            acc[k] += x[k] * y[k];
+        }
+    }
+    acc.iter().sum::<f32>() + tail
 }
 
 fn axpy(alpha: f32, x: &[f32], y: &mut [f32]) {
