@@ -60,6 +60,10 @@ pub struct TrainArgs {
     /// Train every BFM weight too (the fine-tune baseline).
     #[arg(long)]
     pub finetune: bool,
+    /// Differentiate through the frozen BFM with candle's autograd instead of the hand-written
+    /// pass (the reference the hand-written pass is tested against; several times slower).
+    #[arg(long)]
+    pub autograd: bool,
     /// Train an MLP policy on [self observation, task input] with no BFM (the from-scratch baseline).
     #[arg(long)]
     pub from_scratch: bool,
@@ -76,8 +80,9 @@ pub struct TrainArgs {
     /// Hidden widths of the MLP policy of `--from-scratch` (the paper's: 1024,1024,512).
     #[arg(long, value_delimiter = ',', default_value = "1024,1024,512")]
     pub mlp_widths: Vec<usize>,
-    /// Task encoder hidden widths (the last layer to d_model is added).
-    #[arg(long, value_delimiter = ',', default_value = "512,512,512")]
+    /// Task encoder hidden widths (the last layer to d_model is added). Default 256,256 (the
+    /// bundled encoders'): an encoder of 512,512,512 costs more to train than the BFM pass.
+    #[arg(long, value_delimiter = ',', default_value = "256,256")]
     pub encoder_widths: Vec<usize>,
     /// Parallel simulated environments (public: 1024).
     #[arg(long, default_value_t = 64)]
@@ -327,7 +332,10 @@ pub fn run(args: TrainArgs) -> Result<()> {
         .config
         .provenance
         .insert("prompt".into(), args.prompt.into());
-    let policy = TaskTokensPolicy::new(&bfm, &template, &spec, args.finetune)?;
+    let mut policy = TaskTokensPolicy::new(&bfm, &template, &spec, args.finetune)?;
+    if args.autograd {
+        policy = policy.with_autograd();
+    }
     let trainable: usize = policy.trainable().iter().map(|v| v.elem_count()).sum();
     println!("trainable actor parameters: {trainable}");
     let mut ppo = Ppo::new(policy, spec, args.ppo.clone())?;

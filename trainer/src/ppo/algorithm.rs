@@ -23,8 +23,10 @@ pub struct PpoConfig {
     /// Minibatch size (public: 4096). Default 1024: four minibatches per epoch at 128 envs.
     #[arg(long, default_value_t = 1024)]
     pub minibatch: usize,
-    /// Epochs over each rollout (public: 6).
-    #[arg(long, default_value_t = 6)]
+    /// Epochs over each rollout (public: 6). Default 2: on a CPU one epoch of learning costs
+    /// about as much as simulating the samples (docs/RESULTS.md), so fresh samples are the cheaper
+    /// way to more data.
+    #[arg(long, default_value_t = 2)]
     pub epochs: usize,
     /// Learning rate of the actor's trainable weights (public: 2e-5). Default 1e-4: the CPU budget
     /// allows about 100x fewer updates than the paper's 4000, so steps are larger.
@@ -48,8 +50,9 @@ pub struct PpoConfig {
     /// Gradient norm clip, per optimiser (public: 50).
     #[arg(long, default_value_t = 50.0)]
     pub max_grad_norm: f64,
-    /// Critic hidden widths (public: 1024,1024,1024). Default 512,512,512 for CPU speed.
-    #[arg(long, value_delimiter = ',', default_value = "512,512,512")]
+    /// Critic hidden widths (public: 1024,1024,1024). Default 256,256,256: at 512 or more the
+    /// critic alone costs more than the pass through the BFM on a CPU.
+    #[arg(long, value_delimiter = ',', default_value = "256,256,256")]
     pub critic_widths: Vec<usize>,
     /// Seed of sampling, minibatch order and critic initialisation.
     #[arg(long, default_value_t = 0)]

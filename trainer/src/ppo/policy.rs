@@ -201,6 +201,13 @@ impl TaskTokensPolicy {
         })
     }
 
+    /// The same policy differentiated by candle's autograd through the frozen model instead of
+    /// the hand-written pass (the reference; slower).
+    pub fn with_autograd(mut self) -> Self {
+        self.frozen = None;
+        self
+    }
+
     /// The BFM inside (for tests).
     pub fn bfm(&self) -> &Bfm {
         &self.bfm

@@ -432,21 +432,6 @@ fn task_tokens_checkpoint_restores_the_encoder() {
     );
 }
 
-/// Task Tokens through candle's autograd only (the policy's hand-written pass hidden).
-struct AutogradOnly(TaskTokensPolicy);
-
-impl Policy for AutogradOnly {
-    fn mean(&self, fields: &[Tensor]) -> Result<Tensor> {
-        self.0.mean(fields)
-    }
-    fn log_sigma(&self) -> f32 {
-        self.0.log_sigma()
-    }
-    fn trainable(&self) -> Vec<candle_core::Var> {
-        self.0.trainable()
-    }
-}
-
 #[test]
 fn hand_written_learning_takes_the_same_updates_as_autograd() {
     let (bfm, enc) = small_bfm();
@@ -471,19 +456,12 @@ fn hand_written_learning_takes_the_same_updates_as_autograd() {
                 .map(|v| v.flatten_all().unwrap().to_vec1().unwrap())
                 .collect()
         };
-        if hand {
-            let mut ppo = Ppo::new(policy, spec, config.clone()).unwrap();
-            for _ in 0..3 {
-                ppo.iteration(&mut env).unwrap();
-            }
-            weights(&ppo.policy)
-        } else {
-            let mut ppo = Ppo::new(AutogradOnly(policy), spec, config.clone()).unwrap();
-            for _ in 0..3 {
-                ppo.iteration(&mut env).unwrap();
-            }
-            weights(&ppo.policy)
+        let policy = if hand { policy } else { policy.with_autograd() };
+        let mut ppo = Ppo::new(policy, spec, config.clone()).unwrap();
+        for _ in 0..3 {
+            ppo.iteration(&mut env).unwrap();
         }
+        weights(&ppo.policy)
     };
     let (before, hand, auto) = {
         let spec = BfmShapedEnv {
