@@ -356,23 +356,42 @@ mod avx512 {
         let mut i0 = 0;
         while i0 < a.m {
             let end = (i0 + mc).min(a.m);
+            // The tile that prefetches the next panel: the second when there are several (the
+            // first one's loads of its own panel come from further away), else the only one.
+            let tiles = (end - i0).div_ceil(MR);
+            let prefetching = usize::from(tiles > 1);
             for p in 0..a.panels {
                 let nvalid = (a.n - p * NR).min(NR);
-                // SAFETY: panel `p` starts at `p * k * NR`; rows `i0..end` are in bounds.
+                // SAFETY: panel `p` starts at `p * k * NR`; rows `i0..end` are in bounds; the
+                // next panel is only prefetched (no access) and only when it exists.
                 unsafe {
                     let bp = b.add(p * a.k * NR);
+                    let next = if p + 1 < a.panels {
+                        b.add((p + 1) * a.k * NR)
+                    } else {
+                        std::ptr::null()
+                    };
+                    let pf = |t: usize| {
+                        if t == prefetching {
+                            next
+                        } else {
+                            std::ptr::null()
+                        }
+                    };
                     let bias = a.bias.add(p * NR);
-                    let mut i = i0;
+                    let (mut i, mut t) = (i0, 0);
                     while i + MR <= end {
-                        tile::<MR, P>(a, i, bp, bias, p * NR, nvalid);
+                        tile::<MR, P>(a, i, bp, bias, p * NR, nvalid, pf(t));
                         i += MR;
+                        t += 1;
                     }
+                    let pf = pf(t);
                     match end - i {
-                        1 => tile::<1, P>(a, i, bp, bias, p * NR, nvalid),
-                        2 => tile::<2, P>(a, i, bp, bias, p * NR, nvalid),
-                        3 => tile::<3, P>(a, i, bp, bias, p * NR, nvalid),
-                        4 => tile::<4, P>(a, i, bp, bias, p * NR, nvalid),
-                        5 => tile::<5, P>(a, i, bp, bias, p * NR, nvalid),
+                        1 => tile::<1, P>(a, i, bp, bias, p * NR, nvalid, pf),
+                        2 => tile::<2, P>(a, i, bp, bias, p * NR, nvalid, pf),
+                        3 => tile::<3, P>(a, i, bp, bias, p * NR, nvalid, pf),
+                        4 => tile::<4, P>(a, i, bp, bias, p * NR, nvalid, pf),
+                        5 => tile::<5, P>(a, i, bp, bias, p * NR, nvalid, pf),
                         _ => {}
                     }
                 }
@@ -381,8 +400,11 @@ mod avx512 {
         }
     }
 
+    /// One register tile of `R` rows against one panel; where `prefetch` is not null, also
+    /// prefetches that panel's row `kk` at every step (prefetches never fault and change no value).
     #[inline]
     #[target_feature(enable = "avx512f")]
+    #[allow(clippy::too_many_arguments)]
     unsafe fn tile<const R: usize, P: Panel>(
         a: &Args,
         row: usize,
@@ -390,6 +412,7 @@ mod avx512 {
         bias: *const f32,
         col: usize,
         nvalid: usize,
+        prefetch: *const P::E,
     ) {
         unsafe {
             let bv = [
@@ -400,7 +423,16 @@ mod avx512 {
             ];
             let mut acc = [bv; R];
             let x = a.x.add(row * a.ldx);
+            let row_bytes = NR * std::mem::size_of::<P::E>();
             for kk in 0..a.k {
+                if !prefetch.is_null() {
+                    let line = prefetch.add(kk * NR) as *const i8;
+                    let mut off = 0;
+                    while off < row_bytes {
+                        _mm_prefetch::<_MM_HINT_T0>(line.add(off));
+                        off += 64;
+                    }
+                }
                 let w = P::load(bp.add(kk * NR));
                 for (r, accr) in acc.iter_mut().enumerate() {
                     let xv = _mm512_set1_ps(*x.add(r * a.ldx + kk));
