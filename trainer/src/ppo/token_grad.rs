@@ -438,6 +438,9 @@ impl TokenGradModel {
                 })
             })
             .collect::<Result<Vec<_>>>()?;
+        if c.prior_widths.is_empty() || c.latent_embed_widths.is_empty() {
+            bail!("the prior and the latent embedding need at least one layer each");
+        }
         let decoder = Mlp::load(w, "decoder", c.decoder_widths.len() + 1)?;
         let latent_embed = Mlp::load(w, "latent_embed", c.latent_embed_widths.len())?;
         let le = latent_embed.layers.last().map_or(0, |l| l.outputs);
