@@ -266,10 +266,11 @@ pub fn run(args: EvalArgs) -> Result<()> {
         bail!("--prompt goes with --encoder (--prompt-only always feeds the prompt)");
     }
     let prompt = args.prompt || args.prompt_only;
-    let text = match &args.text_embedding {
-        Some(p) => Some(crate::sim_env::read_text_embedding(p)?),
-        None => None,
-    };
+    let text = args
+        .text_embedding
+        .as_deref()
+        .map(crate::sim_env::read_text_embedding)
+        .transpose()?;
     let (spec, action_size) = obs_spec(task, &bfm.config, prompt, text.clone())?;
     let policy: Box<dyn Policy> = if let Some(p) = &args.encoder {
         let enc = TaskEncoderFile::load(p)

@@ -279,7 +279,7 @@ impl<P: Policy> Ppo<P> {
                     r.prepared.push(p);
                     mu
                 }
-                None => self.policy.mean_values(&fields)?,
+                None => self.policy.mean(&fields)?.flatten_all()?.to_vec1()?,
             };
             let actions: Vec<f32> = mu.iter().map(|m| m + sigma * self.rng.normal()).collect();
             let lp: Vec<f32> = gaussian_log_prob(

@@ -22,11 +22,6 @@ pub trait Policy {
     /// The variables PPO updates.
     fn trainable(&self) -> Vec<Var>;
 
-    /// Action means `[rows * action_size]` as values (rollouts need no gradient).
-    fn mean_values(&self, fields: &[Tensor]) -> Result<Vec<f32>> {
-        Ok(self.mean(fields)?.flatten_all()?.to_vec1()?)
-    }
-
     /// The part of a batch (`fields` of every row) that stays constant while PPO learns from it,
     /// for [`Policy::detached_mean`]; `None` where the policy has no hand-written backward pass
     /// (PPO then differentiates [`Policy::mean`] with candle's autograd).
@@ -253,16 +248,6 @@ impl Policy for TaskTokensPolicy {
             .collect()
     }
 
-    fn mean_values(&self, fields: &[Tensor]) -> Result<Vec<f32>> {
-        match self.prepare(fields)? {
-            Some(p) => {
-                let rows: Vec<u32> = (0..p.rows() as u32).collect();
-                Ok(self.detached_mean(&p, &rows, fields)?.0)
-            }
-            None => Ok(self.mean(fields)?.flatten_all()?.to_vec1()?),
-        }
-    }
-
     fn prepare(&self, fields: &[Tensor]) -> Result<Option<Prepared>> {
         let Some(frozen) = &self.frozen else {
             return Ok(None);
@@ -288,7 +273,7 @@ impl Policy for TaskTokensPolicy {
             .encoder
             .forward(&fields[self.fields.task_input])?
             .squeeze(1)?;
-        let (mu, tape) = frozen.forward(prepared, rows, &token_grad::values(&token)?)?;
+        let (mu, tape) = frozen.forward(prepared, rows, &token.flatten_all()?.to_vec1()?)?;
         Ok((mu, DetachedTape { tape, token }))
     }
 

@@ -12,7 +12,6 @@
 //! the same model (tests in `ppo::tests`).
 
 use anyhow::{bail, Result};
-use candle_core::Tensor;
 use rayon::prelude::*;
 use tasktokens_runtime::config::{BfmConfig, OutputActivation};
 use tasktokens_runtime::format::{scoped, Weights};
@@ -881,11 +880,6 @@ fn axpy(alpha: f32, x: &[f32], y: &mut [f32]) {
     for (y, x) in y.iter_mut().zip(x) {
         *y += alpha * x;
     }
-}
-
-/// Converts a `[rows, d]` candle tensor to values (for task tokens).
-pub fn values(t: &Tensor) -> Result<Vec<f32>> {
-    Ok(t.flatten_all()?.to_vec1()?)
 }
 
 #[cfg(test)]
