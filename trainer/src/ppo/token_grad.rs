@@ -286,44 +286,178 @@ struct EncoderLayer {
 }
 
 impl EncoderLayer {
-    /// The last layer's projections `[n * t, 3d]`: keys and values of every row, the query of the
-    /// state row (row 0) only; the other queries are left zero.
-    fn last_projections(&self, x: &[f32], n: usize, t: usize) -> Vec<f32> {
+    /// Rows of the packed input projection: queries 0, keys 1, values 2; `head`'s share.
+    fn proj_rows(&self, which: usize, head: usize, hd: usize) -> &[f32] {
         let d = self.in_proj.inputs;
+        &self.in_proj.w[(which * d + head * hd) * d..]
+    }
+
+    /// Attention of the state row only over the rows `x` (`[n * t, d]`), with the keys and
+    /// values folded into the query side: the scores are `(W_k,h^T q_h) . x_j` (the key bias
+    /// adds the same to every score and cancels in the softmax) and the output is
+    /// `W_v,h (sum_j a_hj x_j) + b_v,h`, about `4 d^2 + 2 T d` multiply-adds per sample instead
+    /// of the `2 T d^2` of projecting every row. Returns the attention output `[n, d]`, the
+    /// folded queries `[n, heads, d]` and the attention weights `[n, heads, t]`.
+    fn state_row_attention(
+        &self,
+        x: &[f32],
+        bias: &[f32],
+        (n, t, heads): (usize, usize, usize),
+    ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+        let d = self.in_proj.inputs;
+        let hd = d / heads;
+        let scale = 1.0 / (hd as f32).sqrt();
         let b = &self.in_proj.b;
-        let mut qkv = Vec::with_capacity(n * t * 3 * d);
-        for _ in 0..n {
-            qkv.extend_from_slice(b);
-            for _ in 1..t {
-                qkv.extend(std::iter::repeat_n(0.0, d));
-                qkv.extend_from_slice(&b[d..]);
+        let mut q = bias_rows(&b[..d], n);
+        gemm_nt(n, d, d, x, t * d, &self.in_proj.w, d, &mut q, d, true);
+        let mut qk = vec![0.0; n * heads * d];
+        for head in 0..heads {
+            let w_k = self.proj_rows(1, head, hd);
+            gemm_nn(
+                n,
+                hd,
+                d,
+                &q[head * hd..],
+                d,
+                w_k,
+                d,
+                &mut qk[head * d..],
+                heads * d,
+                false,
+            );
+        }
+        let mut attn = vec![0.0; n * heads * t];
+        let mut mixed = vec![0.0; n * heads * d];
+        for s in 0..n {
+            let z = &x[s * t * d..][..t * d];
+            for head in 0..heads {
+                let at = (s * heads + head) * t;
+                let a = &mut attn[at..at + t];
+                let qk = &qk[(s * heads + head) * d..][..d];
+                let mut max = f32::NEG_INFINITY;
+                for (j, a) in a.iter_mut().enumerate() {
+                    *a = scale * dot(qk, &z[j * d..][..d]) + bias[s * t + j];
+                    max = max.max(*a);
+                }
+                let mut sum = 0.0;
+                for a in a.iter_mut() {
+                    *a = (*a - max).exp();
+                    sum += *a;
+                }
+                let m = &mut mixed[(s * heads + head) * d..][..d];
+                for (j, a) in a.iter_mut().enumerate() {
+                    *a /= sum;
+                    axpy(*a, &z[j * d..][..d], m);
+                }
             }
         }
-        let w = &self.in_proj.w;
-        gemm_nt(
-            n * t,
-            d,
-            2 * d,
-            x,
-            d,
-            &w[d * d..],
-            d,
-            &mut qkv[d..],
-            3 * d,
-            true,
-        );
-        gemm_nt(n, d, d, x, t * d, w, d, &mut qkv, t * 3 * d, true);
-        qkv
+        let mut y = bias_rows(&b[2 * d..], n);
+        for head in 0..heads {
+            let w_v = self.proj_rows(2, head, hd);
+            gemm_nt(
+                n,
+                d,
+                hd,
+                &mixed[head * d..],
+                heads * d,
+                w_v,
+                d,
+                &mut y[head * hd..],
+                d,
+                true,
+            );
+        }
+        (y, qk, attn)
+    }
+
+    /// The gradient at the rows `x` of [`EncoderLayer::state_row_attention`] from the gradient
+    /// `g_y` at its output and `g_res` at the state row's residual path.
+    #[allow(clippy::too_many_arguments)]
+    fn state_row_attention_backward(
+        &self,
+        x: &[f32],
+        qk: &[f32],
+        attn: &[f32],
+        g_y: &[f32],
+        g_res: &[f32],
+        (n, t, heads): (usize, usize, usize),
+    ) -> Vec<f32> {
+        let d = self.in_proj.inputs;
+        let hd = d / heads;
+        let scale = 1.0 / (hd as f32).sqrt();
+        let mut g_mixed = vec![0.0; n * heads * d];
+        for head in 0..heads {
+            let w_v = self.proj_rows(2, head, hd);
+            let g = &mut g_mixed[head * d..];
+            gemm_nn(n, hd, d, &g_y[head * hd..], d, w_v, d, g, heads * d, false);
+        }
+        let mut g_x = vec![0.0; n * t * d];
+        let mut g_qk = vec![0.0; n * heads * d];
+        let mut g_a = vec![0.0; t];
+        for s in 0..n {
+            let z = &x[s * t * d..][..t * d];
+            let g_z = &mut g_x[s * t * d..][..t * d];
+            for head in 0..heads {
+                let row = s * heads + head;
+                let a = &attn[row * t..][..t];
+                let g_m = &g_mixed[row * d..][..d];
+                let mut dotsum = 0.0;
+                for j in 0..t {
+                    g_a[j] = dot(g_m, &z[j * d..][..d]);
+                    dotsum += a[j] * g_a[j];
+                }
+                let qk = &qk[row * d..][..d];
+                let g_qk = &mut g_qk[row * d..][..d];
+                for j in 0..t {
+                    let g_s = a[j] * (g_a[j] - dotsum) * scale;
+                    let g_zj = &mut g_z[j * d..][..d];
+                    axpy(a[j], g_m, g_zj);
+                    axpy(g_s, qk, g_zj);
+                    axpy(g_s, &z[j * d..][..d], g_qk);
+                }
+            }
+        }
+        let mut g_q = vec![0.0; n * d];
+        for head in 0..heads {
+            let w_k = self.proj_rows(1, head, hd);
+            gemm_nt(
+                n,
+                d,
+                hd,
+                &g_qk[head * d..],
+                heads * d,
+                w_k,
+                d,
+                &mut g_q[head * hd..],
+                d,
+                false,
+            );
+        }
+        gemm_nn(n, d, d, &g_q, d, &self.in_proj.w, d, &mut g_x, t * d, true);
+        for s in 0..n {
+            axpy(1.0, &g_res[s * d..][..d], &mut g_x[s * t * d..][..d]);
+        }
+        g_x
     }
 }
 
+/// What a layer's attention keeps for the backward pass.
+enum AttentionTape {
+    /// Every row's queries, keys and values `[n * T, 3d]` and the weights `[n, heads, rows, T]`.
+    Projected { qkv: Vec<f32>, attn: Vec<f32> },
+    /// The last layer's state-row attention ([`EncoderLayer::state_row_attention`]): its input
+    /// rows `[n * T, d]`, folded queries `[n, heads, d]` and weights `[n, heads, T]`.
+    StateRow {
+        input: Vec<f32>,
+        qk: Vec<f32>,
+        attn: Vec<f32>,
+    },
+}
+
 /// What one transformer layer keeps for the backward pass. In the last layer only the state
-/// row's query, attention, and everything after the attention are kept (`rows` = 1 per sample).
+/// row leaves the attention (`rows` = 1 per sample).
 struct LayerTape {
-    /// Queries, keys and values `[n * T, 3d]` (the last layer: queries of the state row only).
-    qkv: Vec<f32>,
-    /// Attention weights `[n, heads, rows, T]`.
-    attn: Vec<f32>,
+    attention: AttentionTape,
     norm1: (Vec<f32>, Vec<f32>),
     /// Feed-forward hidden layer after the ReLU `[n * rows, ff]`.
     hidden: Vec<f32>,
@@ -581,10 +715,53 @@ impl TokenGradModel {
         Ok(parts.concat())
     }
 
-    fn forward_chunk(&self, p: &Prepared, rows: &[u32], token: &[f32]) -> (Vec<f32>, ChunkTape) {
-        let (n, t, d) = (rows.len(), self.tokens, self.d);
-        let (h, hd) = (self.heads, d / self.heads);
+    /// Attention of the first `q_rows` rows of each sample over all of its rows, from every
+    /// row's projections `qkv` (`[n * T, 3d]`): the outputs `[n * q_rows, d]` and the weights
+    /// `[n, heads, q_rows, T]`.
+    fn projected_attention(
+        &self,
+        qkv: &[f32],
+        bias: &[f32],
+        n: usize,
+        q_rows: usize,
+    ) -> (Vec<f32>, Vec<f32>) {
+        let (t, d, h) = (self.tokens, self.d, self.heads);
+        let hd = d / h;
         let scale = 1.0 / (hd as f32).sqrt();
+        let mut attn = vec![0.0; n * h * q_rows * t];
+        let mut y = vec![0.0; n * q_rows * d];
+        for s in 0..n {
+            let b = &bias[s * t..(s + 1) * t];
+            let base = s * t * 3 * d;
+            for head in 0..h {
+                for i in 0..q_rows {
+                    let q = &qkv[base + i * 3 * d + head * hd..][..hd];
+                    let a = &mut attn[((s * h + head) * q_rows + i) * t..][..t];
+                    let mut max = f32::NEG_INFINITY;
+                    for j in 0..t {
+                        let k = &qkv[base + j * 3 * d + d + head * hd..][..hd];
+                        a[j] = scale * dot(q, k) + b[j];
+                        max = max.max(a[j]);
+                    }
+                    let mut sum = 0.0;
+                    for v in a.iter_mut() {
+                        *v = (*v - max).exp();
+                        sum += *v;
+                    }
+                    let yi = &mut y[(s * q_rows + i) * d + head * hd..][..hd];
+                    for j in 0..t {
+                        a[j] /= sum;
+                        let v = &qkv[base + j * 3 * d + 2 * d + head * hd..][..hd];
+                        axpy(a[j], v, yi);
+                    }
+                }
+            }
+        }
+        (y, attn)
+    }
+
+    fn forward_chunk(&self, p: &Prepared, rows: &[u32], token: &[f32]) -> (Vec<f32>, ChunkTape) {
+        let (n, t, d, h) = (rows.len(), self.tokens, self.d, self.heads);
         let mut bias = Vec::with_capacity(n * t);
         let mut x = Vec::with_capacity(n * t * d);
         let mut qkv = Vec::with_capacity(n * t * 3 * d);
@@ -606,44 +783,20 @@ impl TokenGradModel {
         let last = self.layers.len() - 1;
         let mut tapes = Vec::with_capacity(self.layers.len());
         for (l, layer) in self.layers.iter().enumerate() {
-            if l > 0 {
-                qkv = if l == last {
-                    layer.last_projections(&x, n, t)
-                } else {
-                    layer.in_proj.forward(&x, n * t)
-                };
-            }
             // Only the state row leaves the last layer.
             let q_rows = if l == last { 1 } else { t };
-            let mut attn = vec![0.0; n * h * q_rows * t];
-            let mut y = vec![0.0; n * q_rows * d];
-            for s in 0..n {
-                let b = &bias[s * t..(s + 1) * t];
-                let base = s * t * 3 * d;
-                for head in 0..h {
-                    for i in 0..q_rows {
-                        let q = &qkv[base + i * 3 * d + head * hd..][..hd];
-                        let a = &mut attn[((s * h + head) * q_rows + i) * t..][..t];
-                        let mut max = f32::NEG_INFINITY;
-                        for j in 0..t {
-                            let k = &qkv[base + j * 3 * d + d + head * hd..][..hd];
-                            a[j] = scale * dot(q, k) + b[j];
-                            max = max.max(a[j]);
-                        }
-                        let mut sum = 0.0;
-                        for v in a.iter_mut() {
-                            *v = (*v - max).exp();
-                            sum += *v;
-                        }
-                        let yi = &mut y[(s * q_rows + i) * d + head * hd..][..hd];
-                        for j in 0..t {
-                            a[j] /= sum;
-                            let v = &qkv[base + j * 3 * d + 2 * d + head * hd..][..hd];
-                            axpy(a[j], v, yi);
-                        }
-                    }
+            let (y, mut attention) = if l == last && l > 0 {
+                let (y, qk, attn) = layer.state_row_attention(&x, &bias, (n, t, h));
+                let input = Vec::new(); // the layer's input, moved in below
+                (y, AttentionTape::StateRow { input, qk, attn })
+            } else {
+                if l > 0 {
+                    qkv = layer.in_proj.forward(&x, n * t);
                 }
-            }
+                let (y, attn) = self.projected_attention(&qkv, &bias, n, q_rows);
+                let qkv = std::mem::take(&mut qkv);
+                (y, AttentionTape::Projected { qkv, attn })
+            };
             let mut u = layer.out_proj.forward(&y, n * q_rows);
             for s in 0..n {
                 for i in 0..q_rows {
@@ -661,10 +814,12 @@ impl TokenGradModel {
                 *z += u;
             }
             let norm2 = layer.norm2.forward(&mut z);
-            x = z;
+            let input = std::mem::replace(&mut x, z);
+            if let AttentionTape::StateRow { input: kept, .. } = &mut attention {
+                *kept = input;
+            }
             tapes.push(LayerTape {
-                qkv: std::mem::take(&mut qkv),
-                attn,
+                attention,
                 norm1,
                 hidden,
                 norm2,
@@ -782,14 +937,21 @@ impl TokenGradModel {
             // `g_x` is now the gradient at the attention's residual input (the query rows) and
             // at the attention output.
             let g_y = layer.out_proj.backward(&g_x, n * q_rows);
+            let (qkv, attn) = match &lt.attention {
+                AttentionTape::StateRow { input, qk, attn } => {
+                    g_x =
+                        layer.state_row_attention_backward(input, qk, attn, &g_y, &g_x, (n, t, h));
+                    continue;
+                }
+                AttentionTape::Projected { qkv, attn } => (qkv, attn),
+            };
             let mut g_qkv = vec![0.0; n * t * 3 * d];
-            let qkv = &lt.qkv;
             let mut ga = vec![0.0; t];
             for s in 0..n {
                 let base = s * t * 3 * d;
                 for head in 0..h {
                     for i in 0..q_rows {
-                        let a = &lt.attn[((s * h + head) * q_rows + i) * t..][..t];
+                        let a = &attn[((s * h + head) * q_rows + i) * t..][..t];
                         let gy = &g_y[(s * q_rows + i) * d + head * hd..][..hd];
                         let mut dotsum = 0.0;
                         for j in 0..t {
