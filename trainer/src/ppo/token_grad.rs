@@ -441,9 +441,25 @@ impl EncoderLayer {
     }
 }
 
+/// What the first layer's attention keeps for the backward pass
+/// ([`TokenGradModel::first_layer_attention`]).
+struct FirstLayerTape {
+    /// Every row's projections `[n * T, 3d]` (the task rows' own).
+    qkv: Vec<f32>,
+    /// The constant mixed values of every row `[n * T, d]`.
+    mix: Vec<f32>,
+    /// Weights on the task row `[n, rows, heads]`.
+    weights: Vec<f32>,
+    /// The task row's attention weights `[n, heads, T]` (empty when it is not a query row).
+    task_attn: Vec<f32>,
+}
+
 /// What a layer's attention keeps for the backward pass.
 enum AttentionTape {
-    /// Every row's queries, keys and values `[n * T, 3d]` and the weights `[n, heads, rows, T]`.
+    /// The first layer, where only the task row changes.
+    First(FirstLayerTape),
+    /// A middle layer: every row's queries, keys and values `[n * T, 3d]` and the weights
+    /// `[n, heads, T, T]`.
     Projected { qkv: Vec<f32>, attn: Vec<f32> },
     /// The last layer's state-row attention ([`EncoderLayer::state_row_attention`]): its input
     /// rows `[n * T, d]`, folded queries `[n, heads, d]` and weights `[n, heads, T]`.
@@ -485,6 +501,11 @@ pub struct Prepared {
     tokens: Vec<f32>,
     bias: Vec<f32>,
     qkv0: Vec<f32>,
+    /// Per row and head, the first layer's attention over the other rows than the task row:
+    /// the mixed values `[rows, T, d]` (heads side by side) and the log-sum-exp of the scores
+    /// `[rows, T, heads]` (the task row's own entries are unused).
+    mix0: Vec<f32>,
+    lse0: Vec<f32>,
     decoder0: Vec<f32>,
 }
 
@@ -500,6 +521,8 @@ impl Prepared {
         all.tokens.reserve(scale(all.tokens.len()));
         all.bias.reserve(scale(all.bias.len()));
         all.qkv0.reserve(scale(all.qkv0.len()));
+        all.mix0.reserve(scale(all.mix0.len()));
+        all.lse0.reserve(scale(all.lse0.len()));
         all.decoder0.reserve(scale(all.decoder0.len()));
         let per_row = |p: &Prepared| {
             let r = p.rows.max(1);
@@ -514,6 +537,8 @@ impl Prepared {
             all.tokens.extend(p.tokens);
             all.bias.extend(p.bias);
             all.qkv0.extend(p.qkv0);
+            all.mix0.extend(p.mix0);
+            all.lse0.extend(p.lse0);
             all.decoder0.extend(p.decoder0);
         }
         Ok(all)
@@ -635,6 +660,12 @@ impl TokenGradModel {
         qkv0.par_chunks_mut(CHUNK * t * 3 * d)
             .zip(tokens.par_chunks(CHUNK * t * d))
             .for_each(|(q, x)| q.copy_from_slice(&l0.in_proj.forward(x, x.len() / d)));
+        let mut mix0 = vec![0.0; rows * t * d];
+        let mut lse0 = vec![0.0; rows * t * self.heads];
+        mix0.par_chunks_mut(t * d)
+            .zip(lse0.par_chunks_mut(t * self.heads))
+            .zip(qkv0.par_chunks(t * 3 * d).zip(bias.par_chunks(t)))
+            .for_each(|((mix, lse), (qkv, b))| self.first_layer_constants(qkv, b, mix, lse));
         let dec0 = &self.decoder.layers[0];
         let width = dec0.outputs;
         let mut decoder0 = vec![0.0; rows * width];
@@ -662,6 +693,8 @@ impl TokenGradModel {
             tokens,
             bias,
             qkv0,
+            mix0,
+            lse0,
             decoder0,
         })
     }
@@ -715,6 +748,168 @@ impl TokenGradModel {
         Ok(parts.concat())
     }
 
+    /// One sample's first-layer attention of every row over the rows other than the task row,
+    /// which do not change while PPO learns: mixed values `mix` (`[T, d]`) and log-sum-exp of
+    /// the scores `lse` (`[T, heads]`), from the sample's projections `qkv` (`[T, 3d]`).
+    fn first_layer_constants(&self, qkv: &[f32], bias: &[f32], mix: &mut [f32], lse: &mut [f32]) {
+        let (t, d, h) = (self.tokens, self.d, self.heads);
+        let hd = d / h;
+        let scale = 1.0 / (hd as f32).sqrt();
+        let mut a = vec![0.0; t];
+        for i in (0..t).filter(|i| *i != self.task_row) {
+            for head in 0..h {
+                let q = &qkv[i * 3 * d + head * hd..][..hd];
+                let mut max = f32::NEG_INFINITY;
+                for j in (0..t).filter(|j| *j != self.task_row) {
+                    let k = &qkv[j * 3 * d + d + head * hd..][..hd];
+                    a[j] = scale * dot(q, k) + bias[j];
+                    max = max.max(a[j]);
+                }
+                let m = &mut mix[i * d + head * hd..][..hd];
+                if max == f32::NEG_INFINITY {
+                    lse[i * h + head] = f32::NEG_INFINITY;
+                    continue;
+                }
+                let mut sum = 0.0;
+                for j in (0..t).filter(|j| *j != self.task_row) {
+                    let e = (a[j] - max).exp();
+                    sum += e;
+                    axpy(e, &qkv[j * 3 * d + 2 * d + head * hd..][..hd], m);
+                }
+                for v in m.iter_mut() {
+                    *v /= sum;
+                }
+                lse[i * h + head] = max + sum.ln();
+            }
+        }
+    }
+
+    /// The first layer's attention outputs of the first `q_rows` rows of each sample, where
+    /// only the task row differs from [`Prepared`]: a row other than the task row mixes its
+    /// constant part `mix` and the task row's value with the weight `sigmoid(s - lse)` of the
+    /// task row's score `s`; the task row attends over all rows. From every row's projections
+    /// `qkv` (`[n * T, 3d]`, the task rows' own); returns the outputs `[n * q_rows, d]`, the
+    /// weights on the task row `[n, q_rows, heads]` and the task row's weights `[n, heads, T]`
+    /// (empty when `q_rows` leaves the task row out).
+    #[allow(clippy::too_many_arguments)]
+    fn first_layer_attention(
+        &self,
+        qkv: &[f32],
+        mix: &[f32],
+        lse: &[f32],
+        bias: &[f32],
+        n: usize,
+        q_rows: usize,
+    ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+        let (t, d, h, tr) = (self.tokens, self.d, self.heads, self.task_row);
+        let hd = d / h;
+        let scale = 1.0 / (hd as f32).sqrt();
+        let mut y = vec![0.0; n * q_rows * d];
+        let mut weights = vec![0.0; n * q_rows * h];
+        let task_rows = if tr < q_rows { n * h * t } else { 0 };
+        let mut task_attn = vec![0.0; task_rows];
+        for s in 0..n {
+            let base = s * t * 3 * d;
+            for head in 0..h {
+                let k_task = &qkv[base + tr * 3 * d + d + head * hd..][..hd];
+                let v_task = &qkv[base + tr * 3 * d + 2 * d + head * hd..][..hd];
+                for i in (0..q_rows).filter(|i| *i != tr) {
+                    let q = &qkv[base + i * 3 * d + head * hd..][..hd];
+                    let z = scale * dot(q, k_task) + bias[s * t + tr] - lse[(s * t + i) * h + head];
+                    let w = 1.0 / (1.0 + (-z).exp());
+                    weights[(s * q_rows + i) * h + head] = w;
+                    let c = &mix[(s * t + i) * d + head * hd..][..hd];
+                    let yi = &mut y[(s * q_rows + i) * d + head * hd..][..hd];
+                    for ((y, c), v) in yi.iter_mut().zip(c).zip(v_task) {
+                        *y = c + w * (v - c);
+                    }
+                }
+                if task_rows > 0 {
+                    let q = &qkv[base + tr * 3 * d + head * hd..][..hd];
+                    let a = &mut task_attn[(s * h + head) * t..][..t];
+                    let mut max = f32::NEG_INFINITY;
+                    for (j, a) in a.iter_mut().enumerate() {
+                        let k = &qkv[base + j * 3 * d + d + head * hd..][..hd];
+                        *a = scale * dot(q, k) + bias[s * t + j];
+                        max = max.max(*a);
+                    }
+                    let mut sum = 0.0;
+                    for a in a.iter_mut() {
+                        *a = (*a - max).exp();
+                        sum += *a;
+                    }
+                    let yi = &mut y[(s * q_rows + tr) * d + head * hd..][..hd];
+                    for (j, a) in a.iter_mut().enumerate() {
+                        *a /= sum;
+                        axpy(*a, &qkv[base + j * 3 * d + 2 * d + head * hd..][..hd], yi);
+                    }
+                }
+            }
+        }
+        (y, weights, task_attn)
+    }
+
+    /// The gradient at the task rows' projections (`[n, 3d]`) from the gradient `g_y` at the
+    /// outputs of [`TokenGradModel::first_layer_attention`].
+    fn first_layer_attention_backward(
+        &self,
+        tape: &FirstLayerTape,
+        g_y: &[f32],
+        n: usize,
+        q_rows: usize,
+    ) -> Vec<f32> {
+        let (t, d, h, tr) = (self.tokens, self.d, self.heads, self.task_row);
+        let hd = d / h;
+        let scale = 1.0 / (hd as f32).sqrt();
+        let qkv = &tape.qkv;
+        let mut g_task = vec![0.0; n * 3 * d];
+        let mut g_a = vec![0.0; t];
+        for s in 0..n {
+            let base = s * t * 3 * d;
+            for head in 0..h {
+                let v_task = &qkv[base + tr * 3 * d + 2 * d + head * hd..][..hd];
+                let (g_q, g_kv) = g_task[s * 3 * d..][..3 * d].split_at_mut(d);
+                let (g_k, g_v) = g_kv.split_at_mut(d);
+                let g_q = &mut g_q[head * hd..][..hd];
+                let g_k = &mut g_k[head * hd..][..hd];
+                let g_v = &mut g_v[head * hd..][..hd];
+                for i in (0..q_rows).filter(|i| *i != tr) {
+                    let w = tape.weights[(s * q_rows + i) * h + head];
+                    let gy = &g_y[(s * q_rows + i) * d + head * hd..][..hd];
+                    let c = &tape.mix[(s * t + i) * d + head * hd..][..hd];
+                    let g_w: f32 = gy
+                        .iter()
+                        .zip(v_task)
+                        .zip(c)
+                        .map(|((g, v), c)| g * (v - c))
+                        .sum();
+                    axpy(w, gy, g_v);
+                    let g_z = g_w * w * (1.0 - w) * scale;
+                    axpy(g_z, &qkv[base + i * 3 * d + head * hd..][..hd], g_k);
+                }
+                if !tape.task_attn.is_empty() {
+                    let a = &tape.task_attn[(s * h + head) * t..][..t];
+                    let gy = &g_y[(s * q_rows + tr) * d + head * hd..][..hd];
+                    let mut dotsum = 0.0;
+                    for j in 0..t {
+                        g_a[j] = dot(gy, &qkv[base + j * 3 * d + 2 * d + head * hd..][..hd]);
+                        dotsum += a[j] * g_a[j];
+                    }
+                    let q = &qkv[base + tr * 3 * d + head * hd..][..hd];
+                    for j in 0..t {
+                        let g_s = a[j] * (g_a[j] - dotsum) * scale;
+                        axpy(g_s, &qkv[base + j * 3 * d + d + head * hd..][..hd], g_q);
+                        if j == tr {
+                            axpy(g_s, q, g_k);
+                            axpy(a[j], gy, g_v);
+                        }
+                    }
+                }
+            }
+        }
+        g_task
+    }
+
     /// Attention of the first `q_rows` rows of each sample over all of its rows, from every
     /// row's projections `qkv` (`[n * T, 3d]`): the outputs `[n * q_rows, d]` and the weights
     /// `[n, heads, q_rows, T]`.
@@ -765,6 +960,8 @@ impl TokenGradModel {
         let mut bias = Vec::with_capacity(n * t);
         let mut x = Vec::with_capacity(n * t * d);
         let mut qkv = Vec::with_capacity(n * t * 3 * d);
+        let mut mix = Vec::with_capacity(n * t * d);
+        let mut lse = Vec::with_capacity(n * t * h);
         for (s, &r) in rows.iter().enumerate() {
             let r = r as usize;
             bias.extend_from_slice(&p.bias[r * t..(r + 1) * t]);
@@ -772,6 +969,8 @@ impl TokenGradModel {
             let tr = (s * t + self.task_row) * d;
             x[tr..tr + d].copy_from_slice(&token[s * d..(s + 1) * d]);
             qkv.extend_from_slice(&p.qkv0[r * t * 3 * d..(r + 1) * t * 3 * d]);
+            mix.extend_from_slice(&p.mix0[r * t * d..(r + 1) * t * d]);
+            lse.extend_from_slice(&p.lse0[r * t * h..(r + 1) * t * h]);
         }
         // The task rows' projections in the first layer.
         let l0 = &self.layers[0];
@@ -789,10 +988,18 @@ impl TokenGradModel {
                 let (y, qk, attn) = layer.state_row_attention(&x, &bias, (n, t, h));
                 let input = Vec::new(); // the layer's input, moved in below
                 (y, AttentionTape::StateRow { input, qk, attn })
+            } else if l == 0 {
+                let (y, weights, task_attn) =
+                    self.first_layer_attention(&qkv, &mix, &lse, &bias, n, q_rows);
+                let tape = FirstLayerTape {
+                    qkv: std::mem::take(&mut qkv),
+                    mix: std::mem::take(&mut mix),
+                    weights,
+                    task_attn,
+                };
+                (y, AttentionTape::First(tape))
             } else {
-                if l > 0 {
-                    qkv = layer.in_proj.forward(&x, n * t);
-                }
+                qkv = layer.in_proj.forward(&x, n * t);
                 let (y, attn) = self.projected_attention(&qkv, &bias, n, q_rows);
                 let qkv = std::mem::take(&mut qkv);
                 (y, AttentionTape::Projected { qkv, attn })
@@ -943,6 +1150,21 @@ impl TokenGradModel {
                         layer.state_row_attention_backward(input, qk, attn, &g_y, &g_x, (n, t, h));
                     continue;
                 }
+                AttentionTape::First(first) => {
+                    // Only the task rows' input gradient is wanted: residual (when the task row
+                    // is a query row) plus the projections.
+                    let g_task = self.first_layer_attention_backward(first, &g_y, n, q_rows);
+                    let mut g_token = vec![0.0; n * d];
+                    if self.task_row < q_rows {
+                        for s in 0..n {
+                            let at = (s * q_rows + self.task_row) * d;
+                            g_token[s * d..(s + 1) * d].copy_from_slice(&g_x[at..at + d]);
+                        }
+                    }
+                    let w = &layer.in_proj.w;
+                    gemm_nn(n, 3 * d, d, &g_task, 3 * d, w, d, &mut g_token, d, true);
+                    return g_token;
+                }
                 AttentionTape::Projected { qkv, attn } => (qkv, attn),
             };
             let mut g_qkv = vec![0.0; n * t * 3 * d];
@@ -973,30 +1195,6 @@ impl TokenGradModel {
                         }
                     }
                 }
-            }
-            if l == 0 {
-                // Only the task rows' input gradient is wanted: residual (when the first layer is
-                // not the last) plus the projections.
-                let mut g_token = vec![0.0; n * d];
-                for s in 0..n {
-                    let tr = s * t + self.task_row;
-                    if q_rows == t {
-                        g_token[s * d..(s + 1) * d].copy_from_slice(&g_x[tr * d..(tr + 1) * d]);
-                    }
-                }
-                gemm_nn(
-                    n,
-                    3 * d,
-                    d,
-                    &g_qkv[self.task_row * 3 * d..],
-                    t * 3 * d,
-                    &layer.in_proj.w,
-                    d,
-                    &mut g_token,
-                    d,
-                    true,
-                );
-                return g_token;
             }
             let mut g_in = layer.in_proj.backward(&g_qkv, n * t);
             for s in 0..n {
