@@ -315,17 +315,16 @@ impl<P: Policy> Ppo<P> {
     /// Collects one rollout from `env` and updates the policy and critic on it.
     pub fn iteration(&mut self, env: &mut dyn VecEnv) -> Result<UpdateStats> {
         let t0 = std::time::Instant::now();
-        let mut r = self.collect(env)?;
+        let r = self.collect(env)?;
         let rollout_seconds = t0.elapsed().as_secs_f64();
         let t1 = std::time::Instant::now();
-        let prepared = std::mem::take(&mut r.prepared);
-        let mut stats = self.learn(&r, prepared, env.num_envs())?;
+        let mut stats = self.learn(r, env.num_envs())?;
         stats.rollout_seconds = rollout_seconds;
         stats.learn_seconds = t1.elapsed().as_secs_f64();
         Ok(stats)
     }
 
-    fn learn(&mut self, r: &Rollout, prepared: Vec<Prepared>, n: usize) -> Result<UpdateStats> {
+    fn learn(&mut self, mut r: Rollout, n: usize) -> Result<UpdateStats> {
         let cfg = self.config.clone();
         let rows = r.rewards.len();
         let horizon = rows / n;
@@ -353,19 +352,25 @@ impl<P: Policy> Ppo<P> {
         self.value_norm.normalize(&mut ret_n, f32::MAX);
         let mut old_v_n = r.values.clone();
         self.value_norm.normalize(&mut old_v_n, f32::MAX);
-        let mut ci = r.critic_inputs.clone();
+        let mut ci = std::mem::take(&mut r.critic_inputs);
         self.critic_norm.normalize(&mut ci, 5.0);
 
         let dev = Device::Cpu;
         let a = r.actions.len() / rows;
-        let fields = self.field_tensors(&r.fields, rows)?;
-        let actions = Tensor::from_slice(&r.actions, (rows, a), &dev)?;
+        // The rollout's buffers become the tensors (no copies).
+        let fields: Vec<Tensor> = std::mem::take(&mut r.fields)
+            .into_iter()
+            .zip(&self.spec.fields)
+            .map(|(f, (_, width))| Tensor::from_vec(f, (rows, *width), &dev))
+            .collect::<candle_core::Result<_>>()?;
+        let actions = Tensor::from_vec(std::mem::take(&mut r.actions), (rows, a), &dev)?;
         let old_lp = Tensor::from_slice(&r.log_probs, rows, &dev)?;
         let adv_t = Tensor::from_slice(&adv, rows, &dev)?;
-        let ret_t = Tensor::from_slice(&ret_n, rows, &dev)?;
-        let old_v_t = Tensor::from_slice(&old_v_n, rows, &dev)?;
-        let ci_t = Tensor::from_slice(&ci, (rows, self.spec.critic_size()), &dev)?;
+        let ret_t = Tensor::from_vec(ret_n, rows, &dev)?;
+        let old_v_t = Tensor::from_vec(old_v_n, rows, &dev)?;
+        let ci_t = Tensor::from_vec(ci, (rows, self.spec.critic_size()), &dev)?;
 
+        let prepared = std::mem::take(&mut r.prepared);
         let prepared = if prepared.len() == horizon {
             Some(Prepared::concat(prepared)?)
         } else {

@@ -495,9 +495,18 @@ pub struct Tape {
 }
 
 /// The constant part of a batch of samples under the frozen model: the observation tokens, their
-/// first-layer projections and the decoder's contribution of the inputs other than the latent.
+/// first-layer projections and attention over each other, and the decoder's contribution of the
+/// inputs other than the latent. Batches put together with [`Prepared::concat`] stay where they
+/// are (a rollout's steps are not copied again).
 pub struct Prepared {
     rows: usize,
+    parts: Vec<PreparedPart>,
+    /// First row of each part.
+    starts: Vec<usize>,
+}
+
+/// One batch of [`Prepared`] samples, as [`TokenGradModel::prepare`] made it.
+struct PreparedPart {
     tokens: Vec<f32>,
     bias: Vec<f32>,
     qkv0: Vec<f32>,
@@ -512,34 +521,34 @@ pub struct Prepared {
 impl Prepared {
     /// The samples of `parts` in order (e.g. a rollout's steps), all from one model.
     pub fn concat(parts: Vec<Prepared>) -> Result<Prepared> {
-        let rows: usize = parts.iter().map(|p| p.rows).sum();
-        let mut it = parts.into_iter();
-        let Some(mut all) = it.next() else {
-            bail!("no prepared batches to concatenate");
+        let mut all = Prepared {
+            rows: 0,
+            parts: Vec::new(),
+            starts: Vec::new(),
         };
-        let scale = |n: usize| n / all.rows.max(1) * rows;
-        all.tokens.reserve(scale(all.tokens.len()));
-        all.bias.reserve(scale(all.bias.len()));
-        all.qkv0.reserve(scale(all.qkv0.len()));
-        all.mix0.reserve(scale(all.mix0.len()));
-        all.lse0.reserve(scale(all.lse0.len()));
-        all.decoder0.reserve(scale(all.decoder0.len()));
-        let per_row = |p: &Prepared| {
-            let r = p.rows.max(1);
+        let per_row = |p: &PreparedPart, rows: usize| {
+            let r = rows.max(1);
             [p.tokens.len() / r, p.qkv0.len() / r, p.decoder0.len() / r]
         };
-        let shape = per_row(&all);
-        for p in it {
-            if per_row(&p) != shape && p.rows > 0 {
-                bail!("prepared batches of different models");
+        let mut shape = None;
+        for p in parts {
+            for (i, part) in p.parts.into_iter().enumerate() {
+                let end = p.starts.get(i + 1).copied().unwrap_or(p.rows);
+                let rows = end - p.starts[i];
+                if rows == 0 {
+                    continue;
+                }
+                let s = per_row(&part, rows);
+                if *shape.get_or_insert(s) != s {
+                    bail!("prepared batches of different models");
+                }
+                all.starts.push(all.rows);
+                all.rows += rows;
+                all.parts.push(part);
             }
-            all.rows += p.rows;
-            all.tokens.extend(p.tokens);
-            all.bias.extend(p.bias);
-            all.qkv0.extend(p.qkv0);
-            all.mix0.extend(p.mix0);
-            all.lse0.extend(p.lse0);
-            all.decoder0.extend(p.decoder0);
+        }
+        if all.parts.is_empty() {
+            bail!("no prepared samples to concatenate");
         }
         Ok(all)
     }
@@ -547,6 +556,12 @@ impl Prepared {
     /// Number of samples.
     pub fn rows(&self) -> usize {
         self.rows
+    }
+
+    /// The part holding sample `r` and the sample's row in it.
+    fn locate(&self, r: usize) -> (&PreparedPart, usize) {
+        let i = self.starts.partition_point(|s| *s <= r) - 1;
+        (&self.parts[i], r - self.starts[i])
     }
 }
 
@@ -688,14 +703,18 @@ impl TokenGradModel {
                     true,
                 );
             });
-        Ok(Prepared {
-            rows,
+        let part = PreparedPart {
             tokens,
             bias,
             qkv0,
             mix0,
             lse0,
             decoder0,
+        };
+        Ok(Prepared {
+            rows,
+            parts: vec![part],
+            starts: vec![0],
         })
     }
 
@@ -963,7 +982,7 @@ impl TokenGradModel {
         let mut mix = Vec::with_capacity(n * t * d);
         let mut lse = Vec::with_capacity(n * t * h);
         for (s, &r) in rows.iter().enumerate() {
-            let r = r as usize;
+            let (p, r) = p.locate(r as usize);
             bias.extend_from_slice(&p.bias[r * t..(r + 1) * t]);
             x.extend_from_slice(&p.tokens[r * t * d..(r + 1) * t * d]);
             let tr = (s * t + self.task_row) * d;
@@ -1042,7 +1061,7 @@ impl TokenGradModel {
         let width = dec0.outputs;
         let mut first = Vec::with_capacity(n * width);
         for &r in rows {
-            let r = r as usize;
+            let (p, r) = p.locate(r as usize);
             first.extend_from_slice(&p.decoder0[r * width..(r + 1) * width]);
         }
         let le_size = dec0.inputs - self.decoder_context;
@@ -1392,6 +1411,56 @@ mod tests {
     #[test]
     fn hand_written_pass_agrees_with_autograd_three_layers() {
         agrees_with_autograd(3, false);
+    }
+
+    /// Batches prepared apart and put together give the means and gradients of one batch.
+    #[test]
+    fn concatenated_batches_act_as_one() {
+        let file = model(2, false, 5);
+        let c = &file.config;
+        let d = c.transformer.d_model;
+        let bfm = Bfm::new(&file, &Device::Cpu, false).unwrap();
+        let mut rng = SplitMix::new(11);
+        let b = 30;
+        let (inputs, token) = inputs(c, b, &mut rng);
+        let placeholder = Tensor::zeros((b, 1, d), candle_core::DType::F32, &Device::Cpu).unwrap();
+        let ctx = bfm
+            .context(&inputs.with(TokenKind::Task, placeholder, None))
+            .unwrap();
+        let (_, t, _) = ctx.tokens.dims3().unwrap();
+        let m = TokenGradModel::new(&file, t, ctx.task_row.unwrap()).unwrap();
+        let part = |start: usize, len: usize| {
+            let narrow = |x: &Tensor| x.narrow(0, start, len).unwrap();
+            let sub = tasktokens_runtime::model::BfmContext {
+                tokens: narrow(&ctx.tokens),
+                bias: ctx.bias.as_ref().map(narrow),
+                decoder_input: narrow(&ctx.decoder_input),
+                task_row: ctx.task_row,
+            };
+            m.prepare(&sub).unwrap()
+        };
+        let whole = m.prepare(&ctx).unwrap();
+        let joined = super::Prepared::concat(vec![part(0, 7), part(7, 0), part(7, 23)]).unwrap();
+        assert_eq!(joined.rows(), b);
+        let rows: Vec<u32> = (0..b as u32).rev().collect();
+        let tok: Vec<f32> = rows
+            .iter()
+            .flat_map(|r| token[*r as usize * d..][..d].to_vec())
+            .collect();
+        let (mu_a, tape_a) = m.forward(&whole, &rows, &tok).unwrap();
+        let (mu_b, tape_b) = m.forward(&joined, &rows, &tok).unwrap();
+        assert_eq!(mu_a, mu_b);
+        let g = normal(&mut rng, mu_a.len(), 1.0);
+        assert_eq!(
+            m.backward(&tape_a, &g).unwrap(),
+            m.backward(&tape_b, &g).unwrap()
+        );
+        let err = m
+            .forward(&joined, &[30], &tok[..d])
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(err.contains("row 30 of a prepared batch of 30"), "{err}");
     }
 
     #[test]
