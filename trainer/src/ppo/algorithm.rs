@@ -8,9 +8,10 @@ use serde::{Deserialize, Serialize};
 use tasktokens_runtime::model::gaussian_log_prob;
 
 use super::adam::Adam;
+use super::critic::Critic;
 use super::env::{ObsSpec, VecEnv};
 use super::normalizer::RunningMeanStd;
-use super::policy::{mlp_forward, Policy};
+use super::policy::Policy;
 use super::rng::SplitMix;
 use super::token_grad::Prepared;
 
@@ -102,46 +103,6 @@ pub struct UpdateStats {
     pub rollout_seconds: f64,
     /// Seconds spent in the update.
     pub learn_seconds: f64,
-}
-
-/// The critic: an MLP on the normalised critic input, predicting the normalised value.
-pub struct Critic {
-    /// `(weight [in, out], bias)` per layer.
-    pub layers: Vec<(Var, Var)>,
-}
-
-impl Critic {
-    /// A freshly initialised critic.
-    pub fn new(input: usize, widths: &[usize], seed: u64) -> Result<Self> {
-        let mut rng = SplitMix::new(seed ^ 0xC817_1C00);
-        let mut fan_in = input;
-        let mut layers = Vec::new();
-        for &out in widths.iter().chain(std::iter::once(&1)) {
-            let bound = 1.0 / (fan_in as f32).sqrt();
-            let w: Vec<f32> = (0..fan_in * out)
-                .map(|_| rng.uniform(-bound, bound))
-                .collect();
-            let b: Vec<f32> = (0..out).map(|_| rng.uniform(-bound, bound)).collect();
-            layers.push((
-                Var::from_vec(w, (fan_in, out), &Device::Cpu)?,
-                Var::from_vec(b, out, &Device::Cpu)?,
-            ));
-            fan_in = out;
-        }
-        Ok(Critic { layers })
-    }
-
-    /// Values `[rows]` for normalised inputs `[rows, in]`.
-    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        Ok(mlp_forward(&self.layers, x)?.squeeze(1)?)
-    }
-
-    fn vars(&self) -> Vec<Var> {
-        self.layers
-            .iter()
-            .flat_map(|(w, b)| [w.clone(), b.clone()])
-            .collect()
-    }
 }
 
 /// One rollout: observation fields and what happened, `horizon x num_envs` rows.
@@ -236,8 +197,7 @@ impl<P: Policy> Ppo<P> {
     fn values(&self, critic_inputs: &[f32], rows: usize) -> Result<Vec<f32>> {
         let mut x = critic_inputs.to_vec();
         self.critic_norm.normalize(&mut x, 5.0);
-        let x = Tensor::from_vec(x, (rows, self.spec.critic_size()), &Device::Cpu)?;
-        let mut v: Vec<f32> = self.critic.forward(&x)?.to_vec1()?;
+        let mut v = self.critic.values(&x, rows)?;
         self.value_norm.denormalize(&mut v);
         Ok(v)
     }
@@ -366,9 +326,6 @@ impl<P: Policy> Ppo<P> {
         let actions = Tensor::from_vec(std::mem::take(&mut r.actions), (rows, a), &dev)?;
         let old_lp = Tensor::from_slice(&r.log_probs, rows, &dev)?;
         let adv_t = Tensor::from_slice(&adv, rows, &dev)?;
-        let ret_t = Tensor::from_vec(ret_n, rows, &dev)?;
-        let old_v_t = Tensor::from_vec(old_v_n, rows, &dev)?;
-        let ci_t = Tensor::from_vec(ci, (rows, self.spec.critic_size()), &dev)?;
 
         let prepared = std::mem::take(&mut r.prepared);
         let prepared = if prepared.len() == horizon {
@@ -427,16 +384,17 @@ impl<P: Policy> Ppo<P> {
                 }
                 gn += self.actor_opt.step(&grads, cfg.max_grad_norm)?;
 
-                let v = self.critic.forward(&pick(&ci_t)?)?;
-                let old_v = pick(&old_v_t)?;
-                let ret = pick(&ret_t)?;
-                let v_clipped = (&old_v + (&v - &old_v)?.clamp(-cfg.clip, cfg.clip)?)?;
-                let value_loss = ((&v - &ret)?
-                    .sqr()?
-                    .maximum(&(&v_clipped - &ret)?.sqr()?)?
-                    .mean_all()?
-                    * 0.5)?;
-                let grads = value_loss.backward()?;
+                let width = self.spec.critic_size();
+                let mut x = Vec::with_capacity(chunk.len() * width);
+                let (mut old_v, mut ret) = (Vec::new(), Vec::new());
+                for &i in chunk {
+                    let i = i as usize;
+                    x.extend_from_slice(&ci[i * width..(i + 1) * width]);
+                    old_v.push(old_v_n[i]);
+                    ret.push(ret_n[i]);
+                }
+                let (value_loss, grads) =
+                    self.critic.value_loss(&x, &old_v, &ret, cfg.clip as f32)?;
                 self.critic_opt.step(&grads, cfg.max_grad_norm)?;
 
                 let lr: Vec<f32> = log_ratio.to_vec1()?;
@@ -448,7 +406,7 @@ impl<P: Policy> Ppo<P> {
                     .count() as f64
                     / lr.len() as f64;
                 pl += policy_loss.to_scalar::<f32>()? as f64;
-                vl += value_loss.to_scalar::<f32>()? as f64;
+                vl += value_loss;
                 bl += bounds.to_scalar::<f32>()? as f64;
                 count += 1.0;
             }

@@ -2,6 +2,8 @@
 
 pub mod adam;
 pub mod algorithm;
+pub mod critic;
+pub mod dense;
 pub mod env;
 pub mod normalizer;
 pub mod policy;
@@ -10,6 +12,7 @@ pub mod rng;
 mod tests;
 pub mod token_grad;
 
-pub use algorithm::{Critic, Ppo, PpoConfig, UpdateStats};
+pub use algorithm::{Ppo, PpoConfig, UpdateStats};
+pub use critic::Critic;
 pub use env::{ObsSpec, StepOutcome, VecEnv};
 pub use policy::{FrozenBfmPolicy, MlpPolicy, Policy, TaskTokensPolicy};

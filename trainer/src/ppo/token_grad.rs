@@ -18,85 +18,10 @@ use tasktokens_runtime::format::{scoped, Weights};
 use tasktokens_runtime::model::BfmContext;
 use tasktokens_runtime::BfmFile;
 
+use super::dense::{gemm_nn, gemm_nt};
+
 /// Samples per parallel work item.
 const CHUNK: usize = 32;
-
-/// `c[m, n] (+)= a[m, k] * b[k, n]` with `a`'s rows `rsa` apart, `b[i, j]` at `i * rsb + j * csb`
-/// and `c`'s rows `rsc` apart (columns of `a` and `c` contiguous).
-#[allow(clippy::too_many_arguments)]
-fn gemm(
-    (m, k, n): (usize, usize, usize),
-    a: &[f32],
-    rsa: usize,
-    b: &[f32],
-    (rsb, csb): (usize, usize),
-    c: &mut [f32],
-    rsc: usize,
-    accumulate: bool,
-) {
-    if m == 0 || n == 0 || k == 0 {
-        return;
-    }
-    assert!(a.len() > (m - 1) * rsa + k - 1, "gemm: `a` too small");
-    assert!(
-        b.len() > (k - 1) * rsb + (n - 1) * csb,
-        "gemm: `b` too small"
-    );
-    assert!(c.len() > (m - 1) * rsc + n - 1, "gemm: `c` too small");
-    // SAFETY: the asserts above keep every index the strides reach inside the slices.
-    unsafe {
-        matrixmultiply::sgemm(
-            m,
-            k,
-            n,
-            1.0,
-            a.as_ptr(),
-            rsa as isize,
-            1,
-            b.as_ptr(),
-            rsb as isize,
-            csb as isize,
-            if accumulate { 1.0 } else { 0.0 },
-            c.as_mut_ptr(),
-            rsc as isize,
-            1,
-        )
-    }
-}
-
-/// `c[m, n] (+)= a[m, k] * w[n, k]^T`, `w` row-major with row stride `rsw` (a layer's forward).
-#[allow(clippy::too_many_arguments)]
-fn gemm_nt(
-    m: usize,
-    k: usize,
-    n: usize,
-    a: &[f32],
-    rsa: usize,
-    w: &[f32],
-    rsw: usize,
-    c: &mut [f32],
-    rsc: usize,
-    accumulate: bool,
-) {
-    gemm((m, k, n), a, rsa, w, (1, rsw), c, rsc, accumulate)
-}
-
-/// `c[m, k] (+)= g[m, n] * w[n, k]`, `w` row stride `rsw` (a layer's input gradient).
-#[allow(clippy::too_many_arguments)]
-fn gemm_nn(
-    m: usize,
-    n: usize,
-    k: usize,
-    g: &[f32],
-    rsg: usize,
-    w: &[f32],
-    rsw: usize,
-    c: &mut [f32],
-    rsc: usize,
-    accumulate: bool,
-) {
-    gemm((m, n, k), g, rsg, w, (rsw, 1), c, rsc, accumulate)
-}
 
 /// A linear layer `y = x W^T + b`, `W` row-major `[out, in]` (PyTorch layout).
 struct Linear {

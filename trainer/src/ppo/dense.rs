@@ -1,0 +1,203 @@
+//! Dense layers on plain slices: the strided matrix product behind the hand-written passes
+//! (`token_grad` through the frozen BFM, the critic's training) and a ReLU MLP whose forward
+//! and backward (weight gradients included) are written out.
+
+/// `c[m, n] (+)= a[m, k] * b[k, n]` with `a`'s rows `rsa` apart, `b[i, j]` at `i * rsb + j * csb`
+/// and `c`'s rows `rsc` apart (columns of `a` and `c` contiguous).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn gemm(
+    (m, k, n): (usize, usize, usize),
+    a: &[f32],
+    rsa: usize,
+    b: &[f32],
+    (rsb, csb): (usize, usize),
+    c: &mut [f32],
+    rsc: usize,
+    accumulate: bool,
+) {
+    if m == 0 || n == 0 || k == 0 {
+        return;
+    }
+    assert!(a.len() > (m - 1) * rsa + k - 1, "gemm: `a` too small");
+    assert!(
+        b.len() > (k - 1) * rsb + (n - 1) * csb,
+        "gemm: `b` too small"
+    );
+    assert!(c.len() > (m - 1) * rsc + n - 1, "gemm: `c` too small");
+    // SAFETY: the asserts above keep every index the strides reach inside the slices.
+    unsafe {
+        matrixmultiply::sgemm(
+            m,
+            k,
+            n,
+            1.0,
+            a.as_ptr(),
+            rsa as isize,
+            1,
+            b.as_ptr(),
+            rsb as isize,
+            csb as isize,
+            if accumulate { 1.0 } else { 0.0 },
+            c.as_mut_ptr(),
+            rsc as isize,
+            1,
+        )
+    }
+}
+
+/// `c[m, n] (+)= a[m, k] * w[n, k]^T`, `w` row-major with row stride `rsw` (a layer's forward).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn gemm_nt(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[f32],
+    rsa: usize,
+    w: &[f32],
+    rsw: usize,
+    c: &mut [f32],
+    rsc: usize,
+    accumulate: bool,
+) {
+    gemm((m, k, n), a, rsa, w, (1, rsw), c, rsc, accumulate)
+}
+
+/// `c[m, k] (+)= g[m, n] * w[n, k]`, `w` row stride `rsw` (a layer's input gradient).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn gemm_nn(
+    m: usize,
+    n: usize,
+    k: usize,
+    g: &[f32],
+    rsg: usize,
+    w: &[f32],
+    rsw: usize,
+    c: &mut [f32],
+    rsc: usize,
+    accumulate: bool,
+) {
+    gemm((m, n, k), g, rsg, w, (rsw, 1), c, rsc, accumulate)
+}
+
+/// `c[k, n] (+)= x[m, k]^T * g[m, n]` (a layer's weight gradient in `[in, out]` layout), all
+/// row-major and contiguous.
+pub(crate) fn gemm_tn(m: usize, k: usize, n: usize, x: &[f32], g: &[f32], c: &mut [f32]) {
+    if m == 0 || n == 0 || k == 0 {
+        return;
+    }
+    assert!(
+        x.len() >= m * k && g.len() >= m * n && c.len() >= k * n,
+        "gemm_tn: too small"
+    );
+    // SAFETY: the assert above keeps every index inside the slices.
+    unsafe {
+        matrixmultiply::sgemm(
+            k,
+            m,
+            n,
+            1.0,
+            x.as_ptr(),
+            1,
+            k as isize,
+            g.as_ptr(),
+            n as isize,
+            1,
+            0.0,
+            c.as_mut_ptr(),
+            n as isize,
+            1,
+        )
+    }
+}
+
+/// A ReLU MLP (no activation after the last layer) with weights `[in, out]` per layer.
+pub struct DenseMlp {
+    /// `(weight [in, out] row-major, bias [out])` per layer.
+    pub layers: Vec<(Vec<f32>, Vec<f32>)>,
+}
+
+impl DenseMlp {
+    fn width(&self, i: usize) -> (usize, usize) {
+        let out = self.layers[i].1.len();
+        (self.layers[i].0.len() / out, out)
+    }
+
+    /// Every layer's output for `x` (`[m, in]`), hidden ones after the ReLU; the last is the
+    /// MLP's output.
+    pub fn forward(&self, x: &[f32], m: usize) -> Vec<Vec<f32>> {
+        let mut outs: Vec<Vec<f32>> = Vec::with_capacity(self.layers.len());
+        for (i, (w, b)) in self.layers.iter().enumerate() {
+            let (inputs, out) = self.width(i);
+            let mut y = Vec::with_capacity(m * out);
+            for _ in 0..m {
+                y.extend_from_slice(b);
+            }
+            let input = outs.last().map_or(x, |v| v.as_slice());
+            gemm(
+                (m, inputs, out),
+                input,
+                inputs,
+                w,
+                (out, 1),
+                &mut y,
+                out,
+                true,
+            );
+            if i + 1 < self.layers.len() {
+                for v in &mut y {
+                    *v = v.max(0.0);
+                }
+            }
+            outs.push(y);
+        }
+        outs
+    }
+
+    /// The weight and bias gradients (`[in, out]`, `[out]` per layer) of a loss whose gradient
+    /// at the output is `g` (`[m, out]`), given the input `x` and the outputs of
+    /// [`DenseMlp::forward`].
+    pub fn backward(
+        &self,
+        x: &[f32],
+        outs: &[Vec<f32>],
+        mut g: Vec<f32>,
+        m: usize,
+    ) -> Vec<(Vec<f32>, Vec<f32>)> {
+        let mut grads = Vec::with_capacity(self.layers.len());
+        for i in (0..self.layers.len()).rev() {
+            let (inputs, out) = self.width(i);
+            let input = if i == 0 { x } else { &outs[i - 1] };
+            let mut g_w = vec![0.0; inputs * out];
+            gemm_tn(m, inputs, out, input, &g, &mut g_w);
+            let mut g_b = vec![0.0; out];
+            for row in g.chunks_exact(out) {
+                for (b, v) in g_b.iter_mut().zip(row) {
+                    *b += v;
+                }
+            }
+            grads.push((g_w, g_b));
+            if i > 0 {
+                let mut g_in = vec![0.0; m * inputs];
+                let w = &self.layers[i].0;
+                gemm(
+                    (m, out, inputs),
+                    &g,
+                    out,
+                    w,
+                    (1, out),
+                    &mut g_in,
+                    inputs,
+                    false,
+                );
+                for (g, y) in g_in.iter_mut().zip(input) {
+                    if *y <= 0.0 {
+                        *g = 0.0;
+                    }
+                }
+                g = g_in;
+            }
+        }
+        grads.reverse();
+        grads
+    }
+}
