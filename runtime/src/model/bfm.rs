@@ -332,6 +332,12 @@ impl TaskEncoder {
 
     /// Maps `[B, input_size]` task inputs to `[B, 1, d_model]` tokens.
     pub fn forward(&self, input: &Tensor) -> Result<Tensor> {
+        Ok(self.mlp.forward(&self.normalize(input)?)?.unsqueeze(1)?)
+    }
+
+    /// The normalised task inputs `[B, input_size]` the MLP reads (the statistics are
+    /// constants, never trained).
+    pub fn normalize(&self, input: &Tensor) -> Result<Tensor> {
         match input.dims() {
             [_, n] if *n == self.config.input_size => {}
             d => {
@@ -341,6 +347,6 @@ impl TaskEncoder {
                 ))
             }
         }
-        Ok(self.mlp.forward(&self.norm.forward(input)?)?.unsqueeze(1)?)
+        self.norm.forward(input)
     }
 }

@@ -51,7 +51,10 @@ impl Critic {
             .iter()
             .map(|(w, b)| Ok((values(w)?, values(b)?)))
             .collect::<candle_core::Result<_>>()?;
-        Ok(DenseMlp { layers })
+        Ok(DenseMlp {
+            layers,
+            out_in: false,
+        })
     }
 
     /// Values `[rows]` for normalised inputs `x` (`[rows, in]`).

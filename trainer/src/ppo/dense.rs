@@ -110,10 +110,13 @@ pub(crate) fn gemm_tn(m: usize, k: usize, n: usize, x: &[f32], g: &[f32], c: &mu
     }
 }
 
-/// A ReLU MLP (no activation after the last layer) with weights `[in, out]` per layer.
+/// A ReLU MLP (no activation after the last layer).
 pub struct DenseMlp {
-    /// `(weight [in, out] row-major, bias [out])` per layer.
+    /// `(weight, bias [out])` per layer, the weight row-major `[in, out]`, or `[out, in]`
+    /// (PyTorch's layout) where `out_in`.
     pub layers: Vec<(Vec<f32>, Vec<f32>)>,
+    /// Whether the weights are `[out, in]`.
+    pub out_in: bool,
 }
 
 impl DenseMlp {
@@ -138,7 +141,7 @@ impl DenseMlp {
                 input,
                 inputs,
                 w,
-                (out, 1),
+                if self.out_in { (1, inputs) } else { (out, 1) },
                 &mut y,
                 out,
                 true,
@@ -153,9 +156,8 @@ impl DenseMlp {
         outs
     }
 
-    /// The weight and bias gradients (`[in, out]`, `[out]` per layer) of a loss whose gradient
-    /// at the output is `g` (`[m, out]`), given the input `x` and the outputs of
-    /// [`DenseMlp::forward`].
+    /// The weight and bias gradients (in the weights' layout) of a loss whose gradient at the
+    /// output is `g` (`[m, out]`), given the input `x` and the outputs of [`DenseMlp::forward`].
     pub fn backward(
         &self,
         x: &[f32],
@@ -168,7 +170,11 @@ impl DenseMlp {
             let (inputs, out) = self.width(i);
             let input = if i == 0 { x } else { &outs[i - 1] };
             let mut g_w = vec![0.0; inputs * out];
-            gemm_tn(m, inputs, out, input, &g, &mut g_w);
+            if self.out_in {
+                gemm_tn(m, out, inputs, &g, input, &mut g_w);
+            } else {
+                gemm_tn(m, inputs, out, input, &g, &mut g_w);
+            }
             let mut g_b = vec![0.0; out];
             for row in g.chunks_exact(out) {
                 for (b, v) in g_b.iter_mut().zip(row) {
@@ -184,7 +190,7 @@ impl DenseMlp {
                     &g,
                     out,
                     w,
-                    (1, out),
+                    if self.out_in { (inputs, 1) } else { (1, out) },
                     &mut g_in,
                     inputs,
                     false,

@@ -10,6 +10,7 @@ use tasktokens_runtime::format::{Weight, Weights};
 use tasktokens_runtime::model::{Bfm, BfmInputs, TaskEncoder};
 use tasktokens_runtime::{BfmFile, TaskEncoderFile};
 
+use super::dense::DenseMlp;
 use super::env::ObsSpec;
 use super::token_grad::{self, Prepared, TokenGradModel};
 
@@ -48,10 +49,12 @@ pub trait Policy {
 }
 
 /// The forward state of a minibatch under [`Policy::detached_mean`]: the frozen model's tape and
-/// the encoder's task tokens, still in candle's graph.
+/// the encoder's weights, normalised input and layer outputs.
 pub struct DetachedTape {
     tape: token_grad::Tape,
-    token: Tensor,
+    encoder: DenseMlp,
+    input: Vec<f32>,
+    outs: Vec<Vec<f32>>,
 }
 
 /// The paper's method: a frozen BFM and a trainable task encoder.
@@ -61,6 +64,8 @@ pub struct TaskTokensPolicy {
     fields: BfmFields,
     /// The hand-written pass over the frozen model (`None` when fine-tuning).
     frozen: Option<TokenGradModel>,
+    /// The encoder MLP's `(weight, bias)` variables per layer.
+    encoder_layers: Vec<(Var, Var)>,
 }
 
 /// Which observation field feeds which model input: per token group its values field and, where
@@ -188,11 +193,35 @@ impl TaskTokensPolicy {
             let (tokens, task_row) = fields.sequence(&bfm_file.config);
             Some(TokenGradModel::new(bfm_file, tokens, task_row)?)
         };
+        let encoder = TaskEncoder::new(encoder, &Device::Cpu, true)?;
+        let var = |name: String| {
+            encoder
+                .vars()
+                .iter()
+                .find(|(n, _)| *n == name)
+                .map(|(_, v)| v.clone())
+        };
+        let encoder_layers = (0..)
+            .map_while(|i| {
+                Some((
+                    var(format!("mlp.{i}.weight"))?,
+                    var(format!("mlp.{i}.bias"))?,
+                ))
+            })
+            .collect::<Vec<_>>();
+        if encoder_layers.len() != encoder.config().widths.len() {
+            bail!(
+                "the encoder has {} layers named mlp.N.weight/bias, its configuration {}",
+                encoder_layers.len(),
+                encoder.config().widths.len()
+            );
+        }
         Ok(TaskTokensPolicy {
             bfm: Bfm::new(bfm_file, &Device::Cpu, finetune)?,
-            encoder: TaskEncoder::new(encoder, &Device::Cpu, true)?,
+            encoder,
             fields,
             frozen,
+            encoder_layers,
         })
     }
 
@@ -269,12 +298,27 @@ impl Policy for TaskTokensPolicy {
         let Some(frozen) = &self.frozen else {
             bail!("a fine-tuned BFM has no hand-written backward pass");
         };
-        let token = self
-            .encoder
-            .forward(&fields[self.fields.task_input])?
-            .squeeze(1)?;
-        let (mu, tape) = frozen.forward(prepared, rows, &token.flatten_all()?.to_vec1()?)?;
-        Ok((mu, DetachedTape { tape, token }))
+        let values = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();
+        let layers = self
+            .encoder_layers
+            .iter()
+            .map(|(w, b)| Ok((values(w.as_tensor())?, values(b.as_tensor())?)))
+            .collect::<candle_core::Result<_>>()?;
+        let encoder = DenseMlp {
+            layers,
+            out_in: true,
+        };
+        let input = values(&self.encoder.normalize(&fields[self.fields.task_input])?)?;
+        let outs = encoder.forward(&input, rows.len());
+        let token = outs.last().expect("the encoder has layers");
+        let (mu, tape) = frozen.forward(prepared, rows, token)?;
+        let tape = DetachedTape {
+            tape,
+            encoder,
+            input,
+            outs,
+        };
+        Ok((mu, tape))
     }
 
     fn detached_gradients(&self, tape: DetachedTape, grad_mu: &[f32]) -> Result<GradStore> {
@@ -282,9 +326,20 @@ impl Policy for TaskTokensPolicy {
             bail!("a fine-tuned BFM has no hand-written backward pass");
         };
         let g = frozen.backward(&tape.tape, grad_mu)?;
-        let g = Tensor::from_vec(g, tape.token.shape(), &Device::Cpu)?;
-        // d/dθ sum(token(θ) * g) = (d token / d θ)^T g: the encoder's share of the chain rule.
-        Ok((&tape.token * g)?.sum_all()?.backward()?)
+        let rows = tape.input.len() / self.encoder.config().input_size;
+        let grads = tape.encoder.backward(&tape.input, &tape.outs, g, rows);
+        let mut store = GradStore::default();
+        for ((w, b), (g_w, g_b)) in self.encoder_layers.iter().zip(grads) {
+            store.insert(
+                w.as_tensor(),
+                Tensor::from_vec(g_w, w.shape(), &Device::Cpu)?,
+            );
+            store.insert(
+                b.as_tensor(),
+                Tensor::from_vec(g_b, b.shape(), &Device::Cpu)?,
+            );
+        }
+        Ok(store)
     }
 }
 
