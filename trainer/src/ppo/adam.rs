@@ -50,43 +50,69 @@ impl Adam {
 
     /// Global L2 norm of the gradients of this optimiser's variables.
     pub fn grad_norm(&self, grads: &GradStore) -> candle_core::Result<f64> {
-        let mut sq = 0.0f64;
-        for var in &self.vars {
-            if let Some(g) = grads.get(var.as_tensor()) {
-                sq += g.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
-            }
-        }
-        Ok(sq.sqrt())
+        Ok(norm(&self.gradients(grads)?))
+    }
+
+    /// Each variable's gradient in `grads` as plain values.
+    fn gradients(&self, grads: &GradStore) -> candle_core::Result<Vec<Option<Vec<f32>>>> {
+        self.vars
+            .iter()
+            .map(|var| {
+                grads
+                    .get(var.as_tensor())
+                    .map(|g| g.flatten_all()?.to_vec1::<f32>())
+                    .transpose()
+            })
+            .collect()
     }
 
     /// One update; gradients are scaled down so their global norm is at most `max_norm`.
-    /// Returns the gradient norm before clipping.
+    /// Returns the gradient norm before clipping. The arithmetic runs on plain vectors (one pass
+    /// per variable, no intermediate tensors); the moments stay tensors for checkpoints.
     pub fn step(&mut self, grads: &GradStore, max_norm: f64) -> candle_core::Result<f64> {
-        let norm = self.grad_norm(grads)?;
+        let gradients = self.gradients(grads)?;
+        let norm = norm(&gradients);
         let scale = if norm > max_norm && norm > 0.0 {
-            max_norm / norm
+            (max_norm / norm) as f32
         } else {
             1.0
         };
         self.t += 1;
-        let bc1 = 1.0 - self.beta1.powi(self.t as i32);
-        let bc2 = 1.0 - self.beta2.powi(self.t as i32);
-        for (i, var) in self.vars.iter().enumerate() {
-            let Some(g) = grads.get(var.as_tensor()) else {
+        let bc1 = (1.0 - self.beta1.powi(self.t as i32)) as f32;
+        let bc2 = (1.0 - self.beta2.powi(self.t as i32)) as f32;
+        let (b1, b2) = (self.beta1 as f32, self.beta2 as f32);
+        let (lr, eps) = (self.lr as f32, self.eps as f32);
+        for (i, (var, g)) in self.vars.iter().zip(gradients).enumerate() {
+            let Some(g) = g else {
                 continue;
             };
-            // Detached: gradients carry the backward graph, and moments built from them would
-            // chain every step's graph into the next (unbounded memory).
-            let g = (g.detach() * scale)?;
-            let m = ((&self.m[i] * self.beta1)? + (&g * (1.0 - self.beta1))?)?;
-            let v = ((&self.v[i] * self.beta2)? + (g.sqr()? * (1.0 - self.beta2))?)?;
-            let update = ((&m / bc1)? / ((&v / bc2)?.sqrt()? + self.eps)?)?;
-            var.set(&(var.as_tensor() - (update * self.lr)?)?)?;
-            self.m[i] = m;
-            self.v[i] = v;
+            let values = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();
+            let mut w = values(var.as_tensor())?;
+            let mut m = values(&self.m[i])?;
+            let mut v = values(&self.v[i])?;
+            for (((w, m), v), g) in w.iter_mut().zip(&mut m).zip(&mut v).zip(&g) {
+                let g = g * scale;
+                *m = b1 * *m + (1.0 - b1) * g;
+                *v = b2 * *v + (1.0 - b2) * g * g;
+                *w -= lr * (*m / bc1) / ((*v / bc2).sqrt() + eps);
+            }
+            let shape = var.shape().clone();
+            let device = var.device().clone();
+            var.set(&Tensor::from_vec(w, shape.clone(), &device)?)?;
+            self.m[i] = Tensor::from_vec(m, shape.clone(), &device)?;
+            self.v[i] = Tensor::from_vec(v, shape, &device)?;
         }
         Ok(norm)
     }
+}
+
+fn norm(gradients: &[Option<Vec<f32>>]) -> f64 {
+    gradients
+        .iter()
+        .flatten()
+        .flat_map(|g| g.iter().map(|v| (*v as f64) * (*v as f64)))
+        .sum::<f64>()
+        .sqrt()
 }
 
 #[cfg(test)]
@@ -109,5 +135,28 @@ mod tests {
             after[0] < 1.0 && after[1] > -2.0 && after[2] < 3.0,
             "{after:?}"
         );
+    }
+
+    /// Adam's first step moves every weight by the learning rate against its gradient's sign
+    /// (bias-corrected moments), whatever the gradient's scale, and reports the unclipped norm.
+    #[test]
+    fn first_step_moves_each_weight_by_the_learning_rate() {
+        let w = Var::from_vec(vec![1f32, -2.0, 3.0], 3, &Device::Cpu).unwrap();
+        let mut opt = Adam::new(vec![w.clone()], 0.1).unwrap();
+        let loss = (w.as_tensor() * w.as_tensor()).unwrap().sum_all().unwrap();
+        let norm = opt.step(&loss.backward().unwrap(), 1.0).unwrap();
+        assert!(
+            (norm - (4.0f64 + 16.0 + 36.0).sqrt()).abs() < 1e-5,
+            "{norm}"
+        );
+        let after = w.as_tensor().to_vec1::<f32>().unwrap();
+        for (a, want) in after.iter().zip([0.9f32, -1.9, 2.9]) {
+            assert!((a - want).abs() < 1e-5, "{after:?}");
+        }
+        // The first moment holds the clipped gradient (norm 1): 0.1 * g / |g|.
+        let m = opt.m[0].to_vec1::<f32>().unwrap();
+        for (m, g) in m.iter().zip([2.0f32, -4.0, 6.0]) {
+            assert!((m - 0.1 * g / 56f32.sqrt()).abs() < 1e-6, "{m}");
+        }
     }
 }
