@@ -345,19 +345,21 @@ impl<P: Policy> Ppo<P> {
             for chunk in order.chunks(mb) {
                 let idx = Tensor::from_slice(chunk, chunk.len(), &dev)?;
                 let pick = |t: &Tensor| t.index_select(&idx, 0);
-                let f: Vec<Tensor> = fields
-                    .iter()
-                    .map(pick)
-                    .collect::<candle_core::Result<_>>()?;
                 // The frozen model's hand-written pass where the policy has one: the means enter
                 // candle's graph as a leaf whose gradient the policy carries on by hand.
                 let (mu, detached) = match &prepared {
                     Some(p) => {
-                        let (values, tape) = self.policy.detached_mean(p, chunk, &f)?;
+                        let (values, tape) = self.policy.detached_mean(p, chunk, &fields)?;
                         let leaf = Var::from_vec(values, (chunk.len(), a), &dev)?;
                         (leaf.as_tensor().clone(), Some((leaf, tape)))
                     }
-                    None => (self.policy.mean(&f)?, None),
+                    None => {
+                        let f: Vec<Tensor> = fields
+                            .iter()
+                            .map(pick)
+                            .collect::<candle_core::Result<_>>()?;
+                        (self.policy.mean(&f)?, None)
+                    }
                 };
                 let lp = gaussian_log_prob(&mu, &pick(&actions)?, self.policy.log_sigma())?;
                 let log_ratio = (&lp - pick(&old_lp)?)?;

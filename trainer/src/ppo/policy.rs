@@ -30,8 +30,9 @@ pub trait Policy {
         Ok(None)
     }
 
-    /// Action means of the samples `rows` of `prepared` (`fields` holds those rows), computed
-    /// outside candle's graph, and what [`Policy::detached_gradients`] needs.
+    /// Action means of the samples `rows` of `prepared` (`fields` holds every sample of it, in
+    /// its order), computed outside candle's graph, and what [`Policy::detached_gradients`]
+    /// needs.
     fn detached_mean(
         &self,
         _prepared: &Prepared,
@@ -308,7 +309,9 @@ impl Policy for TaskTokensPolicy {
             layers,
             out_in: true,
         };
-        let input = values(&self.encoder.normalize(&fields[self.fields.task_input])?)?;
+        let index = Tensor::from_slice(rows, rows.len(), &Device::Cpu)?;
+        let task_input = fields[self.fields.task_input].index_select(&index, 0)?;
+        let input = values(&self.encoder.normalize(&task_input)?)?;
         let outs = encoder.forward(&input, rows.len());
         let token = outs.last().expect("the encoder has layers");
         let (mu, tape) = frozen.forward(prepared, rows, token)?;
