@@ -3,10 +3,11 @@
 //! to bottom in the manner of CleanRL.
 
 use anyhow::{bail, Result};
-use candle_core::{Device, Tensor, Var, D};
+use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 use tasktokens_runtime::model::gaussian_log_prob;
 
+use super::actor_loss::{actor_loss, actor_loss_graph, normalize_advantages, ActorLossConfig};
 use super::adam::Adam;
 use super::critic::Critic;
 use super::env::{ObsSpec, VecEnv};
@@ -323,9 +324,12 @@ impl<P: Policy> Ppo<P> {
             .zip(&self.spec.fields)
             .map(|(f, (_, width))| Tensor::from_vec(f, (rows, *width), &dev))
             .collect::<candle_core::Result<_>>()?;
-        let actions = Tensor::from_vec(std::mem::take(&mut r.actions), (rows, a), &dev)?;
-        let old_lp = Tensor::from_slice(&r.log_probs, rows, &dev)?;
-        let adv_t = Tensor::from_slice(&adv, rows, &dev)?;
+        let actions = std::mem::take(&mut r.actions);
+        let loss_cfg = ActorLossConfig {
+            log_sigma: self.policy.log_sigma(),
+            clip: cfg.clip,
+            bounds_coef: cfg.bounds_coef,
+        };
 
         let prepared = std::mem::take(&mut r.prepared);
         let prepared = if prepared.len() == horizon {
@@ -343,47 +347,36 @@ impl<P: Policy> Ppo<P> {
                 order.swap(i, j);
             }
             for chunk in order.chunks(mb) {
-                let idx = Tensor::from_slice(chunk, chunk.len(), &dev)?;
-                let pick = |t: &Tensor| t.index_select(&idx, 0);
-                // The frozen model's hand-written pass where the policy has one: the means enter
-                // candle's graph as a leaf whose gradient the policy carries on by hand.
-                let (mu, detached) = match &prepared {
+                let gather = |v: &[f32], width: usize| -> Vec<f32> {
+                    let mut out = Vec::with_capacity(chunk.len() * width);
+                    for &i in chunk {
+                        out.extend_from_slice(&v[i as usize * width..(i as usize + 1) * width]);
+                    }
+                    out
+                };
+                let (act, old_lp) = (gather(&actions, a), gather(&r.log_probs, 1));
+                let mut adv_mb = gather(&adv, 1);
+                normalize_advantages(&mut adv_mb);
+                // The frozen model's hand-written pass where the policy has one, with the loss's
+                // gradient at the means written out too; candle's autograd otherwise.
+                let (loss, grads) = match &prepared {
                     Some(p) => {
-                        let (values, tape) = self.policy.detached_mean(p, chunk, &fields)?;
-                        let leaf = Var::from_vec(values, (chunk.len(), a), &dev)?;
-                        (leaf.as_tensor().clone(), Some((leaf, tape)))
+                        let (mu, tape) = self.policy.detached_mean(p, chunk, &fields)?;
+                        let (loss, g_mu) = actor_loss(&mu, &act, &old_lp, &adv_mb, loss_cfg);
+                        (loss, self.policy.detached_gradients(tape, &g_mu)?)
                     }
                     None => {
+                        let idx = Tensor::from_slice(chunk, chunk.len(), &dev)?;
                         let f: Vec<Tensor> = fields
                             .iter()
-                            .map(pick)
+                            .map(|t| t.index_select(&idx, 0))
                             .collect::<candle_core::Result<_>>()?;
-                        (self.policy.mean(&f)?, None)
+                        let mu = self.policy.mean(&f)?;
+                        let (total, loss) =
+                            actor_loss_graph(&mu, &act, &old_lp, &adv_mb, loss_cfg)?;
+                        (loss, total.backward()?)
                     }
                 };
-                let lp = gaussian_log_prob(&mu, &pick(&actions)?, self.policy.log_sigma())?;
-                let log_ratio = (&lp - pick(&old_lp)?)?;
-                let ratio = log_ratio.exp()?;
-                let adv_mb = pick(&adv_t)?;
-                let mean = adv_mb.mean_all()?.to_scalar::<f32>()? as f64;
-                let std = (adv_mb.var(0)?.to_scalar::<f32>()? as f64).sqrt();
-                let adv_mb = ((adv_mb - mean)? / (std + 1e-8))?;
-                let s1 = (&ratio * &adv_mb)?;
-                let s2 = (ratio.clamp(1.0 - cfg.clip, 1.0 + cfg.clip)? * &adv_mb)?;
-                let policy_loss = s1.minimum(&s2)?.mean_all()?.neg()?;
-                let bounds = ((&mu - 1.0)?.relu()?.sqr()? + (mu.neg()? - 1.0)?.relu()?.sqr()?)?
-                    .sum(D::Minus1)?
-                    .mean_all()?;
-                let actor_loss = (&policy_loss + (&bounds * cfg.bounds_coef)?)?;
-                let mut grads = actor_loss.backward()?;
-                if let Some((leaf, tape)) = detached {
-                    let g = grads.get(&leaf).ok_or_else(|| {
-                        anyhow::anyhow!("the actor loss does not reach the means")
-                    })?;
-                    grads = self
-                        .policy
-                        .detached_gradients(tape, &g.flatten_all()?.to_vec1()?)?;
-                }
                 gn += self.actor_opt.step(&grads, cfg.max_grad_norm)?;
 
                 let width = self.spec.critic_size();
@@ -399,7 +392,7 @@ impl<P: Policy> Ppo<P> {
                     self.critic.value_loss(&x, &old_v, &ret, cfg.clip as f32)?;
                 self.critic_opt.step(&grads, cfg.max_grad_norm)?;
 
-                let lr: Vec<f32> = log_ratio.to_vec1()?;
+                let lr = &loss.log_ratio;
                 kl +=
                     lr.iter().map(|x| ((x.exp() - 1.0) - x) as f64).sum::<f64>() / lr.len() as f64;
                 cf += lr
@@ -407,9 +400,9 @@ impl<P: Policy> Ppo<P> {
                     .filter(|x| (x.exp() as f64 - 1.0).abs() > cfg.clip)
                     .count() as f64
                     / lr.len() as f64;
-                pl += policy_loss.to_scalar::<f32>()? as f64;
+                pl += loss.policy;
                 vl += value_loss;
-                bl += bounds.to_scalar::<f32>()? as f64;
+                bl += loss.bounds;
                 count += 1.0;
             }
         }

@@ -1,5 +1,6 @@
 //! PPO training of task encoders through the frozen BFM (and the paper's baselines).
 
+pub mod actor_loss;
 pub mod adam;
 pub mod algorithm;
 pub mod critic;
