@@ -51,6 +51,7 @@ impl Linear {
     }
 
     /// `y[m, out] = x[m, in] W^T + b`.
+    #[inline(always)]
     fn forward(&self, x: &[f32], m: usize) -> Vec<f32> {
         let mut y = bias_rows(&self.b, m);
         gemm_nt(
@@ -69,6 +70,7 @@ impl Linear {
     }
 
     /// `gx[m, in] = gy[m, out] W`.
+    #[inline(always)]
     fn backward(&self, gy: &[f32], m: usize) -> Vec<f32> {
         let mut gx = vec![0.0; m * self.inputs];
         gemm_nn(
@@ -87,6 +89,7 @@ impl Linear {
     }
 }
 
+#[inline(always)]
 fn bias_rows(b: &[f32], m: usize) -> Vec<f32> {
     let mut y = Vec::with_capacity(m * b.len());
     for _ in 0..m {
@@ -109,6 +112,7 @@ impl Mlp {
     }
 
     /// Every layer's output (hidden ones after the ReLU); the last is the MLP's output.
+    #[inline(always)]
     fn forward(&self, x: &[f32], m: usize) -> Vec<Vec<f32>> {
         let mut outs: Vec<Vec<f32>> = Vec::with_capacity(self.layers.len());
         for (i, l) in self.layers.iter().enumerate() {
@@ -123,6 +127,7 @@ impl Mlp {
 
     /// The gradient at the first layer's pre-activation from the gradient `g` at the output,
     /// given the outputs of [`Mlp::forward`].
+    #[inline(always)]
     fn backward_from(&self, outs: &[Vec<f32>], mut g: Vec<f32>, m: usize) -> Vec<f32> {
         for i in (1..self.layers.len()).rev() {
             g = self.layers[i].backward(&g, m);
@@ -132,6 +137,7 @@ impl Mlp {
     }
 }
 
+#[inline(always)]
 fn relu(x: &mut [f32]) {
     for v in x {
         *v = v.max(0.0);
@@ -139,6 +145,7 @@ fn relu(x: &mut [f32]) {
 }
 
 /// Zeroes `g` where the ReLU's output `y` is zero.
+#[inline(always)]
 fn relu_backward(g: &mut [f32], y: &[f32]) {
     for (g, y) in g.iter_mut().zip(y) {
         if *y <= 0.0 {
@@ -164,6 +171,7 @@ impl LayerNorm {
     }
 
     /// Normalises `u` in place to the layer's output; returns (normalised, 1/std per row).
+    #[inline(always)]
     fn forward(&self, u: &mut [f32]) -> (Vec<f32>, Vec<f32>) {
         let d = self.gamma.len();
         let mut normed = vec![0.0; u.len()];
@@ -182,6 +190,7 @@ impl LayerNorm {
     }
 
     /// The input gradient from the output gradient `g` (in place).
+    #[inline(always)]
     fn backward(&self, g: &mut [f32], normed: &[f32], rstd: &[f32]) {
         let d = self.gamma.len();
         for ((grow, nrow), r) in g.chunks_exact_mut(d).zip(normed.chunks_exact(d)).zip(rstd) {
@@ -212,6 +221,7 @@ struct EncoderLayer {
 
 impl EncoderLayer {
     /// Rows of the packed input projection: queries 0, keys 1, values 2; `head`'s share.
+    #[inline(always)]
     fn proj_rows(&self, which: usize, head: usize, hd: usize) -> &[f32] {
         let d = self.in_proj.inputs;
         &self.in_proj.w[(which * d + head * hd) * d..]
@@ -223,6 +233,7 @@ impl EncoderLayer {
     /// `W_v,h (sum_j a_hj x_j) + b_v,h`, about `4 d^2 + 2 T d` multiply-adds per sample instead
     /// of the `2 T d^2` of projecting every row. Returns the attention output `[n, d]`, the
     /// folded queries `[n, heads, d]` and the attention weights `[n, heads, t]`.
+    #[inline(always)]
     fn state_row_attention(
         &self,
         x: &[f32],
@@ -298,6 +309,7 @@ impl EncoderLayer {
     /// The gradient at the rows `x` of [`EncoderLayer::state_row_attention`] from the gradient
     /// `g_y` at its output and `g_res` at the state row's residual path.
     #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
     fn state_row_attention_backward(
         &self,
         x: &[f32],
@@ -736,6 +748,7 @@ impl TokenGradModel {
     /// weights on the task row `[n, q_rows, heads]` and the task row's weights `[n, heads, T]`
     /// (empty when `q_rows` leaves the task row out).
     #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
     fn first_layer_attention(
         &self,
         qkv: &[f32],
@@ -795,6 +808,7 @@ impl TokenGradModel {
 
     /// The gradient at the task rows' projections (`[n, 3d]`) from the gradient `g_y` at the
     /// outputs of [`TokenGradModel::first_layer_attention`].
+    #[inline(always)]
     fn first_layer_attention_backward(
         &self,
         tape: &FirstLayerTape,
@@ -857,6 +871,7 @@ impl TokenGradModel {
     /// Attention of the first `q_rows` rows of each sample over all of its rows, from every
     /// row's projections `qkv` (`[n * T, 3d]`): the outputs `[n * q_rows, d]` and the weights
     /// `[n, heads, q_rows, T]`.
+    #[inline(always)]
     fn projected_attention(
         &self,
         qkv: &[f32],
@@ -900,6 +915,33 @@ impl TokenGradModel {
     }
 
     fn forward_chunk(&self, p: &Prepared, rows: &[u32], token: &[f32]) -> (Vec<f32>, ChunkTape) {
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+            // SAFETY: the CPU has the features the function is compiled for.
+            return unsafe { self.forward_chunk_avx2(p, rows, token) };
+        }
+        self.forward_chunk_body(p, rows, token)
+    }
+
+    /// [`TokenGradModel::forward_chunk`] compiled for AVX2 (the helpers it inlines too).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn forward_chunk_avx2(
+        &self,
+        p: &Prepared,
+        rows: &[u32],
+        token: &[f32],
+    ) -> (Vec<f32>, ChunkTape) {
+        self.forward_chunk_body(p, rows, token)
+    }
+
+    #[inline(always)]
+    fn forward_chunk_body(
+        &self,
+        p: &Prepared,
+        rows: &[u32],
+        token: &[f32],
+    ) -> (Vec<f32>, ChunkTape) {
         let (n, t, d, h) = (rows.len(), self.tokens, self.d, self.heads);
         let mut bias = Vec::with_capacity(n * t);
         let mut x = Vec::with_capacity(n * t * d);
@@ -1033,6 +1075,23 @@ impl TokenGradModel {
     }
 
     fn backward_chunk(&self, tape: &ChunkTape, grad_mu: &[f32]) -> Vec<f32> {
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+            // SAFETY: the CPU has the features the function is compiled for.
+            return unsafe { self.backward_chunk_avx2(tape, grad_mu) };
+        }
+        self.backward_chunk_body(tape, grad_mu)
+    }
+
+    /// [`TokenGradModel::backward_chunk`] compiled for AVX2 (the helpers it inlines too).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn backward_chunk_avx2(&self, tape: &ChunkTape, grad_mu: &[f32]) -> Vec<f32> {
+        self.backward_chunk_body(tape, grad_mu)
+    }
+
+    #[inline(always)]
+    fn backward_chunk_body(&self, tape: &ChunkTape, grad_mu: &[f32]) -> Vec<f32> {
         let (n, t, d) = (tape.n, self.tokens, self.d);
         let (h, hd) = (self.heads, d / self.heads);
         let scale = 1.0 / (hd as f32).sqrt();
@@ -1154,6 +1213,7 @@ impl TokenGradModel {
         unreachable!("the first layer returns")
     }
 
+    #[inline(always)]
     fn mlp_input_grad(&self, mlp: &Mlp, outs: &[Vec<f32>], g: Vec<f32>, n: usize) -> Vec<f32> {
         let g = mlp.backward_from(outs, g, n);
         mlp.layers[0].backward(&g, n)
@@ -1162,6 +1222,7 @@ impl TokenGradModel {
 
 /// Dot product with eight independent accumulators (a plain f32 sum is not vectorised: its
 /// order is fixed).
+#[inline(always)]
 fn dot(a: &[f32], b: &[f32]) -> f32 {
     let n = a.len().min(b.len());
     let mut acc = [0f32; 8];
@@ -1180,6 +1241,7 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
     acc.iter().sum::<f32>() + tail
 }
 
+#[inline(always)]
 fn axpy(alpha: f32, x: &[f32], y: &mut [f32]) {
     for (y, x) in y.iter_mut().zip(x) {
         *y += alpha * x;
