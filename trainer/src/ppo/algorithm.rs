@@ -22,13 +22,16 @@ pub struct PpoConfig {
     /// Steps per environment per update (public: 32).
     #[arg(long, default_value_t = 32)]
     pub horizon: usize,
-    /// Minibatch size (public: 4096). Default 1024: four minibatches per epoch at 128 envs.
+    /// Minibatch size (public: 4096). Default 1024: two minibatches per epoch at the default 64
+    /// environments.
     #[arg(long, default_value_t = 1024)]
     pub minibatch: usize,
-    /// Epochs over each rollout (public: 6). Default 2: on a CPU one epoch of learning costs
-    /// about as much as simulating the samples (docs/RESULTS.md), so fresh samples are the cheaper
-    /// way to more data.
-    #[arg(long, default_value_t = 2)]
+    /// Epochs over each rollout (public: 6). Default 1: on this CPU an epoch costs about a
+    /// quarter of simulating its samples (docs/RESULTS.md), and at the default actor learning
+    /// rate the encoder's updates move the policy far less than the clip range (approximate KL
+    /// 1e-6 to 1e-5 per update on Direction), so a second pass over the same samples mostly adds
+    /// step size, which `--actor-lr` sets at no cost.
+    #[arg(long, default_value_t = 1)]
     pub epochs: usize,
     /// Learning rate of the actor's trainable weights (public: 2e-5). Default 1e-4: the CPU budget
     /// allows about 100x fewer updates than the paper's 4000, so steps are larger.
