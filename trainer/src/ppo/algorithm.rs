@@ -29,7 +29,7 @@ pub struct PpoConfig {
     /// Epochs over each rollout (public: 6). Default 1: on this CPU an epoch costs about a
     /// quarter of simulating its samples (docs/RESULTS.md), and at the default actor learning
     /// rate the encoder's updates move the policy far less than the clip range (approximate KL
-    /// 1e-6 to 1e-5 per update on Direction), so a second pass over the same samples mostly adds
+    /// below 1e-5 per update on Direction), so a second pass over the same samples mostly adds
     /// step size, which `--actor-lr` sets at no cost.
     #[arg(long, default_value_t = 1)]
     pub epochs: usize,
