@@ -3,9 +3,9 @@
 
 use anyhow::Result;
 use candle_core::backprop::GradStore;
-use candle_core::{Device, Tensor, Var};
+use candle_core::{Device, Var};
 
-use super::dense::DenseMlp;
+use super::dense::{grad_store, DenseMlp};
 use super::rng::SplitMix;
 
 /// The critic: an MLP on the normalised critic input, predicting the normalised value.
@@ -43,23 +43,9 @@ impl Critic {
             .collect()
     }
 
-    /// The current weights as plain vectors.
-    fn dense(&self) -> Result<DenseMlp> {
-        let values = |v: &Var| v.as_tensor().flatten_all()?.to_vec1::<f32>();
-        let layers = self
-            .layers
-            .iter()
-            .map(|(w, b)| Ok((values(w)?, values(b)?)))
-            .collect::<candle_core::Result<_>>()?;
-        Ok(DenseMlp {
-            layers,
-            out_in: false,
-        })
-    }
-
     /// Values `[rows]` for normalised inputs `x` (`[rows, in]`).
     pub fn values(&self, x: &[f32], rows: usize) -> Result<Vec<f32>> {
-        let mut outs = self.dense()?.forward(x, rows);
+        let mut outs = DenseMlp::from_vars(&self.layers, false)?.forward(x, rows);
         Ok(outs.pop().unwrap_or_default())
     }
 
@@ -74,7 +60,7 @@ impl Critic {
         clip: f32,
     ) -> Result<(f64, GradStore)> {
         let rows = old.len();
-        let mlp = self.dense()?;
+        let mlp = DenseMlp::from_vars(&self.layers, false)?;
         let outs = mlp.forward(x, rows);
         let v = outs.last().expect("the critic has layers");
         let mut loss = 0.0f64;
@@ -96,18 +82,7 @@ impl Critic {
             g[i] = (share * e + share_c * ec * inside) / rows as f32;
         }
         let grads = mlp.backward(x, &outs, g, rows);
-        let mut store = GradStore::default();
-        for ((w, b), (g_w, g_b)) in self.layers.iter().zip(grads) {
-            store.insert(
-                w.as_tensor(),
-                Tensor::from_vec(g_w, w.shape(), &Device::Cpu)?,
-            );
-            store.insert(
-                b.as_tensor(),
-                Tensor::from_vec(g_b, b.shape(), &Device::Cpu)?,
-            );
-        }
-        Ok((0.5 * loss / rows as f64, store))
+        Ok((0.5 * loss / rows as f64, grad_store(&self.layers, grads)?))
     }
 }
 

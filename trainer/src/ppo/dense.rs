@@ -2,6 +2,9 @@
 //! (`token_grad` through the frozen BFM, the critic's training) and a ReLU MLP whose forward
 //! and backward (weight gradients included) are written out.
 
+use candle_core::backprop::GradStore;
+use candle_core::{Tensor, Var};
+
 /// `c[m, n] (+)= a[m, k] * b[k, n]` with `a`'s rows `rsa` apart, `b[i, j]` at `i * rsb + j * csb`
 /// and `c`'s rows `rsc` apart (columns of `a` and `c` contiguous).
 #[allow(clippy::too_many_arguments)]
@@ -110,6 +113,20 @@ pub(crate) fn gemm_tn(m: usize, k: usize, n: usize, x: &[f32], g: &[f32], c: &mu
     }
 }
 
+/// The gradients of an MLP's `(weight, bias)` variables (from [`DenseMlp::backward`], same
+/// layout) as candle's gradient store, for the optimiser.
+pub fn grad_store(
+    layers: &[(Var, Var)],
+    grads: Vec<(Vec<f32>, Vec<f32>)>,
+) -> candle_core::Result<GradStore> {
+    let mut store = GradStore::default();
+    for ((w, b), (g_w, g_b)) in layers.iter().zip(grads) {
+        store.insert(w.as_tensor(), Tensor::from_vec(g_w, w.shape(), w.device())?);
+        store.insert(b.as_tensor(), Tensor::from_vec(g_b, b.shape(), b.device())?);
+    }
+    Ok(store)
+}
+
 /// A ReLU MLP (no activation after the last layer).
 pub struct DenseMlp {
     /// `(weight, bias [out])` per layer, the weight row-major `[in, out]`, or `[out, in]`
@@ -120,6 +137,16 @@ pub struct DenseMlp {
 }
 
 impl DenseMlp {
+    /// The current values of `(weight, bias)` variables per layer.
+    pub fn from_vars(layers: &[(Var, Var)], out_in: bool) -> candle_core::Result<Self> {
+        let values = |v: &Var| v.as_tensor().flatten_all()?.to_vec1::<f32>();
+        let layers = layers
+            .iter()
+            .map(|(w, b)| Ok((values(w)?, values(b)?)))
+            .collect::<candle_core::Result<_>>()?;
+        Ok(DenseMlp { layers, out_in })
+    }
+
     fn width(&self, i: usize) -> (usize, usize) {
         let out = self.layers[i].1.len();
         (self.layers[i].0.len() / out, out)

@@ -10,7 +10,7 @@ use tasktokens_runtime::format::{Weight, Weights};
 use tasktokens_runtime::model::{Bfm, BfmInputs, TaskEncoder};
 use tasktokens_runtime::{BfmFile, TaskEncoderFile};
 
-use super::dense::DenseMlp;
+use super::dense::{grad_store, DenseMlp};
 use super::env::ObsSpec;
 use super::token_grad::{self, Prepared, TokenGradModel};
 
@@ -299,19 +299,14 @@ impl Policy for TaskTokensPolicy {
         let Some(frozen) = &self.frozen else {
             bail!("a fine-tuned BFM has no hand-written backward pass");
         };
-        let values = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();
-        let layers = self
-            .encoder_layers
-            .iter()
-            .map(|(w, b)| Ok((values(w.as_tensor())?, values(b.as_tensor())?)))
-            .collect::<candle_core::Result<_>>()?;
-        let encoder = DenseMlp {
-            layers,
-            out_in: true,
-        };
+        let encoder = DenseMlp::from_vars(&self.encoder_layers, true)?;
         let index = Tensor::from_slice(rows, rows.len(), &Device::Cpu)?;
         let task_input = fields[self.fields.task_input].index_select(&index, 0)?;
-        let input = values(&self.encoder.normalize(&task_input)?)?;
+        let input: Vec<f32> = self
+            .encoder
+            .normalize(&task_input)?
+            .flatten_all()?
+            .to_vec1()?;
         let outs = encoder.forward(&input, rows.len());
         let token = outs.last().expect("the encoder has layers");
         let (mu, tape) = frozen.forward(prepared, rows, token)?;
@@ -331,18 +326,7 @@ impl Policy for TaskTokensPolicy {
         let g = frozen.backward(&tape.tape, grad_mu)?;
         let rows = tape.input.len() / self.encoder.config().input_size;
         let grads = tape.encoder.backward(&tape.input, &tape.outs, g, rows);
-        let mut store = GradStore::default();
-        for ((w, b), (g_w, g_b)) in self.encoder_layers.iter().zip(grads) {
-            store.insert(
-                w.as_tensor(),
-                Tensor::from_vec(g_w, w.shape(), &Device::Cpu)?,
-            );
-            store.insert(
-                b.as_tensor(),
-                Tensor::from_vec(g_b, b.shape(), &Device::Cpu)?,
-            );
-        }
-        Ok(store)
+        Ok(grad_store(&self.encoder_layers, grads)?)
     }
 }
 
