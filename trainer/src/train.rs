@@ -60,8 +60,9 @@ pub struct TrainArgs {
     /// Train every BFM weight too (the fine-tune baseline).
     #[arg(long)]
     pub finetune: bool,
-    /// Differentiate through the frozen BFM with candle's autograd instead of the hand-written
-    /// pass (the reference the hand-written pass is tested against; several times slower).
+    /// Differentiate the actor with candle's autograd instead of the hand-written pass (through
+    /// the frozen BFM, or the MLP with `--from-scratch`): the reference the hand-written pass is
+    /// tested against; several times slower.
     #[arg(long)]
     pub autograd: bool,
     /// Train an MLP policy on [self observation, task input] with no BFM (the from-scratch baseline).
@@ -312,13 +313,16 @@ pub fn run(args: TrainArgs) -> Result<()> {
         }
     );
     if args.from_scratch {
-        let policy = mlp_policy(
+        let mut policy = mlp_policy(
             &spec,
             &args.mlp_widths,
             env.action_size(),
             bfm.config.action_log_sigma,
             args.ppo.seed,
         )?;
+        if args.autograd {
+            policy = policy.with_autograd();
+        }
         let mut ppo = Ppo::new(policy, spec, args.ppo.clone())?;
         return run_loop(&mut ppo, &mut env, &args, extra, |_| Ok(()));
     }

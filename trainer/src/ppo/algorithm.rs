@@ -236,14 +236,16 @@ impl<P: Policy> Ppo<P> {
             let ci = self.critic_input(&obs, n);
             self.critic_norm.update(&ci);
             let fields = self.field_tensors(&obs, n)?;
-            let mu = match self.policy.prepare(&fields)? {
-                Some(p) => {
-                    let rows: Vec<u32> = (0..n as u32).collect();
-                    let (mu, _) = self.policy.detached_mean(&p, &rows, &fields)?;
-                    r.prepared.push(p);
-                    mu
-                }
-                None => self.policy.mean(&fields)?.flatten_all()?.to_vec1()?,
+            let mu = if self.policy.hand_written() {
+                let prepared = self.policy.prepare(&fields)?;
+                let rows: Vec<u32> = (0..n as u32).collect();
+                let (mu, _) = self
+                    .policy
+                    .detached_mean(prepared.as_ref(), &rows, &fields)?;
+                r.prepared.extend(prepared);
+                mu
+            } else {
+                self.policy.mean(&fields)?.flatten_all()?.to_vec1()?
             };
             let actions: Vec<f32> = mu.iter().map(|m| m + sigma * self.rng.normal()).collect();
             let lp: Vec<f32> = gaussian_log_prob(
@@ -334,11 +336,12 @@ impl<P: Policy> Ppo<P> {
             bounds_coef: cfg.bounds_coef,
         };
 
+        let hand = self.policy.hand_written();
         let prepared = std::mem::take(&mut r.prepared);
-        let prepared = if prepared.len() == horizon {
-            Some(Prepared::concat(prepared)?)
-        } else {
-            self.policy.prepare(&fields)?
+        let prepared = match (hand, prepared.len() == horizon) {
+            (false, _) => None,
+            (true, true) => Some(Prepared::concat(prepared)?),
+            (true, false) => self.policy.prepare(&fields)?,
         };
         let mb = cfg.minibatch.clamp(1, rows);
         let (mut pl, mut vl, mut bl, mut kl, mut cf, mut gn, mut count) =
@@ -360,25 +363,22 @@ impl<P: Policy> Ppo<P> {
                 let (act, old_lp) = (gather(&actions, a), gather(&r.log_probs, 1));
                 let mut adv_mb = gather(&adv, 1);
                 normalize_advantages(&mut adv_mb);
-                // The frozen model's hand-written pass where the policy has one, with the loss's
-                // gradient at the means written out too; candle's autograd otherwise.
-                let (loss, grads) = match &prepared {
-                    Some(p) => {
-                        let (mu, tape) = self.policy.detached_mean(p, chunk, &fields)?;
-                        let (loss, g_mu) = actor_loss(&mu, &act, &old_lp, &adv_mb, loss_cfg);
-                        (loss, self.policy.detached_gradients(tape, &g_mu)?)
-                    }
-                    None => {
-                        let idx = Tensor::from_slice(chunk, chunk.len(), &dev)?;
-                        let f: Vec<Tensor> = fields
-                            .iter()
-                            .map(|t| t.index_select(&idx, 0))
-                            .collect::<candle_core::Result<_>>()?;
-                        let mu = self.policy.mean(&f)?;
-                        let (total, loss) =
-                            actor_loss_graph(&mu, &act, &old_lp, &adv_mb, loss_cfg)?;
-                        (loss, total.backward()?)
-                    }
+                // The policy's hand-written path where it has one, with the loss's gradient at the
+                // means written out too; candle's autograd otherwise.
+                let (loss, grads) = if hand {
+                    let p = prepared.as_ref();
+                    let (mu, tape) = self.policy.detached_mean(p, chunk, &fields)?;
+                    let (loss, g_mu) = actor_loss(&mu, &act, &old_lp, &adv_mb, loss_cfg);
+                    (loss, self.policy.detached_gradients(tape, &g_mu)?)
+                } else {
+                    let idx = Tensor::from_slice(chunk, chunk.len(), &dev)?;
+                    let f: Vec<Tensor> = fields
+                        .iter()
+                        .map(|t| t.index_select(&idx, 0))
+                        .collect::<candle_core::Result<_>>()?;
+                    let mu = self.policy.mean(&f)?;
+                    let (total, loss) = actor_loss_graph(&mu, &act, &old_lp, &adv_mb, loss_cfg)?;
+                    (loss, total.backward()?)
                 };
                 gn += self.actor_opt.step(&grads, cfg.max_grad_norm)?;
 

@@ -23,19 +23,25 @@ pub trait Policy {
     /// The variables PPO updates.
     fn trainable(&self) -> Vec<Var>;
 
+    /// Whether PPO runs the policy's hand-written path ([`Policy::detached_mean`] and
+    /// [`Policy::detached_gradients`]); otherwise it differentiates [`Policy::mean`] with
+    /// candle's autograd.
+    fn hand_written(&self) -> bool {
+        false
+    }
+
     /// The part of a batch (`fields` of every row) that stays constant while PPO learns from it,
-    /// for [`Policy::detached_mean`]; `None` where the policy has no hand-written backward pass
-    /// (PPO then differentiates [`Policy::mean`] with candle's autograd).
+    /// for [`Policy::detached_mean`], where the hand-written path has one.
     fn prepare(&self, _fields: &[Tensor]) -> Result<Option<Prepared>> {
         Ok(None)
     }
 
-    /// Action means of the samples `rows` of `prepared` (`fields` holds every sample of it, in
-    /// its order), computed outside candle's graph, and what [`Policy::detached_gradients`]
-    /// needs.
+    /// Action means of the samples `rows` of a batch (`fields` holds every sample of it, in its
+    /// order; `prepared` its [`Policy::prepare`]), computed outside candle's graph, and what
+    /// [`Policy::detached_gradients`] needs.
     fn detached_mean(
         &self,
-        _prepared: &Prepared,
+        _prepared: Option<&Prepared>,
         _rows: &[u32],
         _fields: &[Tensor],
     ) -> Result<(Vec<f32>, DetachedTape)> {
@@ -49,13 +55,22 @@ pub trait Policy {
     }
 }
 
-/// The forward state of a minibatch under [`Policy::detached_mean`]: the frozen model's tape and
-/// the encoder's weights, normalised input and layer outputs.
+/// The forward state of a minibatch under [`Policy::detached_mean`]: the trainable MLP's
+/// weights, input and layer outputs, and the frozen model's tape where the MLP feeds one.
 pub struct DetachedTape {
-    tape: token_grad::Tape,
-    encoder: DenseMlp,
+    frozen: Option<token_grad::Tape>,
+    mlp: DenseMlp,
+    rows: usize,
     input: Vec<f32>,
     outs: Vec<Vec<f32>>,
+}
+
+impl DetachedTape {
+    /// The gradients of the MLP's `layers` from the gradient `g` at its output.
+    fn mlp_gradients(self, layers: &[(Var, Var)], g: Vec<f32>) -> Result<GradStore> {
+        let grads = self.mlp.backward(&self.input, &self.outs, g, self.rows);
+        Ok(grad_store(layers, grads)?)
+    }
 }
 
 /// The paper's method: a frozen BFM and a trainable task encoder.
@@ -290,14 +305,18 @@ impl Policy for TaskTokensPolicy {
         Ok(Some(frozen.prepare(&self.bfm.context(&inputs)?)?))
     }
 
+    fn hand_written(&self) -> bool {
+        self.frozen.is_some()
+    }
+
     fn detached_mean(
         &self,
-        prepared: &Prepared,
+        prepared: Option<&Prepared>,
         rows: &[u32],
         fields: &[Tensor],
     ) -> Result<(Vec<f32>, DetachedTape)> {
-        let Some(frozen) = &self.frozen else {
-            bail!("a fine-tuned BFM has no hand-written backward pass");
+        let (Some(frozen), Some(prepared)) = (&self.frozen, prepared) else {
+            bail!("the hand-written pass needs the frozen model and the prepared batch");
         };
         let encoder = DenseMlp::from_vars(&self.encoder_layers, true)?;
         let index = Tensor::from_slice(rows, rows.len(), &Device::Cpu)?;
@@ -311,8 +330,9 @@ impl Policy for TaskTokensPolicy {
         let token = outs.last().expect("the encoder has layers");
         let (mu, tape) = frozen.forward(prepared, rows, token)?;
         let tape = DetachedTape {
-            tape,
-            encoder,
+            frozen: Some(tape),
+            mlp: encoder,
+            rows: rows.len(),
             input,
             outs,
         };
@@ -320,13 +340,11 @@ impl Policy for TaskTokensPolicy {
     }
 
     fn detached_gradients(&self, tape: DetachedTape, grad_mu: &[f32]) -> Result<GradStore> {
-        let Some(frozen) = &self.frozen else {
-            bail!("a fine-tuned BFM has no hand-written backward pass");
+        let (Some(frozen), Some(frozen_tape)) = (&self.frozen, &tape.frozen) else {
+            bail!("the hand-written pass needs the frozen model and its tape");
         };
-        let g = frozen.backward(&tape.tape, grad_mu)?;
-        let rows = tape.input.len() / self.encoder.config().input_size;
-        let grads = tape.encoder.backward(&tape.input, &tape.outs, g, rows);
-        Ok(grad_store(&self.encoder_layers, grads)?)
+        let g = frozen.backward(frozen_tape, grad_mu)?;
+        tape.mlp_gradients(&self.encoder_layers, g)
     }
 }
 
@@ -367,6 +385,8 @@ pub struct MlpPolicy {
     inputs: Vec<usize>,
     layers: Vec<(Var, Var)>,
     log_sigma: f32,
+    /// Whether PPO runs the hand-written path (`ppo::dense`) rather than autograd.
+    hand: bool,
 }
 
 impl MlpPolicy {
@@ -411,7 +431,14 @@ impl MlpPolicy {
             inputs: idx,
             layers,
             log_sigma,
+            hand: true,
         })
+    }
+
+    /// The same policy differentiated by candle's autograd (the reference; slower).
+    pub fn with_autograd(mut self) -> Self {
+        self.hand = false;
+        self
     }
 }
 
@@ -440,5 +467,39 @@ impl Policy for MlpPolicy {
             .iter()
             .flat_map(|(w, b)| [w.clone(), b.clone()])
             .collect()
+    }
+
+    fn hand_written(&self) -> bool {
+        self.hand
+    }
+
+    fn detached_mean(
+        &self,
+        _prepared: Option<&Prepared>,
+        rows: &[u32],
+        fields: &[Tensor],
+    ) -> Result<(Vec<f32>, DetachedTape)> {
+        let index = Tensor::from_slice(rows, rows.len(), &Device::Cpu)?;
+        let parts: Vec<Tensor> = self
+            .inputs
+            .iter()
+            .map(|i| fields[*i].index_select(&index, 0))
+            .collect::<candle_core::Result<_>>()?;
+        let input: Vec<f32> = Tensor::cat(&parts, 1)?.flatten_all()?.to_vec1()?;
+        let mlp = DenseMlp::from_vars(&self.layers, false)?;
+        let outs = mlp.forward(&input, rows.len());
+        let mu = outs.last().cloned().unwrap_or_default();
+        let tape = DetachedTape {
+            frozen: None,
+            mlp,
+            rows: rows.len(),
+            input,
+            outs,
+        };
+        Ok((mu, tape))
+    }
+
+    fn detached_gradients(&self, tape: DetachedTape, grad_mu: &[f32]) -> Result<GradStore> {
+        tape.mlp_gradients(&self.layers, grad_mu.to_vec())
     }
 }

@@ -289,6 +289,11 @@ fn bits(t: &Tensor) -> Vec<u32> {
 }
 
 fn target_ppo(policy_seed: u64) -> Ppo<MlpPolicy> {
+    target_ppo_with(policy_seed, false)
+}
+
+/// [`target_ppo`], its policy differentiated by autograd where `autograd`.
+fn target_ppo_with(policy_seed: u64, autograd: bool) -> Ppo<MlpPolicy> {
     let env = TargetEnv::new(16, 1);
     let policy = MlpPolicy::new(
         &env.obs_spec(),
@@ -299,6 +304,11 @@ fn target_ppo(policy_seed: u64) -> Ppo<MlpPolicy> {
         policy_seed,
     )
     .unwrap();
+    let policy = if autograd {
+        policy.with_autograd()
+    } else {
+        policy
+    };
     let config = PpoConfig {
         horizon: 8,
         minibatch: 64,
@@ -488,5 +498,44 @@ fn hand_written_learning_takes_the_same_updates_as_autograd() {
     assert!(
         diff < 1e-3 * moved,
         "hand-written and autograd updates differ by {diff} (the encoder moved {moved})"
+    );
+}
+
+/// The MLP policy's hand-written path (`ppo::dense`, `ppo::actor_loss`) takes the updates
+/// autograd takes.
+#[test]
+fn mlp_hand_written_learning_takes_the_same_updates_as_autograd() {
+    let run = |hand: bool| -> (Vec<Vec<f32>>, Vec<Vec<f32>>) {
+        let mut ppo = target_ppo_with(2, !hand);
+        let before: Vec<Vec<f32>> = ppo
+            .policy
+            .trainable()
+            .iter()
+            .map(|v| v.flatten_all().unwrap().to_vec1().unwrap())
+            .collect();
+        let mut env = TargetEnv::new(16, 1);
+        for _ in 0..3 {
+            ppo.iteration(&mut env).unwrap();
+        }
+        let after = ppo
+            .policy
+            .trainable()
+            .iter()
+            .map(|v| v.flatten_all().unwrap().to_vec1().unwrap())
+            .collect();
+        (before, after)
+    };
+    let ((before, hand), (_, auto)) = (run(true), run(false));
+    let (mut moved, mut diff) = (0f32, 0f32);
+    for ((b, h), a) in before.iter().zip(&hand).zip(&auto) {
+        for ((b, h), a) in b.iter().zip(h).zip(a) {
+            moved = moved.max((a - b).abs());
+            diff = diff.max((h - a).abs());
+        }
+    }
+    assert!(moved > 1e-3, "the policy barely moved ({moved})");
+    assert!(
+        diff < 1e-3 * moved,
+        "hand-written and autograd updates differ by {diff} (the policy moved {moved})"
     );
 }
