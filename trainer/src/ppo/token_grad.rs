@@ -270,19 +270,12 @@ impl EncoderLayer {
                 let at = (s * heads + head) * t;
                 let a = &mut attn[at..at + t];
                 let qk = &qk[(s * heads + head) * d..][..d];
-                let mut max = f32::NEG_INFINITY;
                 for (j, a) in a.iter_mut().enumerate() {
                     *a = scale * dot(qk, &z[j * d..][..d]) + bias[s * t + j];
-                    max = max.max(*a);
                 }
-                let mut sum = 0.0;
-                for a in a.iter_mut() {
-                    *a = (*a - max).exp();
-                    sum += *a;
-                }
+                softmax(a);
                 let m = &mut mixed[(s * heads + head) * d..][..d];
-                for (j, a) in a.iter_mut().enumerate() {
-                    *a /= sum;
+                for (j, a) in a.iter().enumerate() {
                     axpy(*a, &z[j * d..][..d], m);
                 }
             }
@@ -782,24 +775,10 @@ impl TokenGradModel {
                     }
                 }
                 if task_rows > 0 {
-                    let q = &qkv[base + tr * 3 * d + head * hd..][..hd];
+                    let sample = &qkv[base..base + t * 3 * d];
                     let a = &mut task_attn[(s * h + head) * t..][..t];
-                    let mut max = f32::NEG_INFINITY;
-                    for (j, a) in a.iter_mut().enumerate() {
-                        let k = &qkv[base + j * 3 * d + d + head * hd..][..hd];
-                        *a = scale * dot(q, k) + bias[s * t + j];
-                        max = max.max(*a);
-                    }
-                    let mut sum = 0.0;
-                    for a in a.iter_mut() {
-                        *a = (*a - max).exp();
-                        sum += *a;
-                    }
                     let yi = &mut y[(s * q_rows + tr) * d + head * hd..][..hd];
-                    for (j, a) in a.iter_mut().enumerate() {
-                        *a /= sum;
-                        axpy(*a, &qkv[base + j * 3 * d + 2 * d + head * hd..][..hd], yi);
-                    }
+                    self.attend(sample, &bias[s * t..(s + 1) * t], tr, head, a, yi);
                 }
             }
         }
@@ -881,37 +860,45 @@ impl TokenGradModel {
     ) -> (Vec<f32>, Vec<f32>) {
         let (t, d, h) = (self.tokens, self.d, self.heads);
         let hd = d / h;
-        let scale = 1.0 / (hd as f32).sqrt();
         let mut attn = vec![0.0; n * h * q_rows * t];
         let mut y = vec![0.0; n * q_rows * d];
         for s in 0..n {
-            let b = &bias[s * t..(s + 1) * t];
-            let base = s * t * 3 * d;
+            let sample = &qkv[s * t * 3 * d..(s + 1) * t * 3 * d];
             for head in 0..h {
                 for i in 0..q_rows {
-                    let q = &qkv[base + i * 3 * d + head * hd..][..hd];
                     let a = &mut attn[((s * h + head) * q_rows + i) * t..][..t];
-                    let mut max = f32::NEG_INFINITY;
-                    for j in 0..t {
-                        let k = &qkv[base + j * 3 * d + d + head * hd..][..hd];
-                        a[j] = scale * dot(q, k) + b[j];
-                        max = max.max(a[j]);
-                    }
-                    let mut sum = 0.0;
-                    for v in a.iter_mut() {
-                        *v = (*v - max).exp();
-                        sum += *v;
-                    }
                     let yi = &mut y[(s * q_rows + i) * d + head * hd..][..hd];
-                    for j in 0..t {
-                        a[j] /= sum;
-                        let v = &qkv[base + j * 3 * d + 2 * d + head * hd..][..hd];
-                        axpy(a[j], v, yi);
-                    }
+                    self.attend(sample, &bias[s * t..(s + 1) * t], i, head, a, yi);
                 }
             }
         }
         (y, attn)
+    }
+
+    /// Row `i`'s attention in `head` over one sample's rows, from the sample's projections
+    /// `qkv` (`[T, 3d]`) and attention bias (`[T]`): the weights into `a` (`[T]`) and the
+    /// weighted values added to `y` (`[hd]`).
+    #[inline(always)]
+    fn attend(
+        &self,
+        qkv: &[f32],
+        bias: &[f32],
+        i: usize,
+        head: usize,
+        a: &mut [f32],
+        y: &mut [f32],
+    ) {
+        let d = self.d;
+        let hd = d / self.heads;
+        let scale = 1.0 / (hd as f32).sqrt();
+        let q = &qkv[i * 3 * d + head * hd..][..hd];
+        for (j, a) in a.iter_mut().enumerate() {
+            *a = scale * dot(q, &qkv[j * 3 * d + d + head * hd..][..hd]) + bias[j];
+        }
+        softmax(a);
+        for (j, a) in a.iter().enumerate() {
+            axpy(*a, &qkv[j * 3 * d + 2 * d + head * hd..][..hd], y);
+        }
     }
 
     fn forward_chunk(&self, p: &Prepared, rows: &[u32], token: &[f32]) -> (Vec<f32>, ChunkTape) {
@@ -1217,6 +1204,20 @@ impl TokenGradModel {
     fn mlp_input_grad(&self, mlp: &Mlp, outs: &[Vec<f32>], g: Vec<f32>, n: usize) -> Vec<f32> {
         let g = mlp.backward_from(outs, g, n);
         mlp.layers[0].backward(&g, n)
+    }
+}
+
+/// Softmax of the scores `a` in place (minus their maximum first).
+#[inline(always)]
+fn softmax(a: &mut [f32]) {
+    let max = a.iter().fold(f32::NEG_INFINITY, |m, v| m.max(*v));
+    let mut sum = 0.0;
+    for v in a.iter_mut() {
+        *v = (*v - max).exp();
+        sum += *v;
+    }
+    for v in a.iter_mut() {
+        *v /= sum;
     }
 }
 
