@@ -62,7 +62,7 @@ pub struct TrainArgs {
     pub finetune: bool,
     /// Differentiate the actor with candle's autograd instead of the hand-written pass (through
     /// the frozen BFM, or the MLP with `--from-scratch`): the reference the hand-written pass is
-    /// tested against; several times slower.
+    /// tested against; through the BFM about 13x slower to learn (docs/RESULTS.md).
     #[arg(long)]
     pub autograd: bool,
     /// Train an MLP policy on [self observation, task input] with no BFM (the from-scratch baseline).

@@ -48,11 +48,6 @@ impl Adam {
         &self.vars
     }
 
-    /// Global L2 norm of the gradients of this optimiser's variables.
-    pub fn grad_norm(&self, grads: &GradStore) -> candle_core::Result<f64> {
-        Ok(norm(&self.gradients(grads)?))
-    }
-
     /// Each variable's gradient in `grads` as plain values.
     fn gradients(&self, grads: &GradStore) -> candle_core::Result<Vec<Option<Vec<f32>>>> {
         self.vars
@@ -106,6 +101,7 @@ impl Adam {
     }
 }
 
+/// Global L2 norm of the gradients present.
 fn norm(gradients: &[Option<Vec<f32>>]) -> f64 {
     gradients
         .iter()

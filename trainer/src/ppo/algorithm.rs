@@ -382,15 +382,8 @@ impl<P: Policy> Ppo<P> {
                 };
                 gn += self.actor_opt.step(&grads, cfg.max_grad_norm)?;
 
-                let width = self.spec.critic_size();
-                let mut x = Vec::with_capacity(chunk.len() * width);
-                let (mut old_v, mut ret) = (Vec::new(), Vec::new());
-                for &i in chunk {
-                    let i = i as usize;
-                    x.extend_from_slice(&ci[i * width..(i + 1) * width]);
-                    old_v.push(old_v_n[i]);
-                    ret.push(ret_n[i]);
-                }
+                let x = gather(&ci, self.spec.critic_size());
+                let (old_v, ret) = (gather(&old_v_n, 1), gather(&ret_n, 1));
                 let (value_loss, grads) =
                     self.critic.value_loss(&x, &old_v, &ret, cfg.clip as f32)?;
                 self.critic_opt.step(&grads, cfg.max_grad_norm)?;
