@@ -19,7 +19,7 @@ use std::collections::HashMap;
 use std::path::Path;
 
 use anyhow::{bail, Context, Result};
-use candle_core::{Device, Tensor, Var};
+use candle_core::{DType, Device, Tensor, Var};
 use safetensors::tensor::{Dtype, TensorView};
 use safetensors::SafeTensors;
 use serde::{Deserialize, Serialize};
@@ -220,9 +220,9 @@ impl Reader<'_> {
         })
     }
 
-    fn vars(&self, prefix: &str, vars: &[Var]) -> Result<Vec<(Tensor, Tensor, Tensor)>> {
-        let stored = self
-            .0
+    /// Number of variables stored as `prefix.0`, `prefix.1`, ...
+    fn count(&self, prefix: &str) -> usize {
+        self.0
             .names()
             .iter()
             .filter(|n| {
@@ -230,7 +230,11 @@ impl Reader<'_> {
                     .and_then(|r| r.strip_prefix('.'))
                     .is_some_and(|r| r.parse::<usize>().is_ok())
             })
-            .count();
+            .count()
+    }
+
+    fn vars(&self, prefix: &str, vars: &[Var]) -> Result<Vec<(Tensor, Tensor, Tensor)>> {
+        let stored = self.count(prefix);
         if stored != vars.len() {
             bail!(
                 "the checkpoint has {stored} {prefix} tensors but this run trains {} (different mode or settings?)",
@@ -288,6 +292,46 @@ pub fn restore_bytes<P: Policy>(ppo: &mut Ppo<P>, bytes: &[u8]) -> Result<Checkp
 pub fn load<P: Policy>(ppo: &mut Ppo<P>, path: &Path) -> Result<CheckpointMeta> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
     restore_bytes(ppo, &bytes).with_context(|| format!("restoring from {}", path.display()))
+}
+
+/// Starts `vars` (an MLP's weights and biases, first layer `[in, out]`) from another run's actor,
+/// where this MLP may have more inputs: the stored first-layer rows fill the first rows and the
+/// extra rows (inputs the other run did not have, appended at the end) start at zero, so that
+/// the new MLP computes what the stored one did. Every other tensor must match exactly.
+pub fn load_actor_grown(vars: &[Var], path: &Path) -> Result<CheckpointMeta> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let meta = meta_of(&bytes)?;
+    let r = Reader(SafeTensors::deserialize(&bytes)?);
+    let stored = r.count("actor");
+    if stored != vars.len() {
+        bail!(
+            "{}: {stored} actor tensors, but this MLP has {} (different widths?)",
+            path.display(),
+            vars.len()
+        );
+    }
+    for (i, var) in vars.iter().enumerate() {
+        let name = format!("actor.{i}");
+        let shape =
+            r.0.tensor(&name)
+                .with_context(|| format!("{}: tensor `{name}`", path.display()))?
+                .shape()
+                .to_vec();
+        let want = var.dims();
+        let t = r.f32(&name, &shape)?;
+        if shape == want {
+            var.set(&t)?;
+        } else if i == 0 && shape.len() == 2 && shape[1] == want[1] && shape[0] < want[0] {
+            let zeros = Tensor::zeros((want[0] - shape[0], want[1]), DType::F32, &Device::Cpu)?;
+            var.set(&Tensor::cat(&[&t, &zeros], 0)?)?;
+        } else {
+            bail!(
+                "{}: tensor `{name}` is {shape:?}, this MLP's is {want:?} (only the first layer may gain input rows)",
+                path.display()
+            );
+        }
+    }
+    Ok(meta)
 }
 
 /// Loads only the actor's trainable variables (e.g. a from-scratch MLP for evaluation) into `vars`.

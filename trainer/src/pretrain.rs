@@ -65,6 +65,16 @@ pub struct ExpertArgs {
     /// Continue the run in `--out`.
     #[arg(long)]
     pub resume: bool,
+    /// Train on Goals with the procedural reference gait (`goals_gait`): the expert observes the
+    /// gait's phase, adds the gait's joint angles to its output and is rewarded for tracking
+    /// its leg pitch angles.
+    #[arg(long)]
+    pub gait: bool,
+    /// Start the actor from another expert's checkpoint (same MLP widths); input columns the
+    /// other lacks (the gait's phase) start at zero weight, so the start acts as that expert
+    /// plus the reference. Give it again with `--resume` (the run's checkpoint then wins).
+    #[arg(long)]
+    pub init_actor: Option<PathBuf>,
 }
 
 impl ExpertArgs {
@@ -83,7 +93,7 @@ impl ExpertArgs {
             "train",
             "--from-scratch",
             "--task",
-            "goals",
+            if self.gait { "goals_gait" } else { "goals" },
             "--mlp-widths",
             "256,256",
             "--critic-widths",
@@ -109,6 +119,13 @@ impl ExpertArgs {
         ];
         if self.resume {
             argv.push("--resume");
+        }
+        let init = self
+            .init_actor
+            .as_ref()
+            .map(|p| p.to_string_lossy().into_owned());
+        if let Some(p) = &init {
+            argv.extend(["--init-actor", p]);
         }
         Wrapper::parse_from(argv).args
     }
@@ -458,13 +475,17 @@ pub fn distill(args: DistillArgs) -> Result<()> {
     let state_path = args.out.join("distill_state.safetensors");
     let expert_meta = checkpoint::read_meta(&args.expert)
         .with_context(|| format!("--expert {}", args.expert.display()))?;
-    if expert_meta.extra["task"] != "goals" || expert_meta.extra["mode"] != "from-scratch" {
+    let task = expert_meta.extra["task"]
+        .as_str()
+        .and_then(TaskKind::parse)
+        .filter(|t| matches!(t, TaskKind::Goals | TaskKind::GoalsGait));
+    let Some(task) = task.filter(|_| expert_meta.extra["mode"] == "from-scratch") else {
         bail!(
             "--expert {} is not a `pretrain expert` checkpoint (it records {})",
             args.expert.display(),
             expert_meta.extra
         );
-    }
+    };
     let config = BfmConfig::compact_smpl();
     let resumed = if args.resume {
         let meta = read_state_meta(&state_path)?;
@@ -488,7 +509,7 @@ pub fn distill(args: DistillArgs) -> Result<()> {
     );
     let env_cfg = VecEnvConfig {
         num_envs: args.num_envs,
-        task: TaskKind::Goals,
+        task,
         seed: env_seed,
         max_episode_steps: args.episode_steps,
         ..VecEnvConfig::default()

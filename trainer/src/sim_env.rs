@@ -44,6 +44,9 @@ pub fn read_text_embedding(path: &std::path::Path) -> Result<Vec<f32>> {
 pub const TASK_OBS: &str = "task_obs";
 /// Name of the target-pose visibility field (`count` values per environment, 1.0 / 0.0).
 pub const TARGET_POSE_VISIBLE: &str = "target_pose_visible";
+/// Field of the task's reference action (69), present where the task authors one (Goals with
+/// the reference gait): the MLP expert adds it to its output.
+pub const REFERENCE_ACTION: &str = "reference_action";
 
 /// The target-pose token group observed from the task's prompt.
 struct PromptFields {
@@ -282,6 +285,9 @@ impl PpoVecEnv for SimTaskEnv {
         }
         fields.push((TASK_OBS.into(), self.env.obs_size()));
         fields.push(("task_input".into(), self.env.encoder_input_size()));
+        if let Some(r) = self.env.reference_actions() {
+            fields.push((REFERENCE_ACTION.into(), r.len() / self.num_envs()));
+        }
         ObsSpec {
             fields,
             critic: vec!["self_obs".into(), "task_input".into()],
@@ -364,6 +370,9 @@ impl PpoVecEnv for SimTaskEnv {
                 .collect(),
         );
         out.push(inputs.to_vec());
+        if let Some(r) = self.env.reference_actions() {
+            out.push(r.to_vec());
+        }
         Ok(out)
     }
 
@@ -479,5 +488,28 @@ mod tests {
             e.contains("3 values") && e.contains(&size.to_string()),
             "{e}"
         );
+    }
+
+    #[test]
+    fn a_task_with_a_reference_action_gets_its_field_and_others_do_not() {
+        let config = BfmConfig::compact_smpl();
+        let cfg = |task| VecEnvConfig {
+            num_envs: 2,
+            task,
+            ..VecEnvConfig::default()
+        };
+        let plain = SimTaskEnv::new(cfg(TaskKind::Goals), &config).unwrap();
+        assert!(plain.obs_spec().index(REFERENCE_ACTION).is_none());
+        let mut env = SimTaskEnv::new(cfg(TaskKind::GoalsGait), &config).unwrap();
+        let spec = env.obs_spec();
+        let r = spec
+            .index(REFERENCE_ACTION)
+            .expect("goals_gait authors a reference");
+        assert_eq!(spec.fields[r].1, 69);
+        let obs = env.observe().unwrap();
+        assert_eq!(obs.len(), spec.fields.len());
+        assert_eq!(obs[r].as_slice(), env.env.reference_actions().unwrap());
+        // Each environment's row is its own task's reference (different random phases).
+        assert_ne!(obs[r][..69], obs[r][69..]);
     }
 }

@@ -27,7 +27,8 @@ use crate::sim_env::SimTaskEnv;
 /// normalisation, so world coordinates would grow without bound as the character walks).
 pub const MLP_INPUTS: [&str; 2] = ["self_obs", crate::sim_env::TASK_OBS];
 
-/// The MLP policy for an environment's fields.
+/// The MLP policy for an environment's fields; where the task authors a reference action
+/// (Goals with the reference gait) the MLP's output is added to it.
 pub fn mlp_policy(
     spec: &crate::ppo::ObsSpec,
     widths: &[usize],
@@ -35,7 +36,11 @@ pub fn mlp_policy(
     log_sigma: f32,
     seed: u64,
 ) -> Result<MlpPolicy> {
-    MlpPolicy::new(spec, &MLP_INPUTS, widths, action_size, log_sigma, seed)
+    let policy = MlpPolicy::new(spec, &MLP_INPUTS, widths, action_size, log_sigma, seed)?;
+    match spec.index(crate::sim_env::REFERENCE_ACTION) {
+        Some(_) => policy.with_offset(spec, crate::sim_env::REFERENCE_ACTION),
+        None => Ok(policy),
+    }
 }
 
 /// The MLP hidden widths a from-scratch training checkpoint records.
@@ -68,6 +73,11 @@ pub struct TrainArgs {
     /// Train an MLP policy on [self observation, task input] with no BFM (the from-scratch baseline).
     #[arg(long)]
     pub from_scratch: bool,
+    /// With `--from-scratch`: start the MLP from another from-scratch run's checkpoint (same
+    /// widths; inputs it lacked, appended to the task observation, start at zero weight). The
+    /// critic and the optimiser start fresh. With `--resume` the run's own checkpoint wins.
+    #[arg(long)]
+    pub init_actor: Option<PathBuf>,
     /// Also feed the task's joint-conditioning prompt to the BFM's target-pose tokens (the
     /// paper's "+ J.C." rows: Task Tokens with the prompt). Needs a BFM with target-pose tokens;
     /// not with `--from-scratch`.
@@ -259,6 +269,9 @@ pub fn run(args: TrainArgs) -> Result<()> {
     } else {
         "task-tokens"
     };
+    if args.init_actor.is_some() && !args.from_scratch {
+        bail!("--init-actor starts the from-scratch MLP; give --from-scratch too");
+    }
     if args.prompt && args.from_scratch {
         bail!("--prompt feeds the BFM's target-pose tokens; the from-scratch MLP has no BFM");
     }
@@ -322,6 +335,15 @@ pub fn run(args: TrainArgs) -> Result<()> {
         )?;
         if args.autograd {
             policy = policy.with_autograd();
+        }
+        if let Some(p) = &args.init_actor {
+            // Recorded either way, so that the same command with --resume continues the run
+            // (whose checkpoint then holds the weights).
+            extra["init_actor"] = p.display().to_string().into();
+            if !args.resume {
+                checkpoint::load_actor_grown(&policy.trainable(), p)
+                    .with_context(|| format!("--init-actor {}", p.display()))?;
+            }
         }
         let mut ppo = Ppo::new(policy, spec, args.ppo.clone())?;
         return run_loop(&mut ppo, &mut env, &args, extra, |_| Ok(()));

@@ -380,9 +380,11 @@ impl Policy for FrozenBfmPolicy {
 }
 
 /// A plain MLP policy (the "PPO from scratch" baseline): ReLU hidden layers on the concatenation
-/// of chosen fields.
+/// of chosen fields, optionally plus a field added to its output (a task's reference action:
+/// the MLP then learns a residual on it).
 pub struct MlpPolicy {
     inputs: Vec<usize>,
+    offset: Option<usize>,
     layers: Vec<(Var, Var)>,
     log_sigma: f32,
     /// Whether PPO runs the hand-written path (`ppo::dense`) rather than autograd.
@@ -429,6 +431,7 @@ impl MlpPolicy {
         }
         Ok(MlpPolicy {
             inputs: idx,
+            offset: None,
             layers,
             log_sigma,
             hand: true,
@@ -439,6 +442,27 @@ impl MlpPolicy {
     pub fn with_autograd(mut self) -> Self {
         self.hand = false;
         self
+    }
+
+    /// Adds the field `name` (of the action's size) to the MLP's output: `mean = MLP(x) + field`.
+    pub fn with_offset(mut self, spec: &ObsSpec, name: &str) -> Result<Self> {
+        let i = spec
+            .index(name)
+            .ok_or_else(|| anyhow::anyhow!("the environment provides no `{name}` field"))?;
+        let out = self.layers.last().map_or(0, |(_, b)| b.elem_count());
+        if spec.fields[i].1 != out {
+            anyhow::bail!(
+                "field `{name}` has {} values per row; the MLP outputs {out}",
+                spec.fields[i].1
+            );
+        }
+        self.offset = Some(i);
+        Ok(self)
+    }
+
+    /// Whether the MLP's output has a field added to it ([`Self::with_offset`]).
+    pub fn has_offset(&self) -> bool {
+        self.offset.is_some()
     }
 }
 
@@ -457,7 +481,11 @@ pub fn mlp_forward(layers: &[(Var, Var)], x: &Tensor) -> Result<Tensor> {
 impl Policy for MlpPolicy {
     fn mean(&self, fields: &[Tensor]) -> Result<Tensor> {
         let parts: Vec<Tensor> = self.inputs.iter().map(|i| fields[*i].clone()).collect();
-        mlp_forward(&self.layers, &Tensor::cat(&parts, 1)?)
+        let mean = mlp_forward(&self.layers, &Tensor::cat(&parts, 1)?)?;
+        Ok(match self.offset {
+            Some(i) => (mean + &fields[i])?,
+            None => mean,
+        })
     }
     fn log_sigma(&self) -> f32 {
         self.log_sigma
@@ -488,7 +516,14 @@ impl Policy for MlpPolicy {
         let input: Vec<f32> = Tensor::cat(&parts, 1)?.flatten_all()?.to_vec1()?;
         let mlp = DenseMlp::from_vars(&self.layers, false)?;
         let outs = mlp.forward(&input, rows.len());
-        let mu = outs.last().cloned().unwrap_or_default();
+        let mut mu = outs.last().cloned().unwrap_or_default();
+        if let Some(i) = self.offset {
+            let offset: Vec<f32> = fields[i]
+                .index_select(&index, 0)?
+                .flatten_all()?
+                .to_vec1()?;
+            mu.iter_mut().zip(&offset).for_each(|(m, o)| *m += o);
+        }
         let tape = DetachedTape {
             frozen: None,
             mlp,

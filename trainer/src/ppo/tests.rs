@@ -17,6 +17,9 @@ struct TargetEnv {
     targets: Vec<[f32; 2]>,
     t: Vec<usize>,
     rng: SplitMix,
+    /// Also observe a `reference` field of half the target (a policy adding it to its output
+    /// has the other half left to learn).
+    reference: bool,
 }
 
 impl TargetEnv {
@@ -29,7 +32,13 @@ impl TargetEnv {
             targets,
             t: vec![0; n],
             rng,
+            reference: false,
         }
+    }
+
+    fn with_reference(mut self) -> Self {
+        self.reference = true;
+        self
     }
 }
 
@@ -41,13 +50,23 @@ impl VecEnv for TargetEnv {
         2
     }
     fn obs_spec(&self) -> ObsSpec {
+        let mut fields = vec![("task_obs".into(), 2)];
+        if self.reference {
+            fields.push(("reference".into(), 2));
+        }
         ObsSpec {
-            fields: vec![("task_obs".into(), 2)],
+            fields,
             critic: vec!["task_obs".into()],
         }
     }
     fn observe(&mut self) -> Result<Vec<Vec<f32>>> {
-        Ok(vec![self.targets.iter().flatten().copied().collect()])
+        let x: Vec<f32> = self.targets.iter().flatten().copied().collect();
+        Ok(if self.reference {
+            let half = x.iter().map(|v| 0.5 * v).collect();
+            vec![x, half]
+        } else {
+            vec![x]
+        })
     }
     fn step(&mut self, actions: &[f32]) -> Result<StepOutcome> {
         let mut out = StepOutcome::default();
@@ -289,12 +308,16 @@ fn bits(t: &Tensor) -> Vec<u32> {
 }
 
 fn target_ppo(policy_seed: u64) -> Ppo<MlpPolicy> {
-    target_ppo_with(policy_seed, false)
+    target_ppo_with(policy_seed, false, false)
 }
 
-/// [`target_ppo`], its policy differentiated by autograd where `autograd`.
-fn target_ppo_with(policy_seed: u64, autograd: bool) -> Ppo<MlpPolicy> {
-    let env = TargetEnv::new(16, 1);
+/// [`target_ppo`], its policy differentiated by autograd where `autograd`, adding the
+/// environment's `reference` field to its output where `reference`.
+fn target_ppo_with(policy_seed: u64, autograd: bool, reference: bool) -> Ppo<MlpPolicy> {
+    let mut env = TargetEnv::new(16, 1);
+    if reference {
+        env = env.with_reference();
+    }
     let policy = MlpPolicy::new(
         &env.obs_spec(),
         &["task_obs"],
@@ -306,6 +329,11 @@ fn target_ppo_with(policy_seed: u64, autograd: bool) -> Ppo<MlpPolicy> {
     .unwrap();
     let policy = if autograd {
         policy.with_autograd()
+    } else {
+        policy
+    };
+    let policy = if reference {
+        policy.with_offset(&env.obs_spec(), "reference").unwrap()
     } else {
         policy
     };
@@ -502,40 +530,99 @@ fn hand_written_learning_takes_the_same_updates_as_autograd() {
 }
 
 /// The MLP policy's hand-written path (`ppo::dense`, `ppo::actor_loss`) takes the updates
-/// autograd takes.
+/// autograd takes, with and without a reference field added to its output.
 #[test]
 fn mlp_hand_written_learning_takes_the_same_updates_as_autograd() {
-    let run = |hand: bool| -> (Vec<Vec<f32>>, Vec<Vec<f32>>) {
-        let mut ppo = target_ppo_with(2, !hand);
-        let before: Vec<Vec<f32>> = ppo
-            .policy
-            .trainable()
-            .iter()
-            .map(|v| v.flatten_all().unwrap().to_vec1().unwrap())
-            .collect();
-        let mut env = TargetEnv::new(16, 1);
-        for _ in 0..3 {
-            ppo.iteration(&mut env).unwrap();
+    for reference in [false, true] {
+        let run = |hand: bool| -> (Vec<Vec<f32>>, Vec<Vec<f32>>) {
+            let mut ppo = target_ppo_with(2, !hand, reference);
+            let before: Vec<Vec<f32>> = ppo
+                .policy
+                .trainable()
+                .iter()
+                .map(|v| v.flatten_all().unwrap().to_vec1().unwrap())
+                .collect();
+            let mut env = TargetEnv::new(16, 1);
+            if reference {
+                env = env.with_reference();
+            }
+            for _ in 0..3 {
+                ppo.iteration(&mut env).unwrap();
+            }
+            let after = ppo
+                .policy
+                .trainable()
+                .iter()
+                .map(|v| v.flatten_all().unwrap().to_vec1().unwrap())
+                .collect();
+            (before, after)
+        };
+        let ((before, hand), (_, auto)) = (run(true), run(false));
+        let (mut moved, mut diff) = (0f32, 0f32);
+        for ((b, h), a) in before.iter().zip(&hand).zip(&auto) {
+            for ((b, h), a) in b.iter().zip(h).zip(a) {
+                moved = moved.max((a - b).abs());
+                diff = diff.max((h - a).abs());
+            }
         }
-        let after = ppo
-            .policy
-            .trainable()
-            .iter()
-            .map(|v| v.flatten_all().unwrap().to_vec1().unwrap())
-            .collect();
-        (before, after)
-    };
-    let ((before, hand), (_, auto)) = (run(true), run(false));
-    let (mut moved, mut diff) = (0f32, 0f32);
-    for ((b, h), a) in before.iter().zip(&hand).zip(&auto) {
-        for ((b, h), a) in b.iter().zip(h).zip(a) {
-            moved = moved.max((a - b).abs());
-            diff = diff.max((h - a).abs());
-        }
+        assert!(moved > 1e-3, "the policy barely moved ({moved})");
+        assert!(
+            diff < 1e-3 * moved,
+            "reference {reference}: hand-written and autograd updates differ by {diff} (the policy moved {moved})"
+        );
     }
-    assert!(moved > 1e-3, "the policy barely moved ({moved})");
-    assert!(
-        diff < 1e-3 * moved,
-        "hand-written and autograd updates differ by {diff} (the policy moved {moved})"
+}
+
+/// A policy with a reference offset outputs `MLP(x) + reference` through both of its paths, and
+/// the grown start (`checkpoint::load_actor_grown`) of a wider-input MLP computes what the
+/// stored one did whatever the new inputs hold.
+#[test]
+fn reference_offset_is_added_and_a_grown_start_keeps_the_stored_function() {
+    let mut env = TargetEnv::new(8, 3).with_reference();
+    let spec = env.obs_spec();
+    let plain = MlpPolicy::new(&spec, &["task_obs"], &[16], 2, -1.6, 4).unwrap();
+    let offset = MlpPolicy::new(&spec, &["task_obs"], &[16], 2, -1.6, 4)
+        .unwrap()
+        .with_offset(&spec, "reference")
+        .unwrap();
+    let obs = env.observe().unwrap();
+    let fields: Vec<Tensor> = obs
+        .iter()
+        .map(|v| Tensor::from_slice(v, (8, 2), &Device::Cpu).unwrap())
+        .collect();
+    let flat = |t: Tensor| -> Vec<f32> { t.flatten_all().unwrap().to_vec1().unwrap() };
+    let (a, b) = (
+        flat(plain.mean(&fields).unwrap()),
+        flat(offset.mean(&fields).unwrap()),
     );
+    for ((a, b), r) in a.iter().zip(&b).zip(&obs[1]) {
+        assert!((b - a - r).abs() < 1e-6, "{b} != {a} + {r}");
+    }
+    let rows: Vec<u32> = (0..8).collect();
+    let (mu, _) = offset.detached_mean(None, &rows, &fields).unwrap();
+    for (m, b) in mu.iter().zip(&b) {
+        assert!((m - b).abs() < 1e-5, "detached {m} vs graph {b}");
+    }
+    assert!(MlpPolicy::new(&spec, &["task_obs"], &[16], 2, -1.6, 4)
+        .unwrap()
+        .with_offset(&spec, "task_obs_missing")
+        .is_err());
+
+    // Grown start: store the 2-input MLP, start a 4-input one ([task_obs, reference]) from it.
+    use crate::checkpoint;
+    let dir = std::env::temp_dir().join(format!("tt-grown-test-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("c.safetensors");
+    let ppo = Ppo::new(plain, spec.clone(), PpoConfig::default()).unwrap();
+    checkpoint::save(&ppo, &path, serde_json::json!({})).unwrap();
+    let wide = MlpPolicy::new(&spec, &["task_obs", "reference"], &[16], 2, -1.6, 9).unwrap();
+    checkpoint::load_actor_grown(&wide.trainable(), &path).unwrap();
+    let w = flat(wide.mean(&fields).unwrap());
+    for (w, a) in w.iter().zip(&a) {
+        assert!((w - a).abs() < 1e-6, "grown {w} vs stored {a}");
+    }
+    let narrow_hidden = MlpPolicy::new(&spec, &["task_obs"], &[8], 2, -1.6, 9).unwrap();
+    let err = checkpoint::load_actor_grown(&narrow_hidden.trainable(), &path).unwrap_err();
+    assert!(format!("{err:#}").contains("actor.0"), "{err:#}");
+    std::fs::remove_dir_all(&dir).ok();
 }

@@ -1,8 +1,10 @@
 //! The trainer's simulator: the humanoid from MJCF in rapier3d, PD control, the five tasks,
+//! a procedural reference gait for pretraining,
 //! vectorised environments and a throughput benchmark.
 
 pub mod bench;
 pub mod character;
+pub mod gait;
 pub mod mjcf;
 pub mod tasks;
 pub mod vec_env;

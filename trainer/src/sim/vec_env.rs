@@ -104,6 +104,8 @@ pub struct VecEnv {
     obs_size: usize,
     input_size: usize,
     obs: Vec<f32>,
+    /// Reference actions, `num_envs x 69`, where the task authors them (else empty).
+    references: Vec<f32>,
     states: Vec<BodyState>,
     rewards: Vec<f32>,
     dones: Vec<bool>,
@@ -138,7 +140,12 @@ impl VecEnv {
         let obs_size = envs.first().map_or(0, |e| e.task.obs_size());
         let n = cfg.num_envs;
         let nb = model.num_bodies();
+        let reference = envs
+            .first()
+            .and_then(|e| e.task.reference_action().map(<[f32]>::len))
+            .unwrap_or(0);
         let mut v = VecEnv {
+            references: vec![0.0; n * reference],
             input_size: obs_size + 6,
             obs_size,
             obs: vec![0.0; n * (obs_size + 6)],
@@ -192,7 +199,16 @@ impl VecEnv {
             e.task
                 .encoder_input(&e.world, &mut self.obs[i * input..(i + 1) * input]);
             self.states[i * nb..(i + 1) * nb].copy_from_slice(e.world.body_states());
+            if let Some(r) = e.task.reference_action() {
+                self.references[i * r.len()..(i + 1) * r.len()].copy_from_slice(r);
+            }
         }
+    }
+
+    /// The task's reference actions, `num_envs x 69` row-major, where it authors them
+    /// ([`super::tasks::Task::reference_action`]).
+    pub fn reference_actions(&self) -> Option<&[f32]> {
+        (!self.references.is_empty()).then_some(self.references.as_slice())
     }
 
     /// Number of environments.

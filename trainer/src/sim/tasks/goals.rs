@@ -6,6 +6,11 @@
 //! distilled BFM sees it only as a joint-conditioning prompt of future Pelvis and Head poses in
 //! the layout the downstream tasks' prompts use (Direction, Steering). Standing goals give no
 //! prompt at all, so that the distilled model learns "empty prompt = stand still".
+//!
+//! With a reference gait ([`GoalsConfig::gait`], `goals_gait`) the task also keeps a gait phase
+//! that advances at the goal speed's cadence: the expert observes it (sin, cos), gets the
+//! cycle's joint angles as a reference action to add to its own ([`Task::reference_action`]),
+//! and is rewarded for keeping its leg pitch angles near the cycle's.
 
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
@@ -16,6 +21,7 @@ use super::{
     dir2, heading_of, pos, rot, wrap, yaw_quat, Prompt, PromptTarget, Task, TaskStep, CONTROL_DT,
     PELVIS,
 };
+use crate::sim::gait::{GaitConfig, LEG_PITCH_DOFS};
 use crate::sim::world::World;
 
 /// The Goals task's numbers (ours: TASKS.md has no pretraining task).
@@ -53,6 +59,22 @@ pub struct GoalsConfig {
     pub prompt_near_steps: [usize; 2],
     /// Time offset of the far Pelvis + Head prompt pose (s).
     pub prompt_far_seconds: f32,
+    /// The reference gait, if any (observation +2, a reference action, a tracking reward).
+    pub gait: Option<GaitConfig>,
+    /// Reward weight of tracking the gait's leg pitch angles: `exp(-scale mean(dq^2))`.
+    pub gait_weight: f32,
+    /// Scale of the gait tracking error (rad^-2).
+    pub gait_scale: f32,
+}
+
+impl GoalsConfig {
+    /// The Goals numbers with the default reference gait.
+    pub fn with_gait() -> Self {
+        GoalsConfig {
+            gait: Some(GaitConfig::default()),
+            ..GoalsConfig::default()
+        }
+    }
 }
 
 impl Default for GoalsConfig {
@@ -74,6 +96,9 @@ impl Default for GoalsConfig {
             max_facing_error: std::f32::consts::FRAC_PI_4,
             prompt_near_steps: [4, 10],
             prompt_far_seconds: 1.0,
+            gait: None,
+            gait_weight: 0.2,
+            gait_scale: 5.0,
         }
     }
 }
@@ -88,13 +113,24 @@ pub struct Goals {
     standing: bool,
     segment_end: usize,
     success: bool,
+    /// Gait phase of the left leg (rad), advanced only with a gait.
+    phase: f32,
+    /// The gait's reference action at `phase` (empty without a gait).
+    reference: Vec<f32>,
 }
 
 impl Goals {
     /// A Goals task with these numbers.
     pub fn new(cfg: GoalsConfig) -> Self {
+        let reference = if cfg.gait.is_some() {
+            vec![0.0; 69]
+        } else {
+            Vec::new()
+        };
         Goals {
             cfg,
+            phase: 0.0,
+            reference,
             target: DirectionTarget::default(),
             facing: 0.0,
             standing: true,
@@ -110,6 +146,31 @@ impl Goals {
         self.target.speed = speed;
         self.facing = facing;
         self.standing = speed == 0.0;
+    }
+
+    /// The gait phase (rad; 0 without a gait).
+    pub fn phase(&self) -> f32 {
+        self.phase
+    }
+
+    /// Recomputes the reference action for the current phase and goal speed.
+    fn update_reference(&mut self) {
+        if let Some(g) = &self.cfg.gait {
+            g.reference_action(self.phase, self.target.speed, &mut self.reference);
+        }
+    }
+
+    /// Gait tracking reward of the current leg pitch angles (radians, all 69 joint angles).
+    pub fn gait_reward(&self, joint_angles: &[f32]) -> f32 {
+        let mse = LEG_PITCH_DOFS
+            .iter()
+            .map(|&k| {
+                let d = joint_angles[k] - self.reference[k] * std::f32::consts::PI;
+                d * d
+            })
+            .sum::<f32>()
+            / LEG_PITCH_DOFS.len() as f32;
+        self.cfg.gait_weight * (-self.cfg.gait_scale * mse).exp()
     }
 
     /// Whether the current goal is "stand still".
@@ -163,7 +224,11 @@ impl Task for Goals {
     }
 
     fn obs_size(&self) -> usize {
-        5
+        if self.cfg.gait.is_some() {
+            7
+        } else {
+            5
+        }
     }
 
     fn begin(&mut self, world: &mut World, rng: &mut ChaCha8Rng) {
@@ -173,13 +238,20 @@ impl Task for Goals {
         };
         self.sample(world, rng);
         self.success = true;
+        if self.cfg.gait.is_some() {
+            self.phase = rng.random_range(0.0..std::f32::consts::TAU);
+            self.update_reference();
+        }
     }
 
     fn step(&mut self, world: &World, rng: &mut ChaCha8Rng) -> TaskStep {
         let v = self.target.velocity(world);
         let pelvis = &world.body_states()[PELVIS];
         let heading = heading_of(rot(pelvis));
-        let (reward, dv, facing_error) = self.terms(v, heading, pelvis.position[2]);
+        let (mut reward, dv, facing_error) = self.terms(v, heading, pelvis.position[2]);
+        if self.cfg.gait.is_some() {
+            reward += self.gait_reward(&world.joint_angles());
+        }
         if self.target.segment_step >= self.cfg.grace_steps
             && (dv > self.cfg.max_velocity_error || facing_error > self.cfg.max_facing_error)
         {
@@ -190,6 +262,10 @@ impl Task for Goals {
         if self.target.step >= self.segment_end {
             self.sample(world, rng);
         }
+        if let Some(g) = &self.cfg.gait {
+            self.phase = g.advance(self.phase, self.target.speed, CONTROL_DT);
+            self.update_reference();
+        }
         TaskStep {
             reward,
             terminate: false,
@@ -197,9 +273,18 @@ impl Task for Goals {
     }
 
     /// Walking direction in the heading frame (2), speed, facing in the heading frame (2): the
-    /// layout of Steering's observation.
+    /// layout of Steering's observation; with a gait, then sin and cos of its phase.
     fn observe(&self, world: &World, out: &mut [f32]) {
-        self.target.observe_facing(world, self.facing, out);
+        self.target
+            .observe_facing(world, self.facing, &mut out[..5]);
+        if self.cfg.gait.is_some() {
+            out[5] = self.phase.sin();
+            out[6] = self.phase.cos();
+        }
+    }
+
+    fn reference_action(&self) -> Option<&[f32]> {
+        self.cfg.gait.as_ref().map(|_| self.reference.as_slice())
     }
 
     fn success(&self) -> bool {
@@ -295,5 +380,41 @@ mod tests {
             (2..=7).contains(&changes),
             "{changes} goal changes in 600 steps"
         );
+    }
+
+    #[test]
+    fn the_gait_variant_observes_its_phase_and_authors_a_reference_it_rewards() {
+        let mut plain = Goals::new(GoalsConfig::default());
+        assert_eq!(plain.obs_size(), 5);
+        assert!(plain.reference_action().is_none());
+        let (_, _) = world_for(&mut plain);
+
+        let mut g = Goals::new(GoalsConfig::with_gait());
+        let (mut world, mut rng) = world_for(&mut g);
+        assert_eq!(g.obs_size(), 7);
+        g.set_goal(0.0, 1.5, 0.0);
+        let gait = GaitConfig::default();
+        let mut want = vec![0.0; 69];
+        for _ in 0..20 {
+            world.step_control(g.reference_action().unwrap());
+            let before = g.phase();
+            g.step(&world, &mut rng);
+            // Advanced at the goal speed's cadence (no segment change within 20 steps of 90+).
+            let expect = gait.advance(before, 1.5, CONTROL_DT);
+            assert!((g.phase() - expect).abs() < 1e-5, "{} {expect}", g.phase());
+        }
+        gait.reference_action(g.phase(), 1.5, &mut want);
+        assert_eq!(g.reference_action().unwrap(), want.as_slice());
+        let mut obs = vec![0.0; 7];
+        g.observe(&world, &mut obs);
+        assert!((obs[5] - g.phase().sin()).abs() < 1e-6 && (obs[6] - g.phase().cos()).abs() < 1e-6);
+        // Tracking reward: full weight on the reference, less off it.
+        let on: Vec<f32> = want.iter().map(|a| a * std::f32::consts::PI).collect();
+        assert!((g.gait_reward(&on) - g.cfg.gait_weight).abs() < 1e-6);
+        let mut off = on.clone();
+        off[LEG_PITCH_DOFS[1]] += 0.5;
+        let r = g.gait_reward(&off);
+        let expect = g.cfg.gait_weight * (-g.cfg.gait_scale * 0.25 / 6.0).exp();
+        assert!((r - expect).abs() < 1e-6, "{r} {expect}");
     }
 }

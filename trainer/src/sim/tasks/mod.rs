@@ -104,6 +104,11 @@ pub trait Task: Send {
     fn success(&self) -> bool;
     /// The joint-conditioning prompt for the current state (`None` where the task has none).
     fn prompt(&self, world: &World) -> Option<Prompt>;
+    /// A reference action (69, action units) the policy adds to its own output, where the task
+    /// authors one (Goals with a reference gait); `None` for the paper's tasks.
+    fn reference_action(&self) -> Option<&[f32]> {
+        None
+    }
     /// Whether the standard fall rule (HUMANOID.md §4) ends the episode (Long Jump has its own).
     fn uses_standard_fall(&self) -> bool {
         true
@@ -135,6 +140,8 @@ pub enum TaskKind {
     /// Follow random stand / walk-and-face goals: the pretraining task of our BFM (not one of
     /// the paper's five).
     Goals,
+    /// Goals with the procedural reference gait (`crate::sim::gait`): the gait-assisted expert.
+    GoalsGait,
 }
 
 impl TaskKind {
@@ -156,11 +163,12 @@ impl TaskKind {
             TaskKind::Strike => Box::new(Strike::new(StrikeConfig::default())),
             TaskKind::LongJump => Box::new(LongJump::new(LongJumpConfig::default())),
             TaskKind::Goals => Box::new(Goals::new(GoalsConfig::default())),
+            TaskKind::GoalsGait => Box::new(Goals::new(GoalsConfig::with_gait())),
         }
     }
 
     /// Parses a task name (case-insensitive; "long_jump" or "longjump"; "goals" for the
-    /// pretraining task).
+    /// pretraining task, "goals_gait" for it with the reference gait).
     pub fn parse(name: &str) -> Option<Self> {
         match name
             .to_ascii_lowercase()
@@ -173,6 +181,7 @@ impl TaskKind {
             "strike" => Some(TaskKind::Strike),
             "longjump" => Some(TaskKind::LongJump),
             "goals" => Some(TaskKind::Goals),
+            "goalsgait" => Some(TaskKind::GoalsGait),
             _ => None,
         }
     }
