@@ -3,9 +3,9 @@
 
 use anyhow::Result;
 use candle_core::backprop::GradStore;
-use candle_core::{Device, Var};
+use candle_core::Var;
 
-use super::dense::{grad_store, DenseMlp};
+use super::dense::{grad_store, init_layers, DenseMlp};
 use super::rng::SplitMix;
 
 /// The critic: an MLP on the normalised critic input, predicting the normalised value.
@@ -18,20 +18,8 @@ impl Critic {
     /// A freshly initialised critic.
     pub fn new(input: usize, widths: &[usize], seed: u64) -> Result<Self> {
         let mut rng = SplitMix::new(seed ^ 0xC817_1C00);
-        let mut fan_in = input;
-        let mut layers = Vec::new();
-        for &out in widths.iter().chain(std::iter::once(&1)) {
-            let bound = 1.0 / (fan_in as f32).sqrt();
-            let w: Vec<f32> = (0..fan_in * out)
-                .map(|_| rng.uniform(-bound, bound))
-                .collect();
-            let b: Vec<f32> = (0..out).map(|_| rng.uniform(-bound, bound)).collect();
-            layers.push((
-                Var::from_vec(w, (fan_in, out), &Device::Cpu)?,
-                Var::from_vec(b, out, &Device::Cpu)?,
-            ));
-            fan_in = out;
-        }
+        let sizes: Vec<usize> = widths.iter().copied().chain([1]).collect();
+        let layers = init_layers(&mut rng, input, &sizes, 1.0)?;
         Ok(Critic { layers })
     }
 

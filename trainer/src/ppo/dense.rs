@@ -3,7 +3,9 @@
 //! and backward (weight gradients included) are written out.
 
 use candle_core::backprop::GradStore;
-use candle_core::{Tensor, Var};
+use candle_core::{Device, Tensor, Var};
+
+use super::rng::SplitMix;
 
 /// `c[m, n] (+)= a[m, k] * b[k, n]` with `a`'s rows `rsa` apart, `b[i, j]` at `i * rsb + j * csb`
 /// and `c`'s rows `rsc` apart (columns of `a` and `c` contiguous).
@@ -125,6 +127,38 @@ pub fn grad_store(
         store.insert(b.as_tensor(), Tensor::from_vec(g_b, b.shape(), b.device())?);
     }
     Ok(store)
+}
+
+/// Fresh `(weight [in, out], bias)` variables of an MLP from `fan_in` through `sizes`, each
+/// layer uniform in +-1/sqrt(fan_in) as PyTorch initialises it (weights, then biases, drawn
+/// from `rng`), the last layer scaled by `last_scale`.
+pub fn init_layers(
+    rng: &mut SplitMix,
+    mut fan_in: usize,
+    sizes: &[usize],
+    last_scale: f32,
+) -> candle_core::Result<Vec<(Var, Var)>> {
+    let mut layers = Vec::with_capacity(sizes.len());
+    for (k, &out) in sizes.iter().enumerate() {
+        let bound = 1.0 / (fan_in as f32).sqrt();
+        let scale = if k + 1 == sizes.len() {
+            last_scale
+        } else {
+            1.0
+        };
+        let w: Vec<f32> = (0..out * fan_in)
+            .map(|_| rng.uniform(-bound, bound) * scale)
+            .collect();
+        let b: Vec<f32> = (0..out)
+            .map(|_| rng.uniform(-bound, bound) * scale)
+            .collect();
+        layers.push((
+            Var::from_vec(w, (fan_in, out), &Device::Cpu)?,
+            Var::from_vec(b, out, &Device::Cpu)?,
+        ));
+        fan_in = out;
+    }
+    Ok(layers)
 }
 
 /// A ReLU MLP (no activation after the last layer).

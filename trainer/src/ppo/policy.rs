@@ -409,26 +409,10 @@ impl MlpPolicy {
                     .ok_or_else(|| anyhow::anyhow!("the environment provides no `{n}` field"))
             })
             .collect::<Result<_>>()?;
-        let mut fan_in: usize = idx.iter().map(|i| spec.fields[*i].1).sum();
+        let fan_in: usize = idx.iter().map(|i| spec.fields[*i].1).sum();
         let mut rng = super::rng::SplitMix::new(seed);
-        let mut layers = Vec::new();
-        let mut sizes = widths.to_vec();
-        sizes.push(action_size);
-        for (k, &out) in sizes.iter().enumerate() {
-            let bound = 1.0 / (fan_in as f32).sqrt();
-            let scale = if k + 1 == sizes.len() { 0.01 } else { 1.0 };
-            let w: Vec<f32> = (0..out * fan_in)
-                .map(|_| rng.uniform(-bound, bound) * scale)
-                .collect();
-            let b: Vec<f32> = (0..out)
-                .map(|_| rng.uniform(-bound, bound) * scale)
-                .collect();
-            layers.push((
-                Var::from_vec(w, (fan_in, out), &Device::Cpu)?,
-                Var::from_vec(b, out, &Device::Cpu)?,
-            ));
-            fan_in = out;
-        }
+        let sizes: Vec<usize> = widths.iter().copied().chain([action_size]).collect();
+        let layers = super::dense::init_layers(&mut rng, fan_in, &sizes, 0.01)?;
         Ok(MlpPolicy {
             inputs: idx,
             offset: None,
