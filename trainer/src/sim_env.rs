@@ -494,7 +494,7 @@ mod tests {
     fn a_task_with_a_reference_action_gets_its_field_and_others_do_not() {
         let config = BfmConfig::compact_smpl();
         let cfg = |task| VecEnvConfig {
-            num_envs: 2,
+            num_envs: 8,
             task,
             ..VecEnvConfig::default()
         };
@@ -508,8 +508,17 @@ mod tests {
         assert_eq!(spec.fields[r].1, 69);
         let obs = env.observe().unwrap();
         assert_eq!(obs.len(), spec.fields.len());
+        // Every episode starts with the gait at rest: the rest pose.
+        assert!(obs[r].iter().all(|v| *v == 0.0));
+        for _ in 0..10 {
+            env.step(&vec![0.0; 8 * 69]).unwrap();
+        }
+        let obs = env.observe().unwrap();
         assert_eq!(obs[r].as_slice(), env.env.reference_actions().unwrap());
-        // Each environment's row is its own task's reference (different random phases).
-        assert_ne!(obs[r][..69], obs[r][69..]);
+        // The environments with walking goals have started to move their legs.
+        let moving = obs[r]
+            .chunks(69)
+            .filter(|row| row.iter().any(|v| *v != 0.0));
+        assert!(moving.count() > 0);
     }
 }

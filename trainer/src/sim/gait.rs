@@ -57,6 +57,13 @@ pub struct GaitConfig {
     pub full_speed: f32,
     /// Largest amplitude scale (reached at `max_scale * full_speed`).
     pub max_scale: f32,
+    /// Time constant (s) with which the gait's speed follows the goal's, so that a walk starts
+    /// and ends with a growing or fading amplitude instead of a jump.
+    pub onset_seconds: f32,
+    /// Below this gait speed (m/s) the gait is at rest: its phase returns to 0 (the left leg
+    /// swings first), so that every walk starts the same way, which a student that does not
+    /// observe the phase can learn.
+    pub rest_speed: f32,
 }
 
 impl Default for GaitConfig {
@@ -70,6 +77,8 @@ impl Default for GaitConfig {
             cadence: [0.7, 0.35],
             full_speed: 1.5,
             max_scale: 1.3,
+            onset_seconds: 0.25,
+            rest_speed: 0.05,
         }
     }
 }
@@ -78,6 +87,22 @@ impl GaitConfig {
     /// Gait cycles per second at `speed` (m/s).
     pub fn frequency(&self, speed: f32) -> f32 {
         self.cadence[0] + self.cadence[1] * speed
+    }
+
+    /// The gait speed after `dt` seconds of following the goal speed `target`.
+    pub fn follow(&self, speed: f32, target: f32, dt: f32) -> f32 {
+        speed + (target - speed) * (1.0 - (-dt / self.onset_seconds).exp())
+    }
+
+    /// One control step of the gait state `(phase, speed)` towards the goal speed `target`: the
+    /// speed follows, the phase advances at the cadence, and a gait at rest returns to phase 0.
+    pub fn step(&self, phase: f32, speed: f32, target: f32, dt: f32) -> (f32, f32) {
+        let speed = self.follow(speed, target, dt);
+        if speed < self.rest_speed {
+            (0.0, speed)
+        } else {
+            (self.advance(phase, speed, dt), speed)
+        }
     }
 
     /// The phase after `dt` seconds at `speed`, wrapped to [0, 2 pi).
@@ -154,6 +179,30 @@ mod tests {
         assert!(r[dof(R_HIP, 1)] < 0.0 && r[dof(L_SHOULDER, 2)] < 0.0);
         // Only hips, knees, ankles (pitch) and shoulders (swing) move.
         assert_eq!(g.iter().filter(|v| **v != 0.0).count(), 8);
+    }
+
+    #[test]
+    fn a_walk_starts_at_phase_zero_with_a_growing_amplitude_and_fades_back_to_rest() {
+        let c = GaitConfig::default();
+        let dt = 1.0 / 30.0;
+        let (mut phase, mut speed) = (0.0, 0.0);
+        let mut speeds = Vec::new();
+        for _ in 0..30 {
+            (phase, speed) = c.step(phase, speed, 1.5, dt);
+            speeds.push(speed);
+        }
+        assert!(speeds.windows(2).all(|w| w[1] > w[0]), "{speeds:?}");
+        // After n steps, 1 - exp(-n dt / tau) of the way.
+        for (n, s) in speeds.iter().enumerate().take(10) {
+            let want = 1.5 * (1.0 - (-((n + 1) as f32) * dt / c.onset_seconds).exp());
+            assert!((s - want).abs() < 1e-4, "step {n}: {s} {want}");
+        }
+        assert!(phase > 0.0 && speed > 1.4);
+        for _ in 0..60 {
+            (phase, speed) = c.step(phase, speed, 0.0, dt);
+        }
+        assert_eq!(phase, 0.0);
+        assert!(speed < c.rest_speed);
     }
 
     #[test]

@@ -8,7 +8,8 @@
 //! prompt at all, so that the distilled model learns "empty prompt = stand still".
 //!
 //! With a reference gait ([`GoalsConfig::gait`], `goals_gait`) the task also keeps a gait phase
-//! that advances at the goal speed's cadence: the expert observes it (sin, cos), gets the
+//! that advances at the goal speed's cadence (the gait's speed follows the goal's with a short
+//! time constant, and a gait at rest returns to phase 0): the expert observes it (sin, cos), gets the
 //! cycle's joint angles as a reference action to add to its own ([`Task::reference_action`]),
 //! and is rewarded for keeping its leg pitch angles near the cycle's.
 
@@ -115,6 +116,8 @@ pub struct Goals {
     success: bool,
     /// Gait phase of the left leg (rad), advanced only with a gait.
     phase: f32,
+    /// Gait speed (m/s): the goal speed, followed with the gait's onset time constant.
+    gait_speed: f32,
     /// The gait's reference action at `phase` (empty without a gait).
     reference: Vec<f32>,
 }
@@ -130,6 +133,7 @@ impl Goals {
         Goals {
             cfg,
             phase: 0.0,
+            gait_speed: 0.0,
             reference,
             target: DirectionTarget::default(),
             facing: 0.0,
@@ -156,7 +160,7 @@ impl Goals {
     /// Recomputes the reference action for the current phase and goal speed.
     fn update_reference(&mut self) {
         if let Some(g) = &self.cfg.gait {
-            g.reference_action(self.phase, self.target.speed, &mut self.reference);
+            g.reference_action(self.phase, self.gait_speed, &mut self.reference);
         }
     }
 
@@ -238,10 +242,10 @@ impl Task for Goals {
         };
         self.sample(world, rng);
         self.success = true;
-        if self.cfg.gait.is_some() {
-            self.phase = rng.random_range(0.0..std::f32::consts::TAU);
-            self.update_reference();
-        }
+        // The character starts standing: the gait at rest.
+        self.phase = 0.0;
+        self.gait_speed = 0.0;
+        self.update_reference();
     }
 
     fn step(&mut self, world: &World, rng: &mut ChaCha8Rng) -> TaskStep {
@@ -263,7 +267,8 @@ impl Task for Goals {
             self.sample(world, rng);
         }
         if let Some(g) = &self.cfg.gait {
-            self.phase = g.advance(self.phase, self.target.speed, CONTROL_DT);
+            (self.phase, self.gait_speed) =
+                g.step(self.phase, self.gait_speed, self.target.speed, CONTROL_DT);
             self.update_reference();
         }
         TaskStep {
@@ -395,15 +400,16 @@ mod tests {
         g.set_goal(0.0, 1.5, 0.0);
         let gait = GaitConfig::default();
         let mut want = vec![0.0; 69];
+        let (mut phase, mut speed) = (0.0, 0.0);
         for _ in 0..20 {
             world.step_control(g.reference_action().unwrap());
-            let before = g.phase();
             g.step(&world, &mut rng);
-            // Advanced at the goal speed's cadence (no segment change within 20 steps of 90+).
-            let expect = gait.advance(before, 1.5, CONTROL_DT);
-            assert!((g.phase() - expect).abs() < 1e-5, "{} {expect}", g.phase());
+            // The gait state steps towards the goal speed (no segment change within 20 steps).
+            (phase, speed) = gait.step(phase, speed, 1.5, CONTROL_DT);
+            assert!((g.phase() - phase).abs() < 1e-5, "{} {phase}", g.phase());
         }
-        gait.reference_action(g.phase(), 1.5, &mut want);
+        assert!(g.phase() > 0.0);
+        gait.reference_action(phase, speed, &mut want);
         assert_eq!(g.reference_action().unwrap(), want.as_slice());
         let mut obs = vec![0.0; 7];
         g.observe(&world, &mut obs);
