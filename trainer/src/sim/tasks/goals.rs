@@ -66,6 +66,10 @@ pub struct GoalsConfig {
     pub gait_weight: f32,
     /// Scale of the gait tracking error (rad^-2).
     pub gait_scale: f32,
+    /// Reward weight of progress along a walking goal: `clamp(v . dir / speed, 0, 1)`. The
+    /// velocity term's kernel is nearly flat far from the goal velocity (a character standing
+    /// still under a 1.5 m/s goal gets a gradient of about 0.1 of its weight), this one is not.
+    pub progress_weight: f32,
 }
 
 impl GoalsConfig {
@@ -73,6 +77,7 @@ impl GoalsConfig {
     pub fn with_gait() -> Self {
         GoalsConfig {
             gait: Some(GaitConfig::default()),
+            progress_weight: 0.3,
             ..GoalsConfig::default()
         }
     }
@@ -100,6 +105,7 @@ impl Default for GoalsConfig {
             gait: None,
             gait_weight: 0.2,
             gait_scale: 5.0,
+            progress_weight: 0.0,
         }
     }
 }
@@ -194,7 +200,13 @@ impl Goals {
         let dv = (velocity - self.target_velocity()).length();
         let facing = dir2(self.facing).dot(dir2(heading));
         let dh = pelvis_height - c.pelvis_height;
+        let progress = if self.target.speed > 0.0 {
+            (velocity.dot(dir2(self.target.angle)) / self.target.speed).clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
         let reward = c.velocity_weight * (-c.velocity_scale * dv * dv).exp()
+            + c.progress_weight * progress
             + c.facing_weight * facing.max(0.0)
             + c.height_weight * (-c.height_scale * dh * dh).exp();
         (reward, dv, facing.clamp(-1.0, 1.0).acos())
@@ -351,6 +363,27 @@ mod tests {
             (r - want).abs() < 1e-5 && (dv - 1.0).abs() < 1e-6,
             "{r} {want}"
         );
+        // With the gait variant's progress term: half the goal speed along the goal direction
+        // earns half its weight, moving backwards nothing, standing goals nothing.
+        let mut p = Goals::new(GoalsConfig::with_gait());
+        p.set_goal(0.0, 1.0, 0.0);
+        let base = |g: &Goals, v: Vec2| {
+            let c = GoalsConfig {
+                progress_weight: 0.0,
+                ..g.cfg.clone()
+            };
+            let mut plain = g.clone();
+            plain.cfg = c;
+            plain.terms(v, 0.0, 0.88).0
+        };
+        for (v, share) in [(0.5, 0.5), (-0.5, 0.0), (3.0, 1.0)] {
+            let v = Vec2::new(v, 0.0);
+            let extra = p.terms(v, 0.0, 0.88).0 - base(&p, v);
+            assert!((extra - 0.3 * share).abs() < 1e-5, "{v} {extra}");
+        }
+        p.set_goal(0.0, 0.0, 0.0);
+        let v = Vec2::new(0.5, 0.0);
+        assert!((p.terms(v, 0.0, 0.88).0 - base(&p, v)).abs() < 1e-6);
     }
 
     #[test]
