@@ -75,6 +75,10 @@ pub struct ExpertArgs {
     /// plus the reference. Give it again with `--resume` (the run's checkpoint then wins).
     #[arg(long)]
     pub init_actor: Option<PathBuf>,
+    /// Strength of the virtual assistant (0 off, 1 full; `train --assist`): holds the pelvis
+    /// upright and pulls it towards the goal velocity. Lower it stage by stage with `--resume`.
+    #[arg(long, default_value_t = 0.0)]
+    pub assist: f32,
 }
 
 impl ExpertArgs {
@@ -127,6 +131,8 @@ impl ExpertArgs {
         if let Some(p) = &init {
             argv.extend(["--init-actor", p]);
         }
+        let assist = self.assist.to_string();
+        argv.extend(["--assist", &assist]);
         Wrapper::parse_from(argv).args
     }
 }

@@ -104,6 +104,12 @@ pub struct TrainArgs {
     /// Episode length in control steps (TASKS.md: 1000 in training).
     #[arg(long, default_value_t = 1000)]
     pub episode_steps: usize,
+    /// Strength of the virtual assistant (0 off, 1 full) on tasks that define one (Goals): it
+    /// holds the pelvis upright and pulls it towards the goal velocity, a curriculum aid for
+    /// pretraining an expert that lowers it run by run (`--resume` with a smaller value; it is
+    /// not part of the checkpoint's settings). Never used by `eval`.
+    #[arg(long, default_value_t = 0.0)]
+    pub assist: f32,
     /// Output folder: `encoder.safetensors`, `checkpoint.safetensors` and `log.jsonl`.
     #[arg(long, default_value = "runs/train")]
     pub out: PathBuf,
@@ -292,13 +298,28 @@ pub fn run(args: TrainArgs) -> Result<()> {
     if args.prompt {
         extra["prompt"] = true.into();
     }
+    if !(0.0..=1.0).contains(&args.assist) {
+        bail!("--assist must be in [0, 1], got {}", args.assist);
+    }
+    if args.assist > 0.0 && !matches!(task, TaskKind::Goals | TaskKind::GoalsGait) {
+        bail!(
+            "--assist: task {} has no virtual assistant (only the pretraining Goals tasks do)",
+            args.task
+        );
+    }
     let env_cfg = VecEnvConfig {
         num_envs: args.num_envs,
         task,
         seed: env_seed,
         max_episode_steps: args.episode_steps,
-        ..VecEnvConfig::default()
+        sim: crate::sim::SimConfig {
+            assist: args.assist,
+            ..Default::default()
+        },
     };
+    if args.assist > 0.0 {
+        println!("virtual assistant at strength {}", args.assist);
+    }
     let text = match &args.text_embedding {
         Some(p) if args.from_scratch => {
             bail!(

@@ -60,6 +60,10 @@ pub struct SimConfig {
     pub ground_restitution: f32,
     /// Gravity (m/s^2), z up.
     pub gravity: [f32; 3],
+    /// Strength of the virtual assistant (0 = off, 1 = full): a pretraining curriculum aid
+    /// that holds the pelvis upright and pulls it towards the task's assist velocity
+    /// ([`crate::sim::World::set_assist_velocity`]). Never on in evaluation.
+    pub assist: f32,
 }
 
 impl Default for SimConfig {
@@ -78,6 +82,7 @@ impl Default for SimConfig {
             ground_friction: 1.0,
             ground_restitution: 0.0,
             gravity: [0.0, 0.0, -9.81],
+            assist: 0.0,
         }
     }
 }

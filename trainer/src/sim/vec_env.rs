@@ -74,6 +74,7 @@ impl Env {
 
     fn step(&mut self, action: &[f32], max_steps: usize) {
         self.world.clear_object_touches();
+        self.world.set_assist_velocity(self.task.assist_velocity());
         self.world.step_control(action);
         let t = self.task.step(&self.world, &mut self.rng);
         self.steps += 1;

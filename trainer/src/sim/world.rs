@@ -3,7 +3,7 @@
 
 use std::sync::Arc;
 
-use rapier3d::glamx::{Quat, Vec3};
+use rapier3d::glamx::{Quat, Vec2, Vec3};
 use rapier3d::prelude::*;
 use tasktokens_runtime::observation::BodyState;
 
@@ -73,7 +73,18 @@ pub struct World {
     object_states: Vec<ObjectState>,
     states: Vec<BodyState>,
     control_steps: u64,
+    /// Velocity (m/s, world xy) the virtual assistant pulls the pelvis towards, if any.
+    assist_velocity: Option<Vec2>,
 }
+
+/// The virtual assistant's gains at full strength ([`SimConfig::assist`]), scaled by the
+/// character's mass: the pull `M (v* - v) / PULL_SECONDS` on the pelvis (horizontal), and the
+/// upright torque `-(M UPRIGHT_STIFFNESS tilt + M UPRIGHT_DAMPING w_xy)` (tilt: the rotation
+/// vector from the world's z axis to the pelvis's, in rad; per kg: about twice what gravity
+/// topples a 1 m inverted pendulum with).
+const PULL_SECONDS: f32 = 0.5;
+const UPRIGHT_STIFFNESS: f32 = 20.0;
+const UPRIGHT_DAMPING: f32 = 2.0;
 
 impl World {
     /// Builds a world with the character at its rest pose (root at the file's position).
@@ -155,6 +166,7 @@ impl World {
             contact_forces: vec![Vec3::ZERO; n],
             states: vec![BodyState::default(); n],
             control_steps: 0,
+            assist_velocity: None,
             cfg,
         };
         w.refresh_states();
@@ -283,10 +295,48 @@ impl World {
         self.refresh_states();
     }
 
+    /// Sets the velocity (m/s, world xy) the virtual assistant pulls the pelvis towards (`None`:
+    /// only the upright torque). Has an effect only with [`SimConfig::assist`] > 0.
+    pub fn set_assist_velocity(&mut self, velocity: Option<[f32; 2]>) {
+        self.assist_velocity = velocity.map(Vec2::from_array);
+    }
+
+    /// The virtual assistant's force and torque on the pelvis for the current state.
+    fn apply_assist(&mut self) {
+        let s = self.cfg.assist;
+        let handles = &self.character.bodies;
+        let mass: f32 = handles.iter().map(|h| self.bodies[*h].mass()).sum();
+        let pelvis = &mut self.bodies[handles[0]];
+        pelvis.reset_forces(false);
+        if !self.cfg.uses_feedforward() {
+            // With the feed-forward warm start the PD code resets every torque each step.
+            pelvis.reset_torques(false);
+        }
+        let v = pelvis.linvel().truncate();
+        if let Some(target) = self.assist_velocity {
+            let pull = (target - v) * (s * mass / PULL_SECONDS);
+            pelvis.add_force(pull.extend(0.0), true);
+        }
+        let up = *pelvis.rotation() * Vec3::Z;
+        let axis = up.cross(Vec3::Z);
+        let tilt = if axis.length() > 1e-6 {
+            -axis.normalize() * up.dot(Vec3::Z).clamp(-1.0, 1.0).acos()
+        } else {
+            Vec3::ZERO
+        };
+        let w = pelvis.angvel();
+        let w_xy = Vec3::new(w.x, w.y, 0.0);
+        let torque = -(tilt * UPRIGHT_STIFFNESS + w_xy * UPRIGHT_DAMPING) * (s * mass);
+        pelvis.add_torque(torque, true);
+    }
+
     /// One physics step: PD motor commands, rapier step, contact forces.
     pub fn step_physics(&mut self) {
         self.character
             .apply_pd(&self.model, &self.cfg, &mut self.bodies, &mut self.joints);
+        if self.cfg.assist > 0.0 {
+            self.apply_assist();
+        }
         let g = self.cfg.gravity;
         self.pipeline.step(
             Vec3::new(g[0], g[1], g[2]),
@@ -469,5 +519,55 @@ fn body_state(rb: &RigidBody) -> BodyState {
         rotation: [r.x, r.y, r.z, r.w],
         linear_velocity: [v.x, v.y, v.z],
         angular_velocity: [w.x, w.y, w.z],
+    }
+}
+
+#[cfg(test)]
+mod assist_tests {
+    use super::*;
+
+    /// Pelvis xy after `steps` control steps of the rest-pose action, and its up axis's z.
+    fn run(assist: f32, velocity: Option<[f32; 2]>, steps: usize) -> (Vec2, f32) {
+        let cfg = SimConfig {
+            assist,
+            ..SimConfig::default()
+        };
+        let mut w = World::new(CharacterModel::default_humanoid(), cfg, &[]);
+        w.reset([0.0, 0.0], 0.0);
+        let zero = vec![0.0; w.model.num_dofs()];
+        for _ in 0..steps {
+            w.set_assist_velocity(velocity);
+            w.step_control(&zero);
+        }
+        let p = &w.body_states()[0];
+        let up = Quat::from_array(p.rotation) * Vec3::Z;
+        (Vec2::new(p.position[0], p.position[1]), up.z)
+    }
+
+    #[test]
+    fn the_assistant_pulls_towards_its_velocity_and_does_nothing_when_off() {
+        // Off: a velocity to pull towards changes nothing.
+        let (off, _) = run(0.0, Some([0.0, 1.0]), 30);
+        let (none, _) = run(0.0, None, 30);
+        assert_eq!(off, none);
+        // On: the pelvis moves towards +y (the feet stay put under friction: the pull is
+        // weaker than the character's grip, the policy still has to step), and stays upright.
+        let (on, up) = run(1.0, Some([0.0, 1.0]), 30);
+        let (still, _) = run(1.0, None, 30);
+        assert!(on.y - still.y > 0.04, "pulled to {on}, unpulled {still}");
+        assert!(
+            (on.x - still.x).abs() < 0.02,
+            "pulled sideways: {on} vs {still}"
+        );
+        assert!(up > 0.95, "pelvis tilted: up.z = {up}");
+    }
+
+    #[test]
+    fn the_assistant_holds_the_character_up_longer_than_it_stands_alone() {
+        // Alone, the rest pose falls within 20 s (docs/RESULTS.md: 11-15 s); held, it does not.
+        let (_, alone) = run(0.0, None, 600);
+        let (_, held) = run(1.0, None, 600);
+        assert!(alone < 0.7, "stood unaided for 20 s (up.z {alone})");
+        assert!(held > 0.95, "fell with the assistant (up.z {held})");
     }
 }

@@ -300,6 +300,11 @@ impl Task for Goals {
         }
     }
 
+    /// The goal velocity (zero for standing goals).
+    fn assist_velocity(&self) -> Option<[f32; 2]> {
+        Some(self.target_velocity().to_array())
+    }
+
     fn reference_action(&self) -> Option<&[f32]> {
         self.cfg.gait.as_ref().map(|_| self.reference.as_slice())
     }

@@ -109,6 +109,11 @@ pub trait Task: Send {
     fn reference_action(&self) -> Option<&[f32]> {
         None
     }
+    /// The velocity (m/s, world xy) the virtual assistant of pretraining pulls the pelvis
+    /// towards ([`crate::sim::SimConfig::assist`]); `None` for the paper's tasks.
+    fn assist_velocity(&self) -> Option<[f32; 2]> {
+        None
+    }
     /// Whether the standard fall rule (HUMANOID.md §4) ends the episode (Long Jump has its own).
     fn uses_standard_fall(&self) -> bool {
         true
