@@ -14,6 +14,9 @@
 
 use std::f32::consts::{PI, TAU};
 
+/// Degrees of freedom of the SMPL humanoid the cycle is written for (23 joints x 3).
+pub const ACTION_SIZE: usize = 69;
+
 /// Action index of each degree of freedom: body `b` (1..=23), hinge axis `a` (0 = x, 1 = y, 2 = z).
 const fn dof(body: usize, axis: usize) -> usize {
     (body - 1) * 3 + axis
@@ -112,8 +115,8 @@ impl GaitConfig {
 
     /// Writes the reference in action units (PD target angle / pi, HUMANOID.md §2) for the
     /// left leg's `phase` and the walking `speed` into `out` (69 values; every degree of
-    /// freedom the cycle does not move is 0, the rest pose). At speed 0 the reference is the
-    /// rest pose.
+    /// freedom the cycle does not move is 0, the rest pose; [`ACTION_SIZE`] values). At speed 0
+    /// the reference is the rest pose.
     pub fn reference_action(&self, phase: f32, speed: f32, out: &mut [f32]) {
         out.fill(0.0);
         let scale = (speed / self.full_speed).clamp(0.0, self.max_scale);

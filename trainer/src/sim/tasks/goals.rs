@@ -22,7 +22,7 @@ use super::{
     dir2, heading_of, pos, rot, wrap, yaw_quat, Prompt, PromptTarget, Task, TaskStep, CONTROL_DT,
     PELVIS,
 };
-use crate::sim::gait::{GaitConfig, LEG_PITCH_DOFS};
+use crate::sim::gait::{GaitConfig, ACTION_SIZE, LEG_PITCH_DOFS};
 use crate::sim::world::World;
 
 /// The Goals task's numbers (ours: TASKS.md has no pretraining task).
@@ -68,7 +68,8 @@ pub struct GoalsConfig {
     pub gait_scale: f32,
     /// Reward weight of progress along a walking goal: `clamp(v . dir / speed, 0, 1)`. The
     /// velocity term's kernel is nearly flat far from the goal velocity (a character standing
-    /// still under a 1.5 m/s goal gets a gradient of about 0.1 of its weight), this one is not.
+    /// still under a 1.3-1.5 m/s goal gets a slope of a tenth to a fifth of its weight per m/s),
+    /// this one is not.
     pub progress_weight: f32,
 }
 
@@ -132,7 +133,7 @@ impl Goals {
     /// A Goals task with these numbers.
     pub fn new(cfg: GoalsConfig) -> Self {
         let reference = if cfg.gait.is_some() {
-            vec![0.0; 69]
+            vec![0.0; ACTION_SIZE]
         } else {
             Vec::new()
         };
@@ -163,14 +164,14 @@ impl Goals {
         self.phase
     }
 
-    /// Recomputes the reference action for the current phase and goal speed.
+    /// Recomputes the reference action for the current phase and gait speed.
     fn update_reference(&mut self) {
         if let Some(g) = &self.cfg.gait {
             g.reference_action(self.phase, self.gait_speed, &mut self.reference);
         }
     }
 
-    /// Gait tracking reward of the current leg pitch angles (radians, all 69 joint angles).
+    /// Gait tracking reward of the current leg pitch angles (`joint_angles`: all of them, rad).
     pub fn gait_reward(&self, joint_angles: &[f32]) -> f32 {
         let mse = LEG_PITCH_DOFS
             .iter()
