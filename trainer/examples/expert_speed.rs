@@ -1,10 +1,12 @@
 //! How fast a pretraining expert walks: runs an MLP expert checkpoint (`pretrain expert`) with
 //! deterministic actions on its Goals task for 300 steps in 32 environments and prints, over the
 //! steps after the first second, the mean root speed along walking goals against their mean
-//! goal speed, the mean velocity error, and the mean speed under standing goals.
+//! goal speed, the mean velocity error, and the mean speed under standing goals. An optional
+//! second argument runs with the virtual assistant at that strength (`train --assist`), to see
+//! what an expert trained with it does while still helped.
 //!
 //! ```sh
-//! cargo run --release -p tasktokens-trainer --example expert_speed -- runs/expert/checkpoint.safetensors
+//! cargo run --release -p tasktokens-trainer --example expert_speed -- runs/expert/checkpoint.safetensors [ASSIST]
 //! ```
 
 use std::path::PathBuf;
@@ -33,6 +35,12 @@ fn main() -> Result<()> {
         .and_then(TaskKind::parse)
         .filter(|t| matches!(t, TaskKind::Goals | TaskKind::GoalsGait))
         .with_context(|| format!("{} is not a Goals expert ({})", path.display(), meta.extra))?;
+    let assist: f32 = match std::env::args().nth(2) {
+        Some(a) => a
+            .parse()
+            .with_context(|| format!("ASSIST `{a}` is not a number"))?,
+        None => 0.0,
+    };
     let config = BfmConfig::compact_smpl();
     let n = 32;
     let cfg = VecEnvConfig {
@@ -40,7 +48,10 @@ fn main() -> Result<()> {
         task,
         seed: 7,
         max_episode_steps: 300,
-        ..VecEnvConfig::default()
+        sim: tasktokens_trainer::sim::SimConfig {
+            assist,
+            ..Default::default()
+        },
     };
     let mut env = SimTaskEnv::new(cfg, &config)?;
     let spec = env.obs_spec();
@@ -88,7 +99,7 @@ fn main() -> Result<()> {
     }
     let w = walking.max(1) as f64;
     println!(
-        "{} (update {}): walking goals: speed along the goal {:.3} m/s (goal {:.3}), velocity error {:.3} m/s over {walking} steps; standing goals: speed {:.3} m/s over {standing} steps; episodes ended before step 300: {}",
+        "{} (update {}, assist {assist}): walking goals: speed along the goal {:.3} m/s (goal {:.3}), velocity error {:.3} m/s over {walking} steps; standing goals: speed {:.3} m/s over {standing} steps; episodes ended before step 300: {}",
         path.display(),
         meta.updates,
         along / w,
