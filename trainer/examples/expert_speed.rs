@@ -12,7 +12,6 @@
 use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
-use candle_core::{Device, Tensor};
 use tasktokens_runtime::config::BfmConfig;
 use tasktokens_trainer::checkpoint;
 use tasktokens_trainer::ppo::{Policy, VecEnv as _};
@@ -72,11 +71,7 @@ fn main() -> Result<()> {
     let (mut standing, mut stand_speed, mut ends) = (0usize, 0f64, 0usize);
     for t in 0..300 {
         let obs = env.observe()?;
-        let fields = obs
-            .iter()
-            .zip(&spec.fields)
-            .map(|(f, (_, k))| Ok(Tensor::from_slice(f, (n, *k), &Device::Cpu)?))
-            .collect::<Result<Vec<_>>>()?;
+        let fields = spec.tensors(&obs)?;
         let mu: Vec<f32> = policy.mean(&fields)?.flatten_all()?.to_vec1()?;
         if t >= 30 {
             for i in 0..n {

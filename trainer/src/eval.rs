@@ -11,7 +11,6 @@
 use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
-use candle_core::{Device, Tensor};
 use serde::Serialize;
 use tasktokens_runtime::config::BfmConfig;
 use tasktokens_runtime::{BfmFile, TaskEncoderFile};
@@ -182,11 +181,7 @@ pub fn evaluate(policy: &dyn Policy, config: &BfmConfig, o: &EvalOptions) -> Res
         let mut left = n;
         while left > 0 {
             let obs = env.observe()?;
-            let fields = obs
-                .iter()
-                .zip(&spec.fields)
-                .map(|(f, (_, k))| Ok(Tensor::from_slice(f, (n, *k), &Device::Cpu)?))
-                .collect::<Result<Vec<_>>>()?;
+            let fields = spec.tensors(&obs)?;
             let mu: Vec<f32> = policy.mean(&fields)?.flatten_all()?.to_vec1()?;
             env.step(&mu)?;
             for (i, end) in env.sim().episode_ends().iter().enumerate() {

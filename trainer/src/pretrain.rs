@@ -290,15 +290,6 @@ impl Buffer {
     }
 }
 
-fn tensors(spec: &ObsSpec, obs: &[Vec<f32>]) -> Result<Vec<Tensor>> {
-    let n = obs[0].len() / spec.fields[0].1;
-    spec.fields
-        .iter()
-        .zip(obs)
-        .map(|((_, s), v)| Ok(Tensor::from_vec(v.clone(), (n, *s), &Device::Cpu)?))
-        .collect()
-}
-
 /// Masks prompt tokens at random: each visible token stays visible with probability `p`, and
 /// at least one does (a walking goal must stay observable).
 fn mask_prompt(visible: &mut [f32], count: usize, p: f32, rng: &mut SplitMix) {
@@ -552,7 +543,7 @@ pub fn distill(args: DistillArgs) -> Result<()> {
         let mut warm: Vec<Vec<f32>> = vec![Vec::new(); spec.fields.len()];
         for _ in 0..args.stats_steps {
             let obs = env.observe()?;
-            let mu = expert.mean(&tensors(&spec, &obs)?)?;
+            let mu = expert.mean(&spec.tensors(&obs)?)?;
             let mut a: Vec<f32> = mu.flatten_all()?.to_vec1()?;
             for x in &mut a {
                 *x += sigma * rng.normal();
@@ -621,7 +612,7 @@ pub fn distill(args: DistillArgs) -> Result<()> {
                 args.visible_probability,
                 &mut rng,
             );
-            let fields = tensors(&spec, &obs)?;
+            let fields = spec.tensors(&obs)?;
             let labels: Vec<f32> = expert.mean(&fields)?.flatten_all()?.to_vec1()?;
             let own: Vec<f32> = student.mean(&fields)?.detach().flatten_all()?.to_vec1()?;
             let mut a = vec![0f32; n * action];

@@ -1,6 +1,7 @@
 //! What PPO needs from a vectorised environment.
 
-use anyhow::Result;
+use anyhow::{bail, Result};
+use candle_core::{Device, Tensor};
 
 /// Names and per-row sizes of the observation fields an environment provides, e.g.
 /// `self_obs` (358), `history` (15 x 217), `task_input` (9), `terrain` (256), `task_obs`.
@@ -18,6 +19,32 @@ impl ObsSpec {
     /// Position of the field `name`.
     pub fn index(&self, name: &str) -> Option<usize> {
         self.fields.iter().position(|(n, _)| n == name)
+    }
+
+    /// One `[rows, size]` tensor per field of an observation (`observe`'s flat vectors, in
+    /// this layout's order).
+    pub fn tensors(&self, obs: &[Vec<f32>]) -> Result<Vec<Tensor>> {
+        if obs.len() != self.fields.len() {
+            bail!(
+                "an observation of {} fields for a layout of {}",
+                obs.len(),
+                self.fields.len()
+            );
+        }
+        let rows = self
+            .fields
+            .first()
+            .map_or(0, |(_, s)| obs[0].len() / (*s).max(1));
+        self.fields
+            .iter()
+            .zip(obs)
+            .map(|((name, size), v)| {
+                if v.len() != rows * size {
+                    bail!("field `{name}` has {} values, not {rows} x {size}", v.len());
+                }
+                Ok(Tensor::from_slice(v, (rows, *size), &Device::Cpu)?)
+            })
+            .collect()
     }
 
     /// Values per row of the critic's input.
@@ -53,4 +80,22 @@ pub trait VecEnv {
     fn observe(&mut self) -> Result<Vec<Vec<f32>>>;
     /// Applies `num_envs x action_size` actions.
     fn step(&mut self, actions: &[f32]) -> Result<StepOutcome>;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn observation_tensors_take_the_layout_and_name_a_field_of_the_wrong_size() {
+        let spec = ObsSpec {
+            fields: vec![("a".into(), 2), ("b".into(), 3)],
+            critic: vec![],
+        };
+        let t = spec.tensors(&[vec![0.0; 4], vec![1.0; 6]]).unwrap();
+        assert_eq!((t[0].dims(), t[1].dims()), (&[2, 2][..], &[2, 3][..]));
+        let e = spec.tensors(&[vec![0.0; 4], vec![1.0; 5]]).unwrap_err();
+        assert!(e.to_string().contains("field `b`"), "{e}");
+        assert!(spec.tensors(&[vec![0.0; 4]]).is_err());
+    }
 }
