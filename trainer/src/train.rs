@@ -362,8 +362,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
             // (whose checkpoint then holds the weights).
             extra["init_actor"] = p.display().to_string().into();
             if !args.resume {
-                checkpoint::load_actor_grown(&policy.trainable(), p)
-                    .with_context(|| format!("--init-actor {}", p.display()))?;
+                checkpoint::load_actor_grown(&policy.trainable(), p).context("--init-actor")?;
             }
         }
         let mut ppo = Ppo::new(policy, spec, args.ppo.clone())?;

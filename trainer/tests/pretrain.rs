@@ -130,3 +130,105 @@ fn distill_writes_a_loadable_bfm_and_resumes() {
     assert!(err.contains("--expert"), "{err}");
     std::fs::remove_dir_all(root).ok();
 }
+
+/// The walking-expert path at toy size: a plain Goals expert, a `goals_gait` expert grown from it
+/// (`--init-actor`: two more inputs) and trained with the virtual assistant, then distilled.
+#[test]
+fn a_gait_expert_grows_from_a_plain_one_trains_assisted_and_distils() {
+    let root = std::env::temp_dir().join(format!("tasktokens-gait-{}", std::process::id()));
+    let (plain, gait, out) = (root.join("plain"), root.join("gait"), root.join("bfm"));
+    let run = |task: &str, out: &Path, extra: &[&str]| {
+        let o = out.to_string_lossy().to_string();
+        let mut v = vec![
+            "t",
+            "--from-scratch",
+            "--task",
+            task,
+            "--mlp-widths",
+            "32",
+            "--critic-widths",
+            "32",
+            "--num-envs",
+            "4",
+            "--horizon",
+            "8",
+            "--minibatch",
+            "16",
+            "--epochs",
+            "1",
+            "--updates",
+            "1",
+            "--out",
+            &o,
+        ];
+        v.extend_from_slice(extra);
+        train::run(TrainCli::parse_from(v).args)
+    };
+    run("goals", &plain, &[]).unwrap();
+    let init = plain
+        .join("checkpoint.safetensors")
+        .to_string_lossy()
+        .to_string();
+    run(
+        "goals_gait",
+        &gait,
+        &["--init-actor", &init, "--assist", "0.5"],
+    )
+    .unwrap();
+    // The assistant exists only on the pretraining tasks, and only in [0, 1].
+    let e = format!(
+        "{:#}",
+        run("direction", &root.join("x"), &["--assist", "0.5"]).unwrap_err()
+    );
+    assert!(e.contains("--assist"), "{e}");
+    let e = format!(
+        "{:#}",
+        run("goals", &root.join("x"), &["--assist", "2"]).unwrap_err()
+    );
+    assert!(e.contains("[0, 1]"), "{e}");
+    // Widths that do not match are refused, naming the file and what differs.
+    let e = format!(
+        "{:#}",
+        run(
+            "goals_gait",
+            &root.join("y"),
+            &["--init-actor", &init, "--mlp-widths", "16"]
+        )
+        .unwrap_err()
+    );
+    assert!(
+        e.contains("--init-actor") && e.contains(&init) && e.contains("actor tensors"),
+        "{e}"
+    );
+
+    let c = gait
+        .join("checkpoint.safetensors")
+        .to_string_lossy()
+        .to_string();
+    let o = out.to_string_lossy().to_string();
+    let args = DistillCli::parse_from([
+        "d",
+        "--expert",
+        &c,
+        "--out",
+        &o,
+        "--iterations",
+        "1",
+        "--num-envs",
+        "4",
+        "--horizon",
+        "4",
+        "--minibatch",
+        "8",
+        "--buffer",
+        "64",
+        "--stats-steps",
+        "4",
+        "--expert-iterations",
+        "1",
+    ])
+    .args;
+    distill(args).unwrap();
+    Controller::new(BfmFile::load(out.join("bfm.safetensors")).unwrap()).unwrap();
+    std::fs::remove_dir_all(root).ok();
+}
