@@ -29,68 +29,76 @@ fn log_lines(dir: &Path) -> Vec<DistillStats> {
         .collect()
 }
 
+/// `train --from-scratch` of a toy MLP on `task` for one update into `out`, plus `extra` flags.
+fn toy_expert(task: &str, out: &Path, extra: &[&str]) -> anyhow::Result<()> {
+    let o = out.to_string_lossy().to_string();
+    let mut v = vec![
+        "t",
+        "--from-scratch",
+        "--task",
+        task,
+        "--mlp-widths",
+        "32",
+        "--critic-widths",
+        "32",
+        "--num-envs",
+        "4",
+        "--horizon",
+        "8",
+        "--minibatch",
+        "16",
+        "--epochs",
+        "1",
+        "--updates",
+        "1",
+        "--out",
+        &o,
+    ];
+    v.extend_from_slice(extra);
+    train::run(TrainCli::parse_from(v).args)
+}
+
+/// `pretrain distill` arguments of a toy run of `expert` into `out`.
+fn toy_distill(expert: &Path, out: &Path, iterations: &str, resume: bool) -> DistillArgs {
+    let (c, o) = (
+        expert.to_string_lossy().to_string(),
+        out.to_string_lossy().to_string(),
+    );
+    let mut v = vec![
+        "d",
+        "--expert",
+        &c,
+        "--out",
+        &o,
+        "--iterations",
+        iterations,
+        "--num-envs",
+        "4",
+        "--horizon",
+        "4",
+        "--minibatch",
+        "8",
+        "--buffer",
+        "64",
+        "--stats-steps",
+        "4",
+        "--expert-iterations",
+        "1",
+    ];
+    if resume {
+        v.push("--resume");
+    }
+    DistillCli::parse_from(v).args
+}
+
 #[test]
 fn distill_writes_a_loadable_bfm_and_resumes() {
     let root = std::env::temp_dir().join(format!("tasktokens-pretrain-{}", std::process::id()));
     let expert = root.join("expert");
     let out = root.join("bfm");
-    let e = expert.to_string_lossy().to_string();
-    train::run(
-        TrainCli::parse_from([
-            "t",
-            "--from-scratch",
-            "--task",
-            "goals",
-            "--mlp-widths",
-            "32",
-            "--critic-widths",
-            "32",
-            "--num-envs",
-            "4",
-            "--horizon",
-            "8",
-            "--minibatch",
-            "16",
-            "--epochs",
-            "1",
-            "--updates",
-            "1",
-            "--out",
-            &e,
-        ])
-        .args,
-    )
-    .unwrap();
+    toy_expert("goals", &expert, &[]).unwrap();
     let ckpt = expert.join("checkpoint.safetensors");
-    let c = ckpt.to_string_lossy().to_string();
-    let o = out.to_string_lossy().to_string();
-    let args = |iterations: &str, resume: bool| {
-        let mut v = vec![
-            "d",
-            "--expert",
-            &c,
-            "--out",
-            &o,
-            "--iterations",
-            iterations,
-            "--num-envs",
-            "4",
-            "--horizon",
-            "4",
-            "--minibatch",
-            "8",
-            "--buffer",
-            "64",
-            "--stats-steps",
-            "4",
-            "--expert-iterations",
-            "1",
-        ];
-        if resume {
-            v.push("--resume");
-        }
-        DistillCli::parse_from(v).args
-    };
+    let args = |iterations: &str, resume: bool| toy_distill(&ckpt, &out, iterations, resume);
     distill(args("2", false)).unwrap();
     assert_eq!(log_lines(&out).len(), 2);
     let first = BfmFile::load(out.join("bfm.safetensors")).unwrap();
@@ -137,33 +145,7 @@ fn distill_writes_a_loadable_bfm_and_resumes() {
 fn a_gait_expert_grows_from_a_plain_one_trains_assisted_and_distils() {
     let root = std::env::temp_dir().join(format!("tasktokens-gait-{}", std::process::id()));
     let (plain, gait, out) = (root.join("plain"), root.join("gait"), root.join("bfm"));
-    let run = |task: &str, out: &Path, extra: &[&str]| {
-        let o = out.to_string_lossy().to_string();
-        let mut v = vec![
-            "t",
-            "--from-scratch",
-            "--task",
-            task,
-            "--mlp-widths",
-            "32",
-            "--critic-widths",
-            "32",
-            "--num-envs",
-            "4",
-            "--horizon",
-            "8",
-            "--minibatch",
-            "16",
-            "--epochs",
-            "1",
-            "--updates",
-            "1",
-            "--out",
-            &o,
-        ];
-        v.extend_from_slice(extra);
-        train::run(TrainCli::parse_from(v).args)
-    };
+    let run = toy_expert;
     run("goals", &plain, &[]).unwrap();
     let init = plain
         .join("checkpoint.safetensors")
@@ -201,33 +183,7 @@ fn a_gait_expert_grows_from_a_plain_one_trains_assisted_and_distils() {
         "{e}"
     );
 
-    let c = gait
-        .join("checkpoint.safetensors")
-        .to_string_lossy()
-        .to_string();
-    let o = out.to_string_lossy().to_string();
-    let args = DistillCli::parse_from([
-        "d",
-        "--expert",
-        &c,
-        "--out",
-        &o,
-        "--iterations",
-        "1",
-        "--num-envs",
-        "4",
-        "--horizon",
-        "4",
-        "--minibatch",
-        "8",
-        "--buffer",
-        "64",
-        "--stats-steps",
-        "4",
-        "--expert-iterations",
-        "1",
-    ])
-    .args;
+    let args = toy_distill(&gait.join("checkpoint.safetensors"), &out, "1", false);
     distill(args).unwrap();
     Controller::new(BfmFile::load(out.join("bfm.safetensors")).unwrap()).unwrap();
     std::fs::remove_dir_all(root).ok();
