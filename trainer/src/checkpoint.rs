@@ -299,6 +299,17 @@ pub fn load<P: Policy>(ppo: &mut Ppo<P>, path: &Path) -> Result<CheckpointMeta> 
 /// extra rows (inputs the other run did not have, appended at the end) start at zero, so that
 /// the new MLP computes what the stored one did. Every other tensor must match exactly.
 pub fn load_actor_grown(vars: &[Var], path: &Path) -> Result<CheckpointMeta> {
+    read_actor(vars, path, true)
+}
+
+/// Loads only the actor's trainable variables (e.g. a from-scratch MLP for evaluation) into `vars`.
+pub fn load_actor(vars: &[Var], path: &Path) -> Result<CheckpointMeta> {
+    read_actor(vars, path, false)
+}
+
+/// Reads the actor of the checkpoint at `path` into `vars`; with `grow`, the first layer may
+/// have fewer input rows than `vars[0]` (see [`load_actor_grown`]).
+fn read_actor(vars: &[Var], path: &Path, grow: bool) -> Result<CheckpointMeta> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
     let meta = meta_of(&bytes)?;
     let r = Reader(SafeTensors::deserialize(&bytes)?);
@@ -321,26 +332,20 @@ pub fn load_actor_grown(vars: &[Var], path: &Path) -> Result<CheckpointMeta> {
         let t = r.f32(&name, &shape)?;
         if shape == want {
             var.set(&t)?;
-        } else if i == 0 && shape.len() == 2 && shape[1] == want[1] && shape[0] < want[0] {
+        } else if grow && i == 0 && shape.len() == 2 && shape[1] == want[1] && shape[0] < want[0] {
             let zeros = Tensor::zeros((want[0] - shape[0], want[1]), DType::F32, &Device::Cpu)?;
             var.set(&Tensor::cat(&[&t, &zeros], 0)?)?;
         } else {
+            let hint = if grow {
+                " (only the first layer may gain input rows)"
+            } else {
+                ""
+            };
             bail!(
-                "{}: tensor `{name}` is {shape:?}, this MLP's is {want:?} (only the first layer may gain input rows)",
+                "{}: tensor `{name}` is {shape:?}, this MLP's is {want:?}{hint}",
                 path.display()
             );
         }
-    }
-    Ok(meta)
-}
-
-/// Loads only the actor's trainable variables (e.g. a from-scratch MLP for evaluation) into `vars`.
-pub fn load_actor(vars: &[Var], path: &Path) -> Result<CheckpointMeta> {
-    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    let meta = meta_of(&bytes)?;
-    let r = Reader(SafeTensors::deserialize(&bytes)?);
-    for (var, (w, _, _)) in vars.iter().zip(r.vars("actor", vars)?) {
-        var.set(&w)?;
     }
     Ok(meta)
 }

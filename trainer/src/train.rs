@@ -301,7 +301,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
     if !(0.0..=1.0).contains(&args.assist) {
         bail!("--assist must be in [0, 1], got {}", args.assist);
     }
-    if args.assist > 0.0 && !matches!(task, TaskKind::Goals | TaskKind::GoalsGait) {
+    if args.assist > 0.0 && task.build().assist_velocity().is_none() {
         bail!(
             "--assist: task {} has no virtual assistant (only the pretraining Goals tasks do)",
             args.task

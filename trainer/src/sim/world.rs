@@ -75,6 +75,8 @@ pub struct World {
     control_steps: u64,
     /// Velocity (m/s, world xy) the virtual assistant pulls the pelvis towards, if any.
     assist_velocity: Option<Vec2>,
+    /// The character's total mass (kg), which scales the virtual assistant's gains.
+    character_mass: f32,
 }
 
 /// The virtual assistant's gains at full strength ([`SimConfig::assist`]), scaled by the
@@ -145,6 +147,7 @@ impl World {
             }
         }
         let n = model.num_bodies();
+        let character_mass = character.bodies.iter().map(|h| bodies[*h].mass()).sum();
         let mut w = World {
             model,
             character,
@@ -167,6 +170,7 @@ impl World {
             states: vec![BodyState::default(); n],
             control_steps: 0,
             assist_velocity: None,
+            character_mass,
             cfg,
         };
         w.refresh_states();
@@ -304,9 +308,8 @@ impl World {
     /// The virtual assistant's force and torque on the pelvis for the current state.
     fn apply_assist(&mut self) {
         let s = self.cfg.assist;
-        let handles = &self.character.bodies;
-        let mass: f32 = handles.iter().map(|h| self.bodies[*h].mass()).sum();
-        let pelvis = &mut self.bodies[handles[0]];
+        let mass = self.character_mass;
+        let pelvis = &mut self.bodies[self.character.bodies[0]];
         pelvis.reset_forces(false);
         if !self.cfg.uses_feedforward() {
             // With the feed-forward warm start the PD code resets every torque each step.
