@@ -14,9 +14,11 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use tasktokens_runtime::config::BfmConfig;
+use tasktokens_runtime::format::Weight;
 use tasktokens_runtime::{BfmFile, TaskEncoderFile};
 
 use crate::checkpoint;
+use crate::ppo::policy::mean_prompt_token;
 use crate::ppo::{MlpPolicy, Policy, Ppo, PpoConfig, TaskTokensPolicy, UpdateStats, VecEnv as _};
 use crate::sim::tasks::TaskKind;
 use crate::sim::vec_env::VecEnvConfig;
@@ -98,6 +100,13 @@ pub struct TrainArgs {
     /// Parallel simulated environments (public: 1024).
     #[arg(long, default_value_t = 64)]
     pub num_envs: usize,
+    /// Where the task encoder's output starts. `prompt`: its last bias is shifted to the mean
+    /// of the BFM's embedded joint-conditioning prompt tokens of this task (visible ones, over
+    /// the first observations of the environments), so the new token starts where the frozen
+    /// model reads tokens. `random`: the freshly initialised MLP's output alone (the paper's
+    /// start; our BFM nearly ignores such a token, docs/RESULTS.md "Where a task token starts").
+    #[arg(long, value_enum, default_value_t = TokenStart::Prompt)]
+    pub token_start: TokenStart,
     /// Number of PPO updates.
     #[arg(long, default_value_t = 20)]
     pub updates: u64,
@@ -120,6 +129,15 @@ pub struct TrainArgs {
     /// PPO settings.
     #[command(flatten)]
     pub ppo: PpoConfig,
+}
+
+/// Where a new task encoder's output starts ([`TrainArgs::token_start`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum TokenStart {
+    /// At the mean embedded prompt token of the task.
+    Prompt,
+    /// At the freshly initialised MLP's output.
+    Random,
 }
 
 fn log_line(log: &mut std::fs::File, s: &UpdateStats) -> Result<()> {
@@ -330,7 +348,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
         Some(p) => Some(crate::sim_env::read_text_embedding(p)?),
         None => None,
     };
-    let mut env = SimTaskEnv::new(env_cfg, &bfm.config)?
+    let mut env = SimTaskEnv::new(env_cfg.clone(), &bfm.config)?
         .with_prompt(args.prompt)?
         .with_text(text)?;
     let spec = env.obs_spec();
@@ -370,6 +388,16 @@ pub fn run(args: TrainArgs) -> Result<()> {
     }
     let mut template =
         TaskEncoderFile::random(&bfm, &args.task, input, &args.encoder_widths, args.ppo.seed)?;
+    if !args.resume && args.token_start == TokenStart::Prompt {
+        let anchor = task_prompt_token(&bfm, &env_cfg).context("--token-start prompt")?;
+        shift_last_bias(&mut template, &anchor)?;
+        let norm = anchor.iter().map(|x| x * x).sum::<f32>().sqrt();
+        println!("task token starts at the task's mean prompt token (norm {norm:.2})");
+    }
+    template.config.provenance.insert(
+        "token_start".into(),
+        format!("{:?}", args.token_start).to_lowercase().into(),
+    );
     template.config.provenance.insert(
         "command".into(),
         std::env::args().collect::<Vec<_>>().join(" ").into(),
@@ -397,4 +425,36 @@ pub fn run(args: TrainArgs) -> Result<()> {
         f.save(&out)?;
         Ok(())
     })
+}
+
+/// The mean embedded prompt token of the task of `env_cfg` ([`mean_prompt_token`]) over the
+/// first observations of a separate set of its environments (the training ones are untouched).
+fn task_prompt_token(bfm: &BfmFile, env_cfg: &VecEnvConfig) -> Result<Vec<f32>> {
+    let cfg = VecEnvConfig {
+        seed: env_cfg.seed ^ 0x7A5C_0F5E,
+        ..env_cfg.clone()
+    };
+    let mut probe = SimTaskEnv::new(cfg, &bfm.config)?.with_prompt(true)?;
+    let obs = probe.observe()?;
+    mean_prompt_token(bfm, &probe.obs_spec(), &obs)
+}
+
+/// Adds `shift` to the bias of the encoder's last layer (its output token).
+fn shift_last_bias(encoder: &mut TaskEncoderFile, shift: &[f32]) -> Result<()> {
+    let name = format!("mlp.{}.bias", encoder.config.widths.len() - 1);
+    let mut bias = encoder.weights.values(&name)?.to_vec();
+    if bias.len() != shift.len() {
+        bail!(
+            "`{name}` has {} values, the token shift {}",
+            bias.len(),
+            shift.len()
+        );
+    }
+    for (b, s) in bias.iter_mut().zip(shift) {
+        *b += s;
+    }
+    encoder
+        .weights
+        .insert(&name, Weight::f32(vec![bias.len()], bias));
+    Ok(())
 }

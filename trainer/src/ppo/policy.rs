@@ -185,6 +185,53 @@ impl BfmFields {
     }
 }
 
+/// The mean of the BFM's embedded joint-conditioning prompt tokens (the target-pose group) that
+/// are visible in `obs` (observation fields laid out as `spec`, which must hold the prompt):
+/// a point of the token space the frozen model reads. A Task Tokens encoder whose output starts
+/// there moves the model's actions as much as a prompt does; one that starts at a freshly
+/// initialised MLP's output is nearly ignored (`examples/token_response.rs` measures both).
+pub fn mean_prompt_token(bfm_file: &BfmFile, spec: &ObsSpec, obs: &[Vec<f32>]) -> Result<Vec<f32>> {
+    let config = &bfm_file.config;
+    let Some(pose) = config.token(TokenKind::TargetPose) else {
+        bail!("the BFM has no target-pose (joint-conditioning) token group");
+    };
+    let Some(vis) = spec.index(&format!("{}_visible", TokenKind::TargetPose.as_str())) else {
+        bail!("the environment provides no joint-conditioning prompt (`target_pose_visible`)");
+    };
+    let fields = BfmFields::new(spec, bfm_file)?;
+    // Rows before the prompt's: the state token and the groups before it that are given.
+    let mut row = 0;
+    for t in &config.tokens {
+        if t.kind == TokenKind::TargetPose {
+            break;
+        }
+        if t.kind == TokenKind::State || fields.groups.iter().any(|(g, _, _)| *g == t.kind) {
+            row += t.count;
+        }
+    }
+    let bfm = Bfm::new(bfm_file, &Device::Cpu, false)?;
+    let ctx = bfm.context(&fields.inputs(config, &spec.tensors(obs)?, None)?)?;
+    let (n, rows, d) = ctx.tokens.dims3()?;
+    let embedded: Vec<f32> = ctx.tokens.flatten_all()?.to_vec1()?;
+    let mut mean = vec![0f64; d];
+    let mut count = 0usize;
+    for i in 0..n {
+        for k in 0..pose.count {
+            if obs[vis][i * pose.count + k] > 0.5 {
+                let r = (i * rows + row + k) * d;
+                for (m, x) in mean.iter_mut().zip(&embedded[r..r + d]) {
+                    *m += *x as f64;
+                }
+                count += 1;
+            }
+        }
+    }
+    if count == 0 {
+        bail!("no prompt token is visible in these observations");
+    }
+    Ok(mean.iter().map(|m| (m / count as f64) as f32).collect())
+}
+
 impl TaskTokensPolicy {
     /// The frozen `bfm` with `encoder` trainable (`finetune` also makes every BFM weight
     /// trainable: the paper's fine-tuning baseline).
