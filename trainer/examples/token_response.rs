@@ -12,7 +12,7 @@
 
 use std::path::PathBuf;
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use candle_core::{Device, Tensor};
 use tasktokens_runtime::config::TokenKind;
 use tasktokens_runtime::format::{BfmFile, TaskEncoderFile};
@@ -106,7 +106,7 @@ fn main() -> Result<()> {
     };
     // Where `train --token-start prompt` starts a task token.
     let d = config.transformer.d_model;
-    let anchor = mean_prompt_token(&file, &spec, &obs)?;
+    let anchor = mean_prompt_token(&file, &spec, &obs)?.context("no visible prompt token")?;
     let anchor = Tensor::from_vec(anchor, (1, 1, d), &Device::Cpu)?.repeat((n, 1, 1))?;
     println!(
         "  the mean visible prompt token as the task token (norm {:.2}): {:.3}",

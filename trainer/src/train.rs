@@ -103,7 +103,7 @@ pub struct TrainArgs {
     /// Where the task encoder's output starts. `prompt`: its last bias is shifted to the mean
     /// of the BFM's embedded joint-conditioning prompt tokens of this task (visible ones, over
     /// the first observations of the environments), so the new token starts where the frozen
-    /// model reads tokens. `random`: the freshly initialised MLP's output alone (the paper's
+    /// model reads tokens (a task whose prompt is empty, Long Jump, starts at random). `random`: the freshly initialised MLP's output alone (the paper's
     /// start; our BFM nearly ignores such a token, docs/RESULTS.md "Where a task token starts").
     #[arg(long, value_enum, default_value_t = TokenStart::Prompt)]
     pub token_start: TokenStart,
@@ -389,10 +389,17 @@ pub fn run(args: TrainArgs) -> Result<()> {
     let mut template =
         TaskEncoderFile::random(&bfm, &args.task, input, &args.encoder_widths, args.ppo.seed)?;
     if !args.resume && args.token_start == TokenStart::Prompt {
-        let anchor = task_prompt_token(&bfm, &env_cfg).context("--token-start prompt")?;
-        shift_last_bias(&mut template, &anchor)?;
-        let norm = anchor.iter().map(|x| x * x).sum::<f32>().sqrt();
-        println!("task token starts at the task's mean prompt token (norm {norm:.2})");
+        match task_prompt_token(&bfm, &env_cfg).context("--token-start prompt")? {
+            Some(anchor) => {
+                shift_last_bias(&mut template, &anchor)?;
+                let norm = anchor.iter().map(|x| x * x).sum::<f32>().sqrt();
+                println!("task token starts at the task's mean prompt token (norm {norm:.2})");
+            }
+            None => println!(
+                "--token-start prompt: task {} shows no prompt token; the task token starts at random",
+                args.task
+            ),
+        }
     }
     template.config.provenance.insert(
         "token_start".into(),
@@ -429,7 +436,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
 
 /// The mean embedded prompt token of the task of `env_cfg` ([`mean_prompt_token`]) over the
 /// first observations of a separate set of its environments (the training ones are untouched).
-fn task_prompt_token(bfm: &BfmFile, env_cfg: &VecEnvConfig) -> Result<Vec<f32>> {
+fn task_prompt_token(bfm: &BfmFile, env_cfg: &VecEnvConfig) -> Result<Option<Vec<f32>>> {
     let cfg = VecEnvConfig {
         seed: env_cfg.seed ^ 0x7A5C_0F5E,
         ..env_cfg.clone()

@@ -3,7 +3,9 @@
 
 use candle_core::{Device, Tensor};
 use tasktokens_runtime::config::{BfmConfig, TokenKind};
+use tasktokens_runtime::model::{Bfm, BfmInputs};
 use tasktokens_runtime::BfmFile;
+use tasktokens_trainer::ppo::policy::mean_prompt_token;
 use tasktokens_trainer::ppo::{FrozenBfmPolicy, Policy, VecEnv as _};
 use tasktokens_trainer::sim::tasks::TaskKind;
 use tasktokens_trainer::sim::vec_env::VecEnvConfig;
@@ -148,4 +150,67 @@ fn every_task_builds_its_prompt_tokens_and_long_jump_is_all_masked() {
             assert_eq!(vis.iter().sum::<f32>(), N as f32, "{vis:?}");
         }
     }
+}
+
+#[test]
+fn the_mean_prompt_token_averages_the_visible_embedded_prompt_tokens() {
+    let file = BfmFile::random(BfmConfig::compact_smpl(), 3).unwrap();
+    let mut e = env(TaskKind::Reach, &file.config, true);
+    let spec = e.obs_spec();
+    let (obs, t) = tensors(&mut e);
+    let anchor = mean_prompt_token(&file, &spec, &obs).unwrap().unwrap();
+    // Independently: embed the prompt alone (state token first, then the prompt's rows).
+    let pose = file.config.token(TokenKind::TargetPose).unwrap();
+    let values = t[spec.index(TARGET_POSE).unwrap()]
+        .reshape((N, pose.count, pose.input_size))
+        .unwrap();
+    let visible = field(&e, &obs, TARGET_POSE_VISIBLE).to_vec();
+    // (The terrain token, never masked, comes after the prompt's.)
+    let terrain = t[spec.index("terrain").unwrap()]
+        .reshape((N, 1, 256))
+        .unwrap();
+    let inputs = BfmInputs::new(t[spec.index("self_obs").unwrap()].clone())
+        .with(
+            TokenKind::TargetPose,
+            values,
+            Some(Tensor::from_slice(&visible, (N, pose.count), &Device::Cpu).unwrap()),
+        )
+        .with(TokenKind::Terrain, terrain, None);
+    let bfm = Bfm::new(&file, &Device::Cpu, false).unwrap();
+    let tokens = bfm.context(&inputs).unwrap().tokens;
+    let d = file.config.transformer.d_model;
+    let mut want = vec![0f32; d];
+    let mut count = 0;
+    for i in 0..N {
+        for k in 0..pose.count {
+            if visible[i * pose.count + k] > 0.5 {
+                let row: Vec<f32> = tokens
+                    .get(i)
+                    .unwrap()
+                    .get(1 + k)
+                    .unwrap()
+                    .to_vec1()
+                    .unwrap();
+                want.iter_mut().zip(row).for_each(|(w, x)| *w += x);
+                count += 1;
+            }
+        }
+    }
+    assert!(
+        count > 0 && count < N * pose.count,
+        "Reach shows some tokens, not all"
+    );
+    for (a, w) in anchor.iter().zip(&want) {
+        assert!(
+            (a - w / count as f32).abs() < 1e-5,
+            "{a} vs {}",
+            w / count as f32
+        );
+    }
+    // Long Jump's prompt is empty: no anchor.
+    let mut lj = env(TaskKind::LongJump, &file.config, true);
+    let obs = lj.observe().unwrap();
+    assert!(mean_prompt_token(&file, &lj.obs_spec(), &obs)
+        .unwrap()
+        .is_none());
 }

@@ -187,10 +187,15 @@ impl BfmFields {
 
 /// The mean of the BFM's embedded joint-conditioning prompt tokens (the target-pose group) that
 /// are visible in `obs` (observation fields laid out as `spec`, which must hold the prompt):
-/// a point of the token space the frozen model reads. A Task Tokens encoder whose output starts
+/// a point of the token space the frozen model reads; `None` when no prompt token is visible
+/// (Long Jump's prompt is empty). A Task Tokens encoder whose output starts
 /// there moves the model's actions as much as a prompt does; one that starts at a freshly
 /// initialised MLP's output is nearly ignored (`examples/token_response.rs` measures both).
-pub fn mean_prompt_token(bfm_file: &BfmFile, spec: &ObsSpec, obs: &[Vec<f32>]) -> Result<Vec<f32>> {
+pub fn mean_prompt_token(
+    bfm_file: &BfmFile,
+    spec: &ObsSpec,
+    obs: &[Vec<f32>],
+) -> Result<Option<Vec<f32>>> {
     let config = &bfm_file.config;
     let Some(pose) = config.token(TokenKind::TargetPose) else {
         bail!("the BFM has no target-pose (joint-conditioning) token group");
@@ -226,10 +231,7 @@ pub fn mean_prompt_token(bfm_file: &BfmFile, spec: &ObsSpec, obs: &[Vec<f32>]) -
             }
         }
     }
-    if count == 0 {
-        bail!("no prompt token is visible in these observations");
-    }
-    Ok(mean.iter().map(|m| (m / count as f64) as f32).collect())
+    Ok((count > 0).then(|| mean.iter().map(|m| (m / count as f64) as f32).collect()))
 }
 
 impl TaskTokensPolicy {
