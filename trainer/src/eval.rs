@@ -490,6 +490,61 @@ mod tests {
     }
 
     #[test]
+    fn a_prompt_start_shifts_only_the_encoders_last_bias() {
+        let dir = std::env::temp_dir().join(format!("tt-token-start-{}", std::process::id()));
+        let encoder = |start: &str| {
+            let out = dir.join(start);
+            crate::train::run(parse::<TrainArgs>(&[
+                "--random-bfm",
+                "--task",
+                "reach",
+                "--num-envs",
+                "2",
+                "--horizon",
+                "2",
+                "--minibatch",
+                "4",
+                "--epochs",
+                "1",
+                "--encoder-widths",
+                "8",
+                "--critic-widths",
+                "8",
+                "--actor-lr",
+                "0",
+                "--updates",
+                "1",
+                "--token-start",
+                start,
+                "--out",
+                out.to_str().unwrap(),
+            ]))
+            .unwrap();
+            TaskEncoderFile::load(out.join("encoder.safetensors")).unwrap()
+        };
+        let (random, prompt) = (encoder("random"), encoder("prompt"));
+        assert_eq!(prompt.config.provenance["token_start"], "prompt");
+        let last = format!("mlp.{}.bias", random.config.widths.len() - 1);
+        let mut shift = 0f32;
+        for (name, w) in random.weights.iter() {
+            let Some(a) = w.values() else { continue }; // a count, not a float tensor
+            let b = prompt.weights.values(name).unwrap();
+            if name == last {
+                shift = a
+                    .iter()
+                    .zip(b)
+                    .map(|(x, y)| (x - y) * (x - y))
+                    .sum::<f32>()
+                    .sqrt();
+            } else {
+                assert_eq!(a, b, "{name} differs");
+            }
+        }
+        assert!(shift > 0.1, "the last bias moved by {shift}");
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
     fn train_and_evaluate_with_the_prompt() {
         let dir = std::env::temp_dir().join(format!("tt-train-prompt-{}", std::process::id()));
         let out = dir.to_str().unwrap();
