@@ -25,7 +25,7 @@ cp "$RUNS/bfm/bfm.safetensors" models/bfm.safetensors
 for task in direction steering reach strike long_jump; do
   resume=(); [ -f "$RUNS/tt-$task/checkpoint.safetensors" ] && resume=(--resume)
   $TT train --bfm models/bfm.safetensors --task "$task" --num-envs 32 --horizon 32 \
-    --minibatch 512 --epochs 2 --updates "${TT_UPDATES:-50}" --encoder-widths 256,256 --critic-widths 512,512,512 --actor-lr 1e-3 --seed 0 \
+    --minibatch 512 --epochs 2 --updates "${TT_UPDATES:-50}" --encoder-widths 256,256 --critic-widths 512,512,512 --actor-lr 1e-3 --seed 0 --token-start random \
     --out "$RUNS/tt-$task" "${resume[@]}"
   cp "$RUNS/tt-$task/encoder.safetensors" "models/$task.safetensors"
 done
