@@ -1,10 +1,12 @@
 //! Does a frozen BFM listen to a task token? Drives 32 Direction environments for 60 steps with
 //! the BFM and Direction's joint-conditioning prompt, then, on the states reached, compares the
 //! BFM's action means under several inputs with its means under an empty prompt: the prompt
-//! itself, and task tokens from freshly initialised encoders (the start of a Task Tokens run) at
-//! 1x, 3x and 10x their natural size. Each line prints the root-mean-square change of the action
-//! means in units of the policy's action sigma. A BFM whose actions move far less under a task
-//! token than under a prompt gives a Task Tokens encoder little to push on at the start.
+//! itself; the mean of its visible embedded tokens given as the task token; task tokens from
+//! freshly initialised encoders (the paper's start of a Task Tokens run, `train --token-start
+//! random`) at 1x, 3x and 10x their natural size; and the same plus that mean (`--token-start
+//! prompt`). Each line prints the root-mean-square change of the action means in units of the
+//! policy's action sigma. A BFM whose actions move far less under a task token than under a
+//! prompt gives a Task Tokens encoder little to push on at the start.
 //!
 //! ```sh
 //! cargo run --release -p tasktokens-trainer --example token_response -- models/bfm.safetensors
