@@ -492,9 +492,8 @@ mod tests {
     #[test]
     fn a_prompt_start_shifts_only_the_encoders_last_bias() {
         let dir = std::env::temp_dir().join(format!("tt-token-start-{}", std::process::id()));
-        let encoder = |start: &str| {
-            let out = dir.join(start);
-            crate::train::run(parse::<TrainArgs>(&[
+        let train = |start: &str, out: &std::path::Path, resume: bool| {
+            let mut a = vec![
                 "--random-bfm",
                 "--task",
                 "reach",
@@ -513,16 +512,27 @@ mod tests {
                 "--actor-lr",
                 "0",
                 "--updates",
-                "1",
+                if resume { "2" } else { "1" },
                 "--token-start",
                 start,
                 "--out",
                 out.to_str().unwrap(),
-            ]))
-            .unwrap();
+            ];
+            if resume {
+                a.push("--resume");
+            }
+            crate::train::run(parse::<TrainArgs>(&a))
+        };
+        let encoder = |start: &str| {
+            let out = dir.join(start);
+            train(start, &out, false).unwrap();
             TaskEncoderFile::load(out.join("encoder.safetensors")).unwrap()
         };
         let (random, prompt) = (encoder("random"), encoder("prompt"));
+        // A run resumes only with the start it was begun with.
+        let e = train("random", &dir.join("prompt"), true).unwrap_err();
+        assert!(format!("{e:#}").contains("different run"), "{e:#}");
+        train("prompt", &dir.join("prompt"), true).unwrap();
         assert_eq!(prompt.config.provenance["token_start"], "prompt");
         let last = format!("mlp.{}.bias", random.config.widths.len() - 1);
         let mut shift = 0f32;

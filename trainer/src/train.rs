@@ -103,8 +103,9 @@ pub struct TrainArgs {
     /// Where the task encoder's output starts. `prompt`: its last bias is shifted to the mean
     /// of the BFM's embedded joint-conditioning prompt tokens of this task (visible ones, over
     /// the first observations of the environments), so the new token starts where the frozen
-    /// model reads tokens (a task whose prompt is empty, Long Jump, starts at random). `random`: the freshly initialised MLP's output alone (the paper's
-    /// start; our BFM nearly ignores such a token, docs/RESULTS.md "Where a task token starts").
+    /// model reads tokens (a task whose prompt is empty, Long Jump, starts at random).
+    /// `random`: the freshly initialised MLP's output alone (the paper's start; our BFM nearly
+    /// ignores such a token, docs/RESULTS.md "Where a task token starts").
     #[arg(long, value_enum, default_value_t = TokenStart::Prompt)]
     pub token_start: TokenStart,
     /// Number of PPO updates.
@@ -405,6 +406,11 @@ pub fn run(args: TrainArgs) -> Result<()> {
         "token_start".into(),
         format!("{:?}", args.token_start).to_lowercase().into(),
     );
+    // Recorded for the prompt start only, so that random-start checkpoints, including those
+    // from before the option existed, resume with `--token-start random`.
+    if args.token_start == TokenStart::Prompt {
+        extra["token_start"] = "prompt".into();
+    }
     template.config.provenance.insert(
         "command".into(),
         std::env::args().collect::<Vec<_>>().join(" ").into(),
