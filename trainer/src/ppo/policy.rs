@@ -188,9 +188,9 @@ impl BfmFields {
 /// The mean of the BFM's embedded joint-conditioning prompt tokens (the target-pose group) that
 /// are visible in `obs` (observation fields laid out as `spec`, which must hold the prompt):
 /// a point of the token space the frozen model reads; `None` when no prompt token is visible
-/// (Long Jump's prompt is empty). A Task Tokens encoder whose output starts
-/// there moves the model's actions as much as a prompt does; one that starts at a freshly
-/// initialised MLP's output is nearly ignored (`examples/token_response.rs` measures both).
+/// (Long Jump's prompt is empty). A Task Tokens encoder whose output starts there moves the
+/// model's actions as much as a prompt does; one that starts at a freshly initialised MLP's
+/// output is nearly ignored (`examples/token_response.rs` measures both).
 pub fn mean_prompt_token(
     bfm_file: &BfmFile,
     spec: &ObsSpec,
