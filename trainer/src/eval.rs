@@ -408,6 +408,35 @@ mod tests {
         Cli::<T>::parse_from(std::iter::once("t").chain(args.iter().copied())).args
     }
 
+    /// `train` of a toy Task Tokens encoder through a random BFM on `task` into `out` for
+    /// `updates` updates, plus `extra` flags.
+    fn toy_train(task: &str, out: &std::path::Path, updates: &str, extra: &[&str]) -> Result<()> {
+        let o = out.to_str().unwrap();
+        let mut a = vec![
+            "--random-bfm",
+            "--task",
+            task,
+            "--num-envs",
+            "2",
+            "--horizon",
+            "2",
+            "--minibatch",
+            "4",
+            "--epochs",
+            "1",
+            "--encoder-widths",
+            "8",
+            "--critic-widths",
+            "8",
+            "--updates",
+            updates,
+            "--out",
+            o,
+        ];
+        a.extend_from_slice(extra);
+        crate::train::run(parse::<TrainArgs>(&a))
+    }
+
     #[test]
     fn train_resume_then_evaluate_the_encoder() {
         let dir = std::env::temp_dir().join(format!("tt-train-eval-{}", std::process::id()));
@@ -493,35 +522,15 @@ mod tests {
     fn a_prompt_start_shifts_only_the_encoders_last_bias() {
         let dir = std::env::temp_dir().join(format!("tt-token-start-{}", std::process::id()));
         let train = |start: &str, out: &std::path::Path, resume: bool| {
-            let mut a = vec![
-                "--random-bfm",
-                "--task",
-                "reach",
-                "--num-envs",
-                "2",
-                "--horizon",
-                "2",
-                "--minibatch",
-                "4",
-                "--epochs",
-                "1",
-                "--encoder-widths",
-                "8",
-                "--critic-widths",
-                "8",
-                "--actor-lr",
-                "0",
-                "--updates",
-                if resume { "2" } else { "1" },
-                "--token-start",
-                start,
-                "--out",
-                out.to_str().unwrap(),
-            ];
-            if resume {
-                a.push("--resume");
-            }
-            crate::train::run(parse::<TrainArgs>(&a))
+            let (updates, flags) = if resume {
+                (
+                    "2",
+                    vec!["--actor-lr", "0", "--token-start", start, "--resume"],
+                )
+            } else {
+                ("1", vec!["--actor-lr", "0", "--token-start", start])
+            };
+            toy_train("reach", out, updates, &flags)
         };
         let encoder = |start: &str| {
             let out = dir.join(start);
@@ -557,30 +566,7 @@ mod tests {
     #[test]
     fn train_and_evaluate_with_the_prompt() {
         let dir = std::env::temp_dir().join(format!("tt-train-prompt-{}", std::process::id()));
-        let out = dir.to_str().unwrap();
-        crate::train::run(parse::<TrainArgs>(&[
-            "--random-bfm",
-            "--prompt",
-            "--task",
-            "direction",
-            "--num-envs",
-            "2",
-            "--horizon",
-            "2",
-            "--minibatch",
-            "4",
-            "--epochs",
-            "1",
-            "--encoder-widths",
-            "8",
-            "--critic-widths",
-            "8",
-            "--updates",
-            "1",
-            "--out",
-            out,
-        ]))
-        .unwrap();
+        toy_train("direction", &dir, "1", &["--prompt"]).unwrap();
         let meta = checkpoint::read_meta(&checkpoint_path(&dir)).unwrap();
         assert_eq!(meta.extra["prompt"], true);
         let enc = dir.join("encoder.safetensors");
