@@ -18,8 +18,11 @@ use tasktokens_runtime::format::Weight;
 use tasktokens_runtime::{BfmFile, TaskEncoderFile};
 
 use crate::checkpoint;
+use crate::ppo::imitate::{imitate_prompt, ImitateConfig};
 use crate::ppo::policy::mean_prompt_token;
-use crate::ppo::{MlpPolicy, Policy, Ppo, PpoConfig, TaskTokensPolicy, UpdateStats, VecEnv as _};
+use crate::ppo::{
+    FrozenBfmPolicy, MlpPolicy, Policy, Ppo, PpoConfig, TaskTokensPolicy, UpdateStats, VecEnv as _,
+};
 use crate::sim::tasks::TaskKind;
 use crate::sim::vec_env::VecEnvConfig;
 use crate::sim_env::SimTaskEnv;
@@ -108,6 +111,16 @@ pub struct TrainArgs {
     /// ignores such a token, docs/RESULTS.md "Where a task token starts").
     #[arg(long, value_enum, default_value_t = TokenStart::Prompt)]
     pub token_start: TokenStart,
+    /// With `--token-start imitate`: rounds of imitating the prompt (each one rollout of
+    /// `--horizon` steps in `--num-envs` separate environments, then `--imitate-epochs` passes).
+    #[arg(long, default_value_t = 20)]
+    pub imitate_rounds: usize,
+    /// With `--token-start imitate`: passes over each round's samples.
+    #[arg(long, default_value_t = 4)]
+    pub imitate_epochs: usize,
+    /// With `--token-start imitate`: Adam's learning rate for the imitation.
+    #[arg(long, default_value_t = 1e-3)]
+    pub imitate_lr: f64,
     /// Number of PPO updates.
     #[arg(long, default_value_t = 20)]
     pub updates: u64,
@@ -139,6 +152,9 @@ pub enum TokenStart {
     Prompt,
     /// At the freshly initialised MLP's output.
     Random,
+    /// At the prompt start, then fitted so that the BFM's actions under the token imitate its
+    /// actions under the task's prompt ([`crate::ppo::imitate`]).
+    Imitate,
 }
 
 fn log_line(log: &mut std::fs::File, s: &UpdateStats) -> Result<()> {
@@ -389,27 +405,51 @@ pub fn run(args: TrainArgs) -> Result<()> {
     }
     let mut template =
         TaskEncoderFile::random(&bfm, &args.task, input, &args.encoder_widths, args.ppo.seed)?;
-    if !args.resume && args.token_start == TokenStart::Prompt {
-        match task_prompt_token(&bfm, &env_cfg).context("--token-start prompt")? {
+    let start = args.token_start;
+    if start == TokenStart::Imitate && (args.prompt || args.finetune || args.autograd) {
+        bail!("--token-start imitate fits a token to replace the prompt through the hand-written pass: not with --prompt, --finetune or --autograd");
+    }
+    if !args.resume && start != TokenStart::Random {
+        let flag = format!("--token-start {}", start.name());
+        match task_prompt_token(&bfm, &env_cfg).context(flag.clone())? {
             Some(anchor) => {
                 shift_last_bias(&mut template, &anchor)?;
                 let norm = anchor.iter().map(|x| x * x).sum::<f32>().sqrt();
                 println!("task token starts at the task's mean prompt token (norm {norm:.2})");
             }
+            None if start == TokenStart::Imitate => {
+                bail!(
+                    "{flag}: task {} has no joint-conditioning prompt to imitate",
+                    args.task
+                )
+            }
             None => println!(
-                "--token-start prompt: task {} shows no prompt token; the task token starts at random",
+                "{flag}: task {} shows no prompt token; the task token starts at random",
                 args.task
             ),
         }
+        if start == TokenStart::Imitate {
+            let steps = imitate_start(&bfm, &env_cfg, &spec, &mut template, &args)?;
+            let p = &mut template.config.provenance;
+            p.insert("imitate_rounds".into(), args.imitate_rounds.into());
+            p.insert("imitate_env_steps".into(), steps.into());
+        }
     }
-    template.config.provenance.insert(
-        "token_start".into(),
-        format!("{:?}", args.token_start).to_lowercase().into(),
-    );
-    // Recorded for the prompt start only, so that random-start checkpoints, including those
+    template
+        .config
+        .provenance
+        .insert("token_start".into(), start.name().into());
+    // Recorded for the prompt starts only, so that random-start checkpoints, including those
     // from before the option existed, resume with `--token-start random`.
-    if args.token_start == TokenStart::Prompt {
-        extra["token_start"] = "prompt".into();
+    if start != TokenStart::Random {
+        extra["token_start"] = start.name().into();
+    }
+    if start == TokenStart::Imitate {
+        extra["imitate"] = serde_json::json!({
+            "rounds": args.imitate_rounds,
+            "epochs": args.imitate_epochs,
+            "lr": args.imitate_lr,
+        });
     }
     template.config.provenance.insert(
         "command".into(),
@@ -440,16 +480,75 @@ pub fn run(args: TrainArgs) -> Result<()> {
     })
 }
 
-/// The mean embedded prompt token of the task of `env_cfg` ([`mean_prompt_token`]) over the
-/// first observations of a separate set of its environments (the training ones are untouched).
-fn task_prompt_token(bfm: &BfmFile, env_cfg: &VecEnvConfig) -> Result<Option<Vec<f32>>> {
+impl TokenStart {
+    /// The option's value on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            TokenStart::Prompt => "prompt",
+            TokenStart::Random => "random",
+            TokenStart::Imitate => "imitate",
+        }
+    }
+}
+
+/// A separate set of the environments of `env_cfg` (seed mixed with `salt`; the training ones
+/// are untouched) that observes the task's prompt.
+fn prompted_envs(bfm: &BfmFile, env_cfg: &VecEnvConfig, salt: u64) -> Result<SimTaskEnv> {
     let cfg = VecEnvConfig {
-        seed: env_cfg.seed ^ 0x7A5C_0F5E,
+        seed: env_cfg.seed ^ salt,
         ..env_cfg.clone()
     };
-    let mut probe = SimTaskEnv::new(cfg, &bfm.config)?.with_prompt(true)?;
+    SimTaskEnv::new(cfg, &bfm.config)?.with_prompt(true)
+}
+
+/// The mean embedded prompt token of the task of `env_cfg` ([`mean_prompt_token`]) over the
+/// first observations of a separate set of its environments.
+fn task_prompt_token(bfm: &BfmFile, env_cfg: &VecEnvConfig) -> Result<Option<Vec<f32>>> {
+    let mut probe = prompted_envs(bfm, env_cfg, 0x7A5C_0F5E)?;
     let obs = probe.observe()?;
     mean_prompt_token(bfm, &probe.obs_spec(), &obs)
+}
+
+/// Fits `template`'s encoder to imitate the task's prompt ([`imitate_prompt`]) in a separate
+/// set of environments, logging each round to `imitate.jsonl` in the output folder. Returns the
+/// environment steps it took.
+fn imitate_start(
+    bfm: &BfmFile,
+    env_cfg: &VecEnvConfig,
+    spec: &crate::ppo::ObsSpec,
+    template: &mut TaskEncoderFile,
+    args: &TrainArgs,
+) -> Result<u64> {
+    let mut env = prompted_envs(bfm, env_cfg, 0x1A17_A7E5)?;
+    let teacher = FrozenBfmPolicy::new(bfm, &env.obs_spec())?;
+    let student = TaskTokensPolicy::new(bfm, template, spec, false)?;
+    let cfg = ImitateConfig {
+        rounds: args.imitate_rounds,
+        horizon: args.ppo.horizon,
+        epochs: args.imitate_epochs,
+        minibatch: args.ppo.minibatch,
+        lr: args.imitate_lr,
+        max_grad_norm: args.ppo.max_grad_norm,
+        seed: args.ppo.seed ^ 0x1A17_A7E5,
+    };
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    let mut log = open_log(&args.out.join("imitate.jsonl"), false)?;
+    let mut failed = Ok(());
+    let steps = imitate_prompt(&student, &teacher, &mut env, spec, &cfg, |r| {
+        println!(
+            "imitate round {:3}  acting {:6}  reward {:.4}  mse {:.5} -> {:.5}",
+            r.round, r.actor, r.reward, r.mse_first, r.mse_last
+        );
+        if failed.is_ok() {
+            failed = writeln!(log, "{}", serde_json::json!(r)).map_err(anyhow::Error::from);
+        }
+    })
+    .context("--token-start imitate")?;
+    failed?;
+    *template = student.encoder_file(template)?;
+    println!("the task token imitates the prompt after {steps} environment steps");
+    Ok(steps)
 }
 
 /// Adds `shift` to the bias of the encoder's last layer (its output token).

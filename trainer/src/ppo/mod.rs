@@ -6,6 +6,7 @@ pub mod algorithm;
 pub mod critic;
 pub mod dense;
 pub mod env;
+pub mod imitate;
 pub mod normalizer;
 pub mod policy;
 pub mod rng;
