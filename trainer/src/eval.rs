@@ -563,6 +563,99 @@ mod tests {
         std::fs::remove_dir_all(&dir).ok();
     }
 
+    /// `--token-start imitate` fits the whole encoder towards the prompt's actions (the mean
+    /// squared difference falls over the rounds), records what it spent, resumes only as
+    /// itself, and refuses the runs where there is no prompt to replace.
+    #[test]
+    fn an_imitating_start_fits_the_token_to_the_prompt() {
+        let dir = std::env::temp_dir().join(format!("tt-imitate-{}", std::process::id()));
+        let (imitate, prompt) = (dir.join("imitate"), dir.join("prompt"));
+        let flags = [
+            "--actor-lr",
+            "0",
+            "--token-start",
+            "imitate",
+            "--imitate-rounds",
+            "3",
+            "--imitate-epochs",
+            "8",
+            "--imitate-lr",
+            "1e-2",
+        ];
+        toy_train("direction", &imitate, "1", &flags).unwrap();
+        toy_train("direction", &prompt, "1", &["--actor-lr", "0"]).unwrap();
+        let log = std::fs::read_to_string(imitate.join("imitate.jsonl")).unwrap();
+        let rounds: Vec<serde_json::Value> = log
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+        assert_eq!(rounds.len(), 3, "{log}");
+        assert_eq!(
+            (rounds[0]["actor"].as_str(), rounds[1]["actor"].as_str()),
+            (Some("prompt"), Some("token"))
+        );
+        let (first, last) = (
+            rounds[0]["mse_first"].as_f64().unwrap(),
+            rounds[2]["mse_last"].as_f64().unwrap(),
+        );
+        assert!(
+            last < 0.5 * first,
+            "mean squared difference {first} -> {last}"
+        );
+        let load =
+            |d: &std::path::Path| TaskEncoderFile::load(d.join("encoder.safetensors")).unwrap();
+        let (fitted, anchored) = (load(&imitate), load(&prompt));
+        let p = &fitted.config.provenance;
+        assert_eq!(p["token_start"], "imitate");
+        assert_eq!(
+            p["imitate_env_steps"],
+            3 * 2 * 2,
+            "3 rounds x 2 steps x 2 envs"
+        );
+        // It starts at the prompt start (same seed) and then moves every layer of the MLP.
+        for (name, w) in anchored.weights.iter() {
+            let (Some(a), true) = (w.values(), name.starts_with("mlp.")) else {
+                continue;
+            };
+            assert_ne!(
+                a,
+                fitted.weights.values(name).unwrap(),
+                "{name} did not move"
+            );
+        }
+        let resumed = |start: &str| {
+            toy_train(
+                "direction",
+                &imitate,
+                "2",
+                &["--actor-lr", "0", "--token-start", start, "--resume"],
+            )
+        };
+        let e = resumed("prompt").unwrap_err();
+        assert!(format!("{e:#}").contains("different run"), "{e:#}");
+        let e = toy_train(
+            "direction",
+            &imitate,
+            "2",
+            &[&flags[..], &["--resume"]].concat(),
+        );
+        e.unwrap();
+        let e = toy_train(
+            "direction",
+            &dir.join("x"),
+            "1",
+            &[&flags[..], &["--prompt"]].concat(),
+        )
+        .unwrap_err();
+        assert!(format!("{e:#}").contains("not with --prompt"), "{e:#}");
+        let e = toy_train("long_jump", &dir.join("y"), "1", &flags).unwrap_err();
+        assert!(
+            format!("{e:#}").contains("no joint-conditioning prompt to imitate"),
+            "{e:#}"
+        );
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
     #[test]
     fn train_and_evaluate_with_the_prompt() {
         let dir = std::env::temp_dir().join(format!("tt-train-prompt-{}", std::process::id()));
