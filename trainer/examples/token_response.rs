@@ -19,7 +19,7 @@ use candle_core::{Device, Tensor};
 use tasktokens_runtime::config::TokenKind;
 use tasktokens_runtime::format::{BfmFile, TaskEncoderFile};
 use tasktokens_runtime::model::{Bfm, BfmInputs, TaskEncoder};
-use tasktokens_trainer::ppo::policy::mean_prompt_token;
+use tasktokens_trainer::ppo::policy::{mean_prompt_token, BfmFields};
 use tasktokens_trainer::ppo::VecEnv as _;
 use tasktokens_trainer::sim::tasks::TaskKind;
 use tasktokens_trainer::sim::vec_env::VecEnvConfig;
@@ -42,40 +42,12 @@ fn main() -> Result<()> {
     let mut env = SimTaskEnv::new(cfg, &config)?.with_prompt(true)?;
     let spec = env.obs_spec();
     let bfm = Bfm::new(&file, &Device::Cpu, false)?;
-    let field = |name: &str, obs: &[Vec<f32>]| -> Result<Tensor> {
-        let i = spec
-            .index(name)
-            .ok_or_else(|| anyhow::anyhow!("no `{name}` field"))?;
-        Ok(Tensor::from_vec(
-            obs[i].clone(),
-            (n, spec.fields[i].1),
-            &Device::Cpu,
-        )?)
-    };
-    // Inputs with every token group the environment observes (the prompt only if asked), and
-    // optionally a task token.
+    // Every token group the environment observes, with the prompt or without it (fully masked).
+    let prompted = BfmFields::new(&spec, &file)?;
+    let plain = prompted.without(TokenKind::TargetPose);
     let inputs = |obs: &[Vec<f32>], prompt: bool, token: Option<Tensor>| -> Result<BfmInputs> {
-        let mut x = BfmInputs::new(field("self_obs", obs)?);
-        for t in &config.tokens {
-            let name = t.kind.as_str();
-            let skip = matches!(t.kind, TokenKind::State | TokenKind::Task)
-                || (t.kind == TokenKind::TargetPose && !prompt)
-                || spec.index(name).is_none();
-            if skip {
-                continue;
-            }
-            let visible = format!("{name}_visible");
-            let v = match spec.index(&visible) {
-                Some(_) => Some(field(&visible, obs)?),
-                None => None,
-            };
-            let values = field(name, obs)?.reshape((n, t.count, t.input_size))?;
-            x = x.with(t.kind, values, v);
-        }
-        if let Some(t) = token {
-            x = x.with(TokenKind::Task, t, None);
-        }
-        Ok(x)
+        let fields = if prompt { &prompted } else { &plain };
+        fields.inputs(&config, &spec.tensors(obs)?, token)
     };
     for _ in 0..60 {
         let obs = env.observe()?;
@@ -115,13 +87,13 @@ fn main() -> Result<()> {
         norm(&anchor)?,
         rms(&bfm.forward(&inputs(&obs, false, Some(anchor.clone()))?)?.mu)?
     );
-    let task_input = field("task_input", &obs)?;
+    let task_input = &spec.tensors(&obs)?[spec.index("task_input").context("no task input")?];
     for scale in [1.0, 3.0, 10.0] {
         let (mut norms, mut alone, mut anchored) = (0.0, Vec::new(), Vec::new());
         for seed in 0..4 {
             let enc = TaskEncoderFile::random(&file, "direction", 9, &[256, 256], seed)?;
             let encoder = TaskEncoder::new(&enc, &Device::Cpu, false)?;
-            let token = (encoder.forward(&task_input)? * scale)?;
+            let token = (encoder.forward(task_input)? * scale)?;
             norms += norm(&token)? / 4.0;
             let with = |t: Tensor| -> Result<f64> {
                 rms(&bfm.forward(&inputs(&obs, false, Some(t))?)?.mu)

@@ -2,7 +2,7 @@
 //! BFM trainable) and an MLP from scratch. Each maps observation fields to action means; the
 //! action distribution is a fixed-sigma Gaussian around them.
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use candle_core::backprop::GradStore;
 use candle_core::{DType, Device, Tensor, Var};
 use tasktokens_runtime::config::{BfmConfig, TokenKind};
@@ -87,14 +87,17 @@ pub struct TaskTokensPolicy {
 /// Which observation field feeds which model input: per token group its values field and, where
 /// the environment provides a `{group}_visible` field (`count` values per row, 1 visible / 0
 /// masked), its visibility mask.
-pub(crate) struct BfmFields {
+#[derive(Clone, Debug)]
+pub struct BfmFields {
     self_obs: usize,
     task_input: usize,
     groups: Vec<(TokenKind, usize, Option<usize>)>,
 }
 
 impl BfmFields {
-    pub(crate) fn new(spec: &ObsSpec, bfm: &BfmFile) -> Result<Self> {
+    /// The fields of `spec` that feed `bfm`; fails where a field's size does not fit the BFM or
+    /// a group it always needs is missing.
+    pub fn new(spec: &ObsSpec, bfm: &BfmFile) -> Result<Self> {
         let mut groups = Vec::new();
         for t in &bfm.config.tokens {
             let name = match t.kind {
@@ -144,24 +147,50 @@ impl BfmFields {
         })
     }
 
-    /// Length of the token sequence these fields make with a task token, and the task row.
-    pub(crate) fn sequence(&self, config: &BfmConfig) -> (usize, usize) {
-        let (mut rows, mut task_row) = (0, 0);
+    /// The token groups these fields feed, in the model's order, with the first row of each in
+    /// the token sequence they make (with the task token's slot when `with_task`) and its count.
+    fn layout(&self, config: &BfmConfig, with_task: bool) -> Vec<(TokenKind, usize, usize)> {
+        let mut rows = 0;
+        let mut out = Vec::new();
         for t in &config.tokens {
-            match t.kind {
-                TokenKind::State => rows += t.count,
-                TokenKind::Task => {
-                    task_row = rows;
-                    rows += t.count;
-                }
-                k if self.groups.iter().any(|(g, _, _)| *g == k) => rows += t.count,
-                _ => {}
+            let given = match t.kind {
+                TokenKind::State => true,
+                TokenKind::Task => with_task,
+                k => self.groups.iter().any(|(g, _, _)| *g == k),
+            };
+            if given {
+                out.push((t.kind, rows, t.count));
+                rows += t.count;
             }
         }
-        (rows, task_row)
+        out
     }
 
-    pub(crate) fn inputs(
+    /// Length of the token sequence these fields make with a task token, and the task row.
+    pub(crate) fn sequence(&self, config: &BfmConfig) -> (usize, usize) {
+        let layout = self.layout(config, true);
+        let task = layout.iter().find(|(k, _, _)| *k == TokenKind::Task);
+        let rows = layout.last().map_or(0, |(_, r, c)| r + c);
+        (rows, task.map_or(0, |(_, r, _)| *r))
+    }
+
+    /// The same fields without the token group `kind` (e.g. the prompt's `TargetPose`): the
+    /// model then sees that group fully masked.
+    pub fn without(&self, kind: TokenKind) -> BfmFields {
+        BfmFields {
+            groups: self
+                .groups
+                .iter()
+                .filter(|(g, _, _)| *g != kind)
+                .copied()
+                .collect(),
+            ..*self
+        }
+    }
+
+    /// The model's inputs from observation `fields` (one `[rows, size]` tensor per field of
+    /// the layout), plus a task token `[rows, 1, d_model]` where given.
+    pub fn inputs(
         &self,
         config: &BfmConfig,
         fields: &[Tensor],
@@ -204,16 +233,12 @@ pub fn mean_prompt_token(
         bail!("the environment provides no joint-conditioning prompt (`target_pose_visible`)");
     };
     let fields = BfmFields::new(spec, bfm_file)?;
-    // Rows before the prompt's: the state token and the groups before it that are given.
-    let mut row = 0;
-    for t in &config.tokens {
-        if t.kind == TokenKind::TargetPose {
-            break;
-        }
-        if t.kind == TokenKind::State || fields.groups.iter().any(|(g, _, _)| *g == t.kind) {
-            row += t.count;
-        }
-    }
+    let row = fields
+        .layout(config, false)
+        .iter()
+        .find(|(k, _, _)| *k == TokenKind::TargetPose)
+        .map(|(_, r, _)| *r)
+        .context("the environment provides no joint-conditioning prompt (`target_pose`)")?;
     let bfm = Bfm::new(bfm_file, &Device::Cpu, false)?;
     let ctx = bfm.context(&fields.inputs(config, &spec.tensors(obs)?, None)?)?;
     let (n, rows, d) = ctx.tokens.dims3()?;
