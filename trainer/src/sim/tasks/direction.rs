@@ -64,6 +64,37 @@ impl Default for DirectionConfig {
     }
 }
 
+/// The largest share of Direction episodes of `episode_steps` steps that a character whose
+/// speed is at most `top_speed` (m/s) could pass, however well it steers: every target segment
+/// checked after its grace period must ask for speed 0 or for one within `cfg.max_error` of a
+/// speed it reaches (`v* <= top_speed / (1 - max_error)`). Estimated over `episodes` target
+/// sequences drawn as the task draws them (seeded).
+pub fn direction_success_ceiling(
+    cfg: &DirectionConfig,
+    top_speed: f32,
+    episode_steps: usize,
+    episodes: usize,
+    seed: u64,
+) -> f64 {
+    use rand::SeedableRng;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let reachable = |v: f32| v <= 1e-4 || v * (1.0 - cfg.max_error) <= top_speed;
+    let mut passed = 0usize;
+    for _ in 0..episodes {
+        let mut t = DirectionTarget::default();
+        t.sample(cfg, &mut rng, true);
+        let mut ok = reachable(t.speed);
+        let mut start = cfg.change_every;
+        while start + cfg.grace_steps < episode_steps {
+            t.sample(cfg, &mut rng, false);
+            ok &= reachable(t.speed);
+            start += cfg.change_every;
+        }
+        passed += ok as usize;
+    }
+    passed as f64 / episodes.max(1) as f64
+}
+
 /// Shared direction/speed target state (Direction, and Steering's walking part).
 #[derive(Clone, Debug, Default, PartialEq)]
 pub(crate) struct DirectionTarget {
@@ -256,6 +287,21 @@ impl Task for Direction {
 
 #[cfg(test)]
 mod tests {
+    /// A character that reaches the top of the speed range could pass every episode; one that
+    /// cannot walk only those whose every segment asks it to stand (about 0.05^2 of them).
+    #[test]
+    fn the_success_ceiling_grows_with_the_top_speed() {
+        let cfg = DirectionConfig::default();
+        let ceiling = |v: f32| super::direction_success_ceiling(&cfg, v, 300, 20_000, 7);
+        let (standing, walking, running) = (ceiling(0.0), ceiling(1.05), ceiling(4.8));
+        assert!(standing < 0.01, "{standing}");
+        assert!(standing < walking && walking < 0.1, "{walking}");
+        assert_eq!(running, 1.0);
+        // A 1000-step training episode checks five segments, a 200-step one only the first.
+        assert!(super::direction_success_ceiling(&cfg, 1.5, 1000, 20_000, 7) < ceiling(1.5));
+        assert!(super::direction_success_ceiling(&cfg, 1.5, 200, 20_000, 7) > ceiling(1.5));
+    }
+
     use super::*;
     use crate::sim::tasks::test_util::{shift_character, world_for};
 

@@ -12,7 +12,7 @@ mod reach;
 mod steering;
 mod strike;
 
-pub use direction::{Direction, DirectionConfig};
+pub use direction::{direction_success_ceiling, Direction, DirectionConfig};
 pub use goals::{Goals, GoalsConfig};
 pub use long_jump::{LongJump, LongJumpConfig};
 pub use reach::{Reach, ReachConfig};
