@@ -594,24 +594,28 @@ mod tests {
             (rounds[0]["actor"].as_str(), rounds[1]["actor"].as_str()),
             (Some("prompt"), Some("token"))
         );
-        let (first, last) = (
+        // One minibatch per round here, so a round's first-epoch difference is measured on
+        // its fresh states before any step on them: held out.
+        let (first, later) = (
             rounds[0]["mse_first"].as_f64().unwrap(),
-            rounds[2]["mse_last"].as_f64().unwrap(),
+            rounds[2]["mse_first"].as_f64().unwrap(),
         );
         assert!(
-            last < 0.5 * first,
-            "mean squared difference {first} -> {last}"
+            later < 0.5 * first,
+            "mean squared difference on fresh states {first} -> {later}"
+        );
+        assert_eq!(
+            rounds[2]["env_steps"],
+            3 * 2 * 2,
+            "3 rounds x 2 steps x 2 envs"
         );
         let load =
             |d: &std::path::Path| TaskEncoderFile::load(d.join("encoder.safetensors")).unwrap();
         let (fitted, anchored) = (load(&imitate), load(&prompt));
         let p = &fitted.config.provenance;
         assert_eq!(p["token_start"], "imitate");
-        assert_eq!(
-            p["imitate_env_steps"],
-            3 * 2 * 2,
-            "3 rounds x 2 steps x 2 envs"
-        );
+        assert_eq!(p["imitate"]["env_steps"], 3 * 2 * 2);
+        assert_eq!(p["imitate"]["rounds"], 3);
         // It starts at the prompt start (same seed) and then moves every layer of the MLP.
         for (name, w) in anchored.weights.iter() {
             let (Some(a), true) = (w.values(), name.starts_with("mlp.")) else {
@@ -632,14 +636,32 @@ mod tests {
             )
         };
         let e = resumed("prompt").unwrap_err();
-        assert!(format!("{e:#}").contains("different run"), "{e:#}");
-        let e = toy_train(
+        assert!(
+            format!("{e:#}").contains("differ: imitate, token_start"),
+            "{e:#}"
+        );
+        // A resume continues from the checkpoint (no second imitation) and keeps the record.
+        toy_train(
             "direction",
             &imitate,
             "2",
             &[&flags[..], &["--resume"]].concat(),
+        )
+        .unwrap();
+        assert_eq!(
+            std::fs::read_to_string(imitate.join("imitate.jsonl")).unwrap(),
+            log
         );
-        e.unwrap();
+        assert_eq!(
+            load(&imitate).config.provenance["imitate"]["env_steps"],
+            3 * 2 * 2
+        );
+        let e =
+            toy_train("direction", &dir.join("z"), "1", &["--imitate-rounds", "3"]).unwrap_err();
+        assert!(
+            format!("{e:#}").contains("give --token-start imitate"),
+            "{e:#}"
+        );
         let e = toy_train(
             "direction",
             &dir.join("x"),
@@ -647,7 +669,10 @@ mod tests {
             &[&flags[..], &["--prompt"]].concat(),
         )
         .unwrap_err();
-        assert!(format!("{e:#}").contains("not with --prompt"), "{e:#}");
+        assert!(
+            format!("{e:#}").contains("not with --from-scratch, --prompt"),
+            "{e:#}"
+        );
         let e = toy_train("long_jump", &dir.join("y"), "1", &flags).unwrap_err();
         assert!(
             format!("{e:#}").contains("no joint-conditioning prompt to imitate"),

@@ -108,19 +108,22 @@ pub struct TrainArgs {
     /// the first observations of the environments), so the new token starts where the frozen
     /// model reads tokens (a task whose prompt is empty, Long Jump, starts at random).
     /// `random`: the freshly initialised MLP's output alone (the paper's start; our BFM nearly
-    /// ignores such a token, docs/RESULTS.md "Where a task token starts").
+    /// ignores such a token, docs/RESULTS.md "Where a task token starts"). `imitate`: the prompt
+    /// start, then fitted so that the BFM acts under the token as it acts under the task's
+    /// prompt (`--imitate-*`; its environment steps come before PPO's and are reported apart).
     #[arg(long, value_enum, default_value_t = TokenStart::Prompt)]
     pub token_start: TokenStart,
     /// With `--token-start imitate`: rounds of imitating the prompt (each one rollout of
     /// `--horizon` steps in `--num-envs` separate environments, then `--imitate-epochs` passes).
-    #[arg(long, default_value_t = 20)]
-    pub imitate_rounds: usize,
-    /// With `--token-start imitate`: passes over each round's samples.
-    #[arg(long, default_value_t = 4)]
-    pub imitate_epochs: usize,
-    /// With `--token-start imitate`: Adam's learning rate for the imitation.
-    #[arg(long, default_value_t = 1e-3)]
-    pub imitate_lr: f64,
+    /// Default 20.
+    #[arg(long)]
+    pub imitate_rounds: Option<usize>,
+    /// With `--token-start imitate`: passes over each round's samples. Default 4.
+    #[arg(long)]
+    pub imitate_epochs: Option<usize>,
+    /// With `--token-start imitate`: Adam's learning rate for the imitation. Default 1e-3.
+    #[arg(long)]
+    pub imitate_lr: Option<f64>,
     /// Number of PPO updates.
     #[arg(long, default_value_t = 20)]
     pub updates: u64,
@@ -187,6 +190,22 @@ pub fn open_log(path: &std::path::Path, resume: bool) -> Result<std::fs::File> {
         .with_context(|| format!("opening {}", path.display()))
 }
 
+/// The top-level keys whose values differ between two JSON objects (or are in one only).
+fn differing_keys(a: &serde_json::Value, b: &serde_json::Value) -> Vec<String> {
+    let (Some(a), Some(b)) = (a.as_object(), b.as_object()) else {
+        return vec!["(not objects)".into()];
+    };
+    let mut keys: Vec<String> = a
+        .keys()
+        .chain(b.keys())
+        .filter(|k| a.get(*k) != b.get(*k))
+        .cloned()
+        .collect();
+    keys.sort();
+    keys.dedup();
+    keys
+}
+
 /// Path of the training checkpoint in an output folder.
 pub fn checkpoint_path(out: &std::path::Path) -> PathBuf {
     out.join("checkpoint.safetensors")
@@ -206,8 +225,9 @@ fn run_loop<P: Policy>(
         let meta = checkpoint::load(ppo, &ckpt)?;
         if meta.extra != extra {
             bail!(
-                "{} was written by a different run ({}); this run is {}",
+                "{} was written by a different run (settings that differ: {}); it recorded {}, this run is {}",
                 ckpt.display(),
+                differing_keys(&meta.extra, &extra).join(", "),
                 meta.extra,
                 extra
             );
@@ -259,8 +279,13 @@ fn run_loop<P: Policy>(
     crate::export::learning_curve_png(&[named], &curve)?;
     println!("learning curve: {}", curve.display());
     let total = start.elapsed().as_secs_f64();
+    let imitated = extra["imitate"]["env_steps"]
+        .as_u64()
+        .map_or(String::new(), |n| {
+            format!(" after {n} steps of imitating the prompt")
+        });
     println!(
-        "done: {} updates, {} env steps ({} this session in {total:.1} s); rollout (simulation + policy forward) {sim_s:.1} s, learning {learn_s:.1} s ({:.0}% of wall time)",
+        "done: {} updates, {} env steps{imitated} ({} this session in {total:.1} s); rollout (simulation + policy forward) {sim_s:.1} s, learning {learn_s:.1} s ({:.0}% of wall time)",
         ppo.updates,
         ppo.env_steps,
         ppo.env_steps - first_steps,
@@ -312,6 +337,15 @@ pub fn run(args: TrainArgs) -> Result<()> {
     };
     if args.init_actor.is_some() && !args.from_scratch {
         bail!("--init-actor starts the from-scratch MLP; give --from-scratch too");
+    }
+    let imitating = args.token_start == TokenStart::Imitate;
+    let imitate_flags =
+        args.imitate_rounds.is_some() || args.imitate_epochs.is_some() || args.imitate_lr.is_some();
+    if imitate_flags && !imitating {
+        bail!("--imitate-rounds, --imitate-epochs and --imitate-lr set the imitating start: give --token-start imitate too");
+    }
+    if imitating && (args.from_scratch || args.prompt || args.finetune || args.autograd) {
+        bail!("--token-start imitate fits a task token to replace the prompt through the hand-written pass: not with --from-scratch, --prompt, --finetune or --autograd");
     }
     if args.prompt && args.from_scratch {
         bail!("--prompt feeds the BFM's target-pose tokens; the from-scratch MLP has no BFM");
@@ -367,7 +401,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
     };
     let mut env = SimTaskEnv::new(env_cfg.clone(), &bfm.config)?
         .with_prompt(args.prompt)?
-        .with_text(text)?;
+        .with_text(text.clone())?;
     let spec = env.obs_spec();
     let input = spec.fields[spec.index("task_input").expect("always provided")].1;
     println!(
@@ -406,9 +440,23 @@ pub fn run(args: TrainArgs) -> Result<()> {
     let mut template =
         TaskEncoderFile::random(&bfm, &args.task, input, &args.encoder_widths, args.ppo.seed)?;
     let start = args.token_start;
-    if start == TokenStart::Imitate && (args.prompt || args.finetune || args.autograd) {
-        bail!("--token-start imitate fits a token to replace the prompt through the hand-written pass: not with --prompt, --finetune or --autograd");
-    }
+    let imitation = ImitateConfig {
+        rounds: args.imitate_rounds.unwrap_or(20),
+        horizon: args.ppo.horizon,
+        epochs: args.imitate_epochs.unwrap_or(4),
+        minibatch: args.ppo.minibatch,
+        lr: args.imitate_lr.unwrap_or(1e-3),
+        max_grad_norm: args.ppo.max_grad_norm,
+        seed: args.ppo.seed ^ 0x5EED_1A17,
+    };
+    // What the imitating start did, in the checkpoint (a resume must match it) and in every
+    // encoder file the run writes.
+    let imitate_record = serde_json::json!({
+        "rounds": imitation.rounds,
+        "epochs": imitation.epochs,
+        "lr": imitation.lr,
+        "env_steps": imitation.env_steps(args.num_envs),
+    });
     if !args.resume && start != TokenStart::Random {
         let flag = format!("--token-start {}", start.name());
         match task_prompt_token(&bfm, &env_cfg).context(flag.clone())? {
@@ -428,11 +476,16 @@ pub fn run(args: TrainArgs) -> Result<()> {
                 args.task
             ),
         }
-        if start == TokenStart::Imitate {
-            let steps = imitate_start(&bfm, &env_cfg, &spec, &mut template, &args)?;
-            let p = &mut template.config.provenance;
-            p.insert("imitate_rounds".into(), args.imitate_rounds.into());
-            p.insert("imitate_env_steps".into(), steps.into());
+        if imitating {
+            let mut imitate_env = prompted_envs(&bfm, &env_cfg, 0x1A17_A7E5)?.with_text(text)?;
+            imitate_start(
+                &bfm,
+                &mut imitate_env,
+                &spec,
+                &mut template,
+                &imitation,
+                &args.out,
+            )?;
         }
     }
     template
@@ -444,12 +497,12 @@ pub fn run(args: TrainArgs) -> Result<()> {
     if start != TokenStart::Random {
         extra["token_start"] = start.name().into();
     }
-    if start == TokenStart::Imitate {
-        extra["imitate"] = serde_json::json!({
-            "rounds": args.imitate_rounds,
-            "epochs": args.imitate_epochs,
-            "lr": args.imitate_lr,
-        });
+    if imitating {
+        extra["imitate"] = imitate_record.clone();
+        template
+            .config
+            .provenance
+            .insert("imitate".into(), imitate_record.clone());
     }
     template.config.provenance.insert(
         "command".into(),
@@ -482,12 +535,12 @@ pub fn run(args: TrainArgs) -> Result<()> {
 
 impl TokenStart {
     /// The option's value on the command line.
-    pub fn name(self) -> &'static str {
-        match self {
-            TokenStart::Prompt => "prompt",
-            TokenStart::Random => "random",
-            TokenStart::Imitate => "imitate",
-        }
+    pub fn name(self) -> String {
+        use clap::ValueEnum as _;
+        self.to_possible_value()
+            .expect("no variant is skipped")
+            .get_name()
+            .to_string()
     }
 }
 
@@ -509,36 +562,26 @@ fn task_prompt_token(bfm: &BfmFile, env_cfg: &VecEnvConfig) -> Result<Option<Vec
     mean_prompt_token(bfm, &probe.obs_spec(), &obs)
 }
 
-/// Fits `template`'s encoder to imitate the task's prompt ([`imitate_prompt`]) in a separate
-/// set of environments, logging each round to `imitate.jsonl` in the output folder. Returns the
-/// environment steps it took.
+/// Fits `template`'s encoder to imitate the task's prompt ([`imitate_prompt`]) in `env` (a
+/// separate set of environments that observes the prompt), logging each round to
+/// `imitate.jsonl` in `out`.
 fn imitate_start(
     bfm: &BfmFile,
-    env_cfg: &VecEnvConfig,
+    env: &mut SimTaskEnv,
     spec: &crate::ppo::ObsSpec,
     template: &mut TaskEncoderFile,
-    args: &TrainArgs,
-) -> Result<u64> {
-    let mut env = prompted_envs(bfm, env_cfg, 0x1A17_A7E5)?;
+    cfg: &ImitateConfig,
+    out: &std::path::Path,
+) -> Result<()> {
     let teacher = FrozenBfmPolicy::new(bfm, &env.obs_spec())?;
     let student = TaskTokensPolicy::new(bfm, template, spec, false)?;
-    let cfg = ImitateConfig {
-        rounds: args.imitate_rounds,
-        horizon: args.ppo.horizon,
-        epochs: args.imitate_epochs,
-        minibatch: args.ppo.minibatch,
-        lr: args.imitate_lr,
-        max_grad_norm: args.ppo.max_grad_norm,
-        seed: args.ppo.seed ^ 0x1A17_A7E5,
-    };
-    std::fs::create_dir_all(&args.out)
-        .with_context(|| format!("creating {}", args.out.display()))?;
-    let mut log = open_log(&args.out.join("imitate.jsonl"), false)?;
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let mut log = open_log(&out.join("imitate.jsonl"), false)?;
     let mut failed = Ok(());
-    let steps = imitate_prompt(&student, &teacher, &mut env, spec, &cfg, |r| {
+    let steps = imitate_prompt(&student, &teacher, env, spec, cfg, |r| {
         println!(
-            "imitate round {:3}  acting {:6}  reward {:.4}  mse {:.5} -> {:.5}",
-            r.round, r.actor, r.reward, r.mse_first, r.mse_last
+            "imitate round {:3}  steps {:7}  acting {:6}  reward {:.4}  mse {:.5} -> {:.5}",
+            r.round, r.env_steps, r.actor, r.reward, r.mse_first, r.mse_last
         );
         if failed.is_ok() {
             failed = writeln!(log, "{}", serde_json::json!(r)).map_err(anyhow::Error::from);
@@ -547,8 +590,8 @@ fn imitate_start(
     .context("--token-start imitate")?;
     failed?;
     *template = student.encoder_file(template)?;
-    println!("the task token imitates the prompt after {steps} environment steps");
-    Ok(steps)
+    println!("the task token imitates the prompt after {steps} environment steps (not counted in PPO's steps below)");
+    Ok(())
 }
 
 /// Adds `shift` to the bias of the encoder's last layer (its output token).

@@ -47,6 +47,22 @@ impl ObsSpec {
             .collect()
     }
 
+    /// This layout's fields taken by name from an observation laid out as `from` (e.g. the
+    /// fields of a training environment out of a prompted one's, which has more).
+    pub fn select(&self, obs: &[Vec<f32>], from: &ObsSpec) -> Result<Vec<Vec<f32>>> {
+        self.fields
+            .iter()
+            .map(|(name, size)| match from.index(name) {
+                Some(i) if from.fields[i].1 == *size => Ok(obs[i].clone()),
+                Some(i) => bail!(
+                    "field `{name}` has {} values per row in one layout and {size} in the other",
+                    from.fields[i].1
+                ),
+                None => bail!("the observation has no `{name}` field"),
+            })
+            .collect()
+    }
+
     /// Values per row of the critic's input.
     pub fn critic_size(&self) -> usize {
         self.critic

@@ -6,9 +6,10 @@
 //! squared difference; the gradient flows through the frozen model into the encoder only, by
 //! the same hand-written pass PPO uses. The first round's states come from the prompted model,
 //! later rounds' from the student itself (DAgger), both acting with the policy's Gaussian noise
-//! so that the states are those PPO will see.
+//! so that the states are those PPO will see. The environments are not reset between rounds:
+//! a round continues the episodes the previous one was in.
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use candle_core::Tensor;
 
 use super::adam::Adam;
@@ -35,11 +36,20 @@ pub struct ImitateConfig {
     pub seed: u64,
 }
 
+impl ImitateConfig {
+    /// Environment steps the imitation takes with `num_envs` environments.
+    pub fn env_steps(&self, num_envs: usize) -> u64 {
+        (self.rounds * self.horizon * num_envs) as u64
+    }
+}
+
 /// What one round of [`imitate_prompt`] did.
 #[derive(Clone, Debug, PartialEq, serde::Serialize)]
 pub struct RoundStats {
     /// Round number, from 1.
     pub round: usize,
+    /// Environment steps taken so far, this round's included.
+    pub env_steps: u64,
     /// Who acted in the rollout: `prompt` (the teacher) or `token` (the student).
     pub actor: &'static str,
     /// Mean reward per step of the rollout.
@@ -48,21 +58,6 @@ pub struct RoundStats {
     pub mse_first: f64,
     /// The same over its last epoch.
     pub mse_last: f64,
-}
-
-/// The values of `to`'s fields taken by name from an observation laid out as `from`.
-pub fn select_fields(obs: &[Vec<f32>], from: &ObsSpec, to: &ObsSpec) -> Result<Vec<Vec<f32>>> {
-    to.fields
-        .iter()
-        .map(|(name, size)| match from.index(name) {
-            Some(i) if from.fields[i].1 == *size => Ok(obs[i].clone()),
-            Some(i) => bail!(
-                "field `{name}` has {} values per row in the prompted environment, {size} in the training one",
-                from.fields[i].1
-            ),
-            None => bail!("the prompted environment provides no `{name}` field"),
-        })
-        .collect()
 }
 
 /// Fits `student`'s encoder (its trainable variables) so that its actions imitate `teacher`'s
@@ -100,7 +95,9 @@ pub fn imitate_prompt(
                 .mean(&spec.tensors(&obs)?)?
                 .flatten_all()?
                 .to_vec1()?;
-            let own = select_fields(&obs, &spec, student_spec)?;
+            let own = student_spec
+                .select(&obs, &spec)
+                .context("the prompted environments against the training ones")?;
             let mu = if by_teacher {
                 target.clone()
             } else {
@@ -153,6 +150,7 @@ pub fn imitate_prompt(
         }
         report(&RoundStats {
             round,
+            env_steps: steps,
             actor: if by_teacher { "prompt" } else { "token" },
             reward: reward / rows as f64,
             mse_first,

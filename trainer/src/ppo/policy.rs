@@ -175,7 +175,8 @@ impl BfmFields {
     }
 
     /// The same fields without the token group `kind` (e.g. the prompt's `TargetPose`): the
-    /// model then sees that group fully masked.
+    /// model then sees that group as absent, which a maskable group may be (building inputs
+    /// for a group the BFM always needs fails).
     pub fn without(&self, kind: TokenKind) -> BfmFields {
         BfmFields {
             groups: self

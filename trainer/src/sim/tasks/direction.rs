@@ -83,7 +83,7 @@ pub fn direction_success_ceiling(
     for _ in 0..episodes {
         let mut t = DirectionTarget::default();
         t.sample(cfg, &mut rng, true);
-        let mut ok = reachable(t.speed);
+        let mut ok = episode_steps <= cfg.grace_steps || reachable(t.speed);
         let mut start = cfg.change_every;
         while start + cfg.grace_steps < episode_steps {
             t.sample(cfg, &mut rng, false);
@@ -287,22 +287,23 @@ impl Task for Direction {
 
 #[cfg(test)]
 mod tests {
+    use super::*;
+
     /// A character that reaches the top of the speed range could pass every episode; one that
     /// cannot walk only those whose every segment asks it to stand (about 0.05^2 of them).
     #[test]
     fn the_success_ceiling_grows_with_the_top_speed() {
         let cfg = DirectionConfig::default();
-        let ceiling = |v: f32| super::direction_success_ceiling(&cfg, v, 300, 20_000, 7);
+        let ceiling = |v: f32| direction_success_ceiling(&cfg, v, 300, 20_000, 7);
         let (standing, walking, running) = (ceiling(0.0), ceiling(1.05), ceiling(4.8));
         assert!(standing < 0.01, "{standing}");
         assert!(standing < walking && walking < 0.1, "{walking}");
         assert_eq!(running, 1.0);
         // A 1000-step training episode checks five segments, a 200-step one only the first.
-        assert!(super::direction_success_ceiling(&cfg, 1.5, 1000, 20_000, 7) < ceiling(1.5));
-        assert!(super::direction_success_ceiling(&cfg, 1.5, 200, 20_000, 7) > ceiling(1.5));
+        assert!(direction_success_ceiling(&cfg, 1.5, 1000, 20_000, 7) < ceiling(1.5));
+        assert!(direction_success_ceiling(&cfg, 1.5, 200, 20_000, 7) > ceiling(1.5));
     }
 
-    use super::*;
     use crate::sim::tasks::test_util::{shift_character, world_for};
 
     #[test]
