@@ -37,12 +37,6 @@ pub struct PpoConfig {
     /// allows about 100x fewer updates than the paper's 4000, so steps are larger.
     #[arg(long, default_value_t = 1e-4)]
     pub actor_lr: f64,
-    /// Updates at the start of a run in which only the critic learns (the actor's step is
-    /// skipped): a policy that starts good (`train --token-start imitate`) is not pushed by
-    /// the advantages of a critic that has not learnt its values yet. Default 0 (public: 0).
-    #[arg(long, default_value_t = 0)]
-    #[serde(default)]
-    pub critic_warmup: u64,
     /// Learning rate of the critic (public: 1e-4). Default 3e-4, for the same reason.
     #[arg(long, default_value_t = 3e-4)]
     pub critic_lr: f64,
@@ -386,9 +380,7 @@ impl<P: Policy> Ppo<P> {
                     let (total, loss) = actor_loss_graph(&mu, &act, &old_lp, &adv_mb, loss_cfg)?;
                     (loss, total.backward()?)
                 };
-                if self.updates >= cfg.critic_warmup {
-                    gn += self.actor_opt.step(&grads, cfg.max_grad_norm)?;
-                }
+                gn += self.actor_opt.step(&grads, cfg.max_grad_norm)?;
 
                 let x = gather(&ci, self.spec.critic_size());
                 let (old_v, ret) = (gather(&old_v_n, 1), gather(&ret_n, 1));

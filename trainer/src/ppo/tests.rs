@@ -103,48 +103,6 @@ fn mean_error(policy: &MlpPolicy, env: &mut TargetEnv) -> f32 {
         / mu.len() as f32
 }
 
-/// During `critic_warmup` updates only the critic learns: the actor's weights stay bitwise
-/// the same, and the first update after it moves them.
-#[test]
-fn a_critic_warmup_holds_the_actor_and_trains_the_critic() {
-    let mut env = TargetEnv::new(16, 2);
-    let policy = MlpPolicy::new(&env.obs_spec(), &["task_obs"], &[16], 2, -1.6, 3).unwrap();
-    let config = PpoConfig {
-        horizon: 4,
-        minibatch: 32,
-        actor_lr: 1e-2,
-        critic_widths: vec![16],
-        critic_warmup: 2,
-        ..PpoConfig::default()
-    };
-    let mut ppo = Ppo::new(policy, env.obs_spec(), config).unwrap();
-    let weights = |vars: Vec<candle_core::Var>| -> Vec<Vec<f32>> {
-        vars.iter()
-            .map(|v| v.as_tensor().flatten_all().unwrap().to_vec1().unwrap())
-            .collect()
-    };
-    let (actor, critic) = (weights(ppo.policy.trainable()), weights(ppo.critic.vars()));
-    for _ in 0..2 {
-        ppo.iteration(&mut env).unwrap();
-    }
-    assert_eq!(
-        weights(ppo.policy.trainable()),
-        actor,
-        "the actor moved during the warmup"
-    );
-    assert_ne!(
-        weights(ppo.critic.vars()),
-        critic,
-        "the critic did not learn"
-    );
-    ppo.iteration(&mut env).unwrap();
-    assert_ne!(
-        weights(ppo.policy.trainable()),
-        actor,
-        "the actor did not move after it"
-    );
-}
-
 #[test]
 fn ppo_reaches_the_known_optimum_within_a_bounded_number_of_updates() {
     let mut env = TargetEnv::new(64, 1);
