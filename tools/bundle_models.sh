@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Makes the bundled models in models/ with the project's own commands (the budgets of the files
-# committed; docs/RESULTS.md, "Bundled models", has the measured outcome). Long (about 3.5 hours
+# committed; docs/RESULTS.md, "Bundled models", has the measured outcome). Long (about 5 hours
 # on 2 cores): run it in the background. Each step resumes where a killed run stopped (rerun the
 # script).
 #
@@ -36,9 +36,16 @@ cp "$RUNS/bfm/bfm.safetensors" models/bfm.safetensors
 
 # 4. One Task Tokens encoder per task through the frozen BFM (the token starts at the task's
 #    mean prompt token, the default).
-for task in direction steering reach strike long_jump; do
+for task in steering reach strike long_jump; do
   $TT train --bfm models/bfm.safetensors --task "$task" --num-envs 32 --horizon 32 \
     --minibatch 512 --epochs 2 --updates "${TT_UPDATES:-50}" --encoder-widths 256,256 --critic-widths 512,512,512 --actor-lr 1e-3 --seed 0 \
     --out "$RUNS/tt-$task" $(resume_if "$RUNS/tt-$task/checkpoint.safetensors")
   cp "$RUNS/tt-$task/encoder.safetensors" "models/$task.safetensors"
 done
+# Direction's encoder: the token first imitates the Direction prompt, then PPO at the defaults
+# for millions of steps (the committed file stopped at the update its metadata names; about
+# 1,200 steps/s here).
+$TT train --bfm models/bfm.safetensors --task direction --token-start imitate --imitate-rounds 20 \
+  --updates "${DIRECTION_UPDATES:-4000}" --actor-lr 3e-4 --seed 0 \
+  --out "$RUNS/tt-direction" $(resume_if "$RUNS/tt-direction/checkpoint.safetensors")
+cp "$RUNS/tt-direction/encoder.safetensors" models/direction.safetensors
