@@ -348,10 +348,7 @@ impl<P: Policy> Ppo<P> {
             (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
         let mut order: Vec<u32> = (0..rows as u32).collect();
         for _ in 0..cfg.epochs {
-            for i in (1..rows).rev() {
-                let j = (self.rng.next_u64() % (i as u64 + 1)) as usize;
-                order.swap(i, j);
-            }
+            self.rng.shuffle(&mut order);
             for chunk in order.chunks(mb) {
                 let gather = |v: &[f32], width: usize| -> Vec<f32> {
                     let mut out = Vec::with_capacity(chunk.len() * width);

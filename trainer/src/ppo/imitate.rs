@@ -10,7 +10,6 @@
 //! a round continues the episodes the previous one was in.
 
 use anyhow::{bail, Context, Result};
-use candle_core::Tensor;
 
 use super::adam::Adam;
 use super::env::{ObsSpec, VecEnv};
@@ -116,18 +115,12 @@ pub fn imitate_prompt(
         }
         let rows = cfg.horizon * n;
         steps += rows as u64;
-        let fields: Vec<Tensor> = fields
-            .into_iter()
-            .zip(&student_spec.fields)
-            .map(|(f, (_, width))| Tensor::from_vec(f, (rows, *width), &candle_core::Device::Cpu))
-            .collect::<candle_core::Result<_>>()?;
+        let fields = student_spec.tensors(&fields)?;
         let prepared = student.prepare(&fields)?;
         let mut order: Vec<u32> = (0..rows as u32).collect();
         let (mut mse_first, mut mse_last) = (0.0, 0.0);
         for epoch in 0..cfg.epochs {
-            for i in (1..rows).rev() {
-                order.swap(i, (rng.next_u64() % (i as u64 + 1)) as usize);
-            }
+            rng.shuffle(&mut order);
             let mut sum = 0.0;
             for chunk in order.chunks(cfg.minibatch) {
                 let (mu, tape) = student.detached_mean(prepared.as_ref(), chunk, &fields)?;

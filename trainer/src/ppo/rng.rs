@@ -28,6 +28,14 @@ impl SplitMix {
         lo + (hi - lo) * u
     }
 
+    /// Shuffles `items` in place (Fisher-Yates, one draw per position from the end).
+    pub fn shuffle<T>(&mut self, items: &mut [T]) {
+        for i in (1..items.len()).rev() {
+            let j = (self.next_u64() % (i as u64 + 1)) as usize;
+            items.swap(i, j);
+        }
+    }
+
     /// A standard normal sample (Box-Muller).
     pub fn normal(&mut self) -> f32 {
         let u1 = ((self.next_u64() >> 11) as f64 + 1.0) / (1u64 << 53) as f64;
