@@ -71,7 +71,7 @@ fn steps(c: &mut Criterion) {
             &[&t0],
             EngineOptions {
                 storage,
-                portable: false,
+                kernel: None,
             },
         )
         .unwrap();
@@ -229,7 +229,7 @@ fn load(c: &mut Criterion) {
                 &[&t0],
                 EngineOptions {
                     storage: WeightStorage::F16,
-                    portable: false,
+                    kernel: None,
                 },
             )
             .unwrap()

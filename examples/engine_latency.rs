@@ -1,11 +1,15 @@
-//! Per-step latency of the lean engine on a randomly initialised MaskedMimic v1 model, one
-//! thread, zero allocations per step. `tools/compare/compare.py` runs it to time our engine in
-//! the same run as ONNX Runtime and PyTorch, on the same weights and inputs.
+//! Per-step latency of the lean engine, one thread, zero allocations per step: on a randomly
+//! initialised MaskedMimic v1 model by default, or on given model files (`--bfm` and `--encoder`,
+//! e.g. the bundled ones). `tools/compare/compare.py` runs it to time our engine in the same run
+//! as ONNX Runtime and PyTorch, on the same weights and inputs.
 //!
 //! ```text
 //! cargo run --release --example engine_latency -- [--json] [--batches 1,8,64,256]
-//!     [--cases a,b] [--storage f32|f16|bf16] [--budget-s 3] [--write DIR]
+//!     [--cases a,b] [--storage f32|f16|bf16] [--kernel avx512|avx2|neon|portable]
+//!     [--budget-s 3] [--write DIR] [--bfm FILE --encoder FILE]
 //! ```
+//!
+//! The kernel the engine runs (detected, or `--kernel`) is printed with every result.
 //!
 //! Case `a`: Task Tokens only (state + 15 history + task + terrain, which v1 never masks);
 //! case `b`: the same + 2 target-pose tokens. `--write DIR` saves the model files, the inputs
@@ -16,7 +20,8 @@ use std::time::Instant;
 
 use tasktokens_runtime::config::BfmConfig;
 use tasktokens_runtime::engine::random::{random_bfm, random_task_encoder, RandomBatch};
-use tasktokens_runtime::engine::{Engine, EngineOptions, Session, WeightStorage};
+use tasktokens_runtime::engine::{Engine, EngineOptions, Kernel, Session, WeightStorage};
+use tasktokens_runtime::{BfmFile, TaskEncoderFile};
 
 /// Seeds shared with `tools/compare` (which reads the files written with `--write`).
 const BFM_SEED: u64 = 0;
@@ -57,17 +62,29 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let budget: f64 = arg(&args, "--budget-s").map_or(Ok(3.0), |s| s.parse())?;
     let write = arg(&args, "--write");
 
-    let config = BfmConfig::masked_mimic_v1();
-    let bfm = random_bfm(config.clone(), BFM_SEED)?;
-    let task = random_task_encoder(&bfm, "direction", TASK_INPUT, &[512, 512, 512], TASK_SEED)?;
-    let engine = Engine::with_options(
-        &bfm,
-        &[&task],
-        EngineOptions {
-            storage,
-            portable: false,
-        },
-    )?;
+    let kernel = match arg(&args, "--kernel") {
+        None => None,
+        Some(name) => Some(
+            Kernel::ALL
+                .into_iter()
+                .find(|k| k.name() == name)
+                .ok_or_else(|| format!("unknown kernel {name}"))?,
+        ),
+    };
+    let (bfm, task) = match (arg(&args, "--bfm"), arg(&args, "--encoder")) {
+        (None, None) => {
+            let bfm = random_bfm(BfmConfig::masked_mimic_v1(), BFM_SEED)?;
+            let task =
+                random_task_encoder(&bfm, "direction", TASK_INPUT, &[512, 512, 512], TASK_SEED)?;
+            (bfm, task)
+        }
+        (Some(b), Some(t)) => (BfmFile::load(b)?, TaskEncoderFile::load(t)?),
+        _ => return Err("--bfm and --encoder go together".into()),
+    };
+    let config = bfm.config.clone();
+    let task_input = task.config.input_size;
+    let engine = Engine::with_options(&bfm, &[&task], EngineOptions { storage, kernel })?;
+    let kernel = engine.kernel();
     let max_b = batches.iter().copied().max().unwrap_or(1);
     let mut session = Session::new(&engine, max_b);
     let mut outputs: HashMap<String, Vec<f32>> = HashMap::new();
@@ -82,7 +99,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             "b" => 2,
             other => return Err(format!("unknown case {other}").into()),
         };
-        let full = RandomBatch::new(&config, max_b, targets, Some((0, TASK_INPUT)), INPUT_SEED);
+        let full = RandomBatch::new(&config, max_b, targets, Some((0, task_input)), INPUT_SEED);
         if let Some(dir) = &write {
             write_inputs(&format!("{dir}/inputs_{case}.safetensors"), &config, &full)?;
         }
@@ -109,10 +126,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             let tokens = batch.visible_tokens(&config);
             if json {
                 println!(
-                    "{{\"impl\":\"ours\",\"case\":\"{case}\",\"storage\":\"{storage:?}\",\"batch\":{b},\"tokens\":{tokens},\"median_ms\":{median:.4},\"p99_ms\":{p99:.4},\"iters\":{iters}}}"
+                    "{{\"impl\":\"ours\",\"kernel\":\"{kernel}\",\"case\":\"{case}\",\"storage\":\"{storage:?}\",\"batch\":{b},\"tokens\":{tokens},\"median_ms\":{median:.4},\"p99_ms\":{p99:.4},\"iters\":{iters}}}"
                 );
             } else {
-                println!("case {case} B={b:<4} tokens/char {tokens}  median {median:9.3} ms  p99 {p99:9.3} ms  ({iters} steps, {storage:?})");
+                println!("case {case} B={b:<4} tokens/char {tokens}  median {median:9.3} ms  p99 {p99:9.3} ms  ({iters} steps, {storage:?}, {kernel} kernel)");
             }
             outputs.insert(format!("{case}.mu.{b}"), actions);
         }

@@ -316,6 +316,17 @@ void tt_bfm_free(const struct tt_bfm *bfm);
 // `bfm` is NULL or a live BFM; `out_info` is NULL or writable.
 tt_status tt_bfm_get_info(const struct tt_bfm *bfm, struct tt_bfm_info *out_info);
 
+// Copies the name of the matrix kernel this BFM runs on this CPU into `buf`, following the
+// string convention below: `avx512`, `avx2` (AVX2 + FMA + F16C), `neon` or `portable`. The
+// kernel is chosen from the CPU's features when the BFM is loaded; every kernel computes the
+// same actions, bit for bit, at different speeds.
+// Thread-safety: any thread, concurrently with any other call on the BFM.
+//
+// # Safety
+// `bfm` is NULL or a live BFM; `buf` is NULL or holds `buf_len` writable bytes; `out_len` is
+// NULL or writable.
+tt_status tt_bfm_kernel_name(const struct tt_bfm *bfm, char *buf, size_t buf_len, size_t *out_len);
+
 // Copies the name of body `body` (skeleton order) into `buf` as a NUL-terminated UTF-8 string.
 //
 // String convention (all `*_name` and `*_hash` queries): `*out_len` (may be NULL) receives the

@@ -165,6 +165,8 @@ int main(int argc, char **argv) {
     check(tt_bfm_body_name(bfm, 0, name, sizeof name, NULL), "tt_bfm_body_name");
     printf("BFM: %u bodies (root %s), %u actions, %u prompt targets, task obs %u\n",
            info.body_count, name, info.action_size, info.max_prompt_targets, dir_info.obs_size);
+    check(tt_bfm_kernel_name(bfm, name, sizeof name, NULL), "tt_bfm_kernel_name");
+    printf("kernel on this CPU: %s\n", name);
     if (info.body_count > MAX_BODIES || dir_info.obs_size != TASK_OBS) {
         fprintf(stderr, "unexpected model sizes\n");
         return 1;

@@ -210,6 +210,28 @@ pub unsafe extern "C" fn tt_bfm_get_info(
     })
 }
 
+/// Copies the name of the matrix kernel this BFM runs on this CPU into `buf`, following the
+/// string convention below: `avx512`, `avx2` (AVX2 + FMA + F16C), `neon` or `portable`. The
+/// kernel is chosen from the CPU's features when the BFM is loaded; every kernel computes the
+/// same actions, bit for bit, at different speeds.
+/// Thread-safety: any thread, concurrently with any other call on the BFM.
+///
+/// # Safety
+/// `bfm` is NULL or a live BFM; `buf` is NULL or holds `buf_len` writable bytes; `out_len` is
+/// NULL or writable.
+#[no_mangle]
+pub unsafe extern "C" fn tt_bfm_kernel_name(
+    bfm: *const tt_bfm,
+    buf: *mut c_char,
+    buf_len: usize,
+    out_len: *mut usize,
+) -> tt_status {
+    guard("tt_bfm_kernel_name", || {
+        let bfm = unsafe { arc_ref(bfm, "bfm") }?;
+        write_string(bfm.kernel().name(), buf, buf_len, out_len, "buf")
+    })
+}
+
 /// Copies the name of body `body` (skeleton order) into `buf` as a NUL-terminated UTF-8 string.
 ///
 /// String convention (all `*_name` and `*_hash` queries): `*out_len` (may be NULL) receives the

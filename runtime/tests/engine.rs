@@ -11,7 +11,7 @@ use tasktokens_runtime::config::{BfmConfig, TokenKind};
 use tasktokens_runtime::convert::Converted;
 use tasktokens_runtime::engine::random::{random_bfm, random_task_encoder, random_values};
 use tasktokens_runtime::engine::{
-    Engine, EngineOptions, GroupInput, Session, StepInput, WeightStorage,
+    Engine, EngineOptions, GroupInput, Kernel, Session, StepInput, WeightStorage,
 };
 use tasktokens_runtime::model::{Bfm, BfmInputs, TaskEncoder};
 use tasktokens_runtime::{BfmFile, TaskEncoderFile};
@@ -371,7 +371,7 @@ fn reduced_precision_weights_stay_close() {
             &refs,
             EngineOptions {
                 storage,
-                portable: false,
+                kernel: None,
             },
         )
         .unwrap();
@@ -430,19 +430,14 @@ fn check_determinism(
 }
 
 #[test]
-fn deterministic_across_batch_size_and_composition_small() {
-    let bfm = random_bfm(small_config(), 11).unwrap();
-    let tasks = vec![
-        random_task_encoder(&bfm, "a", 7, &[32], 12).unwrap(),
-        random_task_encoder(&bfm, "b", 5, &[24, 40], 13).unwrap(),
-    ];
-    check_determinism(&bfm, &tasks, &[7, 5], 13, EngineOptions::default());
-}
-
-#[test]
 fn deterministic_across_batch_size_and_composition_v1() {
     let (bfm, tasks) = v1_model();
     check_determinism(&bfm, &tasks, &[9, 12], 8, EngineOptions::default());
+}
+
+/// Every kernel this CPU supports (the portable one always).
+fn supported_kernels() -> Vec<Kernel> {
+    Kernel::ALL.into_iter().filter(|k| k.supported()).collect()
 }
 
 #[test]
@@ -451,28 +446,63 @@ fn every_kernel_and_storage_gives_the_same_bits_as_the_portable_path() {
     let tasks = [random_task_encoder(&bfm, "a", 7, &[32], 22).unwrap()];
     let refs: Vec<&TaskEncoderFile> = tasks.iter().collect();
     let batch = random_batch(&bfm.config, 9, &[7], 23);
+    let kernels = supported_kernels();
+    eprintln!(
+        "kernels on this CPU: {kernels:?}, detected {}",
+        Kernel::detect()
+    );
     for storage in [WeightStorage::F32, WeightStorage::F16, WeightStorage::BF16] {
-        let fast = Engine::with_options(
-            &bfm,
-            &refs,
-            EngineOptions {
-                storage,
-                portable: false,
-            },
-        )
-        .unwrap();
-        let slow = Engine::with_options(
-            &bfm,
-            &refs,
-            EngineOptions {
-                storage,
-                portable: true,
-            },
-        )
-        .unwrap();
-        let a = batch.run(&fast, &mut Session::new(&fast, 9));
-        let b = batch.run(&slow, &mut Session::new(&slow, 9));
-        assert_eq!(bits(&a), bits(&b), "{storage:?}");
+        let run = |kernel| {
+            let e = Engine::with_options(
+                &bfm,
+                &refs,
+                EngineOptions {
+                    storage,
+                    kernel: Some(kernel),
+                },
+            )
+            .unwrap();
+            assert_eq!(e.kernel(), kernel);
+            bits(&batch.run(&e, &mut Session::new(&e, 9)))
+        };
+        let reference = run(Kernel::Portable);
+        for &k in &kernels {
+            assert_eq!(run(k), reference, "{k} kernel, {storage:?} weights");
+        }
+    }
+}
+
+#[test]
+fn every_kernel_is_deterministic_across_batch_size_and_composition() {
+    let bfm = random_bfm(small_config(), 11).unwrap();
+    let tasks = vec![
+        random_task_encoder(&bfm, "a", 7, &[32], 12).unwrap(),
+        random_task_encoder(&bfm, "b", 5, &[24, 40], 13).unwrap(),
+    ];
+    for kernel in supported_kernels() {
+        let options = EngineOptions {
+            storage: WeightStorage::F32,
+            kernel: Some(kernel),
+        };
+        check_determinism(&bfm, &tasks, &[7, 5], 13, options);
+    }
+}
+
+#[test]
+fn a_kernel_the_cpu_lacks_is_refused_by_name() {
+    let bfm = random_bfm(small_config(), 21).unwrap();
+    for kernel in Kernel::ALL.into_iter().filter(|k| !k.supported()) {
+        let options = EngineOptions {
+            storage: WeightStorage::F32,
+            kernel: Some(kernel),
+        };
+        let err = Engine::with_options(&bfm, &[], options)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("kernel") && err.contains(kernel.name()),
+            "{err}"
+        );
     }
 }
 

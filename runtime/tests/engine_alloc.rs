@@ -7,7 +7,7 @@ use std::cell::Cell;
 use tasktokens_runtime::config::{BfmConfig, TokenKind};
 use tasktokens_runtime::engine::random::{random_bfm, random_task_encoder, random_values};
 use tasktokens_runtime::engine::{
-    Engine, EngineOptions, GroupInput, Session, StepInput, WeightStorage,
+    Engine, EngineOptions, GroupInput, Kernel, Session, StepInput, WeightStorage,
 };
 
 struct Counting;
@@ -73,13 +73,25 @@ fn steps_do_not_allocate() {
     let terrain = random_values(b * terr.input_size, 7);
     let tasks = [Some(0), None, Some(1), Some(0), Some(1), None];
     let task_inputs = random_values(b * 12, 8);
-    for storage in [WeightStorage::F32, WeightStorage::F16] {
+    // Every hardware kernel this CPU has (the portable one where there is none: at v1 size it is
+    // too slow for a test otherwise, and it allocates no more than the others).
+    let mut kernels: Vec<Kernel> = Kernel::ALL
+        .into_iter()
+        .filter(|k| k.supported() && *k != Kernel::Portable)
+        .collect();
+    if kernels.is_empty() {
+        kernels.push(Kernel::Portable);
+    }
+    for (kernel, storage) in kernels
+        .iter()
+        .flat_map(|&k| [(k, WeightStorage::F32), (k, WeightStorage::F16)])
+    {
         let engine = Engine::with_options(
             &bfm,
             &[&t0, &t1],
             EngineOptions {
                 storage,
-                portable: false,
+                kernel: Some(kernel),
             },
         )
         .unwrap();
@@ -121,6 +133,6 @@ fn steps_do_not_allocate() {
             run(b, &mut session);
         }
         let n = allocations() - before;
-        assert_eq!(n, 0, "{storage:?}: {n} allocations in 5 steps");
+        assert_eq!(n, 0, "{kernel} {storage:?}: {n} allocations in 5 steps");
     }
 }

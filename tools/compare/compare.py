@@ -1,12 +1,14 @@
 #!/usr/bin/env python3
-"""Latency and agreement of our engine, ONNX Runtime and PyTorch on the same MaskedMimic v1 weights
-and inputs, one thread each, all in one run.
+"""Latency and agreement of our engine, ONNX Runtime and PyTorch on the same weights and inputs,
+one thread each, all in one run.
 
     python tools/compare/compare.py [--batches 1,8,64,256] [--cases a,b] [--budget-s 3] [--work DIR]
+        [--bfm models/bfm.safetensors --encoder models/direction.safetensors] [--kernel avx2]
 
 1. Builds and runs `cargo run --release --example engine_latency -- --json --write DIR`: a
-   randomly initialised v1 BFM and task encoder (fixed seeds), the inputs (256 characters; batch B
-   takes the first B rows), our timings and our action means.
+   randomly initialised v1 BFM and task encoder (fixed seeds), or the given model files (e.g. the
+   bundled, game-size ones), the inputs (256 characters; batch B takes the first B rows), our
+   timings and our action means.
 2. Rebuilds the same model in PyTorch from the written BFM file (stock `nn.TransformerEncoder`,
    post-norm, the full 31-token sequence with a key-padding mask, as MaskedMimic runs it), exports
    it to ONNX (dynamic batch), and a second ONNX model that keeps only the token groups that are
@@ -18,6 +20,9 @@ Every group input is [B, count, input] (text, object and terrain have count 1).
 
 Case a: Task Tokens only (state + 15 history + task; v1's terrain token is never masked, so it is
 visible too: 18 tokens). Case b: the same + 2 target-pose tokens (20 tokens).
+
+The table's heading names the CPU, its vector instruction sets and the kernel our engine ran, so
+that results from different machines are never compared as if they were one.
 
 Requires torch, onnx, onnxruntime, safetensors (pip install torch onnx onnxruntime safetensors).
 """
@@ -197,6 +202,23 @@ def export_onnx(model, example, path):
                           dynamic_shapes={n: {0: batch} for n in names}, dynamo=True)
 
 
+def cpu_description():
+    """The CPU's model name and the vector instruction sets it has (Linux /proc/cpuinfo)."""
+    name, flags = "unknown CPU", set()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key.strip() == "model name" and name == "unknown CPU":
+                    name = value.strip()
+                elif key.strip() in ("flags", "Features") and not flags:
+                    flags = set(value.split())
+    except OSError:
+        pass
+    sets = [s for s in ["avx512f", "avx512_bf16", "avx2", "fma", "f16c", "asimd"] if s in flags]
+    return f"{name}, {os.cpu_count()} logical CPUs, {'+'.join(sets) or 'no AVX2/AVX-512/NEON flags'}"
+
+
 def timed(fn, budget):
     for _ in range(3):
         fn()
@@ -222,6 +244,9 @@ def main():
     ap.add_argument("--work", default=None, help="folder for the model, inputs and ONNX files")
     ap.add_argument("--storage", default="f32", help="our weight storage: f32, f16 or bf16")
     ap.add_argument("--json", default=None, help="also write the results to this JSON file")
+    ap.add_argument("--bfm", default=None, help="a BFM file to time instead of the random v1 model")
+    ap.add_argument("--encoder", default=None, help="the task encoder to use with --bfm")
+    ap.add_argument("--kernel", default=None, help="force our kernel (avx512, avx2, neon, portable)")
     a = ap.parse_args()
     batches = [int(b) for b in a.batches.split(",")]
     cases = a.cases.split(",")
@@ -233,6 +258,12 @@ def main():
     cmd = ["cargo", "run", "--release", "--quiet", "--example", "engine_latency", "--", "--json",
            "--write", work, "--batches", a.batches, "--cases", a.cases, "--budget-s", str(a.budget_s),
            "--storage", a.storage]
+    if (a.bfm is None) != (a.encoder is None):
+        ap.error("--bfm and --encoder go together")
+    if a.bfm:
+        cmd += ["--bfm", os.path.abspath(a.bfm), "--encoder", os.path.abspath(a.encoder)]
+    if a.kernel:
+        cmd += ["--kernel", a.kernel]
     print("$ " + " ".join(cmd), file=sys.stderr)
     out = subprocess.run(cmd, cwd=REPO, check=True, capture_output=True, text=True).stdout
     ours = {(r["case"], r["batch"]): r for r in map(json.loads, filter(None, out.splitlines()))}
@@ -263,6 +294,7 @@ def main():
             targs = tuple(torch.tensor(feed[k]) for k in INPUT_ORDER)
             mine = ours_mu[f"{case}.mu.{b}"]
             row = {"case": case, "batch": b, "tokens": ours[(case, b)]["tokens"],
+                   "kernel": ours[(case, b)]["kernel"], "cpu": cpu_description(),
                    "ours": (ours[(case, b)]["median_ms"], ours[(case, b)]["p99_ms"])}
             for name, sess in sessions.items():
                 # An export drops the inputs its graph does not use (the pruned groups).
@@ -277,8 +309,14 @@ def main():
             rows.append(row)
             print(f"case {case} B={b}: done", file=sys.stderr)
 
-    print(f"\nours: lean engine ({a.storage} weights); ort: ONNX Runtime {ort.__version__}, full "
-          f"31-token masked sequence; ort_pruned: ONNX Runtime on only the visible groups; torch: "
+    kernels = sorted({r["kernel"] for r in ours.values()})
+    tr = cfg["transformer"]
+    seq = sum(g["count"] for g in cfg["tokens"])
+    model = os.path.basename(a.bfm) if a.bfm else "random MaskedMimic v1"
+    print(f"\nCPU: {cpu_description()}. Model: {model} (d_model {tr['d_model']}, {tr['layers']} "
+          f"layers, feed-forward {tr['feed_forward']}).")
+    print(f"ours: lean engine ({a.storage} weights, {'/'.join(kernels)} kernel); ort: ONNX Runtime "
+          f"{ort.__version__}, full {seq}-token masked sequence; ort_pruned: ONNX Runtime on only the visible groups; torch: "
           f"PyTorch {torch.__version__} stock TransformerEncoder (inference mode, nested-tensor fast "
           f"path). One thread each. Milliseconds per step.\n")
     print("| case | B | tokens | ours median | ours p99 | ORT median | ORT p99 | ORT pruned median "

@@ -197,6 +197,15 @@ int main(int argc, char **argv) {
     EXPECT(tt_bfm_content_hash(bfm, buf, 10, &len), TT_ERROR_BUFFER_TOO_SMALL);
     EXPECT(tt_bfm_content_hash(bfm, buf, sizeof buf, &len), TT_OK);
     CHECK(len == 64 && strlen(buf) == 64);
+    EXPECT(tt_bfm_kernel_name(NULL, buf, sizeof buf, &len), TT_ERROR_NULL_ARGUMENT);
+    EXPECT(tt_bfm_kernel_name(bfm, NULL, 10, &len), TT_ERROR_NULL_ARGUMENT);
+    EXPECT(tt_bfm_kernel_name(bfm, NULL, 0, &len), TT_OK); /* size query */
+    CHECK(len >= 4);
+    EXPECT(tt_bfm_kernel_name(bfm, buf, 2, &len), TT_ERROR_BUFFER_TOO_SMALL);
+    EXPECT(tt_bfm_kernel_name(bfm, buf, sizeof buf, &len), TT_OK);
+    CHECK(strcmp(buf, "avx512") == 0 || strcmp(buf, "avx2") == 0 || strcmp(buf, "neon") == 0 ||
+          strcmp(buf, "portable") == 0);
+    CHECK(strlen(buf) == len);
 
     /* ---- task encoders ---- */
     enc = (const tt_task_encoder *)(const void *)&sentinel_storage;

@@ -11,7 +11,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 
 use crate::config::TokenKind;
-use crate::engine::{Engine, GroupInput, Session, StepInput};
+use crate::engine::{Engine, GroupInput, Kernel, Session, StepInput};
 use crate::error::{Error, Result};
 use crate::format::{BfmFile, TaskEncoderFile};
 mod snapshot;
@@ -105,6 +105,11 @@ impl LoadedBfm {
     /// The file the model was built from.
     pub fn file(&self) -> &BfmFile {
         &self.file
+    }
+
+    /// The matrix kernel every controller over this model runs.
+    pub fn kernel(&self) -> Kernel {
+        self.engine.kernel()
     }
 }
 

@@ -1,19 +1,16 @@
-//! Packed weights and the matrix-multiply kernel of the engine.
+//! Packed weights and the matrix-multiply kernels of the engine.
 //!
 //! A Linear layer `y = x W^T + b` (W stored `[out, in]`) is packed once at load into column
-//! panels of [`NR`] outputs: panel `p` holds `W[p*NR + j][k]` at `[k][j]`, zero-padded past `out`.
-//! The kernel computes every output element as one fused multiply-add chain that starts from the
-//! bias and runs over `k = 0, 1, ..., in-1` in order. That order does not depend on the number of
-//! rows, on which tile a row falls in, or on the instruction set (the AVX-512 path and the
-//! portable path give the same bits), which is what makes the engine's results independent of
-//! batch size and batch composition.
+//! panels of `nr` outputs, `nr` being the panel width of the kernel that will run it
+//! ([`Kernel::panel_width`]): panel `p` holds `W[p*nr + j][k]` at `[k][j]`, zero-padded past
+//! `out`. Every kernel computes every output element as one fused multiply-add chain that starts
+//! from the bias and runs over `k = 0, 1, ..., in-1` in order. That order does not depend on the
+//! number of rows, on which tile a row falls in, on the panel width or on the instruction set, so
+//! the AVX-512, AVX2 + FMA, NEON and portable kernels give the same bits, and the engine's
+//! results are independent of batch size and batch composition.
 
 use std::alloc::{alloc_zeroed, dealloc, Layout};
 
-/// Outputs per packed panel (four 16-lane vectors).
-pub(crate) const NR: usize = 64;
-/// Rows per register tile.
-pub(crate) const MR: usize = 6;
 /// Byte budget for the rows of `x` kept hot while all panels stream past them.
 const ROW_BLOCK_BYTES: usize = 1 << 20;
 
@@ -82,42 +79,118 @@ pub enum WeightStorage {
     BF16,
 }
 
+/// The matrix-multiply kernel an engine runs, chosen at run time from the CPU's features.
+///
+/// Every kernel computes the same bits (see the module documentation of [`crate::engine`]); they
+/// differ only in speed.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Kernel {
+    /// x86-64 with AVX-512F: 6 x 64 register tiles of 16-lane vectors.
+    Avx512,
+    /// x86-64 with AVX2, FMA and F16C: 6 x 16 register tiles of 8-lane vectors.
+    Avx2,
+    /// AArch64 NEON (f32 and bf16 weights; f16 weights run the portable kernel).
+    Neon,
+    /// Plain Rust for any target (fused multiply-add through `f32::mul_add`).
+    Portable,
+}
+
+impl Kernel {
+    /// Every kernel, fastest first.
+    pub const ALL: [Kernel; 4] = [Kernel::Avx512, Kernel::Avx2, Kernel::Neon, Kernel::Portable];
+
+    /// The fastest kernel this CPU supports.
+    pub fn detect() -> Self {
+        Self::ALL
+            .into_iter()
+            .find(|k| k.supported())
+            .unwrap_or(Kernel::Portable)
+    }
+
+    /// Whether this CPU can run the kernel (the portable one runs everywhere).
+    pub fn supported(self) -> bool {
+        match self {
+            #[cfg(target_arch = "x86_64")]
+            Kernel::Avx512 => std::arch::is_x86_feature_detected!("avx512f"),
+            #[cfg(target_arch = "x86_64")]
+            Kernel::Avx2 => {
+                std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+                    && std::arch::is_x86_feature_detected!("f16c")
+            }
+            #[cfg(target_arch = "aarch64")]
+            Kernel::Neon => std::arch::is_aarch64_feature_detected!("neon"),
+            Kernel::Portable => true,
+            #[allow(unreachable_patterns)]
+            _ => false,
+        }
+    }
+
+    /// Outputs per packed weight panel for this kernel.
+    pub fn panel_width(self) -> usize {
+        match self {
+            Kernel::Avx512 => 64,
+            Kernel::Avx2 | Kernel::Neon | Kernel::Portable => 16,
+        }
+    }
+
+    /// A short lowercase name: `avx512`, `avx2`, `neon` or `portable`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Kernel::Avx512 => "avx512",
+            Kernel::Avx2 => "avx2",
+            Kernel::Neon => "neon",
+            Kernel::Portable => "portable",
+        }
+    }
+}
+
+impl std::fmt::Display for Kernel {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
 enum PanelData {
     F32(AlignedVec<f32>),
     F16(AlignedVec<u16>),
     BF16(AlignedVec<u16>),
 }
 
-/// One Linear layer, packed for the kernel.
+/// One Linear layer, packed for one kernel.
 pub(crate) struct PackedLinear {
     /// Inputs.
     pub k: usize,
     /// Outputs.
     pub n: usize,
+    /// The kernel the panels are laid out for.
+    kernel: Kernel,
     panels: usize,
     data: PanelData,
-    /// Bias, zero-padded to `panels * NR` (always f32).
+    /// Bias, zero-padded to `panels * nr` (always f32).
     bias: AlignedVec<f32>,
 }
 
 impl PackedLinear {
-    /// Packs `weight` (`[n, k]`, row-major, PyTorch layout) and `bias` (`[n]`).
+    /// Packs `weight` (`[n, k]`, row-major, PyTorch layout) and `bias` (`[n]`) for `kernel`.
     pub(crate) fn pack(
         weight: &[f32],
         bias: &[f32],
         n: usize,
         k: usize,
         storage: WeightStorage,
+        kernel: Kernel,
     ) -> Self {
         assert_eq!(weight.len(), n * k, "weight shape");
         assert_eq!(bias.len(), n, "bias shape");
-        let panels = n.div_ceil(NR);
-        let mut b = AlignedVec::<f32>::zeroed(panels * NR);
+        let nr = kernel.panel_width();
+        let panels = n.div_ceil(nr);
+        let mut b = AlignedVec::<f32>::zeroed(panels * nr);
         b.as_mut_slice()[..n].copy_from_slice(bias);
-        let index = |p: usize, kk: usize, j: usize| (p * k + kk) * NR + j;
-        let mut packed = vec![0f32; panels * k * NR];
+        let index = |p: usize, kk: usize, j: usize| (p * k + kk) * nr + j;
+        let mut packed = vec![0f32; panels * k * nr];
         for o in 0..n {
-            let (p, j) = (o / NR, o % NR);
+            let (p, j) = (o / nr, o % nr);
             for kk in 0..k {
                 packed[index(p, kk, j)] = weight[o * k + kk];
             }
@@ -146,6 +219,7 @@ impl PackedLinear {
         PackedLinear {
             k,
             n,
+            kernel,
             panels,
             data,
             bias: b,
@@ -161,43 +235,11 @@ impl PackedLinear {
     }
 }
 
-/// Which code path runs the kernel.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub(crate) enum Isa {
-    /// AVX-512F intrinsics.
-    Avx512,
-    /// Plain Rust compiled for AVX2 + FMA.
-    Avx2,
-    /// Plain Rust for the baseline target (FMA through `f32::mul_add`).
-    Portable,
-}
-
-impl Isa {
-    /// The best path this CPU supports, or the portable one when `portable` is set.
-    pub(crate) fn detect(portable: bool) -> Self {
-        if portable {
-            return Isa::Portable;
-        }
-        #[cfg(target_arch = "x86_64")]
-        {
-            if std::arch::is_x86_feature_detected!("avx512f") {
-                return Isa::Avx512;
-            }
-            if std::arch::is_x86_feature_detected!("avx2")
-                && std::arch::is_x86_feature_detected!("fma")
-            {
-                return Isa::Avx2;
-            }
-        }
-        Isa::Portable
-    }
-}
-
 /// `out[i, j] = act(bias[j] + sum_k x[i, k] W[j, k])` for `i < m`, `j < w.n`; `act` is ReLU when
-/// `relu`. Rows of `x` are `ldx` apart, rows of `out` `ldo` apart.
+/// `relu`. Rows of `x` are `ldx` apart, rows of `out` `ldo` apart. Runs the kernel `w` was packed
+/// for.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn matmul(
-    isa: Isa,
     x: &[f32],
     ldx: usize,
     m: usize,
@@ -229,33 +271,44 @@ pub(crate) fn matmul(
         out: out.as_mut_ptr(),
         ldo,
     };
-    // SAFETY: the bounds were checked above; the panel buffers hold `panels * k * NR` values.
+    // SAFETY: the bounds were checked above; the panel buffers hold `panels * k * nr` values laid
+    // out for `w.kernel`, and a kernel is only packed for (hence run on) a CPU that detected it.
     unsafe {
-        match (&w.data, isa) {
+        match (&w.data, w.kernel) {
             #[cfg(target_arch = "x86_64")]
-            (PanelData::F32(b), Isa::Avx512) => {
+            (PanelData::F32(b), Kernel::Avx512) => {
                 avx512::drive::<avx512::F32>(&args, b.as_slice().as_ptr())
             }
             #[cfg(target_arch = "x86_64")]
-            (PanelData::F16(b), Isa::Avx512) => {
+            (PanelData::F16(b), Kernel::Avx512) => {
                 avx512::drive::<avx512::F16>(&args, b.as_slice().as_ptr())
             }
             #[cfg(target_arch = "x86_64")]
-            (PanelData::BF16(b), Isa::Avx512) => {
+            (PanelData::BF16(b), Kernel::Avx512) => {
                 avx512::drive::<avx512::Bf16>(&args, b.as_slice().as_ptr())
             }
             #[cfg(target_arch = "x86_64")]
-            (PanelData::F32(b), Isa::Avx2) => {
-                portable::drive_avx2::<f32>(&args, b.as_slice().as_ptr())
+            (PanelData::F32(b), Kernel::Avx2) => {
+                avx2::drive::<avx2::F32>(&args, b.as_slice().as_ptr())
             }
             #[cfg(target_arch = "x86_64")]
-            (PanelData::F16(b), Isa::Avx2) => {
-                portable::drive_avx2::<portable::F16>(&args, b.as_slice().as_ptr() as _)
+            (PanelData::F16(b), Kernel::Avx2) => {
+                avx2::drive::<avx2::F16>(&args, b.as_slice().as_ptr())
             }
             #[cfg(target_arch = "x86_64")]
-            (PanelData::BF16(b), Isa::Avx2) => {
-                portable::drive_avx2::<portable::Bf16>(&args, b.as_slice().as_ptr() as _)
+            (PanelData::BF16(b), Kernel::Avx2) => {
+                avx2::drive::<avx2::Bf16>(&args, b.as_slice().as_ptr())
             }
+            #[cfg(target_arch = "aarch64")]
+            (PanelData::F32(b), Kernel::Neon) => {
+                neon::drive::<neon::F32>(&args, b.as_slice().as_ptr())
+            }
+            #[cfg(target_arch = "aarch64")]
+            (PanelData::BF16(b), Kernel::Neon) => {
+                neon::drive::<neon::Bf16>(&args, b.as_slice().as_ptr())
+            }
+            #[cfg(not(target_arch = "x86_64"))]
+            (_, Kernel::Avx512) => unreachable!("AVX-512 panels on a target without it"),
             (PanelData::F32(b), _) => portable::drive::<f32>(&args, b.as_slice().as_ptr()),
             (PanelData::F16(b), _) => {
                 portable::drive::<portable::F16>(&args, b.as_slice().as_ptr() as _)
@@ -281,13 +334,14 @@ struct Args {
 }
 
 impl Args {
-    /// Rows per block: as many as fit the budget, a multiple of MR.
-    fn row_block(&self) -> usize {
-        ((ROW_BLOCK_BYTES / (4 * self.k.max(1))) / MR * MR).max(MR)
+    /// Rows per block: as many as fit `bytes` of `x`, a multiple of `mr`.
+    fn row_block(&self, bytes: usize, mr: usize) -> usize {
+        ((bytes / (4 * self.k.max(1))) / mr * mr).max(mr)
     }
 }
 
 /// Mask of the first `n` (< 16) lanes.
+#[cfg(target_arch = "x86_64")]
 #[inline(always)]
 fn lane_mask(n: usize) -> u16 {
     ((1u32 << n) - 1) as u16
@@ -295,8 +349,13 @@ fn lane_mask(n: usize) -> u16 {
 
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
-    use super::{lane_mask, Args, MR, NR};
+    use super::{lane_mask, Args, ROW_BLOCK_BYTES};
     use std::arch::x86_64::*;
+
+    /// Outputs per packed panel (four 16-lane vectors).
+    const NR: usize = 64;
+    /// Rows per register tile.
+    const MR: usize = 6;
 
     /// Loads one packed row of NR weights as four f32 vectors.
     pub(super) trait Panel {
@@ -352,7 +411,7 @@ mod avx512 {
 
     #[target_feature(enable = "avx512f")]
     pub(super) unsafe fn drive<P: Panel>(a: &Args, b: *const P::E) {
-        let mc = a.row_block();
+        let mc = a.row_block(ROW_BLOCK_BYTES, MR);
         let mut i0 = 0;
         while i0 < a.m {
             let end = (i0 + mc).min(a.m);
@@ -462,8 +521,366 @@ mod avx512 {
     }
 }
 
+/// The AVX2 + FMA kernel: 16-wide panels (two 8-lane vectors per packed row), 6 x 16 register
+/// tiles (12 accumulators, two weight vectors and one broadcast: 15 of the 16 ymm registers).
+/// Rows left over below 6 run tiles that span several panels, so that even one row keeps eight
+/// independent FMA chains in flight.
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use super::{Args, ROW_BLOCK_BYTES};
+    use std::arch::x86_64::*;
+
+    /// Outputs per packed panel (two 8-lane vectors).
+    const NR: usize = 16;
+    /// Rows per register tile.
+    const MR: usize = 6;
+    /// Bytes of `x` kept hot per row block (the rows stream past each panel from L2).
+    const ROW_BLOCK: usize = ROW_BLOCK_BYTES / 4;
+
+    /// Loads one packed row of NR weights as two f32 vectors.
+    pub(super) trait Panel {
+        type E;
+        unsafe fn load(p: *const Self::E) -> [__m256; 2];
+    }
+    pub(super) struct F32;
+    pub(super) struct F16;
+    pub(super) struct Bf16;
+
+    impl Panel for F32 {
+        type E = f32;
+        #[inline(always)]
+        unsafe fn load(p: *const f32) -> [__m256; 2] {
+            unsafe { [ld32(p), ld32(p.add(8))] }
+        }
+    }
+    impl Panel for F16 {
+        type E = u16;
+        #[inline(always)]
+        unsafe fn load(p: *const u16) -> [__m256; 2] {
+            unsafe { [ldh(p), ldh(p.add(8))] }
+        }
+    }
+    impl Panel for Bf16 {
+        type E = u16;
+        #[inline(always)]
+        unsafe fn load(p: *const u16) -> [__m256; 2] {
+            unsafe { [ldb(p), ldb(p.add(8))] }
+        }
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2,fma,f16c")]
+    unsafe fn ld32(p: *const f32) -> __m256 {
+        unsafe { _mm256_loadu_ps(p) }
+    }
+    #[inline]
+    #[target_feature(enable = "avx2,fma,f16c")]
+    unsafe fn ldh(p: *const u16) -> __m256 {
+        unsafe { _mm256_cvtph_ps(_mm_loadu_si128(p as *const __m128i)) }
+    }
+    #[inline]
+    #[target_feature(enable = "avx2,fma,f16c")]
+    unsafe fn ldb(p: *const u16) -> __m256 {
+        unsafe {
+            _mm256_castsi256_ps(_mm256_slli_epi32::<16>(_mm256_cvtepu16_epi32(
+                _mm_loadu_si128(p as *const __m128i),
+            )))
+        }
+    }
+
+    #[target_feature(enable = "avx2,fma,f16c")]
+    pub(super) unsafe fn drive<P: Panel>(a: &Args, b: *const P::E) {
+        let mc = a.row_block(ROW_BLOCK, MR);
+        let mut i0 = 0;
+        while i0 < a.m {
+            let end = (i0 + mc).min(a.m);
+            let full = i0 + (end - i0) / MR * MR;
+            // SAFETY: rows `i0..end` are in bounds; panels `0..panels` exist.
+            unsafe {
+                if full > i0 {
+                    for p in 0..a.panels {
+                        let mut i = i0;
+                        while i < full {
+                            tile::<MR, 1, P>(a, b, i, p);
+                            i += MR;
+                        }
+                    }
+                }
+                match end - full {
+                    1 => sweep::<1, 4, P>(a, b, full),
+                    2 => sweep::<2, 2, P>(a, b, full),
+                    3 => sweep::<3, 2, P>(a, b, full),
+                    4 => sweep::<4, 1, P>(a, b, full),
+                    5 => sweep::<5, 1, P>(a, b, full),
+                    _ => {}
+                }
+            }
+            i0 = end;
+        }
+    }
+
+    /// `R` rows from `row` against every panel, `S` panels per tile (then one at a time).
+    #[inline]
+    #[target_feature(enable = "avx2,fma,f16c")]
+    unsafe fn sweep<const R: usize, const S: usize, P: Panel>(
+        a: &Args,
+        b: *const P::E,
+        row: usize,
+    ) {
+        let mut p = 0;
+        // SAFETY: as in `drive`; every tile's panels are below `panels`.
+        unsafe {
+            while p + S <= a.panels {
+                tile::<R, S, P>(a, b, row, p);
+                p += S;
+            }
+            while p < a.panels {
+                tile::<R, 1, P>(a, b, row, p);
+                p += 1;
+            }
+        }
+    }
+
+    /// One register tile: rows `row..row + R` against panels `p0..p0 + S`.
+    #[inline]
+    #[target_feature(enable = "avx2,fma,f16c")]
+    unsafe fn tile<const R: usize, const S: usize, P: Panel>(
+        a: &Args,
+        b: *const P::E,
+        row: usize,
+        p0: usize,
+    ) {
+        // SAFETY: the caller keeps rows and panels in bounds; bias and panels are padded to NR.
+        unsafe {
+            let mut acc = [[[_mm256_setzero_ps(); 2]; S]; R];
+            let mut bp = [std::ptr::null::<P::E>(); S];
+            for s in 0..S {
+                let bias = a.bias.add((p0 + s) * NR);
+                let bv = [_mm256_loadu_ps(bias), _mm256_loadu_ps(bias.add(8))];
+                for accr in acc.iter_mut() {
+                    accr[s] = bv;
+                }
+                bp[s] = b.add((p0 + s) * a.k * NR);
+            }
+            let x = a.x.add(row * a.ldx);
+            for kk in 0..a.k {
+                let mut w = [[_mm256_setzero_ps(); 2]; S];
+                for s in 0..S {
+                    w[s] = P::load(bp[s].add(kk * NR));
+                }
+                for (r, accr) in acc.iter_mut().enumerate() {
+                    let xv = _mm256_broadcast_ss(&*x.add(r * a.ldx + kk));
+                    for s in 0..S {
+                        for v in 0..2 {
+                            accr[s][v] = _mm256_fmadd_ps(xv, w[s][v], accr[s][v]);
+                        }
+                    }
+                }
+            }
+            let zero = _mm256_setzero_ps();
+            let lanes = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+            for (r, accr) in acc.iter().enumerate() {
+                for (s, accs) in accr.iter().enumerate() {
+                    let col = (p0 + s) * NR;
+                    let nvalid = (a.n - col).min(NR);
+                    let o = a.out.add((row + r) * a.ldo + col);
+                    for (v, &val) in accs.iter().enumerate() {
+                        let val = if a.relu {
+                            _mm256_max_ps(val, zero)
+                        } else {
+                            val
+                        };
+                        let c = v * 8;
+                        if c + 8 <= nvalid {
+                            _mm256_storeu_ps(o.add(c), val);
+                        } else if c < nvalid {
+                            let mask =
+                                _mm256_cmpgt_epi32(_mm256_set1_epi32((nvalid - c) as i32), lanes);
+                            _mm256_maskstore_ps(o.add(c), mask, val);
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The NEON kernel: 16-wide panels (four 4-lane vectors per packed row), 6 x 16 register tiles
+/// (24 accumulators of the 32 vector registers).
+#[cfg(target_arch = "aarch64")]
+mod neon {
+    use super::{Args, ROW_BLOCK_BYTES};
+    use std::arch::aarch64::*;
+
+    /// Outputs per packed panel (four 4-lane vectors).
+    const NR: usize = 16;
+    /// Rows per register tile.
+    const MR: usize = 6;
+    /// Bytes of `x` kept hot per row block.
+    const ROW_BLOCK: usize = ROW_BLOCK_BYTES / 4;
+
+    /// Loads one packed row of NR weights as four f32 vectors.
+    pub(super) trait Panel {
+        type E;
+        unsafe fn load(p: *const Self::E) -> [float32x4_t; 4];
+    }
+    pub(super) struct F32;
+    pub(super) struct Bf16;
+
+    impl Panel for F32 {
+        type E = f32;
+        #[inline(always)]
+        unsafe fn load(p: *const f32) -> [float32x4_t; 4] {
+            unsafe {
+                [
+                    vld1q_f32(p),
+                    vld1q_f32(p.add(4)),
+                    vld1q_f32(p.add(8)),
+                    vld1q_f32(p.add(12)),
+                ]
+            }
+        }
+    }
+    impl Panel for Bf16 {
+        type E = u16;
+        #[inline(always)]
+        unsafe fn load(p: *const u16) -> [float32x4_t; 4] {
+            unsafe {
+                let lo = vld1q_u16(p);
+                let hi = vld1q_u16(p.add(8));
+                [
+                    vreinterpretq_f32_u32(vshll_n_u16::<16>(vget_low_u16(lo))),
+                    vreinterpretq_f32_u32(vshll_high_n_u16::<16>(lo)),
+                    vreinterpretq_f32_u32(vshll_n_u16::<16>(vget_low_u16(hi))),
+                    vreinterpretq_f32_u32(vshll_high_n_u16::<16>(hi)),
+                ]
+            }
+        }
+    }
+
+    pub(super) unsafe fn drive<P: Panel>(a: &Args, b: *const P::E) {
+        let mc = a.row_block(ROW_BLOCK, MR);
+        let mut i0 = 0;
+        while i0 < a.m {
+            let end = (i0 + mc).min(a.m);
+            let full = i0 + (end - i0) / MR * MR;
+            // SAFETY: rows `i0..end` are in bounds; panels `0..panels` exist.
+            unsafe {
+                if full > i0 {
+                    for p in 0..a.panels {
+                        let mut i = i0;
+                        while i < full {
+                            tile::<MR, 1, P>(a, b, i, p);
+                            i += MR;
+                        }
+                    }
+                }
+                match end - full {
+                    1 => sweep::<1, 2, P>(a, b, full),
+                    2 => sweep::<2, 2, P>(a, b, full),
+                    3 => sweep::<3, 1, P>(a, b, full),
+                    4 => sweep::<4, 1, P>(a, b, full),
+                    5 => sweep::<5, 1, P>(a, b, full),
+                    _ => {}
+                }
+            }
+            i0 = end;
+        }
+    }
+
+    /// `R` rows from `row` against every panel, `S` panels per tile (then one at a time).
+    #[inline(always)]
+    unsafe fn sweep<const R: usize, const S: usize, P: Panel>(
+        a: &Args,
+        b: *const P::E,
+        row: usize,
+    ) {
+        let mut p = 0;
+        // SAFETY: as in `drive`; every tile's panels are below `panels`.
+        unsafe {
+            while p + S <= a.panels {
+                tile::<R, S, P>(a, b, row, p);
+                p += S;
+            }
+            while p < a.panels {
+                tile::<R, 1, P>(a, b, row, p);
+                p += 1;
+            }
+        }
+    }
+
+    /// One register tile: rows `row..row + R` against panels `p0..p0 + S`.
+    #[inline(always)]
+    unsafe fn tile<const R: usize, const S: usize, P: Panel>(
+        a: &Args,
+        b: *const P::E,
+        row: usize,
+        p0: usize,
+    ) {
+        // SAFETY: the caller keeps rows and panels in bounds; bias and panels are padded to NR.
+        unsafe {
+            let mut acc = [[[vdupq_n_f32(0.0); 4]; S]; R];
+            let mut bp = [std::ptr::null::<P::E>(); S];
+            for s in 0..S {
+                let bias = a.bias.add((p0 + s) * NR);
+                let bv = [
+                    vld1q_f32(bias),
+                    vld1q_f32(bias.add(4)),
+                    vld1q_f32(bias.add(8)),
+                    vld1q_f32(bias.add(12)),
+                ];
+                for accr in acc.iter_mut() {
+                    accr[s] = bv;
+                }
+                bp[s] = b.add((p0 + s) * a.k * NR);
+            }
+            let x = a.x.add(row * a.ldx);
+            for kk in 0..a.k {
+                let mut w = [[vdupq_n_f32(0.0); 4]; S];
+                for s in 0..S {
+                    w[s] = P::load(bp[s].add(kk * NR));
+                }
+                for (r, accr) in acc.iter_mut().enumerate() {
+                    let xv = vdupq_n_f32(*x.add(r * a.ldx + kk));
+                    for s in 0..S {
+                        for v in 0..4 {
+                            accr[s][v] = vfmaq_f32(accr[s][v], xv, w[s][v]);
+                        }
+                    }
+                }
+            }
+            let zero = vdupq_n_f32(0.0);
+            for (r, accr) in acc.iter().enumerate() {
+                for (s, accs) in accr.iter().enumerate() {
+                    let col = (p0 + s) * NR;
+                    let nvalid = (a.n - col).min(NR);
+                    let o = a.out.add((row + r) * a.ldo + col);
+                    for (v, &val) in accs.iter().enumerate() {
+                        let val = if a.relu { vmaxq_f32(val, zero) } else { val };
+                        let c = v * 4;
+                        if c + 4 <= nvalid {
+                            vst1q_f32(o.add(c), val);
+                        } else if c < nvalid {
+                            let mut lanes = [0f32; 4];
+                            vst1q_f32(lanes.as_mut_ptr(), val);
+                            std::ptr::copy_nonoverlapping(lanes.as_ptr(), o.add(c), nvalid - c);
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The portable kernel: 16-wide panels, 4 x 16 tiles, `f32::mul_add` (one rounding, as the
+/// hardware kernels' FMA instructions).
 mod portable {
-    use super::{Args, MR, NR};
+    use super::{Args, ROW_BLOCK_BYTES};
+
+    /// Outputs per packed panel.
+    const NR: usize = 16;
+    /// Rows per tile.
+    const MR: usize = 4;
 
     /// Converts one stored weight to f32.
     pub(super) trait Elem: Copy {
@@ -494,39 +911,23 @@ mod portable {
         }
     }
 
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    pub(super) unsafe fn drive_avx2<E: Elem>(a: &Args, b: *const E) {
-        unsafe { drive_inner(a, b) }
-    }
-
     pub(super) unsafe fn drive<E: Elem>(a: &Args, b: *const E) {
-        unsafe { drive_inner(a, b) }
-    }
-
-    #[inline(always)]
-    unsafe fn drive_inner<E: Elem>(a: &Args, b: *const E) {
-        let mc = a.row_block();
+        let mc = a.row_block(ROW_BLOCK_BYTES, MR);
         let mut i0 = 0;
         while i0 < a.m {
             let end = (i0 + mc).min(a.m);
             for p in 0..a.panels {
-                let nvalid = (a.n - p * NR).min(NR);
-                // SAFETY: as in the AVX-512 driver.
+                // SAFETY: rows `i0..end` are in bounds; panel `p` exists.
                 unsafe {
-                    let bp = b.add(p * a.k * NR);
-                    let bias = a.bias.add(p * NR);
                     let mut i = i0;
                     while i + MR <= end {
-                        tile::<MR, E>(a, i, bp, bias, p * NR, nvalid);
+                        tile::<MR, E>(a, b, i, p);
                         i += MR;
                     }
                     match end - i {
-                        1 => tile::<1, E>(a, i, bp, bias, p * NR, nvalid),
-                        2 => tile::<2, E>(a, i, bp, bias, p * NR, nvalid),
-                        3 => tile::<3, E>(a, i, bp, bias, p * NR, nvalid),
-                        4 => tile::<4, E>(a, i, bp, bias, p * NR, nvalid),
-                        5 => tile::<5, E>(a, i, bp, bias, p * NR, nvalid),
+                        1 => tile::<1, E>(a, b, i, p),
+                        2 => tile::<2, E>(a, b, i, p),
+                        3 => tile::<3, E>(a, b, i, p),
                         _ => {}
                     }
                 }
@@ -536,17 +937,12 @@ mod portable {
     }
 
     #[inline(always)]
-    unsafe fn tile<const R: usize, E: Elem>(
-        a: &Args,
-        row: usize,
-        bp: *const E,
-        bias: *const f32,
-        col: usize,
-        nvalid: usize,
-    ) {
+    unsafe fn tile<const R: usize, E: Elem>(a: &Args, b: *const E, row: usize, p: usize) {
+        // SAFETY: the caller keeps rows and the panel in bounds; bias and panels are padded.
         unsafe {
+            let bp = b.add(p * a.k * NR);
             let mut init = [0f32; NR];
-            init.copy_from_slice(std::slice::from_raw_parts(bias, NR));
+            init.copy_from_slice(std::slice::from_raw_parts(a.bias.add(p * NR), NR));
             let mut acc = [init; R];
             let x = a.x.add(row * a.ldx);
             for kk in 0..a.k {
@@ -562,18 +958,123 @@ mod portable {
                     }
                 }
             }
+            let col = p * NR;
+            let nvalid = (a.n - col).min(NR);
             for (r, accr) in acc.iter().enumerate() {
                 let o = std::slice::from_raw_parts_mut(a.out.add((row + r) * a.ldo + col), nvalid);
                 for (d, &v) in o.iter_mut().zip(accr.iter()) {
-                    *d = if a.relu {
-                        if v > 0.0 {
-                            v
-                        } else {
-                            0.0
-                        }
+                    // As the hardware kernels' max(v, 0): NaN and -0 become 0.
+                    *d = if a.relu && v.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
+                        0.0
                     } else {
                         v
                     };
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Deterministic values in about [-1, 1] with many mantissa bits set.
+    fn values(n: usize, seed: u64) -> Vec<f32> {
+        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        (0..n)
+            .map(|_| {
+                s ^= s << 13;
+                s ^= s >> 7;
+                s ^= s << 17;
+                (s >> 40) as f32 / (1u64 << 23) as f32 - 1.0
+            })
+            .collect()
+    }
+
+    /// The contract every kernel keeps: one FMA chain per output, from the bias, over k in order.
+    fn reference(
+        x: &[f32],
+        w: &[f32],
+        bias: &[f32],
+        m: usize,
+        n: usize,
+        k: usize,
+        relu: bool,
+    ) -> Vec<f32> {
+        let mut out = vec![0f32; m * n];
+        for i in 0..m {
+            for j in 0..n {
+                let mut acc = bias[j];
+                for kk in 0..k {
+                    acc = x[i * k + kk].mul_add(w[j * k + kk], acc);
+                }
+                let positive = acc.partial_cmp(&0.0) == Some(std::cmp::Ordering::Greater);
+                out[i * n + j] = if relu && !positive { 0.0 } else { acc };
+            }
+        }
+        out
+    }
+
+    fn stored(w: &[f32], storage: WeightStorage) -> Vec<f32> {
+        match storage {
+            WeightStorage::F32 => w.to_vec(),
+            WeightStorage::F16 => w.iter().map(|&v| half::f16::from_f32(v).to_f32()).collect(),
+            WeightStorage::BF16 => w
+                .iter()
+                .map(|&v| half::bf16::from_f32(v).to_f32())
+                .collect(),
+        }
+    }
+
+    /// Every tile shape, panel remainder and row block of every kernel this CPU has, bit for bit.
+    #[test]
+    fn every_supported_kernel_keeps_the_fma_chain_contract() {
+        let mut shapes = Vec::new();
+        for m in 1..=13 {
+            for (n, k) in [
+                (1, 3),
+                (7, 17),
+                (16, 1),
+                (17, 5),
+                (40, 9),
+                (69, 33),
+                (130, 4),
+            ] {
+                shapes.push((m, n, k));
+            }
+        }
+        // Large enough to cross every kernel's row block, with a partial last tile.
+        shapes.push((263, 21, 1024));
+        for kernel in Kernel::ALL.into_iter().filter(|k| k.supported()) {
+            for storage in [WeightStorage::F32, WeightStorage::F16, WeightStorage::BF16] {
+                for &(m, n, k) in &shapes {
+                    let w = values(n * k, (m * 1000 + n * 10 + k) as u64);
+                    let bias = values(n, 7 + n as u64);
+                    let x = values(m * k, 3 + m as u64);
+                    let packed = PackedLinear::pack(&w, &bias, n, k, storage, kernel);
+                    let ws = stored(&w, storage);
+                    for relu in [false, true] {
+                        // Outputs `ldo = n + 3` apart: the columns past `n` must stay untouched.
+                        let ldo = n + 3;
+                        let mut out = vec![f32::NAN; m * ldo];
+                        matmul(&x, k, m, &packed, relu, &mut out, ldo);
+                        let want = reference(&x, &ws, &bias, m, n, k, relu);
+                        for i in 0..m {
+                            for j in 0..ldo {
+                                let got = out[i * ldo + j];
+                                if j < n {
+                                    assert_eq!(
+                                        got.to_bits(),
+                                        want[i * n + j].to_bits(),
+                                        "{kernel} {storage:?} m {m} n {n} k {k} relu {relu}: [{i}, {j}]"
+                                    );
+                                } else {
+                                    assert!(got.is_nan(), "{kernel}: wrote past n at [{i}, {j}]");
+                                }
+                            }
+                        }
+                    }
                 }
             }
         }

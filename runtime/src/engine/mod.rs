@@ -21,8 +21,8 @@
 //! **Determinism.** Every output element of every matrix product is one fused multiply-add chain
 //! from the bias over the inputs in order, and every other reduction has a fixed order over the
 //! character's own data. A character's actions are therefore bitwise identical whatever the batch
-//! size, the other characters in the batch and its position in it (tested), on every instruction
-//! set this module uses (AVX-512, AVX2 + FMA, portable).
+//! size, the other characters in the batch and its position in it (tested), on every matrix
+//! kernel ([`Kernel`]: AVX-512, AVX2 + FMA, NEON, portable).
 //!
 //! Single-threaded: the caller's job system owns parallelism (one [`Session`] per worker, each
 //! stepping its own characters).
@@ -31,24 +31,25 @@ mod kernel;
 mod ops;
 pub mod random;
 
-pub use kernel::WeightStorage;
+pub use kernel::{Kernel, WeightStorage};
 
 use std::sync::Arc;
 
 use crate::config::{BfmConfig, OutputActivation, TokenKind};
 use crate::error::{Error, Result};
 use crate::format::{scoped, token_prefix, BfmFile, TaskEncoderFile, Weights};
-use kernel::{matmul, AlignedVec, Isa, PackedLinear};
-use ops::{add_layer_norm, attend, Norm};
+use kernel::{matmul, AlignedVec, PackedLinear};
+use ops::{add_layer_norm, attend_head, AttendScratch, Norm, Rows};
 
 /// How an [`Engine`] stores its weights and which kernel it runs.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct EngineOptions {
     /// Storage of the packed matrix weights (biases, LayerNorm and statistics stay f32).
     pub storage: WeightStorage,
-    /// Use the portable kernel even where AVX-512 or AVX2 is available (for testing; it gives the
-    /// same bits, more slowly).
-    pub portable: bool,
+    /// The matrix kernel to run; `None` (the default) picks the fastest this CPU supports
+    /// ([`Kernel::detect`]). Every kernel gives the same bits; forcing one is for tests and
+    /// benchmarks, and a kernel the CPU lacks is refused.
+    pub kernel: Option<Kernel>,
 }
 
 /// The input of one token group for a batch of `B` characters.
@@ -95,13 +96,14 @@ impl Mlp {
         input: usize,
         widths: &[usize],
         storage: WeightStorage,
+        kernel: Kernel,
     ) -> Result<Self> {
         let mut fan_in = input;
         let mut layers = Vec::with_capacity(widths.len());
         for (i, &n) in widths.iter().enumerate() {
             let weight = w.values(&scoped(prefix, &format!("mlp.{i}.weight")))?;
             let bias = w.values(&scoped(prefix, &format!("mlp.{i}.bias")))?;
-            layers.push(PackedLinear::pack(weight, bias, n, fan_in, storage));
+            layers.push(PackedLinear::pack(weight, bias, n, fan_in, storage, kernel));
             fan_in = n;
         }
         Ok(Mlp { layers })
@@ -131,7 +133,6 @@ impl Mlp {
     #[allow(clippy::too_many_arguments)]
     fn run(
         &self,
-        isa: Isa,
         x: &[f32],
         ldx: usize,
         m: usize,
@@ -143,19 +144,19 @@ impl Mlp {
         let nl = self.layers.len();
         let l = &self.layers;
         if nl == 1 {
-            matmul(isa, x, ldx, m, &l[0], false, out, ldo);
+            matmul(x, ldx, m, &l[0], false, out, ldo);
             return;
         }
-        matmul(isa, x, ldx, m, &l[0], true, a, l[0].n);
+        matmul(x, ldx, m, &l[0], true, a, l[0].n);
         for i in 1..nl - 1 {
             if !i.is_multiple_of(2) {
-                matmul(isa, a, l[i - 1].n, m, &l[i], true, b, l[i].n);
+                matmul(a, l[i - 1].n, m, &l[i], true, b, l[i].n);
             } else {
-                matmul(isa, b, l[i - 1].n, m, &l[i], true, a, l[i].n);
+                matmul(b, l[i - 1].n, m, &l[i], true, a, l[i].n);
             }
         }
         let src: &[f32] = if nl.is_multiple_of(2) { a } else { b };
-        matmul(isa, src, l[nl - 2].n, m, &l[nl - 1], false, out, ldo);
+        matmul(src, l[nl - 2].n, m, &l[nl - 1], false, out, ldo);
     }
 }
 
@@ -214,7 +215,7 @@ pub struct Engine {
     core: Arc<Core>,
     tasks: Vec<Arc<Task>>,
     options: EngineOptions,
-    isa: Isa,
+    kernel: Kernel,
 }
 
 impl std::fmt::Debug for Engine {
@@ -229,7 +230,7 @@ impl std::fmt::Debug for Engine {
                     .collect::<Vec<_>>(),
             )
             .field("options", &self.options)
-            .field("isa", &self.isa)
+            .field("kernel", &self.kernel)
             .finish()
     }
 }
@@ -249,6 +250,16 @@ impl Engine {
         let c = &bfm.config;
         let w = &bfm.weights;
         let st = options.storage;
+        let kernel = match options.kernel {
+            None => Kernel::detect(),
+            Some(k) if k.supported() => k,
+            Some(k) => {
+                return Err(Error::argument(
+                    "kernel",
+                    format!("this CPU cannot run the {k} kernel"),
+                ))
+            }
+        };
         let tr = &c.transformer;
         let d = tr.d_model;
         let load_group = |spec: &crate::config::TokenSpec| -> Result<Group> {
@@ -269,7 +280,7 @@ impl Engine {
                 input: spec.input_size,
                 maskable: spec.maskable,
                 norm,
-                mlp: Mlp::load(w, &pre, spec.input_size, &spec.widths, st)?,
+                mlp: Mlp::load(w, &pre, spec.input_size, &spec.widths, st, kernel)?,
             })
         };
         let state = load_group(&c.tokens[0])?;
@@ -294,6 +305,7 @@ impl Engine {
                         n,
                         k,
                         st,
+                        kernel,
                     ))
                 };
             let last = l + 1 == tr.layers;
@@ -328,13 +340,14 @@ impl Engine {
             groups,
             decoder_terrain,
             layers,
-            prior: Mlp::load(w, "prior", d, &c.prior_widths, st)?,
+            prior: Mlp::load(w, "prior", d, &c.prior_widths, st, kernel)?,
             latent_embed: Mlp::load(
                 w,
                 "latent_embed",
                 c.latent_size(),
                 &c.latent_embed_widths,
                 st,
+                kernel,
             )?,
             decoder_norm: Norm::new(
                 w.values("decoder.norm.mean")?,
@@ -342,7 +355,14 @@ impl Engine {
                 c.norm_eps,
                 c.obs_clamp,
             ),
-            decoder: Mlp::load(w, "decoder", c.decoder_input_size(), &dec_widths, st)?,
+            decoder: Mlp::load(
+                w,
+                "decoder",
+                c.decoder_input_size(),
+                &dec_widths,
+                st,
+                kernel,
+            )?,
             d,
             heads: tr.heads,
             ff: tr.feed_forward,
@@ -354,7 +374,7 @@ impl Engine {
             core: Arc::new(core),
             tasks: Vec::new(),
             options,
-            isa: Isa::detect(options.portable),
+            kernel,
         };
         for t in tasks {
             engine.add_task(bfm, t)?;
@@ -384,7 +404,14 @@ impl Engine {
                 c.norm_eps,
                 c.obs_clamp,
             ),
-            mlp: Mlp::load(w, "", c.input_size, &c.widths, self.options.storage)?,
+            mlp: Mlp::load(
+                w,
+                "",
+                c.input_size,
+                &c.widths,
+                self.options.storage,
+                self.kernel,
+            )?,
         }));
         Ok(self.tasks.len() - 1)
     }
@@ -397,6 +424,11 @@ impl Engine {
     /// The options the engine was built with.
     pub fn options(&self) -> EngineOptions {
         self.options
+    }
+
+    /// The matrix kernel this engine runs (chosen from the CPU's features when it was built).
+    pub fn kernel(&self) -> Kernel {
+        self.kernel
     }
 
     /// Number of action values per character.
@@ -480,7 +512,7 @@ pub struct Session {
     z: AlignedVec<f32>,
     e: AlignedVec<f32>,
     dec_in: AlignedVec<f32>,
-    scores: Vec<f32>,
+    attend: AttendScratch,
     last_batch: usize,
 }
 
@@ -564,7 +596,7 @@ impl Session {
             z: AlignedVec::zeroed(cmax * c.latent_size()),
             e: AlignedVec::zeroed(cmax * core.latent_embed.out()),
             dec_in: AlignedVec::zeroed(cmax * c.decoder_input_size()),
-            scores: vec![0.0; core.max_tokens],
+            attend: AttendScratch::new(core.max_tokens, d / core.heads),
             last_batch: 0,
         }
     }
@@ -734,7 +766,6 @@ impl Session {
         }
         let core = &*self.core;
         let c = &core.config;
-        let isa = engine.isa;
         let d = core.d;
         let task_of = |r: usize| input.tasks.get(r).copied().flatten();
 
@@ -843,7 +874,6 @@ impl Session {
             }
             let tok = self.tok.as_mut_slice();
             grp.mlp.run(
-                isa,
                 x,
                 k,
                 m,
@@ -876,7 +906,6 @@ impl Session {
             }
             let tok = self.tok.as_mut_slice();
             task.mlp.run(
-                isa,
                 x,
                 k,
                 m,
@@ -898,45 +927,38 @@ impl Session {
         let eps = core.eps;
         let ffw = core.ff;
         let offsets = &self.row_offset[..=b];
-        let scores = self.scores.as_mut_slice();
         let last = core.layers.len() - 1;
         for (li, layer) in core.layers.iter().enumerate() {
             if li < last {
                 let qkv = self.qkv.as_mut_slice();
-                matmul(
-                    isa,
-                    h,
-                    d,
-                    n,
-                    layer.qkv.as_ref().expect("qkv"),
-                    false,
-                    qkv,
-                    3 * d,
-                );
+                matmul(h, d, n, layer.qkv.as_ref().expect("qkv"), false, qkv, 3 * d);
                 let attn = self.attn.as_mut_slice();
                 for r in 0..b {
                     let (o, t) = (offsets[r] as usize, (offsets[r + 1] - offsets[r]) as usize);
-                    let kv = &qkv[o * 3 * d..(o + t) * 3 * d];
-                    for i in 0..t {
-                        for hh in 0..heads {
-                            let q = &kv[i * 3 * d + hh * hd..i * 3 * d + (hh + 1) * hd];
-                            let out = &mut attn[(o + i) * d + hh * hd..(o + i) * d + (hh + 1) * hd];
-                            attend(
-                                q,
-                                kv,
-                                3 * d,
-                                d + hh * hd,
-                                2 * d + hh * hd,
-                                t,
-                                scale,
-                                scores,
-                                out,
-                            );
-                        }
+                    let rows = &qkv[o * 3 * d..(o + t) * 3 * d];
+                    let at = |off| Rows {
+                        data: rows,
+                        ld: 3 * d,
+                        off,
+                    };
+                    for hh in 0..heads {
+                        attend_head(
+                            at(hh * hd),
+                            t,
+                            at(d + hh * hd),
+                            at(2 * d + hh * hd),
+                            t,
+                            hd,
+                            scale,
+                            &mut self.attend,
+                            &mut attn[o * d..(o + t) * d],
+                            d,
+                            hh * hd,
+                        );
                     }
                 }
                 let tmp = self.tmp.as_mut_slice();
-                matmul(isa, attn, d, n, &layer.out, false, tmp, d);
+                matmul(attn, d, n, &layer.out, false, tmp, d);
                 for i in 0..n {
                     add_layer_norm(
                         &mut h[i * d..(i + 1) * d],
@@ -947,8 +969,8 @@ impl Session {
                     );
                 }
                 let ff = self.ff.as_mut_slice();
-                matmul(isa, h, d, n, &layer.ff0, true, ff, ffw);
-                matmul(isa, ff, ffw, n, &layer.ff1, false, tmp, d);
+                matmul(h, d, n, &layer.ff0, true, ff, ffw);
+                matmul(ff, ffw, n, &layer.ff1, false, tmp, d);
                 for i in 0..n {
                     add_layer_norm(
                         &mut h[i * d..(i + 1) * d],
@@ -961,35 +983,46 @@ impl Session {
             } else {
                 // Last layer: keys and values of every token, everything else at the state token.
                 let kvb = self.qkv.as_mut_slice();
-                matmul(
-                    isa,
-                    h,
-                    d,
-                    n,
-                    layer.kv.as_ref().expect("kv"),
-                    false,
-                    kvb,
-                    2 * d,
-                );
+                matmul(h, d, n, layer.kv.as_ref().expect("kv"), false, kvb, 2 * d);
                 let h0 = self.h0.as_mut_slice();
                 for r in 0..b {
                     let o = offsets[r] as usize;
                     h0[r * d..(r + 1) * d].copy_from_slice(&h[o * d..(o + 1) * d]);
                 }
                 let q0 = self.q0.as_mut_slice();
-                matmul(isa, h0, d, b, layer.q.as_ref().expect("q"), false, q0, d);
+                matmul(h0, d, b, layer.q.as_ref().expect("q"), false, q0, d);
                 let attn = self.attn.as_mut_slice();
                 for r in 0..b {
                     let (o, t) = (offsets[r] as usize, (offsets[r + 1] - offsets[r]) as usize);
                     let kv = &kvb[o * 2 * d..(o + t) * 2 * d];
+                    let at = |off| Rows {
+                        data: kv,
+                        ld: 2 * d,
+                        off,
+                    };
                     for hh in 0..heads {
-                        let q = &q0[r * d + hh * hd..r * d + (hh + 1) * hd];
-                        let out = &mut attn[r * d + hh * hd..r * d + (hh + 1) * hd];
-                        attend(q, kv, 2 * d, hh * hd, d + hh * hd, t, scale, scores, out);
+                        let q = Rows {
+                            data: &q0[r * d..(r + 1) * d],
+                            ld: d,
+                            off: hh * hd,
+                        };
+                        attend_head(
+                            q,
+                            1,
+                            at(hh * hd),
+                            at(d + hh * hd),
+                            t,
+                            hd,
+                            scale,
+                            &mut self.attend,
+                            &mut attn[r * d..(r + 1) * d],
+                            d,
+                            hh * hd,
+                        );
                     }
                 }
                 let tmp = self.tmp.as_mut_slice();
-                matmul(isa, attn, d, b, &layer.out, false, tmp, d);
+                matmul(attn, d, b, &layer.out, false, tmp, d);
                 for r in 0..b {
                     add_layer_norm(
                         &mut h0[r * d..(r + 1) * d],
@@ -1000,8 +1033,8 @@ impl Session {
                     );
                 }
                 let ff = self.ff.as_mut_slice();
-                matmul(isa, h0, d, b, &layer.ff0, true, ff, ffw);
-                matmul(isa, ff, ffw, b, &layer.ff1, false, tmp, d);
+                matmul(h0, d, b, &layer.ff0, true, ff, ffw);
+                matmul(ff, ffw, b, &layer.ff1, false, tmp, d);
                 for r in 0..b {
                     add_layer_norm(
                         &mut h0[r * d..(r + 1) * d],
@@ -1018,10 +1051,10 @@ impl Session {
         let (a, bb) = (self.mlp_a.as_mut_slice(), self.mlp_b.as_mut_slice());
         let lat = c.latent_size();
         let z = self.z.as_mut_slice();
-        core.prior.run(isa, self.h0.as_slice(), d, b, a, bb, z, lat);
+        core.prior.run(self.h0.as_slice(), d, b, a, bb, z, lat);
         let le = core.latent_embed.out();
         let e = self.e.as_mut_slice();
-        core.latent_embed.run(isa, z, lat, b, a, bb, e, le);
+        core.latent_embed.run(z, lat, b, a, bb, e, le);
         let s = c.self_obs_size();
         let din = c.decoder_input_size();
         let dec_in = self.dec_in.as_mut_slice();
@@ -1045,7 +1078,7 @@ impl Session {
             row[at..at + le].copy_from_slice(&e[r * le..(r + 1) * le]);
         }
         let act = c.action_size;
-        core.decoder.run(isa, dec_in, din, b, a, bb, actions, act);
+        core.decoder.run(dec_in, din, b, a, bb, actions, act);
         if c.output_activation == OutputActivation::Tanh {
             for v in actions.iter_mut() {
                 *v = v.tanh();
@@ -1058,13 +1091,12 @@ impl Session {
 /// The engine's matrix-multiply kernel on its own, for benchmarks against other libraries.
 #[doc(hidden)]
 pub mod kernel_bench {
-    use super::kernel::{matmul, Isa, PackedLinear};
-    use super::WeightStorage;
+    use super::kernel::{matmul, PackedLinear};
+    use super::{Kernel, WeightStorage};
 
     /// One packed Linear layer.
     pub struct Linear {
         inner: PackedLinear,
-        isa: Isa,
     }
 
     impl Linear {
@@ -1077,23 +1109,13 @@ pub mod kernel_bench {
             storage: WeightStorage,
         ) -> Self {
             Linear {
-                inner: PackedLinear::pack(weight, bias, n, k, storage),
-                isa: Isa::detect(false),
+                inner: PackedLinear::pack(weight, bias, n, k, storage, Kernel::detect()),
             }
         }
 
         /// `out[m, n] = x[m, k] W^T + b`, optionally followed by ReLU.
         pub fn forward(&self, x: &[f32], m: usize, relu: bool, out: &mut [f32]) {
-            matmul(
-                self.isa,
-                x,
-                self.inner.k,
-                m,
-                &self.inner,
-                relu,
-                out,
-                self.inner.n,
-            );
+            matmul(x, self.inner.k, m, &self.inner, relu, out, self.inner.n);
         }
     }
 }

@@ -1,6 +1,7 @@
 //! Row operations of the engine: running-statistics normalisation, fused residual + LayerNorm,
-//! and masked-free attention over one character's visible tokens. Every reduction uses a fixed
-//! order (16 lane accumulators, then a fixed tree), so results depend only on the row's own data.
+//! and attention over one character's visible tokens (masked tokens are never in the sequence).
+//! Every reduction has a fixed order over the row's own data (16 lane accumulators then a fixed
+//! tree for LayerNorm; in order for attention), so results depend only on that data.
 
 /// Frozen running-statistics normalisation `clamp((x - mean) / sqrt(var + eps), ±clamp)`.
 pub(crate) struct Norm {
@@ -72,7 +73,7 @@ fn sum(x: &[f32]) -> f32 {
 
 /// Dot product in a fixed order.
 #[inline]
-pub(crate) fn dot(a: &[f32], b: &[f32]) -> f32 {
+fn dot(a: &[f32], b: &[f32]) -> f32 {
     let mut acc = [0f32; LANES];
     let ca = a.chunks_exact(LANES);
     let cb = b.chunks_exact(LANES);
@@ -108,40 +109,175 @@ pub(crate) fn add_layer_norm(h: &mut [f32], add: &[f32], weight: &[f32], bias: &
     }
 }
 
-/// One attention head for one query: `out = softmax(q . k_j * scale) v_j` over `t` keys, where key
-/// `j` is `kv[j * ld + k_off ..]` and its value `kv[j * ld + v_off ..]`. `scores` holds `t` values.
+/// Lanes of a score row: the key count is rounded up to this for the transposed keys.
+pub(crate) const KEY_LANES: usize = 8;
+
+/// Rows of one attention operand: row `i`'s `hd` values are `data[i * ld + off..][..hd]`.
+#[derive(Clone, Copy)]
+pub(crate) struct Rows<'a> {
+    pub data: &'a [f32],
+    pub ld: usize,
+    pub off: usize,
+}
+
+impl Rows<'_> {
+    #[inline]
+    fn row(&self, i: usize, hd: usize) -> &[f32] {
+        let s = i * self.ld + self.off;
+        &self.data[s..s + hd]
+    }
+}
+
+/// Scratch of [`attend_head`] for up to `max_keys` keys of `hd` values.
+pub(crate) struct AttendScratch {
+    /// Keys transposed: `[hd][padded keys]`.
+    keys_t: Vec<f32>,
+    scores: Vec<f32>,
+}
+
+impl AttendScratch {
+    pub(crate) fn new(max_keys: usize, hd: usize) -> Self {
+        let padded = max_keys.div_ceil(KEY_LANES) * KEY_LANES;
+        AttendScratch {
+            keys_t: vec![0.0; hd * padded],
+            scores: vec![0.0; padded],
+        }
+    }
+}
+
+/// One attention head of one character: for each of the `nq` queries, `out_i =
+/// softmax(q_i . k_j * scale) v_j` over the `t` keys, written at `out[i * ldo + o_off..][..hd]`.
+///
+/// Fixed order, whatever the CPU: each score is a sum over the head's dimensions in order (the
+/// keys are transposed once per head so that scores are computed `KEY_LANES` keys at a time), the
+/// softmax total and the weighted sum of values run over the keys in order. Compiled for AVX2
+/// where the CPU has it: the same operations in the same order, so the same bits.
 #[allow(clippy::too_many_arguments)]
-#[inline]
-pub(crate) fn attend(
-    q: &[f32],
-    kv: &[f32],
-    ld: usize,
-    k_off: usize,
-    v_off: usize,
+pub(crate) fn attend_head(
+    queries: Rows<'_>,
+    nq: usize,
+    keys: Rows<'_>,
+    values: Rows<'_>,
     t: usize,
+    hd: usize,
     scale: f32,
-    scores: &mut [f32],
+    scratch: &mut AttendScratch,
     out: &mut [f32],
+    ldo: usize,
+    o_off: usize,
 ) {
-    let hd = q.len();
-    let scores = &mut scores[..t];
-    let mut max = f32::NEG_INFINITY;
-    for (j, s) in scores.iter_mut().enumerate() {
-        let k = &kv[j * ld + k_off..j * ld + k_off + hd];
-        *s = dot(q, k) * scale;
-        max = max.max(*s);
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2.
+        unsafe {
+            return attend_head_avx2(
+                queries, nq, keys, values, t, hd, scale, scratch, out, ldo, o_off,
+            );
+        }
     }
-    let mut total = 0.0;
-    for s in scores.iter_mut() {
-        *s = (*s - max).exp();
-        total += *s;
+    attend_head_impl(
+        queries, nq, keys, values, t, hd, scale, scratch, out, ldo, o_off,
+    )
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn attend_head_avx2(
+    queries: Rows<'_>,
+    nq: usize,
+    keys: Rows<'_>,
+    values: Rows<'_>,
+    t: usize,
+    hd: usize,
+    scale: f32,
+    scratch: &mut AttendScratch,
+    out: &mut [f32],
+    ldo: usize,
+    o_off: usize,
+) {
+    attend_head_impl(
+        queries, nq, keys, values, t, hd, scale, scratch, out, ldo, o_off,
+    )
+}
+
+/// Value dimensions accumulated at once (kept in registers over all keys).
+const VALUE_LANES: usize = 16;
+
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn attend_head_impl(
+    queries: Rows<'_>,
+    nq: usize,
+    keys: Rows<'_>,
+    values: Rows<'_>,
+    t: usize,
+    hd: usize,
+    scale: f32,
+    scratch: &mut AttendScratch,
+    out: &mut [f32],
+    ldo: usize,
+    o_off: usize,
+) {
+    let tp = t.div_ceil(KEY_LANES) * KEY_LANES;
+    let kt = &mut scratch.keys_t[..hd * tp];
+    for j in 0..t {
+        for (c, &v) in keys.row(j, hd).iter().enumerate() {
+            kt[c * tp + j] = v;
+        }
     }
-    out.fill(0.0);
-    for (j, s) in scores.iter().enumerate() {
-        let p = s / total;
-        let v = &kv[j * ld + v_off..j * ld + v_off + hd];
-        for (o, x) in out.iter_mut().zip(v) {
-            *o += p * x;
+    for c in 0..hd {
+        kt[c * tp + t..(c + 1) * tp].fill(0.0);
+    }
+    let scores = &mut scratch.scores[..tp];
+    for i in 0..nq {
+        let q = queries.row(i, hd);
+        for (jb, block) in scores.chunks_exact_mut(KEY_LANES).enumerate() {
+            let mut acc = [0f32; KEY_LANES];
+            for (c, &qc) in q.iter().enumerate() {
+                let k = &kt[c * tp + jb * KEY_LANES..c * tp + (jb + 1) * KEY_LANES];
+                for (a, &kv) in acc.iter_mut().zip(k) {
+                    *a += qc * kv;
+                }
+            }
+            block.copy_from_slice(&acc);
+        }
+        let scores = &mut scores[..t];
+        let mut max = f32::NEG_INFINITY;
+        for s in scores.iter_mut() {
+            *s *= scale;
+            max = max.max(*s);
+        }
+        let mut total = 0.0;
+        for s in scores.iter_mut() {
+            *s = (*s - max).exp();
+            total += *s;
+        }
+        for s in scores.iter_mut() {
+            *s /= total;
+        }
+        let o = &mut out[i * ldo + o_off..i * ldo + o_off + hd];
+        let full = hd / VALUE_LANES * VALUE_LANES;
+        for c0 in (0..full).step_by(VALUE_LANES) {
+            let mut acc = [0f32; VALUE_LANES];
+            for (j, &p) in scores.iter().enumerate() {
+                let v: &[f32; VALUE_LANES] = values.row(j, hd)[c0..c0 + VALUE_LANES]
+                    .try_into()
+                    .expect("full chunk");
+                for (a, &x) in acc.iter_mut().zip(v) {
+                    *a += p * x;
+                }
+            }
+            o[c0..c0 + VALUE_LANES].copy_from_slice(&acc);
+        }
+        if full < hd {
+            let o = &mut o[full..];
+            o.fill(0.0);
+            for (j, &p) in scores.iter().enumerate() {
+                for (a, &x) in o.iter_mut().zip(&values.row(j, hd)[full..]) {
+                    *a += p * x;
+                }
+            }
         }
     }
 }

@@ -218,25 +218,24 @@ impl History {
         let root_pos = vec3(root.position);
         let h_inv: Quat = inverse_heading_quat(body_rotation(root));
 
-        // Flat index `f` of the concatenated [positions; rotations] block -> its place in `out`.
-        let place = |f: usize| (f / row) * row_out + f % row;
-        let rot_base = self.tokens * 3 * n;
+        // The concatenated [positions; rotations] block is written in its own order (positions
+        // frame by frame and body by body, likewise rotations), so two cursors walk it.
+        let mut pos = BlockCursor::at(0, row, row_out);
+        let mut rot = BlockCursor::at(self.tokens * 3 * n, row, row_out);
         let mut buf = [0.0f32; 6];
         for i in 0..self.tokens {
             let slot = (self.cursor + self.frames - self.frame_age(i)) % self.frames;
             let frame = &self.data[slot * self.frame_size()..(slot + 1) * self.frame_size()];
-            for (b, v) in frame.chunks_exact(HISTORY_VALUES_PER_BODY).enumerate() {
+            for v in frame.chunks_exact(HISTORY_VALUES_PER_BODY) {
                 let p = h_inv.mul_vec3(vec3([v[0], v[1], v[2]]) - root_pos);
                 write_vec3(p, &mut buf);
-                let f0 = i * 3 * n + 3 * b;
-                for (k, value) in buf[..3].iter().enumerate() {
-                    out[place(f0 + k)] = *value;
+                for value in &buf[..3] {
+                    out[pos.next()] = *value;
                 }
                 let q = try_normalize_xyzw([v[3], v[4], v[5], v[6]]).unwrap_or(Quat::IDENTITY);
                 write_tan_norm(h_inv * q, &mut buf);
-                let f0 = rot_base + i * 6 * n + 6 * b;
-                for (k, value) in buf.iter().enumerate() {
-                    out[place(f0 + k)] = *value;
+                for value in &buf {
+                    out[rot.next()] = *value;
                 }
             }
             out[i * row_out + row] = self.frame_age(i) as f32 * self.control_dt;
@@ -291,5 +290,38 @@ impl History {
         self.data.copy_from_slice(frames);
         self.cursor = cursor;
         Ok(())
+    }
+}
+
+/// Walks a flat block of `row` values per row, in order, through an output whose rows are
+/// `row_out` apart: the place in the output of each next value.
+struct BlockCursor {
+    row: usize,
+    col: usize,
+    row_len: usize,
+    row_out: usize,
+}
+
+impl BlockCursor {
+    /// A cursor at flat index `f`.
+    fn at(f: usize, row_len: usize, row_out: usize) -> Self {
+        BlockCursor {
+            row: f / row_len,
+            col: f % row_len,
+            row_len,
+            row_out,
+        }
+    }
+
+    /// The place of the current value; moves to the next.
+    #[inline]
+    fn next(&mut self) -> usize {
+        let place = self.row * self.row_out + self.col;
+        self.col += 1;
+        if self.col == self.row_len {
+            self.col = 0;
+            self.row += 1;
+        }
+        place
     }
 }
