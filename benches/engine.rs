@@ -1,7 +1,10 @@
 //! Criterion benchmarks of the lean engine on a randomly initialised MaskedMimic v1 model (one
 //! thread): per-step latency at 1, 8, 64 and 256 characters for (a) Task Tokens only and (b) with
-//! 2 target-pose tokens, f16 weights, the candle model as a baseline, task-switch cost, load time,
-//! and the matrix kernel against the `gemm` crate (x86-v4).
+//! 2 target-pose tokens, f16 weights, the candle model as a baseline, the bundled (game-size) BFM
+//! at 1, 8 and 64 characters, task-switch cost, load time, and the matrix kernel against the
+//! `gemm` crate (x86-v4). Every benchmark of our engine carries the name of the kernel it ran
+//! (`avx512`, `avx2`, `neon`, `portable`) in its id, so that results from different CPUs are never
+//! read as one series.
 //!
 //! `cargo bench --bench engine` (add `-- step/` etc. to filter).
 
@@ -16,7 +19,7 @@ use tasktokens_runtime::engine::kernel_bench::Linear;
 use tasktokens_runtime::engine::random::{
     random_bfm, random_task_encoder, random_values, RandomBatch,
 };
-use tasktokens_runtime::engine::{Engine, EngineOptions, Session, WeightStorage};
+use tasktokens_runtime::engine::{Engine, EngineOptions, Kernel, Session, WeightStorage};
 use tasktokens_runtime::model::{Bfm, BfmInputs, TaskEncoder};
 use tasktokens_runtime::{BfmFile, TaskEncoderFile};
 
@@ -76,6 +79,7 @@ fn steps(c: &mut Criterion) {
         )
         .unwrap();
         let mut session = Session::new(&engine, 256);
+        let kernel = engine.kernel();
         let mut g = c.benchmark_group("step");
         configure(&mut g);
         for (case, targets) in [("a", 0), ("b", 2)] {
@@ -89,9 +93,9 @@ fn steps(c: &mut Criterion) {
                 let input = batch.input(&groups);
                 let mut out = vec![0f32; b * config.action_size];
                 let allocs = allocations_of(|| session.step(&engine, &input, &mut out).unwrap());
-                eprintln!("{label} case {case} B={b}: {allocs} allocations per step");
+                eprintln!("{label} ({kernel}) case {case} B={b}: {allocs} allocations per step");
                 g.bench_with_input(
-                    BenchmarkId::new(format!("{label}/{case}"), b),
+                    BenchmarkId::new(format!("{label}_{kernel}/{case}"), b),
                     &b,
                     |bench, _| bench.iter(|| session.step(&engine, &input, &mut out).unwrap()),
                 );
@@ -162,6 +166,32 @@ fn candle_baseline(c: &mut Criterion) {
                 |bench, _| bench.iter(|| run(&inputs)),
             );
         }
+    }
+    g.finish();
+}
+
+/// The bundled BFM and Direction encoder (case a: Task Tokens only), the size a game runs.
+fn bundled(c: &mut Criterion) {
+    let root = env!("CARGO_MANIFEST_DIR");
+    let bfm = BfmFile::load(format!("{root}/models/bfm.safetensors")).unwrap();
+    let task = TaskEncoderFile::load(format!("{root}/models/direction.safetensors")).unwrap();
+    let config = bfm.config.clone();
+    let engine = Engine::new(&bfm, &[&task]).unwrap();
+    let kernel = engine.kernel();
+    let mut session = Session::new(&engine, 64);
+    let mut g = c.benchmark_group("step_bundled");
+    configure(&mut g);
+    let full = RandomBatch::new(&config, 64, 0, Some((0, task.config.input_size)), 2);
+    for b in [1, 8, 64] {
+        let batch = full.first_rows(&config, b);
+        let groups = batch.groups();
+        let input = batch.input(&groups);
+        let mut out = vec![0f32; b * config.action_size];
+        g.bench_with_input(
+            BenchmarkId::new(format!("ours_f32_{kernel}/a"), b),
+            &b,
+            |bench, _| bench.iter(|| session.step(&engine, &input, &mut out).unwrap()),
+        );
     }
     g.finish();
 }
@@ -246,6 +276,7 @@ fn kernel(c: &mut Criterion) {
     let w = random_values(n * k, 5);
     let bias = random_values(n, 6);
     let ours = Linear::new(&w, &bias, n, k, WeightStorage::F32);
+    let ours_id = format!("ours_{}", Kernel::detect());
     // gemm wants W^T [k, n] (row-major) for x W^T.
     let mut wt = vec![0f32; k * n];
     for o in 0..n {
@@ -287,7 +318,7 @@ fn kernel(c: &mut Criterion) {
         let a_ours = allocations_of(|| ours.forward(&x, m, false, &mut out));
         let a_gemm = allocations_of(|| gemm_call(&mut out));
         eprintln!("linear 512x1536 M={m}: ours {a_ours} allocations per call, gemm {a_gemm}");
-        g.bench_with_input(BenchmarkId::new("ours", m), &m, |b, _| {
+        g.bench_with_input(BenchmarkId::new(&ours_id, m), &m, |b, _| {
             b.iter(|| ours.forward(&x, m, false, &mut out))
         });
         g.bench_with_input(BenchmarkId::new("gemm_x86v4", m), &m, |b, _| {
@@ -297,5 +328,13 @@ fn kernel(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, steps, candle_baseline, task_switch, load, kernel);
+criterion_group!(
+    benches,
+    steps,
+    candle_baseline,
+    bundled,
+    task_switch,
+    load,
+    kernel
+);
 criterion_main!(benches);

@@ -1,5 +1,5 @@
-//! C programs built against the static and the shared library: the game-loop example, the misuse
-//! test and the threads test, also under AddressSanitizer + UndefinedBehaviorSanitizer (and
+//! C programs built against the static and the shared library: the game-loop and frame-threads
+//! examples, the misuse test and the threads test, also under AddressSanitizer + UndefinedBehaviorSanitizer (and
 //! valgrind, when `TT_VALGRIND=1`, as `.ci/run` sets).
 
 mod common;
@@ -91,6 +91,29 @@ fn game_loop_example_static() {
     let exe = build("game_loop", example_source(), Link::Static);
     let o = run_ok(game_loop_args(&mut Command::new(exe)));
     check_game_loop_output(&o.stdout, 90);
+}
+
+#[test]
+fn frame_threads_example_steps_on_several_workers() {
+    let src = common::repo_root().join("examples/c/frame_threads.c");
+    let exe = build("frame_threads", src, Link::Shared);
+    let m = models();
+    let o = run_ok(
+        Command::new(exe)
+            .arg(&m.bfm)
+            .arg(&m.direction)
+            .args(["6", "4", "1", "2", "4"]),
+    );
+    let out = String::from_utf8_lossy(&o.stdout);
+    for needle in [
+        "6 characters, kernel ",
+        "| 6 | 1 |",
+        "| 6 | 2 |",
+        "| 6 | 4 |",
+        "done",
+    ] {
+        assert!(out.contains(needle), "missing {needle:?} in:\n{out}");
+    }
 }
 
 #[test]
