@@ -931,30 +931,44 @@ impl Session {
         for (li, layer) in core.layers.iter().enumerate() {
             if li < last {
                 let qkv = self.qkv.as_mut_slice();
-                matmul(h, d, n, layer.qkv.as_ref().expect("qkv"), false, qkv, 3 * d);
                 let attn = self.attn.as_mut_slice();
-                for r in 0..b {
-                    let (o, t) = (offsets[r] as usize, (offsets[r + 1] - offsets[r]) as usize);
-                    let rows = &qkv[o * 3 * d..(o + t) * 3 * d];
-                    let at = |off| Rows {
-                        data: rows,
-                        ld: 3 * d,
-                        off,
-                    };
-                    for hh in 0..heads {
-                        attend_head(
-                            at(hh * hd),
-                            t,
-                            at(d + hh * hd),
-                            at(2 * d + hh * hd),
-                            t,
-                            hd,
-                            scale,
-                            &mut self.attend,
-                            &mut attn[o * d..(o + t) * d],
-                            d,
-                            hh * hd,
-                        );
+                let wqkv = layer.qkv.as_ref().expect("qkv");
+                // Projections and attention a chunk of characters at a time, so that the keys
+                // and values are still in cache when attention reads them.
+                for (r0, r1) in CharacterChunks::new(offsets, attention_chunk_rows(3 * d)) {
+                    let (o0, o1) = (offsets[r0] as usize, offsets[r1] as usize);
+                    matmul(
+                        &h[o0 * d..o1 * d],
+                        d,
+                        o1 - o0,
+                        wqkv,
+                        false,
+                        &mut qkv[o0 * 3 * d..o1 * 3 * d],
+                        3 * d,
+                    );
+                    for r in r0..r1 {
+                        let (o, t) = (offsets[r] as usize, (offsets[r + 1] - offsets[r]) as usize);
+                        let rows = &qkv[o * 3 * d..(o + t) * 3 * d];
+                        let at = |off| Rows {
+                            data: rows,
+                            ld: 3 * d,
+                            off,
+                        };
+                        for hh in 0..heads {
+                            attend_head(
+                                at(hh * hd),
+                                t,
+                                at(d + hh * hd),
+                                at(2 * d + hh * hd),
+                                t,
+                                hd,
+                                scale,
+                                &mut self.attend,
+                                &mut attn[o * d..(o + t) * d],
+                                d,
+                                hh * hd,
+                            );
+                        }
                     }
                 }
                 let tmp = self.tmp.as_mut_slice();
@@ -983,7 +997,6 @@ impl Session {
             } else {
                 // Last layer: keys and values of every token, everything else at the state token.
                 let kvb = self.qkv.as_mut_slice();
-                matmul(h, d, n, layer.kv.as_ref().expect("kv"), false, kvb, 2 * d);
                 let h0 = self.h0.as_mut_slice();
                 for r in 0..b {
                     let o = offsets[r] as usize;
@@ -992,33 +1005,46 @@ impl Session {
                 let q0 = self.q0.as_mut_slice();
                 matmul(h0, d, b, layer.q.as_ref().expect("q"), false, q0, d);
                 let attn = self.attn.as_mut_slice();
-                for r in 0..b {
-                    let (o, t) = (offsets[r] as usize, (offsets[r + 1] - offsets[r]) as usize);
-                    let kv = &kvb[o * 2 * d..(o + t) * 2 * d];
-                    let at = |off| Rows {
-                        data: kv,
-                        ld: 2 * d,
-                        off,
-                    };
-                    for hh in 0..heads {
-                        let q = Rows {
-                            data: &q0[r * d..(r + 1) * d],
-                            ld: d,
-                            off: hh * hd,
+                let wkv = layer.kv.as_ref().expect("kv");
+                for (r0, r1) in CharacterChunks::new(offsets, attention_chunk_rows(2 * d)) {
+                    let (o0, o1) = (offsets[r0] as usize, offsets[r1] as usize);
+                    matmul(
+                        &h[o0 * d..o1 * d],
+                        d,
+                        o1 - o0,
+                        wkv,
+                        false,
+                        &mut kvb[o0 * 2 * d..o1 * 2 * d],
+                        2 * d,
+                    );
+                    for r in r0..r1 {
+                        let (o, t) = (offsets[r] as usize, (offsets[r + 1] - offsets[r]) as usize);
+                        let kv = &kvb[o * 2 * d..(o + t) * 2 * d];
+                        let at = |off| Rows {
+                            data: kv,
+                            ld: 2 * d,
+                            off,
                         };
-                        attend_head(
-                            q,
-                            1,
-                            at(hh * hd),
-                            at(d + hh * hd),
-                            t,
-                            hd,
-                            scale,
-                            &mut self.attend,
-                            &mut attn[r * d..(r + 1) * d],
-                            d,
-                            hh * hd,
-                        );
+                        for hh in 0..heads {
+                            let q = Rows {
+                                data: &q0[r * d..(r + 1) * d],
+                                ld: d,
+                                off: hh * hd,
+                            };
+                            attend_head(
+                                q,
+                                1,
+                                at(hh * hd),
+                                at(d + hh * hd),
+                                t,
+                                hd,
+                                scale,
+                                &mut self.attend,
+                                &mut attn[r * d..(r + 1) * d],
+                                d,
+                                hh * hd,
+                            );
+                        }
                     }
                 }
                 let tmp = self.tmp.as_mut_slice();
@@ -1085,6 +1111,54 @@ impl Session {
             }
         }
         Ok(())
+    }
+}
+
+/// Bytes of projected keys and values (and queries) per chunk of characters: what stays in a
+/// core's L2 cache between the projection that writes them and the attention that reads them.
+/// (Measured on the bundled BFM at 64 characters: 512 KiB chunks 5-9% faster than none; no
+/// change at v1 size.)
+const ATTENTION_CHUNK_BYTES: usize = 512 << 10;
+
+/// Rows per chunk for projections `width` floats wide (never below one register tile of rows).
+fn attention_chunk_rows(width: usize) -> usize {
+    (ATTENTION_CHUNK_BYTES / (4 * width)).max(6)
+}
+
+/// Consecutive characters `(first, end)` whose visible tokens add up to at most `rows`, one
+/// character at least per chunk (`offsets[r]` is character `r`'s first row, `offsets[b]` the
+/// total).
+struct CharacterChunks<'a> {
+    offsets: &'a [u32],
+    rows: usize,
+    next: usize,
+}
+
+impl<'a> CharacterChunks<'a> {
+    fn new(offsets: &'a [u32], rows: usize) -> Self {
+        CharacterChunks {
+            offsets,
+            rows,
+            next: 0,
+        }
+    }
+}
+
+impl Iterator for CharacterChunks<'_> {
+    type Item = (usize, usize);
+
+    fn next(&mut self) -> Option<(usize, usize)> {
+        let b = self.offsets.len() - 1;
+        let r0 = self.next;
+        if r0 >= b {
+            return None;
+        }
+        let mut r1 = r0 + 1;
+        while r1 < b && (self.offsets[r1 + 1] - self.offsets[r0]) as usize <= self.rows {
+            r1 += 1;
+        }
+        self.next = r1;
+        Some((r0, r1))
     }
 }
 

@@ -201,6 +201,32 @@ unsafe fn attend_head_avx2(
     )
 }
 
+/// `e^x` from IEEE additions and multiplications only (Cephes' single-precision polynomial, about
+/// 1 ulp from the correctly rounded value), so that it vectorises and gives the same bits on every
+/// CPU, unlike the platform's `expf`. Arguments below -87.3 (results below the smallest normal
+/// float) give `e^-87.3`; NaN stays NaN. Used for the softmax, whose arguments are at most 0.
+#[inline(always)]
+pub(crate) fn exp_fixed(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    // 1.5 * 2^23: adding and subtracting it rounds to the nearest integer.
+    const ROUND: f32 = 12_582_912.0;
+    let x = if x < -87.3 { -87.3 } else { x };
+    let x = if x > 88.0 { 88.0 } else { x };
+    let n = (x * LOG2E + ROUND) - ROUND;
+    let r = (x - n * LN2_HI) - n * LN2_LO;
+    let p = 1.987_569_1e-4;
+    let p = p * r + 1.398_199_9e-3;
+    let p = p * r + 8.333_452e-3;
+    let p = p * r + 4.166_579_6e-2;
+    let p = p * r + 0.166_666_65;
+    let p = p * r + 0.5;
+    let y = p * (r * r) + r + 1.0;
+    // 2^n through the exponent field (n is within [-126, 127] here; NaN gives 0, y stays NaN).
+    y * f32::from_bits(((n as i32 + 127) as u32) << 23)
+}
+
 /// Value dimensions accumulated at once (kept in registers over all keys).
 const VALUE_LANES: usize = 16;
 
@@ -242,15 +268,20 @@ fn attend_head_impl(
             }
             block.copy_from_slice(&acc);
         }
-        let scores = &mut scores[..t];
         let mut max = f32::NEG_INFINITY;
-        for s in scores.iter_mut() {
+        for s in scores[..t].iter_mut() {
             *s *= scale;
             max = max.max(*s);
         }
+        // Every lane, padding included (its value is never used): whole blocks vectorise.
+        for block in scores.chunks_exact_mut(KEY_LANES) {
+            for s in block.iter_mut() {
+                *s = exp_fixed(*s - max);
+            }
+        }
+        let scores = &mut scores[..t];
         let mut total = 0.0;
-        for s in scores.iter_mut() {
-            *s = (*s - max).exp();
+        for s in scores.iter() {
             total += *s;
         }
         for s in scores.iter_mut() {
@@ -279,5 +310,27 @@ fn attend_head_impl(
                 }
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::exp_fixed;
+
+    #[test]
+    fn exp_fixed_is_within_two_ulp_of_expf_where_softmax_uses_it() {
+        let mut worst = 0u32;
+        let mut x = -87.0f32;
+        while x <= 0.0 {
+            let (got, want) = (exp_fixed(x), x.exp());
+            let ulp = got.to_bits().abs_diff(want.to_bits());
+            assert!(ulp <= 2, "exp({x}) = {got}, expf {want}: {ulp} ulp");
+            worst = worst.max(ulp);
+            x += 0.001_37;
+        }
+        assert_eq!(exp_fixed(0.0), 1.0);
+        assert!(exp_fixed(-1000.0) > 0.0 && exp_fixed(-1000.0) < 1e-37);
+        assert!(exp_fixed(f32::NAN).is_nan());
+        eprintln!("worst {worst} ulp");
     }
 }
