@@ -148,10 +148,11 @@ impl AttendScratch {
 /// One attention head of one character: for each of the `nq` queries, `out_i =
 /// softmax(q_i . k_j * scale) v_j` over the `t` keys, written at `out[i * ldo + o_off..][..hd]`.
 ///
-/// Fixed order, whatever the CPU: each score is a sum over the head's dimensions in order (the
-/// keys are transposed once per head so that scores are computed `KEY_LANES` keys at a time), the
-/// softmax total and the weighted sum of values run over the keys in order. Compiled for AVX2
-/// where the CPU has it: the same operations in the same order, so the same bits.
+/// Fixed order, whatever the CPU: each score is four partial sums over the head's dimensions
+/// (`c mod 4`) added pairwise (the keys are transposed once per head so that scores are computed
+/// `KEY_LANES` keys at a time); the softmax total runs over the keys in order; each output is the
+/// sum of two partial sums over even and odd keys. Compiled for AVX2 where the CPU has it: the
+/// same operations in the same order, so the same bits.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn attend_head(
     queries: Rows<'_>,
@@ -259,14 +260,31 @@ fn attend_head_impl(
     for i in 0..nq {
         let q = queries.row(i, hd);
         for (jb, block) in scores.chunks_exact_mut(KEY_LANES).enumerate() {
-            let mut acc = [0f32; KEY_LANES];
-            for (c, &qc) in q.iter().enumerate() {
-                let k = &kt[c * tp + jb * KEY_LANES..c * tp + (jb + 1) * KEY_LANES];
-                for (a, &kv) in acc.iter_mut().zip(k) {
+            // Four partial sums over the dimensions c = 0, 1, 2, 3 (mod 4), then (0 + 1) + (2 + 3):
+            // four independent chains instead of one.
+            let key = |c: usize| -> &[f32; KEY_LANES] {
+                kt[c * tp + jb * KEY_LANES..c * tp + (jb + 1) * KEY_LANES]
+                    .try_into()
+                    .expect("one block")
+            };
+            let mut acc = [[0f32; KEY_LANES]; 4];
+            let quads = hd / 4 * 4;
+            for c0 in (0..quads).step_by(4) {
+                for (p, accp) in acc.iter_mut().enumerate() {
+                    let qc = q[c0 + p];
+                    for (a, &kv) in accp.iter_mut().zip(key(c0 + p)) {
+                        *a += qc * kv;
+                    }
+                }
+            }
+            for (c, &qc) in q.iter().enumerate().skip(quads) {
+                for (a, &kv) in acc[0].iter_mut().zip(key(c)) {
                     *a += qc * kv;
                 }
             }
-            block.copy_from_slice(&acc);
+            for (l, out) in block.iter_mut().enumerate() {
+                *out = (acc[0][l] + acc[1][l]) + (acc[2][l] + acc[3][l]);
+            }
         }
         let mut max = f32::NEG_INFINITY;
         for s in scores[..t].iter_mut() {
@@ -290,16 +308,30 @@ fn attend_head_impl(
         let o = &mut out[i * ldo + o_off..i * ldo + o_off + hd];
         let full = hd / VALUE_LANES * VALUE_LANES;
         for c0 in (0..full).step_by(VALUE_LANES) {
-            let mut acc = [0f32; VALUE_LANES];
-            for (j, &p) in scores.iter().enumerate() {
-                let v: &[f32; VALUE_LANES] = values.row(j, hd)[c0..c0 + VALUE_LANES]
+            // Two partial sums over even and odd keys, then their sum.
+            let value = |j: usize| -> &[f32; VALUE_LANES] {
+                values.row(j, hd)[c0..c0 + VALUE_LANES]
                     .try_into()
-                    .expect("full chunk");
-                for (a, &x) in acc.iter_mut().zip(v) {
-                    *a += p * x;
+                    .expect("full chunk")
+            };
+            let mut acc = [[0f32; VALUE_LANES]; 2];
+            let pairs = t / 2 * 2;
+            for j0 in (0..pairs).step_by(2) {
+                for (p, accp) in acc.iter_mut().enumerate() {
+                    let w = scores[j0 + p];
+                    for (a, &x) in accp.iter_mut().zip(value(j0 + p)) {
+                        *a += w * x;
+                    }
                 }
             }
-            o[c0..c0 + VALUE_LANES].copy_from_slice(&acc);
+            for (j, &w) in scores.iter().enumerate().skip(pairs) {
+                for (a, &x) in acc[0].iter_mut().zip(value(j)) {
+                    *a += w * x;
+                }
+            }
+            for (l, out) in o[c0..c0 + VALUE_LANES].iter_mut().enumerate() {
+                *out = acc[0][l] + acc[1][l];
+            }
         }
         if full < hd {
             let o = &mut o[full..];

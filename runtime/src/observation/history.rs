@@ -222,6 +222,21 @@ impl History {
         // frame by frame and body by body, likewise rotations), so two cursors walk it.
         let mut pos = BlockCursor::at(0, row, row_out);
         let mut rot = BlockCursor::at(self.tokens * 3 * n, row, row_out);
+        // The frames a step reads lie apart in the ring (and the rings of many characters do not
+        // stay in cache between steps): ask for all of them first so that the misses overlap.
+        #[cfg(target_arch = "x86_64")]
+        for i in 0..self.tokens {
+            let slot = (self.cursor + self.frames - self.frame_age(i)) % self.frames;
+            let frame = &self.data[slot * self.frame_size()..(slot + 1) * self.frame_size()];
+            for line in frame.chunks(16) {
+                // SAFETY: a prefetch of a valid address; it reads nothing and never faults.
+                unsafe {
+                    std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(
+                        line.as_ptr().cast(),
+                    )
+                };
+            }
+        }
         let mut buf = [0.0f32; 6];
         for i in 0..self.tokens {
             let slot = (self.cursor + self.frames - self.frame_age(i)) % self.frames;
