@@ -528,7 +528,9 @@ tt_status tt_session_set_task(struct tt_session *session, uint32_t character, in
 // NULL, 0, NULL, 0)` clears it.
 //
 // Everything is checked now (body indices and names, conditioning bodies, duplicates, finite
-// values, flags 0/1); on failure the previous prompt is kept. Nothing is kept of the caller's
+// values, flags 0/1); the counts (`target_count`, `text_len`, each target's `body_count`) are
+// checked against the model's limits before the array they count is read. On failure the
+// previous prompt is kept. Nothing is kept of the caller's
 // arrays or strings. Allocates (prompts are not meant to change every frame in a hot loop).
 // Thread-safety: the session's thread.
 //

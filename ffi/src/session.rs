@@ -261,6 +261,15 @@ impl Session {
 
     fn prompt_target(&mut self, t: &tt_pose_target) -> FfiResult<PromptTarget> {
         let c = &self.controller.bfm().config;
+        let most = c.skeleton.conditioning_bodies.len();
+        if t.body_count as usize > most {
+            // Checked before `bodies` is read: each conditioning body appears at most once.
+            return Err(FfiError::invalid(format!(
+                "targets[].body_count is {}, a target constrains at most the {most} \
+                 conditioning bodies",
+                t.body_count
+            )));
+        }
         let joints = in_slice(t.bodies, t.body_count as usize, "targets[].bodies")?;
         let mut bodies = Vec::with_capacity(joints.len());
         for j in joints {
@@ -640,7 +649,9 @@ pub unsafe extern "C" fn tt_session_set_task(
 /// NULL, 0, NULL, 0)` clears it.
 ///
 /// Everything is checked now (body indices and names, conditioning bodies, duplicates, finite
-/// values, flags 0/1); on failure the previous prompt is kept. Nothing is kept of the caller's
+/// values, flags 0/1); the counts (`target_count`, `text_len`, each target's `body_count`) are
+/// checked against the model's limits before the array they count is read. On failure the
+/// previous prompt is kept. Nothing is kept of the caller's
 /// arrays or strings. Allocates (prompts are not meant to change every frame in a hot loop).
 /// Thread-safety: the session's thread.
 ///
@@ -659,6 +670,21 @@ pub unsafe extern "C" fn tt_session_set_prompt(
     guard("tt_session_set_prompt", || {
         let s = self::session(session)?;
         let i = s.slot(character)?;
+        // The counts against the model's limits before any caller array is read.
+        let c = &s.controller.bfm().config;
+        let max_targets = c.token(TokenKind::TargetPose).map_or(0, |t| t.count);
+        if target_count as usize > max_targets {
+            return Err(FfiError::invalid(format!(
+                "`target_count` is {target_count}, the model takes at most {max_targets} targets"
+            )));
+        }
+        let text_size = c.token(TokenKind::Text).map_or(0, |t| t.input_size);
+        if text_len != 0 && text_len as usize != text_size {
+            return Err(FfiError::invalid(format!(
+                "`text_len` is {text_len}, the model's text embedding has {text_size} values \
+                 (or 0 for no text)"
+            )));
+        }
         let targets = in_slice(targets, target_count as usize, "targets")?;
         let text = in_slice(text, text_len as usize, "text")?;
         let targets = targets

@@ -366,6 +366,33 @@ int main(int argc, char **argv) {
     EXPECT(tt_session_set_prompt(s, c0, &pt, 1, text, info.text_size),
            TT_ERROR_INVALID_ARGUMENT);
     text[3] = 0.03f;
+    /* Counts above the model's limits are refused before the arrays are read: each array
+     * below holds exactly the limit (heap blocks, so that AddressSanitizer sees any read past
+     * their end). */
+    {
+        tt_pose_target *exact = malloc(sizeof *exact * info.max_prompt_targets);
+        float *exact_text = malloc(sizeof *exact_text * info.text_size);
+        tt_joint_target *exact_joints = malloc(sizeof *exact_joints * info.conditioning_body_count);
+        CHECK(exact != NULL && exact_text != NULL && exact_joints != NULL);
+        for (i = 0; i < (int)info.max_prompt_targets; i++) exact[i] = pt;
+        for (i = 0; i < (int)info.text_size; i++) exact_text[i] = 0.0f;
+        for (i = 0; i < (int)info.conditioning_body_count; i++) exact_joints[i] = jt;
+        EXPECT(tt_session_set_prompt(s, c0, exact, info.max_prompt_targets + 1, NULL, 0),
+               TT_ERROR_INVALID_ARGUMENT);
+        EXPECT_MSG("target_count");
+        EXPECT(tt_session_set_prompt(s, c0, &pt, 1, exact_text, info.text_size + 1),
+               TT_ERROR_INVALID_ARGUMENT);
+        EXPECT_MSG("text_len");
+        pt.bodies = exact_joints;
+        pt.body_count = info.conditioning_body_count + 1;
+        EXPECT(tt_session_set_prompt(s, c0, &pt, 1, NULL, 0), TT_ERROR_INVALID_ARGUMENT);
+        EXPECT_MSG("body_count");
+        pt.bodies = &jt;
+        pt.body_count = 1;
+        free(exact);
+        free(exact_text);
+        free(exact_joints);
+    }
     EXPECT(tt_session_set_prompt(s, c0, many, info.max_prompt_targets, text, info.text_size),
            TT_OK);
     EXPECT(tt_session_set_prompt(s, c1, &pt, 1, NULL, 0), TT_OK);
