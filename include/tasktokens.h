@@ -641,7 +641,8 @@ tt_status tt_session_restore_character(struct tt_session *session,
 // --------------------------------------------------------------------------------------------
 //
 // Converts `len` actions to PD target angles: `out[i] = pi * clamp(actions[i], -1, 1)` (rad),
-// per degree of freedom in skeleton order. `actions` and `out` may be the same array.
+// per degree of freedom in skeleton order. `actions` and `out` may be the same array. A
+// non-finite action is refused with `TT_ERROR_INVALID_ARGUMENT` and nothing is written.
 // Thread-safety: any thread.
 //
 // # Safety

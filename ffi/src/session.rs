@@ -367,6 +367,23 @@ impl Session {
         );
         self.inputs = recycle(inputs);
         result?;
+        if pd.is_some() {
+            // Checked before anything is written: a non-finite action never reaches the caller's
+            // PD targets.
+            let from = if pd_from_sampled {
+                &self.sampled[..b * a]
+            } else {
+                &self.means[..b * a]
+            };
+            if let Some(k) = from.iter().position(|v| !v.is_finite()) {
+                return Err(FfiError::invalid(format!(
+                    "the model produced a non-finite action for character {} (degree of freedom \
+                     {})",
+                    self.order[k / a],
+                    k % a
+                )));
+            }
+        }
         for (row, &slot) in self.order.iter().enumerate() {
             let (src, dst) = (row * a..(row + 1) * a, slot * a..(slot + 1) * a);
             means[dst.clone()].copy_from_slice(&self.means[src.clone()]);
@@ -919,7 +936,8 @@ pub unsafe extern "C" fn tt_session_restore_character(
 /// --------------------------------------------------------------------------------------------
 ///
 /// Converts `len` actions to PD target angles: `out[i] = pi * clamp(actions[i], -1, 1)` (rad),
-/// per degree of freedom in skeleton order. `actions` and `out` may be the same array.
+/// per degree of freedom in skeleton order. `actions` and `out` may be the same array. A
+/// non-finite action is refused with `TT_ERROR_INVALID_ARGUMENT` and nothing is written.
 /// Thread-safety: any thread.
 ///
 /// # Safety
@@ -939,6 +957,15 @@ pub unsafe extern "C" fn tt_pd_targets(actions: *const f32, out: *mut f32, len: 
         }
         if !actions.is_aligned() || !out.is_aligned() {
             return Err(FfiError::invalid("`actions` or `out` is misaligned"));
+        }
+        for k in 0..n {
+            // SAFETY: `actions` holds `len` aligned floats (read only: `out` may alias it).
+            let a = unsafe { actions.add(k).read() };
+            if !a.is_finite() {
+                return Err(FfiError::invalid(format!(
+                    "actions[{k}] is {a}, not a finite number (nothing was written)"
+                )));
+            }
         }
         for k in 0..n {
             // SAFETY: both hold `len` aligned floats; they may alias, so no slices are formed and

@@ -286,6 +286,63 @@ pub enum OutputActivation {
     Tanh,
 }
 
+/// The largest sizes a model file may declare (`docs/FORMAT.md`, "Limits"). They are far above
+/// every model of the MaskedMimic family (v1: 24 bodies, 31 tokens, d_model 512, 4 layers), and
+/// they bound what a file can make the runtime allocate per character or loop over before its
+/// tensors are checked, so that a hostile size is an error, never an abort or a hang.
+pub mod limits {
+    /// Bodies of a skeleton.
+    pub const BODIES: usize = 256;
+    /// Tokens of one group (`count`).
+    pub const TOKENS_PER_GROUP: usize = 256;
+    /// Tokens of all groups together.
+    pub const TOKENS: usize = 1024;
+    /// Transformer layers.
+    pub const LAYERS: usize = 64;
+    /// Any layer width, d_model and feed-forward width included.
+    pub const WIDTH: usize = 65_536;
+    /// Layers of one MLP (a token encoder, the prior, the latent embedding, the decoder).
+    pub const MLP_LAYERS: usize = 16;
+    /// Values of one token input or task-encoder input.
+    pub const INPUT: usize = 1 << 20;
+    /// Values of one action.
+    pub const ACTION: usize = 4096;
+    /// Frames of the history buffer (two minutes at 30 Hz).
+    pub const HISTORY_FRAMES: usize = 3600;
+    /// Range of `action_log_sigma` (sigma from about 2e-9 to 148).
+    pub const LOG_SIGMA: (f32, f32) = (-20.0, 5.0);
+    /// Largest control period in seconds.
+    pub const CONTROL_DT: f32 = 1.0;
+}
+
+/// Checks `value <= max` for the size called `what`.
+fn at_most(what: &str, value: usize, max: usize) -> Result<()> {
+    if value > max {
+        return Err(Error::config(format!(
+            "{what} is {value}, above the limit {max} (docs/FORMAT.md, \"Limits\")"
+        )));
+    }
+    Ok(())
+}
+
+/// Checks an MLP's widths against the limits.
+pub(crate) fn check_widths(what: &str, widths: &[usize]) -> Result<()> {
+    at_most(
+        &format!("{what}: the number of layers"),
+        widths.len(),
+        limits::MLP_LAYERS,
+    )?;
+    for (i, &w) in widths.iter().enumerate() {
+        at_most(&format!("{what}: width {i}"), w, limits::WIDTH)?;
+    }
+    Ok(())
+}
+
+/// Checks an input size against the limits.
+pub(crate) fn check_input(what: &str, size: usize) -> Result<()> {
+    at_most(what, size, limits::INPUT)
+}
+
 /// Everything needed to run a BFM, stored in its file.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -426,8 +483,52 @@ impl BfmConfig {
         self.token(TokenKind::History).map_or(0, |t| t.count)
     }
 
-    /// Checks that the configuration is internally consistent.
+    /// Checks every size against [`limits`] (before anything is computed from them).
+    fn check_limits(&self) -> Result<()> {
+        use limits::*;
+        at_most(
+            "skeleton: the number of bodies",
+            self.skeleton.num_bodies(),
+            BODIES,
+        )?;
+        let mut total = 0usize;
+        for spec in &self.tokens {
+            let k = spec.kind.as_str();
+            at_most(&format!("token `{k}`: count"), spec.count, TOKENS_PER_GROUP)?;
+            check_input(&format!("token `{k}`: input size"), spec.input_size)?;
+            check_widths(&format!("token `{k}`"), &spec.widths)?;
+            total += spec.count;
+        }
+        at_most("the number of tokens of all groups", total, TOKENS)?;
+        let t = &self.transformer;
+        at_most("transformer.layers", t.layers, LAYERS)?;
+        at_most("transformer.d_model", t.d_model, WIDTH)?;
+        at_most("transformer.feed_forward", t.feed_forward, WIDTH)?;
+        check_widths("prior", &self.prior_widths)?;
+        check_widths("latent_embed", &self.latent_embed_widths)?;
+        check_widths("decoder", &self.decoder_widths)?;
+        at_most("action_size", self.action_size, ACTION)?;
+        at_most("history_frames", self.history_frames, HISTORY_FRAMES)?;
+        at_most("history_stride", self.history_stride, HISTORY_FRAMES)?;
+        let (lo, hi) = LOG_SIGMA;
+        if !(self.action_log_sigma >= lo && self.action_log_sigma <= hi) {
+            return Err(Error::config(format!(
+                "action_log_sigma is {}, outside [{lo}, {hi}] (docs/FORMAT.md, \"Limits\")",
+                self.action_log_sigma
+            )));
+        }
+        if !(self.control_dt > 0.0 && self.control_dt <= CONTROL_DT) {
+            return Err(Error::config(format!(
+                "control_dt is {}, it must be in (0, {CONTROL_DT}] seconds",
+                self.control_dt
+            )));
+        }
+        Ok(())
+    }
+
+    /// Checks that the configuration is internally consistent and within [`limits`].
     pub fn validate(&self) -> Result<()> {
+        self.check_limits()?;
         self.skeleton.validate()?;
         let t = &self.transformer;
         if t.d_model == 0 || t.heads == 0 || !t.d_model.is_multiple_of(t.heads) {

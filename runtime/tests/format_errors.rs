@@ -196,3 +196,87 @@ fn task_encoder_with_wrong_width_is_refused() {
     assert_mentions(&m, &["mlp.1.weight", "missing"]);
     let _ = read_safetensors(&enc.to_bytes().unwrap()).unwrap();
 }
+
+/// The BFM fixture with its configuration JSON edited by `edit`: the error of loading it.
+fn bfm_config_error(edit: impl FnOnce(&mut serde_json::Value)) -> String {
+    bfm_error(|meta, _| {
+        let mut c: serde_json::Value = serde_json::from_str(&meta[META_CONFIG]).unwrap();
+        edit(&mut c);
+        meta.insert(META_CONFIG.into(), c.to_string());
+    })
+}
+
+/// The token group of `kind` in a configuration JSON.
+fn group<'a>(c: &'a mut serde_json::Value, kind: &str) -> &'a mut serde_json::Value {
+    c["tokens"]
+        .as_array_mut()
+        .unwrap()
+        .iter_mut()
+        .find(|t| t["kind"] == kind)
+        .unwrap_or_else(|| panic!("the fixture has a `{kind}` group"))
+}
+
+/// Sizes that no tensor shape checks (the ones a hostile file used to turn into an abort at the
+/// first allocation, or a loader that never returns) are refused at load, naming the field.
+#[test]
+fn hostile_sizes_are_refused_at_load_naming_the_field() {
+    // history: 8e9 frames at a stride that still gives the 15 tokens.
+    let m = bfm_config_error(|c| {
+        c["history_frames"] = 8_000_000_000u64.into();
+        c["history_stride"] = 533_333_333u64.into();
+    });
+    assert_mentions(&m, &["history_frames", "8000000000", "limit"]);
+    let m = bfm_config_error(|c| group(c, "text")["count"] = 1_000_000_000u64.into());
+    assert_mentions(&m, &["token `text`", "count", "limit"]);
+    let m = bfm_config_error(|c| group(c, "terrain")["count"] = 1_000_000u64.into());
+    assert_mentions(&m, &["token `terrain`", "count"]);
+    let m = bfm_config_error(|c| group(c, "object")["count"] = (1u64 << 62).into());
+    assert_mentions(&m, &["token `object`", "count"]);
+    for layers in [1_000_000_000_000_000_000u64, 250_000_000_000] {
+        let m = bfm_config_error(|c| c["transformer"]["layers"] = layers.into());
+        assert_mentions(&m, &["transformer.layers", &layers.to_string()]);
+    }
+    let m = bfm_config_error(|c| c["transformer"]["d_model"] = (1u64 << 62).into());
+    assert_mentions(&m, &["transformer.d_model"]);
+    let m = bfm_config_error(|c| c["decoder_widths"] = serde_json::json!([256, 1u64 << 40]));
+    assert_mentions(&m, &["decoder", "width 1"]);
+    let m = bfm_config_error(|c| c["action_size"] = 100_000u64.into());
+    assert_mentions(&m, &["action_size"]);
+}
+
+#[test]
+fn out_of_range_fields_are_refused_at_load() {
+    let m = bfm_config_error(|c| c["action_log_sigma"] = 88.8.into());
+    assert_mentions(&m, &["action_log_sigma", "88.8"]);
+    for dt in [0.0, -0.1, 5.0] {
+        let m = bfm_config_error(|c| c["control_dt"] = dt.into());
+        assert_mentions(&m, &["control_dt"]);
+    }
+    let m = bfm_config_error(|c| c["obs_clamp"] = (-1.0).into());
+    assert_mentions(&m, &["obs_clamp"]);
+}
+
+/// The task encoder fixture with its configuration JSON edited: the error of loading it.
+fn encoder_config_error(edit: impl FnOnce(&mut serde_json::Value)) -> String {
+    let enc = fixture().task_encoder.unwrap();
+    let (mut meta, raw) = raw_parts(&enc.to_bytes().unwrap());
+    let mut c: serde_json::Value = serde_json::from_str(&meta[META_CONFIG]).unwrap();
+    edit(&mut c);
+    meta.insert(META_CONFIG.into(), c.to_string());
+    TaskEncoderFile::from_bytes(&assemble(meta, &raw))
+        .unwrap_err()
+        .to_string()
+}
+
+#[test]
+fn task_encoder_fields_are_validated_at_load() {
+    let m = encoder_config_error(|c| c["obs_clamp"] = (-2.0).into());
+    assert_mentions(&m, &["obs_clamp", "-2"]);
+    // Multi-byte UTF-8 where a hex digest belongs: an error, not a panic while slicing it.
+    let m = encoder_config_error(|c| c["bfm_hash"] = "é".repeat(40).into());
+    assert_mentions(&m, &["bfm_hash", "64 lowercase hex"]);
+    let m = encoder_config_error(|c| c["bfm_hash"] = "ABC".into());
+    assert_mentions(&m, &["bfm_hash"]);
+    let m = encoder_config_error(|c| c["input_size"] = (1u64 << 40).into());
+    assert_mentions(&m, &["task encoder: input size", "limit"]);
+}

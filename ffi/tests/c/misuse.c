@@ -501,6 +501,14 @@ int main(int argc, char **argv) {
     means[1] = -0.5f;
     EXPECT(tt_pd_targets(means, means, 2), TT_OK); /* in place */
     CHECK(fabsf(means[0] - 3.14159265f) < 1e-6f && fabsf(means[1] + 1.5707963f) < 1e-6f);
+    pd[0] = 7.0f;
+    means[0] = 0.25f;
+    means[1] = (float)NAN; /* refused, and nothing is written */
+    EXPECT(tt_pd_targets(means, pd, 2), TT_ERROR_INVALID_ARGUMENT);
+    EXPECT_MSG("actions[1]");
+    CHECK(pd[0] == 7.0f);
+    means[1] = (float)INFINITY;
+    EXPECT(tt_pd_targets(means, pd, 2), TT_ERROR_INVALID_ARGUMENT);
 
     /* ---- a panic inside an entry point: an error code, and the process lives ---- */
     EXPECT(tt_test_force_panic(), TT_ERROR_PANIC);

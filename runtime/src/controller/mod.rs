@@ -626,12 +626,19 @@ impl Controller {
     }
 }
 
-/// PD target angles (rad) from actions: `pi * clamp(a, -1, 1)` per degree of freedom.
+/// PD target angles (rad) from actions: `pi * clamp(a, -1, 1)` per degree of freedom. A
+/// non-finite action is refused (nothing is written): a NaN would reach the physics engine.
 pub fn pd_targets(actions: &[f32], out: &mut [f32]) -> Result<()> {
     if actions.len() != out.len() {
         return Err(Error::argument(
             "out",
             format!("expected {} values, found {}", actions.len(), out.len()),
+        ));
+    }
+    if let Some(i) = actions.iter().position(|a| !a.is_finite()) {
+        return Err(Error::argument(
+            "actions",
+            format!("actions[{i}] is {}, not a finite number", actions[i]),
         ));
     }
     for (o, a) in out.iter_mut().zip(actions) {

@@ -12,7 +12,7 @@ pub use weights::{
 use std::collections::HashMap;
 use std::path::Path;
 
-use crate::config::{BfmConfig, TaskEncoderConfig, TokenKind};
+use crate::config::{check_input, check_widths, BfmConfig, TaskEncoderConfig, TokenKind};
 use crate::error::{Error, Result};
 use weights::{check_metadata, read_file, to_safetensors, Expected};
 
@@ -223,6 +223,22 @@ impl TaskEncoderFile {
                 config.norm_eps
             )));
         }
+        check_input("task encoder: input size", config.input_size)?;
+        check_widths("task encoder", &config.widths)?;
+        if let Some(c) = config.obs_clamp {
+            if c.is_nan() || c <= 0.0 {
+                return Err(Error::config(format!(
+                    "task encoder: obs_clamp must be positive, got {c}"
+                )));
+            }
+        }
+        let hex = |b: u8| b.is_ascii_digit() || (b'a'..=b'f').contains(&b);
+        if config.bfm_hash.len() != 64 || !config.bfm_hash.bytes().all(hex) {
+            return Err(Error::config(format!(
+                "task encoder: bfm_hash must be 64 lowercase hex digits (a SHA-256), got {:?}",
+                config.bfm_hash.chars().take(80).collect::<String>()
+            )));
+        }
         weights.validate(&expected_encoder_tensors(&config))?;
         Ok(TaskEncoderFile { config, weights })
     }
@@ -287,8 +303,9 @@ impl TaskEncoderFile {
     }
 }
 
-fn short(h: &str) -> &str {
-    &h[..h.len().min(12)]
+/// The first 12 characters of a hash, for messages (whatever the string holds).
+fn short(h: &str) -> String {
+    h.chars().take(12).collect()
 }
 
 fn config_json(c: &BfmConfig) -> Result<String> {
