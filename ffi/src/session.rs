@@ -7,9 +7,7 @@ use tasktokens_runtime::controller::{
     pd_targets, CharacterId, CharacterInput, Controller, Prompt, PromptTarget, TaskId,
 };
 use tasktokens_runtime::observation::math::try_normalize_xyzw;
-use tasktokens_runtime::observation::{
-    write_target_pose_token, BodyState, JointTarget, PoseTarget, TargetPoseLayout,
-};
+use tasktokens_runtime::observation::{BodyState, JointTarget};
 
 use crate::args::{flag, in_slice, in_str, out_ptr, out_slice_opt, read_sized, SizedStruct};
 use crate::error::{
@@ -177,10 +175,6 @@ pub(crate) struct Session {
     means: Vec<f32>,
     sampled: Vec<f32>,
     pose: Vec<BodyState>,
-    /// For checking prompts at `set_prompt` time rather than at the next step.
-    layout: Option<TargetPoseLayout>,
-    neutral_pose: Vec<BodyState>,
-    token: Vec<f32>,
 }
 
 /// An empty vector of another lifetime, reusing the allocation (in-place collect).
@@ -196,14 +190,6 @@ impl Session {
         let c = controller.bfm().config.clone();
         let n = c.skeleton.num_bodies();
         let a = c.action_size;
-        let layout = match c.token(TokenKind::TargetPose) {
-            Some(_) => Some(TargetPoseLayout::new(&c.skeleton)?),
-            None => None,
-        };
-        let neutral = BodyState {
-            rotation: [0.0, 0.0, 0.0, 1.0],
-            ..BodyState::default()
-        };
         Ok(Session {
             controller,
             capacity,
@@ -218,9 +204,6 @@ impl Session {
             means: vec![0.0; capacity * a],
             sampled: vec![0.0; capacity * a],
             pose: Vec::with_capacity(n),
-            layout,
-            neutral_pose: vec![neutral; n],
-            token: vec![0.0; c.skeleton.target_pose_size()],
         })
     }
 
@@ -259,7 +242,8 @@ impl Session {
         }
     }
 
-    fn prompt_target(&mut self, t: &tt_pose_target) -> FfiResult<PromptTarget> {
+    /// A caller's target as the runtime's (`Controller::set_prompt` checks the rest).
+    fn prompt_target(&self, t: &tt_pose_target) -> FfiResult<PromptTarget> {
         let c = &self.controller.bfm().config;
         let most = c.skeleton.conditioning_bodies.len();
         if t.body_count as usize > most {
@@ -306,17 +290,6 @@ impl Session {
             root_velocity: flag(t.has_root_velocity, "has_root_velocity")?
                 .then_some(t.root_velocity),
         };
-        if let Some(layout) = &self.layout {
-            // The runtime's own checks (conditioning bodies, duplicates, finite values,
-            // normalisable rotations), run now so that the next step cannot fail on them.
-            let pose = PoseTarget {
-                time_offset: target.time_offset,
-                bodies: &target.bodies,
-                root_heading: target.root_heading,
-                root_velocity: target.root_velocity,
-            };
-            write_target_pose_token(layout, &self.neutral_pose, &pose, &mut self.token)?;
-        }
         Ok(target)
     }
 

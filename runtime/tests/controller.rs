@@ -267,7 +267,8 @@ fn prompts_change_the_action_and_are_validated() {
         e.contains("prompt.text") && e.contains("expected 16"),
         "{e}"
     );
-    // A target on a body that is not a conditioning body fails at the step, naming the body.
+    // A target on a body that is not a conditioning body is refused when set, naming the body
+    // (so that no later step can fail on it).
     let not_conditioning = Prompt {
         targets: vec![PromptTarget {
             time_offset: 0.1,
@@ -280,20 +281,15 @@ fn prompts_change_the_action_and_are_validated() {
         }],
         text: None,
     };
-    r.ctl.set_prompt(id, not_conditioning).unwrap();
-    let bodies = pose(1, 0.0);
-    let mut mu = vec![0.0; 12];
-    let e = r.ctl.step(
-        &[CharacterInput {
-            id,
-            bodies: &bodies,
-            ground_height: 0.0,
-            task_obs: &[],
-        }],
-        &mut mu,
-        None,
+    let e = r
+        .ctl
+        .set_prompt(id, not_conditioning)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("R_Ankle") && e.contains("prompt.targets[0]"),
+        "{e}"
     );
-    assert!(e.unwrap_err().to_string().contains("R_Ankle"));
 }
 
 #[test]
@@ -501,4 +497,59 @@ fn saved_character_state_restores_exactly() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("buffer") && e.contains("too small"), "{e}");
+}
+
+/// A saved state is validated as the setters validate their arguments: a prompt that
+/// `set_prompt` refuses (here a target on a body that is not a conditioning body) is refused by
+/// `restore_character` too, the character is unchanged, and its next step succeeds.
+#[test]
+fn a_saved_state_with_a_prompt_set_prompt_refuses_is_refused() {
+    let mut r = rig();
+    let id = r.ctl.add_character(&pose(0, 0.0), 3).unwrap();
+    let skeleton = &r.ctl.bfm().config.skeleton;
+    let (head, hip) = (
+        skeleton.body_index("Head").unwrap(),
+        skeleton.body_index("R_Ankle").unwrap(),
+    );
+    let target = |body| Prompt {
+        targets: vec![PromptTarget {
+            time_offset: 0.5,
+            bodies: vec![JointTarget {
+                body,
+                position: Some([1.0, 0.0, 1.5]),
+                rotation: None,
+            }],
+            root_heading: None,
+            root_velocity: None,
+        }],
+        text: None,
+    };
+    let e = r.ctl.set_prompt(id, target(hip)).unwrap_err().to_string();
+    assert!(e.contains("not a conditioning body"), "{e}");
+    r.ctl.set_prompt(id, target(head)).unwrap();
+    let mut buf = vec![0u8; r.ctl.character_state_size()];
+    let n = r.ctl.save_character(id, &mut buf).unwrap();
+    // The state ends with: body index (u16), position flag + 3 f32, rotation flag, text flag.
+    let at = n - 17;
+    assert_eq!(&buf[at..at + 2], &(head as u16).to_le_bytes(), "layout");
+    let mut bad = buf[..n].to_vec();
+    bad[at..at + 2].copy_from_slice(&(hip as u16).to_le_bytes());
+    let e = r.ctl.restore_character(id, &bad).unwrap_err().to_string();
+    assert!(e.contains("not a conditioning body"), "{e}");
+    assert_eq!(r.ctl.save_character(id, &mut buf).unwrap(), n);
+    let a = r.ctl.bfm().config.action_size;
+    let bodies = pose(1, 0.0);
+    let mut mu = vec![0.0; a];
+    r.ctl
+        .step(
+            &[CharacterInput {
+                id,
+                bodies: &bodies,
+                ground_height: 0.0,
+                task_obs: &[],
+            }],
+            &mut mu,
+            None,
+        )
+        .unwrap();
 }

@@ -409,6 +409,28 @@ impl Controller {
                     format!("expected {size} values, found {}", text.len()),
                 ));
             }
+            if let Some(k) = text.iter().position(|v| !v.is_finite()) {
+                return Err(Error::argument(
+                    "prompt.text",
+                    format!("value {k} is {}, not a finite number", text[k]),
+                ));
+            }
+        }
+        if let Some(layout) = &self.bfm.layout {
+            // Every check of the token writer (conditioning bodies, duplicates, finite values,
+            // normalisable rotations) runs now, on a neutral pose, so that no later step can fail
+            // on this prompt. Restoring a saved character runs the same checks.
+            let neutral = BodyState {
+                rotation: [0.0, 0.0, 0.0, 1.0],
+                ..BodyState::default()
+            };
+            let pose = vec![neutral; c.skeleton.num_bodies()];
+            let mut token = vec![0.0; layout.token_size()];
+            for (k, t) in prompt.targets.iter().enumerate() {
+                layout
+                    .write(&pose, &t.as_pose_target(), &mut token)
+                    .map_err(|e| Error::argument(format!("prompt.targets[{k}]"), e.to_string()))?;
+            }
         }
         self.character_mut(id)?.prompt = prompt;
         Ok(())
