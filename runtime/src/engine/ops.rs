@@ -110,7 +110,7 @@ pub(crate) fn add_layer_norm(h: &mut [f32], add: &[f32], weight: &[f32], bias: &
 }
 
 /// Lanes of a score row: the key count is rounded up to this for the transposed keys.
-pub(crate) const KEY_LANES: usize = 8;
+const KEY_LANES: usize = 8;
 
 /// Rows of one attention operand: row `i`'s `hd` values are `data[i * ld + off..][..hd]`.
 #[derive(Clone, Copy)]
@@ -207,7 +207,7 @@ unsafe fn attend_head_avx2(
 /// CPU, unlike the platform's `expf`. Arguments below -87.3 (results below the smallest normal
 /// float) give `e^-87.3`; NaN stays NaN. Used for the softmax, whose arguments are at most 0.
 #[inline(always)]
-pub(crate) fn exp_fixed(x: f32) -> f32 {
+fn exp_fixed(x: f32) -> f32 {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
     const LN2_HI: f32 = 0.693_359_4;
     const LN2_LO: f32 = -2.121_944_4e-4;
