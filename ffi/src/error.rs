@@ -1,10 +1,11 @@
 //! Status codes, the per-thread error message, and the one guard every entry point goes through.
 
 use std::any::Any;
-use std::cell::RefCell;
+use std::cell::{Cell, RefCell};
 use std::ffi::{c_char, CStr};
 use std::fmt::Write as _;
 use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::Once;
 
 use tasktokens_runtime::Error;
 
@@ -165,11 +166,50 @@ fn panic_message(payload: &(dyn Any + Send)) -> &str {
     }
 }
 
+thread_local! {
+    /// Depth of library entry points on this thread (the panic hook stays quiet inside them).
+    static IN_LIBRARY: Cell<u32> = const { Cell::new(0) };
+    /// Where the last panic inside the library happened, for the error message.
+    static PANIC_LOCATION: RefCell<Option<String>> = const { RefCell::new(None) };
+}
+
+/// Installs, once per process, a panic hook that keeps panics inside the library's entry points
+/// off the host's stderr: their message and location go to the thread's last error instead (set
+/// `TT_PANIC_STDERR=1` to also print them). Panics anywhere else go to the hook that was there.
+fn install_panic_hook() {
+    static ONCE: Once = Once::new();
+    ONCE.call_once(|| {
+        let previous = std::panic::take_hook();
+        let print = std::env::var_os("TT_PANIC_STDERR").is_some();
+        std::panic::set_hook(Box::new(move |info| {
+            if IN_LIBRARY.with(Cell::get) > 0 {
+                let at = info
+                    .location()
+                    .map(|l| format!("{}:{}", l.file(), l.line()));
+                PANIC_LOCATION.with(|p| *p.borrow_mut() = at);
+                if !print {
+                    return;
+                }
+            }
+            previous(info)
+        }));
+    });
+}
+
+/// Runs `body` with the panic hook quiet on this thread; catches any panic.
+fn run_quietly<T>(body: impl FnOnce() -> T) -> std::thread::Result<T> {
+    install_panic_hook();
+    IN_LIBRARY.with(|d| d.set(d.get() + 1));
+    let result = catch_unwind(AssertUnwindSafe(body));
+    IN_LIBRARY.with(|d| d.set(d.get() - 1));
+    result
+}
+
 /// The boundary of every fallible entry point: runs `body`, catches any panic, maps the result to
 /// a status code and records the message of a failure in the thread's last error (a success
 /// clears it). `function` is the entry point's C name, for the message.
 pub(crate) fn guard(function: &'static str, body: impl FnOnce() -> FfiResult) -> tt_status {
-    match catch_unwind(AssertUnwindSafe(body)) {
+    match run_quietly(body) {
         Ok(Ok(())) => {
             clear_last_error();
             TT_OK
@@ -187,10 +227,13 @@ pub(crate) fn guard(function: &'static str, body: impl FnOnce() -> FfiResult) ->
             code
         }
         Err(payload) => {
+            let at = PANIC_LOCATION
+                .with(|p| p.borrow_mut().take())
+                .map_or_else(String::new, |l| format!(" (at {l})"));
             set_last_error(
                 function,
                 TT_ERROR_PANIC,
-                &format_args!("panic: {}", panic_message(&*payload)),
+                &format_args!("panic: {}{at}", panic_message(&*payload)),
             );
             TT_ERROR_PANIC
         }
@@ -200,5 +243,5 @@ pub(crate) fn guard(function: &'static str, body: impl FnOnce() -> FfiResult) ->
 /// The boundary of the infallible entry points (queries returning a value): catches any panic
 /// and returns `on_panic` instead. Leaves the last error untouched.
 pub(crate) fn guard_value<T>(on_panic: T, body: impl FnOnce() -> T) -> T {
-    catch_unwind(AssertUnwindSafe(body)).unwrap_or(on_panic)
+    run_quietly(body).unwrap_or(on_panic)
 }

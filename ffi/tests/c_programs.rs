@@ -121,6 +121,9 @@ fn misuse_shared() {
     let exe = build("misuse", test_source("misuse.c"), Link::Shared);
     let o = run_ok(misuse_args(&mut Command::new(exe)));
     assert!(String::from_utf8_lossy(&o.stdout).contains(" 0 failures"));
+    // The forced panics reached the last error only, not the game's stderr.
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!err.contains("panicked"), "panic printed to stderr:\n{err}");
 }
 
 #[test]

@@ -514,6 +514,7 @@ int main(int argc, char **argv) {
     EXPECT(tt_test_force_panic(), TT_ERROR_PANIC);
     EXPECT_MSG("panic");
     EXPECT_MSG("forced panic");
+    EXPECT_MSG("(at "); /* where, for the bug report */
     EXPECT(tt_test_force_panic(), TT_ERROR_PANIC);
     EXPECT(tt_bfm_get_info(bfm, &info), TT_OK);
     EXPECT(tt_session_set_input(s, c0, bodies, n, 0.0f, obs, 3), TT_OK);
