@@ -932,45 +932,31 @@ impl Session {
             if li < last {
                 let qkv = self.qkv.as_mut_slice();
                 let attn = self.attn.as_mut_slice();
+                let scratch = &mut self.attend;
                 let wqkv = layer.qkv.as_ref().expect("qkv");
-                // Projections and attention a chunk of characters at a time, so that the keys
-                // and values are still in cache when attention reads them.
-                for (r0, r1) in CharacterChunks::new(offsets, attention_chunk_rows(3 * d)) {
-                    let (o0, o1) = (offsets[r0] as usize, offsets[r1] as usize);
-                    matmul(
-                        &h[o0 * d..o1 * d],
-                        d,
-                        o1 - o0,
-                        wqkv,
-                        false,
-                        &mut qkv[o0 * 3 * d..o1 * 3 * d],
-                        3 * d,
-                    );
-                    for r in r0..r1 {
-                        let (o, t) = (offsets[r] as usize, (offsets[r + 1] - offsets[r]) as usize);
-                        let rows = &qkv[o * 3 * d..(o + t) * 3 * d];
-                        let at = |off| Rows {
-                            data: rows,
-                            ld: 3 * d,
-                            off,
-                        };
-                        for hh in 0..heads {
-                            attend_head(
-                                at(hh * hd),
-                                t,
-                                at(d + hh * hd),
-                                at(2 * d + hh * hd),
-                                t,
-                                hd,
-                                scale,
-                                &mut self.attend,
-                                &mut attn[o * d..(o + t) * d],
-                                d,
-                                hh * hd,
-                            );
-                        }
+                project_in_chunks(h, d, offsets, wqkv, qkv, |r, rows| {
+                    let (o, t) = (offsets[r] as usize, (offsets[r + 1] - offsets[r]) as usize);
+                    let at = |off| Rows {
+                        data: rows,
+                        ld: 3 * d,
+                        off,
+                    };
+                    for hh in 0..heads {
+                        attend_head(
+                            at(hh * hd),
+                            t,
+                            at(d + hh * hd),
+                            at(2 * d + hh * hd),
+                            t,
+                            hd,
+                            scale,
+                            scratch,
+                            &mut attn[o * d..(o + t) * d],
+                            d,
+                            hh * hd,
+                        );
                     }
-                }
+                });
                 let tmp = self.tmp.as_mut_slice();
                 matmul(attn, d, n, &layer.out, false, tmp, d);
                 for i in 0..n {
@@ -1005,48 +991,37 @@ impl Session {
                 let q0 = self.q0.as_mut_slice();
                 matmul(h0, d, b, layer.q.as_ref().expect("q"), false, q0, d);
                 let attn = self.attn.as_mut_slice();
+                let scratch = &mut self.attend;
                 let wkv = layer.kv.as_ref().expect("kv");
-                for (r0, r1) in CharacterChunks::new(offsets, attention_chunk_rows(2 * d)) {
-                    let (o0, o1) = (offsets[r0] as usize, offsets[r1] as usize);
-                    matmul(
-                        &h[o0 * d..o1 * d],
-                        d,
-                        o1 - o0,
-                        wkv,
-                        false,
-                        &mut kvb[o0 * 2 * d..o1 * 2 * d],
-                        2 * d,
-                    );
-                    for r in r0..r1 {
-                        let (o, t) = (offsets[r] as usize, (offsets[r + 1] - offsets[r]) as usize);
-                        let kv = &kvb[o * 2 * d..(o + t) * 2 * d];
-                        let at = |off| Rows {
-                            data: kv,
-                            ld: 2 * d,
-                            off,
+                let q0: &[f32] = q0;
+                project_in_chunks(h, d, offsets, wkv, kvb, |r, kv| {
+                    let t = (offsets[r + 1] - offsets[r]) as usize;
+                    let at = |off| Rows {
+                        data: kv,
+                        ld: 2 * d,
+                        off,
+                    };
+                    for hh in 0..heads {
+                        let q = Rows {
+                            data: &q0[r * d..(r + 1) * d],
+                            ld: d,
+                            off: hh * hd,
                         };
-                        for hh in 0..heads {
-                            let q = Rows {
-                                data: &q0[r * d..(r + 1) * d],
-                                ld: d,
-                                off: hh * hd,
-                            };
-                            attend_head(
-                                q,
-                                1,
-                                at(hh * hd),
-                                at(d + hh * hd),
-                                t,
-                                hd,
-                                scale,
-                                &mut self.attend,
-                                &mut attn[r * d..(r + 1) * d],
-                                d,
-                                hh * hd,
-                            );
-                        }
+                        attend_head(
+                            q,
+                            1,
+                            at(hh * hd),
+                            at(d + hh * hd),
+                            t,
+                            hd,
+                            scale,
+                            scratch,
+                            &mut attn[r * d..(r + 1) * d],
+                            d,
+                            hh * hd,
+                        );
                     }
-                }
+                });
                 let tmp = self.tmp.as_mut_slice();
                 matmul(attn, d, b, &layer.out, false, tmp, d);
                 for r in 0..b {
@@ -1120,9 +1095,36 @@ impl Session {
 /// change at v1 size.)
 const ATTENTION_CHUNK_BYTES: usize = 512 << 10;
 
-/// Rows per chunk for projections `width` floats wide (never below one register tile of rows).
-fn attention_chunk_rows(width: usize) -> usize {
-    (ATTENTION_CHUNK_BYTES / (4 * width)).max(6)
+/// Projects the visible tokens `h` (`d` wide) through `w` into `proj` (`w.n` wide), a chunk of
+/// characters at a time (at most [`ATTENTION_CHUNK_BYTES`] of projections, one character at least),
+/// and right after each chunk calls `attend(r, rows)` for each of its characters `r` with its
+/// projected rows, which are then still in cache.
+fn project_in_chunks(
+    h: &[f32],
+    d: usize,
+    offsets: &[u32],
+    w: &PackedLinear,
+    proj: &mut [f32],
+    mut attend: impl FnMut(usize, &[f32]),
+) {
+    let width = w.n;
+    let rows = (ATTENTION_CHUNK_BYTES / (4 * width)).max(6);
+    for (r0, r1) in CharacterChunks::new(offsets, rows) {
+        let (o0, o1) = (offsets[r0] as usize, offsets[r1] as usize);
+        matmul(
+            &h[o0 * d..o1 * d],
+            d,
+            o1 - o0,
+            w,
+            false,
+            &mut proj[o0 * width..o1 * width],
+            width,
+        );
+        for r in r0..r1 {
+            let (o, e) = (offsets[r] as usize, offsets[r + 1] as usize);
+            attend(r, &proj[o * width..e * width]);
+        }
+    }
 }
 
 /// Consecutive characters `(first, end)` whose visible tokens add up to at most `rows`, one
