@@ -109,8 +109,9 @@ typedef struct tt_task_encoder_info {
     uint32_t size;
     // Length of the task observation a character with this task supplies each step.
     uint32_t obs_size;
-    // Length of the encoder's input: the task observation followed by the 6 root and head
-    // coordinates the library appends.
+    // Length of the encoder's input: the task observation followed by the current-pose values
+    // the library appends from the body states (6 root and head coordinates for the paper's
+    // encoders; the file's `pose_input`, docs/FORMAT.md).
     uint32_t input_size;
 } tt_task_encoder_info;
 

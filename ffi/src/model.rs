@@ -81,8 +81,9 @@ pub struct tt_task_encoder_info {
     pub size: u32,
     /// Length of the task observation a character with this task supplies each step.
     pub obs_size: u32,
-    /// Length of the encoder's input: the task observation followed by the 6 root and head
-    /// coordinates the library appends.
+    /// Length of the encoder's input: the task observation followed by the current-pose values
+    /// the library appends from the body states (6 root and head coordinates for the paper's
+    /// encoders; the file's `pose_input`, docs/FORMAT.md).
     pub input_size: u32,
 }
 

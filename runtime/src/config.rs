@@ -626,14 +626,66 @@ impl BfmConfig {
     }
 }
 
+/// The character's current pose as the task encoder sees it, after the task observation (the
+/// authors' `current_pose_obs_type`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PoseInput {
+    /// World xyz of the root, then of the head (6 values; the authors' `root_head_coords`, the
+    /// paper's setting, and every encoder written before the option existed).
+    #[default]
+    RootHeadCoords,
+    /// World z of the root, then of the head (2 values; the authors' `root_head_heights`).
+    RootHeadHeights,
+    /// The root's height, then the head minus the root in the root's heading frame (4 values:
+    /// translation- and yaw-invariant, so the input stays bounded however far the character
+    /// walks).
+    HeadingCoords,
+}
+
+impl PoseInput {
+    /// Every option.
+    pub const ALL: [PoseInput; 3] = [
+        PoseInput::RootHeadCoords,
+        PoseInput::RootHeadHeights,
+        PoseInput::HeadingCoords,
+    ];
+
+    /// Values it appends to the task observation.
+    pub fn size(self) -> usize {
+        match self {
+            PoseInput::RootHeadCoords => 6,
+            PoseInput::RootHeadHeights => 2,
+            PoseInput::HeadingCoords => 4,
+        }
+    }
+
+    /// Its name in files and on command lines.
+    pub fn name(self) -> &'static str {
+        match self {
+            PoseInput::RootHeadCoords => "root_head_coords",
+            PoseInput::RootHeadHeights => "root_head_heights",
+            PoseInput::HeadingCoords => "heading_coords",
+        }
+    }
+
+    /// The option called `name`.
+    pub fn parse(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|p| p.name() == name)
+    }
+}
+
 /// Configuration of a task encoder (one Task Tokens file).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TaskEncoderConfig {
     /// Task name (e.g. `"direction"`).
     pub task: String,
-    /// Input size: the task observation plus the world xyz of the root and the head.
+    /// Input size: the task observation plus the current-pose part ([`PoseInput::size`]).
     pub input_size: usize,
+    /// What the current-pose part of the input holds.
+    #[serde(default)]
+    pub pose_input: PoseInput,
     /// MLP output widths; the last equals the BFM's `d_model`.
     pub widths: Vec<usize>,
     /// Clamp applied after normalisation, if any.

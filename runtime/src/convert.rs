@@ -253,6 +253,7 @@ pub fn convert_masked_mimic_v1(
         let cfg = TaskEncoderConfig {
             task: task_name.to_string(),
             input_size,
+            pose_input: Default::default(),
             widths,
             obs_clamp: bfm.config.obs_clamp,
             norm_eps: bfm.config.norm_eps,

@@ -477,7 +477,7 @@ fn every_kernel_is_deterministic_across_batch_size_and_composition() {
     let bfm = random_bfm(small_config(), 11).unwrap();
     let tasks = vec![
         random_task_encoder(&bfm, "a", 7, &[32], 12).unwrap(),
-        random_task_encoder(&bfm, "b", 5, &[24, 40], 13).unwrap(),
+        random_task_encoder(&bfm, "b", 6, &[24, 40], 13).unwrap(),
     ];
     for kernel in supported_kernels() {
         let options = EngineOptions {

@@ -5,7 +5,7 @@ use std::f32::consts::FRAC_PI_2;
 
 use glam::{Quat, Vec3};
 use serde_json::Value;
-use tasktokens_runtime::config::{BfmConfig, Skeleton};
+use tasktokens_runtime::config::{BfmConfig, PoseInput, Skeleton};
 use tasktokens_runtime::observation::{
     self_observation, task_encoder_input, write_flat_terrain, write_object_token,
     write_target_pose_token, write_text_token, BodyState, History, JointTarget, ObjectBox,
@@ -547,10 +547,52 @@ fn target_pose_hand_computed() {
 fn small_token_inputs() {
     let bodies = standing(0.3);
     let mut out = [0.0; 9];
-    task_encoder_input(&[1.0, 2.0, 3.0], &bodies, 13, &mut out).unwrap();
+    task_encoder_input(
+        &[1.0, 2.0, 3.0],
+        &bodies,
+        13,
+        PoseInput::RootHeadCoords,
+        &mut out,
+    )
+    .unwrap();
     assert_eq!(&out[..3], &[1.0, 2.0, 3.0]);
     assert_eq!(&out[3..6], &bodies[0].position);
     assert_eq!(&out[6..9], &bodies[13].position);
+    let mut heights = [0.0; 5];
+    task_encoder_input(
+        &[1.0, 2.0, 3.0],
+        &bodies,
+        13,
+        PoseInput::RootHeadHeights,
+        &mut heights,
+    )
+    .unwrap();
+    assert_eq!(
+        heights,
+        [1.0, 2.0, 3.0, bodies[0].position[2], bodies[13].position[2]]
+    );
+    // Heading coordinates: the root's height, then the head's offset from the root in the
+    // root's heading frame, the same at every yaw (body 13 sits at (1.3, -0.65, 0.26)).
+    for yaw in [0.3f32, -2.0, 3.0] {
+        let mut local = [0.0; 7];
+        task_encoder_input(
+            &[1.0, 2.0, 3.0],
+            &standing(yaw),
+            13,
+            PoseInput::HeadingCoords,
+            &mut local,
+        )
+        .unwrap();
+        let expected = [1.0, 2.0, 3.0, 0.9, 1.3, -0.65, 0.26];
+        for (a, b) in local.iter().zip(expected) {
+            assert!((a - b).abs() < 1e-5, "yaw {yaw}: {local:?}");
+        }
+    }
+    assert_eq!(
+        PoseInput::parse("root_head_heights"),
+        Some(PoseInput::RootHeadHeights)
+    );
+    assert_eq!(PoseInput::parse("elbows"), None);
 
     let emb: Vec<f32> = (0..512).map(|i| i as f32 * 0.01).collect();
     let mut text = vec![0.0; 512];
@@ -691,9 +733,22 @@ fn errors_name_the_argument() {
     );
     let e = err_text(write_text_token(&[f32::NAN; 4], &mut [0.0; 4]));
     assert!(e.contains("`embedding`"), "{e}");
-    let e = err_text(task_encoder_input(&[0.0; 3], &pose, 24, &mut [0.0; 9]));
+    let coords = PoseInput::RootHeadCoords;
+    let e = err_text(task_encoder_input(
+        &[0.0; 3],
+        &pose,
+        24,
+        coords,
+        &mut [0.0; 9],
+    ));
     assert!(e.contains("`head_index`"), "{e}");
-    let e = err_text(task_encoder_input(&[0.0; 3], &pose, 13, &mut [0.0; 8]));
+    let e = err_text(task_encoder_input(
+        &[0.0; 3],
+        &pose,
+        13,
+        coords,
+        &mut [0.0; 8],
+    ));
     assert!(e.contains("`out`") && e.contains("9"), "{e}");
     let object = ObjectBox {
         rotation: [0.0, 0.0, 0.0, 1.0],

@@ -47,6 +47,8 @@ fn main() -> Result<()> {
         task,
         seed: 7,
         max_episode_steps: 300,
+        early_termination: true,
+        pose_input: Default::default(),
         sim: tasktokens_trainer::sim::SimConfig {
             assist,
             ..Default::default()

@@ -7,11 +7,12 @@
 //!   their Adam moments;
 //! - `critic.{i}`, `critic.m.{i}`, `critic.v.{i}`: the critic and its Adam moments;
 //! - `critic_norm.{mean,var,count}` and `value_norm.{mean,var,count}`: the running statistics,
-//!   stored as f64 exactly as they are kept;
+//!   stored as f64 exactly as they are kept, and `encoder_norm.{mean,var,count}`, the task
+//!   encoder input's, where the policy keeps them (`train --encoder-norm running`);
 //!
 //! and in the metadata key `tasktokens.train_checkpoint` a JSON object with the update and step
-//! counts, both Adam step counts, the PPO generator state, the PPO settings and whatever the
-//! caller adds (`extra`: mode, task, BFM hash).
+//! counts, both Adam step counts, the PPO generator state, the PPO settings, the actor's
+//! scheduled learning rate and whatever the caller adds (`extra`: mode, task, BFM hash).
 //!
 //! The simulator's state is not checkpointed: on resume the environments start fresh episodes.
 
@@ -49,6 +50,10 @@ pub struct CheckpointMeta {
     pub rng_state: String,
     /// The PPO settings of the run.
     pub config: PpoConfig,
+    /// The actor's learning rate where the adaptive schedule left it (absent in checkpoints
+    /// written before the schedule existed: the configured rate).
+    #[serde(default)]
+    pub actor_lr: Option<f64>,
     /// Caller's description (mode, task, BFM hash, ...).
     pub extra: serde_json::Value,
 }
@@ -102,6 +107,9 @@ pub fn to_bytes<P: Policy>(ppo: &Ppo<P>, extra: serde_json::Value) -> Result<Vec
     }
     norm_entries(&mut entries, "critic_norm", &ppo.critic_norm);
     norm_entries(&mut entries, "value_norm", &ppo.value_norm);
+    if let Some(stats) = ppo.policy.input_stats() {
+        norm_entries(&mut entries, "encoder_norm", stats);
+    }
     let meta = CheckpointMeta {
         version: CHECKPOINT_VERSION,
         updates: ppo.updates,
@@ -110,6 +118,7 @@ pub fn to_bytes<P: Policy>(ppo: &Ppo<P>, extra: serde_json::Value) -> Result<Vec
         critic_adam_t: ppo.critic_opt.t,
         rng_state: ppo.rng.state.to_string(),
         config: ppo.config.clone(),
+        actor_lr: Some(ppo.actor_lr),
         extra,
     };
     let bytes: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = entries
@@ -265,6 +274,10 @@ pub fn restore_bytes<P: Policy>(ppo: &mut Ppo<P>, bytes: &[u8]) -> Result<Checkp
     let critic = r.vars("critic", ppo.critic_opt.vars())?;
     let critic_norm = r.norm("critic_norm", ppo.critic_norm.size())?;
     let value_norm = r.norm("value_norm", ppo.value_norm.size())?;
+    let encoder_norm = match ppo.policy.input_stats() {
+        Some(s) => Some(r.norm("encoder_norm", s.size())?),
+        None => None,
+    };
     let rng_state: u64 = meta
         .rng_state
         .parse()
@@ -282,9 +295,13 @@ pub fn restore_bytes<P: Policy>(ppo: &mut Ppo<P>, bytes: &[u8]) -> Result<Checkp
     }
     ppo.critic_norm = critic_norm;
     ppo.value_norm = value_norm;
+    if let Some(stats) = encoder_norm {
+        ppo.policy.set_input_stats(stats)?;
+    }
     ppo.rng.state = rng_state;
     ppo.updates = meta.updates;
     ppo.env_steps = meta.env_steps;
+    ppo.actor_lr = meta.actor_lr.unwrap_or(ppo.config.actor_lr);
     Ok(meta)
 }
 

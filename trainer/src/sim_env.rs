@@ -395,7 +395,13 @@ impl PpoVecEnv for SimTaskEnv {
                 .env
                 .episode_ends()
                 .iter()
-                .map(|e| e.is_some_and(|e| e.success))
+                .map(|e| e.as_ref().is_some_and(|e| e.success))
+                .collect(),
+            truncated: self
+                .env
+                .episode_ends()
+                .iter()
+                .map(|e| e.as_ref().is_some_and(|e| !e.terminated))
                 .collect(),
             dones,
         })

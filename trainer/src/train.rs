@@ -26,6 +26,7 @@ use crate::ppo::{
 use crate::sim::tasks::TaskKind;
 use crate::sim::vec_env::VecEnvConfig;
 use crate::sim_env::SimTaskEnv;
+use tasktokens_runtime::config::PoseInput;
 
 /// Observation fields of the MLP policy (from-scratch baseline and pretraining expert): the
 /// self observation and the translation-invariant task observation (an MLP has no input
@@ -100,6 +101,19 @@ pub struct TrainArgs {
     /// bundled encoders'): an encoder of 512,512,512 costs more to train than the BFM pass.
     #[arg(long, value_delimiter = ',', default_value = "256,256")]
     pub encoder_widths: Vec<usize>,
+    /// The current-pose part of the task encoder's input (the authors' `current_pose_obs_type`):
+    /// `root_head_coords` (world xyz of root and head, the paper's), `root_head_heights` (their
+    /// z) or `heading_coords` (root z, head - root in the heading frame). Saved in the encoder.
+    #[arg(long, value_parser = parse_pose_input, default_value = "root_head_coords")]
+    pub pose_input: PoseInput,
+    /// How the task encoder normalises its input: `running` statistics over every rollout (the
+    /// authors' `MLP_WithNorm`), saved in the encoder, or `fixed` at the initial identity.
+    #[arg(long, value_enum, default_value_t = EncoderNorm::Running)]
+    pub encoder_norm: EncoderNorm,
+    /// With `--encoder-norm running`: the clamp of the normalised input, saved in the encoder
+    /// (0: none, as the authors').
+    #[arg(long, default_value_t = 5.0)]
+    pub encoder_obs_clamp: f32,
     /// Parallel simulated environments (public: 1024).
     #[arg(long, default_value_t = 64)]
     pub num_envs: usize,
@@ -146,6 +160,24 @@ pub struct TrainArgs {
     /// PPO settings.
     #[command(flatten)]
     pub ppo: PpoConfig,
+}
+
+/// How the task encoder's input is normalised ([`TrainArgs::encoder_norm`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum EncoderNorm {
+    /// Running mean and variance over every rollout's inputs.
+    Running,
+    /// The encoder file's initial statistics (identity), as encoders before the option.
+    Fixed,
+}
+
+fn parse_pose_input(s: &str) -> std::result::Result<PoseInput, String> {
+    PoseInput::parse(s).ok_or_else(|| {
+        format!(
+            "`{s}` is not one of {}",
+            PoseInput::ALL.map(PoseInput::name).join(", ")
+        )
+    })
 }
 
 /// Where a new task encoder's output starts ([`TrainArgs::token_start`]).
@@ -363,6 +395,22 @@ pub fn run(args: TrainArgs) -> Result<()> {
     if args.from_scratch {
         extra["mlp_widths"] = serde_json::json!(args.mlp_widths);
     }
+    // Recorded only away from what runs before these options did, so that their checkpoints
+    // stay resumable (with `--encoder-norm fixed`).
+    if !args.from_scratch {
+        if args.encoder_norm == EncoderNorm::Running {
+            extra["encoder_norm"] = serde_json::json!({"clamp": args.encoder_obs_clamp});
+        }
+        if args.pose_input != PoseInput::default() {
+            extra["pose_input"] = args.pose_input.name().into();
+        }
+    }
+    if args.encoder_obs_clamp.is_nan() || args.encoder_obs_clamp < 0.0 {
+        bail!(
+            "--encoder-obs-clamp must be >= 0 (0: none), got {}",
+            args.encoder_obs_clamp
+        );
+    }
     // Only recorded when on, so that checkpoints of runs without a prompt stay resumable.
     if args.prompt {
         extra["prompt"] = true.into();
@@ -381,6 +429,8 @@ pub fn run(args: TrainArgs) -> Result<()> {
         task,
         seed: env_seed,
         max_episode_steps: args.episode_steps,
+        early_termination: true,
+        pose_input: args.pose_input,
         sim: crate::sim::SimConfig {
             assist: args.assist,
             ..Default::default()
@@ -437,8 +487,19 @@ pub fn run(args: TrainArgs) -> Result<()> {
         let mut ppo = Ppo::new(policy, spec, args.ppo.clone())?;
         return run_loop(&mut ppo, &mut env, &args, extra, |_| Ok(()));
     }
-    let mut template =
-        TaskEncoderFile::random(&bfm, &args.task, input, &args.encoder_widths, args.ppo.seed)?;
+    let mut template = TaskEncoderFile::random_with_pose(
+        &bfm,
+        &args.task,
+        args.pose_input,
+        input,
+        &args.encoder_widths,
+        args.ppo.seed,
+    )?;
+    if args.encoder_norm == EncoderNorm::Running {
+        template.config.obs_clamp =
+            (args.encoder_obs_clamp > 0.0).then_some(args.encoder_obs_clamp);
+    }
+    template = TaskEncoderFile::new(template.config, template.weights)?;
     let start = args.token_start;
     let imitation = ImitateConfig {
         rounds: args.imitate_rounds.unwrap_or(20),
@@ -515,6 +576,9 @@ pub fn run(args: TrainArgs) -> Result<()> {
     let mut policy = TaskTokensPolicy::new(&bfm, &template, &spec, args.finetune)?;
     if args.autograd {
         policy = policy.with_autograd();
+    }
+    if args.encoder_norm == EncoderNorm::Running {
+        policy = policy.with_running_norm()?;
     }
     let trainable: usize = policy.trainable().iter().map(|v| v.elem_count()).sum();
     println!("trainable actor parameters: {trainable}");

@@ -18,6 +18,8 @@ fn run(threads: usize, task: TaskKind, steps: usize) -> (Vec<u32>, Vec<u32>, usi
             task,
             seed: 42,
             max_episode_steps: 40,
+            early_termination: true,
+            pose_input: Default::default(),
             sim: SimConfig::default(),
         });
         let mut rng = ChaCha8Rng::seed_from_u64(1);

@@ -110,6 +110,10 @@ pub fn compile_c(sources: &[PathBuf], out: &Path, link: Link) {
 
 /// Runs a program and returns its output, failing the test (with the output) on a non-zero exit.
 pub fn run_ok(cmd: &mut Command) -> Output {
+    // `cargo test` puts <target>/<profile> on LD_LIBRARY_PATH, where an earlier `cargo build`
+    // may have left an older libtasktokens.so that would win over the program's RUNPATH (the
+    // library this test binary was built with).
+    cmd.env_remove("LD_LIBRARY_PATH");
     let o = cmd.output().expect("running the program");
     let text = format!(
         "{cmd:?} exited with {}\n--- stdout\n{}\n--- stderr\n{}",

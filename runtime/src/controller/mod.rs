@@ -122,16 +122,8 @@ pub struct LoadedTaskEncoder {
 impl LoadedTaskEncoder {
     /// Checks `file` against `bfm` (hash, token width, input size).
     pub fn new(bfm: &LoadedBfm, file: TaskEncoderFile) -> Result<Arc<Self>> {
+        // The file itself guarantees `input_size` >= its current-pose values.
         file.check_compatible(&bfm.file)?;
-        if file.config.input_size < 6 {
-            return Err(Error::Incompatible {
-                task: file.config.task.clone(),
-                problem: format!(
-                    "input size {} is below the 6 root/head values every task input ends with",
-                    file.config.input_size
-                ),
-            });
-        }
         Ok(Arc::new(LoadedTaskEncoder {
             bfm_hash: bfm.file.content_hash().to_string(),
             file,
@@ -148,9 +140,9 @@ impl LoadedTaskEncoder {
         &self.file.config.task
     }
 
-    /// Size of the task observation (encoder input without the 6 root/head values).
+    /// Size of the task observation (encoder input without its current-pose values).
     pub fn obs_size(&self) -> usize {
-        self.file.config.input_size - 6
+        self.file.config.input_size - self.file.config.pose_input.size()
     }
 }
 
@@ -323,6 +315,35 @@ impl Controller {
                 format!("no task {} (loaded: {})", id.0, self.tasks.len()),
             )
         })
+    }
+
+    /// The normalised input task `task`'s encoder reads for this task observation and these
+    /// body states: what a step feeds it (for checking a caller's observations against the
+    /// trainer's).
+    pub fn encoder_input(
+        &self,
+        task: TaskId,
+        task_obs: &[f32],
+        bodies: &[BodyState],
+    ) -> Result<Vec<f32>> {
+        let enc = self.task(task)?;
+        let c = &enc.file.config;
+        if task_obs.len() != enc.obs_size() {
+            return Err(Error::argument(
+                "task_obs",
+                format!(
+                    "task `{}` takes {} values, found {}",
+                    c.task,
+                    enc.obs_size(),
+                    task_obs.len()
+                ),
+            ));
+        }
+        let mut raw = vec![0.0; c.input_size];
+        task_encoder_input(task_obs, bodies, self.bfm.head, c.pose_input, &mut raw)?;
+        let mut out = vec![0.0; c.input_size];
+        self.engine.normalize_task_input(task.0, &raw, &mut out)?;
+        Ok(out)
     }
 
     /// Adds a character standing in `pose` (its history is filled with it); `seed` drives its
@@ -594,8 +615,10 @@ impl Controller {
                             ),
                         ));
                     }
-                    let x = &mut buf.task_inputs[row * buf.task_stride..][..task.obs_size() + 6];
-                    task_encoder_input(inp.task_obs, inp.bodies, self.bfm.head, x)?;
+                    let pose = task.file.config.pose_input;
+                    let x = &mut buf.task_inputs[row * buf.task_stride..]
+                        [..task.obs_size() + pose.size()];
+                    task_encoder_input(inp.task_obs, inp.bodies, self.bfm.head, pose, x)?;
                     buf.tasks[row] = Some(t.0);
                 }
                 None if !inp.task_obs.is_empty() => {

@@ -451,6 +451,30 @@ impl Engine {
         self.tasks.get(task).map(|t| t.input)
     }
 
+    /// Normalises a raw input of task encoder `task` into `out` as a step does (running
+    /// statistics, then the clamp).
+    pub fn normalize_task_input(&self, task: usize, input: &[f32], out: &mut [f32]) -> Result<()> {
+        let Some(t) = self.tasks.get(task) else {
+            return Err(Error::argument(
+                "task",
+                format!(
+                    "no task encoder {task} (the engine has {})",
+                    self.tasks.len()
+                ),
+            ));
+        };
+        for (name, len) in [("input", input.len()), ("out", out.len())] {
+            if len != t.input {
+                return Err(Error::argument(
+                    name,
+                    format!("task `{}` takes {} values, found {len}", t.name, t.input),
+                ));
+            }
+        }
+        t.norm.apply(input, out);
+        Ok(())
+    }
+
     /// Bytes of packed matrix weights (BFM and task encoders).
     pub fn weight_bytes(&self) -> usize {
         let c = &self.core;

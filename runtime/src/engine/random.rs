@@ -161,6 +161,7 @@ pub fn random_task_encoder(
     let config = TaskEncoderConfig {
         task: task.to_string(),
         input_size,
+        pose_input: Default::default(),
         widths,
         obs_clamp: None,
         norm_eps: 1e-5,

@@ -224,6 +224,14 @@ impl TaskEncoderFile {
             )));
         }
         check_input("task encoder: input size", config.input_size)?;
+        if config.input_size < config.pose_input.size() {
+            return Err(bad(format!(
+                "input size {} is smaller than its {} current-pose values ({})",
+                config.input_size,
+                config.pose_input.size(),
+                config.pose_input.name()
+            )));
+        }
         check_widths("task encoder", &config.widths)?;
         if let Some(c) = config.obs_clamp {
             if c.is_nan() || c <= 0.0 {

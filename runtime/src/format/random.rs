@@ -7,7 +7,7 @@ use rand::{Rng, SeedableRng};
 
 use super::weights::{Expected, Weight, Weights};
 use super::{expected_bfm_tensors, expected_encoder_tensors, BfmFile, TaskEncoderFile};
-use crate::config::{BfmConfig, TaskEncoderConfig};
+use crate::config::{BfmConfig, PoseInput, TaskEncoderConfig};
 use crate::error::Result;
 
 fn init(expected: &[Expected], seed: u64) -> Weights {
@@ -55,11 +55,24 @@ impl BfmFile {
 }
 
 impl TaskEncoderFile {
-    /// A freshly initialised task encoder for `bfm`: `input_size` inputs, hidden `widths`, and a
-    /// last layer to the BFM's `d_model`.
+    /// A freshly initialised task encoder for `bfm`: `input_size` inputs (ending with the
+    /// paper's 6 root and head coordinates), hidden `widths`, and a last layer to the BFM's
+    /// `d_model`.
     pub fn random(
         bfm: &BfmFile,
         task: &str,
+        input_size: usize,
+        hidden: &[usize],
+        seed: u64,
+    ) -> Result<Self> {
+        Self::random_with_pose(bfm, task, PoseInput::default(), input_size, hidden, seed)
+    }
+
+    /// [`Self::random`] with another current-pose part `pose_input`.
+    pub fn random_with_pose(
+        bfm: &BfmFile,
+        task: &str,
+        pose_input: PoseInput,
         input_size: usize,
         hidden: &[usize],
         seed: u64,
@@ -69,6 +82,7 @@ impl TaskEncoderFile {
         let config = TaskEncoderConfig {
             task: task.to_string(),
             input_size,
+            pose_input,
             widths,
             obs_clamp: bfm.config.obs_clamp,
             norm_eps: bfm.config.norm_eps,

@@ -335,6 +335,25 @@ impl TaskEncoder {
         Ok(self.mlp.forward(&self.normalize(input)?)?.unsqueeze(1)?)
     }
 
+    /// Replaces the normalisation statistics (a trainer's running mean and variance, one per
+    /// input); the MLP is untouched.
+    pub fn set_normalizer(&mut self, mean: &[f32], var: &[f32]) -> Result<()> {
+        let n = self.config.input_size;
+        if mean.len() != n || var.len() != n {
+            return Err(Error::argument(
+                "mean/var",
+                format!(
+                    "expected {n} values each, found {} and {}",
+                    mean.len(),
+                    var.len()
+                ),
+            ));
+        }
+        self.norm =
+            RunningNorm::from_stats(mean, var, self.config.norm_eps, self.config.obs_clamp)?;
+        Ok(())
+    }
+
     /// The normalised task inputs `[B, input_size]` the MLP reads (the statistics are
     /// constants, never trained).
     pub fn normalize(&self, input: &Tensor) -> Result<Tensor> {

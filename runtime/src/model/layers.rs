@@ -131,8 +131,29 @@ impl RunningNorm {
     /// Loads `{prefix}.norm.mean` and `.var` (always constants).
     pub fn new(p: &Params, prefix: &str, eps: f32, clamp: Option<f32>) -> Result<Self> {
         let mean = p.constant(&scoped(prefix, "norm.mean"))?;
-        let std = (p.constant(&scoped(prefix, "norm.var"))? + eps as f64)?.sqrt()?;
-        Ok(RunningNorm { mean, std, clamp })
+        let var: Vec<f32> = p.constant(&scoped(prefix, "norm.var"))?.to_vec1()?;
+        Ok(RunningNorm {
+            std: Self::std_of(&var, eps, mean.device())?,
+            mean,
+            clamp,
+        })
+    }
+
+    /// From plain statistics (on the CPU).
+    pub fn from_stats(mean: &[f32], var: &[f32], eps: f32, clamp: Option<f32>) -> Result<Self> {
+        let dev = candle_core::Device::Cpu;
+        Ok(RunningNorm {
+            mean: Tensor::from_slice(mean, mean.len(), &dev)?,
+            std: Self::std_of(var, eps, &dev)?,
+            clamp,
+        })
+    }
+
+    /// `sqrt(var + eps)` in f32, as the engine computes it, so that both normalise bit for bit
+    /// alike.
+    fn std_of(var: &[f32], eps: f32, dev: &candle_core::Device) -> Result<Tensor> {
+        let std: Vec<f32> = var.iter().map(|v| (v + eps).sqrt()).collect();
+        Ok(Tensor::from_vec(std, var.len(), dev)?)
     }
 
     /// Normalises `[..., n]`.

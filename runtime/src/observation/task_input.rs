@@ -2,6 +2,7 @@
 
 use glam::Vec3;
 
+use crate::config::PoseInput;
 use crate::error::{Error, Result};
 
 use super::math::{
@@ -24,18 +25,22 @@ pub fn write_text_token(embedding: &[f32], out: &mut [f32]) -> Result<()> {
     Ok(())
 }
 
-/// Writes the task encoder's input: `task_obs` followed by the world xyz of the root (body 0)
-/// and of the head body `head_index` (`task_obs.len() + 6` values, TASKS.md).
+/// Writes the task encoder's input: `task_obs` followed by the current-pose part `pose` of the
+/// root (body 0) and the head body `head_index` (`task_obs.len() + pose.size()` values):
+/// world xyz of both ([`PoseInput::RootHeadCoords`], the paper's), their world z
+/// ([`PoseInput::RootHeadHeights`]), or the root's z and the head minus the root in the root's
+/// heading frame ([`PoseInput::HeadingCoords`]).
 ///
-/// Errors when `out` is not `task_obs.len() + 6` long, `bodies` is empty, `head_index` is out of
-/// range, or a used value is not finite.
+/// Errors when `out` has another length, `bodies` is empty, `head_index` is out of range, or a
+/// used value is not finite.
 pub fn task_encoder_input(
     task_obs: &[f32],
     bodies: &[BodyState],
     head_index: usize,
+    pose: PoseInput,
     out: &mut [f32],
 ) -> Result<()> {
-    check_len("out", out.len(), task_obs.len() + 6)?;
+    check_len("out", out.len(), task_obs.len() + pose.size())?;
     check_finite_slice("task_obs", task_obs)?;
     if bodies.is_empty() {
         return Err(Error::argument(
@@ -58,8 +63,23 @@ pub fn task_encoder_input(
     check_finite_slice("bodies[head_index].position", &head)?;
     let m = task_obs.len();
     out[..m].copy_from_slice(task_obs);
-    out[m..m + 3].copy_from_slice(&root);
-    out[m + 3..].copy_from_slice(&head);
+    let tail = &mut out[m..];
+    match pose {
+        PoseInput::RootHeadCoords => {
+            tail[..3].copy_from_slice(&root);
+            tail[3..].copy_from_slice(&head);
+        }
+        PoseInput::RootHeadHeights => {
+            tail[0] = root[2];
+            tail[1] = head[2];
+        }
+        PoseInput::HeadingCoords => {
+            check_bodies("bodies", &bodies[..1], 1, false)?;
+            let h_inv = inverse_heading_quat(body_rotation(&bodies[0]));
+            tail[0] = root[2];
+            write_vec3(h_inv.mul_vec3(vec3(head) - vec3(root)), &mut tail[1..]);
+        }
+    }
     Ok(())
 }
 

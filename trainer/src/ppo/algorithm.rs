@@ -1,5 +1,6 @@
-//! PPO (clipped surrogate, clipped value loss, GAE, bounds loss, gradient clipping, per-minibatch
-//! advantage normalisation, value normalisation, Adam with separate learning rates), readable top
+//! PPO (clipped surrogate, clipped value loss, GAE with time-limit bootstrapping, bounds loss,
+//! gradient clipping, per-minibatch advantage normalisation, value normalisation, Adam with
+//! separate learning rates, an optional adaptive actor learning rate and warm-up), readable top
 //! to bottom in the manner of CleanRL.
 
 use anyhow::{bail, Result};
@@ -14,10 +15,12 @@ use super::env::{ObsSpec, VecEnv};
 use super::normalizer::RunningMeanStd;
 use super::policy::Policy;
 use super::rng::SplitMix;
+use super::schedule::{warmup_scale, AdaptiveLr};
 use super::token_grad::Prepared;
 
 /// Every PPO setting (PPO.md), with the public values noted; the defaults are CPU-sized.
 #[derive(clap::Args, Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct PpoConfig {
     /// Steps per environment per update (public: 32).
     #[arg(long, default_value_t = 32)]
@@ -59,6 +62,19 @@ pub struct PpoConfig {
     /// critic alone costs more than the pass through the BFM on a CPU.
     #[arg(long, value_delimiter = ',', default_value = "256,256,256")]
     pub critic_widths: Vec<usize>,
+    /// Adapt the actor's learning rate to this KL divergence per minibatch (rl_games'
+    /// adaptive schedule: divided by 1.5 above twice the target, multiplied by 1.5 below half
+    /// of it, within [1e-6, 1e-2]); `--actor-lr` is where it starts. Fixed when not given.
+    #[arg(long)]
+    pub kl_target: Option<f64>,
+    /// Updates over which the actor's learning rate rises linearly from 1/N of its value
+    /// (0: no warm-up).
+    #[arg(long, default_value_t = 0)]
+    pub warmup_updates: u64,
+    /// Treat time-limit truncations as terminal states instead of bootstrapping them with the
+    /// critic's value (the behaviour before bootstrapping existed; for comparisons only).
+    #[arg(long)]
+    pub no_truncation_bootstrap: bool,
     /// Seed of sampling, minibatch order and critic initialisation.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -103,6 +119,12 @@ pub struct UpdateStats {
     pub explained_variance: f64,
     /// Mean actor gradient norm before clipping.
     pub actor_grad_norm: f64,
+    /// The actor's learning rate at the end of the update (after the schedule).
+    #[serde(default)]
+    pub actor_lr: f64,
+    /// Episodes of the rollout that the step limit ended (bootstrapped, not terminal).
+    #[serde(default)]
+    pub truncated: usize,
     /// Seconds spent collecting the rollout.
     pub rollout_seconds: f64,
     /// Seconds spent in the update.
@@ -118,12 +140,59 @@ struct Rollout {
     values: Vec<f32>,
     rewards: Vec<f32>,
     dones: Vec<bool>,
+    truncated: Vec<bool>,
     last_values: Vec<f32>,
     episodes: usize,
     successes: usize,
     /// The policy's constant part of every step (where it has a hand-written pass), reused by
     /// the learning phase.
     prepared: Vec<Prepared>,
+}
+
+/// A rollout's per-step records for [`gae`], `horizon x num_envs` rows (row `t * n + e`).
+pub struct Steps<'a> {
+    /// Reward of each step.
+    pub rewards: &'a [f32],
+    /// The critic's value of the state each step started from.
+    pub values: &'a [f32],
+    /// The episode ended after this step (the environment was reset).
+    pub dones: &'a [bool],
+    /// The episode that ended after this step was cut by the time limit (a subset of `dones`;
+    /// empty: none was).
+    pub truncated: &'a [bool],
+    /// The value of each environment's state after the last step (one per environment).
+    pub last_values: &'a [f32],
+}
+
+/// Generalised advantage estimates of a rollout. An episode that ended is terminal, except one
+/// the time limit cut: its last reward gets `gamma` times the value of the state the step
+/// started from (rl_games' `value_bootstrap`, which ProtoMotions uses: the environment has
+/// already reset, so that value stands in for the unobserved next state's).
+pub fn gae(s: &Steps, gamma: f64, lambda: f64) -> Vec<f32> {
+    let n = s.last_values.len();
+    let rows = s.rewards.len();
+    let horizon = rows / n.max(1);
+    let mut adv = vec![0f32; rows];
+    for e in 0..n {
+        let mut last = 0f64;
+        for t in (0..horizon).rev() {
+            let i = t * n + e;
+            let next_value = if t + 1 == horizon {
+                s.last_values[e]
+            } else {
+                s.values[i + n]
+            } as f64;
+            let live = if s.dones[i] { 0.0 } else { 1.0 };
+            let mut reward = s.rewards[i] as f64;
+            if s.truncated.get(i).copied().unwrap_or(false) {
+                reward += gamma * s.values[i] as f64;
+            }
+            let delta = reward + gamma * next_value * live - s.values[i] as f64;
+            last = delta + gamma * lambda * live * last;
+            adv[i] = last as f32;
+        }
+    }
+    adv
 }
 
 /// A PPO learner for one policy.
@@ -148,6 +217,9 @@ pub struct Ppo<P: Policy> {
     pub updates: u64,
     /// Environment steps done.
     pub env_steps: u64,
+    /// The actor's learning rate before the warm-up's scale: `config.actor_lr` at the start,
+    /// then wherever the adaptive schedule moved it.
+    pub actor_lr: f64,
     spec: ObsSpec,
     critic_fields: Vec<usize>,
 }
@@ -171,6 +243,7 @@ impl<P: Policy> Ppo<P> {
         if actor_vars.is_empty() {
             bail!("the policy has no trainable weights");
         }
+        let actor_lr = config.actor_lr;
         Ok(Ppo {
             actor_opt: Adam::new(actor_vars, config.actor_lr)?,
             critic_opt: Adam::new(critic.vars(), config.critic_lr)?,
@@ -182,6 +255,7 @@ impl<P: Policy> Ppo<P> {
             config,
             updates: 0,
             env_steps: 0,
+            actor_lr,
             spec,
             critic_fields,
         })
@@ -226,6 +300,7 @@ impl<P: Policy> Ppo<P> {
             values: Vec::new(),
             rewards: Vec::new(),
             dones: Vec::new(),
+            truncated: Vec::new(),
             last_values: Vec::new(),
             episodes: 0,
             successes: 0,
@@ -269,6 +344,9 @@ impl<P: Policy> Ppo<P> {
                     r.successes += out.successes.get(i).copied().unwrap_or(false) as usize;
                 }
             }
+            r.truncated.extend(
+                (0..n).map(|i| out.dones[i] && out.truncated.get(i).copied().unwrap_or(false)),
+            );
             r.dones.extend(out.dones);
         }
         let obs = env.observe()?;
@@ -294,24 +372,22 @@ impl<P: Policy> Ppo<P> {
         let cfg = self.config.clone();
         let rows = r.rewards.len();
         let horizon = rows / n;
-        // GAE over each environment's sequence; `dones[t]` means the episode ended after step t.
-        let mut adv = vec![0f32; rows];
-        for e in 0..n {
-            let mut last = 0f64;
-            for t in (0..horizon).rev() {
-                let i = t * n + e;
-                let next_value = if t + 1 == horizon {
-                    r.last_values[e]
-                } else {
-                    r.values[i + n]
-                } as f64;
-                let live = if r.dones[i] { 0.0 } else { 1.0 };
-                let delta =
-                    r.rewards[i] as f64 + cfg.gamma * next_value * live - r.values[i] as f64;
-                last = delta + cfg.gamma * cfg.gae_lambda * live * last;
-                adv[i] = last as f32;
-            }
-        }
+        let truncated: &[bool] = if cfg.no_truncation_bootstrap {
+            &[]
+        } else {
+            &r.truncated
+        };
+        let adv = gae(
+            &Steps {
+                rewards: &r.rewards,
+                values: &r.values,
+                dones: &r.dones,
+                truncated,
+                last_values: &r.last_values,
+            },
+            cfg.gamma,
+            cfg.gae_lambda,
+        );
         let returns: Vec<f32> = adv.iter().zip(&r.values).map(|(a, v)| a + v).collect();
         self.value_norm.update(&returns);
         let mut ret_n = returns.clone();
@@ -344,6 +420,7 @@ impl<P: Policy> Ppo<P> {
             (true, false) => self.policy.prepare(&fields)?,
         };
         let mb = cfg.minibatch.clamp(1, rows);
+        let warm = warmup_scale(self.updates, cfg.warmup_updates);
         let (mut pl, mut vl, mut bl, mut kl, mut cf, mut gn, mut count) =
             (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
         let mut order: Vec<u32> = (0..rows as u32).collect();
@@ -377,6 +454,7 @@ impl<P: Policy> Ppo<P> {
                     let (total, loss) = actor_loss_graph(&mu, &act, &old_lp, &adv_mb, loss_cfg)?;
                     (loss, total.backward()?)
                 };
+                self.actor_opt.lr = self.actor_lr * warm;
                 gn += self.actor_opt.step(&grads, cfg.max_grad_norm)?;
 
                 let x = gather(&ci, self.spec.critic_size());
@@ -386,8 +464,13 @@ impl<P: Policy> Ppo<P> {
                 self.critic_opt.step(&grads, cfg.max_grad_norm)?;
 
                 let lr = &loss.log_ratio;
-                kl +=
+                // The k3 estimate of KL(old || new) on this minibatch.
+                let mb_kl =
                     lr.iter().map(|x| ((x.exp() - 1.0) - x) as f64).sum::<f64>() / lr.len() as f64;
+                kl += mb_kl;
+                if let Some(target) = cfg.kl_target {
+                    self.actor_lr = AdaptiveLr::new(target).next(self.actor_lr, mb_kl);
+                }
                 cf += lr
                     .iter()
                     .filter(|x| (x.exp() as f64 - 1.0).abs() > cfg.clip)
@@ -399,6 +482,9 @@ impl<P: Policy> Ppo<P> {
                 count += 1.0;
             }
         }
+        // The task encoder's running input statistics take this rollout in only now, so that
+        // its log-probabilities and every learning pass above saw the same normalisation.
+        self.policy.update_input_stats(&fields)?;
         self.updates += 1;
         let var = |x: &[f32]| {
             let m = x.iter().map(|v| *v as f64).sum::<f64>() / x.len() as f64;
@@ -427,6 +513,8 @@ impl<P: Policy> Ppo<P> {
                 0.0
             },
             actor_grad_norm: gn / count,
+            actor_lr: self.actor_lr * warm,
+            truncated: r.truncated.iter().filter(|t| **t).count(),
             rollout_seconds: 0.0,
             learn_seconds: 0.0,
         })

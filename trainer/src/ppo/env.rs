@@ -82,6 +82,9 @@ pub struct StepOutcome {
     pub dones: Vec<bool>,
     /// For ended episodes, whether the task succeeded.
     pub successes: Vec<bool>,
+    /// For ended episodes, whether the step limit ended it (a time-limit truncation, not a
+    /// terminal state: PPO bootstraps its value). Empty means none was.
+    pub truncated: Vec<bool>,
 }
 
 /// N environments stepped together, reset automatically when an episode ends.

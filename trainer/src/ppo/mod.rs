@@ -10,11 +10,12 @@ pub mod imitate;
 pub mod normalizer;
 pub mod policy;
 pub mod rng;
+pub mod schedule;
 #[cfg(test)]
 mod tests;
 pub mod token_grad;
 
-pub use algorithm::{Ppo, PpoConfig, UpdateStats};
+pub use algorithm::{gae, Ppo, PpoConfig, UpdateStats};
 pub use critic::Critic;
 pub use env::{ObsSpec, StepOutcome, VecEnv};
 pub use policy::{FrozenBfmPolicy, MlpPolicy, Policy, TaskTokensPolicy};

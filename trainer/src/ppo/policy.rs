@@ -12,6 +12,7 @@ use tasktokens_runtime::{BfmFile, TaskEncoderFile};
 
 use super::dense::{grad_store, DenseMlp};
 use super::env::ObsSpec;
+use super::normalizer::RunningMeanStd;
 use super::token_grad::{self, Prepared, TokenGradModel};
 
 /// A differentiable policy.
@@ -53,6 +54,22 @@ pub trait Policy {
     fn detached_gradients(&self, _tape: DetachedTape, _grad_mu: &[f32]) -> Result<GradStore> {
         bail!("this policy has no hand-written backward pass")
     }
+
+    /// After an update: merges the rollout's observation `fields` into the running input
+    /// statistics the policy normalises with, where it keeps some (the task encoder's).
+    fn update_input_stats(&mut self, _fields: &[Tensor]) -> Result<()> {
+        Ok(())
+    }
+
+    /// The running input statistics, where the policy keeps some (for the checkpoint).
+    fn input_stats(&self) -> Option<&RunningMeanStd> {
+        None
+    }
+
+    /// Restores the running input statistics (from a checkpoint).
+    fn set_input_stats(&mut self, _stats: RunningMeanStd) -> Result<()> {
+        bail!("this policy keeps no running input statistics")
+    }
 }
 
 /// The forward state of a minibatch under [`Policy::detached_mean`]: the trainable MLP's
@@ -77,6 +94,8 @@ impl DetachedTape {
 pub struct TaskTokensPolicy {
     bfm: Bfm,
     encoder: TaskEncoder,
+    /// The encoder input's running statistics, when they are kept ([`Self::with_running_norm`]).
+    input_stats: Option<RunningMeanStd>,
     fields: BfmFields,
     /// The hand-written pass over the frozen model (`None` when fine-tuning).
     frozen: Option<TokenGradModel>,
@@ -310,6 +329,7 @@ impl TaskTokensPolicy {
         Ok(TaskTokensPolicy {
             bfm: Bfm::new(bfm_file, &Device::Cpu, finetune)?,
             encoder,
+            input_stats: None,
             fields,
             frozen,
             encoder_layers,
@@ -328,10 +348,39 @@ impl TaskTokensPolicy {
         &self.bfm
     }
 
-    /// The encoder's current weights as a task-encoder file (normalisation unchanged).
+    /// The normalised encoder inputs `[rows, input_size]` the encoder reads for these
+    /// observation fields, with the statistics it holds now.
+    pub fn normalized_task_input(&self, fields: &[Tensor]) -> Result<Vec<f32>> {
+        Ok(self
+            .encoder
+            .normalize(&fields[self.fields.task_input])?
+            .flatten_all()?
+            .to_vec1()?)
+    }
+
+    /// Keeps running statistics of the encoder's input, as the authors' `MLP_WithNorm` does:
+    /// they start at one pseudo-sample of mean 0 and variance 1 (identity normalisation),
+    /// every rollout's inputs are merged after its update ([`Policy::update_input_stats`]),
+    /// and the encoder normalises with them from the next rollout on.
+    pub fn with_running_norm(mut self) -> Result<Self> {
+        let mut stats = RunningMeanStd::new(self.encoder.config().input_size);
+        stats.count = 1.0;
+        self.set_input_stats(stats)?;
+        Ok(self)
+    }
+
+    /// The encoder's current weights, and its running statistics where it keeps them, as a
+    /// task-encoder file (the template's normalisation otherwise).
     pub fn encoder_file(&self, template: &TaskEncoderFile) -> Result<TaskEncoderFile> {
         let mut w = template.weights.clone();
         overwrite(&mut w, self.encoder.vars())?;
+        if let Some(s) = &self.input_stats {
+            let (mean, var) = stats_f32(s);
+            let n = mean.len();
+            w.insert("norm.mean", Weight::f32(vec![n], mean));
+            w.insert("norm.var", Weight::f32(vec![n], var));
+            w.insert("norm.count", Weight::count(s.count.round() as i64));
+        }
         Ok(TaskEncoderFile::new(template.config.clone(), w)?)
     }
 }
@@ -348,7 +397,47 @@ pub fn overwrite(w: &mut Weights, vars: &[(String, Var)]) -> Result<()> {
     Ok(())
 }
 
+/// The statistics as the encoder file stores them (f32).
+fn stats_f32(s: &RunningMeanStd) -> (Vec<f32>, Vec<f32>) {
+    (
+        s.mean.iter().map(|&m| m as f32).collect(),
+        s.var.iter().map(|&v| v as f32).collect(),
+    )
+}
+
 impl Policy for TaskTokensPolicy {
+    fn update_input_stats(&mut self, fields: &[Tensor]) -> Result<()> {
+        let Some(stats) = &mut self.input_stats else {
+            return Ok(());
+        };
+        stats.update(
+            &fields[self.fields.task_input]
+                .flatten_all()?
+                .to_vec1::<f32>()?,
+        );
+        let (mean, var) = stats_f32(stats);
+        self.encoder.set_normalizer(&mean, &var)?;
+        Ok(())
+    }
+
+    fn input_stats(&self) -> Option<&RunningMeanStd> {
+        self.input_stats.as_ref()
+    }
+
+    fn set_input_stats(&mut self, stats: RunningMeanStd) -> Result<()> {
+        if stats.size() != self.encoder.config().input_size {
+            bail!(
+                "input statistics of {} values for an encoder of {} inputs",
+                stats.size(),
+                self.encoder.config().input_size
+            );
+        }
+        let (mean, var) = stats_f32(&stats);
+        self.encoder.set_normalizer(&mean, &var)?;
+        self.input_stats = Some(stats);
+        Ok(())
+    }
+
     fn mean(&self, fields: &[Tensor]) -> Result<Tensor> {
         let token = self.encoder.forward(&fields[self.fields.task_input])?;
         let inputs = self.fields.inputs(self.bfm.config(), fields, Some(token))?;

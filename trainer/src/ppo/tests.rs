@@ -189,6 +189,7 @@ impl VecEnv for BfmShapedEnv {
             rewards: actions.chunks(12).map(|a| a[0]).collect(),
             dones: vec![false; self.n],
             successes: vec![false; self.n],
+            truncated: Vec::new(),
         })
     }
 }
@@ -625,4 +626,152 @@ fn reference_offset_is_added_and_a_grown_start_keeps_the_stored_function() {
     let err = checkpoint::load_actor_grown(&narrow_hidden.trainable(), &path).unwrap_err();
     assert!(format!("{err:#}").contains("actor.0"), "{err:#}");
     std::fs::remove_dir_all(&dir).ok();
+}
+
+/// One environment, 3 steps of reward 1, value 5 everywhere: the episode ends after step 1. As
+/// a terminal state that cuts the return there; as a time-limit truncation it is bootstrapped
+/// with gamma times the value (rl_games' `value_bootstrap`), so the advantage of step 1 becomes
+/// `r + gamma V - V` instead of `r - V`; the steps after the reset are the same either way.
+#[test]
+fn truncated_episodes_are_bootstrapped_and_terminal_ones_are_not() {
+    let (gamma, lambda) = (0.9, 0.5);
+    let steps = |truncated: &'static [bool]| super::algorithm::Steps {
+        rewards: &[1.0, 1.0, 1.0],
+        values: &[5.0, 5.0, 5.0],
+        dones: &[false, true, false],
+        truncated,
+        last_values: &[5.0],
+    };
+    let terminal = gae(&steps(&[]), gamma, lambda);
+    let cut = gae(&steps(&[false, true, false]), gamma, lambda);
+    // Step 2 (after the reset): 1 + 0.9 * 5 - 5 = 0.5 in both.
+    assert!((terminal[2] - 0.5).abs() < 1e-6 && (cut[2] - 0.5).abs() < 1e-6);
+    // Step 1: terminal 1 - 5 = -4; truncated 1 + 0.9 * 5 - 5 = 0.5.
+    assert!((terminal[1] + 4.0).abs() < 1e-6, "{terminal:?}");
+    assert!((cut[1] - 0.5).abs() < 1e-6, "{cut:?}");
+    // Step 0 carries step 1's advantage through gamma * lambda: 0.5 + 0.45 * a1.
+    assert!((terminal[0] - (0.5 + 0.45 * -4.0)).abs() < 1e-6);
+    assert!((cut[0] - (0.5 + 0.45 * 0.5)).abs() < 1e-6);
+}
+
+/// With a KL target the actor's learning rate moves after each minibatch, the update reports
+/// it, and a checkpoint carries it over to the resumed learner; a warm-up scales it.
+#[test]
+fn the_adaptive_learning_rate_moves_and_survives_a_checkpoint() {
+    let mut env = TargetEnv::new(16, 2);
+    let spec = env.obs_spec();
+    let policy = || MlpPolicy::new(&spec, &["task_obs"], &[16], 2, -1.0, 3).unwrap();
+    let config = PpoConfig {
+        horizon: 8,
+        minibatch: 32,
+        epochs: 2,
+        actor_lr: 1e-5,
+        critic_widths: vec![16],
+        kl_target: Some(0.5),
+        warmup_updates: 4,
+        seed: 1,
+        ..PpoConfig::default()
+    };
+    let mut ppo = Ppo::new(policy(), spec.clone(), config.clone()).unwrap();
+    let s = ppo.iteration(&mut env).unwrap();
+    // Tiny steps move the policy far less than half the target: the rate rose by 1.5 per
+    // minibatch (4 minibatches x 2 epochs), and the first update ran at a quarter of it.
+    assert!(
+        (ppo.actor_lr - 1e-5 * 1.5f64.powi(8)).abs() < 1e-12,
+        "{}",
+        ppo.actor_lr
+    );
+    assert!(
+        (s.actor_lr - ppo.actor_lr * 0.25).abs() < 1e-15,
+        "{}",
+        s.actor_lr
+    );
+    let bytes = crate::checkpoint::to_bytes(&ppo, serde_json::json!({})).unwrap();
+    let mut resumed = Ppo::new(policy(), spec, config).unwrap();
+    crate::checkpoint::restore_bytes(&mut resumed, &bytes).unwrap();
+    assert_eq!(resumed.actor_lr, ppo.actor_lr);
+}
+
+/// The encoder's running input statistics, updated by PPO, written into the encoder file and
+/// applied by the runtime: for the same character state the runtime's controller composes and
+/// normalises exactly the bits the trainer's encoder reads, for every current-pose option.
+#[test]
+fn the_runtime_reproduces_the_trainers_normalised_encoder_input_bit_for_bit() {
+    use crate::sim::tasks::TaskKind;
+    use crate::sim::vec_env::VecEnvConfig;
+    use crate::sim_env::SimTaskEnv;
+    use tasktokens_runtime::config::PoseInput;
+    use tasktokens_runtime::controller::Controller;
+
+    let bfm = BfmFile::random(BfmConfig::compact_smpl(), 3).unwrap();
+    for pose in PoseInput::ALL {
+        let cfg = VecEnvConfig {
+            num_envs: 4,
+            task: TaskKind::Reach,
+            seed: 11,
+            pose_input: pose,
+            ..VecEnvConfig::default()
+        };
+        let mut env = SimTaskEnv::new(cfg, &bfm.config).unwrap();
+        let spec = env.obs_spec();
+        let input = env.sim().encoder_input_size();
+        assert_eq!(input, 3 + pose.size());
+        let mut template =
+            TaskEncoderFile::random_with_pose(&bfm, "reach", pose, input, &[16], 1).unwrap();
+        template.config.obs_clamp = Some(5.0);
+        let policy = TaskTokensPolicy::new(&bfm, &template, &spec, false)
+            .unwrap()
+            .with_running_norm()
+            .unwrap();
+        let config = PpoConfig {
+            horizon: 4,
+            minibatch: 16,
+            critic_widths: vec![16],
+            ..PpoConfig::default()
+        };
+        let mut ppo = Ppo::new(policy, spec.clone(), config).unwrap();
+        for _ in 0..2 {
+            ppo.iteration(&mut env).unwrap();
+        }
+        let stats = ppo.policy.input_stats().unwrap();
+        assert_eq!(stats.count, 1.0 + 2.0 * 4.0 * 4.0);
+        assert!(
+            stats.mean.iter().any(|m| m.abs() > 1e-3),
+            "{:?}",
+            stats.mean
+        );
+        let file = ppo.policy.encoder_file(&template).unwrap();
+        assert_eq!(file.config.pose_input, pose);
+        assert_eq!(
+            file.weights.get("norm.count"),
+            Some(&tasktokens_runtime::format::Weight::count(33))
+        );
+
+        let obs = env.observe().unwrap();
+        let trainer = ppo
+            .policy
+            .normalized_task_input(&spec.tensors(&obs).unwrap())
+            .unwrap();
+        let mut ctl = Controller::new(bfm.clone()).unwrap();
+        let task = ctl.add_task(&file).unwrap();
+        let task_obs = &obs[spec.index(crate::sim_env::TASK_OBS).unwrap()];
+        let bodies = env.sim().body_states().to_vec();
+        let nb = bodies.len() / 4;
+        for i in 0..4 {
+            let runtime = ctl
+                .encoder_input(
+                    task,
+                    &task_obs[i * 3..(i + 1) * 3],
+                    &bodies[i * nb..(i + 1) * nb],
+                )
+                .unwrap();
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(
+                bits(&runtime),
+                bits(&trainer[i * input..(i + 1) * input]),
+                "{} env {i}",
+                pose.name()
+            );
+        }
+    }
 }

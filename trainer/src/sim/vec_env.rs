@@ -8,10 +8,11 @@ use std::time::Instant;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
-use tasktokens_runtime::observation::BodyState;
+use tasktokens_runtime::config::PoseInput;
+use tasktokens_runtime::observation::{task_encoder_input, BodyState};
 
 use super::character::{CharacterModel, SimConfig};
-use super::tasks::{Prompt, Task, TaskKind};
+use super::tasks::{BatchDraws, Prompt, Segment, Task, TaskKind, HEAD};
 use super::world::World;
 
 /// Settings of a [`VecEnv`].
@@ -23,8 +24,14 @@ pub struct VecEnvConfig {
     pub task: TaskKind,
     /// Seed; environment `i` draws from stream `i` of a ChaCha8 generator seeded with it.
     pub seed: u64,
-    /// Episode length in control steps (TASKS.md: 1000 for training, 300 for evaluation).
+    /// Episode length in control steps (the authors: 999 for training, 299 for evaluation).
     pub max_episode_steps: usize,
+    /// Whether a fall or a task's failure rule ends the episode (training). The paper's
+    /// evaluation runs every episode to its step limit and scores what happened; the rules'
+    /// firing is still reported ([`EpisodeEnd::rule_fired`]).
+    pub early_termination: bool,
+    /// The current-pose part of the task encoder's input.
+    pub pose_input: PoseInput,
     /// Simulation settings.
     pub sim: SimConfig,
 }
@@ -36,18 +43,28 @@ impl Default for VecEnvConfig {
             task: TaskKind::Direction,
             seed: 0,
             max_episode_steps: 1000,
+            early_termination: true,
+            pose_input: PoseInput::default(),
             sim: SimConfig::default(),
         }
     }
 }
 
 /// How an episode ended (reported on the step that ended it).
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq)]
 pub struct EpisodeEnd {
-    /// The task's success verdict.
+    /// The strict per-episode verdict: the task's success test passed (every measured step of
+    /// every target segment, for the tasks scored by segment) and no fall or task failure rule
+    /// fired before it was settled. With early termination this is the verdict at the rule's
+    /// step, without it the same rule applied to the whole episode.
     pub success: bool,
+    /// The target segments the episode recorded (one per episode for the per-episode tasks),
+    /// the paper's unit of success.
+    pub segments: Vec<Segment>,
     /// Ended by a fall or the task's own termination (not by the step limit).
     pub terminated: bool,
+    /// A fall or a task failure rule fired at some step (whether or not it ended the episode).
+    pub rule_fired: bool,
     /// Sum of rewards over the episode.
     pub episode_return: f32,
     /// Length in control steps.
@@ -61,35 +78,47 @@ struct Env {
     steps: usize,
     episode_return: f32,
     reward: f32,
+    /// The strict verdict, settled when a fall or failure rule first fired.
+    settled: Option<bool>,
     end: Option<EpisodeEnd>,
 }
 
 impl Env {
-    fn reset(&mut self) {
+    fn reset(&mut self, draws: &BatchDraws) {
+        self.task.set_batch_draws(draws);
         self.task.reset(&mut self.world, &mut self.rng);
         self.world.clear_object_touches();
         self.steps = 0;
         self.episode_return = 0.0;
+        self.settled = None;
     }
 
-    fn step(&mut self, action: &[f32], max_steps: usize) {
+    fn step(&mut self, action: &[f32], cfg: &VecEnvConfig, draws: &BatchDraws) {
         self.world.clear_object_touches();
         self.world.set_assist_velocity(self.task.assist_velocity());
         self.world.step_control(action);
+        self.task.set_batch_draws(draws);
         let t = self.task.step(&self.world, &mut self.rng);
         self.steps += 1;
         self.reward = t.reward;
         self.episode_return += t.reward;
         let fell = self.task.uses_standard_fall() && self.world.has_fallen();
-        let terminated = fell || t.terminate;
-        self.end = if terminated || self.steps >= max_steps {
+        let fired = fell || t.terminate;
+        if fired && self.settled.is_none() {
+            self.settled = Some(self.task.success() && !fell);
+        }
+        let terminated = fired && cfg.early_termination;
+        self.end = if terminated || self.steps >= cfg.max_episode_steps {
+            let success = self.settled.unwrap_or_else(|| self.task.success());
             let end = EpisodeEnd {
-                success: self.task.success() && !fell,
+                success,
+                segments: self.task.end_episode(),
                 terminated,
+                rule_fired: self.settled.is_some(),
                 episode_return: self.episode_return,
                 length: self.steps,
             };
-            self.reset();
+            self.reset(draws);
             Some(end)
         } else {
             None
@@ -111,6 +140,8 @@ pub struct VecEnv {
     rewards: Vec<f32>,
     dones: Vec<bool>,
     ends: Vec<Option<EpisodeEnd>>,
+    /// The batch-wide draws ([`BatchDraws`]): stream `num_envs` of the seed.
+    batch_rng: ChaCha8Rng,
 }
 
 impl VecEnv {
@@ -134,6 +165,7 @@ impl VecEnv {
                     steps: 0,
                     episode_return: 0.0,
                     reward: 0.0,
+                    settled: None,
                     end: None,
                 }
             })
@@ -147,13 +179,18 @@ impl VecEnv {
             .unwrap_or(0);
         let mut v = VecEnv {
             references: vec![0.0; n * reference],
-            input_size: obs_size + 6,
+            input_size: obs_size + cfg.pose_input.size(),
             obs_size,
-            obs: vec![0.0; n * (obs_size + 6)],
+            obs: vec![0.0; n * (obs_size + cfg.pose_input.size())],
             states: vec![BodyState::default(); n * nb],
             rewards: vec![0.0; n],
             dones: vec![false; n],
             ends: vec![None; n],
+            batch_rng: {
+                let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+                rng.set_stream(n as u64);
+                rng
+            },
             envs,
             cfg,
         };
@@ -163,7 +200,8 @@ impl VecEnv {
 
     /// Resets every environment (new episodes) and refreshes the buffers.
     pub fn reset_all(&mut self) {
-        self.envs.par_iter_mut().for_each(|e| e.reset());
+        let draws = self.draw();
+        self.envs.par_iter_mut().for_each(|e| e.reset(&draws));
         self.rewards.fill(0.0);
         self.dones.fill(false);
         self.ends.fill(None);
@@ -180,25 +218,42 @@ impl VecEnv {
             actions.len(),
             "actions must be num_envs x dofs"
         );
-        let max = self.cfg.max_episode_steps;
+        let draws = self.draw();
+        let cfg = &self.cfg;
         self.envs
             .par_iter_mut()
             .zip(actions.par_chunks(dofs))
-            .for_each(|(e, a)| e.step(a, max));
-        for (i, e) in self.envs.iter().enumerate() {
+            .for_each(|(e, a)| e.step(a, cfg, &draws));
+        for (i, e) in self.envs.iter_mut().enumerate() {
             self.rewards[i] = e.reward;
             self.dones[i] = e.end.is_some();
-            self.ends[i] = e.end;
+            self.ends[i] = e.end.take();
         }
         self.gather();
+    }
+
+    /// This step's batch-wide draws.
+    fn draw(&mut self) -> BatchDraws {
+        BatchDraws {
+            coins: [self.batch_rng.random(), self.batch_rng.random()],
+        }
     }
 
     fn gather(&mut self) {
         let input = self.input_size;
         let nb = self.states.len() / self.envs.len().max(1);
+        let mut task_obs = vec![0.0; self.obs_size];
         for (i, e) in self.envs.iter().enumerate() {
-            e.task
-                .encoder_input(&e.world, &mut self.obs[i * input..(i + 1) * input]);
+            // The runtime's own composition, so that a game's encoder input is the trainer's.
+            e.task.observe(&e.world, &mut task_obs);
+            task_encoder_input(
+                &task_obs,
+                e.world.body_states(),
+                HEAD,
+                self.cfg.pose_input,
+                &mut self.obs[i * input..(i + 1) * input],
+            )
+            .expect("the simulator's states are finite and its buffers sized");
             self.states[i * nb..(i + 1) * nb].copy_from_slice(e.world.body_states());
             if let Some(r) = e.task.reference_action() {
                 self.references[i * r.len()..(i + 1) * r.len()].copy_from_slice(r);
@@ -227,7 +282,7 @@ impl VecEnv {
         self.obs_size
     }
 
-    /// Task encoder input size per environment (task observation + Pelvis and Head xyz).
+    /// Task encoder input size per environment (task observation + the current-pose values).
     pub fn encoder_input_size(&self) -> usize {
         self.input_size
     }

@@ -4,9 +4,10 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rapier3d::glamx::{Vec2, Vec3};
 
+use super::segments::{Scoring, Segment, SegmentMeter};
 use super::{
-    dir2, heading_of, pos, rot, to_heading, yaw_quat, Prompt, PromptTarget, Task, TaskStep,
-    CONTROL_DT, PELVIS,
+    dir2, heading_of, pos, rot, to_heading, yaw_quat, BatchDraws, Prompt, PromptTarget, Task,
+    TaskStep, CONTROL_DT, PELVIS,
 };
 use crate::sim::world::World;
 
@@ -15,7 +16,9 @@ use crate::sim::world::World;
 pub struct DirectionConfig {
     /// Steps between target changes.
     pub change_every: usize,
-    /// Probability that a change is a fresh draw.
+    /// Probability that a change is a fresh draw. The coin is shared by every environment that
+    /// changes its target in the same step ([`BatchDraws`]), as the authors' one
+    /// `np.random.binomial` per call is.
     pub fresh_probability: f32,
     /// Speed range (m/s).
     pub speed_range: [f32; 2],
@@ -25,7 +28,8 @@ pub struct DirectionConfig {
     pub speed_change: f32,
     /// Probability that the speed is 0.
     pub zero_speed_probability: f32,
-    /// Steps at the start of each segment in which errors are not counted.
+    /// Steps at the start of each segment in which errors are not counted (the authors measure
+    /// from the 60th step under a target on: 59).
     pub grace_steps: usize,
     /// Largest relative speed error |e| that still counts as success.
     pub max_error: f32,
@@ -52,7 +56,7 @@ impl Default for DirectionConfig {
             angle_change: 1.57,
             speed_change: 0.3,
             zero_speed_probability: 0.05,
-            grace_steps: 60,
+            grace_steps: 59,
             max_error: 0.2,
             error_weight: 10.0,
             perpendicular_weight: 0.1,
@@ -64,39 +68,8 @@ impl Default for DirectionConfig {
     }
 }
 
-/// The largest share of Direction episodes of `episode_steps` steps that a character whose
-/// speed is at most `top_speed` (m/s) could pass, however well it steers: every target segment
-/// checked after its grace period must ask for speed 0 or for one within `cfg.max_error` of a
-/// speed it reaches (`v* <= top_speed / (1 - max_error)`). Estimated over `episodes` target
-/// sequences drawn as the task draws them (seeded).
-pub fn direction_success_ceiling(
-    cfg: &DirectionConfig,
-    top_speed: f32,
-    episode_steps: usize,
-    episodes: usize,
-    seed: u64,
-) -> f64 {
-    use rand::SeedableRng;
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let reachable = |v: f32| v <= 1e-4 || v * (1.0 - cfg.max_error) <= top_speed;
-    let mut passed = 0usize;
-    for _ in 0..episodes {
-        let mut t = DirectionTarget::default();
-        t.sample(cfg, &mut rng, true);
-        let mut ok = episode_steps <= cfg.grace_steps || reachable(t.speed);
-        let mut start = cfg.change_every;
-        while start + cfg.grace_steps < episode_steps {
-            t.sample(cfg, &mut rng, false);
-            ok &= reachable(t.speed);
-            start += cfg.change_every;
-        }
-        passed += ok as usize;
-    }
-    passed as f64 / episodes.max(1) as f64
-}
-
 /// Shared direction/speed target state (Direction, and Steering's walking part).
-#[derive(Clone, Debug, Default, PartialEq)]
+#[derive(Clone, Debug, PartialEq)]
 pub(crate) struct DirectionTarget {
     pub angle: f32,
     pub speed: f32,
@@ -112,21 +85,41 @@ pub(crate) struct DirectionTerms {
     pub error: f32,
 }
 
+impl Default for DirectionTarget {
+    /// The authors' target before the first draw: angle 0 (+x), 1 m/s.
+    fn default() -> Self {
+        DirectionTarget {
+            angle: 0.0,
+            speed: 1.0,
+            prev_root: Vec2::ZERO,
+            segment_step: 0,
+            step: 0,
+        }
+    }
+}
+
 impl DirectionTarget {
-    /// The target of a new episode: a fresh draw, with the root's current position as the
-    /// reference for the first velocity estimate.
-    pub fn at_episode_start(world: &World, cfg: &DirectionConfig, rng: &mut ChaCha8Rng) -> Self {
-        let mut t = DirectionTarget {
-            prev_root: pos(&world.body_states()[PELVIS]).truncate(),
-            ..Default::default()
-        };
-        t.sample(cfg, rng, true);
-        t
+    /// Starts an episode: the target persists from the previous episode and takes one more
+    /// draw (a random walk, or a fresh draw when `coin` says so), as the authors' reset does;
+    /// the root's current position is the reference for the first velocity estimate.
+    pub fn begin_episode(
+        &mut self,
+        world: &World,
+        cfg: &DirectionConfig,
+        rng: &mut ChaCha8Rng,
+        coin: f32,
+    ) {
+        self.prev_root = pos(&world.body_states()[PELVIS]).truncate();
+        self.step = 0;
+        self.sample(cfg, rng, coin);
     }
 
-    pub fn sample(&mut self, cfg: &DirectionConfig, rng: &mut ChaCha8Rng, fresh: bool) {
+    /// The next target: a fresh draw (angle ~ U[-pi, pi), speed ~ U[speed_range]) when `coin`
+    /// (uniform in [0, 1), shared by the batch) is below the fresh probability, else a random
+    /// walk from the current one; then, per environment, a stop with the stop probability.
+    pub fn sample(&mut self, cfg: &DirectionConfig, rng: &mut ChaCha8Rng, coin: f32) {
         let pi = std::f32::consts::PI;
-        if fresh || rng.random::<f32>() < cfg.fresh_probability {
+        if coin < cfg.fresh_probability {
             self.angle = rng.random_range(-pi..pi);
             self.speed = rng.random_range(cfg.speed_range[0]..cfg.speed_range[1]);
         } else {
@@ -200,16 +193,18 @@ pub struct Direction {
     /// Numbers.
     pub cfg: DirectionConfig,
     pub(crate) target: DirectionTarget,
-    success: bool,
+    meter: SegmentMeter,
+    draws: BatchDraws,
 }
 
 impl Direction {
     /// A Direction task with these numbers.
     pub fn new(cfg: DirectionConfig) -> Self {
         Direction {
+            meter: SegmentMeter::new(cfg.grace_steps, 2, Scoring::Every),
             cfg,
             target: DirectionTarget::default(),
-            success: true,
+            draws: BatchDraws::default(),
         }
     }
 
@@ -229,21 +224,25 @@ impl Task for Direction {
         3
     }
 
+    fn set_batch_draws(&mut self, draws: &BatchDraws) {
+        self.draws = *draws;
+    }
+
     fn begin(&mut self, world: &mut World, rng: &mut ChaCha8Rng) {
-        self.target = DirectionTarget::at_episode_start(world, &self.cfg, rng);
-        self.success = true;
+        self.target
+            .begin_episode(world, &self.cfg, rng, self.draws.coins[0]);
+        self.meter.begin_episode();
     }
 
     fn step(&mut self, world: &World, rng: &mut ChaCha8Rng) -> TaskStep {
         let v = self.target.velocity(world);
         let t = self.target.terms(&self.cfg, v);
-        if self.target.segment_step >= self.cfg.grace_steps && t.error.abs() > self.cfg.max_error {
-            self.success = false;
-        }
+        self.meter.record(t.error.abs() <= self.cfg.max_error);
         self.target.step += 1;
         self.target.segment_step += 1;
         if self.target.step.is_multiple_of(self.cfg.change_every) {
-            self.target.sample(&self.cfg, rng, false);
+            self.meter.next_target();
+            self.target.sample(&self.cfg, rng, self.draws.coins[0]);
         }
         TaskStep {
             reward: t.reward,
@@ -256,7 +255,11 @@ impl Task for Direction {
     }
 
     fn success(&self) -> bool {
-        self.success
+        self.meter.episode_ok()
+    }
+
+    fn end_episode(&mut self) -> Vec<Segment> {
+        self.meter.end_episode()
     }
 
     fn prompt(&self, world: &World) -> Option<Prompt> {
@@ -288,21 +291,6 @@ impl Task for Direction {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    /// A character that reaches the top of the speed range could pass every episode; one that
-    /// cannot walk only those whose every segment asks it to stand (about 0.05^2 of them).
-    #[test]
-    fn the_success_ceiling_grows_with_the_top_speed() {
-        let cfg = DirectionConfig::default();
-        let ceiling = |v: f32| direction_success_ceiling(&cfg, v, 300, 20_000, 7);
-        let (standing, walking, running) = (ceiling(0.0), ceiling(1.05), ceiling(4.8));
-        assert!(standing < 0.01, "{standing}");
-        assert!(standing < walking && walking < 0.1, "{walking}");
-        assert_eq!(running, 1.0);
-        // A 1000-step training episode checks five segments, a 200-step one only the first.
-        assert!(direction_success_ceiling(&cfg, 1.5, 1000, 20_000, 7) < ceiling(1.5));
-        assert!(direction_success_ceiling(&cfg, 1.5, 200, 20_000, 7) > ceiling(1.5));
-    }
 
     use crate::sim::tasks::test_util::{shift_character, world_for};
 
@@ -341,8 +329,9 @@ mod tests {
         shift_character(&mut world, [0.0, 1.5 * CONTROL_DT, 0.0], [0.0; 3]);
         let s = task.step(&world, &mut rng);
         assert!((s.reward - 1.0).abs() < 1e-3, "{s:?}");
-        // Standing still within the grace period does not fail; after it, it does.
-        for _ in 0..59 {
+        // Standing still within the grace period (59 steps, the first just taken) does not fail;
+        // after it, it does.
+        for _ in 0..58 {
             task.step(&world, &mut rng);
         }
         assert!(task.success());

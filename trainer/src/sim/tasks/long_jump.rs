@@ -15,7 +15,9 @@ pub struct LongJumpConfig {
     pub goal_x: f32,
     /// Half width of the corridor (m).
     pub corridor_half_width: f32,
-    /// Total contact force that marks a landing (N); also the fall threshold.
+    /// Total contact force (the norm over every body's force components) that marks a landing
+    /// while a foot is past the line (N); also the fall rule's threshold on the vector sum of
+    /// the non-foot bodies' forces.
     pub landing_force: f32,
     /// Weight of v_x.
     pub velocity_weight: f32,
@@ -50,8 +52,8 @@ pub struct LongJump {
     y0: f32,
     prev_root: Vec3,
     prev_distance: f32,
-    foot_passed: bool,
     landing: Option<f32>,
+    last_landing: Option<f32>,
     failed: bool,
 }
 
@@ -63,8 +65,8 @@ impl LongJump {
             y0: 0.0,
             prev_root: Vec3::ZERO,
             prev_distance: 0.0,
-            foot_passed: false,
             landing: None,
+            last_landing: None,
             failed: false,
         }
     }
@@ -73,9 +75,27 @@ impl LongJump {
         Vec3::new(self.cfg.goal_x, self.y0, 0.0)
     }
 
-    /// The landing distance L, once landed.
+    /// The landing distance L of the first landing, once landed.
     pub fn landing_distance(&self) -> Option<f32> {
         self.landing
+    }
+
+    /// The authors' fall rule for this task: the vector sum of the non-foot bodies' contact
+    /// forces above the threshold, or a non-foot body below its fall height.
+    fn fallen(&self, world: &World) -> bool {
+        let m = &world.model;
+        let states = world.body_states();
+        let forces = world.contact_forces();
+        let mut sum = Vec3::ZERO;
+        let mut low = false;
+        for i in 0..m.num_bodies() {
+            if m.is_foot[i] {
+                continue;
+            }
+            sum += forces[i];
+            low |= states[i].position[2] - world.ground_height() < m.fall_height[i];
+        }
+        sum.length() > self.cfg.landing_force || low
     }
 
     /// Reward of one step from its terms (`landing` = Some(L) at the landing step).
@@ -118,8 +138,8 @@ impl Task for LongJump {
         self.y0 = root.y;
         self.prev_root = root;
         self.prev_distance = (self.goal() - root).truncate().length();
-        self.foot_passed = false;
         self.landing = None;
+        self.last_landing = None;
         self.failed = false;
     }
 
@@ -135,20 +155,28 @@ impl Task for LongJump {
         let d = (self.goal() - root).truncate().length();
         let d_prev = std::mem::replace(&mut self.prev_distance, d);
         let m = &world.model;
-        let total_force: f32 = world.contact_forces().iter().map(|f| f.length()).sum();
+        let total_force = world
+            .contact_forces()
+            .iter()
+            .map(|f| f.length_squared())
+            .sum::<f32>()
+            .sqrt();
+        let foot_past =
+            (0..states.len()).any(|i| m.is_foot[i] && states[i].position[0] > self.cfg.line_x);
+        // A landing is any step with a foot past the line and ground contact (as the authors
+        // test it, in the same step). The first ends the episode in training; with the early
+        // rules off (the paper's evaluation) every later one overwrites the jump length.
         let mut landing = None;
-        if self.foot_passed && self.landing.is_none() && total_force > self.cfg.landing_force {
+        if foot_past && total_force > self.cfg.landing_force {
             let mean_x = states.iter().map(|s| s.position[0]).sum::<f32>() / states.len() as f32;
             landing = Some(mean_x - self.cfg.line_x);
-            self.landing = landing;
+            self.landing = self.landing.or(landing);
+            self.last_landing = landing;
         }
-        if (0..states.len()).any(|i| m.is_foot[i] && states[i].position[0] > self.cfg.line_x) {
-            self.foot_passed = true;
-        }
-        let past_line = root.x > self.cfg.line_x;
-        let reward = self.reward_terms(d_prev, d, v_x, root.z, past_line, landing);
+        let reward = self.reward_terms(d_prev, d, v_x, root.z, foot_past, landing);
+        // The fall rule skips the episode's first step, as the authors' does.
         if (root.y - self.y0).abs() > self.cfg.corridor_half_width
-            || world.has_fallen_with(self.cfg.landing_force)
+            || (world.control_steps() > 1 && self.fallen(world))
         {
             self.failed = true;
         }
@@ -167,6 +195,12 @@ impl Task for LongJump {
 
     fn success(&self) -> bool {
         self.landing.is_some_and(|l| l > self.cfg.success_distance)
+    }
+
+    /// The authors' evaluation (no early end): the jump length of the last landing step.
+    fn protocol_success(&self) -> bool {
+        self.last_landing
+            .is_some_and(|l| l > self.cfg.success_distance)
     }
 
     fn prompt(&self, _world: &World) -> Option<Prompt> {

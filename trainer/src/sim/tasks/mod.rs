@@ -5,17 +5,20 @@
 //! helpers here are small private glam versions; they will give way to the runtime's
 //! observation functions once those land (runtime/src/observation/).
 
+pub mod ceiling;
 mod direction;
 mod goals;
 mod long_jump;
 mod reach;
+pub mod segments;
 mod steering;
 mod strike;
 
-pub use direction::{direction_success_ceiling, Direction, DirectionConfig};
+pub use direction::{Direction, DirectionConfig};
 pub use goals::{Goals, GoalsConfig};
 pub use long_jump::{LongJump, LongJumpConfig};
 pub use reach::{Reach, ReachConfig};
+pub use segments::{Scoring, Segment, SegmentMeter};
 pub use steering::{Steering, SteeringConfig};
 pub use strike::{Strike, StrikeConfig};
 
@@ -42,6 +45,15 @@ pub struct TaskStep {
     pub reward: f32,
     /// The task ends the episode (its own failure or completion rule).
     pub terminate: bool,
+}
+
+/// Random draws shared by every environment of a batch in one step: the authors draw one
+/// "fresh target?" coin per call for all the environments that change their target together
+/// (Direction's walking target, Steering's facing), not one per environment.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct BatchDraws {
+    /// Uniform in [0, 1): `[walking target, facing target]`.
+    pub coins: [f32; 2],
 }
 
 /// One target of a joint-conditioning prompt: where a body should be, some time ahead.
@@ -76,7 +88,9 @@ pub trait Task: Send {
     fn name(&self) -> &'static str;
     /// Size of the task observation (without the 6 Pelvis/Head coordinates).
     fn obs_size(&self) -> usize;
-    /// Size of the task encoder input: observation + Pelvis and Head world xyz.
+    /// Size of the task encoder input in the paper's setting: observation + Pelvis and Head
+    /// world xyz (the environments compose it with the runtime's `task_encoder_input`, for any
+    /// `PoseInput`).
     fn encoder_input_size(&self) -> usize {
         self.obs_size() + 6
     }
@@ -100,8 +114,29 @@ pub trait Task: Send {
     fn step(&mut self, world: &World, rng: &mut ChaCha8Rng) -> TaskStep;
     /// Writes the task observation (`obs_size` floats).
     fn observe(&self, world: &World, out: &mut [f32]);
-    /// Whether the episode counts as a success so far (read at the episode's end).
+    /// Receives this step's batch-wide draws, before [`Task::step`] and [`Task::reset`]
+    /// (ignored by tasks without shared draws).
+    fn set_batch_draws(&mut self, _draws: &BatchDraws) {}
+    /// The strict per-episode verdict so far: every measured step of every target segment
+    /// passed (per-episode tasks: their success test). Read at the episode's end or when an
+    /// early-termination rule first fires.
     fn success(&self) -> bool;
+    /// The per-episode verdict of the paper's evaluation, where it differs from [`Task::success`]
+    /// (Strike: toppled at the last step; Long Jump: the last landing's length).
+    fn protocol_success(&self) -> bool {
+        self.success()
+    }
+    /// The episode ended: closes its open target segment and returns the episode's recorded
+    /// segments. Tasks scored per episode return one segment holding
+    /// [`Task::protocol_success`] (with 0 measured steps).
+    fn end_episode(&mut self) -> Vec<Segment> {
+        vec![Segment {
+            passed: self.protocol_success(),
+            measured_steps: 0,
+            last: true,
+            scored: true,
+        }]
+    }
     /// The joint-conditioning prompt for the current state (`None` where the task has none).
     fn prompt(&self, world: &World) -> Option<Prompt>;
     /// A reference action (69, action units) the policy adds to its own output, where the task
@@ -114,18 +149,9 @@ pub trait Task: Send {
     fn assist_velocity(&self) -> Option<[f32; 2]> {
         None
     }
-    /// Whether the standard fall rule (HUMANOID.md §4) ends the episode (Long Jump has its own).
+    /// Whether the standard fall rule (docs/SIMULATOR.md) ends the episode (Long Jump has its own).
     fn uses_standard_fall(&self) -> bool {
         true
-    }
-
-    /// Writes the task encoder input: observation, then Pelvis xyz and Head xyz (world).
-    fn encoder_input(&self, world: &World, out: &mut [f32]) {
-        let n = self.obs_size();
-        self.observe(world, &mut out[..n]);
-        let s = world.body_states();
-        out[n..n + 3].copy_from_slice(&s[PELVIS].position);
-        out[n + 3..n + 6].copy_from_slice(&s[HEAD].position);
     }
 }
 

@@ -4,6 +4,7 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rapier3d::glamx::Vec3;
 
+use super::segments::{Scoring, Segment, SegmentMeter};
 use super::{
     heading_of, pos, rot, to_heading, Prompt, PromptTarget, Task, TaskStep, CONTROL_DT, PELVIS,
     R_HAND,
@@ -23,9 +24,11 @@ pub struct ReachConfig {
     pub reward_scale: f32,
     /// Success radius (m).
     pub success_radius: f32,
-    /// Steps after a target change before the success radius applies.
+    /// Steps after a target change before the success radius applies (the authors' reach
+    /// deadline: measured from the 61st step on).
     pub grace_steps: usize,
-    /// Far prompt: time offset dt * max(steps_left - margin, min).
+    /// Far prompt: time offset dt * max(steps to the reach deadline - margin, min), the
+    /// deadline being the end of the grace period.
     pub prompt_margin_steps: usize,
     /// Far prompt: smallest step offset.
     pub prompt_min_steps: usize,
@@ -54,18 +57,18 @@ pub struct Reach {
     target: Vec3,
     segment_step: usize,
     segment_length: usize,
-    success: bool,
+    meter: SegmentMeter,
 }
 
 impl Reach {
     /// A Reach task with these numbers.
     pub fn new(cfg: ReachConfig) -> Self {
         Reach {
+            meter: SegmentMeter::new(cfg.grace_steps, 1, Scoring::Every),
             cfg,
             target: Vec3::ZERO,
             segment_step: 0,
             segment_length: 100,
-            success: true,
         }
     }
 
@@ -108,19 +111,17 @@ impl Task for Reach {
 
     fn begin(&mut self, world: &mut World, rng: &mut ChaCha8Rng) {
         self.sample(world, rng);
-        self.success = true;
+        self.meter.begin_episode();
     }
 
     fn step(&mut self, world: &World, rng: &mut ChaCha8Rng) -> TaskStep {
         let hand = pos(&world.body_states()[R_HAND]);
         let reward = self.reward_at(hand);
-        if self.segment_step >= self.cfg.grace_steps
-            && (hand - self.target).length() > self.cfg.success_radius
-        {
-            self.success = false;
-        }
+        self.meter
+            .record((hand - self.target).length() <= self.cfg.success_radius);
         self.segment_step += 1;
         if self.segment_step >= self.segment_length {
+            self.meter.next_target();
             self.sample(world, rng);
         }
         TaskStep {
@@ -136,11 +137,15 @@ impl Task for Reach {
     }
 
     fn success(&self) -> bool {
-        self.success
+        self.meter.episode_ok()
+    }
+
+    fn end_episode(&mut self) -> Vec<Segment> {
+        self.meter.end_episode()
     }
 
     fn prompt(&self, _world: &World) -> Option<Prompt> {
-        let left = self.segment_length.saturating_sub(self.segment_step);
+        let left = self.cfg.grace_steps.saturating_sub(self.segment_step);
         let steps = left
             .saturating_sub(self.cfg.prompt_margin_steps)
             .max(self.cfg.prompt_min_steps);

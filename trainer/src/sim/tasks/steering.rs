@@ -5,8 +5,10 @@ use rand_chacha::ChaCha8Rng;
 use rapier3d::glamx::{Quat, Vec2, Vec3};
 
 use super::direction::{DirectionConfig, DirectionTarget};
+use super::segments::{Scoring, Segment, SegmentMeter};
 use super::{
-    dir2, heading_of, pos, rot, yaw_quat, Prompt, PromptTarget, Task, TaskStep, CONTROL_DT, PELVIS,
+    dir2, heading_of, pos, rot, wrap, yaw_quat, BatchDraws, Prompt, PromptTarget, Task, TaskStep,
+    CONTROL_DT, PELVIS,
 };
 use crate::sim::world::World;
 
@@ -15,8 +17,14 @@ use crate::sim::world::World;
 pub struct SteeringConfig {
     /// The walking part (schedule, speeds, reward shape); its grace period is replaced below.
     pub direction: DirectionConfig,
-    /// Grace steps at the start of each segment.
+    /// Grace steps at the start of each segment (the authors measure from the 80th step under
+    /// a target on: 79).
     pub grace_steps: usize,
+    /// Probability that a facing change is a fresh draw (U[-pi, pi)), else a random walk; its
+    /// own coin, shared by the batch like the walking target's.
+    pub facing_fresh_probability: f32,
+    /// Largest facing change of a random-walk step (rad).
+    pub facing_change: f32,
     /// Weight of the direction reward.
     pub direction_weight: f32,
     /// Weight of the facing reward.
@@ -33,7 +41,9 @@ impl Default for SteeringConfig {
     fn default() -> Self {
         SteeringConfig {
             direction: DirectionConfig::default(),
-            grace_steps: 80,
+            grace_steps: 79,
+            facing_fresh_probability: 0.2,
+            facing_change: 1.57,
             direction_weight: 0.7,
             facing_weight: 0.3,
             max_facing_error: std::f32::consts::FRAC_PI_4,
@@ -50,17 +60,19 @@ pub struct Steering {
     pub cfg: SteeringConfig,
     target: DirectionTarget,
     facing: f32,
-    success: bool,
+    meter: SegmentMeter,
+    draws: BatchDraws,
 }
 
 impl Steering {
     /// A Steering task with these numbers.
     pub fn new(cfg: SteeringConfig) -> Self {
         Steering {
+            meter: SegmentMeter::new(cfg.grace_steps, 2, Scoring::LastOnly),
             cfg,
             target: DirectionTarget::default(),
             facing: 0.0,
-            success: true,
+            draws: BatchDraws::default(),
         }
     }
 
@@ -79,8 +91,16 @@ impl Steering {
         (reward, d.error, f.clamp(-1.0, 1.0).acos())
     }
 
+    /// The next facing: a fresh draw when the batch's facing coin says so, else a random walk
+    /// (the facing persists across segments and episodes, independent of the walking direction).
     fn sample_facing(&mut self, rng: &mut ChaCha8Rng) {
-        self.facing = rng.random_range(-std::f32::consts::PI..std::f32::consts::PI);
+        let pi = std::f32::consts::PI;
+        self.facing = if self.draws.coins[1] < self.cfg.facing_fresh_probability {
+            rng.random_range(-pi..pi)
+        } else {
+            let c = self.cfg.facing_change;
+            wrap(self.facing + rng.random_range(-c..c))
+        };
     }
 }
 
@@ -93,22 +113,25 @@ impl Task for Steering {
         5
     }
 
+    fn set_batch_draws(&mut self, draws: &BatchDraws) {
+        self.draws = *draws;
+    }
+
     fn begin(&mut self, world: &mut World, rng: &mut ChaCha8Rng) {
-        self.target = DirectionTarget::at_episode_start(world, &self.cfg.direction, rng);
+        self.target
+            .begin_episode(world, &self.cfg.direction, rng, self.draws.coins[0]);
         self.sample_facing(rng);
-        self.success = true;
+        self.meter.begin_episode();
     }
 
     fn step(&mut self, world: &World, rng: &mut ChaCha8Rng) -> TaskStep {
         let v = self.target.velocity(world);
         let heading = heading_of(rot(&world.body_states()[PELVIS]));
         let (reward, error, facing_error) = self.terms(v, heading);
-        if self.target.segment_step >= self.cfg.grace_steps
-            && (error.abs() > self.cfg.direction.max_error
-                || facing_error > self.cfg.max_facing_error)
-        {
-            self.success = false;
-        }
+        self.meter.record(
+            error.abs() <= self.cfg.direction.max_error
+                && facing_error <= self.cfg.max_facing_error,
+        );
         self.target.step += 1;
         self.target.segment_step += 1;
         if self
@@ -116,7 +139,9 @@ impl Task for Steering {
             .step
             .is_multiple_of(self.cfg.direction.change_every)
         {
-            self.target.sample(&self.cfg.direction, rng, false);
+            self.meter.next_target();
+            self.target
+                .sample(&self.cfg.direction, rng, self.draws.coins[0]);
             self.sample_facing(rng);
         }
         TaskStep {
@@ -130,7 +155,11 @@ impl Task for Steering {
     }
 
     fn success(&self) -> bool {
-        self.success
+        self.meter.episode_ok()
+    }
+
+    fn end_episode(&mut self) -> Vec<Segment> {
+        self.meter.end_episode()
     }
 
     fn prompt(&self, world: &World) -> Option<Prompt> {

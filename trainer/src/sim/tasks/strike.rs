@@ -33,6 +33,9 @@ pub struct StrikeConfig {
     pub toppled_up_z: f32,
     /// Bodies allowed to be in contact while the box is touched (besides the feet).
     pub allowed_bodies: Vec<usize>,
+    /// Contact force (N, largest component) above which another body's contact is forbidden
+    /// (the authors' `contact_force_threshold`: 1).
+    pub forbidden_force: f32,
     /// The prompt is given only this far away or more (m).
     pub prompt_min_distance: f32,
     /// Text prompt near the box.
@@ -53,6 +56,7 @@ impl Default for StrikeConfig {
             toppled_up_z: 0.2,
             // R_Elbow, R_Wrist, R_Hand.
             allowed_bodies: vec![21, 22, 23],
+            forbidden_force: 1.0,
             prompt_min_distance: 2.0,
             text_prompt: "a person performs a kick",
         }
@@ -66,6 +70,7 @@ pub struct Strike {
     pub cfg: StrikeConfig,
     prev_root: Vec2,
     toppled: bool,
+    toppled_now: bool,
     failed: bool,
 }
 
@@ -76,6 +81,7 @@ impl Strike {
             cfg,
             prev_root: Vec2::ZERO,
             toppled: false,
+            toppled_now: false,
             failed: false,
         }
     }
@@ -133,6 +139,7 @@ impl Task for Strike {
         world.place_object(0, [c.x, c.y, self.cfg.box_size[2] / 2.0], yaw);
         self.prev_root = root;
         self.toppled = false;
+        self.toppled_now = false;
         self.failed = false;
     }
 
@@ -148,16 +155,18 @@ impl Task for Strike {
         };
         let up_z = Self::up_z(world);
         let reward = self.reward_terms(up_z, v_toward);
-        if up_z < self.cfg.toppled_up_z {
-            self.toppled = true;
-        }
-        // Touching the box while a body other than the feet or the allowed ones is in contact.
+        self.toppled_now = up_z < self.cfg.toppled_up_z;
+        self.toppled |= self.toppled_now;
+        // Touching the box while a body other than the feet or the allowed ones is in contact
+        // (with anything), toppled or not.
         let touched = world.object_state(0).touching_bodies != 0;
         let m = &world.model;
         let forbidden = world.contact_forces().iter().enumerate().any(|(i, f)| {
-            !m.is_foot[i] && !self.cfg.allowed_bodies.contains(&i) && f.abs().max_element() > 0.1
+            !m.is_foot[i]
+                && !self.cfg.allowed_bodies.contains(&i)
+                && f.abs().max_element() > self.cfg.forbidden_force
         });
-        if touched && forbidden && !self.toppled {
+        if touched && forbidden {
             self.failed = true;
         }
         TaskStep {
@@ -182,6 +191,11 @@ impl Task for Strike {
 
     fn success(&self) -> bool {
         self.toppled
+    }
+
+    /// The authors' evaluation: the box is toppled at the episode's last step.
+    fn protocol_success(&self) -> bool {
+        self.toppled_now
     }
 
     fn prompt(&self, world: &World) -> Option<Prompt> {

@@ -1,0 +1,46 @@
+//! How much success can a BFM of a given top speed reach under the paper's evaluation protocol?
+//! Prints, per top speed, the ceiling of Direction, Steering and Strike (targets drawn by the
+//! tasks' own sampling code, persisting across episodes, 1024 environments x 5 episodes of 299
+//! steps as the authors evaluate), and Reach's ceiling for a few hand-height envelopes.
+//!
+//! ```sh
+//! cargo run --release -p tasktokens-trainer --example ceilings
+//! ```
+
+use tasktokens_trainer::sim::tasks::ceiling::{success_ceiling, Ability, Shape};
+use tasktokens_trainer::sim::tasks::TaskKind;
+
+fn main() {
+    let shape = Shape {
+        num_envs: 1024,
+        games: 5,
+        episode_steps: 299,
+        seed: 0,
+    };
+    println!("| top speed m/s | Direction | Steering | Strike |");
+    println!("|---|---|---|---|");
+    for v in [0.0f32, 0.5, 1.0, 1.05, 1.2, 1.5, 2.0, 3.0, 4.0, 4.8] {
+        let a = Ability {
+            top_speed: v,
+            hand_heights: [0.05, 1.6],
+        };
+        let c = |t| 100.0 * success_ceiling(t, &a, &shape).expect("a modelled task");
+        println!(
+            "| {v:.2} | {:.1}% | {:.1}% | {:.1}% |",
+            c(TaskKind::Direction),
+            c(TaskKind::Steering),
+            c(TaskKind::Strike)
+        );
+    }
+    println!();
+    println!("| hand heights m | Reach |");
+    println!("|---|---|");
+    for h in [[0.05f32, 1.6], [0.3, 1.6], [0.6, 1.6], [0.8, 1.5]] {
+        let a = Ability {
+            top_speed: 1.0,
+            hand_heights: h,
+        };
+        let c = 100.0 * success_ceiling(TaskKind::Reach, &a, &shape).expect("modelled");
+        println!("| {:.2}-{:.2} | {c:.1}% |", h[0], h[1]);
+    }
+}

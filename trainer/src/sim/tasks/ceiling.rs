@@ -1,0 +1,220 @@
+//! Success ceilings: the most success a BFM of limited ability could reach under the paper's
+//! evaluation protocol, however well its task token steered it.
+//!
+//! The targets are drawn by the tasks' own sampling code, in lock step with the batch-wide
+//! coins and persisting across episodes, exactly as an evaluation with the early rules off draws
+//! them (the character's own motion does not change the targets of Direction and Steering; for
+//! Reach and Strike only the relative geometry matters). A segment counts as reachable when:
+//!
+//! - Direction, Steering: its target speed is 0 or within the relative error of the top speed
+//!   (`v* (1 - max_error) <= top_speed`); facing is assumed always achievable;
+//! - Reach: the target height lies within the hand's height envelope (horizontal offsets of at
+//!   most 1.06 m are assumed reachable by a step or two);
+//! - Strike: the character can walk to the box at its top speed and still have
+//!   [`STRIKE_SECONDS`] left to knock it over.
+//!
+//! Long Jump has no ceiling here (it depends on a jump, not on a speed).
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::direction::DirectionTarget;
+use super::segments::{Scoring, SegmentMeter};
+use super::{DirectionConfig, ReachConfig, SteeringConfig, StrikeConfig, TaskKind, CONTROL_DT};
+
+/// Seconds a character needs at the box to knock it over (assumed by the Strike ceiling).
+pub const STRIKE_SECONDS: f32 = 1.0;
+
+/// What a BFM can do, as far as the ceilings ask.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Ability {
+    /// Highest root speed it sustains (m/s).
+    pub top_speed: f32,
+    /// Lowest and highest right-hand height it reaches (m).
+    pub hand_heights: [f32; 2],
+}
+
+/// The shape of an evaluation: environments in lock step, episodes per environment, steps per
+/// episode, seed (the batch coins take stream `num_envs`, environment `i` stream `i`).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Shape {
+    /// Environments.
+    pub num_envs: usize,
+    /// Episodes per environment.
+    pub games: usize,
+    /// Steps per episode.
+    pub episode_steps: usize,
+    /// Seed.
+    pub seed: u64,
+}
+
+/// The share of scored segments (or episodes) that `ability` could pass on `task` under the
+/// protocol; `None` for tasks without a ceiling model (Long Jump, Goals).
+pub fn success_ceiling(task: TaskKind, ability: &Ability, shape: &Shape) -> Option<f64> {
+    match task {
+        TaskKind::Direction => {
+            let cfg = DirectionConfig::default();
+            let meter = SegmentMeter::new(cfg.grace_steps, 2, Scoring::Every);
+            Some(speed_ceiling(&cfg, meter, ability, shape))
+        }
+        TaskKind::Steering => {
+            let cfg = SteeringConfig::default();
+            let meter = SegmentMeter::new(cfg.grace_steps, 2, Scoring::LastOnly);
+            Some(speed_ceiling(&cfg.direction, meter, ability, shape))
+        }
+        TaskKind::Reach => Some(reach_ceiling(&ReachConfig::default(), ability, shape)),
+        TaskKind::Strike => Some(strike_ceiling(&StrikeConfig::default(), ability, shape)),
+        _ => None,
+    }
+}
+
+fn env_rngs(shape: &Shape) -> (Vec<ChaCha8Rng>, ChaCha8Rng) {
+    let rng = |stream: usize| {
+        let mut r = ChaCha8Rng::seed_from_u64(shape.seed);
+        r.set_stream(stream as u64);
+        r
+    };
+    ((0..shape.num_envs).map(rng).collect(), rng(shape.num_envs))
+}
+
+fn speed_ceiling(cfg: &DirectionConfig, meter: SegmentMeter, a: &Ability, shape: &Shape) -> f64 {
+    let reachable = |v: f32| v <= 1e-4 || v * (1.0 - cfg.max_error) <= a.top_speed;
+    let (mut rngs, mut batch) = env_rngs(shape);
+    let mut targets = vec![DirectionTarget::default(); shape.num_envs];
+    let mut meters = vec![meter; shape.num_envs];
+    let (mut scored, mut passed) = (0usize, 0usize);
+    for _ in 0..shape.games {
+        let coin: f32 = batch.random();
+        for ((t, m), rng) in targets.iter_mut().zip(&mut meters).zip(&mut rngs) {
+            t.sample(cfg, rng, coin);
+            m.begin_episode();
+        }
+        for step in 1..=shape.episode_steps {
+            let coin: f32 = batch.random();
+            for ((t, m), rng) in targets.iter_mut().zip(&mut meters).zip(&mut rngs) {
+                m.record(reachable(t.speed));
+                if step.is_multiple_of(cfg.change_every) {
+                    m.next_target();
+                    t.sample(cfg, rng, coin);
+                }
+            }
+        }
+        for m in &mut meters {
+            for s in m.end_episode().into_iter().filter(|s| s.scored) {
+                scored += 1;
+                passed += s.passed as usize;
+            }
+        }
+    }
+    passed as f64 / scored.max(1) as f64
+}
+
+fn reach_ceiling(cfg: &ReachConfig, a: &Ability, shape: &Shape) -> f64 {
+    let (mut rngs, _) = env_rngs(shape);
+    let [lo, hi] = cfg.height_range;
+    let (mut scored, mut passed) = (0usize, 0usize);
+    for rng in &mut rngs {
+        for _ in 0..shape.games {
+            let mut step = 0;
+            while step < shape.episode_steps {
+                let r = cfg.horizontal_range;
+                let _ = (rng.random_range(-r..r), rng.random_range(-r..r));
+                let h: f32 = rng.random_range(lo..hi);
+                let len = rng.random_range(cfg.change_steps[0]..=cfg.change_steps[1]);
+                if shape.episode_steps - step > cfg.grace_steps {
+                    scored += 1;
+                    passed += (a.hand_heights[0] <= h && h <= a.hand_heights[1]) as usize;
+                }
+                step += len;
+            }
+        }
+    }
+    passed as f64 / scored.max(1) as f64
+}
+
+fn strike_ceiling(cfg: &StrikeConfig, a: &Ability, shape: &Shape) -> f64 {
+    let (mut rngs, _) = env_rngs(shape);
+    let walk = a.top_speed * (shape.episode_steps as f32 * CONTROL_DT - STRIKE_SECONDS).max(0.0);
+    let (mut episodes, mut passed) = (0usize, 0usize);
+    for rng in &mut rngs {
+        for _ in 0..shape.games {
+            let d_max = if rng.random::<f32>() < cfg.near_probability {
+                cfg.max_distance[0]
+            } else {
+                cfg.max_distance[1]
+            };
+            let d: f32 = rng.random_range(cfg.min_distance..d_max);
+            episodes += 1;
+            // The box is hit from arm's length (its near face is 0.2 m from its centre).
+            passed += (d - cfg.min_distance <= walk) as usize;
+        }
+    }
+    passed as f64 / episodes.max(1) as f64
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn shape() -> Shape {
+        Shape {
+            num_envs: 256,
+            games: 4,
+            episode_steps: 299,
+            seed: 7,
+        }
+    }
+
+    fn ability(top_speed: f32) -> Ability {
+        Ability {
+            top_speed,
+            hand_heights: [0.05, 1.6],
+        }
+    }
+
+    #[test]
+    fn speed_ceilings_grow_with_the_top_speed_and_reach_one_at_the_top() {
+        for task in [TaskKind::Direction, TaskKind::Steering] {
+            let c = |v: f32| success_ceiling(task, &ability(v), &shape()).unwrap();
+            let (standing, walking, running) = (c(0.0), c(1.05), c(4.8));
+            // Standing passes only the stop segments (5% of the draws).
+            assert!(standing < 0.12, "{task:?} {standing}");
+            assert!(
+                standing < walking && walking < running,
+                "{task:?} {walking}"
+            );
+            assert_eq!(running, 1.0);
+        }
+        // The persisting random walk keeps targets slow: a 1.5 m/s walker could pass far more
+        // Direction segments than a fresh U[1.2, 6] draw would allow (0.8 * v* <= 1.5: 14%).
+        // One evaluation hangs on a few batch-wide coins, so average over seeds.
+        let walker = (0..8)
+            .map(|seed| {
+                let s = Shape { seed, ..shape() };
+                success_ceiling(TaskKind::Direction, &ability(1.5), &s).unwrap()
+            })
+            .sum::<f64>()
+            / 8.0;
+        assert!(walker > 0.3, "{walker}");
+    }
+
+    #[test]
+    fn reach_and_strike_ceilings_follow_the_envelope_and_the_speed() {
+        let reach = |lo, hi| {
+            let a = Ability {
+                top_speed: 1.0,
+                hand_heights: [lo, hi],
+            };
+            success_ceiling(TaskKind::Reach, &a, &shape()).unwrap()
+        };
+        assert_eq!(reach(0.0, 2.0), 1.0);
+        // Heights are U[0.05, 1.6): a hand that reaches 0.6..1.6 m passes about 65%.
+        let half = reach(0.6, 1.6);
+        assert!((half - 1.0 / 1.55).abs() < 0.05, "{half}");
+        let strike = |v| success_ceiling(TaskKind::Strike, &ability(v), &shape()).unwrap();
+        assert!(strike(0.0) < 0.05);
+        assert!(strike(0.5) < strike(1.0));
+        assert_eq!(strike(2.0), 1.0);
+        assert!(success_ceiling(TaskKind::LongJump, &ability(5.0), &shape()).is_none());
+    }
+}

@@ -1,0 +1,212 @@
+//! Target segments ("measurement periods"): the unit the authors' evaluation scores Direction,
+//! Steering and Reach by (docs/TASKS.md).
+//!
+//! Each target a task sets opens a segment. Its first `grace` steps are not measured; every
+//! later step is, and the segment passes only if none of its measured steps fails. When the
+//! target is replaced, or the episode ends, the segment closes and is recorded if it had at
+//! least `min_measured` measured steps (the authors' `reset_heading_task` and Reach's
+//! `reset_task` record a period only past its grace: two measured steps for Direction and
+//! Steering, one for Reach).
+
+use serde::Serialize;
+
+/// The verdict on one closed target segment.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+pub struct Segment {
+    /// No measured step failed.
+    pub passed: bool,
+    /// Steps measured (after the grace period).
+    pub measured_steps: usize,
+    /// The episode's end closed it (it was the episode's last target), not a target change.
+    pub last: bool,
+    /// The paper's protocol scores it. Every recorded segment, except for Steering, where the
+    /// authors' bookkeeping records only the segment open at the episode's end.
+    pub scored: bool,
+}
+
+/// Which recorded segments the paper's protocol scores.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Scoring {
+    /// Every recorded segment (Direction, Reach).
+    Every,
+    /// Only the segment the episode's end closes (Steering, as the authors' code does).
+    LastOnly,
+}
+
+/// Measures the segments of one episode.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SegmentMeter {
+    grace: usize,
+    min_measured: usize,
+    scoring: Scoring,
+    step: usize,
+    measured: usize,
+    failed: bool,
+    any_failed: bool,
+    closed: Vec<Segment>,
+}
+
+impl SegmentMeter {
+    /// A meter that ignores the first `grace` steps of each segment and records segments with
+    /// at least `min_measured` measured steps.
+    pub fn new(grace: usize, min_measured: usize, scoring: Scoring) -> Self {
+        SegmentMeter {
+            grace,
+            min_measured,
+            scoring,
+            step: 0,
+            measured: 0,
+            failed: false,
+            any_failed: false,
+            closed: Vec::new(),
+        }
+    }
+
+    /// Starts a new episode: forgets every segment and opens the first.
+    pub fn begin_episode(&mut self) {
+        self.closed.clear();
+        self.any_failed = false;
+        self.open();
+    }
+
+    fn open(&mut self) {
+        self.step = 0;
+        self.measured = 0;
+        self.failed = false;
+    }
+
+    /// One step of the open segment; `ok` whether it meets the success test (read only after the
+    /// grace period).
+    pub fn record(&mut self, ok: bool) {
+        if self.step >= self.grace {
+            self.measured += 1;
+            if !ok {
+                self.failed = true;
+                self.any_failed = true;
+            }
+        }
+        self.step += 1;
+    }
+
+    /// Steps taken in the open segment.
+    pub fn segment_step(&self) -> usize {
+        self.step
+    }
+
+    fn close(&mut self, last: bool) {
+        if self.measured >= self.min_measured && self.measured > 0 {
+            self.closed.push(Segment {
+                passed: !self.failed,
+                measured_steps: self.measured,
+                last,
+                scored: self.scoring == Scoring::Every || last,
+            });
+        }
+    }
+
+    /// The target changed: closes the open segment and opens the next.
+    pub fn next_target(&mut self) {
+        self.close(false);
+        self.open();
+    }
+
+    /// The episode ended: closes the open segment and hands over the episode's segments.
+    pub fn end_episode(&mut self) -> Vec<Segment> {
+        self.close(true);
+        self.open();
+        std::mem::take(&mut self.closed)
+    }
+
+    /// Whether no measured step of the episode has failed so far, in any segment (the strict
+    /// per-episode rule).
+    pub fn episode_ok(&self) -> bool {
+        !self.any_failed
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Direction in a 299-step evaluation episode: the target changes after step 199, grace 59.
+    /// Segment 1 measures steps 60..=199 (140), segment 2 steps 259..=299 (41).
+    fn direction_episode(fail_at: &[usize]) -> (Vec<Segment>, bool) {
+        let mut m = SegmentMeter::new(59, 2, Scoring::Every);
+        m.begin_episode();
+        for step in 1..=299 {
+            m.record(!fail_at.contains(&step));
+            if step % 199 == 0 {
+                m.next_target();
+            }
+        }
+        let ok = m.episode_ok();
+        (m.end_episode(), ok)
+    }
+
+    #[test]
+    fn each_segment_is_judged_on_its_own_measured_steps() {
+        let (s, ok) = direction_episode(&[]);
+        assert!(ok);
+        assert_eq!(
+            s.iter()
+                .map(|s| (s.passed, s.measured_steps, s.last))
+                .collect::<Vec<_>>(),
+            [(true, 140, false), (true, 41, true)]
+        );
+        // A failure inside a grace period counts nowhere.
+        let (s, ok) = direction_episode(&[59, 258]);
+        assert!(ok && s.iter().all(|s| s.passed));
+        // A failure at step 60 fails the first segment only: half the segments pass, where the
+        // per-episode rule fails the whole episode.
+        let (s, ok) = direction_episode(&[60]);
+        assert!(!ok);
+        assert_eq!(
+            s.iter().map(|s| s.passed).collect::<Vec<_>>(),
+            [false, true]
+        );
+        let (s, _) = direction_episode(&[299]);
+        assert_eq!(
+            s.iter().map(|s| s.passed).collect::<Vec<_>>(),
+            [true, false]
+        );
+    }
+
+    #[test]
+    fn short_segments_are_not_recorded_and_steering_scores_only_the_last() {
+        let mut m = SegmentMeter::new(79, 2, Scoring::LastOnly);
+        m.begin_episode();
+        for step in 1..=299 {
+            m.record(true);
+            if step % 199 == 0 {
+                m.next_target();
+            }
+        }
+        let s = m.end_episode();
+        // Segment 1 measured 80..=199 (120), segment 2 measured 279..=299 (21).
+        assert_eq!(
+            s.iter()
+                .map(|s| (s.measured_steps, s.last, s.scored))
+                .collect::<Vec<_>>(),
+            [(120, false, false), (21, true, true)]
+        );
+        // An episode that ends one step into the measurement: not recorded (2 needed).
+        m.begin_episode();
+        for _ in 0..80 {
+            m.record(false);
+        }
+        assert!(m.end_episode().is_empty());
+        // The strict rule still saw its failing step.
+        assert!(!m.episode_ok());
+        // Reach records a segment with a single measured step.
+        let mut r = SegmentMeter::new(60, 1, Scoring::Every);
+        r.begin_episode();
+        for _ in 0..61 {
+            r.record(true);
+        }
+        assert_eq!(r.end_episode().len(), 1);
+        // A new episode forgets the old one's failures.
+        r.begin_episode();
+        r.record(true);
+        assert!(r.episode_ok());
+    }
+}
