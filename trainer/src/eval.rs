@@ -776,6 +776,9 @@ mod tests {
         let mut shift = 0f32;
         for (name, w) in random.weights.iter() {
             let Some(a) = w.values() else { continue }; // a count, not a float tensor
+            if name.starts_with("norm.") {
+                continue; // the running input statistics follow the states each run visited
+            }
             let b = prompt.weights.values(name).unwrap();
             if name == last {
                 shift = a

@@ -180,6 +180,14 @@ impl DirectionTarget {
     }
 }
 
+/// Coin `k` of the batch's shared draws, or one of the task's own where it runs alone.
+pub(crate) fn coin(draws: Option<BatchDraws>, k: usize, rng: &mut ChaCha8Rng) -> f32 {
+    match draws {
+        Some(d) => d.coins[k],
+        None => rng.random(),
+    }
+}
+
 /// Random yaw and reset of the character at the origin.
 pub(crate) fn reset_character(world: &mut World, rng: &mut ChaCha8Rng) -> f32 {
     let yaw = rng.random_range(-std::f32::consts::PI..std::f32::consts::PI);
@@ -194,7 +202,8 @@ pub struct Direction {
     pub cfg: DirectionConfig,
     pub(crate) target: DirectionTarget,
     meter: SegmentMeter,
-    draws: BatchDraws,
+    /// The batch's shared draws, when a `VecEnv` runs the task (else it draws its own).
+    draws: Option<BatchDraws>,
 }
 
 impl Direction {
@@ -204,7 +213,7 @@ impl Direction {
             meter: SegmentMeter::new(cfg.grace_steps, 2, Scoring::Every),
             cfg,
             target: DirectionTarget::default(),
-            draws: BatchDraws::default(),
+            draws: None,
         }
     }
 
@@ -225,12 +234,12 @@ impl Task for Direction {
     }
 
     fn set_batch_draws(&mut self, draws: &BatchDraws) {
-        self.draws = *draws;
+        self.draws = Some(*draws);
     }
 
     fn begin(&mut self, world: &mut World, rng: &mut ChaCha8Rng) {
-        self.target
-            .begin_episode(world, &self.cfg, rng, self.draws.coins[0]);
+        let coin = coin(self.draws, 0, rng);
+        self.target.begin_episode(world, &self.cfg, rng, coin);
         self.meter.begin_episode();
     }
 
@@ -242,7 +251,8 @@ impl Task for Direction {
         self.target.segment_step += 1;
         if self.target.step.is_multiple_of(self.cfg.change_every) {
             self.meter.next_target();
-            self.target.sample(&self.cfg, rng, self.draws.coins[0]);
+            let coin = coin(self.draws, 0, rng);
+            self.target.sample(&self.cfg, rng, coin);
         }
         TaskStep {
             reward: t.reward,
@@ -337,6 +347,64 @@ mod tests {
         assert!(task.success());
         task.step(&world, &mut rng);
         assert!(!task.success());
+    }
+
+    /// A character that stands still through a 299-step episode whose first target asks for
+    /// a walk and whose second asks it to stand: the first segment fails, the second passes.
+    /// Scored per segment that is half the segments; the old per-episode rule failed it all.
+    #[test]
+    fn each_target_segment_is_scored_on_its_own() {
+        let mut task = Direction::new(DirectionConfig::default());
+        let (world, mut rng) = world_for(&mut task);
+        task.set_target(0.0, 2.0);
+        for step in 1..=299 {
+            task.step(&world, &mut rng);
+            if step == 199 {
+                task.set_target(0.0, 0.0);
+            }
+        }
+        assert!(!task.success(), "the strict rule fails the episode");
+        let segments = task.end_episode();
+        assert_eq!(
+            segments
+                .iter()
+                .map(|s| (s.passed, s.measured_steps, s.scored))
+                .collect::<Vec<_>>(),
+            [(false, 140, true), (true, 41, true)]
+        );
+    }
+
+    /// Targets persist across episodes: unless the batch's coin asks for a fresh draw, a new
+    /// episode's target is a random-walk step from the last one (or a stop), never a fresh
+    /// U[1.2, 6] speed; with the coin below 0.2 it is a fresh draw.
+    #[test]
+    fn targets_persist_across_episodes_unless_the_batch_coin_draws_afresh() {
+        let cfg = DirectionConfig::default();
+        let mut task = Direction::new(cfg.clone());
+        let (mut world, mut rng) = world_for(&mut task);
+        task.set_batch_draws(&BatchDraws { coins: [0.9, 0.9] });
+        let (mut fresh_far, mut walks) = (0, 0);
+        for _ in 0..400 {
+            let (angle, speed) = (task.target.angle, task.target.speed);
+            task.reset(&mut world, &mut rng);
+            let t = &task.target;
+            if t.speed == 0.0 {
+                continue;
+            }
+            walks += 1;
+            let expected = (speed + 0.3).clamp(1.2, 6.0);
+            assert!(t.speed <= expected + 1e-5, "{speed} -> {}", t.speed);
+            assert!((t.speed - speed).abs() <= 0.3 + 1e-5 || speed < 1.2 && t.speed == 1.2);
+            assert!(super::super::wrap(t.angle - angle).abs() <= cfg.angle_change + 1e-5);
+        }
+        assert!(walks > 300);
+        task.set_batch_draws(&BatchDraws { coins: [0.1, 0.9] });
+        for _ in 0..200 {
+            let speed = task.target.speed;
+            task.reset(&mut world, &mut rng);
+            fresh_far += (task.target.speed - speed).abs() > 0.3 + 1e-5;
+        }
+        assert!(fresh_far > 100, "{fresh_far}");
     }
 
     #[test]

@@ -4,7 +4,7 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rapier3d::glamx::{Quat, Vec2, Vec3};
 
-use super::direction::{DirectionConfig, DirectionTarget};
+use super::direction::{coin, DirectionConfig, DirectionTarget};
 use super::segments::{Scoring, Segment, SegmentMeter};
 use super::{
     dir2, heading_of, pos, rot, wrap, yaw_quat, BatchDraws, Prompt, PromptTarget, Task, TaskStep,
@@ -61,7 +61,8 @@ pub struct Steering {
     target: DirectionTarget,
     facing: f32,
     meter: SegmentMeter,
-    draws: BatchDraws,
+    /// The batch's shared draws, when a `VecEnv` runs the task (else it draws its own).
+    draws: Option<BatchDraws>,
 }
 
 impl Steering {
@@ -72,7 +73,7 @@ impl Steering {
             cfg,
             target: DirectionTarget::default(),
             facing: 0.0,
-            draws: BatchDraws::default(),
+            draws: None,
         }
     }
 
@@ -95,7 +96,7 @@ impl Steering {
     /// (the facing persists across segments and episodes, independent of the walking direction).
     fn sample_facing(&mut self, rng: &mut ChaCha8Rng) {
         let pi = std::f32::consts::PI;
-        self.facing = if self.draws.coins[1] < self.cfg.facing_fresh_probability {
+        self.facing = if coin(self.draws, 1, rng) < self.cfg.facing_fresh_probability {
             rng.random_range(-pi..pi)
         } else {
             let c = self.cfg.facing_change;
@@ -114,12 +115,13 @@ impl Task for Steering {
     }
 
     fn set_batch_draws(&mut self, draws: &BatchDraws) {
-        self.draws = *draws;
+        self.draws = Some(*draws);
     }
 
     fn begin(&mut self, world: &mut World, rng: &mut ChaCha8Rng) {
+        let coin = coin(self.draws, 0, rng);
         self.target
-            .begin_episode(world, &self.cfg.direction, rng, self.draws.coins[0]);
+            .begin_episode(world, &self.cfg.direction, rng, coin);
         self.sample_facing(rng);
         self.meter.begin_episode();
     }
@@ -140,8 +142,8 @@ impl Task for Steering {
             .is_multiple_of(self.cfg.direction.change_every)
         {
             self.meter.next_target();
-            self.target
-                .sample(&self.cfg.direction, rng, self.draws.coins[0]);
+            let coin = coin(self.draws, 0, rng);
+            self.target.sample(&self.cfg.direction, rng, coin);
             self.sample_facing(rng);
         }
         TaskStep {
