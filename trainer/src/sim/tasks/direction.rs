@@ -402,7 +402,7 @@ mod tests {
         for _ in 0..200 {
             let speed = task.target.speed;
             task.reset(&mut world, &mut rng);
-            fresh_far += (task.target.speed - speed).abs() > 0.3 + 1e-5;
+            fresh_far += ((task.target.speed - speed).abs() > 0.3 + 1e-5) as usize;
         }
         assert!(fresh_far > 100, "{fresh_far}");
     }
