@@ -141,7 +141,7 @@ pub struct TrainArgs {
     /// Number of PPO updates.
     #[arg(long, default_value_t = 20)]
     pub updates: u64,
-    /// Episode length in control steps (TASKS.md: 1000 in training).
+    /// Episode length in control steps (the authors: 999 in training, docs/TASKS.md).
     #[arg(long, default_value_t = 1000)]
     pub episode_steps: usize,
     /// Strength of the virtual assistant (0 off, 1 full) on tasks that define one (Goals): it

@@ -1,4 +1,4 @@
-//! The history buffer of past poses and the history tokens built from it (BFM.md §3).
+//! The history buffer of past poses and the history tokens built from it (docs/FORMAT.md).
 
 use glam::Quat;
 

@@ -1,4 +1,4 @@
-//! The self observation (HUMANOID.md §3): the humanoid's proprioception in its heading frame.
+//! The self observation (docs/C_API.md, "Making a character move"): the humanoid's proprioception in its heading frame.
 
 use crate::config::Skeleton;
 use crate::error::{Error, Result};

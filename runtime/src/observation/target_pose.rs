@@ -1,4 +1,4 @@
-//! The joint-conditioning (target-pose) token of BFM.md §2.
+//! The joint-conditioning (target-pose) token of docs/FORMAT.md.
 
 use glam::{Quat, Vec3};
 

@@ -96,7 +96,7 @@ pub struct ObjectBox {
     pub class: usize,
 }
 
-/// Writes the object token (37 values, BFM.md §4) relative to the root body of `bodies`:
+/// Writes the object token (37 values, docs/FORMAT.md) relative to the root body of `bodies`:
 /// the 8 box corners minus the root position, rotated by the root's inverse heading `H^-1` (24),
 /// then the 6-D rotation of `H^-1 * q_object` (6), then the one-hot `class` (7).
 ///

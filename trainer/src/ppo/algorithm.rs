@@ -18,7 +18,7 @@ use super::rng::SplitMix;
 use super::schedule::{warmup_scale, AdaptiveLr};
 use super::token_grad::Prepared;
 
-/// Every PPO setting (PPO.md), with the public values noted; the defaults are CPU-sized.
+/// Every PPO setting, with the authors' values noted ("public"); the defaults are CPU-sized.
 #[derive(clap::Args, Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct PpoConfig {
@@ -64,7 +64,8 @@ pub struct PpoConfig {
     pub critic_widths: Vec<usize>,
     /// Adapt the actor's learning rate to this KL divergence per minibatch (rl_games'
     /// adaptive schedule: divided by 1.5 above twice the target, multiplied by 1.5 below half
-    /// of it, within [1e-6, 1e-2]); `--actor-lr` is where it starts. Fixed when not given.
+    /// of it, within [1e-6, 1e-2]; rl_games' usual target 0.008); `--actor-lr` is where it
+    /// starts. Fixed when not given (public: fixed).
     #[arg(long)]
     pub kl_target: Option<f64>,
     /// Updates over which the actor's learning rate rises linearly from 1/N of its value
@@ -166,8 +167,9 @@ pub struct Steps<'a> {
 
 /// Generalised advantage estimates of a rollout. An episode that ended is terminal, except one
 /// the time limit cut: its last reward gets `gamma` times the value of the state the step
-/// started from (rl_games' `value_bootstrap`, which ProtoMotions uses: the environment has
-/// already reset, so that value stands in for the unobserved next state's).
+/// started from (rl_games' `value_bootstrap`). ProtoMotions bootstraps with the value of the
+/// final state itself (its resets wait a step); ours reset at once, so the value one step
+/// earlier stands in for it.
 pub fn gae(s: &Steps, gamma: f64, lambda: f64) -> Vec<f32> {
     let n = s.last_values.len();
     let rows = s.rewards.len();

@@ -1,5 +1,6 @@
-//! Learning-rate schedules of the actor: rl_games' adaptive rule on a KL target (which
-//! ProtoMotions trains with) and an optional linear warm-up.
+//! Learning-rate schedules of the actor: rl_games' adaptive rule on a KL target and an optional
+//! linear warm-up. Both are options: the authors train task tokens at a fixed rate
+//! (ProtoMotions' `ppo.yaml`: actor 2e-5, critic 1e-4, no scheduler).
 
 use serde::{Deserialize, Serialize};
 

@@ -33,9 +33,9 @@ pub enum PdMode {
 /// Simulation settings of a character world.
 #[derive(Clone, Debug, PartialEq)]
 pub struct SimConfig {
-    /// Physics time step (s). HUMANOID.md: 1/120.
+    /// Physics time step (s). docs/SIMULATOR.md: 1/120.
     pub dt: f32,
-    /// Physics steps per control step. HUMANOID.md: 4 (30 Hz control).
+    /// Physics steps per control step. docs/SIMULATOR.md: 4 (30 Hz control).
     pub steps_per_control: usize,
     /// rapier's `num_solver_iterations` (its TGS substeps per physics step).
     pub solver_iterations: usize,
@@ -153,7 +153,7 @@ pub struct CharacterModel {
     pub rest_poses: Vec<Pose>,
     /// Whether each body is a foot (ankle or toe), excluded from fall contacts.
     pub is_foot: Vec<bool>,
-    /// Termination height of each body (HUMANOID.md §4: 0.15 m, Head 0.3 m).
+    /// Termination height of each body (docs/SIMULATOR.md: 0.15 m, Head 0.3 m).
     pub fall_height: Vec<f32>,
     /// Index of the head body.
     pub head: usize,
@@ -180,7 +180,7 @@ impl CharacterModel {
                 element: "worldbody".into(),
                 attribute: None,
                 message: format!(
-                    "the bodies must be the 24 SMPL bodies in HUMANOID.md order {:?}; found {:?}",
+                    "the bodies must be the 24 SMPL bodies in docs/C_API.md order {:?}; found {:?}",
                     SMPL_BODY_NAMES, names
                 ),
             });

@@ -7,7 +7,7 @@
 //! learns a residual on) and is rewarded for keeping its legs near it (see
 //! [`super::tasks::Goals`]). Amplitudes grow with the walking speed and vanish when standing.
 //!
-//! Joint axes (HUMANOID.md, rest pose: x forward, y left, z up, arms out to the sides): a
+//! Joint axes (docs/SIMULATOR.md, rest pose: x forward, y left, z up, arms out to the sides): a
 //! negative rotation about y flexes a hip (leg forward), a positive one flexes a knee (shank
 //! back) and plantar-flexes an ankle (toes down); about z a negative rotation swings the left
 //! arm forward and a positive one the right arm.
@@ -113,7 +113,7 @@ impl GaitConfig {
         (phase + TAU * self.frequency(speed) * dt).rem_euclid(TAU)
     }
 
-    /// Writes the reference in action units (PD target angle / pi, HUMANOID.md §2) for the
+    /// Writes the reference in action units (PD target angle / pi, docs/C_API.md) for the
     /// left leg's `phase` and the walking `speed` into `out` (69 values; every degree of
     /// freedom the cycle does not move is 0, the rest pose; [`ACTION_SIZE`] values). At speed 0
     /// the reference is the rest pose.

@@ -1,4 +1,4 @@
-//! A loader for the MuJoCo MJCF subset that describes an SMPL-style humanoid (HUMANOID.md §1).
+//! A loader for the MuJoCo MJCF subset that describes an SMPL-style humanoid (docs/SIMULATOR.md).
 //!
 //! Read: `<compiler angle>`, one level of top-level `<default>` for `joint` and `geom`,
 //! nested `<body>` elements with `name`, `pos` and `quat`, geoms of type `sphere`, `capsule`

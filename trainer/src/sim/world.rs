@@ -444,7 +444,7 @@ impl World {
         self.control_steps
     }
 
-    /// HUMANOID.md §4: after the first step, some non-foot body has a contact force component
+    /// docs/SIMULATOR.md: after the first step, some non-foot body has a contact force component
     /// above 0.1 N and some non-foot body is below its termination height (0.15 m, Head 0.3 m).
     pub fn has_fallen(&self) -> bool {
         self.has_fallen_with(0.1)

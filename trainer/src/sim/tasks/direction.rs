@@ -11,7 +11,7 @@ use super::{
 };
 use crate::sim::world::World;
 
-/// Direction's numbers (TASKS.md).
+/// Direction's numbers (docs/TASKS.md).
 #[derive(Clone, Debug, PartialEq)]
 pub struct DirectionConfig {
     /// Steps between target changes.

@@ -25,7 +25,7 @@ use super::{
 use crate::sim::gait::{GaitConfig, ACTION_SIZE, LEG_PITCH_DOFS};
 use crate::sim::world::World;
 
-/// The Goals task's numbers (ours: TASKS.md has no pretraining task).
+/// The Goals task's numbers (ours: docs/TASKS.md has no pretraining task).
 #[derive(Clone, Debug, PartialEq)]
 pub struct GoalsConfig {
     /// Shortest and longest goal segment (control steps).

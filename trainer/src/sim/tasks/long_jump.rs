@@ -6,7 +6,7 @@ use rapier3d::glamx::Vec3;
 use super::{heading_of, pos, rot, to_heading, Prompt, Task, TaskStep, CONTROL_DT, PELVIS};
 use crate::sim::world::{SceneObject, World};
 
-/// Long Jump's numbers (TASKS.md).
+/// Long Jump's numbers (docs/TASKS.md).
 #[derive(Clone, Debug, PartialEq)]
 pub struct LongJumpConfig {
     /// x of the jump line (m).

@@ -1,4 +1,4 @@
-//! The five downstream tasks of the Task Tokens paper (TASKS.md) behind one trait.
+//! The five downstream tasks of the Task Tokens paper (docs/TASKS.md) behind one trait.
 //!
 //! Each task owns its per-episode state (targets, segment counters, success flag) and its
 //! numbers in one `...Config` struct with the paper's values as `Default`. The heading-frame
@@ -28,7 +28,7 @@ use tasktokens_runtime::observation::BodyState;
 
 use super::world::{SceneObject, World};
 
-/// Control time step (s): TASKS.md dt = 1/30.
+/// Control time step (s): dt = 1/30 (docs/TASKS.md).
 pub const CONTROL_DT: f32 = 1.0 / 30.0;
 
 /// Index of the pelvis (root) body.

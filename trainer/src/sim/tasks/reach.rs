@@ -11,7 +11,7 @@ use super::{
 };
 use crate::sim::world::World;
 
-/// Reach's numbers (TASKS.md).
+/// Reach's numbers (docs/TASKS.md).
 #[derive(Clone, Debug, PartialEq)]
 pub struct ReachConfig {
     /// Horizontal offset range of a target from the root, per axis (m).

@@ -12,7 +12,7 @@ use super::{
 };
 use crate::sim::world::World;
 
-/// Steering's numbers (TASKS.md).
+/// Steering's numbers (docs/TASKS.md).
 #[derive(Clone, Debug, PartialEq)]
 pub struct SteeringConfig {
     /// The walking part (schedule, speeds, reward shape); its grace period is replaced below.

@@ -10,7 +10,7 @@ use super::{
 };
 use crate::sim::world::{SceneObject, World};
 
-/// Strike's numbers (TASKS.md).
+/// Strike's numbers (docs/TASKS.md).
 #[derive(Clone, Debug, PartialEq)]
 pub struct StrikeConfig {
     /// Box size (m).
