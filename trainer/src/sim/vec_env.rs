@@ -382,3 +382,41 @@ pub fn throughput(
     }
     (per_world * n) as f64 / start.elapsed().as_secs_f64()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sim::tasks::test_util::shift_character;
+
+    /// A Long Jump character pushed out of its corridor: with early termination (training) the
+    /// episode ends there, terminated; without (the paper's evaluation) it runs to its step
+    /// limit, and the rule's firing is still reported and fails the strict verdict.
+    #[test]
+    fn a_failure_rule_ends_the_episode_only_with_early_termination() {
+        for early in [true, false] {
+            let mut env = VecEnv::new(VecEnvConfig {
+                num_envs: 1,
+                task: TaskKind::LongJump,
+                max_episode_steps: 5,
+                early_termination: early,
+                ..VecEnvConfig::default()
+            });
+            shift_character(&mut env.envs[0].world, [0.0, 0.8, 0.0], [0.0; 3]);
+            let actions = vec![0.0; env.action_size()];
+            let mut end = None;
+            let mut steps = 0;
+            while end.is_none() {
+                env.step(&actions);
+                steps += 1;
+                end = env.episode_ends()[0].clone();
+            }
+            let end = end.unwrap();
+            assert_eq!(
+                (end.terminated, end.length, steps),
+                if early { (true, 1, 1) } else { (false, 5, 5) }
+            );
+            assert!(end.rule_fired && !end.success);
+            assert_eq!(end.segments.len(), 1);
+        }
+    }
+}
