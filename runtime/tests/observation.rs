@@ -545,45 +545,27 @@ fn target_pose_hand_computed() {
 
 #[test]
 fn small_token_inputs() {
+    // The input for task observation [1, 2, 3] with head body 13.
+    let input = |bodies: &[BodyState], pose: PoseInput| {
+        let mut out = vec![0.0; 3 + pose.size()];
+        task_encoder_input(&[1.0, 2.0, 3.0], bodies, 13, pose, &mut out).unwrap();
+        out
+    };
     let bodies = standing(0.3);
-    let mut out = [0.0; 9];
-    task_encoder_input(
-        &[1.0, 2.0, 3.0],
-        &bodies,
-        13,
-        PoseInput::RootHeadCoords,
-        &mut out,
-    )
-    .unwrap();
+    let out = input(&bodies, PoseInput::RootHeadCoords);
     assert_eq!(&out[..3], &[1.0, 2.0, 3.0]);
     assert_eq!(&out[3..6], &bodies[0].position);
     assert_eq!(&out[6..9], &bodies[13].position);
-    let mut heights = [0.0; 5];
-    task_encoder_input(
-        &[1.0, 2.0, 3.0],
-        &bodies,
-        13,
-        PoseInput::RootHeadHeights,
-        &mut heights,
-    )
-    .unwrap();
     assert_eq!(
-        heights,
+        input(&bodies, PoseInput::RootHeadHeights),
         [1.0, 2.0, 3.0, bodies[0].position[2], bodies[13].position[2]]
     );
     // Heading coordinates: the root's height, then the head's offset from the root in the
     // root's heading frame, the same at every yaw (body 13 sits at (1.3, -0.65, 0.26)).
     for yaw in [0.3f32, -2.0, 3.0] {
-        let mut local = [0.0; 7];
-        task_encoder_input(
-            &[1.0, 2.0, 3.0],
-            &standing(yaw),
-            13,
-            PoseInput::HeadingCoords,
-            &mut local,
-        )
-        .unwrap();
+        let local = input(&standing(yaw), PoseInput::HeadingCoords);
         let expected = [1.0, 2.0, 3.0, 0.9, 1.3, -0.65, 0.26];
+        assert_eq!(local.len(), expected.len());
         for (a, b) in local.iter().zip(expected) {
             assert!((a - b).abs() < 1e-5, "yaw {yaw}: {local:?}");
         }

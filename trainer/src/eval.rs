@@ -316,7 +316,8 @@ pub fn evaluate(policy: &dyn Policy, config: &BfmConfig, o: &EvalOptions) -> Res
         }
     }
     let c = t.episodes as f64;
-    let ceiling = o.ability.and_then(|a| {
+    // The ceiling models the protocol's targets, so it is reported only under the protocol.
+    let ceiling = o.ability.filter(|_| !o.early_termination).and_then(|a| {
         let shape = Shape {
             num_envs: n,
             games: o.games,
@@ -342,7 +343,7 @@ pub fn evaluate(policy: &dyn Policy, config: &BfmConfig, o: &EvalOptions) -> Res
         success: Rate::new(t.scored.0, t.scored.1),
         every_segment: Rate::new(t.every.0, t.every.1),
         strict_episode: Rate::new(t.strict, t.episodes),
-        ceiling: ceiling.filter(|_| !o.early_termination),
+        ceiling,
         episodes: t.episodes,
         mean_return: t.ret / c,
         mean_length: t.len / c,

@@ -144,6 +144,24 @@ impl LoadedTaskEncoder {
     pub fn obs_size(&self) -> usize {
         self.file.config.input_size - self.file.config.pose_input.size()
     }
+
+    /// Checks that `task_obs` has [`Self::obs_size`] values (the message names `character`,
+    /// where one is given; nothing is allocated unless it fails).
+    fn check_task_obs(&self, task_obs: &[f32], character: Option<usize>) -> Result<()> {
+        if task_obs.len() == self.obs_size() {
+            return Ok(());
+        }
+        let who = character.map_or_else(String::new, |c| format!("character {c}: "));
+        Err(Error::argument(
+            "task_obs",
+            format!(
+                "{who}task `{}` takes {} values, found {}",
+                self.task(),
+                self.obs_size(),
+                task_obs.len()
+            ),
+        ))
+    }
 }
 
 /// One token group's flat inputs for a batch: `[B, count, size]` values and `[B, count]`
@@ -327,18 +345,8 @@ impl Controller {
         bodies: &[BodyState],
     ) -> Result<Vec<f32>> {
         let enc = self.task(task)?;
+        enc.check_task_obs(task_obs, None)?;
         let c = &enc.file.config;
-        if task_obs.len() != enc.obs_size() {
-            return Err(Error::argument(
-                "task_obs",
-                format!(
-                    "task `{}` takes {} values, found {}",
-                    c.task,
-                    enc.obs_size(),
-                    task_obs.len()
-                ),
-            ));
-        }
         let mut raw = vec![0.0; c.input_size];
         task_encoder_input(task_obs, bodies, self.bfm.head, c.pose_input, &mut raw)?;
         let mut out = vec![0.0; c.input_size];
@@ -603,18 +611,7 @@ impl Controller {
             match ch.task {
                 Some(t) => {
                     let task = &self.tasks[t.0];
-                    if inp.task_obs.len() != task.obs_size() {
-                        return Err(Error::argument(
-                            "task_obs",
-                            format!(
-                                "character {}: task `{}` takes {} values, found {}",
-                                inp.id.0,
-                                task.task(),
-                                task.obs_size(),
-                                inp.task_obs.len()
-                            ),
-                        ));
-                    }
+                    task.check_task_obs(inp.task_obs, Some(inp.id.0))?;
                     let pose = task.file.config.pose_input;
                     let x = &mut buf.task_inputs[row * buf.task_stride..]
                         [..task.obs_size() + pose.size()];

@@ -126,6 +126,14 @@ impl Env {
     }
 }
 
+/// Stream `stream` of a ChaCha8 generator seeded with `seed`: environment `i` of `n` draws from
+/// stream `i`, the batch-wide draws from stream `n`.
+pub fn stream_rng(seed: u64, stream: usize) -> ChaCha8Rng {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    rng.set_stream(stream as u64);
+    rng
+}
+
 /// N environments of one task, stepped together.
 pub struct VecEnv {
     /// Settings.
@@ -156,12 +164,10 @@ impl VecEnv {
             .map(|i| {
                 let task = cfg.task.build();
                 let world = World::new(model.clone(), cfg.sim.clone(), &task.scene());
-                let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
-                rng.set_stream(i as u64);
                 Env {
                     world,
                     task,
-                    rng,
+                    rng: stream_rng(cfg.seed, i),
                     steps: 0,
                     episode_return: 0.0,
                     reward: 0.0,
@@ -186,11 +192,7 @@ impl VecEnv {
             rewards: vec![0.0; n],
             dones: vec![false; n],
             ends: vec![None; n],
-            batch_rng: {
-                let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
-                rng.set_stream(n as u64);
-                rng
-            },
+            batch_rng: stream_rng(cfg.seed, n),
             envs,
             cfg,
         };

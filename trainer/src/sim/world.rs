@@ -447,21 +447,22 @@ impl World {
     /// docs/SIMULATOR.md: after the first step, some non-foot body has a contact force component
     /// above 0.1 N and some non-foot body is below its termination height (0.15 m, Head 0.3 m).
     pub fn has_fallen(&self) -> bool {
-        self.has_fallen_with(0.1)
-    }
-
-    /// [`Self::has_fallen`] with another contact force threshold (Long Jump uses 50 N).
-    pub fn has_fallen_with(&self, force_threshold: f32) -> bool {
         if self.control_steps == 0 {
             return false;
         }
         let m = &self.model;
         let contact = (0..m.num_bodies())
-            .any(|i| !m.is_foot[i] && self.contact_forces[i].abs().max_element() > force_threshold);
-        let low = (0..m.num_bodies()).any(|i| {
+            .any(|i| !m.is_foot[i] && self.contact_forces[i].abs().max_element() > 0.1);
+        contact && self.a_body_is_low()
+    }
+
+    /// Whether some non-foot body is below its termination height above the ground (the
+    /// height half of the fall rules).
+    pub fn a_body_is_low(&self) -> bool {
+        let m = &self.model;
+        (0..m.num_bodies()).any(|i| {
             !m.is_foot[i] && self.states[i].position[2] - self.ground_height() < m.fall_height[i]
-        });
-        contact && low
+        })
     }
 
     /// The joint angles (69) of the character.

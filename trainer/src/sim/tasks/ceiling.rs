@@ -15,12 +15,13 @@
 //!
 //! Long Jump has no ceiling here (it depends on a jump, not on a speed).
 
-use rand::{Rng, SeedableRng};
+use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
 use super::direction::DirectionTarget;
 use super::segments::{Scoring, SegmentMeter};
 use super::{DirectionConfig, ReachConfig, SteeringConfig, StrikeConfig, TaskKind, CONTROL_DT};
+use crate::sim::vec_env::stream_rng;
 
 /// Seconds a character needs at the box to knock it over (assumed by the Strike ceiling).
 pub const STRIKE_SECONDS: f32 = 1.0;
@@ -68,12 +69,9 @@ pub fn success_ceiling(task: TaskKind, ability: &Ability, shape: &Shape) -> Opti
     }
 }
 
+/// The environments' generators and the batch-wide one, as a `VecEnv` of this shape seeds them.
 fn env_rngs(shape: &Shape) -> (Vec<ChaCha8Rng>, ChaCha8Rng) {
-    let rng = |stream: usize| {
-        let mut r = ChaCha8Rng::seed_from_u64(shape.seed);
-        r.set_stream(stream as u64);
-        r
-    };
+    let rng = |stream| stream_rng(shape.seed, stream);
     ((0..shape.num_envs).map(rng).collect(), rng(shape.num_envs))
 }
 

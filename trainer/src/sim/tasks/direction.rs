@@ -74,6 +74,8 @@ pub(crate) struct DirectionTarget {
     pub angle: f32,
     pub speed: f32,
     pub prev_root: Vec2,
+    /// Steps into the current goal segment (Goals' grace counter; Direction and Steering keep
+    /// theirs in a [`SegmentMeter`]).
     pub segment_step: usize,
     pub step: usize,
 }
@@ -131,7 +133,6 @@ impl DirectionTarget {
         if rng.random::<f32>() < cfg.zero_speed_probability {
             self.speed = 0.0;
         }
-        self.segment_step = 0;
     }
 
     /// Reward and error for a root xy velocity.
@@ -248,7 +249,6 @@ impl Task for Direction {
         let t = self.target.terms(&self.cfg, v);
         self.meter.record(t.error.abs() <= self.cfg.max_error);
         self.target.step += 1;
-        self.target.segment_step += 1;
         if self.target.step.is_multiple_of(self.cfg.change_every) {
             self.meter.next_target();
             let coin = coin(self.draws, 0, rng);
@@ -301,6 +301,7 @@ impl Task for Direction {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use tasktokens_runtime::config::PoseInput;
 
     use crate::sim::tasks::test_util::{shift_character, world_for};
 
@@ -417,7 +418,7 @@ mod tests {
         task.observe(&world, &mut o);
         assert!((o[0] - 0.5f32.cos()).abs() < 1e-4 && (o[1] - 0.5f32.sin()).abs() < 1e-4);
         assert_eq!(o[2], 3.0);
-        assert_eq!(task.encoder_input_size(), 9);
+        assert_eq!(task.obs_size() + PoseInput::default().size(), 9);
         let p = task.prompt(&world).unwrap();
         assert_eq!(p.targets.len(), 2);
         assert_eq!(p.targets[1].time_offset, 1.0);

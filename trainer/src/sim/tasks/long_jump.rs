@@ -84,18 +84,11 @@ impl LongJump {
     /// forces above the threshold, or a non-foot body below its fall height.
     fn fallen(&self, world: &World) -> bool {
         let m = &world.model;
-        let states = world.body_states();
-        let forces = world.contact_forces();
-        let mut sum = Vec3::ZERO;
-        let mut low = false;
-        for i in 0..m.num_bodies() {
-            if m.is_foot[i] {
-                continue;
-            }
-            sum += forces[i];
-            low |= states[i].position[2] - world.ground_height() < m.fall_height[i];
-        }
-        sum.length() > self.cfg.landing_force || low
+        let sum: Vec3 = (0..m.num_bodies())
+            .filter(|&i| !m.is_foot[i])
+            .map(|i| world.contact_forces()[i])
+            .sum();
+        sum.length() > self.cfg.landing_force || world.a_body_is_low()
     }
 
     /// Reward of one step from its terms (`landing` = Some(L) at the landing step).
@@ -216,6 +209,7 @@ impl Task for LongJump {
 mod tests {
     use super::*;
     use crate::sim::tasks::test_util::{shift_character, world_for};
+    use tasktokens_runtime::config::PoseInput;
 
     #[test]
     fn reward_terms_hand_computed() {
@@ -238,7 +232,7 @@ mod tests {
         assert!((o[0] - (30.0 - root.x)).abs() < 1e-3 && o[1].abs() < 1e-3);
         assert!((o[3] - (20.0 - root.x)).abs() < 1e-4);
         assert!(task.prompt(&world).is_none());
-        assert_eq!(task.encoder_input_size(), 10);
+        assert_eq!(task.obs_size() + PoseInput::default().size(), 10);
         // A forward move of 0.1 m: reward 0.1 + 0.01 * 3.
         shift_character(&mut world, [0.1, 0.0, 0.0], [0.0; 3]);
         let s = task.step(&world, &mut rng);

@@ -86,14 +86,9 @@ pub struct Prompt {
 pub trait Task: Send {
     /// Task name as in the paper.
     fn name(&self) -> &'static str;
-    /// Size of the task observation (without the 6 Pelvis/Head coordinates).
+    /// Size of the task observation. The encoder input appends the current-pose values to it
+    /// (`PoseInput`, composed by the runtime's `task_encoder_input`).
     fn obs_size(&self) -> usize;
-    /// Size of the task encoder input in the paper's setting: observation + Pelvis and Head
-    /// world xyz (the environments compose it with the runtime's `task_encoder_input`, for any
-    /// `PoseInput`).
-    fn encoder_input_size(&self) -> usize {
-        self.obs_size() + 6
-    }
     /// Scene objects the task's world must hold.
     fn scene(&self) -> Vec<SceneObject> {
         Vec::new()

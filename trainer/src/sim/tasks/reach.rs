@@ -55,7 +55,6 @@ pub struct Reach {
     /// Numbers.
     pub cfg: ReachConfig,
     target: Vec3,
-    segment_step: usize,
     segment_length: usize,
     meter: SegmentMeter,
 }
@@ -67,7 +66,6 @@ impl Reach {
             meter: SegmentMeter::new(cfg.grace_steps, 1, Scoring::Every),
             cfg,
             target: Vec3::ZERO,
-            segment_step: 0,
             segment_length: 100,
         }
     }
@@ -95,7 +93,6 @@ impl Reach {
             root.y + rng.random_range(-r..r),
             rng.random_range(self.cfg.height_range[0]..self.cfg.height_range[1]),
         );
-        self.segment_step = 0;
         self.segment_length = rng.random_range(self.cfg.change_steps[0]..=self.cfg.change_steps[1]);
     }
 }
@@ -119,8 +116,7 @@ impl Task for Reach {
         let reward = self.reward_at(hand);
         self.meter
             .record((hand - self.target).length() <= self.cfg.success_radius);
-        self.segment_step += 1;
-        if self.segment_step >= self.segment_length {
+        if self.meter.segment_step() >= self.segment_length {
             self.meter.next_target();
             self.sample(world, rng);
         }
@@ -145,7 +141,10 @@ impl Task for Reach {
     }
 
     fn prompt(&self, _world: &World) -> Option<Prompt> {
-        let left = self.cfg.grace_steps.saturating_sub(self.segment_step);
+        let left = self
+            .cfg
+            .grace_steps
+            .saturating_sub(self.meter.segment_step());
         let steps = left
             .saturating_sub(self.cfg.prompt_margin_steps)
             .max(self.cfg.prompt_min_steps);

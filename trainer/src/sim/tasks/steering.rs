@@ -135,7 +135,6 @@ impl Task for Steering {
                 && facing_error <= self.cfg.max_facing_error,
         );
         self.target.step += 1;
-        self.target.segment_step += 1;
         if self
             .target
             .step
@@ -204,6 +203,7 @@ impl Task for Steering {
 mod tests {
     use super::*;
     use crate::sim::tasks::test_util::world_for;
+    use tasktokens_runtime::config::PoseInput;
 
     #[test]
     fn reward_mixes_direction_and_facing() {
@@ -230,7 +230,7 @@ mod tests {
         let mut o = [0.0; 5];
         s.observe(&world, &mut o);
         assert!((o[3].hypot(o[4]) - 1.0).abs() < 1e-5);
-        assert_eq!(s.encoder_input_size(), 11);
+        assert_eq!(s.obs_size() + PoseInput::default().size(), 11);
         let p = s.prompt(&world).unwrap();
         assert_eq!(p.targets.len(), 8);
         assert_eq!(p.targets.last().unwrap().body, "Head");

@@ -248,6 +248,7 @@ impl Task for Strike {
 mod tests {
     use super::*;
     use crate::sim::tasks::test_util::world_for;
+    use tasktokens_runtime::config::PoseInput;
 
     #[test]
     fn reward_on_constructed_states() {
@@ -279,6 +280,6 @@ mod tests {
         assert!((o[8] - 1.0).abs() < 1e-5);
         let s = task.step(&world, &mut rng);
         assert!(!s.terminate && !task.success());
-        assert_eq!(task.encoder_input_size(), 21);
+        assert_eq!(task.obs_size() + PoseInput::default().size(), 21);
     }
 }
