@@ -214,7 +214,8 @@ typedef struct tt_step_options {
 // match its configuration.
 #define TT_ERROR_INVALID_FILE 7
 
-// A task encoder (or a saved character state) does not belong to this BFM.
+// A task encoder does not belong to this BFM (it was trained for another, or its output width
+// does not fit). A saved character state of another BFM is `TT_ERROR_INVALID_ARGUMENT`.
 #define TT_ERROR_INCOMPATIBLE 8
 
 // The session already holds its maximum number of characters.
@@ -229,6 +230,15 @@ typedef struct tt_step_options {
 // A panic was caught inside the library (a bug: please report it with the message). The object
 // the call was given may hold partial changes and should be destroyed.
 #define TT_ERROR_PANIC 12
+
+// The model produced a NaN or an infinity for a character (a bug, or a state or input that
+// drives the model out of range); nothing was written. `tt_session_failed_character` names
+// the character.
+#define TT_ERROR_NON_FINITE_OUTPUT 13
+
+// Memory could not be reserved for a buffer whose size comes from a model file and the
+// session's character count.
+#define TT_ERROR_OUT_OF_MEMORY 14
 
 // PD targets from the action means (deterministic control; the default).
 #define TT_PD_FROM_MEANS 0
@@ -583,7 +593,8 @@ struct tt_step_options tt_step_default_options(void);
 // stream (which advances only when sampling is requested). Rows of empty or skipped slots are
 // untouched. Each stepped character's history advances one frame and its input is consumed.
 //
-// `options` may be NULL (the defaults). On failure nothing is written and no character changes.
+// `options` may be NULL (the defaults). On failure nothing is written and no character changes;
+// when one character's input or state caused it, `tt_session_failed_character` names it.
 // The library keeps no pointer to the buffers. Starts no thread.
 // Thread-safety: the session's thread; sessions on other threads may step concurrently.
 //
@@ -596,6 +607,17 @@ tt_status tt_session_step(struct tt_session *session,
                           float *pd_targets,
                           float *sampled,
                           uint32_t buffer_len);
+
+// `*out_character` receives the slot of the character whose input or state made the session's
+// last `tt_session_step` fail (its message names it too), or -1 when that step succeeded or
+// failed for no single character (a buffer, an option). One character's bad input or
+// non-finite output fails the whole step, with nothing written; the game can then reset
+// (`tt_session_reset_character`), feed or remove that character and step again.
+// Thread-safety: the session's thread.
+//
+// # Safety
+// `session` is NULL or a live session; `out_character` is NULL or writable.
+tt_status tt_session_failed_character(const struct tt_session *session, int32_t *out_character);
 
 // --------------------------------------------------------------------------------------------
 // Saving and restoring characters
@@ -625,9 +647,10 @@ tt_status tt_session_save_character(const struct tt_session *session,
                                     size_t *out_written);
 
 // Restores a state written by `tt_session_save_character` into a live character. The state must
-// come from the same BFM (`TT_ERROR_INVALID_ARGUMENT` otherwise) and its task, if any, must have
-// been added to this session (matched by task name). The pending input is kept. On failure the
-// character is unchanged.
+// come from the same BFM and its task's encoder, if any, must have been added to this session
+// (matched by the encoder's content hash, not its name); `TT_ERROR_INVALID_ARGUMENT` otherwise.
+// The state is checked as the setters check their arguments (a prompt `tt_session_set_prompt`
+// refuses is refused). The pending input is kept. On failure the character is unchanged.
 // Thread-safety: the session's thread.
 //
 // # Safety

@@ -32,7 +32,8 @@ pub const TT_ERROR_IO: tt_status = 6;
 /// A model file is invalid: truncated, corrupt, wrong kind or version, or tensors that do not
 /// match its configuration.
 pub const TT_ERROR_INVALID_FILE: tt_status = 7;
-/// A task encoder (or a saved character state) does not belong to this BFM.
+/// A task encoder does not belong to this BFM (it was trained for another, or its output width
+/// does not fit). A saved character state of another BFM is `TT_ERROR_INVALID_ARGUMENT`.
 pub const TT_ERROR_INCOMPATIBLE: tt_status = 8;
 /// The session already holds its maximum number of characters.
 pub const TT_ERROR_SESSION_FULL: tt_status = 9;
@@ -43,6 +44,14 @@ pub const TT_ERROR_INTERNAL: tt_status = 11;
 /// A panic was caught inside the library (a bug: please report it with the message). The object
 /// the call was given may hold partial changes and should be destroyed.
 pub const TT_ERROR_PANIC: tt_status = 12;
+
+/// The model produced a NaN or an infinity for a character (a bug, or a state or input that
+/// drives the model out of range); nothing was written. `tt_session_failed_character` names
+/// the character.
+pub const TT_ERROR_NON_FINITE_OUTPUT: tt_status = 13;
+/// Memory could not be reserved for a buffer whose size comes from a model file and the
+/// session's character count.
+pub const TT_ERROR_OUT_OF_MEMORY: tt_status = 14;
 
 /// An error on its way to the C caller: a status code and a message.
 #[derive(Debug)]
@@ -67,7 +76,7 @@ impl FfiError {
 
 impl From<Error> for FfiError {
     fn from(e: Error) -> Self {
-        let code = match &e {
+        let code = match e.cause() {
             Error::Io { .. } => TT_ERROR_IO,
             Error::Safetensors(_)
             | Error::Metadata(_)
@@ -75,7 +84,9 @@ impl From<Error> for FfiError {
             | Error::Tensor { .. } => TT_ERROR_INVALID_FILE,
             Error::Incompatible { .. } => TT_ERROR_INCOMPATIBLE,
             Error::Argument { .. } => TT_ERROR_INVALID_ARGUMENT,
-            Error::Candle(_) => TT_ERROR_INTERNAL,
+            Error::NonFiniteOutput { .. } => TT_ERROR_NON_FINITE_OUTPUT,
+            Error::OutOfMemory { .. } => TT_ERROR_OUT_OF_MEMORY,
+            Error::Candle(_) | Error::Character { .. } => TT_ERROR_INTERNAL,
         };
         FfiError::Status(code, e.to_string())
     }
@@ -148,6 +159,8 @@ pub(crate) fn status_name_c(code: tt_status) -> &'static CStr {
         TT_ERROR_MISSING_INPUT => c"TT_ERROR_MISSING_INPUT",
         TT_ERROR_INTERNAL => c"TT_ERROR_INTERNAL",
         TT_ERROR_PANIC => c"TT_ERROR_PANIC",
+        TT_ERROR_NON_FINITE_OUTPUT => c"TT_ERROR_NON_FINITE_OUTPUT",
+        TT_ERROR_OUT_OF_MEMORY => c"TT_ERROR_OUT_OF_MEMORY",
         _ => c"TT_UNKNOWN_STATUS",
     }
 }

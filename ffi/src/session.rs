@@ -12,7 +12,7 @@ use tasktokens_runtime::observation::{BodyState, JointTarget};
 use crate::args::{flag, in_slice, in_str, out_ptr, out_slice_opt, read_sized, SizedStruct};
 use crate::error::{
     guard, guard_value, tt_status, FfiError, FfiResult, TT_ERROR_BUFFER_TOO_SMALL,
-    TT_ERROR_MISSING_INPUT, TT_ERROR_SESSION_FULL,
+    TT_ERROR_MISSING_INPUT, TT_ERROR_NON_FINITE_OUTPUT, TT_ERROR_SESSION_FULL,
 };
 use crate::handle::{arc_clone, box_free, box_into_raw, box_mut, box_ref, Castable, OwnershipBox};
 use crate::model::{tt_bfm, tt_task_encoder};
@@ -175,6 +175,8 @@ pub(crate) struct Session {
     means: Vec<f32>,
     sampled: Vec<f32>,
     pose: Vec<BodyState>,
+    /// The slot whose input or state made the last step fail (`tt_session_failed_character`).
+    failed: Option<usize>,
 }
 
 /// An empty vector of another lifetime, reusing the allocation (in-place collect).
@@ -204,6 +206,7 @@ impl Session {
             means: vec![0.0; capacity * a],
             sampled: vec![0.0; capacity * a],
             pose: Vec::with_capacity(n),
+            failed: None,
         })
     }
 
@@ -293,21 +296,39 @@ impl Session {
         Ok(target)
     }
 
+    /// One step (see `tt_session_step`); records the slot of a character that makes it fail.
     fn step(
+        &mut self,
+        opts: &tt_step_options,
+        means: &mut [f32],
+        pd: Option<&mut [f32]>,
+        sampled: Option<&mut [f32]>,
+    ) -> FfiResult {
+        self.step_inner(opts, means, pd, sampled)
+            .map_err(|(slot, e)| {
+                self.failed = slot;
+                e
+            })
+    }
+
+    fn step_inner(
         &mut self,
         opts: &tt_step_options,
         means: &mut [f32],
         mut pd: Option<&mut [f32]>,
         mut sampled: Option<&mut [f32]>,
-    ) -> FfiResult {
-        let skip_unfed = flag(opts.skip_unfed, "options.skip_unfed")?;
+    ) -> Result<(), (Option<usize>, FfiError)> {
+        let skip_unfed = flag(opts.skip_unfed, "options.skip_unfed").map_err(|e| (None, e))?;
         let pd_from_sampled = match opts.pd_source {
             TT_PD_FROM_MEANS => false,
             TT_PD_FROM_SAMPLED => true,
             v => {
-                return Err(FfiError::range(format!(
-                    "options.pd_source is {v}, not a TT_PD_FROM_* value"
-                )))
+                return Err((
+                    None,
+                    FfiError::range(format!(
+                        "options.pd_source is {v}, not a TT_PD_FROM_* value"
+                    )),
+                ))
             }
         };
         self.order.clear();
@@ -315,9 +336,12 @@ impl Session {
             if s.fed {
                 self.order.push(i);
             } else if !skip_unfed {
-                return Err(FfiError::new(
-                    TT_ERROR_MISSING_INPUT,
-                    format!("character {i} has no input for this step (tt_session_set_input)"),
+                return Err((
+                    Some(i),
+                    FfiError::new(
+                        TT_ERROR_MISSING_INPUT,
+                        format!("character {i} has no input for this step (tt_session_set_input)"),
+                    ),
                 ));
             }
         }
@@ -339,7 +363,7 @@ impl Session {
             sample.then_some(&mut self.sampled[..b * a]),
         );
         self.inputs = recycle(inputs);
-        result?;
+        result.map_err(|e| (e.character(), e.into()))?;
         if pd.is_some() {
             // Checked before anything is written: a non-finite action never reaches the caller's
             // PD targets.
@@ -349,12 +373,18 @@ impl Session {
                 &self.means[..b * a]
             };
             if let Some(k) = from.iter().position(|v| !v.is_finite()) {
-                return Err(FfiError::invalid(format!(
-                    "the model produced a non-finite action for character {} (degree of freedom \
-                     {})",
-                    self.order[k / a],
-                    k % a
-                )));
+                let slot = self.order[k / a];
+                return Err((
+                    Some(slot),
+                    FfiError::new(
+                        TT_ERROR_NON_FINITE_OUTPUT,
+                        format!(
+                            "character {slot}: the model produced a non-finite sampled action \
+                             (degree of freedom {})",
+                            k % a
+                        ),
+                    ),
+                ));
             }
         }
         for (row, &slot) in self.order.iter().enumerate() {
@@ -369,7 +399,7 @@ impl Session {
                 } else {
                     &self.means[src]
                 };
-                pd_targets(from, &mut p[dst])?;
+                pd_targets(from, &mut p[dst]).map_err(|e| (Some(slot), e.into()))?;
             }
             self.slots[slot].fed = false;
         }
@@ -777,7 +807,8 @@ pub extern "C" fn tt_step_default_options() -> tt_step_options {
 /// stream (which advances only when sampling is requested). Rows of empty or skipped slots are
 /// untouched. Each stepped character's history advances one frame and its input is consumed.
 ///
-/// `options` may be NULL (the defaults). On failure nothing is written and no character changes.
+/// `options` may be NULL (the defaults). On failure nothing is written and no character changes;
+/// when one character's input or state caused it, `tt_session_failed_character` names it.
 /// The library keeps no pointer to the buffers. Starts no thread.
 /// Thread-safety: the session's thread; sessions on other threads may step concurrently.
 ///
@@ -795,6 +826,7 @@ pub unsafe extern "C" fn tt_session_step(
 ) -> tt_status {
     guard("tt_session_step", || {
         let s = self::session(session)?;
+        s.failed = None;
         let opts = if options.is_null() {
             tt_step_default_options()
         } else {
@@ -816,6 +848,28 @@ pub unsafe extern "C" fn tt_session_step(
             ));
         }
         s.step(&opts, means, pd, sampled)
+    })
+}
+
+/// `*out_character` receives the slot of the character whose input or state made the session's
+/// last `tt_session_step` fail (its message names it too), or -1 when that step succeeded or
+/// failed for no single character (a buffer, an option). One character's bad input or
+/// non-finite output fails the whole step, with nothing written; the game can then reset
+/// (`tt_session_reset_character`), feed or remove that character and step again.
+/// Thread-safety: the session's thread.
+///
+/// # Safety
+/// `session` is NULL or a live session; `out_character` is NULL or writable.
+#[no_mangle]
+pub unsafe extern "C" fn tt_session_failed_character(
+    session: *const tt_session,
+    out_character: *mut i32,
+) -> tt_status {
+    guard("tt_session_failed_character", || {
+        // SAFETY: the API's contract.
+        let s = unsafe { box_ref(session, "session") }?;
+        *out_ptr(out_character, "out_character")? = s.failed.map_or(-1, |i| i as i32);
+        Ok(())
     })
 }
 
@@ -878,9 +932,10 @@ pub unsafe extern "C" fn tt_session_save_character(
 }
 
 /// Restores a state written by `tt_session_save_character` into a live character. The state must
-/// come from the same BFM (`TT_ERROR_INVALID_ARGUMENT` otherwise) and its task, if any, must have
-/// been added to this session (matched by task name). The pending input is kept. On failure the
-/// character is unchanged.
+/// come from the same BFM and its task's encoder, if any, must have been added to this session
+/// (matched by the encoder's content hash, not its name); `TT_ERROR_INVALID_ARGUMENT` otherwise.
+/// The state is checked as the setters check their arguments (a prompt `tt_session_set_prompt`
+/// refuses is refused). The pending input is kept. On failure the character is unchanged.
 /// Thread-safety: the session's thread.
 ///
 /// # Safety

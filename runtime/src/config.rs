@@ -313,6 +313,8 @@ pub mod limits {
     pub const LOG_SIGMA: (f32, f32) = (-20.0, 5.0);
     /// Largest control period in seconds.
     pub const CONTROL_DT: f32 = 1.0;
+    /// Largest prompt horizon in seconds (an hour).
+    pub const PROMPT_HORIZON: f32 = 3600.0;
 }
 
 /// Checks `value <= max` for the size called `what`.
@@ -377,6 +379,27 @@ pub struct BfmConfig {
     pub history_stride: usize,
     /// Control time step in seconds (v1: 1/30).
     pub control_dt: f32,
+    /// The longest time offset, in seconds, a prompt target may name (targets in the past or
+    /// beyond it are refused). Default [`DEFAULT_PROMPT_HORIZON`]; written to a file only when
+    /// it differs, so files made before the field keep their content hash.
+    #[serde(
+        default = "default_prompt_horizon",
+        skip_serializing_if = "is_default_prompt_horizon"
+    )]
+    pub prompt_horizon: f32,
+}
+
+/// The default [`BfmConfig::prompt_horizon`]: 10 s. MaskedMimic v1 samples its far target
+/// anywhere up to the end of the training clip, so the release states no horizon; the tasks'
+/// prompts reach at most 2 s ahead.
+pub const DEFAULT_PROMPT_HORIZON: f32 = 10.0;
+
+fn default_prompt_horizon() -> f32 {
+    DEFAULT_PROMPT_HORIZON
+}
+
+fn is_default_prompt_horizon(h: &f32) -> bool {
+    *h == DEFAULT_PROMPT_HORIZON
 }
 
 impl BfmConfig {
@@ -430,6 +453,7 @@ impl BfmConfig {
             history_frames: 120,
             history_stride: 8,
             control_dt: 1.0 / 30.0,
+            prompt_horizon: DEFAULT_PROMPT_HORIZON,
         }
     }
 
@@ -521,6 +545,12 @@ impl BfmConfig {
             return Err(Error::config(format!(
                 "control_dt is {}, it must be in (0, {CONTROL_DT}] seconds",
                 self.control_dt
+            )));
+        }
+        if !(self.prompt_horizon > 0.0 && self.prompt_horizon <= PROMPT_HORIZON) {
+            return Err(Error::config(format!(
+                "prompt_horizon is {}, it must be in (0, {PROMPT_HORIZON}] seconds",
+                self.prompt_horizon
             )));
         }
         Ok(())

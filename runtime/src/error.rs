@@ -47,6 +47,31 @@ pub enum Error {
         /// What is wrong with it.
         problem: String,
     },
+    /// The model produced a NaN or an infinity (its inputs or a restored state drive it out of
+    /// range); nothing was written.
+    #[error("the model produced a non-finite {what}")]
+    NonFiniteOutput {
+        /// Which output, e.g. `action (degree of freedom 3)`.
+        what: String,
+    },
+    /// Memory for a buffer could not be reserved (sizes come from the model file and the
+    /// caller's character count).
+    #[error("out of memory: {what} needs {bytes} bytes")]
+    OutOfMemory {
+        /// The buffer.
+        what: String,
+        /// Its size (`usize::MAX` when the size itself overflows).
+        bytes: usize,
+    },
+    /// A step failed because of one character's input or state.
+    #[error("character {character}: {source}")]
+    Character {
+        /// The character's id.
+        character: usize,
+        /// What was wrong.
+        #[source]
+        source: Box<Error>,
+    },
     /// An error inside candle.
     #[error("candle: {0}")]
     Candle(#[from] candle_core::Error),
@@ -66,6 +91,31 @@ impl Error {
         Error::Tensor {
             name: name.into(),
             problem: problem.into(),
+        }
+    }
+    /// This error, attributed to the character `character` (an error that already names a
+    /// character keeps it).
+    pub fn in_character(self, character: usize) -> Self {
+        match self {
+            e @ Error::Character { .. } => e,
+            e => Error::Character {
+                character,
+                source: Box::new(e),
+            },
+        }
+    }
+    /// The character a step error is attributed to, if any.
+    pub fn character(&self) -> Option<usize> {
+        match self {
+            Error::Character { character, .. } => Some(*character),
+            _ => None,
+        }
+    }
+    /// The error without its character attribution.
+    pub fn cause(&self) -> &Error {
+        match self {
+            Error::Character { source, .. } => source.cause(),
+            e => e,
         }
     }
     /// An error about the argument `name`.

@@ -553,3 +553,109 @@ fn a_saved_state_with_a_prompt_set_prompt_refuses_is_refused() {
         )
         .unwrap();
 }
+
+/// A saved state names its task by the encoder's content hash: with two different encoders of
+/// the same name loaded, a restored character keeps the one it had; without it, the restore is
+/// refused. A version-1 state (name only) is still read where the name is unambiguous, and
+/// refused where it is not.
+#[test]
+fn a_saved_task_is_bound_by_encoder_hash_not_by_name() {
+    let (bfm, enc) = fixture();
+    let twin = other_encoder(&enc, &enc.config.task);
+    assert_ne!(enc.content_hash().unwrap(), twin.content_hash().unwrap());
+    let mut ctl = Controller::new(bfm.clone()).unwrap();
+    let first = ctl.add_task(&enc).unwrap();
+    let second = ctl.add_task(&twin).unwrap();
+    let id = ctl.add_character(&pose(0, 0.0), 1).unwrap();
+    ctl.set_task(id, Some(second)).unwrap();
+    step_one(&mut ctl, id, 0, &TASK_OBS);
+    let mut buf = vec![0u8; ctl.character_state_size()];
+    let n = ctl.save_character(id, &mut buf).unwrap();
+    let state = buf[..n].to_vec();
+
+    // Restored into a controller holding both, in the other order: still the twin.
+    let mut other = Controller::new(bfm.clone()).unwrap();
+    let twin_there = other.add_task(&twin).unwrap();
+    other.add_task(&enc).unwrap();
+    let oid = other.add_character(&pose(0, 0.0), 2).unwrap();
+    other.restore_character(oid, &state).unwrap();
+    assert_eq!(other.active_task(oid).unwrap(), Some(twin_there));
+    assert_eq!(
+        step_one(&mut other, oid, 1, &TASK_OBS),
+        step_one(&mut ctl, id, 1, &TASK_OBS)
+    );
+
+    // Only the same-named other encoder loaded: refused, naming the task and the encoder.
+    let mut only_first = Controller::new(bfm.clone()).unwrap();
+    only_first.add_task(&enc).unwrap();
+    let fid = only_first.add_character(&pose(0, 0.0), 3).unwrap();
+    let e = only_first
+        .restore_character(fid, &state)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("is not loaded") && e.contains("encoder"), "{e}");
+    assert_eq!(only_first.active_task(fid).unwrap(), None, "unchanged");
+
+    // The same state in version 1: 16 hex digits of the BFM hash, the task by name only.
+    let name_len = state[8 + 64] as usize;
+    let task_end = 8 + 64 + 1 + name_len;
+    let mut v1 = b"TTCS".to_vec();
+    v1.extend_from_slice(&1u32.to_le_bytes());
+    v1.extend_from_slice(&state[8..8 + 16]);
+    v1.extend_from_slice(&state[8 + 64..task_end]);
+    v1.extend_from_slice(&state[task_end + 64..]);
+    let e = ctl.restore_character(id, &v1).unwrap_err().to_string();
+    assert!(e.contains("ambiguous"), "{e}");
+    only_first.restore_character(fid, &v1).unwrap();
+    assert_eq!(only_first.active_task(fid).unwrap(), Some(first));
+
+    // Bytes after the end are refused.
+    let mut long = state.clone();
+    long.push(0);
+    let e = ctl.restore_character(id, &long).unwrap_err().to_string();
+    assert!(e.contains("1 bytes follow the end"), "{e}");
+}
+
+/// Prompt time offsets must lie within the model's horizon, `[0, prompt_horizon]` seconds: a
+/// target in the past or absurdly far ahead is refused by `set_prompt`, and by
+/// `restore_character` for a saved state holding one.
+#[test]
+fn prompt_time_offsets_outside_the_horizon_are_refused() {
+    let mut r = rig();
+    let id = r.ctl.add_character(&pose(0, 0.0), 3).unwrap();
+    let horizon = r.ctl.bfm().config.prompt_horizon;
+    assert_eq!(horizon, tasktokens_runtime::config::DEFAULT_PROMPT_HORIZON);
+    let at = |time_offset| Prompt {
+        targets: vec![PromptTarget {
+            time_offset,
+            bodies: vec![],
+            root_heading: Some(0.5),
+            root_velocity: None,
+        }],
+        text: None,
+    };
+    for bad in [-5.0, -1e-3, horizon + 0.5, 1e30] {
+        let e = r.ctl.set_prompt(id, at(bad)).unwrap_err().to_string();
+        assert!(
+            e.contains("targets[0].time_offset") && e.contains("horizon"),
+            "{e}"
+        );
+    }
+    for good in [0.0, 1.0, horizon] {
+        r.ctl.set_prompt(id, at(good)).unwrap();
+    }
+    // A saved state whose target lies 1e30 s ahead: the time offset is the first f32 after the
+    // history, right behind the target count.
+    r.ctl.set_prompt(id, at(1.0)).unwrap();
+    let mut buf = vec![0u8; r.ctl.character_state_size()];
+    let n = r.ctl.save_character(id, &mut buf).unwrap();
+    let one = 1.0f32.to_le_bytes();
+    let k = (0..n - 4)
+        .rev()
+        .find(|&k| buf[k] == 1 && buf[k + 1..k + 5] == one)
+        .expect("target count 1, then time offset 1.0");
+    let mut bad = buf[..n].to_vec();
+    bad[k + 1..k + 5].copy_from_slice(&1e30f32.to_le_bytes());
+    let e = r.ctl.restore_character(id, &bad).unwrap_err().to_string();
+    assert!(e.contains("horizon"), "{e}");
+}

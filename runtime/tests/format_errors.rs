@@ -254,6 +254,25 @@ fn out_of_range_fields_are_refused_at_load() {
     }
     let m = bfm_config_error(|c| c["obs_clamp"] = (-1.0).into());
     assert_mentions(&m, &["obs_clamp"]);
+    for h in [0.0, -1.0, 1e9] {
+        let m = bfm_config_error(|c| c["prompt_horizon"] = h.into());
+        assert_mentions(&m, &["prompt_horizon"]);
+    }
+}
+
+/// `prompt_horizon` is written only when it differs from the default, so a file made before the
+/// field existed serialises, and hashes, as it did.
+#[test]
+fn the_default_prompt_horizon_leaves_the_file_as_it_was() {
+    let bfm = fixture().bfm;
+    let json = serde_json::to_string(&bfm.config).unwrap();
+    assert!(!json.contains("prompt_horizon"), "{json}");
+    let mut c = bfm.config.clone();
+    c.prompt_horizon = 4.0;
+    let json = serde_json::to_string(&c).unwrap();
+    assert!(json.contains("\"prompt_horizon\":4.0"), "{json}");
+    let back: tasktokens_runtime::config::BfmConfig = serde_json::from_str(&json).unwrap();
+    assert_eq!(back.prompt_horizon, 4.0);
 }
 
 /// The task encoder fixture with its configuration JSON edited: the error of loading it.

@@ -96,6 +96,7 @@ int main(int argc, char **argv) {
     tt_step_options st;
     tt_body_state bodies[64];
     uint32_t n, a, u, c0, c1, c2, task;
+    int32_t failed = 7;
     size_t len, state_size, written;
     char buf[128];
     unsigned char *bytes, *state;
@@ -423,16 +424,25 @@ int main(int argc, char **argv) {
     EXPECT(tt_session_set_input(s, c0, bodies, n, 0.0f, obs, 3), TT_OK);
     EXPECT(tt_session_step(s, &st, means, pd, sampled, buffer_len), TT_ERROR_MISSING_INPUT);
     EXPECT_MSG("character 1");
+    /* The failing character's slot is machine-readable too. */
+    EXPECT(tt_session_failed_character(NULL, &failed), TT_ERROR_NULL_ARGUMENT);
+    EXPECT(tt_session_failed_character(s, NULL), TT_ERROR_NULL_ARGUMENT);
+    EXPECT(tt_session_failed_character(s, &failed), TT_OK);
+    CHECK(failed == (int32_t)c1);
     /* Character 1 has no task but gets task values: the step fails and writes nothing. */
     EXPECT(tt_session_set_input(s, c1, bodies, n, 0.0f, obs, 3), TT_OK);
     for (u = 0; u < buffer_len; u++) means[u] = 42.0f;
     EXPECT(tt_session_step(s, &st, means, pd, sampled, buffer_len), TT_ERROR_INVALID_ARGUMENT);
     for (u = 0; u < buffer_len; u++) CHECK(means[u] == 42.0f);
+    EXPECT(tt_session_failed_character(s, &failed), TT_OK);
+    CHECK(failed == (int32_t)c1);
     EXPECT(tt_session_set_input(s, c1, bodies, n, 0.0f, NULL, 0), TT_OK);
     EXPECT(tt_session_step(NULL, &st, means, pd, sampled, buffer_len), TT_ERROR_NULL_ARGUMENT);
     EXPECT(tt_session_step(s, &st, NULL, pd, sampled, buffer_len), TT_ERROR_NULL_ARGUMENT);
     EXPECT(tt_session_step(s, &st, means, pd, sampled, buffer_len - 1),
            TT_ERROR_BUFFER_TOO_SMALL);
+    EXPECT(tt_session_failed_character(s, &failed), TT_OK);
+    CHECK(failed == -1); /* a buffer, not a character */
     EXPECT(tt_session_step(s, &st, (float *)(void *)((char *)aligned_block + 1), NULL, NULL,
                            buffer_len),
            TT_ERROR_INVALID_ARGUMENT); /* misaligned */
@@ -449,6 +459,8 @@ int main(int argc, char **argv) {
     for (u = 0; u < buffer_len; u++) CHECK(means[u] == 42.0f);
     st = tt_step_default_options();
     EXPECT(tt_session_step(s, &st, means, pd, sampled, buffer_len), TT_OK);
+    EXPECT(tt_session_failed_character(s, &failed), TT_OK);
+    CHECK(failed == -1);
     for (u = 0; u < buffer_len; u++) {
         CHECK(isfinite(means[u]) && means[u] != 42.0f);
         CHECK(fabsf(pd[u] - 3.14159265f * fmaxf(-1.0f, fminf(1.0f, means[u]))) < 1e-5f);

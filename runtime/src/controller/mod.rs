@@ -117,6 +117,7 @@ impl LoadedBfm {
 pub struct LoadedTaskEncoder {
     file: TaskEncoderFile,
     bfm_hash: String,
+    hash: String,
 }
 
 impl LoadedTaskEncoder {
@@ -126,8 +127,14 @@ impl LoadedTaskEncoder {
         file.check_compatible(&bfm.file)?;
         Ok(Arc::new(LoadedTaskEncoder {
             bfm_hash: bfm.file.content_hash().to_string(),
+            hash: file.content_hash()?,
             file,
         }))
+    }
+
+    /// The encoder file's content hash ([`TaskEncoderFile::content_hash`]).
+    pub fn content_hash(&self) -> &str {
+        &self.hash
     }
 
     /// The file the encoder was built from.
@@ -145,17 +152,16 @@ impl LoadedTaskEncoder {
         self.file.config.input_size - self.file.config.pose_input.size()
     }
 
-    /// Checks that `task_obs` has [`Self::obs_size`] values (the message names `character`,
-    /// where one is given; nothing is allocated unless it fails).
-    fn check_task_obs(&self, task_obs: &[f32], character: Option<usize>) -> Result<()> {
+    /// Checks that `task_obs` has [`Self::obs_size`] values (nothing is allocated unless it
+    /// fails).
+    fn check_task_obs(&self, task_obs: &[f32]) -> Result<()> {
         if task_obs.len() == self.obs_size() {
             return Ok(());
         }
-        let who = character.map_or_else(String::new, |c| format!("character {c}: "));
         Err(Error::argument(
             "task_obs",
             format!(
-                "{who}task `{}` takes {} values, found {}",
+                "task `{}` takes {} values, found {}",
                 self.task(),
                 self.obs_size(),
                 task_obs.len()
@@ -345,7 +351,7 @@ impl Controller {
         bodies: &[BodyState],
     ) -> Result<Vec<f32>> {
         let enc = self.task(task)?;
-        enc.check_task_obs(task_obs, None)?;
+        enc.check_task_obs(task_obs)?;
         let c = &enc.file.config;
         let mut raw = vec![0.0; c.input_size];
         task_encoder_input(task_obs, bodies, self.bfm.head, c.pose_input, &mut raw)?;
@@ -424,6 +430,21 @@ impl Controller {
                 format!(
                     "{} targets given, the model has {max} target-pose tokens",
                     prompt.targets.len()
+                ),
+            ));
+        }
+        let horizon = c.prompt_horizon;
+        if let Some((k, t)) = prompt
+            .targets
+            .iter()
+            .enumerate()
+            .find(|(_, t)| !(t.time_offset >= 0.0 && t.time_offset <= horizon))
+        {
+            return Err(Error::argument(
+                format!("prompt.targets[{k}].time_offset"),
+                format!(
+                    "{} s is outside the model's prompt horizon [0, {horizon}] s",
+                    t.time_offset
                 ),
             ));
         }
@@ -534,10 +555,10 @@ impl Controller {
         self.run_engine(b)?;
         let mu = &self.means[..b * a];
         if let Some(i) = mu.iter().position(|v| !v.is_finite()) {
-            return Err(Error::argument(
-                "inputs",
-                format!("the model produced a non-finite action for row {}", i / a),
-            ));
+            return Err(Error::NonFiniteOutput {
+                what: format!("action (degree of freedom {})", i % a),
+            }
+            .in_character(inputs[i / a].id.0));
         }
         // Everything that can fail has been checked: commit the step.
         means.copy_from_slice(mu);
@@ -556,80 +577,87 @@ impl Controller {
         Ok(())
     }
 
-    /// Builds the flat token inputs of a batch into the preallocated buffers (validating them).
+    /// Builds the flat token inputs of a batch into the preallocated buffers (validating them);
+    /// an error names the character whose input or state caused it.
     fn build_inputs(&mut self, inputs: &[CharacterInput<'_>]) -> Result<()> {
+        for (row, inp) in inputs.iter().enumerate() {
+            self.build_row(row, inp)
+                .map_err(|e| e.in_character(inp.id.0))?;
+        }
+        Ok(())
+    }
+
+    /// Builds row `row` of the step buffers from one character's input and state.
+    fn build_row(&mut self, row: usize, inp: &CharacterInput<'_>) -> Result<()> {
         let c = &self.bfm.file.config;
         let s_size = c.self_obs_size();
         let buf = &mut self.buffers;
-        for (row, inp) in inputs.iter().enumerate() {
-            let ch = self.characters[inp.id.0].as_ref().expect("checked by step");
-            self_observation(
-                &c.skeleton,
-                inp.bodies,
-                inp.ground_height,
-                &mut buf.self_obs[row * s_size..(row + 1) * s_size],
-            )?;
-            for g in buf.groups.iter_mut() {
-                let (count, size) = (g.count, g.size);
-                let vals = &mut g.values[row * count * size..(row + 1) * count * size];
-                let vis = &mut g.visible[row * count..(row + 1) * count];
-                vis.fill(0);
-                match g.kind {
-                    TokenKind::History => {
-                        ch.history.write_tokens(inp.bodies, vals)?;
-                        vis.fill(1);
-                    }
-                    TokenKind::TargetPose => {
-                        let layout = self
-                            .bfm
-                            .layout
-                            .as_ref()
-                            .expect("layout exists with a target-pose token");
-                        for (k, t) in ch.prompt.targets.iter().enumerate() {
-                            let visible = layout.write(
-                                inp.bodies,
-                                &t.as_pose_target(),
-                                &mut vals[k * size..(k + 1) * size],
-                            )?;
-                            vis[k] = visible as u8;
-                        }
-                    }
-                    TokenKind::Text => {
-                        if let Some(text) = &ch.prompt.text {
-                            write_text_token(text, vals)?;
-                            vis[0] = 1;
-                        }
-                    }
-                    TokenKind::Terrain => {
-                        write_flat_terrain(inp.bodies, inp.ground_height, vals)?;
-                        vis.fill(1);
-                    }
-                    _ => unreachable!("only these groups are buffered"),
+        let ch = self.characters[inp.id.0].as_ref().expect("checked by step");
+        self_observation(
+            &c.skeleton,
+            inp.bodies,
+            inp.ground_height,
+            &mut buf.self_obs[row * s_size..(row + 1) * s_size],
+        )?;
+        for g in buf.groups.iter_mut() {
+            let (count, size) = (g.count, g.size);
+            let vals = &mut g.values[row * count * size..(row + 1) * count * size];
+            let vis = &mut g.visible[row * count..(row + 1) * count];
+            vis.fill(0);
+            match g.kind {
+                TokenKind::History => {
+                    ch.history.write_tokens(inp.bodies, vals)?;
+                    vis.fill(1);
                 }
+                TokenKind::TargetPose => {
+                    let layout = self
+                        .bfm
+                        .layout
+                        .as_ref()
+                        .expect("layout exists with a target-pose token");
+                    for (k, t) in ch.prompt.targets.iter().enumerate() {
+                        let visible = layout.write(
+                            inp.bodies,
+                            &t.as_pose_target(),
+                            &mut vals[k * size..(k + 1) * size],
+                        )?;
+                        vis[k] = visible as u8;
+                    }
+                }
+                TokenKind::Text => {
+                    if let Some(text) = &ch.prompt.text {
+                        write_text_token(text, vals)?;
+                        vis[0] = 1;
+                    }
+                }
+                TokenKind::Terrain => {
+                    write_flat_terrain(inp.bodies, inp.ground_height, vals)?;
+                    vis.fill(1);
+                }
+                _ => unreachable!("only these groups are buffered"),
             }
-            buf.tasks[row] = None;
-            match ch.task {
-                Some(t) => {
-                    let task = &self.tasks[t.0];
-                    task.check_task_obs(inp.task_obs, Some(inp.id.0))?;
-                    let pose = task.file.config.pose_input;
-                    let x = &mut buf.task_inputs[row * buf.task_stride..]
-                        [..task.obs_size() + pose.size()];
-                    task_encoder_input(inp.task_obs, inp.bodies, self.bfm.head, pose, x)?;
-                    buf.tasks[row] = Some(t.0);
-                }
-                None if !inp.task_obs.is_empty() => {
-                    return Err(Error::argument(
-                        "task_obs",
-                        format!(
-                            "character {} has no active task but {} task values were given",
-                            inp.id.0,
-                            inp.task_obs.len()
-                        ),
-                    ))
-                }
-                None => {}
+        }
+        buf.tasks[row] = None;
+        match ch.task {
+            Some(t) => {
+                let task = &self.tasks[t.0];
+                task.check_task_obs(inp.task_obs)?;
+                let pose = task.file.config.pose_input;
+                let x =
+                    &mut buf.task_inputs[row * buf.task_stride..][..task.obs_size() + pose.size()];
+                task_encoder_input(inp.task_obs, inp.bodies, self.bfm.head, pose, x)?;
+                buf.tasks[row] = Some(t.0);
             }
+            None if !inp.task_obs.is_empty() => {
+                return Err(Error::argument(
+                    "task_obs",
+                    format!(
+                        "no active task, but {} task values were given",
+                        inp.task_obs.len()
+                    ),
+                ))
+            }
+            None => {}
         }
         Ok(())
     }

@@ -1,24 +1,31 @@
 //! Saving and restoring one character's state (task, prompt, history, random stream) into a
 //! caller's byte buffer, e.g. for rollback netcode or save games.
 //!
-//! Layout (little-endian): `b"TTCS"`, version `u32` (1), the first 16 hex characters of the BFM
-//! hash, the task name (`u8` length, bytes; 0 = no task), the 32-byte RNG seed, the RNG word
-//! position (`u128`), the history cursor (`u32`) and frames (`f32` each), then the prompt: target
-//! count (`u8`), per target `time_offset`, optional root heading, optional root velocity, body
-//! count (`u8`), per body its index (`u16`) and optional position and rotation (each optional is a
+//! Layout (little-endian), version 2: `b"TTCS"`, version `u32` (2), the BFM's content hash (64
+//! hex characters), the task: name (`u8` length, bytes; 0 = no task) and, after a name, the
+//! encoder's content hash (64 hex characters), then the 32-byte RNG seed, the RNG word position
+//! (`u128`), the history cursor (`u32`) and frames (`f32` each), then the prompt: target count
+//! (`u8`), per target `time_offset`, optional root heading, optional root velocity, body count
+//! (`u8`), per body its index (`u16`) and optional position and rotation (each optional is a
 //! `u8` flag then its `f32`s); finally an optional text embedding.
+//!
+//! Version 1 (still read) had the first 16 hex characters of the BFM hash and no encoder hash:
+//! its task is found by name, and only when exactly one loaded task has that name.
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use super::{CharacterId, Controller, Prompt, PromptTarget};
+use super::{CharacterId, Controller, Prompt, PromptTarget, TaskId};
 use crate::config::TokenKind;
 use crate::error::{Error, Result};
 use crate::observation::{History, JointTarget};
 
 const MAGIC: &[u8; 4] = b"TTCS";
-const VERSION: u32 = 1;
-const HASH_PREFIX: usize = 16;
+const VERSION: u32 = 2;
+/// Hex characters of a content hash (SHA-256).
+const HASH_LEN: usize = 64;
+/// Hex characters of the BFM hash in a version-1 state.
+const V1_HASH_PREFIX: usize = 16;
 const MAX_TASK_NAME: usize = 255;
 
 struct Writer<'a> {
@@ -103,6 +110,30 @@ impl Reader<'_> {
 }
 
 impl Controller {
+    /// The task of a version-1 state, which names it only: the one loaded task of that name.
+    fn saved_task_by_name(&self, name: &str) -> Result<TaskId> {
+        let mut found = self
+            .tasks
+            .iter()
+            .enumerate()
+            .filter(|(_, t)| t.task() == name);
+        match (found.next(), found.next()) {
+            (Some((i, _)), None) => Ok(TaskId(i)),
+            (None, _) => Err(Error::argument(
+                "buffer",
+                format!("the saved task `{name}` is not loaded in this controller"),
+            )),
+            (Some(_), Some(_)) => Err(Error::argument(
+                "buffer",
+                format!(
+                    "the saved task `{name}` is ambiguous: several loaded tasks have that name, \
+                     and a version-1 state names its task only by name (save it again to get a \
+                     version-2 state, which names the encoder)"
+                ),
+            )),
+        }
+    }
+
     /// The largest number of bytes [`Controller::save_character`] can write for this model.
     pub fn character_state_size(&self) -> usize {
         let c = &self.bfm.file.config;
@@ -114,9 +145,10 @@ impl Controller {
         let per_target = 4 + 5 + 9 + 1 + bodies * (2 + 13 + 17);
         let text = c.token(TokenKind::Text).map_or(0, |t| t.input_size);
         4 + 4
-            + HASH_PREFIX
+            + HASH_LEN
             + 1
             + MAX_TASK_NAME
+            + HASH_LEN
             + 32
             + 16
             + 4
@@ -136,13 +168,21 @@ impl Controller {
         };
         w.put(MAGIC)?;
         w.put(&VERSION.to_le_bytes())?;
-        w.put(&self.bfm.file.content_hash().as_bytes()[..HASH_PREFIX])?;
+        w.put(self.bfm.file.content_hash().as_bytes())?;
         match ch.task {
             Some(t) => {
-                let name = self.tasks[t.0].task().as_bytes();
-                let name = &name[..name.len().min(MAX_TASK_NAME)];
+                let task = &self.tasks[t.0];
+                let name = task.task().as_bytes();
+                // A name is at least one byte long (its length 0 means "no task"); names longer
+                // than 255 bytes are cut, which the encoder hash makes harmless.
+                let name = if name.is_empty() {
+                    b"?"
+                } else {
+                    &name[..name.len().min(MAX_TASK_NAME)]
+                };
                 w.put(&[name.len() as u8])?;
                 w.put(name)?;
+                w.put(task.content_hash().as_bytes())?;
             }
             None => w.put(&[0])?,
         }
@@ -166,8 +206,10 @@ impl Controller {
         Ok(w.pos)
     }
 
-    /// Restores a state written by [`Controller::save_character`] (of this BFM; its task must be
-    /// loaded in this controller) into character `id`. Nothing changes on error.
+    /// Restores a state written by [`Controller::save_character`] (of this BFM; its task's
+    /// encoder, matched by content hash, must be loaded in this controller) into character
+    /// `id`. The state is validated as the setters validate their arguments; nothing changes on
+    /// error.
     pub fn restore_character(&mut self, id: CharacterId, state: &[u8]) -> Result<()> {
         self.character(id)?;
         let mut r = Reader {
@@ -178,13 +220,17 @@ impl Controller {
             return Err(Error::argument("buffer", "not a saved character state"));
         }
         let version = u32::from_le_bytes(r.take(4)?.try_into().expect("4 bytes"));
-        if version != VERSION {
-            return Err(Error::argument(
-                "buffer",
-                format!("character state version {version} is not supported"),
-            ));
-        }
-        if r.take(HASH_PREFIX)? != &self.bfm.file.content_hash().as_bytes()[..HASH_PREFIX] {
+        let hash_len = match version {
+            1 => V1_HASH_PREFIX,
+            VERSION => HASH_LEN,
+            v => {
+                return Err(Error::argument(
+                    "buffer",
+                    format!("character state version {v} is not supported (1 and {VERSION} are)"),
+                ))
+            }
+        };
+        if r.take(hash_len)? != &self.bfm.file.content_hash().as_bytes()[..hash_len] {
             return Err(Error::argument(
                 "buffer",
                 "the character state was saved with another BFM",
@@ -194,14 +240,26 @@ impl Controller {
         let task = if name_len == 0 {
             None
         } else {
-            let name = std::str::from_utf8(r.take(name_len)?)
-                .map_err(|_| Error::argument("buffer", "corrupt task name"))?;
-            Some(self.task_by_name(name).ok_or_else(|| {
-                Error::argument(
-                    "buffer",
-                    format!("the saved task `{name}` is not loaded in this controller"),
-                )
-            })?)
+            let name = String::from_utf8_lossy(r.take(name_len)?).into_owned();
+            Some(if version == 1 {
+                self.saved_task_by_name(&name)?
+            } else {
+                let hash = r.take(HASH_LEN)?;
+                self.tasks
+                    .iter()
+                    .position(|t| t.content_hash().as_bytes() == hash)
+                    .map(TaskId)
+                    .ok_or_else(|| {
+                        Error::argument(
+                            "buffer",
+                            format!(
+                                "the saved task `{name}` (encoder {}) is not loaded in this \
+                                 controller",
+                                String::from_utf8_lossy(&hash[..V1_HASH_PREFIX])
+                            ),
+                        )
+                    })?
+            })
         };
         let seed: [u8; 32] = r.take(32)?.try_into().expect("32 bytes");
         let word_pos = u128::from_le_bytes(r.take(16)?.try_into().expect("16 bytes"));
@@ -250,6 +308,15 @@ impl Controller {
                 ))
             }
         };
+        if r.pos != state.len() {
+            return Err(Error::argument(
+                "buffer",
+                format!(
+                    "{} bytes follow the end of the character state",
+                    state.len() - r.pos
+                ),
+            ));
+        }
         let mut rng = ChaCha8Rng::from_seed(seed);
         rng.set_word_pos(word_pos);
         // Validate the prompt as `set_prompt` would, then commit everything at once.

@@ -284,6 +284,17 @@ impl TaskEncoderFile {
         write_atomically(path.as_ref(), &self.to_bytes()?)
     }
 
+    /// The encoder's content hash (lowercase hex SHA-256 over its configuration and tensors,
+    /// computed as the BFM's is, with its own domain tag; see docs/FORMAT.md). A saved
+    /// character state names its task by it.
+    pub fn content_hash(&self) -> Result<String> {
+        let json =
+            serde_json::to_string(&self.config).map_err(|e| Error::metadata(e.to_string()))?;
+        Ok(self
+            .weights
+            .content_hash("tasktokens-task-encoder-v1", json.as_bytes()))
+    }
+
     /// Checks that this encoder was trained for `bfm` and produces its token width.
     pub fn check_compatible(&self, bfm: &BfmFile) -> Result<()> {
         let bad = |p: String| Error::Incompatible {
