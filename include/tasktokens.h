@@ -533,6 +533,17 @@ tt_status tt_session_reset_character(struct tt_session *session,
 // `session` is NULL or a live session.
 tt_status tt_session_set_task(struct tt_session *session, uint32_t character, int32_t task);
 
+// `*out_task` receives a character's task index (`tt_session_add_task`), or `TT_NO_TASK` (-1)
+// when it has none: what `tt_session_set_input`'s task observation must match, e.g. after
+// `tt_session_restore_character`.
+// Thread-safety: the session's thread.
+//
+// # Safety
+// `session` is NULL or a live session; `out_task` is NULL or writable.
+tt_status tt_session_get_task(const struct tt_session *session,
+                              uint32_t character,
+                              int32_t *out_task);
+
 // Replaces a character's whole prompt: `target_count` joint-conditioning targets (at most
 // `max_prompt_targets`; the remaining target tokens are masked) and an optional text embedding
 // (`text_len` values, exactly `text_size`; NULL with 0 for none). `tt_session_set_prompt(s, c,

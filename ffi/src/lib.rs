@@ -86,8 +86,10 @@ pub unsafe extern "C" fn tt_last_error_message(buf: *mut c_char, buf_len: usize)
     error::guard_value(0, || error::copy_last_error(buf, buf_len))
 }
 
-/// A test-only entry point (not in the header): panics inside the guard, to show that a panic
-/// becomes `TT_ERROR_PANIC` and the process lives.
+/// A test-only entry point (not in the header; only with the `test-hooks` feature, which only
+/// this crate's tests enable): panics inside the guard, to show that a panic becomes
+/// `TT_ERROR_PANIC` and the process lives.
+#[cfg(feature = "test-hooks")]
 #[doc(hidden)]
 #[no_mangle]
 pub extern "C" fn tt_test_force_panic() -> tt_status {

@@ -179,6 +179,19 @@ pub(crate) struct Session {
     failed: Option<usize>,
 }
 
+/// `len` zeros, reserved fallibly (`TT_ERROR_OUT_OF_MEMORY` naming `what`).
+fn zeroed(len: usize, what: &str) -> FfiResult<Vec<f32>> {
+    let mut v = Vec::new();
+    v.try_reserve_exact(len).map_err(|_| {
+        FfiError::new(
+            crate::error::TT_ERROR_OUT_OF_MEMORY,
+            format!("{what}: {len} values cannot be reserved"),
+        )
+    })?;
+    v.resize(len, 0.0);
+    Ok(v)
+}
+
 /// An empty vector of another lifetime, reusing the allocation (in-place collect).
 fn recycle<'b>(mut v: Vec<CharacterInput<'_>>) -> Vec<CharacterInput<'b>> {
     v.clear();
@@ -203,8 +216,8 @@ impl Session {
             max_task_obs: 0,
             order: Vec::with_capacity(capacity),
             inputs: Vec::with_capacity(capacity),
-            means: vec![0.0; capacity * a],
-            sampled: vec![0.0; capacity * a],
+            means: zeroed(capacity * a, "step output buffer")?,
+            sampled: zeroed(capacity * a, "step output buffer")?,
             pose: Vec::with_capacity(n),
             failed: None,
         })
@@ -659,6 +672,29 @@ pub unsafe extern "C" fn tt_session_set_task(
         let i = s.slot(character)?;
         let t = s.task_index(task)?;
         s.controller.set_task(CharacterId(i), t)?;
+        Ok(())
+    })
+}
+
+/// `*out_task` receives a character's task index (`tt_session_add_task`), or `TT_NO_TASK` (-1)
+/// when it has none: what `tt_session_set_input`'s task observation must match, e.g. after
+/// `tt_session_restore_character`.
+/// Thread-safety: the session's thread.
+///
+/// # Safety
+/// `session` is NULL or a live session; `out_task` is NULL or writable.
+#[no_mangle]
+pub unsafe extern "C" fn tt_session_get_task(
+    session: *const tt_session,
+    character: u32,
+    out_task: *mut i32,
+) -> tt_status {
+    guard("tt_session_get_task", || {
+        // SAFETY: the API's contract.
+        let s = unsafe { box_ref(session, "session") }?;
+        let i = s.slot(character)?;
+        let task = s.controller.active_task(CharacterId(i))?;
+        *out_ptr(out_task, "out_task")? = task.map_or(TT_NO_TASK, |t| t.0 as i32);
         Ok(())
     })
 }

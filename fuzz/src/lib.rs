@@ -215,8 +215,17 @@ impl Game {
     /// One step; returns whether the step succeeded (a model may produce a non-finite output,
     /// which must be reported as such, with nothing written).
     fn step(&mut self) -> bool {
+        let mut task = 0;
+        // SAFETY: live session; `task` writable.
+        let st = unsafe { tt_session_get_task(self.session, self.character, &mut task) };
+        expect("tt_session_get_task", st, &[TT_OK]);
+        let obs_size = match (task, self.task) {
+            (TT_NO_TASK, _) => 0,
+            (t, Some(ours)) if t == ours as i32 => self.obs_size,
+            (t, _) => panic!("the character has task {t}, which this session never added"),
+        };
         let pose = self.pose();
-        let obs = vec![0.5f32; self.obs_size];
+        let obs = vec![0.5f32; obs_size];
         // SAFETY: live session; `pose` and `obs` hold the counts passed.
         let st = unsafe {
             tt_session_set_input(
@@ -438,9 +447,9 @@ pub fn seeds() -> Vec<(&'static str, String, Vec<u8>)> {
     set_prompt(&game);
     game.step();
     out.push(("character_state", "with_prompt.bin".into(), game.save()));
-    game.task = None;
-    game.set_task();
-    game.obs_size = 0;
+    // SAFETY: live session.
+    let st = unsafe { tt_session_set_task(game.session, game.character, TT_NO_TASK) };
+    expect("tt_session_set_task", st, &[TT_OK]);
     game.step();
     out.push(("character_state", "no_task.bin".into(), game.save()));
     out

@@ -313,6 +313,9 @@ pub mod limits {
     pub const LOG_SIGMA: (f32, f32) = (-20.0, 5.0);
     /// Largest control period in seconds.
     pub const CONTROL_DT: f32 = 1.0;
+    /// Values the runtime keeps per character slot ([`super::BfmConfig::values_per_character`]:
+    /// 16 MiB of `f32`; MaskedMimic v1 needs about 0.2 M).
+    pub const VALUES_PER_CHARACTER: usize = 1 << 22;
     /// Largest prompt horizon in seconds (an hour).
     pub const PROMPT_HORIZON: f32 = 3600.0;
 }
@@ -507,6 +510,44 @@ impl BfmConfig {
         self.token(TokenKind::History).map_or(0, |t| t.count)
     }
 
+    /// An upper bound of the `f32` values the runtime keeps for each character slot: its
+    /// history, the step buffers of its token inputs and the engine's scratch rows (a group's
+    /// token count multiplies memory without adding tensors to the file, so it is bounded here,
+    /// against [`limits::VALUES_PER_CHARACTER`]). Saturates instead of overflowing.
+    pub fn values_per_character(&self) -> usize {
+        let d = self.transformer.d_model;
+        let widest = |w: &[usize]| w.iter().copied().max().unwrap_or(0).max(d);
+        let mut v = self
+            .history_frames
+            .saturating_mul(self.skeleton.num_bodies())
+            .saturating_mul(crate::observation::history::HISTORY_VALUES_PER_BODY)
+            .saturating_add(self.self_obs_size().saturating_mul(2));
+        let mut tokens = 0usize;
+        for t in &self.tokens {
+            tokens = tokens.saturating_add(t.count);
+            // Inputs (step buffer and engine copy), two MLP activation rows and the token.
+            let per_token = t
+                .input_size
+                .saturating_mul(2)
+                .saturating_add(widest(&t.widths).saturating_mul(3));
+            v = v.saturating_add(t.count.saturating_mul(per_token));
+        }
+        // The transformer's rows: residual, q/k/v, attention, temporary, feed-forward.
+        let trunk = d
+            .saturating_mul(8)
+            .saturating_add(self.transformer.feed_forward);
+        v = v.saturating_add(tokens.saturating_mul(trunk));
+        for w in [
+            &self.prior_widths,
+            &self.latent_embed_widths,
+            &self.decoder_widths,
+        ] {
+            v = v.saturating_add(widest(w).saturating_mul(2));
+        }
+        v.saturating_add(self.decoder_input_size())
+            .saturating_add(self.action_size.saturating_mul(3))
+    }
+
     /// Checks every size against [`limits`] (before anything is computed from them).
     fn check_limits(&self) -> Result<()> {
         use limits::*;
@@ -534,6 +575,11 @@ impl BfmConfig {
         at_most("action_size", self.action_size, ACTION)?;
         at_most("history_frames", self.history_frames, HISTORY_FRAMES)?;
         at_most("history_stride", self.history_stride, HISTORY_FRAMES)?;
+        at_most(
+            "the values the runtime keeps per character",
+            self.values_per_character(),
+            VALUES_PER_CHARACTER,
+        )?;
         let (lo, hi) = LOG_SIGMA;
         if !(self.action_log_sigma >= lo && self.action_log_sigma <= hi) {
             return Err(Error::config(format!(

@@ -13,6 +13,7 @@ pub mod convert;
 pub mod engine;
 pub mod error;
 pub mod format;
+mod memory;
 pub mod model;
 pub mod observation;
 

@@ -299,3 +299,29 @@ fn task_encoder_fields_are_validated_at_load() {
     let m = encoder_config_error(|c| c["input_size"] = (1u64 << 40).into());
     assert_mentions(&m, &["task encoder: input size", "limit"]);
 }
+
+/// A group's token count multiplies the memory of every character slot without adding a tensor
+/// to the file; the configuration's per-character values are bounded at load.
+#[test]
+fn per_character_memory_is_bounded_at_load() {
+    use tasktokens_runtime::config::{limits, BfmConfig, TokenKind};
+    let v1 = BfmConfig::masked_mimic_v1();
+    v1.validate().unwrap();
+    let per_character = v1.values_per_character();
+    assert!(
+        per_character > 50_000 && per_character < limits::VALUES_PER_CHARACTER / 10,
+        "{per_character}"
+    );
+    // 256 object tokens through a 65536-wide hidden layer: about 0.3 M weights for the object
+    // encoder's first layer, but 50 M values for each character.
+    let mut hostile = v1.clone();
+    let object = hostile
+        .tokens
+        .iter_mut()
+        .find(|t| t.kind == TokenKind::Object)
+        .unwrap();
+    object.count = 256;
+    object.widths = vec![65_536, 512];
+    let e = hostile.validate().unwrap_err().to_string();
+    assert!(e.contains("per character") && e.contains("limit"), "{e}");
+}

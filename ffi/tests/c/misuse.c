@@ -96,7 +96,7 @@ int main(int argc, char **argv) {
     tt_step_options st;
     tt_body_state bodies[64];
     uint32_t n, a, u, c0, c1, c2, task;
-    int32_t failed = 7;
+    int32_t failed = 7, active = 7;
     size_t len, state_size, written;
     char buf[128];
     unsigned char *bytes, *state;
@@ -531,6 +531,10 @@ int main(int argc, char **argv) {
     EXPECT(tt_bfm_get_info(bfm, &info), TT_OK);
     EXPECT(tt_session_set_input(s, c0, bodies, n, 0.0f, obs, 3), TT_OK);
     /* Character 1 was restored from character 0's state: it now has task `direction`. */
+    EXPECT(tt_session_get_task(s, c1, &active), TT_OK);
+    CHECK(active == (int32_t)task);
+    EXPECT(tt_session_get_task(s, 99, &active), TT_ERROR_OUT_OF_RANGE);
+    EXPECT(tt_session_get_task(s, c1, NULL), TT_ERROR_NULL_ARGUMENT);
     EXPECT(tt_session_set_input(s, c1, bodies, n, 0.0f, obs, 3), TT_OK);
     EXPECT(tt_session_step(s, NULL, means, NULL, NULL, buffer_len), TT_OK);
 

@@ -237,53 +237,63 @@ impl Controller {
     }
 
     /// Makes sure the session and the step buffers hold every character slot and task (called
-    /// when characters or tasks are added, so that `step` never allocates).
-    fn ensure_capacity(&mut self) {
+    /// when characters or tasks are added, so that `step` never allocates). Memory that cannot
+    /// be had is an error, and the controller is left as it was.
+    fn ensure_capacity(&mut self) -> Result<()> {
+        use crate::memory::filled;
         let slots = self.characters.len().max(1);
-        self.buffers.seen.resize(self.characters.len(), 0);
         let fits = self
             .session
             .as_ref()
             .is_some_and(|s| s.max_characters() >= slots);
         if fits && self.buffers.capacity >= slots {
-            return;
+            self.buffers.seen.resize(self.characters.len(), 0);
+            return Ok(());
         }
         let cap = slots.next_power_of_two().min(self.max_characters.max(1));
         let c = &self.bfm.file.config;
-        self.session = Some(Session::new(&self.engine, cap));
+        let session = Session::try_new(&self.engine, cap)?;
         let stride = self
             .tasks
             .iter()
             .map(|t| t.file.config.input_size)
             .max()
             .unwrap_or(0);
-        self.buffers = StepBuffers {
+        let mut groups = Vec::new();
+        for t in c.tokens.iter().filter(|t| {
+            !matches!(
+                t.kind,
+                TokenKind::State | TokenKind::Task | TokenKind::Object
+            )
+        }) {
+            groups.push(GroupBuffer {
+                kind: t.kind,
+                count: t.count,
+                size: t.input_size,
+                maskable: t.maskable,
+                values: filled(cap * t.count * t.input_size, 0.0, "token input buffers")?,
+                visible: filled(cap * t.count, 0, "token masks")?,
+            });
+        }
+        let mut seen = filled(self.characters.len(), 0, "character slots")?;
+        let old = &self.buffers.seen;
+        seen[..old.len().min(self.characters.len())]
+            .copy_from_slice(&old[..old.len().min(self.characters.len())]);
+        let buffers = StepBuffers {
             capacity: cap,
-            self_obs: vec![0.0; cap * c.self_obs_size()],
-            groups: c
-                .tokens
-                .iter()
-                .filter(|t| {
-                    !matches!(
-                        t.kind,
-                        TokenKind::State | TokenKind::Task | TokenKind::Object
-                    )
-                })
-                .map(|t| GroupBuffer {
-                    kind: t.kind,
-                    count: t.count,
-                    size: t.input_size,
-                    maskable: t.maskable,
-                    values: vec![0.0; cap * t.count * t.input_size],
-                    visible: vec![0; cap * t.count],
-                })
-                .collect(),
-            tasks: vec![None; cap],
-            task_inputs: vec![0.0; cap * stride],
+            self_obs: filled(cap * c.self_obs_size(), 0.0, "self observation buffer")?,
+            groups,
+            tasks: filled(cap, None, "task slots")?,
+            task_inputs: filled(cap * stride, 0.0, "task input buffer")?,
             task_stride: stride,
-            seen: std::mem::take(&mut self.buffers.seen),
+            seen,
         };
-        self.means = vec![0.0; cap * c.action_size];
+        let means = filled(cap * c.action_size, 0.0, "action buffer")?;
+        // Everything is reserved: commit.
+        self.session = Some(session);
+        self.buffers = buffers;
+        self.means = means;
+        Ok(())
     }
 
     /// The shared BFM.
@@ -316,9 +326,15 @@ impl Controller {
         let index = self.engine.add_task(&self.bfm.file, &encoder.file)?;
         debug_assert_eq!(index, self.tasks.len());
         self.tasks.push(encoder);
-        // The session's scratch depends on the encoders: rebuild it on the next capacity check.
-        self.session = None;
-        self.ensure_capacity();
+        // The session's scratch depends on the encoders: rebuild it (the old one stays until the
+        // new one is had, and the task is undone if it cannot be).
+        let old = self.session.take();
+        if let Err(e) = self.ensure_capacity() {
+            self.session = old;
+            self.tasks.pop();
+            self.engine.pop_task();
+            return Err(e);
+        }
         Ok(TaskId(self.tasks.len() - 1))
     }
 
@@ -390,7 +406,13 @@ impl Controller {
                 ))
             }
         };
-        self.ensure_capacity();
+        if let Err(e) = self.ensure_capacity() {
+            self.characters[slot] = None;
+            while self.characters.last().is_some_and(Option::is_none) {
+                self.characters.pop();
+            }
+            return Err(e);
+        }
         Ok(CharacterId(slot))
     }
 

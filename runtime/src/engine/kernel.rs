@@ -31,7 +31,8 @@ impl<T: Copy> AlignedVec<T> {
             .expect("buffer size overflows")
     }
 
-    /// `len` zero values (all-zero bits are a valid value for the types used here).
+    /// `len` zero values (all-zero bits are a valid value for the types used here); aborts when
+    /// the memory cannot be had (for sizes the library chose itself).
     pub(crate) fn zeroed(len: usize) -> Self {
         let layout = Self::layout(len);
         // SAFETY: the layout has a non-zero size.
@@ -40,6 +41,21 @@ impl<T: Copy> AlignedVec<T> {
             std::alloc::handle_alloc_error(layout);
         }
         AlignedVec { ptr, len }
+    }
+
+    /// [`Self::zeroed`] for sizes that come from a model file: an error naming `what` when the
+    /// size overflows or the memory cannot be had.
+    pub(crate) fn try_zeroed(len: usize, what: &str) -> crate::Result<Self> {
+        let layout = len
+            .checked_mul(std::mem::size_of::<T>())
+            .and_then(|bytes| Layout::from_size_align(bytes.max(64), 64).ok())
+            .ok_or_else(|| crate::memory::out_of_memory::<T>(len, what))?;
+        // SAFETY: the layout has a non-zero size.
+        let ptr = unsafe { alloc_zeroed(layout) } as *mut T;
+        if ptr.is_null() {
+            return Err(crate::memory::out_of_memory::<T>(len, what));
+        }
+        Ok(AlignedVec { ptr, len })
     }
 
     /// The values.

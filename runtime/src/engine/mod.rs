@@ -382,6 +382,12 @@ impl Engine {
         Ok(engine)
     }
 
+    /// Removes the task added last (undoes an [`Engine::add_task`] whose caller failed after
+    /// it).
+    pub(crate) fn pop_task(&mut self) {
+        self.tasks.pop();
+    }
+
     /// Packs one more task encoder (checked against `bfm`, which must be the file this engine was
     /// built from) and returns its index. Only the encoder is packed; clones made before keep
     /// their own task list.
@@ -551,7 +557,15 @@ impl std::fmt::Debug for Session {
 impl Session {
     /// Allocates every buffer a step of up to `max_characters` characters of `engine` needs
     /// (for the task encoders it holds now; a larger one added later needs a new session).
+    /// Panics when the memory cannot be had; [`Session::try_new`] returns an error instead.
     pub fn new(engine: &Engine, max_characters: usize) -> Self {
+        Self::try_new(engine, max_characters).unwrap_or_else(|e| panic!("{e}"))
+    }
+
+    /// [`Session::new`], with an [`Error::OutOfMemory`](crate::Error::OutOfMemory) naming the
+    /// buffer when its memory cannot be had (sizes come from the model file and
+    /// `max_characters`).
+    pub fn try_new(engine: &Engine, max_characters: usize) -> Result<Self> {
         let core = &engine.core;
         let c = &core.config;
         let cmax = max_characters.max(1);
@@ -591,12 +605,14 @@ impl Session {
         let groups = c
             .tokens
             .iter()
-            .map(|t| GroupScratch {
-                src: Vec::with_capacity(cmax * t.count),
-                dst: Vec::with_capacity(cmax * t.count),
+            .map(|t| {
+                Ok(GroupScratch {
+                    src: crate::memory::with_capacity(cmax * t.count, "engine token rows")?,
+                    dst: crate::memory::with_capacity(cmax * t.count, "engine token rows")?,
+                })
             })
-            .collect();
-        Session {
+            .collect::<Result<_>>()?;
+        Ok(Session {
             core: core.clone(),
             max_characters: cmax,
             max_task_input,
@@ -606,23 +622,26 @@ impl Session {
             row_cursor: vec![0; cmax],
             task_dst: vec![0; cmax],
             task_rows: Vec::with_capacity(cmax),
-            x_in: AlignedVec::zeroed(x_in),
-            mlp_a: AlignedVec::zeroed(mlp),
-            mlp_b: AlignedVec::zeroed(mlp),
-            tok: AlignedVec::zeroed(tok),
-            h: AlignedVec::zeroed(n_tok * d),
-            qkv: AlignedVec::zeroed(n_tok * 3 * d),
-            attn: AlignedVec::zeroed(n_tok * d),
-            tmp: AlignedVec::zeroed(n_tok * d),
-            ff: AlignedVec::zeroed(n_tok * core.ff),
-            h0: AlignedVec::zeroed(cmax * d),
-            q0: AlignedVec::zeroed(cmax * d),
-            z: AlignedVec::zeroed(cmax * c.latent_size()),
-            e: AlignedVec::zeroed(cmax * core.latent_embed.out()),
-            dec_in: AlignedVec::zeroed(cmax * c.decoder_input_size()),
+            x_in: AlignedVec::try_zeroed(x_in, "engine scratch `x_in`")?,
+            mlp_a: AlignedVec::try_zeroed(mlp, "engine scratch `mlp_a`")?,
+            mlp_b: AlignedVec::try_zeroed(mlp, "engine scratch `mlp_b`")?,
+            tok: AlignedVec::try_zeroed(tok, "engine scratch `tok`")?,
+            h: AlignedVec::try_zeroed(n_tok * d, "engine scratch `h`")?,
+            qkv: AlignedVec::try_zeroed(n_tok * 3 * d, "engine scratch `qkv`")?,
+            attn: AlignedVec::try_zeroed(n_tok * d, "engine scratch `attn`")?,
+            tmp: AlignedVec::try_zeroed(n_tok * d, "engine scratch `tmp`")?,
+            ff: AlignedVec::try_zeroed(n_tok * core.ff, "engine scratch `ff`")?,
+            h0: AlignedVec::try_zeroed(cmax * d, "engine scratch `h0`")?,
+            q0: AlignedVec::try_zeroed(cmax * d, "engine scratch `q0`")?,
+            z: AlignedVec::try_zeroed(cmax * c.latent_size(), "engine scratch `z`")?,
+            e: AlignedVec::try_zeroed(cmax * core.latent_embed.out(), "engine scratch `e`")?,
+            dec_in: AlignedVec::try_zeroed(
+                cmax * c.decoder_input_size(),
+                "engine scratch `dec_in`",
+            )?,
             attend: AttendScratch::new(core.max_tokens, d / core.heads),
             last_batch: 0,
-        }
+        })
     }
 
     /// The most characters one step may hold.

@@ -94,7 +94,11 @@ impl History {
                 format!("must be finite and positive, found {control_dt}"),
             ));
         }
-        let mut data = vec![0.0; frames * num_bodies * HISTORY_VALUES_PER_BODY];
+        let len = frames
+            .checked_mul(num_bodies)
+            .and_then(|n| n.checked_mul(HISTORY_VALUES_PER_BODY))
+            .unwrap_or(usize::MAX);
+        let mut data = crate::memory::filled(len, 0.0, "history buffer")?;
         for body in data.chunks_exact_mut(HISTORY_VALUES_PER_BODY) {
             body[6] = 1.0;
         }
