@@ -52,7 +52,7 @@ fn edit_config(bytes: &[u8], edit: impl FnOnce(&mut serde_json::Value)) -> Vec<u
     edit(&mut config);
     meta.insert(META_CONFIG.into(), config.to_string().into());
     let mut h = serde_json::to_vec(&header).unwrap();
-    while (8 + h.len()) % 8 != 0 {
+    while !h.len().is_multiple_of(8) {
         h.push(b' ');
     }
     let mut out = (h.len() as u64).to_le_bytes().to_vec();

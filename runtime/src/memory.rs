@@ -25,7 +25,7 @@ pub(crate) fn with_capacity<T>(len: usize, what: &str) -> Result<Vec<T>> {
 pub(crate) fn out_of_memory<T>(len: usize, what: &str) -> Error {
     Error::OutOfMemory {
         what: what.to_string(),
-        bytes: len.checked_mul(size_of::<T>()).unwrap_or(usize::MAX),
+        bytes: len.saturating_mul(size_of::<T>()),
     }
 }
 
