@@ -29,11 +29,11 @@ fn every_seed_and_saved_reproducer_passes_its_target() {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("regressions");
     let mut replayed = 0;
     for t in ["bfm_file", "task_encoder_file", "character_state"] {
-        for entry in std::fs::read_dir(dir.join(t)).unwrap() {
+        let Ok(entries) = std::fs::read_dir(dir.join(t)) else {
+            continue; // no reproducers for this target yet
+        };
+        for entry in entries {
             let path = entry.unwrap().path();
-            if path.extension().is_some_and(|e| e == "md") {
-                continue;
-            }
             println!("reproducer {}", path.display());
             target(t)(&std::fs::read(&path).unwrap());
             replayed += 1;
