@@ -240,8 +240,7 @@ impl Session {
 
     /// Checks a body-state array and copies it into `self.pose`.
     fn read_pose(&mut self, bodies: *const tt_body_state, count: u32) -> FfiResult {
-        let bodies = in_slice(bodies, count as usize, "bodies")?;
-        check_bodies(bodies, self.body_count)?;
+        let bodies = body_states(bodies, count, self.body_count)?;
         self.pose.clear();
         self.pose.extend(bodies.iter().map(BodyState::from));
         Ok(())
@@ -420,14 +419,19 @@ impl Session {
     }
 }
 
-/// Checks the length and finiteness of a body-state array.
-fn check_bodies(bodies: &[tt_body_state], expected: usize) -> FfiResult {
-    if bodies.len() != expected {
+/// The caller's body-state array, its count checked against the skeleton before it is read and
+/// every state checked for finiteness and a normalisable rotation.
+fn body_states<'a>(
+    bodies: *const tt_body_state,
+    count: u32,
+    expected: usize,
+) -> FfiResult<&'a [tt_body_state]> {
+    if count as usize != expected {
         return Err(FfiError::invalid(format!(
-            "`body_count` is {}, the skeleton has {expected} bodies",
-            bodies.len()
+            "`body_count` is {count}, the skeleton has {expected} bodies"
         )));
     }
+    let bodies = in_slice(bodies, count as usize, "bodies")?;
     for (i, b) in bodies.iter().enumerate() {
         let all = b
             .position
@@ -447,7 +451,7 @@ fn check_bodies(bodies: &[tt_body_state], expected: usize) -> FfiResult {
             )));
         }
     }
-    Ok(())
+    Ok(bodies)
 }
 
 fn session<'a>(s: *mut tt_session) -> FfiResult<&'a mut Session> {
@@ -788,16 +792,15 @@ pub unsafe extern "C" fn tt_session_set_input(
     guard("tt_session_set_input", || {
         let s = self::session(session)?;
         let i = s.slot(character)?;
-        let bodies = in_slice(bodies, body_count as usize, "bodies")?;
-        check_bodies(bodies, s.body_count)?;
-        let obs = in_slice(task_obs, task_obs_len as usize, "task_obs")?;
-        if obs.len() > s.max_task_obs {
+        let bodies = body_states(bodies, body_count, s.body_count)?;
+        if task_obs_len as usize > s.max_task_obs {
+            // Checked before `task_obs` is read.
             return Err(FfiError::invalid(format!(
-                "`task_obs_len` is {}, the session's tasks take at most {}",
-                obs.len(),
+                "`task_obs_len` is {task_obs_len}, the session's tasks take at most {}",
                 s.max_task_obs
             )));
         }
+        let obs = in_slice(task_obs, task_obs_len as usize, "task_obs")?;
         if let Some(k) = obs.iter().position(|v| !v.is_finite()) {
             return Err(FfiError::invalid(format!("task_obs[{k}] is not finite")));
         }
