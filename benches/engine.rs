@@ -14,13 +14,13 @@ use std::time::Duration;
 
 use candle_core::{Device, Tensor};
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
+use tasktokens_model::{Bfm, BfmInputs, TaskEncoder};
 use tasktokens_runtime::config::{BfmConfig, TokenKind};
 use tasktokens_runtime::engine::kernel_bench::Linear;
 use tasktokens_runtime::engine::random::{
     random_bfm, random_task_encoder, random_values, RandomBatch,
 };
 use tasktokens_runtime::engine::{Engine, EngineOptions, Kernel, Session, WeightStorage};
-use tasktokens_runtime::model::{Bfm, BfmInputs, TaskEncoder};
 use tasktokens_runtime::{BfmFile, TaskEncoderFile};
 
 struct Counting;
@@ -142,7 +142,7 @@ fn candle_baseline(c: &mut Criterion) {
                 let mut i = inputs.clone();
                 i.groups.insert(
                     TokenKind::Task,
-                    tasktokens_runtime::model::GroupInput {
+                    tasktokens_model::GroupInput {
                         values: token,
                         visible: None,
                     },

@@ -86,7 +86,7 @@ impl From<Error> for FfiError {
             Error::Argument { .. } => TT_ERROR_INVALID_ARGUMENT,
             Error::NonFiniteOutput { .. } => TT_ERROR_NON_FINITE_OUTPUT,
             Error::OutOfMemory { .. } => TT_ERROR_OUT_OF_MEMORY,
-            Error::Candle(_) | Error::Character { .. } => TT_ERROR_INTERNAL,
+            Error::Character { .. } => TT_ERROR_INTERNAL,
         };
         FfiError::Status(code, e.to_string())
     }

@@ -72,9 +72,6 @@ pub enum Error {
         #[source]
         source: Box<Error>,
     },
-    /// An error inside candle.
-    #[error("candle: {0}")]
-    Candle(#[from] candle_core::Error),
 }
 
 impl Error {

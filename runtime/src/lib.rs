@@ -9,12 +9,10 @@
 
 pub mod config;
 pub mod controller;
-pub mod convert;
 pub mod engine;
 pub mod error;
 pub mod format;
 mod memory;
-pub mod model;
 pub mod observation;
 
 pub use config::{BfmConfig, Skeleton, TaskEncoderConfig, TokenKind, TokenSpec};

@@ -7,13 +7,13 @@ use std::path::Path;
 
 use candle_core::{DType, Device, Tensor};
 use common::{convert_reference, fixture_dir, reference_config};
+use tasktokens_model::convert::Converted;
+use tasktokens_model::{Bfm, BfmInputs, TaskEncoder};
 use tasktokens_runtime::config::{BfmConfig, TokenKind};
-use tasktokens_runtime::convert::Converted;
 use tasktokens_runtime::engine::random::{random_bfm, random_task_encoder, random_values};
 use tasktokens_runtime::engine::{
     Engine, EngineOptions, GroupInput, Kernel, Session, StepInput, WeightStorage,
 };
-use tasktokens_runtime::model::{Bfm, BfmInputs, TaskEncoder};
 use tasktokens_runtime::{BfmFile, TaskEncoderFile};
 
 const TOLERANCE: f32 = 1e-5;

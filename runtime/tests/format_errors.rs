@@ -5,7 +5,7 @@ mod common;
 use std::collections::HashMap;
 
 use safetensors::tensor::{Dtype, TensorView};
-use tasktokens_runtime::convert::Converted;
+use tasktokens_model::convert::Converted;
 use tasktokens_runtime::format::{read_safetensors, META_CONFIG, META_FORMAT, META_VERSION};
 use tasktokens_runtime::{BfmFile, Error, TaskEncoderFile};
 

@@ -13,8 +13,8 @@ use candle_core::{DType, Device, Tensor, Var};
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use tasktokens_model::{Bfm, BfmInputs};
 use tasktokens_runtime::config::TokenKind;
-use tasktokens_runtime::model::{Bfm, BfmInputs};
 use tasktokens_runtime::BfmFile;
 use tasktokens_trainer::ppo::token_grad::TokenGradModel;
 

@@ -16,9 +16,9 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
 use candle_core::{Device, Tensor};
+use tasktokens_model::{Bfm, BfmInputs, TaskEncoder};
 use tasktokens_runtime::config::TokenKind;
 use tasktokens_runtime::format::{BfmFile, TaskEncoderFile};
-use tasktokens_runtime::model::{Bfm, BfmInputs, TaskEncoder};
 use tasktokens_trainer::ppo::policy::{mean_prompt_token, BfmFields};
 use tasktokens_trainer::ppo::VecEnv as _;
 use tasktokens_trainer::sim::tasks::TaskKind;

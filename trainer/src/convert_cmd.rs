@@ -3,8 +3,8 @@
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
+use tasktokens_model::convert::{convert_masked_mimic_v1, read_state_dict};
 use tasktokens_runtime::config::BfmConfig;
-use tasktokens_runtime::convert::{convert_masked_mimic_v1, read_state_dict};
 
 /// Arguments of `tasktokens convert`.
 #[derive(clap::Args, Clone, Debug)]

@@ -26,9 +26,9 @@ use clap::Parser;
 use safetensors::tensor::{Dtype, TensorView};
 use safetensors::SafeTensors;
 use serde::{Deserialize, Serialize};
+use tasktokens_model::Bfm;
 use tasktokens_runtime::config::{BfmConfig, TokenKind};
 use tasktokens_runtime::format::{scoped, token_prefix, write_atomically, Weight};
-use tasktokens_runtime::model::Bfm;
 use tasktokens_runtime::BfmFile;
 
 use crate::checkpoint;

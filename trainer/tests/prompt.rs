@@ -2,8 +2,8 @@
 //! frozen BFM with its visibility mask.
 
 use candle_core::{Device, Tensor};
+use tasktokens_model::{Bfm, BfmInputs};
 use tasktokens_runtime::config::{BfmConfig, TokenKind};
-use tasktokens_runtime::model::{Bfm, BfmInputs};
 use tasktokens_runtime::BfmFile;
 use tasktokens_trainer::ppo::policy::mean_prompt_token;
 use tasktokens_trainer::ppo::{FrozenBfmPolicy, Policy, VecEnv as _};

@@ -8,7 +8,7 @@
 //!
 //! A step takes a batch of already-built token inputs ([`StepInput`]: flat row-major slices, as
 //! the controller builds them) and writes the action means. It computes the same function as the
-//! candle model ([`crate::model::Bfm`]) with these savings, all exact:
+//! candle model (`tasktokens_model::Bfm`) with these savings, all exact:
 //!
 //! - masked tokens are dropped (each character's sequence holds only its visible tokens, packed
 //!   one character after the other: no padding), and a token group with no visible token in the

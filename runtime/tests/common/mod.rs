@@ -4,12 +4,13 @@
 
 use std::path::{Path, PathBuf};
 
+use tasktokens_model::convert::{convert_masked_mimic_v1, read_state_dict, Converted};
 use tasktokens_runtime::config::BfmConfig;
-use tasktokens_runtime::convert::{convert_masked_mimic_v1, read_state_dict, Converted};
 
-/// The committed small fixture (`runtime/tests/fixtures/bfm_small`).
+/// The committed small fixture (`runtime/tests/fixtures/bfm_small`; this module is shared with
+/// the model crate's tests, whose crate sits beside the runtime's).
 pub fn fixture_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/bfm_small")
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../runtime/tests/fixtures/bfm_small")
 }
 
 /// The configuration stored next to a reference checkpoint in `dir`.

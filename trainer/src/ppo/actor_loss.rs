@@ -5,7 +5,7 @@
 //! already normalised ([`normalize_advantages`]).
 
 use candle_core::{Device, Tensor, D};
-use tasktokens_runtime::model::gaussian_log_prob;
+use tasktokens_model::gaussian_log_prob;
 
 /// Settings of the actor's loss.
 #[derive(Clone, Copy, Debug)]

@@ -6,7 +6,7 @@
 use anyhow::{bail, Result};
 use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
-use tasktokens_runtime::model::gaussian_log_prob;
+use tasktokens_model::gaussian_log_prob;
 
 use super::actor_loss::{actor_loss, actor_loss_graph, normalize_advantages, ActorLossConfig};
 use super::adam::Adam;

@@ -5,9 +5,9 @@
 use anyhow::{bail, Context, Result};
 use candle_core::backprop::GradStore;
 use candle_core::{DType, Device, Tensor, Var};
+use tasktokens_model::{Bfm, BfmInputs, TaskEncoder};
 use tasktokens_runtime::config::{BfmConfig, TokenKind};
 use tasktokens_runtime::format::{Weight, Weights};
-use tasktokens_runtime::model::{Bfm, BfmInputs, TaskEncoder};
 use tasktokens_runtime::{BfmFile, TaskEncoderFile};
 
 use super::dense::{grad_store, DenseMlp};

@@ -4,8 +4,8 @@ use std::path::Path;
 
 use anyhow::Result;
 use candle_core::{Device, Tensor};
+use tasktokens_model::convert::{convert_masked_mimic_v1, read_state_dict};
 use tasktokens_runtime::config::BfmConfig;
-use tasktokens_runtime::convert::{convert_masked_mimic_v1, read_state_dict};
 use tasktokens_runtime::{BfmFile, TaskEncoderFile};
 
 use super::rng::SplitMix;
@@ -268,7 +268,7 @@ fn encoder_gradients_flow_through_the_frozen_bfm_and_only_the_encoder_changes() 
         .policy
         .bfm()
         .forward(
-            &tasktokens_runtime::model::BfmInputs::new(fields[0].clone())
+            &tasktokens_model::BfmInputs::new(fields[0].clone())
                 .with(
                     tasktokens_runtime::config::TokenKind::History,
                     fields[1].reshape((16, 3, 46)).unwrap(),

@@ -13,9 +13,9 @@
 
 use anyhow::{bail, Result};
 use rayon::prelude::*;
+use tasktokens_model::BfmContext;
 use tasktokens_runtime::config::{BfmConfig, OutputActivation};
 use tasktokens_runtime::format::{scoped, Weights};
-use tasktokens_runtime::model::BfmContext;
 use tasktokens_runtime::BfmFile;
 
 use super::dense::{gemm_nn, gemm_nt};
@@ -1252,9 +1252,9 @@ fn axpy(alpha: f32, x: &[f32], y: &mut [f32]) {
 #[cfg(test)]
 mod tests {
     use candle_core::{Device, Tensor, Var};
+    use tasktokens_model::{Bfm, BfmInputs};
     use tasktokens_runtime::config::{BfmConfig, OutputActivation, TokenKind};
     use tasktokens_runtime::format::Weight;
-    use tasktokens_runtime::model::{Bfm, BfmInputs};
     use tasktokens_runtime::BfmFile;
 
     use super::TokenGradModel;
@@ -1419,7 +1419,7 @@ mod tests {
         let m = TokenGradModel::new(&file, t, ctx.task_row.unwrap()).unwrap();
         let part = |start: usize, len: usize| {
             let narrow = |x: &Tensor| x.narrow(0, start, len).unwrap();
-            let sub = tasktokens_runtime::model::BfmContext {
+            let sub = tasktokens_model::BfmContext {
                 tokens: narrow(&ctx.tokens),
                 bias: ctx.bias.as_ref().map(narrow),
                 decoder_input: narrow(&ctx.decoder_input),

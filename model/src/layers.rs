@@ -5,7 +5,7 @@
 use candle_core::{DType, Device, Tensor, Var};
 
 use crate::error::{Error, Result};
-use crate::format::{scoped, Weights};
+use tasktokens_runtime::format::{scoped, Weights};
 
 /// Where a model's parameters come from: frozen constants, or trainable `Var`s collected for an
 /// optimiser.

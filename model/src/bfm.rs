@@ -4,11 +4,11 @@ use std::collections::HashMap;
 
 use candle_core::{DType, Device, Tensor, Var, D};
 
-use super::layers::{visibility_bias, Mlp, Params, RunningNorm};
-use super::transformer::Transformer;
-use crate::config::{BfmConfig, OutputActivation, TaskEncoderConfig, TokenKind};
 use crate::error::{Error, Result};
-use crate::format::{token_prefix, BfmFile, TaskEncoderFile};
+use crate::layers::{visibility_bias, Mlp, Params, RunningNorm};
+use crate::transformer::Transformer;
+use tasktokens_runtime::config::{BfmConfig, OutputActivation, TaskEncoderConfig, TokenKind};
+use tasktokens_runtime::format::{token_prefix, BfmFile, TaskEncoderFile};
 
 /// The input of one token group for a batch.
 #[derive(Clone, Debug)]

@@ -3,9 +3,9 @@
 
 use candle_core::{Tensor, D};
 
-use super::layers::{LayerNorm, Linear, Params};
-use crate::config::TransformerSpec;
 use crate::error::Result;
+use crate::layers::{LayerNorm, Linear, Params};
+use tasktokens_runtime::config::TransformerSpec;
 
 /// Multi-head self-attention with a packed q/k/v projection.
 #[derive(Clone, Debug)]

@@ -2,6 +2,7 @@
 //! MaskedMimic-v1-named checkpoint and inputs/outputs; the converter and the candle model must
 //! reproduce them.
 
+#[path = "../../runtime/tests/common/mod.rs"]
 mod common;
 
 use std::collections::HashMap;
@@ -9,9 +10,9 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
 use common::{convert_reference, fixture_dir};
+use tasktokens_model::convert::{read_state_dict, Converted};
+use tasktokens_model::{Bfm, BfmInputs, TaskEncoder};
 use tasktokens_runtime::config::{BfmConfig, TokenKind};
-use tasktokens_runtime::convert::{read_state_dict, Converted};
-use tasktokens_runtime::model::{Bfm, BfmInputs, TaskEncoder};
 use tasktokens_runtime::{BfmFile, TaskEncoderFile};
 
 const TOLERANCE: f32 = 1e-5;

@@ -6,9 +6,9 @@ use std::path::Path;
 
 use candle_core::{DType, Tensor};
 
-use crate::config::{BfmConfig, TaskEncoderConfig, TokenKind};
 use crate::error::{Error, Result};
-use crate::format::{
+use tasktokens_runtime::config::{BfmConfig, TaskEncoderConfig, TokenKind};
+use tasktokens_runtime::format::{
     read_safetensors, scoped, token_prefix, BfmFile, TaskEncoderFile, Weight, Weights,
 };
 
@@ -48,7 +48,7 @@ pub struct Converted {
 /// `state_dict["actor"]`, `["actor"]` or at the top level) or a safetensors dump.
 pub fn read_state_dict(path: &Path) -> Result<Weights> {
     let io_path = path.display().to_string();
-    let bytes = std::fs::read(path).map_err(|source| Error::Io {
+    let bytes = std::fs::read(path).map_err(|source| tasktokens_runtime::Error::Io {
         path: io_path.clone(),
         source,
     })?;
@@ -76,7 +76,7 @@ fn weights_from_candle(list: Vec<(String, Tensor)>) -> Result<Weights> {
         let weight = match t.dtype() {
             DType::I64 | DType::U32 | DType::U8 => Weight {
                 shape,
-                data: crate::format::WeightData::I64(
+                data: tasktokens_runtime::format::WeightData::I64(
                     t.to_dtype(DType::I64)?.flatten_all()?.to_vec1()?,
                 ),
             },
@@ -105,8 +105,8 @@ impl Mapper<'_> {
     fn take_count(&mut self, name: &str) -> Result<Weight> {
         let w = self.take(name)?;
         let n = match &w.data {
-            crate::format::WeightData::I64(v) => v.first().copied(),
-            crate::format::WeightData::Float { values, .. } => {
+            tasktokens_runtime::format::WeightData::I64(v) => v.first().copied(),
+            tasktokens_runtime::format::WeightData::Float { values, .. } => {
                 values.first().map(|v| v.round() as i64)
             }
         };
