@@ -42,6 +42,29 @@ fn every_seed_and_saved_reproducer_passes_its_target() {
     println!("{replayed} reproducers replayed");
 }
 
+/// The bundled BFM (`models/bfm.safetensors`, 3.4 MB: too large to be a useful fuzzing seed)
+/// through the BFM target's checks (a session, steps, a save and a restore), and each bundled
+/// encoder loads for it.
+#[test]
+fn the_bundled_models_pass_the_targets_checks() {
+    let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models");
+    let bfm_bytes = std::fs::read(models.join("bfm.safetensors")).unwrap();
+    tasktokens_fuzz::bfm_file(&bfm_bytes);
+    let (st, bfm) = load_bfm(&bfm_bytes);
+    assert_eq!(st, TT_OK, "{}", last_error());
+    for task in ["direction", "steering", "reach", "strike", "long_jump"] {
+        let bytes = std::fs::read(models.join(format!("{task}.safetensors"))).unwrap();
+        let mut enc = ptr::null();
+        // SAFETY: live BFM; `bytes` holds its length; `enc` writable.
+        let st = unsafe { tt_task_encoder_load_memory(bfm, bytes.as_ptr(), bytes.len(), &mut enc) };
+        assert_eq!(st, TT_OK, "{task}: {}", last_error());
+        // SAFETY: from `tt_task_encoder_load_memory`.
+        unsafe { tt_task_encoder_free(enc) }
+    }
+    // SAFETY: from `tt_bfm_load_memory`.
+    unsafe { tt_bfm_free(bfm) }
+}
+
 /// Safetensors bytes with the configuration JSON in their metadata edited.
 fn edit_config(bytes: &[u8], edit: impl FnOnce(&mut serde_json::Value)) -> Vec<u8> {
     let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
