@@ -20,7 +20,7 @@ use tasktokens_runtime::engine::kernel_bench::Linear;
 use tasktokens_runtime::engine::random::{
     random_bfm, random_task_encoder, random_values, RandomBatch,
 };
-use tasktokens_runtime::engine::{Engine, EngineOptions, Kernel, Session, WeightStorage};
+use tasktokens_runtime::engine::{Engine, EngineOptions, Kernel, WeightStorage, Workspace};
 use tasktokens_runtime::{BfmFile, TaskEncoderFile};
 
 struct Counting;
@@ -78,7 +78,7 @@ fn steps(c: &mut Criterion) {
             },
         )
         .unwrap();
-        let mut session = Session::new(&engine, 256);
+        let mut workspace = Workspace::new(&engine, 256);
         let kernel = engine.kernel();
         let mut g = c.benchmark_group("step");
         configure(&mut g);
@@ -92,12 +92,12 @@ fn steps(c: &mut Criterion) {
                 let groups = batch.groups();
                 let input = batch.input(&groups);
                 let mut out = vec![0f32; b * config.action_size];
-                let allocs = allocations_of(|| session.step(&engine, &input, &mut out).unwrap());
+                let allocs = allocations_of(|| workspace.step(&engine, &input, &mut out).unwrap());
                 eprintln!("{label} ({kernel}) case {case} B={b}: {allocs} allocations per step");
                 g.bench_with_input(
                     BenchmarkId::new(format!("{label}_{kernel}/{case}"), b),
                     &b,
-                    |bench, _| bench.iter(|| session.step(&engine, &input, &mut out).unwrap()),
+                    |bench, _| bench.iter(|| workspace.step(&engine, &input, &mut out).unwrap()),
                 );
             }
         }
@@ -178,7 +178,7 @@ fn bundled(c: &mut Criterion) {
     let config = bfm.config.clone();
     let engine = Engine::new(&bfm, &[&task]).unwrap();
     let kernel = engine.kernel();
-    let mut session = Session::new(&engine, 64);
+    let mut workspace = Workspace::new(&engine, 64);
     let mut g = c.benchmark_group("step_bundled");
     configure(&mut g);
     let full = RandomBatch::new(&config, 64, 0, Some((0, task.config.input_size)), 2);
@@ -190,7 +190,7 @@ fn bundled(c: &mut Criterion) {
         g.bench_with_input(
             BenchmarkId::new(format!("ours_f32_{kernel}/a"), b),
             &b,
-            |bench, _| bench.iter(|| session.step(&engine, &input, &mut out).unwrap()),
+            |bench, _| bench.iter(|| workspace.step(&engine, &input, &mut out).unwrap()),
         );
     }
     g.finish();
@@ -200,7 +200,7 @@ fn task_switch(c: &mut Criterion) {
     let (bfm, t0, t1) = model();
     let config = bfm.config.clone();
     let engine = Engine::new(&bfm, &[&t0, &t1]).unwrap();
-    let mut session = Session::new(&engine, 8);
+    let mut workspace = Workspace::new(&engine, 8);
     let mut g = c.benchmark_group("task_switch");
     configure(&mut g);
     for b in [1, 8] {
@@ -215,8 +215,8 @@ fn task_switch(c: &mut Criterion) {
             &b,
             |bench, _| {
                 bench.iter(|| {
-                    session.step(&engine, &i0, &mut out).unwrap();
-                    session.step(&engine, &i0, &mut out).unwrap();
+                    workspace.step(&engine, &i0, &mut out).unwrap();
+                    workspace.step(&engine, &i0, &mut out).unwrap();
                 })
             },
         );
@@ -225,8 +225,8 @@ fn task_switch(c: &mut Criterion) {
             &b,
             |bench, _| {
                 bench.iter(|| {
-                    session.step(&engine, &i0, &mut out).unwrap();
-                    session.step(&engine, &i1, &mut out).unwrap();
+                    workspace.step(&engine, &i0, &mut out).unwrap();
+                    workspace.step(&engine, &i1, &mut out).unwrap();
                 })
             },
         );
@@ -266,7 +266,9 @@ fn load(c: &mut Criterion) {
         })
     });
     let engine = Engine::new(&bfm, &[&t0]).unwrap();
-    g.bench_function("session_new_256", |b| b.iter(|| Session::new(&engine, 256)));
+    g.bench_function("workspace_new_256", |b| {
+        b.iter(|| Workspace::new(&engine, 256))
+    });
     g.finish();
 }
 

@@ -20,7 +20,7 @@ use std::time::Instant;
 
 use tasktokens_runtime::config::BfmConfig;
 use tasktokens_runtime::engine::random::{random_bfm, random_task_encoder, RandomBatch};
-use tasktokens_runtime::engine::{Engine, EngineOptions, Kernel, Session, WeightStorage};
+use tasktokens_runtime::engine::{Engine, EngineOptions, Kernel, WeightStorage, Workspace};
 use tasktokens_runtime::{BfmFile, TaskEncoderFile};
 
 /// Seeds shared with `tools/compare` (which reads the files written with `--write`).
@@ -86,7 +86,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let engine = Engine::with_options(&bfm, &[&task], EngineOptions { storage, kernel })?;
     let kernel = engine.kernel();
     let max_b = batches.iter().copied().max().unwrap_or(1);
-    let mut session = Session::new(&engine, max_b);
+    let mut workspace = Workspace::new(&engine, max_b);
     let mut outputs: HashMap<String, Vec<f32>> = HashMap::new();
     if let Some(dir) = &write {
         std::fs::create_dir_all(dir)?;
@@ -109,16 +109,16 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             let input = batch.input(&groups);
             let mut actions = vec![0f32; b * engine.action_size()];
             for _ in 0..3 {
-                session.step(&engine, &input, &mut actions)?;
+                workspace.step(&engine, &input, &mut actions)?;
             }
             let t0 = Instant::now();
-            session.step(&engine, &input, &mut actions)?;
+            workspace.step(&engine, &input, &mut actions)?;
             let est = t0.elapsed().as_secs_f64();
             let iters = ((budget / est.max(1e-6)) as usize).clamp(10, 2000);
             let mut times = Vec::with_capacity(iters);
             for _ in 0..iters {
                 let t = Instant::now();
-                session.step(&engine, &input, &mut actions)?;
+                workspace.step(&engine, &input, &mut actions)?;
                 times.push(t.elapsed().as_secs_f64() * 1e3);
             }
             times.sort_by(|a, b| a.total_cmp(b));

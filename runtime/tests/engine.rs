@@ -12,7 +12,7 @@ use tasktokens_model::{Bfm, BfmInputs, TaskEncoder};
 use tasktokens_runtime::config::{BfmConfig, TokenKind};
 use tasktokens_runtime::engine::random::{random_bfm, random_task_encoder, random_values};
 use tasktokens_runtime::engine::{
-    Engine, EngineOptions, GroupInput, Kernel, Session, StepInput, WeightStorage,
+    Engine, EngineOptions, GroupInput, Kernel, StepInput, WeightStorage, Workspace,
 };
 use tasktokens_runtime::{BfmFile, TaskEncoderFile};
 
@@ -30,7 +30,7 @@ struct Batch {
 }
 
 impl Batch {
-    fn run(&self, engine: &Engine, session: &mut Session) -> Vec<f32> {
+    fn run(&self, engine: &Engine, workspace: &mut Workspace) -> Vec<f32> {
         let groups: Vec<GroupInput<'_>> = self
             .groups
             .iter()
@@ -49,7 +49,7 @@ impl Batch {
             task_input_stride: self.stride,
         };
         let mut out = vec![f32::NAN; self.batch * engine.action_size()];
-        session.step(engine, &input, &mut out).unwrap();
+        workspace.step(engine, &input, &mut out).unwrap();
         out
     }
 
@@ -286,15 +286,15 @@ fn check_golden(dir: &Path, expect_config: Option<BfmConfig>) {
     let engine = Engine::new(&conv.bfm, &[enc_file]).unwrap();
     let model = Bfm::new(&conv.bfm, &Device::Cpu, false).unwrap();
     let enc = TaskEncoder::new(enc_file, &Device::Cpu, false).unwrap();
-    let mut session = Session::new(&engine, 8);
+    let mut workspace = Workspace::new(&engine, 8);
     for case in ["full_task", "masked_task", "full_notask", "masked_notask"] {
         let batch = golden_batch(dir, &conv.bfm.config, case);
-        let ours = batch.run(&engine, &mut session);
+        let ours = batch.run(&engine, &mut workspace);
         let (mu, latent) = golden_case_mu(dir, case);
         let candle = batch.candle(&model, std::slice::from_ref(&enc));
         let d_torch = max_abs_diff(&ours, &mu);
         let d_candle = max_abs_diff(&ours, &candle);
-        let d_latent = max_abs_diff(session.latents(), &latent);
+        let d_latent = max_abs_diff(workspace.latents(), &latent);
         eprintln!("{case}: vs PyTorch {d_torch:e}, vs candle {d_candle:e}, latent {d_latent:e}");
         assert!(
             d_torch <= TOLERANCE,
@@ -347,8 +347,8 @@ fn random_v1_model_matches_candle() {
         .map(|t| TaskEncoder::new(t, &Device::Cpu, false).unwrap())
         .collect();
     let batch = random_batch(&bfm.config, 5, &[9, 12], 100);
-    let mut session = Session::new(&engine, 5);
-    let ours = batch.run(&engine, &mut session);
+    let mut workspace = Workspace::new(&engine, 5);
+    let ours = batch.run(&engine, &mut workspace);
     let candle = batch.candle(&model, &encs);
     let d = max_abs_diff(&ours, &candle);
     let scale = candle.iter().fold(0f32, |m, v| m.max(v.abs()));
@@ -362,7 +362,7 @@ fn reduced_precision_weights_stay_close() {
     let refs: Vec<&TaskEncoderFile> = tasks.iter().collect();
     let batch = random_batch(&bfm.config, 4, &[9, 12], 200);
     let full = Engine::new(&bfm, &refs).unwrap();
-    let mut s = Session::new(&full, 4);
+    let mut s = Workspace::new(&full, 4);
     let exact = batch.run(&full, &mut s);
     let scale = exact.iter().fold(0f32, |m, v| m.max(v.abs()));
     for storage in [WeightStorage::F16, WeightStorage::BF16] {
@@ -376,7 +376,7 @@ fn reduced_precision_weights_stay_close() {
         )
         .unwrap();
         assert!(e.weight_bytes() * 2 <= full.weight_bytes() + 1024);
-        let mut s = Session::new(&e, 4);
+        let mut s = Workspace::new(&e, 4);
         let d = max_abs_diff(&batch.run(&e, &mut s), &exact);
         eprintln!("{storage:?} weights: max abs diff {d:e} against f32 (largest |mu| {scale})");
         assert!(d < 0.1 * scale.max(1.0), "{storage:?}: {d}");
@@ -396,11 +396,11 @@ fn check_determinism(
     let c = &bfm.config;
     let a = c.action_size;
     let batch = random_batch(c, b, sizes, 300);
-    let mut session = Session::new(&engine, 2 * b);
+    let mut workspace = Workspace::new(&engine, 2 * b);
     let alone: Vec<Vec<u32>> = (0..b)
-        .map(|r| bits(&batch.select(c, &[r]).run(&engine, &mut session)))
+        .map(|r| bits(&batch.select(c, &[r]).run(&engine, &mut workspace)))
         .collect();
-    let all = bits(&batch.run(&engine, &mut session));
+    let all = bits(&batch.run(&engine, &mut workspace));
     for r in 0..b {
         assert_eq!(
             alone[r],
@@ -409,7 +409,7 @@ fn check_determinism(
         );
     }
     let reversed: Vec<usize> = (0..b).rev().collect();
-    let rev = bits(&batch.select(c, &reversed).run(&engine, &mut session));
+    let rev = bits(&batch.select(c, &reversed).run(&engine, &mut workspace));
     for (i, &r) in reversed.iter().enumerate() {
         assert_eq!(
             alone[r],
@@ -419,7 +419,7 @@ fn check_determinism(
     }
     // Interleave with other characters, some repeated.
     let mixed: Vec<usize> = (0..2 * b).map(|i| (i * 7 + 3) % b).collect();
-    let out = bits(&batch.select(c, &mixed).run(&engine, &mut session));
+    let out = bits(&batch.select(c, &mixed).run(&engine, &mut workspace));
     for (i, &r) in mixed.iter().enumerate() {
         assert_eq!(
             alone[r],
@@ -463,7 +463,7 @@ fn every_kernel_and_storage_gives_the_same_bits_as_the_portable_path() {
             )
             .unwrap();
             assert_eq!(e.kernel(), kernel);
-            bits(&batch.run(&e, &mut Session::new(&e, 9)))
+            bits(&batch.run(&e, &mut Workspace::new(&e, 9)))
         };
         let reference = run(Kernel::Portable);
         for &k in &kernels {
@@ -510,9 +510,9 @@ fn a_kernel_the_cpu_lacks_is_refused_by_name() {
 fn masked_token_contents_do_not_matter() {
     let bfm = random_bfm(small_config(), 31).unwrap();
     let engine = Engine::new(&bfm, &[]).unwrap();
-    let mut session = Session::new(&engine, 8);
+    let mut workspace = Workspace::new(&engine, 8);
     let batch = random_batch(&bfm.config, 8, &[], 32);
-    let plain = bits(&batch.run(&engine, &mut session));
+    let plain = bits(&batch.run(&engine, &mut workspace));
     let mut flipped = batch.clone();
     for (_, values, visible) in flipped.groups.iter_mut() {
         if let Some(vis) = visible {
@@ -526,7 +526,7 @@ fn masked_token_contents_do_not_matter() {
             }
         }
     }
-    assert_eq!(plain, bits(&flipped.run(&engine, &mut session)));
+    assert_eq!(plain, bits(&flipped.run(&engine, &mut workspace)));
     // Leaving a fully masked group out is the same as listing it.
     let mut dropped = batch.clone();
     dropped
@@ -536,7 +536,11 @@ fn masked_token_contents_do_not_matter() {
         if r % 4 >= 2 {
             continue; // these rows have text and object visible
         }
-        let one = bits(&dropped.select(&bfm.config, &[r]).run(&engine, &mut session));
+        let one = bits(
+            &dropped
+                .select(&bfm.config, &[r])
+                .run(&engine, &mut workspace),
+        );
         let a = bfm.config.action_size;
         assert_eq!(one, plain[r * a..(r + 1) * a], "row {r}");
     }
@@ -547,9 +551,9 @@ fn bad_inputs_are_rejected() {
     let bfm = random_bfm(small_config(), 41).unwrap();
     let task = random_task_encoder(&bfm, "a", 7, &[32], 42).unwrap();
     let engine = Engine::new(&bfm, &[&task]).unwrap();
-    let mut session = Session::new(&engine, 4);
+    let mut workspace = Workspace::new(&engine, 4);
     let good = random_batch(&bfm.config, 4, &[7], 43);
-    let try_run = |b: &Batch, session: &mut Session| {
+    let try_run = |b: &Batch, workspace: &mut Workspace| {
         let groups: Vec<GroupInput<'_>> = b
             .groups
             .iter()
@@ -568,28 +572,32 @@ fn bad_inputs_are_rejected() {
             task_input_stride: b.stride,
         };
         let mut out = vec![0.0; b.batch * bfm.config.action_size];
-        session
+        workspace
             .step(&engine, &input, &mut out)
             .map_err(|e| e.to_string())
     };
-    assert!(try_run(&good, &mut session).is_ok());
+    assert!(try_run(&good, &mut workspace).is_ok());
     let mut b = good.clone();
     b.self_obs.pop();
-    assert!(try_run(&b, &mut session).unwrap_err().contains("self_obs"));
+    assert!(try_run(&b, &mut workspace)
+        .unwrap_err()
+        .contains("self_obs"));
     let mut b = good.clone();
     b.groups.retain(|(k, _, _)| *k != TokenKind::Terrain);
-    assert!(try_run(&b, &mut session)
+    assert!(try_run(&b, &mut workspace)
         .unwrap_err()
         .contains("never masked"));
     let mut b = good.clone();
     b.tasks[0] = Some(3);
-    assert!(try_run(&b, &mut session).unwrap_err().contains("no task 3"));
+    assert!(try_run(&b, &mut workspace)
+        .unwrap_err()
+        .contains("no task 3"));
     let mut b = good.clone();
     let dup = b.groups[0].clone();
     b.groups.push(dup);
-    assert!(try_run(&b, &mut session).unwrap_err().contains("twice"));
+    assert!(try_run(&b, &mut workspace).unwrap_err().contains("twice"));
     let big = good.select(&bfm.config, &[0, 1, 2, 3, 0]);
-    assert!(try_run(&big, &mut session)
+    assert!(try_run(&big, &mut workspace)
         .unwrap_err()
         .contains("at most 4"));
     let mut b = good.clone();
@@ -599,10 +607,10 @@ fn bad_inputs_are_rejected() {
         .find(|g| g.0 == TokenKind::Terrain)
         .unwrap();
     t.2 = Some(vec![1; 4]);
-    assert!(try_run(&b, &mut session)
+    assert!(try_run(&b, &mut workspace)
         .unwrap_err()
         .contains("never be masked"));
-    // A session belongs to one engine.
+    // A workspace belongs to one engine.
     let other = Engine::new(&bfm, &[&task]).unwrap();
     let groups: Vec<GroupInput<'_>> = good
         .groups
@@ -622,22 +630,22 @@ fn bad_inputs_are_rejected() {
         task_input_stride: good.stride,
     };
     let mut out = vec![0.0; 4 * bfm.config.action_size];
-    assert!(session.step(&other, &input, &mut out).is_err());
+    assert!(workspace.step(&other, &input, &mut out).is_err());
 }
 
 #[test]
 fn engine_is_send_and_sync_and_shares_across_threads() {
     fn assert_send_sync<T: Send + Sync>() {}
     assert_send_sync::<Engine>();
-    assert_send_sync::<Session>();
+    assert_send_sync::<Workspace>();
     let bfm = random_bfm(small_config(), 51).unwrap();
     let engine = std::sync::Arc::new(Engine::new(&bfm, &[]).unwrap());
     let batch = random_batch(&bfm.config, 4, &[], 52);
-    let here = batch.run(&engine, &mut Session::new(&engine, 4));
+    let here = batch.run(&engine, &mut Workspace::new(&engine, 4));
     let handles: Vec<_> = (0..2)
         .map(|_| {
             let (e, b) = (engine.clone(), batch.clone());
-            std::thread::spawn(move || b.run(&e, &mut Session::new(&e, 4)))
+            std::thread::spawn(move || b.run(&e, &mut Workspace::new(&e, 4)))
         })
         .collect();
     for h in handles {

@@ -7,7 +7,7 @@ use std::cell::Cell;
 use tasktokens_runtime::config::{BfmConfig, TokenKind};
 use tasktokens_runtime::engine::random::{random_bfm, random_task_encoder, random_values};
 use tasktokens_runtime::engine::{
-    Engine, EngineOptions, GroupInput, Kernel, Session, StepInput, WeightStorage,
+    Engine, EngineOptions, GroupInput, Kernel, StepInput, WeightStorage, Workspace,
 };
 
 struct Counting;
@@ -95,7 +95,7 @@ fn steps_do_not_allocate() {
             },
         )
         .unwrap();
-        let mut session = Session::new(&engine, 8);
+        let mut workspace = Workspace::new(&engine, 8);
         let mut actions = vec![0.0; b * config.action_size];
         let groups = [
             GroupInput {
@@ -114,7 +114,7 @@ fn steps_do_not_allocate() {
                 visible: None,
             },
         ];
-        let mut run = |batch: usize, session: &mut Session| {
+        let mut run = |batch: usize, workspace: &mut Workspace| {
             let input = StepInput {
                 batch,
                 self_obs: &self_obs[..batch * s],
@@ -123,14 +123,14 @@ fn steps_do_not_allocate() {
                 task_inputs: &task_inputs,
                 task_input_stride: 12,
             };
-            session
+            workspace
                 .step(&engine, &input, &mut actions[..batch * config.action_size])
                 .unwrap();
         };
-        run(b, &mut session); // warm-up
+        run(b, &mut workspace); // warm-up
         let before = allocations();
         for _ in 0..5 {
-            run(b, &mut session);
+            run(b, &mut workspace);
         }
         let n = allocations() - before;
         assert_eq!(n, 0, "{kernel} {storage:?}: {n} allocations in 5 steps");

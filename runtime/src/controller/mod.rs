@@ -11,7 +11,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 
 use crate::config::TokenKind;
-use crate::engine::{Engine, GroupInput, Kernel, Session, StepInput};
+use crate::engine::{Engine, GroupInput, Kernel, StepInput, Workspace};
 use crate::error::{Error, Result};
 use crate::format::{BfmFile, TaskEncoderFile};
 mod snapshot;
@@ -202,11 +202,11 @@ struct Character {
 }
 
 /// Per-thread controller state over a shared BFM: task encoders, character slots, and the
-/// engine session with its scratch memory.
+/// engine workspace with its scratch memory.
 pub struct Controller {
     bfm: Arc<LoadedBfm>,
     engine: Engine,
-    session: Option<Session>,
+    workspace: Option<Workspace>,
     buffers: StepBuffers,
     tasks: Vec<Arc<LoadedTaskEncoder>>,
     characters: Vec<Option<Character>>,
@@ -226,7 +226,7 @@ impl Controller {
         Controller {
             engine: bfm.engine.clone(),
             bfm,
-            session: None,
+            workspace: None,
             buffers: StepBuffers::default(),
             tasks: Vec::new(),
             characters: Vec::new(),
@@ -236,14 +236,14 @@ impl Controller {
         }
     }
 
-    /// Makes sure the session and the step buffers hold every character slot and task (called
+    /// Makes sure the workspace and the step buffers hold every character slot and task (called
     /// when characters or tasks are added, so that `step` never allocates). Memory that cannot
     /// be had is an error, and the controller is left as it was.
     fn ensure_capacity(&mut self) -> Result<()> {
         use crate::memory::filled;
         let slots = self.characters.len().max(1);
         let fits = self
-            .session
+            .workspace
             .as_ref()
             .is_some_and(|s| s.max_characters() >= slots);
         if fits && self.buffers.capacity >= slots {
@@ -252,7 +252,7 @@ impl Controller {
         }
         let cap = slots.next_power_of_two().min(self.max_characters.max(1));
         let c = &self.bfm.file.config;
-        let session = Session::try_new(&self.engine, cap)?;
+        let workspace = Workspace::try_new(&self.engine, cap)?;
         let stride = self
             .tasks
             .iter()
@@ -290,7 +290,7 @@ impl Controller {
         };
         let means = filled(cap * c.action_size, 0.0, "action buffer")?;
         // Everything is reserved: commit.
-        self.session = Some(session);
+        self.workspace = Some(workspace);
         self.buffers = buffers;
         self.means = means;
         Ok(())
@@ -326,11 +326,11 @@ impl Controller {
         let index = self.engine.add_task(&self.bfm.file, &encoder.file)?;
         debug_assert_eq!(index, self.tasks.len());
         self.tasks.push(encoder);
-        // The session's scratch depends on the encoders: rebuild it (the old one stays until the
+        // The workspace's scratch depends on the encoders: rebuild it (the old one stays until the
         // new one is had, and the task is undone if it cannot be).
-        let old = self.session.take();
+        let old = self.workspace.take();
         if let Err(e) = self.ensure_capacity() {
-            self.session = old;
+            self.workspace = old;
             self.tasks.pop();
             self.engine.pop_task();
             return Err(e);
@@ -710,11 +710,11 @@ impl Controller {
             task_input_stride: buf.task_stride,
         };
         let a = self.bfm.file.config.action_size;
-        let session = self
-            .session
+        let workspace = self
+            .workspace
             .as_mut()
-            .expect("ensure_capacity creates the session");
-        session.step(&self.engine, &input, &mut self.means[..b * a])
+            .expect("ensure_capacity creates the workspace");
+        workspace.step(&self.engine, &input, &mut self.means[..b * a])
     }
 }
 

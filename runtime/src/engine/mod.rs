@@ -2,9 +2,9 @@
 //!
 //! An [`Engine`] holds a frozen BFM and any number of task encoders with their weights packed
 //! for the kernel; it is immutable, `Send + Sync`, and shared by reference or `Arc` across
-//! threads (cloning it is cheap: the BFM part is reference-counted). A [`Session`] (one per
+//! threads (cloning it is cheap: the BFM part is reference-counted). A [`Workspace`] (one per
 //! thread) owns every scratch buffer, sized at creation for a maximum number of characters, so
-//! [`Session::step`] performs no heap allocation.
+//! [`Workspace::step`] performs no heap allocation.
 //!
 //! A step takes a batch of already-built token inputs ([`StepInput`]: flat row-major slices, as
 //! the controller builds them) and writes the action means. It computes the same function as the
@@ -24,7 +24,7 @@
 //! size, the other characters in the batch and its position in it (tested), on every matrix
 //! kernel ([`Kernel`]: AVX-512, AVX2 + FMA, NEON, portable).
 //!
-//! Single-threaded: the caller's job system owns parallelism (one [`Session`] per worker, each
+//! Single-threaded: the caller's job system owns parallelism (one [`Workspace`] per worker, each
 //! stepping its own characters).
 
 mod kernel;
@@ -518,7 +518,7 @@ struct GroupScratch {
 }
 
 /// Scratch memory for stepping up to `max_characters` characters of one engine (one per thread).
-pub struct Session {
+pub struct Workspace {
     core: Arc<Core>,
     max_characters: usize,
     max_task_input: usize,
@@ -546,23 +546,23 @@ pub struct Session {
     last_batch: usize,
 }
 
-impl std::fmt::Debug for Session {
+impl std::fmt::Debug for Workspace {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Session")
+        f.debug_struct("Workspace")
             .field("max_characters", &self.max_characters)
             .finish()
     }
 }
 
-impl Session {
+impl Workspace {
     /// Allocates every buffer a step of up to `max_characters` characters of `engine` needs
-    /// (for the task encoders it holds now; a larger one added later needs a new session).
-    /// Panics when the memory cannot be had; [`Session::try_new`] returns an error instead.
+    /// (for the task encoders it holds now; a larger one added later needs a new workspace).
+    /// Panics when the memory cannot be had; [`Workspace::try_new`] returns an error instead.
     pub fn new(engine: &Engine, max_characters: usize) -> Self {
         Self::try_new(engine, max_characters).unwrap_or_else(|e| panic!("{e}"))
     }
 
-    /// [`Session::new`], with an [`Error::OutOfMemory`](crate::Error::OutOfMemory) naming the
+    /// [`Workspace::new`], with an [`Error::OutOfMemory`](crate::Error::OutOfMemory) naming the
     /// buffer when its memory cannot be had (sizes come from the model file and
     /// `max_characters`).
     pub fn try_new(engine: &Engine, max_characters: usize) -> Result<Self> {
@@ -612,7 +612,7 @@ impl Session {
                 })
             })
             .collect::<Result<_>>()?;
-        Ok(Session {
+        Ok(Workspace {
             core: core.clone(),
             max_characters: cmax,
             max_task_input,
@@ -662,14 +662,14 @@ impl Session {
         if !Arc::ptr_eq(&engine.core, &self.core) {
             return Err(Error::argument(
                 "engine",
-                "this session was created for another engine",
+                "this workspace was created for another engine",
             ));
         }
         if b > self.max_characters {
             return Err(Error::argument(
                 "batch",
                 format!(
-                    "{b} characters, the session holds at most {}",
+                    "{b} characters, the workspace holds at most {}",
                     self.max_characters
                 ),
             ));
@@ -786,7 +786,7 @@ impl Session {
                     ));
                 }
                 if task.input > self.max_task_input || task.mlp.hidden() > self.max_task_width {
-                    return Err(Error::argument("tasks", format!("task `{}` was added after this session was created and needs more scratch: create a new session", task.name)));
+                    return Err(Error::argument("tasks", format!("task `{}` was added after this workspace was created and needs more scratch: create a new workspace", task.name)));
                 }
             }
         }
