@@ -85,6 +85,7 @@ impl From<Error> for FfiError {
             Error::Incompatible { .. } => TT_ERROR_INCOMPATIBLE,
             Error::Argument { .. } => TT_ERROR_INVALID_ARGUMENT,
             Error::NonFiniteOutput { .. } => TT_ERROR_NON_FINITE_OUTPUT,
+            Error::MissingInput => TT_ERROR_MISSING_INPUT,
             Error::OutOfMemory { .. } => TT_ERROR_OUT_OF_MEMORY,
             Error::Character { .. } => TT_ERROR_INTERNAL,
         };

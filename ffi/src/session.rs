@@ -1,18 +1,18 @@
-//! Sessions: one per worker thread, holding the character slots and all scratch memory.
+//! Sessions: one per worker thread. The C types and argument checks; the staging of inputs and
+//! the step itself are the runtime controller's (`Controller::set_input`, `step_fed`).
 
 use std::ffi::c_char;
 
 use tasktokens_runtime::config::TokenKind;
 use tasktokens_runtime::controller::{
-    pd_targets, CharacterId, CharacterInput, Controller, Prompt, PromptTarget, TaskId,
+    check_body_states, pd_targets, CharacterId, Controller, Prompt, PromptTarget, TaskId,
 };
-use tasktokens_runtime::observation::math::try_normalize_xyzw;
 use tasktokens_runtime::observation::{BodyState, JointTarget};
 
 use crate::args::{flag, in_slice, in_str, out_ptr, out_slice_opt, read_sized, SizedStruct};
 use crate::error::{
     guard, guard_value, tt_status, FfiError, FfiResult, TT_ERROR_BUFFER_TOO_SMALL,
-    TT_ERROR_MISSING_INPUT, TT_ERROR_NON_FINITE_OUTPUT, TT_ERROR_SESSION_FULL,
+    TT_ERROR_NON_FINITE_OUTPUT, TT_ERROR_SESSION_FULL,
 };
 use crate::handle::{arc_clone, box_free, box_into_raw, box_mut, box_ref, Castable, OwnershipBox};
 use crate::model::{tt_bfm, tt_task_encoder};
@@ -148,30 +148,20 @@ impl Castable for tt_session {
     type RustType = Session;
 }
 
-/// The input of one character slot for the next step.
-#[derive(Default)]
-struct Slot {
-    live: bool,
-    fed: bool,
-    bodies: Vec<BodyState>,
-    ground_height: f32,
-    task_obs: Vec<f32>,
-}
-
-/// The Rust side of a `tt_session`.
+/// The Rust side of a `tt_session`: a controller (which stages each character's input and
+/// steps the fed ones, as `Controller::set_input` / `step_fed`) and what the C layer adds, the
+/// slot bookkeeping and the row buffers of a step.
 pub(crate) struct Session {
     controller: Controller,
     capacity: usize,
     body_count: usize,
     action_size: usize,
-    slots: Vec<Slot>,
-    live: usize,
+    /// Which slots hold a character.
+    live: Vec<bool>,
+    live_count: usize,
     /// Observation size of each task added to the session, by task index.
     task_obs_sizes: Vec<usize>,
-    max_task_obs: usize,
-    /// Scratch of a step: stepped slots, runtime inputs, compact outputs.
-    order: Vec<usize>,
-    inputs: Vec<CharacterInput<'static>>,
+    /// A step's outputs, one row per slot, copied to the caller's buffers once all is checked.
     means: Vec<f32>,
     sampled: Vec<f32>,
     pose: Vec<BodyState>,
@@ -192,14 +182,6 @@ fn zeroed(len: usize, what: &str) -> FfiResult<Vec<f32>> {
     Ok(v)
 }
 
-/// An empty vector of another lifetime, reusing the allocation (in-place collect).
-fn recycle<'b>(mut v: Vec<CharacterInput<'_>>) -> Vec<CharacterInput<'b>> {
-    v.clear();
-    v.into_iter()
-        .map(|_| -> CharacterInput<'b> { unreachable!("the vector is empty") })
-        .collect()
-}
-
 impl Session {
     fn new(controller: Controller, capacity: usize) -> FfiResult<Self> {
         let c = controller.bfm().config.clone();
@@ -210,12 +192,9 @@ impl Session {
             capacity,
             body_count: n,
             action_size: a,
-            slots: (0..capacity).map(|_| Slot::default()).collect(),
-            live: 0,
+            live: vec![false; capacity],
+            live_count: 0,
             task_obs_sizes: Vec::new(),
-            max_task_obs: 0,
-            order: Vec::with_capacity(capacity),
-            inputs: Vec::with_capacity(capacity),
             means: zeroed(capacity * a, "step output buffer")?,
             sampled: zeroed(capacity * a, "step output buffer")?,
             pose: Vec::with_capacity(n),
@@ -226,8 +205,8 @@ impl Session {
     /// The slot index of a live character.
     fn slot(&self, character: u32) -> FfiResult<usize> {
         let i = character as usize;
-        match self.slots.get(i) {
-            Some(s) if s.live => Ok(i),
+        match self.live.get(i) {
+            Some(true) => Ok(i),
             Some(_) => Err(FfiError::range(format!(
                 "character slot {character} is empty"
             ))),
@@ -238,11 +217,18 @@ impl Session {
         }
     }
 
-    /// Checks a body-state array and copies it into `self.pose`.
+    /// Checks a body-state array (its count before it is read) and copies it into `self.pose`.
     fn read_pose(&mut self, bodies: *const tt_body_state, count: u32) -> FfiResult {
-        let bodies = body_states(bodies, count, self.body_count)?;
+        if count as usize != self.body_count {
+            return Err(FfiError::invalid(format!(
+                "`body_count` is {count}, the skeleton has {} bodies",
+                self.body_count
+            )));
+        }
+        let bodies = in_slice(bodies, count as usize, "bodies")?;
         self.pose.clear();
         self.pose.extend(bodies.iter().map(BodyState::from));
+        check_body_states(&self.pose)?;
         Ok(())
     }
 
@@ -313,145 +299,67 @@ impl Session {
         &mut self,
         opts: &tt_step_options,
         means: &mut [f32],
-        pd: Option<&mut [f32]>,
-        sampled: Option<&mut [f32]>,
-    ) -> FfiResult {
-        self.step_inner(opts, means, pd, sampled)
-            .map_err(|(slot, e)| {
-                self.failed = slot;
-                e
-            })
-    }
-
-    fn step_inner(
-        &mut self,
-        opts: &tt_step_options,
-        means: &mut [f32],
         mut pd: Option<&mut [f32]>,
         mut sampled: Option<&mut [f32]>,
-    ) -> Result<(), (Option<usize>, FfiError)> {
-        let skip_unfed = flag(opts.skip_unfed, "options.skip_unfed").map_err(|e| (None, e))?;
+    ) -> FfiResult {
+        let skip_unfed = flag(opts.skip_unfed, "options.skip_unfed")?;
         let pd_from_sampled = match opts.pd_source {
             TT_PD_FROM_MEANS => false,
             TT_PD_FROM_SAMPLED => true,
             v => {
-                return Err((
-                    None,
-                    FfiError::range(format!(
-                        "options.pd_source is {v}, not a TT_PD_FROM_* value"
-                    )),
-                ))
+                return Err(FfiError::range(format!(
+                    "options.pd_source is {v}, not a TT_PD_FROM_* value"
+                )))
             }
         };
-        self.order.clear();
-        for (i, s) in self.slots.iter().enumerate().filter(|(_, s)| s.live) {
-            if s.fed {
-                self.order.push(i);
-            } else if !skip_unfed {
-                return Err((
-                    Some(i),
-                    FfiError::new(
-                        TT_ERROR_MISSING_INPUT,
-                        format!("character {i} has no input for this step (tt_session_set_input)"),
-                    ),
-                ));
-            }
-        }
-        let (b, a) = (self.order.len(), self.action_size);
+        let a = self.action_size;
         let sample = sampled.is_some() || pd_from_sampled;
-        let mut inputs = recycle(std::mem::take(&mut self.inputs));
-        inputs.extend(self.order.iter().map(|&i| {
-            let s = &self.slots[i];
-            CharacterInput {
-                id: CharacterId(i),
-                bodies: &s.bodies,
-                ground_height: s.ground_height,
-                task_obs: &s.task_obs,
+        let order = match self.controller.step_fed(
+            skip_unfed,
+            &mut self.means,
+            sample.then_some(&mut self.sampled[..]),
+        ) {
+            Ok(order) => order,
+            Err(e) => {
+                self.failed = e.character();
+                return Err(e.into());
             }
-        }));
-        let result = self.controller.step(
-            &inputs,
-            &mut self.means[..b * a],
-            sample.then_some(&mut self.sampled[..b * a]),
-        );
-        self.inputs = recycle(inputs);
-        result.map_err(|e| (e.character(), e.into()))?;
+        };
+        let from = if pd_from_sampled {
+            &self.sampled
+        } else {
+            &self.means
+        };
         if pd.is_some() {
             // Checked before anything is written: a non-finite action never reaches the caller's
             // PD targets.
-            let from = if pd_from_sampled {
-                &self.sampled[..b * a]
-            } else {
-                &self.means[..b * a]
-            };
-            if let Some(k) = from.iter().position(|v| !v.is_finite()) {
-                let slot = self.order[k / a];
-                return Err((
-                    Some(slot),
-                    FfiError::new(
+            for id in order {
+                let row = &from[id.0 * a..(id.0 + 1) * a];
+                if let Some(k) = row.iter().position(|v| !v.is_finite()) {
+                    self.failed = Some(id.0);
+                    return Err(FfiError::new(
                         TT_ERROR_NON_FINITE_OUTPUT,
                         format!(
-                            "character {slot}: the model produced a non-finite sampled action \
-                             (degree of freedom {})",
-                            k % a
+                            "character {}: the model produced a non-finite sampled action \
+                             (degree of freedom {k})",
+                            id.0
                         ),
-                    ),
-                ));
+                    ));
+                }
             }
         }
-        for (row, &slot) in self.order.iter().enumerate() {
-            let (src, dst) = (row * a..(row + 1) * a, slot * a..(slot + 1) * a);
-            means[dst.clone()].copy_from_slice(&self.means[src.clone()]);
+        for id in order {
+            let r = id.0 * a..(id.0 + 1) * a;
+            means[r.clone()].copy_from_slice(&self.means[r.clone()]);
             if let Some(s) = sampled.as_deref_mut() {
-                s[dst.clone()].copy_from_slice(&self.sampled[src.clone()]);
+                s[r.clone()].copy_from_slice(&self.sampled[r.clone()]);
             }
             if let Some(p) = pd.as_deref_mut() {
-                let from = if pd_from_sampled {
-                    &self.sampled[src]
-                } else {
-                    &self.means[src]
-                };
-                pd_targets(from, &mut p[dst]).map_err(|e| (Some(slot), e.into()))?;
+                pd_targets(&from[r.clone()], &mut p[r])?;
             }
-            self.slots[slot].fed = false;
         }
         Ok(())
     }
-}
-
-/// The caller's body-state array, its count checked against the skeleton before it is read and
-/// every state checked for finiteness and a normalisable rotation.
-fn body_states<'a>(
-    bodies: *const tt_body_state,
-    count: u32,
-    expected: usize,
-) -> FfiResult<&'a [tt_body_state]> {
-    if count as usize != expected {
-        return Err(FfiError::invalid(format!(
-            "`body_count` is {count}, the skeleton has {expected} bodies"
-        )));
-    }
-    let bodies = in_slice(bodies, count as usize, "bodies")?;
-    for (i, b) in bodies.iter().enumerate() {
-        let all = b
-            .position
-            .iter()
-            .chain(&b.rotation)
-            .chain(&b.linear_velocity)
-            .chain(&b.angular_velocity);
-        if !all.into_iter().all(|v| v.is_finite()) {
-            return Err(FfiError::invalid(format!(
-                "body {i} has a non-finite value"
-            )));
-        }
-        if try_normalize_xyzw(b.rotation).is_none() {
-            return Err(FfiError::invalid(format!(
-                "body {i}: rotation {:?} is not a normalisable quaternion",
-                b.rotation
-            )));
-        }
-    }
-    Ok(bodies)
 }
 
 fn session<'a>(s: *mut tt_session) -> FfiResult<&'a mut Session> {
@@ -553,10 +461,6 @@ pub unsafe extern "C" fn tt_session_add_task(
         let id = s.controller.add_shared_task(enc)?;
         if id.0 == s.task_obs_sizes.len() {
             s.task_obs_sizes.push(obs);
-            s.max_task_obs = s.max_task_obs.max(obs);
-            for slot in s.slots.iter_mut().filter(|x| x.live) {
-                slot.task_obs.reserve(s.max_task_obs);
-            }
         }
         *out = id.0 as u32;
         Ok(())
@@ -591,25 +495,15 @@ pub unsafe extern "C" fn tt_session_add_character(
         let s = self::session(session)?;
         s.read_pose(bodies, body_count)?;
         let out = out_ptr(out_character, "out_character")?;
-        if s.live == s.capacity {
+        if s.live_count == s.capacity {
             return Err(FfiError::new(
                 TT_ERROR_SESSION_FULL,
                 format!("all {} character slots are taken", s.capacity),
             ));
         }
         let id = s.controller.add_character(&s.pose, seed)?;
-        let (n, obs) = (s.body_count, s.max_task_obs);
-        let slot = &mut s.slots[id.0];
-        *slot = Slot {
-            live: true,
-            fed: false,
-            bodies: std::mem::take(&mut slot.bodies),
-            ground_height: 0.0,
-            task_obs: std::mem::take(&mut slot.task_obs),
-        };
-        slot.bodies.reserve(n);
-        slot.task_obs.reserve(obs);
-        s.live += 1;
+        s.live[id.0] = true;
+        s.live_count += 1;
         *out = id.0 as u32;
         Ok(())
     })
@@ -629,9 +523,8 @@ pub unsafe extern "C" fn tt_session_remove_character(
         let s = self::session(session)?;
         let i = s.slot(character)?;
         s.controller.remove_character(CharacterId(i))?;
-        s.slots[i].live = false;
-        s.slots[i].fed = false;
-        s.live -= 1;
+        s.live[i] = false;
+        s.live_count -= 1;
         Ok(())
     })
 }
@@ -792,28 +685,17 @@ pub unsafe extern "C" fn tt_session_set_input(
     guard("tt_session_set_input", || {
         let s = self::session(session)?;
         let i = s.slot(character)?;
-        let bodies = body_states(bodies, body_count, s.body_count)?;
-        if task_obs_len as usize > s.max_task_obs {
+        s.read_pose(bodies, body_count)?;
+        let most = s.controller.max_task_obs_size();
+        if task_obs_len as usize > most {
             // Checked before `task_obs` is read.
             return Err(FfiError::invalid(format!(
-                "`task_obs_len` is {task_obs_len}, the session's tasks take at most {}",
-                s.max_task_obs
+                "`task_obs_len` is {task_obs_len}, the session's tasks take at most {most}"
             )));
         }
         let obs = in_slice(task_obs, task_obs_len as usize, "task_obs")?;
-        if let Some(k) = obs.iter().position(|v| !v.is_finite()) {
-            return Err(FfiError::invalid(format!("task_obs[{k}] is not finite")));
-        }
-        if !ground_height.is_finite() {
-            return Err(FfiError::invalid("`ground_height` is not finite"));
-        }
-        let slot = &mut s.slots[i];
-        slot.bodies.clear();
-        slot.bodies.extend(bodies.iter().map(BodyState::from));
-        slot.task_obs.clear();
-        slot.task_obs.extend_from_slice(obs);
-        slot.ground_height = ground_height;
-        slot.fed = true;
+        s.controller
+            .set_input(CharacterId(i), &s.pose, ground_height, obs)?;
         Ok(())
     })
 }
@@ -1044,26 +926,4 @@ pub unsafe extern "C" fn tt_pd_targets(actions: *const f32, out: *mut f32, len: 
         }
         Ok(())
     })
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn recycle_keeps_the_allocation() {
-        let bodies = [BodyState::default()];
-        let mut v: Vec<CharacterInput<'_>> = Vec::with_capacity(8);
-        v.push(CharacterInput {
-            id: CharacterId(0),
-            bodies: &bodies,
-            ground_height: 0.0,
-            task_obs: &[],
-        });
-        let ptr = v.as_ptr() as usize;
-        let r: Vec<CharacterInput<'static>> = recycle(v);
-        assert!(r.is_empty());
-        assert_eq!(r.capacity(), 8);
-        assert_eq!(r.as_ptr() as usize, ptr);
-    }
 }

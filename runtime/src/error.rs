@@ -63,6 +63,9 @@ pub enum Error {
         /// Its size (`usize::MAX` when the size itself overflows).
         bytes: usize,
     },
+    /// A character had no input for a [`crate::controller::Controller::step_fed`].
+    #[error("no input was given for this step (set_input)")]
+    MissingInput,
     /// A step failed because of one character's input or state.
     #[error("character {character}: {source}")]
     Character {

@@ -659,3 +659,85 @@ fn prompt_time_offsets_outside_the_horizon_are_refused() {
     let e = r.ctl.restore_character(id, &bad).unwrap_err().to_string();
     assert!(e.contains("horizon"), "{e}");
 }
+
+/// Staged input, as a game loop feeds it: `set_input` per character, then one `step_fed` that
+/// writes each fed character's row (by id) and equals a direct `step`; an unfed character fails
+/// the step by name unless skipped; inputs are consumed by a step that succeeds.
+#[test]
+fn staged_input_steps_the_fed_characters_into_their_rows() {
+    let mut r = rig();
+    let mut direct = rig();
+    let a = r.ctl.bfm().config.action_size;
+    let ids: Vec<CharacterId> = (0..3)
+        .map(|k| r.ctl.add_character(&pose(0, k as f32), k as u64).unwrap())
+        .collect();
+    for (k, &id) in ids.iter().enumerate() {
+        assert_eq!(
+            direct
+                .ctl
+                .add_character(&pose(0, k as f32), k as u64)
+                .unwrap(),
+            id
+        );
+    }
+    r.ctl.set_task(ids[1], Some(r.a)).unwrap();
+    direct.ctl.set_task(ids[1], Some(direct.a)).unwrap();
+    let obs = |id: CharacterId| -> &[f32] {
+        if id == ids[1] {
+            &TASK_OBS
+        } else {
+            &[]
+        }
+    };
+
+    // Character 2 unfed: the step fails naming it, and nothing is consumed.
+    for &id in &ids[..2] {
+        r.ctl
+            .set_input(id, &pose(1, id.0 as f32), 0.0, obs(id))
+            .unwrap();
+    }
+    let mut means = vec![7.0; 3 * a];
+    let e = r.ctl.step_fed(false, &mut means, None).unwrap_err();
+    assert_eq!(e.character(), Some(2));
+    assert!(e.to_string().contains("no input"), "{e}");
+    assert!(means.iter().all(|&v| v == 7.0));
+
+    // Skipping it: rows 0 and 1 written, row 2 untouched; the same values as a direct step.
+    let stepped = r.ctl.step_fed(true, &mut means, None).unwrap().to_vec();
+    assert_eq!(stepped, &ids[..2]);
+    assert!(means[2 * a..].iter().all(|&v| v == 7.0));
+    let bodies: Vec<_> = ids[..2].iter().map(|id| pose(1, id.0 as f32)).collect();
+    let inputs: Vec<CharacterInput> = ids[..2]
+        .iter()
+        .zip(&bodies)
+        .map(|(&id, b)| CharacterInput {
+            id,
+            bodies: b,
+            ground_height: 0.0,
+            task_obs: obs(id),
+        })
+        .collect();
+    let mut want = vec![0.0; 2 * a];
+    direct.ctl.step(&inputs, &mut want, None).unwrap();
+    assert_eq!(&means[..2 * a], &want[..]);
+
+    // Consumed: the next step needs new input.
+    let e = r.ctl.step_fed(false, &mut means, None).unwrap_err();
+    assert_eq!(e.character(), Some(0));
+    // Checked at set_input: lengths and values.
+    assert!(r
+        .ctl
+        .set_input(ids[0], &pose(2, 0.0)[..4], 0.0, &[])
+        .is_err());
+    assert!(r
+        .ctl
+        .set_input(ids[0], &pose(2, 0.0), f32::NAN, &[])
+        .is_err());
+    assert!(r
+        .ctl
+        .set_input(ids[0], &pose(2, 0.0), 0.0, &[0.0; 9])
+        .is_err());
+    // A buffer too small for every slot's row.
+    let e = r.ctl.step_fed(true, &mut means[..a], None).unwrap_err();
+    assert!(e.to_string().contains("means"), "{e}");
+}

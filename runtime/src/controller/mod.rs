@@ -14,12 +14,15 @@ use crate::config::TokenKind;
 use crate::engine::{Engine, GroupInput, Kernel, StepInput, Workspace};
 use crate::error::{Error, Result};
 use crate::format::{BfmFile, TaskEncoderFile};
-mod snapshot;
-
 use crate::observation::{
     self_observation, task_encoder_input, write_flat_terrain, write_text_token, BodyState, History,
     JointTarget, PoseTarget, TargetPoseLayout,
 };
+
+mod snapshot;
+mod staged;
+
+pub use staged::check_body_states;
 
 /// Identifies a task encoder loaded into a [`Controller`].
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -213,6 +216,7 @@ pub struct Controller {
     max_characters: usize,
     steps: u64,
     means: Vec<f32>,
+    staging: staged::Staging,
 }
 
 impl Controller {
@@ -233,6 +237,7 @@ impl Controller {
             max_characters,
             steps: 0,
             means: Vec::new(),
+            staging: staged::Staging::default(),
         }
     }
 
@@ -289,6 +294,7 @@ impl Controller {
             seen,
         };
         let means = filled(cap * c.action_size, 0.0, "action buffer")?;
+        self.staging.reserve(cap, c.action_size)?;
         // Everything is reserved: commit.
         self.workspace = Some(workspace);
         self.buffers = buffers;
@@ -335,6 +341,8 @@ impl Controller {
             self.engine.pop_task();
             return Err(e);
         }
+        let most = self.max_task_obs_size();
+        self.staging.reserve_task_obs(most);
         Ok(TaskId(self.tasks.len() - 1))
     }
 
@@ -406,6 +414,11 @@ impl Controller {
                 ))
             }
         };
+        let (n, obs) = (
+            self.bfm.file.config.skeleton.num_bodies(),
+            self.max_task_obs_size(),
+        );
+        self.staging.reset(CharacterId(slot), n, obs);
         if let Err(e) = self.ensure_capacity() {
             self.characters[slot] = None;
             while self.characters.last().is_some_and(Option::is_none) {
@@ -420,6 +433,7 @@ impl Controller {
     pub fn remove_character(&mut self, id: CharacterId) -> Result<()> {
         self.character_mut(id)?;
         self.characters[id.0] = None;
+        self.staging.reset(id, 0, 0);
         Ok(())
     }
 
