@@ -45,10 +45,10 @@ bin=target/x86_64-unknown-linux-gnu/release
 run() {
   local t=$1
   mkdir -p "fuzz/corpus/$t" "fuzz/artifacts/$t"
+  local rc=0
   "$bin/$t" -artifact_prefix="fuzz/artifacts/$t/" -timeout=1 -rss_limit_mb=2048 \
     -max_len=131072 -print_final_stats=1 "${budget[@]}" \
-    "fuzz/corpus/$t" "fuzz/seeds/$t" >"fuzz/artifacts/$t.log" 2>&1
-  local rc=$?
+    "fuzz/corpus/$t" "fuzz/seeds/$t" >"fuzz/artifacts/$t.log" 2>&1 || rc=$?
   local runs
   runs=$(grep -o 'number_of_executed_units: *[0-9]*' "fuzz/artifacts/$t.log" | grep -o '[0-9]*$' || echo "?")
   echo "$t: $runs inputs, exit $rc (log: fuzz/artifacts/$t.log)"
