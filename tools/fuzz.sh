@@ -39,8 +39,14 @@ fi
 # info make the build several minutes shorter.
 export CARGO_PROFILE_RELEASE_DEBUG=0
 cargo "${toolchain[@]}" fuzz build --features libfuzzer "${sanitizer[@]}" --codegen-units 16
-cargo run -q -p tasktokens-fuzz --bin fuzz_seeds -- fuzz/seeds
 bin=target/x86_64-unknown-linux-gnu/release
+# `cargo fuzz build` builds the seed writer too (instrumented, which does not matter to it):
+# running it from there saves a second build of the workspace.
+if [ -x "$bin/fuzz_seeds" ]; then
+  "$bin/fuzz_seeds" fuzz/seeds
+else
+  cargo run -q -p tasktokens-fuzz --bin fuzz_seeds -- fuzz/seeds
+fi
 
 run() {
   local t=$1
