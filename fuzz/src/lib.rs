@@ -91,8 +91,8 @@ fn fixture() -> &'static Fixture {
     })
 }
 
-/// The calling thread's last error message.
-fn last_error() -> String {
+/// The calling thread's last error message (`tt_last_error_message`).
+pub fn last_error() -> String {
     let mut buf = vec![0 as c_char; 1024];
     // SAFETY: `buf` holds `buf.len()` writable bytes.
     let n = unsafe { tt_last_error_message(buf.as_mut_ptr(), buf.len()) }.min(buf.len() - 1);

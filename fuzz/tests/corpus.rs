@@ -6,7 +6,7 @@ use std::path::Path;
 use std::ptr;
 
 use tasktokens::*;
-use tasktokens_fuzz::{character_state, micro_bfm, micro_encoder, seeds};
+use tasktokens_fuzz::{character_state, last_error, micro_bfm, micro_encoder, seeds};
 use tasktokens_runtime::format::META_CONFIG;
 
 fn target(name: &str) -> fn(&[u8]) {
@@ -82,13 +82,6 @@ fn edit_config(bytes: &[u8], edit: impl FnOnce(&mut serde_json::Value)) -> Vec<u
     out.extend_from_slice(&h);
     out.extend_from_slice(&bytes[8 + n..]);
     out
-}
-
-fn last_error() -> String {
-    let mut buf = vec![0 as std::ffi::c_char; 2048];
-    // SAFETY: `buf` holds its length in bytes.
-    let n = unsafe { tt_last_error_message(buf.as_mut_ptr(), buf.len()) }.min(buf.len() - 1);
-    String::from_utf8_lossy(&buf[..n].iter().map(|&c| c as u8).collect::<Vec<_>>()).into_owned()
 }
 
 fn load_bfm(bytes: &[u8]) -> (tt_status, *const tt_bfm) {
