@@ -2,17 +2,19 @@
 //! MaskedMimic-v1-named checkpoint and inputs/outputs; the converter and the candle model must
 //! reproduce them.
 
-#[path = "../../runtime/tests/common/mod.rs"]
 mod common;
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
+use common::batch::{self, golden_batch, golden_case_mu};
 use common::{convert_reference, fixture_dir};
 use tasktokens_model::convert::{read_state_dict, Converted};
 use tasktokens_model::{Bfm, BfmInputs, TaskEncoder};
 use tasktokens_runtime::config::{BfmConfig, TokenKind};
+use tasktokens_runtime::engine::{Engine, Workspace};
+use tasktokens_runtime::format::read_safetensors;
 use tasktokens_runtime::{BfmFile, TaskEncoderFile};
 
 const TOLERANCE: f32 = 1e-5;
@@ -21,7 +23,7 @@ fn convert_fixture(dir: &Path) -> Converted {
     convert_reference(dir, "test_task")
 }
 
-fn cases(dir: &Path) -> HashMap<String, Tensor> {
+fn candle_cases(dir: &Path) -> HashMap<String, Tensor> {
     candle_core::safetensors::load(dir.join("cases.safetensors"), &Device::Cpu).unwrap()
 }
 
@@ -96,7 +98,7 @@ fn assert_matches_reference(dir: &Path) -> Converted {
         .expect("the checkpoint holds an inversion_obs encoder");
     let model = Bfm::new(&conv.bfm, &Device::Cpu, false).unwrap();
     let enc = TaskEncoder::new(enc_file, &Device::Cpu, false).unwrap();
-    let cases = cases(dir);
+    let cases = candle_cases(dir);
     for c in ["full_task", "masked_task", "full_notask", "masked_notask"] {
         let task = c.ends_with("_task").then_some(&enc);
         let out = model
@@ -133,7 +135,7 @@ fn task_token_changes_the_output() {
     let conv = convert_fixture(&dir);
     let model = Bfm::new(&conv.bfm, &Device::Cpu, false).unwrap();
     let enc = TaskEncoder::new(conv.task_encoder.as_ref().unwrap(), &Device::Cpu, false).unwrap();
-    let cases = cases(&dir);
+    let cases = candle_cases(&dir);
     let with = model
         .forward(&inputs_for(
             &cases,
@@ -155,7 +157,7 @@ fn masked_tokens_do_not_change_the_output() {
     let conv = convert_fixture(&dir);
     let model = Bfm::new(&conv.bfm, &Device::Cpu, false).unwrap();
     let enc = TaskEncoder::new(conv.task_encoder.as_ref().unwrap(), &Device::Cpu, false).unwrap();
-    let cases = cases(&dir);
+    let cases = candle_cases(&dir);
     for c in ["masked_task", "masked_notask"] {
         let task = c.ends_with("_task").then_some(&enc);
         let plain = model
@@ -251,6 +253,53 @@ fn v1_sized_reference_when_requested() {
         eprintln!("skipped: TASKTOKENS_V1_REFERENCE is not set");
         return;
     };
-    let conv = assert_matches_reference(&PathBuf::from(dir));
+    let dir = PathBuf::from(dir);
+    let conv = assert_matches_reference(&dir);
     assert_eq!(conv.bfm.config, BfmConfig::masked_mimic_v1());
+    // The lean engine on the same converted files (the small fixture's engine check is
+    // `runtime/tests/engine.rs`).
+    let enc = conv.task_encoder.as_ref().unwrap();
+    let engine = Engine::new(&conv.bfm, &[enc]).unwrap();
+    let mut workspace = Workspace::new(&engine, 8);
+    for case in ["full_task", "masked_task", "full_notask", "masked_notask"] {
+        let ours = golden_batch(&dir, &conv.bfm.config, case).run(&engine, &mut workspace);
+        let d = batch::max_abs_diff(&ours, &golden_case_mu(&dir, case).0);
+        eprintln!("{case}: engine vs PyTorch {d:e}");
+        assert!(d <= TOLERANCE, "{case}: the engine differs by {d}");
+    }
+}
+
+/// The runtime's tests read the small fixture in the runtime's format
+/// (`runtime/tests/fixtures/bfm_small/converted`) so that they build without candle; those files
+/// must hold what the converter writes today: the same metadata and the same tensors, bit for
+/// bit (the header's key order is not fixed by the safetensors writer, so bytes are not compared).
+/// `TT_BLESS_FIXTURES=1` rewrites them.
+#[test]
+fn the_runtime_fixture_is_the_converted_checkpoint() {
+    let conv = convert_fixture(&fixture_dir());
+    let dir = common::converted_dir(&fixture_dir());
+    let files = [
+        ("bfm.safetensors", conv.bfm.to_bytes().unwrap()),
+        (
+            "task_encoder.safetensors",
+            conv.task_encoder.unwrap().to_bytes().unwrap(),
+        ),
+    ];
+    let bless = std::env::var_os("TT_BLESS_FIXTURES").is_some();
+    for (name, bytes) in files {
+        let path = dir.join(name);
+        if bless {
+            std::fs::create_dir_all(&dir).unwrap();
+            std::fs::write(&path, &bytes).unwrap();
+        }
+        let committed = std::fs::read(&path).unwrap_or_default();
+        let same = read_safetensors(&committed)
+            .map(|committed| committed == read_safetensors(&bytes).unwrap())
+            .unwrap_or(false);
+        assert!(
+            same,
+            "{} is not what the converter writes now; rerun with TT_BLESS_FIXTURES=1 and commit it",
+            path.display()
+        );
+    }
 }

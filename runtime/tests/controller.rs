@@ -10,8 +10,7 @@ use tasktokens_runtime::observation::{BodyState, JointTarget};
 use tasktokens_runtime::{BfmFile, TaskEncoderFile};
 
 fn fixture() -> (BfmFile, TaskEncoderFile) {
-    let c = common::convert_reference(&common::fixture_dir(), "a");
-    (c.bfm, c.task_encoder.unwrap())
+    common::fixture("a")
 }
 
 /// A second encoder for the same BFM: the first with its weights scaled and shifted.

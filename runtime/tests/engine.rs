@@ -1,16 +1,13 @@
-//! The lean engine against the candle model and the PyTorch golden fixtures, its determinism
-//! across batch sizes and compositions, and its input checks.
+//! The lean engine against the PyTorch golden fixtures, its determinism across batch sizes and
+//! compositions, and its input checks. (The engine against the candle model:
+//! `model/tests/engine_vs_candle.rs`.)
 
 mod common;
 
-use std::path::Path;
-
-use candle_core::{DType, Device, Tensor};
-use common::{convert_reference, fixture_dir, reference_config};
-use tasktokens_model::convert::Converted;
-use tasktokens_model::{Bfm, BfmInputs, TaskEncoder};
+use common::batch::{bits, golden_batch, golden_case_mu, max_abs_diff, random_batch, Batch};
+use common::{fixture, fixture_dir, reference_config};
 use tasktokens_runtime::config::{BfmConfig, TokenKind};
-use tasktokens_runtime::engine::random::{random_bfm, random_task_encoder, random_values};
+use tasktokens_runtime::engine::random::{random_bfm, random_task_encoder};
 use tasktokens_runtime::engine::{
     Engine, EngineOptions, GroupInput, Kernel, StepInput, WeightStorage, Workspace,
 };
@@ -18,313 +15,35 @@ use tasktokens_runtime::{BfmFile, TaskEncoderFile};
 
 const TOLERANCE: f32 = 1e-5;
 
-/// Owned inputs of a batch, viewable as a [`StepInput`].
-#[derive(Clone, Debug)]
-struct Batch {
-    batch: usize,
-    self_obs: Vec<f32>,
-    groups: Vec<(TokenKind, Vec<f32>, Option<Vec<u8>>)>,
-    tasks: Vec<Option<usize>>,
-    task_inputs: Vec<f32>,
-    stride: usize,
-}
-
-impl Batch {
-    fn run(&self, engine: &Engine, workspace: &mut Workspace) -> Vec<f32> {
-        let groups: Vec<GroupInput<'_>> = self
-            .groups
-            .iter()
-            .map(|(kind, values, visible)| GroupInput {
-                kind: *kind,
-                values,
-                visible: visible.as_deref(),
-            })
-            .collect();
-        let input = StepInput {
-            batch: self.batch,
-            self_obs: &self.self_obs,
-            groups: &groups,
-            tasks: &self.tasks,
-            task_inputs: &self.task_inputs,
-            task_input_stride: self.stride,
-        };
-        let mut out = vec![f32::NAN; self.batch * engine.action_size()];
-        workspace.step(engine, &input, &mut out).unwrap();
-        out
-    }
-
-    /// The rows `rows` (in that order) as a new batch.
-    fn select(&self, bfm: &BfmConfig, rows: &[usize]) -> Batch {
-        let s = bfm.self_obs_size();
-        let pick = |v: &[f32], w: usize| {
-            rows.iter()
-                .flat_map(|&r| v[r * w..(r + 1) * w].to_vec())
-                .collect::<Vec<_>>()
-        };
-        let groups = self
-            .groups
-            .iter()
-            .map(|(kind, values, visible)| {
-                let spec = bfm.token(*kind).unwrap();
-                let vis = visible.as_ref().map(|v| {
-                    rows.iter()
-                        .flat_map(|&r| v[r * spec.count..(r + 1) * spec.count].to_vec())
-                        .collect()
-                });
-                (*kind, pick(values, spec.count * spec.input_size), vis)
-            })
-            .collect();
-        Batch {
-            batch: rows.len(),
-            self_obs: pick(&self.self_obs, s),
-            groups,
-            tasks: if self.tasks.is_empty() {
-                vec![]
-            } else {
-                rows.iter().map(|&r| self.tasks[r]).collect()
-            },
-            task_inputs: pick(&self.task_inputs, self.stride),
-            stride: self.stride,
-        }
-    }
-
-    /// The same batch through the candle model.
-    fn candle(&self, model: &Bfm, encoders: &[TaskEncoder]) -> Vec<f32> {
-        let dev = Device::Cpu;
-        let c = model.config();
-        let b = self.batch;
-        let mut inputs = BfmInputs::new(
-            Tensor::from_vec(self.self_obs.clone(), (b, c.self_obs_size()), &dev).unwrap(),
-        );
-        for (kind, values, visible) in &self.groups {
-            let spec = c.token(*kind).unwrap();
-            let v =
-                Tensor::from_vec(values.clone(), (b, spec.count, spec.input_size), &dev).unwrap();
-            let vis = visible.as_ref().map(|m| {
-                Tensor::from_vec(
-                    m.iter().map(|&x| x as f32).collect::<Vec<_>>(),
-                    (b, spec.count),
-                    &dev,
-                )
-                .unwrap()
-            });
-            inputs = inputs.with(*kind, v, vis);
-        }
-        if self.tasks.iter().any(Option::is_some) {
-            let d = c.transformer.d_model;
-            let mut token = vec![0f32; b * d];
-            let mut vis = vec![0f32; b];
-            for (r, t) in self.tasks.iter().enumerate() {
-                if let Some(t) = t {
-                    let n = encoders[*t].config().input_size;
-                    let x = Tensor::from_vec(
-                        self.task_inputs[r * self.stride..r * self.stride + n].to_vec(),
-                        (1, n),
-                        &dev,
-                    )
-                    .unwrap();
-                    let out: Vec<f32> = encoders[*t]
-                        .forward(&x)
-                        .unwrap()
-                        .flatten_all()
-                        .unwrap()
-                        .to_vec1()
-                        .unwrap();
-                    token[r * d..(r + 1) * d].copy_from_slice(&out);
-                    vis[r] = 1.0;
-                }
-            }
-            inputs = inputs.with(
-                TokenKind::Task,
-                Tensor::from_vec(token, (b, 1, d), &dev).unwrap(),
-                Some(Tensor::from_vec(vis, (b, 1), &dev).unwrap()),
-            );
-        }
-        model
-            .forward(&inputs)
-            .unwrap()
-            .mu
-            .flatten_all()
-            .unwrap()
-            .to_vec1()
-            .unwrap()
-    }
-}
-
-fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
-    assert_eq!(a.len(), b.len());
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f32::max)
-}
-
-fn bits(v: &[f32]) -> Vec<u32> {
-    v.iter().map(|x| x.to_bits()).collect()
-}
-
-/// A random batch: per row a visibility pattern chosen by `row % 4` (0: case (a) = history +
-/// task; 1: + 2 target poses; 2: text and object, no task; 3: everything visible, task 1 when
-/// there are two tasks), with random values everywhere (masked tokens included).
-fn random_batch(c: &BfmConfig, b: usize, tasks: &[usize], seed: u64) -> Batch {
-    let mut seed = seed;
-    let mut next = |n: usize| {
-        seed += 1;
-        random_values(n, seed)
-    };
-    let mut groups = Vec::new();
-    for spec in &c.tokens {
-        if matches!(spec.kind, TokenKind::State | TokenKind::Task) {
-            continue;
-        }
-        let values = next(b * spec.count * spec.input_size);
-        let visible = spec.maskable.then(|| {
-            (0..b)
-                .flat_map(|r| {
-                    (0..spec.count).map(move |t| {
-                        let p = r % 4;
-                        let vis = match spec.kind {
-                            TokenKind::History => p != 2 || t % 2 == 0,
-                            TokenKind::TargetPose => (p == 1 && t < 2) || p == 3,
-                            TokenKind::Text | TokenKind::Object => p >= 2,
-                            _ => true,
-                        };
-                        vis as u8
-                    })
-                })
-                .collect()
-        });
-        groups.push((spec.kind, values, visible));
-    }
-    let stride = tasks.iter().copied().max().unwrap_or(0);
-    let task_of = |r: usize| match (r % 4, tasks.len()) {
-        (_, 0) | (2, _) => None,
-        (3, n) if n > 1 => Some(1),
-        _ => Some(0),
-    };
-    Batch {
-        batch: b,
-        self_obs: next(b * c.self_obs_size()),
-        groups,
-        tasks: (0..b).map(task_of).collect(),
-        task_inputs: next(b * stride.max(1)),
-        stride: stride.max(1),
-    }
-}
-
 fn small_config() -> BfmConfig {
     reference_config(&fixture_dir())
 }
 
-fn convert_fixture(dir: &Path) -> Converted {
-    convert_reference(dir, "test_task")
-}
-
-/// Case `case` of a golden `cases.safetensors` as a batch (task 0 when the case has a task).
-fn golden_batch(dir: &Path, bfm: &BfmConfig, case: &str) -> Batch {
-    let cases =
-        candle_core::safetensors::load(dir.join("cases.safetensors"), &Device::Cpu).unwrap();
-    let get = |f: &str| cases.get(&format!("{case}.{f}")).cloned();
-    let f32s = |t: Tensor| -> Vec<f32> { t.flatten_all().unwrap().to_vec1().unwrap() };
-    let self_obs = get("self_obs").unwrap();
-    let b = self_obs.dim(0).unwrap();
-    let mut groups = Vec::new();
-    for (kind, name) in [
-        (TokenKind::History, "history"),
-        (TokenKind::TargetPose, "target_pose"),
-        (TokenKind::Text, "text"),
-        (TokenKind::Object, "object"),
-        (TokenKind::Terrain, "terrain"),
-    ] {
-        assert!(bfm.token(kind).is_some());
-        let vis = get(&format!("{name}_visible")).map(|v| {
-            v.to_dtype(DType::U8)
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .to_vec1::<u8>()
-                .unwrap()
-        });
-        groups.push((kind, f32s(get(name).unwrap()), vis));
-    }
-    let (tasks, task_inputs, stride) = match get("task_input").filter(|_| case.ends_with("_task")) {
-        Some(t) => {
-            let n = t.dim(1).unwrap();
-            (vec![Some(0); b], f32s(t), n)
-        }
-        None => (vec![], vec![], 0),
-    };
-    Batch {
-        batch: b,
-        self_obs: f32s(self_obs),
-        groups,
-        tasks,
-        task_inputs,
-        stride,
-    }
-}
-
-fn golden_case_mu(dir: &Path, case: &str) -> (Vec<f32>, Vec<f32>) {
-    let cases =
-        candle_core::safetensors::load(dir.join("cases.safetensors"), &Device::Cpu).unwrap();
-    let v = |f: &str| -> Vec<f32> {
-        cases[&format!("{case}.{f}")]
-            .flatten_all()
-            .unwrap()
-            .to_vec1()
-            .unwrap()
-    };
-    (v("mu"), v("latent"))
-}
-
-fn check_golden(dir: &Path, expect_config: Option<BfmConfig>) {
-    let conv = convert_fixture(dir);
-    if let Some(c) = expect_config {
-        assert_eq!(conv.bfm.config, c);
-    }
-    let enc_file = conv.task_encoder.as_ref().unwrap();
-    let engine = Engine::new(&conv.bfm, &[enc_file]).unwrap();
-    let model = Bfm::new(&conv.bfm, &Device::Cpu, false).unwrap();
-    let enc = TaskEncoder::new(enc_file, &Device::Cpu, false).unwrap();
+/// The engine on the converted fixture against the PyTorch reference's action means and latents
+/// in every case (the candle model is held to the same reference in `model/tests`).
+#[test]
+fn golden_fixtures_match_pytorch() {
+    let dir = fixture_dir();
+    let (bfm, enc) = fixture("test_task");
+    assert_eq!(bfm.config, small_config());
+    let engine = Engine::new(&bfm, &[&enc]).unwrap();
     let mut workspace = Workspace::new(&engine, 8);
     for case in ["full_task", "masked_task", "full_notask", "masked_notask"] {
-        let batch = golden_batch(dir, &conv.bfm.config, case);
+        let batch = golden_batch(&dir, &bfm.config, case);
         let ours = batch.run(&engine, &mut workspace);
-        let (mu, latent) = golden_case_mu(dir, case);
-        let candle = batch.candle(&model, std::slice::from_ref(&enc));
+        let (mu, latent) = golden_case_mu(&dir, case);
         let d_torch = max_abs_diff(&ours, &mu);
-        let d_candle = max_abs_diff(&ours, &candle);
         let d_latent = max_abs_diff(workspace.latents(), &latent);
-        eprintln!("{case}: vs PyTorch {d_torch:e}, vs candle {d_candle:e}, latent {d_latent:e}");
+        eprintln!("{case}: vs PyTorch {d_torch:e}, latent {d_latent:e}");
         assert!(
             d_torch <= TOLERANCE,
             "{case}: differs from PyTorch by {d_torch}"
-        );
-        assert!(
-            d_candle <= TOLERANCE,
-            "{case}: differs from candle by {d_candle}"
         );
         assert!(
             d_latent <= TOLERANCE,
             "{case}: latent differs by {d_latent}"
         );
     }
-}
-
-#[test]
-fn golden_fixtures_match_pytorch_and_candle() {
-    check_golden(&fixture_dir(), None);
-}
-
-/// Opt-in: set `TASKTOKENS_V1_REFERENCE` to a folder written by
-/// `python tools/reference/bfm_reference.py --config v1 --out DIR`.
-#[test]
-fn v1_reference_when_requested() {
-    let Ok(dir) = std::env::var("TASKTOKENS_V1_REFERENCE") else {
-        eprintln!("skipped: TASKTOKENS_V1_REFERENCE is not set");
-        return;
-    };
-    check_golden(Path::new(&dir), Some(BfmConfig::masked_mimic_v1()));
 }
 
 fn v1_model() -> (BfmFile, Vec<TaskEncoderFile>) {
@@ -334,26 +53,6 @@ fn v1_model() -> (BfmFile, Vec<TaskEncoderFile>) {
         random_task_encoder(&bfm, "steering", 12, &[512, 512, 512], 9).unwrap(),
     ];
     (bfm, tasks)
-}
-
-#[test]
-fn random_v1_model_matches_candle() {
-    let (bfm, tasks) = v1_model();
-    let refs: Vec<&TaskEncoderFile> = tasks.iter().collect();
-    let engine = Engine::new(&bfm, &refs).unwrap();
-    let model = Bfm::new(&bfm, &Device::Cpu, false).unwrap();
-    let encs: Vec<TaskEncoder> = tasks
-        .iter()
-        .map(|t| TaskEncoder::new(t, &Device::Cpu, false).unwrap())
-        .collect();
-    let batch = random_batch(&bfm.config, 5, &[9, 12], 100);
-    let mut workspace = Workspace::new(&engine, 5);
-    let ours = batch.run(&engine, &mut workspace);
-    let candle = batch.candle(&model, &encs);
-    let d = max_abs_diff(&ours, &candle);
-    let scale = candle.iter().fold(0f32, |m, v| m.max(v.abs()));
-    eprintln!("random v1: max abs diff {d:e} (largest |mu| {scale})");
-    assert!(d <= TOLERANCE, "differs from candle by {d}");
 }
 
 #[test]

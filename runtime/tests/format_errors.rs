@@ -5,12 +5,18 @@ mod common;
 use std::collections::HashMap;
 
 use safetensors::tensor::{Dtype, TensorView};
-use tasktokens_model::convert::Converted;
 use tasktokens_runtime::format::{read_safetensors, META_CONFIG, META_FORMAT, META_VERSION};
 use tasktokens_runtime::{BfmFile, Error, TaskEncoderFile};
 
-fn fixture() -> Converted {
-    common::convert_reference(&common::fixture_dir(), "t")
+/// The converted small fixture.
+struct Fixture {
+    bfm: BfmFile,
+    task_encoder: TaskEncoderFile,
+}
+
+fn fixture() -> Fixture {
+    let (bfm, task_encoder) = common::fixture("t");
+    Fixture { bfm, task_encoder }
 }
 
 /// Raw tensors of a file: name -> (dtype, shape, bytes).
@@ -75,7 +81,7 @@ fn missing_metadata_is_refused() {
 
 #[test]
 fn a_task_encoder_is_not_a_bfm() {
-    let enc = fixture().task_encoder.unwrap().to_bytes().unwrap();
+    let enc = fixture().task_encoder.to_bytes().unwrap();
     let m = BfmFile::from_bytes(&enc).unwrap_err().to_string();
     assert_mentions(&m, &["task_encoder", "expected `bfm`"]);
 }
@@ -178,7 +184,7 @@ fn missing_file_names_the_path() {
 #[test]
 fn task_encoder_for_another_bfm_is_refused() {
     let conv = fixture();
-    let mut enc = conv.task_encoder.unwrap();
+    let mut enc = conv.task_encoder;
     enc.config.bfm_hash = "0123456789abcdef".repeat(4);
     let m = enc.check_compatible(&conv.bfm).unwrap_err().to_string();
     assert_mentions(&m, &["task encoder `t`", "trained for BFM 0123456789ab"]);
@@ -187,7 +193,7 @@ fn task_encoder_for_another_bfm_is_refused() {
 #[test]
 fn task_encoder_with_wrong_width_is_refused() {
     let conv = fixture();
-    let enc = conv.task_encoder.unwrap();
+    let enc = conv.task_encoder;
     let (meta, mut raw) = raw_parts(&enc.to_bytes().unwrap());
     raw.retain(|t| !t.0.starts_with("mlp.1"));
     let m = TaskEncoderFile::from_bytes(&assemble(meta, &raw))
@@ -277,7 +283,7 @@ fn the_default_prompt_horizon_leaves_the_file_as_it_was() {
 
 /// The task encoder fixture with its configuration JSON edited: the error of loading it.
 fn encoder_config_error(edit: impl FnOnce(&mut serde_json::Value)) -> String {
-    let enc = fixture().task_encoder.unwrap();
+    let enc = fixture().task_encoder;
     let (mut meta, raw) = raw_parts(&enc.to_bytes().unwrap());
     let mut c: serde_json::Value = serde_json::from_str(&meta[META_CONFIG]).unwrap();
     edit(&mut c);
