@@ -5,6 +5,7 @@ pub mod convert_cmd;
 pub mod demo;
 pub mod eval;
 pub mod export;
+pub mod motion;
 pub mod ppo;
 pub mod pretrain;
 pub mod sim;

@@ -29,6 +29,9 @@ enum Command {
     Export(tasktokens_trainer::export::ExportArgs),
     /// Plot learning curves (mean reward, success) of training logs into one PNG.
     Plot(tasktokens_trainer::export::PlotArgs),
+    /// Motion clips: import (DeepMimic) and retarget to the humanoid, check, export to look at.
+    #[command(subcommand)]
+    Motion(tasktokens_trainer::motion::command::MotionCommand),
     /// Convert a ProtoMotions MaskedMimic v1 actor checkpoint (.pt or safetensors dump).
     Convert(tasktokens_trainer::convert_cmd::ConvertArgs),
     /// Simulator throughput (control steps/s per core at N = 1, 16, 64) and PD-tracking figures.
@@ -75,6 +78,7 @@ fn main() -> anyhow::Result<()> {
         Command::Export(args) => tasktokens_trainer::export::run_export(args)?,
         Command::Plot(args) => tasktokens_trainer::export::run_plot(args)?,
         Command::Convert(args) => tasktokens_trainer::convert_cmd::run(args)?,
+        Command::Motion(cmd) => tasktokens_trainer::motion::command::run(cmd)?,
         Command::BenchSim {
             steps,
             solver_iterations,

@@ -35,8 +35,8 @@ pub use bvh::{
     JointPose, BVH_UNITS_PER_METRE,
 };
 pub use plot::{
-    learning_curve_png, learning_curve_png_bytes, read_training_log, trajectory_png,
-    trajectory_png_bytes, LogPoint, NamedLog,
+    learning_curve_png, learning_curve_png_bytes, pose_sheet_png, pose_sheet_png_bytes,
+    read_training_log, trajectory_png, trajectory_png_bytes, LogPoint, NamedLog,
 };
 pub use recording::{Recording, Skeleton, RECORDING_FORMAT, RECORDING_VERSION};
 

@@ -447,3 +447,104 @@ pub fn learning_curve_png_bytes(logs: &[NamedLog]) -> Result<Vec<u8>> {
         Ok(())
     })
 }
+
+/// Size of one pose's cell on a contact sheet (pixels).
+pub const POSE_CELL_SIZE: (u32, u32) = (300, 340);
+
+/// A contact sheet of `poses` evenly spaced frames of a recording: per frame a side view
+/// (x forward to the right, z up; blue, the character's left side darker) and a front view (y to
+/// the left, z up; orange) of the skeleton's bones, each centred on the pelvis, with the ground
+/// line and the frame's time; written as a PNG (through a temporary file).
+pub fn pose_sheet_png(recording: &Recording, poses: usize, path: impl AsRef<Path>) -> Result<()> {
+    save_png(path.as_ref(), &pose_sheet_png_bytes(recording, poses)?)
+}
+
+/// The PNG bytes of [`pose_sheet_png`].
+pub fn pose_sheet_png_bytes(recording: &Recording, poses: usize) -> Result<Vec<u8>> {
+    recording.validate()?;
+    if recording.is_empty() || poses == 0 {
+        bail!("a contact sheet needs frames and at least one pose");
+    }
+    let n = poses.min(recording.num_frames());
+    let frames: Vec<usize> = (0..n)
+        .map(|k| {
+            if n == 1 {
+                0
+            } else {
+                k * (recording.num_frames() - 1) / (n - 1)
+            }
+        })
+        .collect();
+    let cols = n.min(6);
+    let rows = n.div_ceil(cols);
+    let (cw, ch) = POSE_CELL_SIZE;
+    let size = (cw * cols as u32, ch * rows as u32 + 30);
+    let skeleton = &recording.skeleton;
+    let left = |name: &str| name.starts_with("L_");
+    render_png(size, |root| {
+        let title = format!(
+            "{}: {} of {} frames ({:.2} s); side view (blue) and front view (orange)",
+            recording.labels[0].as_deref().unwrap_or("motion"),
+            n,
+            recording.num_frames(),
+            recording.frame_time * (recording.num_frames() - 1) as f64
+        );
+        root.draw(&Text::new(title, (10, 8), ("sans-serif", 16).into_font()))
+            .map_err(plot_err)?;
+        let metre = 130.0;
+        for (k, &f) in frames.iter().enumerate() {
+            let states = &recording.frames[f];
+            let (cx, cy) = (
+                (k % cols) as i32 * cw as i32,
+                30 + (k / cols) as i32 * ch as i32,
+            );
+            let pelvis = states[0].position;
+            let ground_y = cy + ch as i32 - 40;
+            let px = |h: f32, z: f32, centre: i32| -> (i32, i32) {
+                (centre + (h * metre) as i32, ground_y - (z * metre) as i32)
+            };
+            let side_c = cx + cw as i32 / 4 + 5;
+            let front_c = cx + 3 * cw as i32 / 4 - 5;
+            root.draw(&PathElement::new(
+                vec![(cx + 8, ground_y), (cx + cw as i32 - 8, ground_y)],
+                BLACK.mix(0.4),
+            ))
+            .map_err(plot_err)?;
+            for (b, parent) in skeleton.parents.iter().enumerate() {
+                let Some(p) = parent else { continue };
+                let (a, c) = (states[*p].position, states[b].position);
+                let side_colour = if left(&skeleton.names[b]) {
+                    RGBColor(20, 60, 160)
+                } else {
+                    RGBColor(90, 150, 230)
+                };
+                let front_colour = if left(&skeleton.names[b]) {
+                    RGBColor(200, 90, 0)
+                } else {
+                    RGBColor(250, 170, 80)
+                };
+                let side = vec![
+                    px(a[0] - pelvis[0], a[2], side_c),
+                    px(c[0] - pelvis[0], c[2], side_c),
+                ];
+                // Front view: the character's left (+y) is drawn on the picture's right.
+                let front = vec![
+                    px(a[1] - pelvis[1], a[2], front_c),
+                    px(c[1] - pelvis[1], c[2], front_c),
+                ];
+                root.draw(&PathElement::new(side, side_colour.stroke_width(3)))
+                    .map_err(plot_err)?;
+                root.draw(&PathElement::new(front, front_colour.stroke_width(3)))
+                    .map_err(plot_err)?;
+            }
+            let label = format!("frame {f}, {:.2} s", f as f64 * recording.frame_time);
+            root.draw(&Text::new(
+                label,
+                (cx + 10, ground_y + 10),
+                ("sans-serif", 14).into_font(),
+            ))
+            .map_err(plot_err)?;
+        }
+        Ok(())
+    })
+}

@@ -10,6 +10,6 @@ pub mod tasks;
 pub mod vec_env;
 pub mod world;
 
-pub use character::{CharacterModel, PdMode, SimConfig};
+pub use character::{CharacterModel, JointModel, PdMode, SimConfig};
 pub use mjcf::{MjcfError, MjcfModel};
 pub use world::{SceneObject, World};

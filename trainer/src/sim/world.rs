@@ -228,6 +228,42 @@ impl World {
         self.refresh_states();
     }
 
+    /// Places every body of the character at `poses` (world poses of the body frames, in body
+    /// order) with `velocities` (per body: the linear velocity of the body frame's origin and
+    /// the angular velocity, world frame; at rest when `None`): reference-state initialisation
+    /// from a motion clip. The PD targets become the pose's own joint rotations, the feed-forward
+    /// torques and contact forces are cleared, and the control-step count restarts.
+    ///
+    /// # Panics
+    /// When `poses` or `velocities` do not have one entry per body.
+    pub fn set_kinematic_state(&mut self, poses: &[Pose], velocities: Option<(&[Vec3], &[Vec3])>) {
+        let n = self.character.bodies.len();
+        assert_eq!(poses.len(), n, "one pose per body");
+        if let Some((lin, ang)) = velocities {
+            assert!(lin.len() == n && ang.len() == n, "one velocity per body");
+        }
+        for (i, &h) in self.character.bodies.iter().enumerate() {
+            let rb = &mut self.bodies[h];
+            rb.set_position(poses[i], true);
+            let (v, w) = velocities.map_or((Vec3::ZERO, Vec3::ZERO), |(l, a)| (l[i], a[i]));
+            // rapier's linear velocity is the centre of mass's.
+            let com = poses[i].rotation * rb.local_center_of_mass();
+            rb.set_linvel(v + w.cross(com), true);
+            rb.set_angvel(w, true);
+        }
+        self.pipeline = PhysicsPipeline::new();
+        for k in 0..self.model.joints.len() {
+            let q = self.character.joint_rotation(&self.model, &self.bodies, k);
+            self.character.targets[k] = q;
+        }
+        let angles = self.character.joint_angles(&self.model, &self.bodies);
+        self.character.target_angles.copy_from_slice(&angles);
+        self.character.feedforward.fill(Vec3::ZERO);
+        self.contact_forces.fill(Vec3::ZERO);
+        self.control_steps = 0;
+        self.refresh_states();
+    }
+
     /// Moves the whole character up by `dz` (m), e.g. to hang a pinned character in the air.
     pub fn lift(&mut self, dz: f32) {
         for &h in &self.character.bodies {

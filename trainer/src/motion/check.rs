@@ -1,0 +1,122 @@
+//! Kinematic checks of a retargeted clip: ground penetration, feet floating, foot skating and
+//! joint ranges.
+
+use std::fmt;
+
+use rapier3d::glamx::Vec3;
+
+use super::clip::MotionClip;
+use super::kinematics;
+use crate::sim::CharacterModel;
+
+/// A foot counts as on the ground when its lowest point is below this height (m).
+pub const CONTACT_HEIGHT: f32 = 0.02;
+
+/// What [`check`] measured of one clip.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ClipReport {
+    /// The clip's name.
+    pub name: String,
+    /// Number of frames.
+    pub frames: usize,
+    /// Length (s).
+    pub duration: f32,
+    /// Mean root speed in the ground plane (m/s).
+    pub root_speed: f32,
+    /// Depth of the deepest geom point below the ground over the clip (m, 0 when none).
+    pub penetration: f32,
+    /// Median over frames of the lowest point of either foot (m): how high the feet float.
+    pub foot_float: f32,
+    /// Median horizontal speed of the touching point of a foot body while it is on the ground
+    /// (m/s): skating. (The median, because a swing foot that skims the ground also counts as
+    /// touching it for a frame or two.)
+    pub skating: f32,
+    /// Share of foot-frames on the ground.
+    pub contact_share: f32,
+    /// The largest excess of a joint angle over its range (rad), and the body it moves.
+    pub range_excess: (f32, String),
+}
+
+/// Measures `clip` on `model` (the clip must have been made for that skeleton).
+pub fn check(model: &CharacterModel, clip: &MotionClip) -> ClipReport {
+    let feet: Vec<usize> = (0..model.num_bodies())
+        .filter(|&b| model.is_foot[b])
+        .collect();
+    let mut penetration = 0f32;
+    let mut lowest_foot = Vec::with_capacity(clip.num_frames());
+    let (mut contact_speeds, mut foot_frames) = (Vec::new(), 0usize);
+    let mut worst = (0f32, String::new());
+    for f in 0..clip.num_frames() {
+        let poses = clip.body_poses(model, f);
+        let low = kinematics::lowest_points(model, &poses);
+        penetration = penetration.max(-low.iter().copied().fold(f32::INFINITY, f32::min));
+        lowest_foot.push(feet.iter().map(|&b| low[b]).fold(f32::INFINITY, f32::min));
+        let contacts = clip.lowest_point_velocities(model, f);
+        for &b in &feet {
+            foot_frames += 1;
+            if let Some((point, v)) = contacts[b].filter(|(p, _)| p.z < CONTACT_HEIGHT) {
+                debug_assert!(point.z < CONTACT_HEIGHT);
+                contact_speeds.push(Vec3::new(v.x, v.y, 0.0).length());
+            }
+        }
+        let excess =
+            kinematics::range_excess(model, &kinematics::joint_angles(model, clip.local(f)));
+        for (i, e) in excess.iter().enumerate() {
+            if *e > worst.0 {
+                worst = (
+                    *e,
+                    model.mjcf.bodies[model.joints[i / 3].child].name.clone(),
+                );
+            }
+        }
+    }
+
+    ClipReport {
+        name: clip.name.clone(),
+        frames: clip.num_frames(),
+        duration: clip.duration(),
+        root_speed: clip.root_speed(),
+        penetration: penetration.max(0.0),
+        foot_float: median(&mut lowest_foot),
+        contact_share: contact_speeds.len() as f32 / foot_frames.max(1) as f32,
+        skating: median(&mut contact_speeds),
+        range_excess: worst,
+    }
+}
+
+/// The median of `v` (0 when empty).
+fn median(v: &mut [f32]) -> f32 {
+    if v.is_empty() {
+        return 0.0;
+    }
+    v.sort_by(f32::total_cmp);
+    v[v.len() / 2]
+}
+
+impl ClipReport {
+    /// The header of [`fmt::Display`]'s table rows.
+    pub const HEADER: &'static str = "| clip | frames | s | root m/s | penetration cm | foot float cm (median) | skating m/s (median) | feet on ground | worst range excess |\n|---|---|---|---|---|---|---|---|---|";
+}
+
+impl fmt::Display for ClipReport {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let range = if self.range_excess.0 > 0.0 {
+            format!("{:.2} rad ({})", self.range_excess.0, self.range_excess.1)
+        } else {
+            "none".to_string()
+        };
+        write!(
+            f,
+            "| {} | {} | {:.2} | {:.2} | {:.1} | {:.1} | {:.2} | {:.0}% | {} |",
+            self.name,
+            self.frames,
+            self.duration,
+            self.root_speed,
+            100.0 * self.penetration,
+            100.0 * self.foot_float,
+            self.skating,
+            100.0 * self.contact_share,
+            range
+        )
+    }
+}

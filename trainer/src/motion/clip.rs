@@ -1,0 +1,389 @@
+//! A motion clip retargeted to a character: per frame the root's world pose and every joint's
+//! local rotation ([`super::kinematics`]), at a fixed frame time, stored as safetensors.
+//!
+//! File layout (`*.motion.safetensors`): tensors `root_position` `[T, 3]`, `root_rotation`
+//! `[T, 4]` (x, y, z, w) and `local_rotation` `[T, J, 4]`, all f32; metadata `format`
+//! (`tasktokens-motion`), `version` (`1`), `name`, `source` (provenance), `frame_time` (s),
+//! `loop` (`wrap` or `none`) and `bodies` (the skeleton's body names, a JSON list).
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use anyhow::{bail, ensure, Context, Result};
+use rapier3d::glamx::{Quat, Vec3};
+use rapier3d::prelude::Pose;
+use safetensors::tensor::{Dtype, TensorView};
+use tasktokens_runtime::format::write_atomically;
+use tasktokens_runtime::observation::BodyState;
+
+use super::kinematics;
+use crate::sim::CharacterModel;
+
+/// The `format` metadata value of a motion file.
+pub const MOTION_FORMAT: &str = "tasktokens-motion";
+/// The `version` metadata value this build writes and reads.
+pub const MOTION_VERSION: &str = "1";
+
+/// A retargeted motion clip.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MotionClip {
+    /// Short name (e.g. `walk`).
+    pub name: String,
+    /// Where the motion came from (file, collection, licence).
+    pub source: String,
+    /// Seconds between frames.
+    pub frame_time: f32,
+    /// Whether the clip is a cycle: its last frame leads back into its first.
+    pub looping: bool,
+    /// The skeleton's body names, in body order.
+    pub bodies: Vec<String>,
+    /// The root body's world position per frame (z up, m).
+    pub root_position: Vec<Vec3>,
+    /// The root body's world rotation per frame.
+    pub root_rotation: Vec<Quat>,
+    /// Per frame, one local rotation per joint (`frames x (bodies - 1)`, frame-major).
+    pub local_rotation: Vec<Quat>,
+}
+
+impl MotionClip {
+    /// Number of frames.
+    pub fn num_frames(&self) -> usize {
+        self.root_position.len()
+    }
+
+    /// Number of joints (bodies - 1).
+    pub fn num_joints(&self) -> usize {
+        self.bodies.len().saturating_sub(1)
+    }
+
+    /// Length in seconds: `(frames - 1) * frame_time`.
+    pub fn duration(&self) -> f32 {
+        self.num_frames().saturating_sub(1) as f32 * self.frame_time
+    }
+
+    /// The local rotations of frame `f`.
+    pub fn local(&self, f: usize) -> &[Quat] {
+        let j = self.num_joints();
+        &self.local_rotation[f * j..(f + 1) * j]
+    }
+
+    /// The root's world pose at frame `f`.
+    pub fn root(&self, f: usize) -> Pose {
+        Pose::from_parts(self.root_position[f], self.root_rotation[f])
+    }
+
+    /// Checks sizes, finiteness and unit quaternions, and that the clip was made for `model`'s
+    /// skeleton when one is given.
+    pub fn validate(&self, model: Option<&CharacterModel>) -> Result<()> {
+        let t = self.num_frames();
+        ensure!(
+            t >= 2,
+            "motion `{}`: {t} frames; at least 2 needed",
+            self.name
+        );
+        ensure!(
+            self.frame_time.is_finite() && self.frame_time > 0.0,
+            "motion `{}`: frame_time {} must be positive",
+            self.name,
+            self.frame_time
+        );
+        ensure!(
+            self.root_rotation.len() == t && self.local_rotation.len() == t * self.num_joints(),
+            "motion `{}`: {} root rotations and {} local rotations for {t} frames of {} joints",
+            self.name,
+            self.root_rotation.len(),
+            self.local_rotation.len(),
+            self.num_joints()
+        );
+        for (f, p) in self.root_position.iter().enumerate() {
+            ensure!(
+                p.is_finite(),
+                "motion `{}`: root position of frame {f} is not finite",
+                self.name
+            );
+        }
+        for (i, q) in self
+            .root_rotation
+            .iter()
+            .chain(&self.local_rotation)
+            .enumerate()
+        {
+            ensure!(
+                q.is_finite() && (q.length() - 1.0).abs() < 1e-3,
+                "motion `{}`: rotation {i} is not a unit quaternion ({q:?})",
+                self.name
+            );
+        }
+        if let Some(m) = model {
+            let names: Vec<&str> = m.mjcf.bodies.iter().map(|b| b.name.as_str()).collect();
+            if names != self.bodies {
+                let first = names
+                    .iter()
+                    .zip(&self.bodies)
+                    .position(|(a, b)| a != b)
+                    .unwrap_or(names.len().min(self.bodies.len()));
+                bail!(
+                    "motion `{}` was made for another skeleton: {} bodies against the character's {}, first difference at body {first} ({:?} vs {:?})",
+                    self.name,
+                    self.bodies.len(),
+                    names.len(),
+                    self.bodies.get(first),
+                    names.get(first)
+                );
+            }
+        }
+        Ok(())
+    }
+
+    /// World poses of every body at frame `f`.
+    pub fn body_poses(&self, model: &CharacterModel, f: usize) -> Vec<Pose> {
+        kinematics::body_poses(model, self.root(f), self.local(f))
+    }
+
+    /// The body poses of the frames before and after frame `f` and the time between them, for
+    /// central differences (one-sided at the ends of a clip that does not loop; across the seam
+    /// of one that does, where the last frame is the first one of the next cycle, DeepMimic's
+    /// convention, and the frame before the first is the last-but-one moved back by a cycle).
+    /// Also returns the frame's index within the clip.
+    pub fn neighbours(
+        &self,
+        model: &CharacterModel,
+        f: usize,
+    ) -> (usize, Vec<Pose>, Vec<Pose>, f32) {
+        let t = self.num_frames();
+        let (f, prev, next, steps) = if self.looping {
+            let cycle = t - 1;
+            let f = f % cycle;
+            (f, (f + cycle - 1) % cycle, f + 1, 2.0)
+        } else if f == 0 {
+            (0, 0, 1, 1.0)
+        } else if f + 1 >= t {
+            (t - 1, t - 2, t - 1, 1.0)
+        } else {
+            (f, f - 1, f + 1, 2.0)
+        };
+        let mut a = self.body_poses(model, prev);
+        let b = self.body_poses(model, next);
+        if self.looping && f == 0 {
+            let back = self.cycle_offset().inverse();
+            for p in &mut a {
+                *p = back * *p;
+            }
+        }
+        (f, a, b, steps * self.frame_time)
+    }
+
+    /// Per body at frame `f`: the lowest point of its geoms and the velocity of that material
+    /// point (central differences, [`Self::neighbours`]); None for a body without geoms. The
+    /// horizontal part of the velocity of a foot's lowest point is its skating speed.
+    pub fn lowest_point_velocities(
+        &self,
+        model: &CharacterModel,
+        f: usize,
+    ) -> Vec<Option<(Vec3, Vec3)>> {
+        let (f, before, after, dt) = self.neighbours(model, f);
+        let poses = self.body_poses(model, f);
+        (0..poses.len())
+            .map(|b| {
+                let point = kinematics::lowest_point(model, b, poses[b])?;
+                let local = poses[b].inverse() * point;
+                Some((point, (after[b] * local - before[b] * local) / dt))
+            })
+            .collect()
+    }
+
+    /// Body states at frame `f`, velocities by central differences ([`Self::neighbours`]).
+    /// Linear velocities are the body frames' origins', as in the simulator's observations.
+    pub fn body_states(&self, model: &CharacterModel, f: usize) -> Vec<BodyState> {
+        let (f, a, b, dt) = self.neighbours(model, f);
+        let here = self.body_poses(model, f);
+        here.iter()
+            .zip(a.iter().zip(&b))
+            .map(|(p, (pa, pb))| {
+                let v = (pb.translation - pa.translation) / dt;
+                let dq = (pb.rotation * pa.rotation.inverse()).normalize();
+                let dq = if dq.w < 0.0 { -dq } else { dq };
+                let (axis, angle) = dq.to_axis_angle();
+                let w = axis * angle / dt;
+                BodyState {
+                    position: p.translation.to_array(),
+                    rotation: p.rotation.to_array(),
+                    linear_velocity: v.to_array(),
+                    angular_velocity: w.to_array(),
+                }
+            })
+            .collect()
+    }
+
+    /// The change of the root's ground-plane pose over one cycle of a looping clip (from the
+    /// first frame to the last): the offset that continues the motion into the next cycle.
+    /// Identity for a clip that does not loop.
+    pub fn cycle_offset(&self) -> Pose {
+        if !self.looping {
+            return Pose::IDENTITY;
+        }
+        let t = self.num_frames();
+        let (y0, y1) = (yaw(self.root_rotation[0]), yaw(self.root_rotation[t - 1]));
+        let (p0, p1) = (self.root_position[0], self.root_position[t - 1]);
+        let end = Pose::from_parts(Vec3::new(p1.x, p1.y, 0.0), Quat::from_rotation_z(y1));
+        let start = Pose::from_parts(Vec3::new(p0.x, p0.y, 0.0), Quat::from_rotation_z(y0));
+        end * start.inverse()
+    }
+
+    /// Mean root speed in the ground plane over the clip (m/s).
+    pub fn root_speed(&self) -> f32 {
+        let t = self.num_frames();
+        let d = self.root_position[t - 1] - self.root_position[0];
+        Vec3::new(d.x, d.y, 0.0).length() / self.duration()
+    }
+
+    /// The clip as safetensors bytes (layout in the module docs).
+    pub fn to_bytes(&self) -> Result<Vec<u8>> {
+        self.validate(None)?;
+        let t = self.num_frames();
+        let floats = |v: Vec<f32>| -> Vec<u8> { v.iter().flat_map(|x| x.to_le_bytes()).collect() };
+        let root_position = floats(
+            self.root_position
+                .iter()
+                .flat_map(|p| p.to_array())
+                .collect(),
+        );
+        let root_rotation = floats(
+            self.root_rotation
+                .iter()
+                .flat_map(|q| q.to_array())
+                .collect(),
+        );
+        let local_rotation = floats(
+            self.local_rotation
+                .iter()
+                .flat_map(|q| q.to_array())
+                .collect(),
+        );
+        let views = vec![
+            (
+                "root_position",
+                TensorView::new(Dtype::F32, vec![t, 3], &root_position)?,
+            ),
+            (
+                "root_rotation",
+                TensorView::new(Dtype::F32, vec![t, 4], &root_rotation)?,
+            ),
+            (
+                "local_rotation",
+                TensorView::new(Dtype::F32, vec![t, self.num_joints(), 4], &local_rotation)?,
+            ),
+        ];
+        let metadata: HashMap<String, String> = [
+            ("format", MOTION_FORMAT.to_string()),
+            ("version", MOTION_VERSION.to_string()),
+            ("name", self.name.clone()),
+            ("source", self.source.clone()),
+            ("frame_time", format!("{}", self.frame_time)),
+            (
+                "loop",
+                if self.looping { "wrap" } else { "none" }.to_string(),
+            ),
+            ("bodies", serde_json::to_string(&self.bodies)?),
+        ]
+        .into_iter()
+        .map(|(k, v)| (k.to_string(), v))
+        .collect();
+        Ok(safetensors::serialize(views, Some(metadata))?)
+    }
+
+    /// Reads a clip from safetensors bytes, naming the field at fault.
+    pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
+        let (_, meta) =
+            safetensors::SafeTensors::read_metadata(bytes).context("not a safetensors file")?;
+        let meta = meta.metadata().clone().unwrap_or_default();
+        let get = |k: &str| -> Result<&String> {
+            meta.get(k)
+                .with_context(|| format!("motion file: no `{k}` metadata"))
+        };
+        ensure!(
+            get("format")? == MOTION_FORMAT,
+            "motion file: format `{}`, expected `{MOTION_FORMAT}`",
+            get("format")?
+        );
+        ensure!(
+            get("version")? == MOTION_VERSION,
+            "motion file: version `{}`; this build reads version {MOTION_VERSION}",
+            get("version")?
+        );
+        let bodies: Vec<String> =
+            serde_json::from_str(get("bodies")?).context("motion file: `bodies` metadata")?;
+        let frame_time: f32 = get("frame_time")?
+            .parse()
+            .context("motion file: `frame_time` metadata")?;
+        let looping = match get("loop")?.as_str() {
+            "wrap" => true,
+            "none" => false,
+            other => bail!("motion file: `loop` is `{other}`, expected `wrap` or `none`"),
+        };
+        let st = safetensors::SafeTensors::deserialize(bytes)?;
+        let tensor = |name: &str, tail: &[usize]| -> Result<Vec<f32>> {
+            let v = st
+                .tensor(name)
+                .with_context(|| format!("motion file: no tensor `{name}`"))?;
+            ensure!(
+                v.dtype() == Dtype::F32,
+                "motion file: `{name}` is {:?}, expected F32",
+                v.dtype()
+            );
+            ensure!(
+                v.shape().len() == tail.len() + 1 && v.shape()[1..] == *tail,
+                "motion file: `{name}` has shape {:?}, expected [frames, {}]",
+                v.shape(),
+                tail.iter()
+                    .map(usize::to_string)
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
+            Ok(v.data()
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect())
+        };
+        let joints = bodies.len().saturating_sub(1);
+        let pos = tensor("root_position", &[3])?;
+        let rot = tensor("root_rotation", &[4])?;
+        let local = tensor("local_rotation", &[joints, 4])?;
+        let quats = |v: &[f32]| -> Vec<Quat> {
+            v.chunks_exact(4)
+                .map(|c| Quat::from_xyzw(c[0], c[1], c[2], c[3]))
+                .collect()
+        };
+        let clip = MotionClip {
+            name: get("name")?.clone(),
+            source: get("source")?.clone(),
+            frame_time,
+            looping,
+            bodies,
+            root_position: pos.chunks_exact(3).map(Vec3::from_slice).collect(),
+            root_rotation: quats(&rot),
+            local_rotation: quats(&local),
+        };
+        clip.validate(None)?;
+        Ok(clip)
+    }
+
+    /// Writes the clip to `path` (through a temporary file and a rename).
+    pub fn save(&self, path: impl AsRef<Path>) -> Result<()> {
+        write_atomically(path.as_ref(), &self.to_bytes()?)?;
+        Ok(())
+    }
+
+    /// Reads a clip from `path`.
+    pub fn load(path: impl AsRef<Path>) -> Result<Self> {
+        let path = path.as_ref();
+        let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+        Self::from_bytes(&bytes).with_context(|| format!("reading {}", path.display()))
+    }
+}
+
+/// The heading (rotation about world z) of a rotation: the yaw of its x axis.
+pub fn yaw(q: Quat) -> f32 {
+    let x = q * Vec3::X;
+    x.y.atan2(x.x)
+}

@@ -1,0 +1,146 @@
+//! The `tasktokens motion` commands: import clips, check them, export them to look at.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+
+use super::check::{check, ClipReport};
+use super::deepmimic::DeepMimicClip;
+use super::MotionClip;
+use crate::export::{pose_sheet_png, write_bvh, Recording};
+use crate::sim::CharacterModel;
+
+/// `tasktokens motion ...`.
+#[derive(clap::Subcommand, Clone, Debug)]
+pub enum MotionCommand {
+    /// Retarget motion files to the humanoid and write them as `NAME.motion.safetensors`.
+    Import(ImportArgs),
+    /// Print the kinematic checks of motion files (penetration, foot float, skating, ranges).
+    Check(CheckArgs),
+    /// Write a motion file as BVH and/or a contact sheet of its poses (PNG).
+    Export(MotionExportArgs),
+}
+
+/// The formats `motion import` reads.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum MotionFormat {
+    /// DeepMimic's humanoid3d JSON clips (bullet3's `pybullet_data/data/motions`).
+    Deepmimic,
+}
+
+/// Arguments of `tasktokens motion import`.
+#[derive(clap::Args, Clone, Debug)]
+pub struct ImportArgs {
+    /// The motion files.
+    #[arg(required = true)]
+    pub inputs: Vec<PathBuf>,
+    /// Their format.
+    #[arg(long, value_enum, default_value_t = MotionFormat::Deepmimic)]
+    pub format: MotionFormat,
+    /// The folder to write the clips to (created if missing).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Frames per second of the written clips.
+    #[arg(long, default_value_t = 30.0)]
+    pub rate: f32,
+    /// Provenance recorded in each clip (`{file}` is replaced by the input's file name).
+    #[arg(long, default_value = "{file}")]
+    pub source: String,
+    /// A prefix removed from file names to make clip names.
+    #[arg(long, default_value = "humanoid3d_")]
+    pub strip_prefix: String,
+}
+
+/// Arguments of `tasktokens motion check`.
+#[derive(clap::Args, Clone, Debug)]
+pub struct CheckArgs {
+    /// The motion files (`*.motion.safetensors`).
+    #[arg(required = true)]
+    pub clips: Vec<PathBuf>,
+}
+
+/// Arguments of `tasktokens motion export`.
+#[derive(clap::Args, Clone, Debug)]
+pub struct MotionExportArgs {
+    /// The motion file (`*.motion.safetensors`).
+    pub clip: PathBuf,
+    /// Write the clip as BVH here (Y up, centimetres).
+    #[arg(long)]
+    pub bvh: Option<PathBuf>,
+    /// Write a contact sheet of its poses here (PNG, side views).
+    #[arg(long)]
+    pub png: Option<PathBuf>,
+    /// Poses on the contact sheet.
+    #[arg(long, default_value_t = 12)]
+    pub poses: usize,
+}
+
+/// Runs `tasktokens motion ...`.
+pub fn run(command: MotionCommand) -> Result<()> {
+    let model = CharacterModel::default_humanoid();
+    match command {
+        MotionCommand::Import(args) => {
+            std::fs::create_dir_all(&args.out)
+                .with_context(|| format!("creating {}", args.out.display()))?;
+            println!("{}", ClipReport::HEADER);
+            for input in &args.inputs {
+                let clip = import(&model, input, &args)?;
+                let path = args.out.join(format!("{}.motion.safetensors", clip.name));
+                clip.save(&path)?;
+                println!("{}", check(&model, &clip));
+            }
+        }
+        MotionCommand::Check(args) => {
+            println!("{}", ClipReport::HEADER);
+            for path in &args.clips {
+                let clip = MotionClip::load(path)?;
+                clip.validate(Some(&model))
+                    .with_context(|| format!("checking {}", path.display()))?;
+                println!("{}", check(&model, &clip));
+            }
+        }
+        MotionCommand::Export(args) => {
+            if args.bvh.is_none() && args.png.is_none() {
+                bail!("nothing to write: give --bvh and/or --png");
+            }
+            let clip = MotionClip::load(&args.clip)?;
+            clip.validate(Some(&model))?;
+            let rec = recording(&model, &clip)?;
+            if let Some(p) = &args.bvh {
+                write_bvh(&rec, p)?;
+            }
+            if let Some(p) = &args.png {
+                pose_sheet_png(&rec, args.poses, p)?;
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Reads and retargets one input file.
+fn import(model: &CharacterModel, input: &Path, args: &ImportArgs) -> Result<MotionClip> {
+    let file = input
+        .file_name()
+        .map(|n| n.to_string_lossy().to_string())
+        .unwrap_or_default();
+    let stem = input
+        .file_stem()
+        .map(|n| n.to_string_lossy().to_string())
+        .unwrap_or_default();
+    let name = stem.strip_prefix(&args.strip_prefix).unwrap_or(&stem);
+    let source = args.source.replace("{file}", &file);
+    match args.format {
+        MotionFormat::Deepmimic => DeepMimicClip::load(input)?
+            .retarget(model, name, &source, args.rate)
+            .with_context(|| format!("retargeting {}", input.display())),
+    }
+}
+
+/// The clip's frames as a recording of body states.
+pub fn recording(model: &CharacterModel, clip: &MotionClip) -> Result<Recording> {
+    let mut rec = Recording::new(model, clip.frame_time as f64);
+    for f in 0..clip.num_frames() {
+        rec.push_states(&clip.body_states(model, f), Some(&clip.name), &[])?;
+    }
+    Ok(rec)
+}

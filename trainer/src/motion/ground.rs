@@ -1,0 +1,110 @@
+//! Ground contact of a retargeted clip: lift the clip onto the ground and bend the toes where
+//! they would dip into it.
+//!
+//! Two things get in the way of lifting a clip by its lowest point:
+//! - Source motions are not clean: DeepMimic's run sinks a heel 7 cm into the ground at one
+//!   landing and keeps the other stance frames 2 cm deep, so the lowest frame would leave every
+//!   other stance floating. The ground line is set by the feet that stand still: the median
+//!   height of the lowest point of every foot whose touching point moves slower than
+//!   [`STANCE_SPEED`] (the lowest frame when no foot ever stands still); each frame still below
+//!   that line is lifted by its own depth.
+//! - A source skeleton's feet seldom match ours (DeepMimic's are flat boxes shorter than our
+//!   ankle + toe), so a push-off that keeps the source's toes on the ground sinks our longer toes
+//!   into it. The lift above ignores the toes; in each frame a toe below the ground is then bent
+//!   up (about its pitch hinge) until it rests on it, as real toes do at push-off.
+
+use rapier3d::glamx::Vec3;
+
+use super::clip::MotionClip;
+use super::kinematics;
+use crate::sim::CharacterModel;
+
+/// A foot whose lowest point moves slower than this (m/s, horizontally) stands on the ground.
+pub const STANCE_SPEED: f32 = 0.25;
+
+/// The largest toe bend tried (rad).
+const MAX_TOE_BEND: f32 = 1.4;
+
+/// Puts `clip` on the ground and bends toes out of it (see the module docs). Toes are the
+/// foot bodies without a foot child (`L_Toe`, `R_Toe` on SMPL).
+pub fn settle_on_ground(model: &CharacterModel, clip: &mut MotionClip) {
+    let bodies = &model.mjcf.bodies;
+    let toes: Vec<usize> = (0..bodies.len())
+        .filter(|&b| model.is_foot[b] && !bodies.iter().any(|c| c.parent == Some(b)))
+        .collect();
+    let lowest: Vec<f32> = (0..clip.num_frames())
+        .map(|f| {
+            let low = kinematics::lowest_points(model, &clip.body_poses(model, f));
+            low.iter()
+                .enumerate()
+                .filter(|(b, _)| !toes.contains(b))
+                .map(|(_, &z)| z)
+                .fold(f32::INFINITY, f32::min)
+        })
+        .collect();
+    let mut standing: Vec<f32> = Vec::new();
+    for f in 0..clip.num_frames() {
+        for (b, contact) in clip
+            .lowest_point_velocities(model, f)
+            .into_iter()
+            .enumerate()
+        {
+            if let Some((point, v)) = contact.filter(|_| model.is_foot[b] && !toes.contains(&b)) {
+                if Vec3::new(v.x, v.y, 0.0).length() < STANCE_SPEED {
+                    standing.push(point.z);
+                }
+            }
+        }
+    }
+    standing.sort_by(f32::total_cmp);
+    let line = match standing.get(standing.len() / 2) {
+        Some(&z) => z.max(lowest.iter().copied().fold(f32::INFINITY, f32::min)),
+        None => lowest.iter().copied().fold(f32::INFINITY, f32::min),
+    };
+    for (p, low) in clip.root_position.iter_mut().zip(&lowest) {
+        p.z -= line.min(*low);
+    }
+    let joints = clip.num_joints();
+    for f in 0..clip.num_frames() {
+        for &toe in &toes {
+            let j = toe - 1;
+            let height = |clip: &MotionClip| {
+                kinematics::lowest_points(model, &clip.body_poses(model, f))[toe]
+            };
+            if height(clip) >= 0.0 {
+                continue;
+            }
+            let original = clip.local_rotation[f * joints + j];
+            let angles0 = model.joints[j]
+                .angles_from_rotation(kinematics::joint_rotation(model, j, original));
+            let bent = |clip: &mut MotionClip, bend: f32| {
+                let mut a = angles0;
+                a[1] += bend;
+                let q = model.joints[j].rotation_from_angles(a);
+                clip.local_rotation[f * joints + j] =
+                    kinematics::local_from_joint_rotation(model, j, q);
+                height(clip)
+            };
+            // The direction that lifts the toe: the one whose full bend gets higher.
+            let sign = if bent(clip, MAX_TOE_BEND) >= bent(clip, -MAX_TOE_BEND) {
+                1.0
+            } else {
+                -1.0
+            };
+            if bent(clip, sign * MAX_TOE_BEND) < 0.0 {
+                // Even the largest bend leaves it below: keep the largest bend.
+                continue;
+            }
+            let (mut lo, mut hi) = (0.0f32, MAX_TOE_BEND);
+            for _ in 0..30 {
+                let mid = 0.5 * (lo + hi);
+                if bent(clip, sign * mid) < 0.0 {
+                    lo = mid;
+                } else {
+                    hi = mid;
+                }
+            }
+            bent(clip, sign * hi);
+        }
+    }
+}

@@ -1,0 +1,15 @@
+//! Motion data: clips retargeted to our humanoid ([`MotionClip`], stored as safetensors), the
+//! DeepMimic importer ([`deepmimic`]), kinematics without a physics world ([`kinematics`]) and
+//! the kinematic checks of a clip ([`check`]).
+
+pub mod check;
+pub mod clip;
+pub mod command;
+pub mod deepmimic;
+pub mod ground;
+pub mod kinematics;
+
+pub use clip::MotionClip;
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,210 @@
+//! Motion clips: the file format, the DeepMimic importer on synthetic clips, and the bundled
+//! clips' kinematic checks.
+
+use std::path::PathBuf;
+
+use rapier3d::glamx::Quat;
+
+use super::check::check;
+use super::deepmimic::{DeepMimicClip, FRAME_SIZE};
+use super::MotionClip;
+use crate::sim::CharacterModel;
+
+/// A DeepMimic frame: the root at `height` moved `x` forward, every rotation at rest, the right
+/// knee bent by `knee` (rad).
+fn dm_frame(dt: f64, x: f64, height: f64, knee: f64) -> Vec<f64> {
+    let mut f = vec![0.0; FRAME_SIZE];
+    f[0] = dt;
+    f[1] = x;
+    f[2] = height;
+    // Unit quaternions (w first) at rest, for the root and every spherical joint.
+    for k in [4, 8, 12, 16, 21, 25, 30, 35, 39] {
+        f[k] = 1.0;
+    }
+    f[20] = knee;
+    f
+}
+
+fn dm_text(looping: bool, frames: &[Vec<f64>]) -> String {
+    serde_json::json!({ "Loop": if looping { "wrap" } else { "none" }, "Frames": frames })
+        .to_string()
+}
+
+fn body(model: &CharacterModel, name: &str) -> usize {
+    model
+        .mjcf
+        .bodies
+        .iter()
+        .position(|b| b.name == name)
+        .unwrap()
+}
+
+#[test]
+fn a_rest_clip_retargets_to_a_standing_pose_with_the_arms_down() {
+    let model = CharacterModel::default_humanoid();
+    let frames: Vec<Vec<f64>> = (0..5)
+        .map(|i| dm_frame(0.1, 0.1 * i as f64, 0.9, 0.0))
+        .collect();
+    let dm = DeepMimicClip::parse(&dm_text(false, &frames)).unwrap();
+    let clip = dm.retarget(&model, "rest", "test", 30.0).unwrap();
+    assert_eq!(clip.num_frames(), 13, "0.4 s at 30 Hz, both ends included");
+    let poses = clip.body_poses(&model, 0);
+    // The soles rest on the ground and the pelvis stands at the model's own rest height.
+    let report = check(&model, &clip);
+    assert!(report.penetration < 1e-4, "{report:?}");
+    assert!(report.foot_float.abs() < 1e-3, "{report:?}");
+    let pelvis = poses[0].translation;
+    assert!(
+        (pelvis.z - model.rest_poses[0].translation.z).abs() < 0.01,
+        "{pelvis:?}"
+    );
+    // DeepMimic's arms hang down: each hand ends up well below its shoulder, beside the body.
+    for side in ["L", "R"] {
+        let s = poses[body(&model, &format!("{side}_Shoulder"))].translation;
+        let h = poses[body(&model, &format!("{side}_Hand"))].translation;
+        assert!(s.z - h.z > 0.4, "{side}: shoulder {s:?}, hand {h:?}");
+        assert!((s.x - h.x).abs() < 0.05 && (s.y - h.y).abs() < 0.05);
+    }
+    // The root path (1 m/s) is scaled by the leg-length ratio (ours 0.74 m, DeepMimic's 0.83 m).
+    let speed = clip.root_speed();
+    assert!((speed - 0.74 / 0.8314).abs() < 0.01, "{speed}");
+}
+
+#[test]
+fn a_bent_knee_bends_our_knee_backwards() {
+    let model = CharacterModel::default_humanoid();
+    // DeepMimic's knee angles are negative when the shank swings back.
+    let frames: Vec<Vec<f64>> = (0..3).map(|_| dm_frame(0.1, 0.0, 0.9, -1.0)).collect();
+    let clip = DeepMimicClip::parse(&dm_text(false, &frames))
+        .unwrap()
+        .retarget(&model, "knee", "test", 30.0)
+        .unwrap();
+    let poses = clip.body_poses(&model, 0);
+    let knee = poses[body(&model, "R_Knee")].translation;
+    let ankle = poses[body(&model, "R_Ankle")].translation;
+    assert!(
+        ankle.x < knee.x - 0.2,
+        "the shank points back: knee {knee:?}, ankle {ankle:?}"
+    );
+    let left = poses[body(&model, "L_Ankle")].translation;
+    assert!((left.x - poses[body(&model, "L_Knee")].translation.x).abs() < 1e-3);
+}
+
+#[test]
+fn a_looping_clip_continues_across_its_seam() {
+    let model = CharacterModel::default_humanoid();
+    // One second walking 1 m forward at rest pose: the last frame is the next cycle's first.
+    let frames: Vec<Vec<f64>> = (0..11)
+        .map(|i| dm_frame(0.1, 0.1 * i as f64, 0.9, 0.0))
+        .collect();
+    let clip = DeepMimicClip::parse(&dm_text(true, &frames))
+        .unwrap()
+        .retarget(&model, "loop", "test", 30.0)
+        .unwrap();
+    assert_eq!(clip.num_frames(), 31);
+    let offset = clip.cycle_offset();
+    assert!((offset.translation.x - clip.root_position[30].x).abs() < 1e-5);
+    // The velocity at the seam is the one in the middle of the clip.
+    let v0 = clip.body_states(&model, 0)[0].linear_velocity;
+    let v15 = clip.body_states(&model, 15)[0].linear_velocity;
+    for k in 0..3 {
+        assert!((v0[k] - v15[k]).abs() < 1e-3, "{v0:?} vs {v15:?}");
+    }
+}
+
+#[test]
+fn bad_deepmimic_files_name_the_problem() {
+    let short = {
+        let mut f = dm_frame(0.1, 0.0, 0.9, 0.0);
+        f.pop();
+        f
+    };
+    let e = DeepMimicClip::parse(&dm_text(false, &[dm_frame(0.1, 0.0, 0.9, 0.0), short]))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("frame 1 has 43 values"), "{e}");
+    let e = DeepMimicClip::parse(r#"{"Loop": "bounce", "Frames": []}"#)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("bounce"), "{e}");
+    // JSON has no NaN; a number too large for f64 is refused by the parser.
+    let text = dm_text(
+        false,
+        &[dm_frame(0.1, 0.0, 0.9, 0.0), dm_frame(0.1, 0.0, 0.9, 0.0)],
+    )
+    .replacen("0.9", "1e999", 1);
+    assert!(DeepMimicClip::parse(&text).is_err());
+}
+
+#[test]
+fn motion_files_round_trip_and_bad_ones_are_refused() {
+    let model = CharacterModel::default_humanoid();
+    let frames: Vec<Vec<f64>> = (0..4)
+        .map(|i| dm_frame(0.1, 0.1 * i as f64, 0.9, -0.3))
+        .collect();
+    let clip = DeepMimicClip::parse(&dm_text(true, &frames))
+        .unwrap()
+        .retarget(&model, "rt", "synthetic", 30.0)
+        .unwrap();
+    let dir = tempfile_dir();
+    let path = dir.join("rt.motion.safetensors");
+    clip.save(&path).unwrap();
+    assert_eq!(MotionClip::load(&path).unwrap(), clip);
+
+    let mut bad = clip.clone();
+    bad.local_rotation[3] = Quat::from_xyzw(0.0, 0.0, 0.0, 2.0);
+    let e = bad.to_bytes().unwrap_err().to_string();
+    assert!(e.contains("not a unit quaternion"), "{e}");
+    let mut other = clip.clone();
+    other.bodies[5] = "Knee".into();
+    let e = other.validate(Some(&model)).unwrap_err().to_string();
+    assert!(e.contains("first difference at body 5"), "{e}");
+    let e = MotionClip::from_bytes(b"not a file")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("not a safetensors file"), "{e}");
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+fn tempfile_dir() -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("tasktokens-motion-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// The bundled clips (`trainer/assets/motions`, imported from DeepMimic's): each loads for the
+/// default humanoid, stays out of the ground, and the locomotion clips keep their speeds and
+/// planted feet.
+#[test]
+fn the_bundled_clips_pass_their_kinematic_checks() {
+    let model = CharacterModel::default_humanoid();
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("assets/motions");
+    let mut names = Vec::new();
+    for entry in std::fs::read_dir(&dir).unwrap() {
+        let path = entry.unwrap().path();
+        if !path.to_string_lossy().ends_with(".motion.safetensors") {
+            continue;
+        }
+        let clip = MotionClip::load(&path).unwrap();
+        clip.validate(Some(&model)).unwrap();
+        let r = check(&model, &clip);
+        assert!(r.penetration < 0.03, "{r:?}");
+        match clip.name.as_str() {
+            "walk" => {
+                assert!((0.8..0.95).contains(&r.root_speed), "{r:?}");
+                assert!(r.skating < 0.1 && r.foot_float.abs() < 0.01, "{r:?}");
+                assert!(r.contact_share > 0.6, "{r:?}");
+            }
+            "run" => assert!(r.root_speed > 3.0, "{r:?}"),
+            _ => {}
+        }
+        names.push(clip.name);
+    }
+    names.sort();
+    for expected in ["jump", "kick", "punch", "run", "walk"] {
+        assert!(
+            names.iter().any(|n| n == expected),
+            "{expected} missing: {names:?}"
+        );
+    }
+}
