@@ -54,8 +54,7 @@ pub fn check(model: &CharacterModel, clip: &MotionClip) -> ClipReport {
         let contacts = clip.lowest_point_velocities(model, f);
         for &b in &feet {
             foot_frames += 1;
-            if let Some((point, v)) = contacts[b].filter(|(p, _)| p.z < CONTACT_HEIGHT) {
-                debug_assert!(point.z < CONTACT_HEIGHT);
+            if let Some((_, v)) = contacts[b].filter(|(p, _)| p.z < CONTACT_HEIGHT) {
                 contact_speeds.push(Vec3::new(v.x, v.y, 0.0).length());
             }
         }

@@ -193,7 +193,8 @@ impl MotionClip {
     }
 
     /// Body states at frame `f`, velocities by central differences ([`Self::neighbours`]).
-    /// Linear velocities are the body frames' origins', as in the simulator's observations.
+    /// Linear velocities are those of the body frames' origins (the simulator reports its bodies'
+    /// centre-of-mass velocities; [`crate::sim::World::set_kinematic_state`] converts).
     pub fn body_states(&self, model: &CharacterModel, f: usize) -> Vec<BodyState> {
         let (f, a, b, dt) = self.neighbours(model, f);
         let here = self.body_poses(model, f);
