@@ -68,8 +68,13 @@ pub struct ExpertArgs {
     /// Train on Goals with the procedural reference gait (`goals_gait`): the expert observes the
     /// gait's phase, adds the gait's joint angles to its output and is rewarded for tracking
     /// its leg pitch angles.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "track")]
     pub gait: bool,
+    /// Train the tracking expert of the motion-capture BFM instead: the Track task on the
+    /// bundled walk and run clips (`crate::sim::tasks::Track`; reference-state starts, the
+    /// reference's joint angles added to the output, PHC's reward, episodes end at 0.5 m drift).
+    #[arg(long)]
+    pub track: bool,
     /// Start the actor from another expert's checkpoint (same MLP widths); input columns the
     /// other lacks (the gait's phase) start at zero weight, so the start acts as that expert
     /// plus the reference. Give it again with `--resume` (the run's checkpoint then wins).
@@ -97,7 +102,11 @@ impl ExpertArgs {
             "train",
             "--from-scratch",
             "--task",
-            if self.gait { "goals_gait" } else { "goals" },
+            match (self.gait, self.track) {
+                (_, true) => "track",
+                (true, false) => "goals_gait",
+                (false, false) => "goals",
+            },
             "--mlp-widths",
             "256,256",
             "--critic-widths",

@@ -216,6 +216,46 @@ impl MotionClip {
             .collect()
     }
 
+    /// The root pose and every joint's local rotation at time `t` (s), interpolated between
+    /// the two nearest frames (positions linearly, rotations by slerp). A looping clip continues
+    /// past its end, each further cycle moved by [`Self::cycle_offset`]; one that does not loop
+    /// holds its first frame before 0 and its last after its end.
+    pub fn sample(&self, t: f32) -> (Pose, Vec<Quat>) {
+        let last = self.num_frames() - 1;
+        let duration = self.duration();
+        let (cycles, t) = if self.looping {
+            let n = (t / duration).floor();
+            (n as i64, t - n * duration)
+        } else {
+            (0, t.clamp(0.0, duration))
+        };
+        let x = (t / self.frame_time).clamp(0.0, last as f32);
+        let i = (x.floor() as usize).min(last.saturating_sub(1));
+        let s = x - i as f32;
+        let root = Pose::from_parts(
+            self.root_position[i].lerp(self.root_position[i + 1], s),
+            self.root_rotation[i]
+                .slerp(self.root_rotation[i + 1], s)
+                .normalize(),
+        );
+        let local = self
+            .local(i)
+            .iter()
+            .zip(self.local(i + 1))
+            .map(|(a, b)| a.slerp(*b, s).normalize())
+            .collect();
+        let mut shift = Pose::IDENTITY;
+        let step = if cycles >= 0 {
+            self.cycle_offset()
+        } else {
+            self.cycle_offset().inverse()
+        };
+        for _ in 0..cycles.unsigned_abs() {
+            shift = step * shift;
+        }
+        (shift * root, local)
+    }
+
     /// The change of the root's ground-plane pose over one cycle of a looping clip (from the
     /// first frame to the last): the offset that continues the motion into the next cycle.
     /// Identity for a clip that does not loop.

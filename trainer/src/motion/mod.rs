@@ -2,6 +2,7 @@
 //! DeepMimic importer ([`deepmimic`]), kinematics without a physics world ([`kinematics`]) and
 //! the kinematic checks of a clip ([`check`]).
 
+pub mod bundled;
 pub mod check;
 pub mod clip;
 pub mod command;
@@ -9,6 +10,7 @@ pub mod deepmimic;
 pub mod ground;
 pub mod kinematics;
 
+pub use bundled::{bundled, bundled_names};
 pub use clip::MotionClip;
 
 #[cfg(test)]

@@ -208,3 +208,37 @@ fn the_bundled_clips_pass_their_kinematic_checks() {
         );
     }
 }
+
+#[test]
+fn sampling_interpolates_frames_and_continues_a_loop_by_its_cycle_offset() {
+    let walk = super::bundled("walk").unwrap();
+    let d = walk.duration();
+    // (The last frame of a looping clip is sampled as the next cycle's first one.)
+    for f in [0, 7, walk.num_frames() - 2] {
+        let (root, local) = walk.sample(f as f32 * walk.frame_time);
+        assert!(
+            (root.translation - walk.root_position[f]).length() < 1e-4,
+            "frame {f}"
+        );
+        assert!(local[3].angle_between(walk.local(f)[3]) < 1e-3, "frame {f}");
+    }
+    // Halfway between two frames: halfway between their root positions.
+    let (mid, _) = walk.sample(2.5 * walk.frame_time);
+    let half = 0.5 * (walk.root_position[2] + walk.root_position[3]);
+    assert!((mid.translation - half).length() < 1e-4);
+    // The second cycle is the first moved by the cycle offset, forwards and backwards.
+    let (a, la) = walk.sample(0.3);
+    let (b, lb) = walk.sample(0.3 + d);
+    let (c, _) = walk.sample(0.3 - d);
+    let moved = walk.cycle_offset() * a;
+    assert!((moved.translation - b.translation).length() < 1e-4);
+    assert!(moved.rotation.angle_between(b.rotation) < 1e-4);
+    assert!(((walk.cycle_offset().inverse() * a).translation - c.translation).length() < 1e-4);
+    assert!(la.iter().zip(&lb).all(|(x, y)| x.angle_between(*y) < 1e-3));
+    // A clip that does not loop holds its ends.
+    let kick = super::bundled("kick").unwrap();
+    let (end, _) = kick.sample(kick.duration() + 5.0);
+    assert!((end.translation - *kick.root_position.last().unwrap()).length() < 1e-5);
+    let e = super::bundled("moonwalk").unwrap_err().to_string();
+    assert!(e.contains("moonwalk") && e.contains("walk"), "{e}");
+}

@@ -13,6 +13,7 @@ mod reach;
 pub mod segments;
 mod steering;
 mod strike;
+mod track;
 
 pub use direction::{Direction, DirectionConfig};
 pub use goals::{Goals, GoalsConfig};
@@ -21,6 +22,7 @@ pub use reach::{Reach, ReachConfig};
 pub use segments::{Scoring, Segment, SegmentMeter};
 pub use steering::{Steering, SteeringConfig};
 pub use strike::{Strike, StrikeConfig};
+pub use track::{Track, TrackConfig};
 
 use rand_chacha::ChaCha8Rng;
 use rapier3d::glamx::{Quat, Vec2, Vec3};
@@ -168,6 +170,9 @@ pub enum TaskKind {
     Goals,
     /// Goals with the procedural reference gait (`crate::sim::gait`): the gait-assisted expert.
     GoalsGait,
+    /// Follow the bundled walk and run clips (`crate::sim::tasks::Track`): the tracking expert of
+    /// the motion-capture BFM.
+    Track,
 }
 
 impl TaskKind {
@@ -190,11 +195,13 @@ impl TaskKind {
             TaskKind::LongJump => Box::new(LongJump::new(LongJumpConfig::default())),
             TaskKind::Goals => Box::new(Goals::new(GoalsConfig::default())),
             TaskKind::GoalsGait => Box::new(Goals::new(GoalsConfig::with_gait())),
+            TaskKind::Track => Box::new(Track::new(TrackConfig::default())),
         }
     }
 
     /// Parses a task name (case-insensitive; "long_jump" or "longjump"; "goals" for the
-    /// pretraining task, "goals_gait" for it with the reference gait).
+    /// pretraining task, "goals_gait" for it with the reference gait, "track" for the tracking
+    /// task).
     pub fn parse(name: &str) -> Option<Self> {
         match name
             .to_ascii_lowercase()
@@ -208,6 +215,7 @@ impl TaskKind {
             "longjump" => Some(TaskKind::LongJump),
             "goals" => Some(TaskKind::Goals),
             "goalsgait" => Some(TaskKind::GoalsGait),
+            "track" => Some(TaskKind::Track),
             _ => None,
         }
     }

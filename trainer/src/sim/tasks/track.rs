@@ -1,0 +1,349 @@
+//! Track: follow a motion clip (the tracking expert of the motion-capture BFM, DeepMimic / PHC
+//! style; not one of the paper's five tasks).
+//!
+//! Each episode draws a clip and a start time, turns the clip to a random heading and starts the
+//! character in the clip's pose and velocities at that time (reference-state initialisation,
+//! [`World::set_kinematic_state`]). The expert observes, for two reference frames ahead
+//! ([`TrackConfig::lookahead`]), where every body should be relative to where it is and to the
+//! character's root, and its rotation error; it adds the reference's joint angles to its own
+//! output ([`Task::reference_action`]). The reward is PHC's: body positions, rotations and
+//! velocities against the reference's. The episode ends when any body drifts more than
+//! [`TrackConfig::max_drift`] from its reference (a failure), or when a clip that does not loop
+//! ends (a success).
+
+use std::sync::Arc;
+
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use rapier3d::glamx::{Quat, Vec3};
+use rapier3d::prelude::Pose;
+
+use super::{heading_of, pos, rot, tan_norm, to_heading, Prompt, Task, TaskStep, CONTROL_DT};
+use crate::motion::{bundled, kinematics, MotionClip};
+use crate::sim::world::World;
+
+/// The Track task's numbers.
+#[derive(Clone, Debug)]
+pub struct TrackConfig {
+    /// The clips, drawn uniformly at each reset.
+    pub clips: Vec<Arc<MotionClip>>,
+    /// Control steps ahead of each observed reference frame.
+    pub lookahead: [usize; 2],
+    /// A body further than this from its reference ends the episode (m).
+    pub max_drift: f32,
+    /// Reward weights and error scales: `w exp(-k e)` for mean squared body position error
+    /// (m^2), rotation error (rad^2), linear and angular velocity errors.
+    pub weights: [f32; 4],
+    /// See `weights`.
+    pub scales: [f32; 4],
+    /// Time kept clear of a non-looping clip's end when drawing a start (s).
+    pub end_margin: f32,
+}
+
+impl TrackConfig {
+    /// The bundled clips `names` with PHC's reward numbers.
+    pub fn with_clips(names: &[&str]) -> anyhow::Result<Self> {
+        let clips = names
+            .iter()
+            .map(|n| bundled(n).map(Arc::new))
+            .collect::<anyhow::Result<_>>()?;
+        Ok(TrackConfig {
+            clips,
+            lookahead: [1, 5],
+            max_drift: 0.5,
+            weights: [0.5, 0.3, 0.1, 0.1],
+            scales: [100.0, 10.0, 0.1, 0.1],
+            end_margin: 0.5,
+        })
+    }
+}
+
+impl Default for TrackConfig {
+    /// Walk and run.
+    fn default() -> Self {
+        Self::with_clips(&["walk", "run"]).expect("the bundled clips load")
+    }
+}
+
+/// The reference at one time: world poses and velocities of every body.
+#[derive(Clone, Debug, Default)]
+struct Reference {
+    poses: Vec<Pose>,
+    linear: Vec<Vec3>,
+    angular: Vec<Vec3>,
+}
+
+/// The Track task (see the module docs).
+#[derive(Clone, Debug)]
+pub struct Track {
+    cfg: TrackConfig,
+    clip: usize,
+    /// Clip time of the current step (s).
+    time: f32,
+    /// The clip's placement in the world (heading and start position).
+    placement: Pose,
+    /// The reference now and at each lookahead.
+    now: Reference,
+    ahead: [Reference; 2],
+    /// The reference's joint angles one step ahead, in action units (angle / pi).
+    reference_action: Vec<f32>,
+    failed: bool,
+}
+
+impl Track {
+    /// A Track task over `cfg`'s clips.
+    ///
+    /// # Panics
+    /// When `cfg` has no clips.
+    pub fn new(cfg: TrackConfig) -> Self {
+        assert!(!cfg.clips.is_empty(), "Track needs at least one clip");
+        // Sized before the first reset: the environments read the sizes from a fresh task.
+        let dofs = 3 * cfg.clips[0].num_joints();
+        Track {
+            cfg,
+            clip: 0,
+            time: 0.0,
+            placement: Pose::IDENTITY,
+            now: Reference::default(),
+            ahead: Default::default(),
+            reference_action: vec![0.0; dofs],
+            failed: false,
+        }
+    }
+
+    /// The clip being tracked.
+    pub fn clip(&self) -> &MotionClip {
+        &self.cfg.clips[self.clip]
+    }
+
+    /// The clip time of the current step (s).
+    pub fn time(&self) -> f32 {
+        self.time
+    }
+
+    /// The reference at clip time `t`, placed in the world.
+    fn reference(&self, world: &World, t: f32) -> Reference {
+        let clip = self.clip();
+        let model = &world.model;
+        let h = 0.5 * CONTROL_DT;
+        let at = |t: f32| {
+            let (root, local) = clip.sample(t);
+            kinematics::body_poses(model, self.placement * root, &local)
+        };
+        let (poses, before, after) = (at(t), at(t - h), at(t + h));
+        let linear = before
+            .iter()
+            .zip(&after)
+            .map(|(a, b)| (b.translation - a.translation) / (2.0 * h))
+            .collect();
+        let angular = before
+            .iter()
+            .zip(&after)
+            .map(|(a, b)| {
+                let dq = (b.rotation * a.rotation.inverse()).normalize();
+                let dq = if dq.w < 0.0 { -dq } else { dq };
+                let (axis, angle) = dq.to_axis_angle();
+                axis * angle / (2.0 * h)
+            })
+            .collect();
+        Reference {
+            poses,
+            linear,
+            angular,
+        }
+    }
+
+    /// Recomputes the references of the current time.
+    fn update(&mut self, world: &World) {
+        self.now = self.reference(world, self.time);
+        for k in 0..2 {
+            self.ahead[k] =
+                self.reference(world, self.time + self.cfg.lookahead[k] as f32 * CONTROL_DT);
+        }
+        let (_, local) = self.clip().sample(self.time + CONTROL_DT);
+        self.reference_action = kinematics::joint_angles(&world.model, &local)
+            .into_iter()
+            .map(|a| a / std::f32::consts::PI)
+            .collect();
+    }
+
+    /// Whether a non-looping clip has reached its end.
+    fn clip_over(&self) -> bool {
+        !self.clip().looping && self.time >= self.clip().duration()
+    }
+
+    /// The largest distance of a body from its reference now (m).
+    pub fn max_drift(&self, world: &World) -> f32 {
+        world
+            .body_states()
+            .iter()
+            .zip(&self.now.poses)
+            .map(|(b, r)| (pos(b) - r.translation).length())
+            .fold(0.0, f32::max)
+    }
+}
+
+impl Task for Track {
+    fn name(&self) -> &'static str {
+        "Track"
+    }
+
+    /// Per lookahead frame and body: the reference position minus the body's, and the
+    /// reference position minus the root's (both in the root's heading frame), and the rotation
+    /// from the body's to the reference's (tangent-normal 6-D): 2 x 24 x 12.
+    fn obs_size(&self) -> usize {
+        2 * self.clip().num_joints().saturating_add(1) * 12
+    }
+
+    fn reset(&mut self, world: &mut World, rng: &mut ChaCha8Rng) {
+        self.clip = rng.random_range(0..self.cfg.clips.len());
+        let clip = self.cfg.clips[self.clip].clone();
+        let span = if clip.looping {
+            clip.duration()
+        } else {
+            (clip.duration() - self.cfg.end_margin).max(0.0)
+        };
+        self.time = rng.random::<f32>() * span;
+        let yaw = rng.random::<f32>() * std::f32::consts::TAU;
+        let (root, _) = clip.sample(self.time);
+        let start = root.translation;
+        self.placement = Pose::from_rotation(Quat::from_rotation_z(yaw))
+            * Pose::from_translation(Vec3::new(-start.x, -start.y, 0.0));
+        self.failed = false;
+        self.update(world);
+        world.set_kinematic_state(&self.now.poses, Some((&self.now.linear, &self.now.angular)));
+    }
+
+    fn begin(&mut self, world: &mut World, rng: &mut ChaCha8Rng) {
+        // A tracking episode starts from the clip's own pose.
+        self.reset(world, rng);
+    }
+
+    fn step(&mut self, world: &World, _rng: &mut ChaCha8Rng) -> TaskStep {
+        self.time += CONTROL_DT;
+        self.now = self.reference(world, self.time);
+        let states = world.body_states();
+        let n = states.len() as f32;
+        let mut e = [0f32; 4];
+        for (b, s) in states.iter().enumerate() {
+            e[0] += (pos(s) - self.now.poses[b].translation).length_squared();
+            e[1] += rot(s).angle_between(self.now.poses[b].rotation).powi(2);
+            e[2] += (Vec3::from_array(s.linear_velocity) - self.now.linear[b]).length_squared();
+            e[3] += (Vec3::from_array(s.angular_velocity) - self.now.angular[b]).length_squared();
+        }
+        let reward = (0..4)
+            .map(|k| self.cfg.weights[k] * (-self.cfg.scales[k] * e[k] / n).exp())
+            .sum();
+        let drifted = self.max_drift(world) > self.cfg.max_drift;
+        self.failed |= drifted;
+        let over = self.clip_over();
+        self.update(world);
+        TaskStep {
+            reward,
+            terminate: drifted || over,
+        }
+    }
+
+    fn observe(&self, world: &World, out: &mut [f32]) {
+        let states = world.body_states();
+        let root = &states[0];
+        let heading = heading_of(rot(root));
+        let mut k = 0;
+        for reference in &self.ahead {
+            for (b, s) in states.iter().enumerate() {
+                let r = &reference.poses[b];
+                let d = to_heading(heading, r.translation - pos(s));
+                let rel = to_heading(heading, r.translation - pos(root));
+                let turn = Quat::from_rotation_z(-heading)
+                    * (r.rotation * rot(s).inverse())
+                    * Quat::from_rotation_z(heading);
+                out[k..k + 3].copy_from_slice(&d.to_array());
+                out[k + 3..k + 6].copy_from_slice(&rel.to_array());
+                out[k + 6..k + 12].copy_from_slice(&tan_norm(turn));
+                k += 12;
+            }
+        }
+    }
+
+    fn reference_action(&self) -> Option<&[f32]> {
+        Some(&self.reference_action)
+    }
+
+    fn success(&self) -> bool {
+        !self.failed
+    }
+
+    fn prompt(&self, _world: &World) -> Option<Prompt> {
+        None
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use rand::SeedableRng;
+
+    use super::*;
+    use crate::sim::{CharacterModel, SimConfig};
+
+    fn world_and_task(clips: &[&str]) -> (World, Track, ChaCha8Rng) {
+        let mut task = Track::new(TrackConfig::with_clips(clips).unwrap());
+        let mut world = World::new(
+            CharacterModel::default_humanoid(),
+            SimConfig::default(),
+            &[],
+        );
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        world.reset([0.0, 0.0], 0.0);
+        task.reset(&mut world, &mut rng);
+        (world, task, rng)
+    }
+
+    #[test]
+    fn an_episode_starts_in_the_reference_pose_with_full_reward() {
+        let (world, task, _) = world_and_task(&["walk"]);
+        assert!(task.max_drift(&world) < 1e-4, "{}", task.max_drift(&world));
+        let mut obs = vec![f32::NAN; task.obs_size()];
+        task.observe(&world, &mut obs);
+        assert!(obs.iter().all(|v| v.is_finite()));
+        assert_eq!(task.reference_action().unwrap().len(), 69);
+    }
+
+    /// Playing the reference's own joint angles as PD targets (the PD alone, no policy) tracks
+    /// the walk better over its first steps than holding the rest pose; held at the rest pose,
+    /// a runner drifts off its reference and the episode ends as a failure.
+    #[test]
+    fn the_reference_action_tracks_better_than_standing_still() {
+        let play = |reference: bool| {
+            let (mut world, mut task, mut rng) = world_and_task(&["walk"]);
+            (0..5)
+                .map(|_| {
+                    let a = if reference {
+                        task.reference_action().unwrap().to_vec()
+                    } else {
+                        vec![0.0; 69]
+                    };
+                    world.step_control(&a);
+                    task.step(&world, &mut rng).reward
+                })
+                .sum::<f32>()
+        };
+        let (with, without) = (play(true), play(false));
+        assert!(
+            with > without + 0.2,
+            "reference {with}, rest pose {without}"
+        );
+        assert!(with > 3.0, "reference {with} over 5 steps");
+
+        let (mut world, mut task, mut rng) = world_and_task(&["run"]);
+        let zero = vec![0.0; 69];
+        let ended = (0..60).any(|_| {
+            world.step_control(&zero);
+            task.step(&world, &mut rng).terminate
+        });
+        assert!(
+            ended,
+            "a runner held at the rest pose must drift off its reference"
+        );
+        assert!(!task.success());
+    }
+}
