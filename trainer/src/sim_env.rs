@@ -18,6 +18,7 @@ use tasktokens_runtime::observation::{
 use crate::ppo::{ObsSpec, StepOutcome, VecEnv as PpoVecEnv};
 use crate::sim::tasks::{Prompt, TaskKind};
 use crate::sim::vec_env::{VecEnv, VecEnvConfig};
+use crate::sim::CharacterModel;
 
 /// Name of the target-pose observation field (the BFM's token group name).
 pub const TARGET_POSE: &str = "target_pose";
@@ -132,8 +133,18 @@ impl SimTaskEnv {
     /// Vectorised simulator environments observed as `config`'s model expects. Fails when the
     /// model's skeleton does not match the simulated character.
     pub fn new(cfg: VecEnvConfig, config: &BfmConfig) -> Result<Self> {
+        let kind = cfg.task;
+        Self::with_tasks(cfg, config, &|_| kind.build())
+    }
+
+    /// As [`Self::new`], environment `i` running the task `make(i)` ([`VecEnv::with_tasks`]).
+    pub fn with_tasks(
+        cfg: VecEnvConfig,
+        config: &BfmConfig,
+        make: &dyn Fn(usize) -> Box<dyn crate::sim::tasks::Task>,
+    ) -> Result<Self> {
         let task = cfg.task;
-        let mut env = VecEnv::new(cfg);
+        let mut env = VecEnv::with_tasks(cfg, CharacterModel::default_humanoid(), make);
         env.reset_all();
         let bodies = config.skeleton.num_bodies();
         let n = env.num_envs();

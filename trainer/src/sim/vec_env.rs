@@ -69,6 +69,8 @@ pub struct EpisodeEnd {
     pub episode_return: f32,
     /// Length in control steps.
     pub length: usize,
+    /// The task's own measurements of the episode ([`Task::metrics`]).
+    pub metrics: Vec<(&'static str, f32)>,
 }
 
 struct Env {
@@ -117,6 +119,7 @@ impl Env {
                 rule_fired: self.settled.is_some(),
                 episode_return: self.episode_return,
                 length: self.steps,
+                metrics: self.task.metrics(),
             };
             self.reset(draws);
             Some(end)
@@ -160,9 +163,21 @@ impl VecEnv {
 
     /// Builds and resets the environments for a given character.
     pub fn with_model(cfg: VecEnvConfig, model: Arc<CharacterModel>) -> Self {
+        let kind = cfg.task;
+        Self::with_tasks(cfg, model, &|_| kind.build())
+    }
+
+    /// Builds and resets the environments for a given character, environment `i` running the
+    /// task `make(i)` (e.g. a task configured otherwise than its [`super::tasks::TaskKind`]'s
+    /// defaults). Every task must have the same observation and reference-action sizes.
+    pub fn with_tasks(
+        cfg: VecEnvConfig,
+        model: Arc<CharacterModel>,
+        make: &dyn Fn(usize) -> Box<dyn Task>,
+    ) -> Self {
         let envs: Vec<Env> = (0..cfg.num_envs)
             .map(|i| {
-                let task = cfg.task.build();
+                let task = make(i);
                 let world = World::new(model.clone(), cfg.sim.clone(), &task.scene());
                 Env {
                     world,

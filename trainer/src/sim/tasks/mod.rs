@@ -146,6 +146,11 @@ pub trait Task: Send {
     fn assist_velocity(&self) -> Option<[f32; 2]> {
         None
     }
+    /// Measurements of the episode beyond success and return, as `(name, value)` (Track: the
+    /// mean body position error); read when the episode ends.
+    fn metrics(&self) -> Vec<(&'static str, f32)> {
+        Vec::new()
+    }
     /// Whether the standard fall rule (docs/SIMULATOR.md) ends the episode (Long Jump has its own).
     fn uses_standard_fall(&self) -> bool {
         true

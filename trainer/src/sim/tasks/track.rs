@@ -38,6 +38,9 @@ pub struct TrackConfig {
     pub scales: [f32; 4],
     /// Time kept clear of a non-looping clip's end when drawing a start (s).
     pub end_margin: f32,
+    /// Start each episode at a random time of the clip (training); otherwise at its beginning
+    /// (evaluation of whole clips).
+    pub random_start: bool,
 }
 
 impl TrackConfig {
@@ -54,6 +57,7 @@ impl TrackConfig {
             weights: [0.5, 0.3, 0.1, 0.1],
             scales: [100.0, 10.0, 0.1, 0.1],
             end_margin: 0.5,
+            random_start: true,
         })
     }
 }
@@ -88,6 +92,10 @@ pub struct Track {
     /// The reference's joint angles one step ahead, in action units (angle / pi).
     reference_action: Vec<f32>,
     failed: bool,
+    /// Sum over steps of the mean body position error (m), the steps, and the largest drift.
+    error_sum: f32,
+    steps: usize,
+    worst_drift: f32,
 }
 
 impl Track {
@@ -108,6 +116,9 @@ impl Track {
             ahead: Default::default(),
             reference_action: vec![0.0; dofs],
             failed: false,
+            error_sum: 0.0,
+            steps: 0,
+            worst_drift: 0.0,
         }
     }
 
@@ -203,13 +214,18 @@ impl Task for Track {
         } else {
             (clip.duration() - self.cfg.end_margin).max(0.0)
         };
-        self.time = rng.random::<f32>() * span;
+        self.time = if self.cfg.random_start {
+            rng.random::<f32>() * span
+        } else {
+            0.0
+        };
         let yaw = rng.random::<f32>() * std::f32::consts::TAU;
         let (root, _) = clip.sample(self.time);
         let start = root.translation;
         self.placement = Pose::from_rotation(Quat::from_rotation_z(yaw))
             * Pose::from_translation(Vec3::new(-start.x, -start.y, 0.0));
         self.failed = false;
+        (self.error_sum, self.steps, self.worst_drift) = (0.0, 0, 0.0);
         self.update(world);
         world.set_kinematic_state(&self.now.poses, Some((&self.now.linear, &self.now.angular)));
     }
@@ -225,8 +241,11 @@ impl Task for Track {
         let states = world.body_states();
         let n = states.len() as f32;
         let mut e = [0f32; 4];
+        let mut distance = 0f32;
         for (b, s) in states.iter().enumerate() {
-            e[0] += (pos(s) - self.now.poses[b].translation).length_squared();
+            let d = (pos(s) - self.now.poses[b].translation).length();
+            distance += d;
+            e[0] += d * d;
             e[1] += rot(s).angle_between(self.now.poses[b].rotation).powi(2);
             e[2] += (Vec3::from_array(s.linear_velocity) - self.now.linear[b]).length_squared();
             e[3] += (Vec3::from_array(s.angular_velocity) - self.now.angular[b]).length_squared();
@@ -234,7 +253,11 @@ impl Task for Track {
         let reward = (0..4)
             .map(|k| self.cfg.weights[k] * (-self.cfg.scales[k] * e[k] / n).exp())
             .sum();
-        let drifted = self.max_drift(world) > self.cfg.max_drift;
+        let drift = self.max_drift(world);
+        self.error_sum += distance / n;
+        self.steps += 1;
+        self.worst_drift = self.worst_drift.max(drift);
+        let drifted = drift > self.cfg.max_drift;
         self.failed |= drifted;
         let over = self.clip_over();
         self.update(world);
@@ -271,6 +294,18 @@ impl Task for Track {
 
     fn success(&self) -> bool {
         !self.failed
+    }
+
+    /// `mean_body_error_m`: the mean over steps and bodies of the distance to the reference;
+    /// `max_drift_m`: the largest distance of any body at any step.
+    fn metrics(&self) -> Vec<(&'static str, f32)> {
+        vec![
+            (
+                "mean_body_error_m",
+                self.error_sum / self.steps.max(1) as f32,
+            ),
+            ("max_drift_m", self.worst_drift),
+        ]
     }
 
     fn prompt(&self, _world: &World) -> Option<Prompt> {
