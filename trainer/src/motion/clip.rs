@@ -256,6 +256,40 @@ impl MotionClip {
         (shift * root, local)
     }
 
+    /// The clip resampled at `rate` frames per second over its whole length (a looping clip
+    /// keeps a whole number of frames per cycle, so its frame time is within a few percent of
+    /// `1 / rate`).
+    pub fn resampled(&self, rate: f32) -> MotionClip {
+        let d = self.duration();
+        let (frames, frame_time) = if self.looping {
+            let n = (d * rate).round().max(1.0) as usize;
+            (n + 1, d / n as f32)
+        } else {
+            ((d * rate).floor() as usize + 1, 1.0 / rate)
+        };
+        let mut out = MotionClip {
+            frame_time,
+            root_position: Vec::with_capacity(frames),
+            root_rotation: Vec::with_capacity(frames),
+            local_rotation: Vec::with_capacity(frames * self.num_joints()),
+            ..self.clone()
+        };
+        for f in 0..frames {
+            // The last frame of a loop is the next cycle's first: sample it just before.
+            let t = (f as f32 * frame_time).min(d);
+            let (root, local) = if self.looping && f + 1 == frames {
+                let (r, l) = self.sample(0.0);
+                (self.cycle_offset() * r, l)
+            } else {
+                self.sample(t)
+            };
+            out.root_position.push(root.translation);
+            out.root_rotation.push(root.rotation);
+            out.local_rotation.extend(local);
+        }
+        out
+    }
+
     /// The change of the root's ground-plane pose over one cycle of a looping clip (from the
     /// first frame to the last): the offset that continues the motion into the next cycle.
     /// Identity for a clip that does not loop.

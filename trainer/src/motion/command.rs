@@ -4,16 +4,18 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 
+use super::bvh_import;
 use super::check::{check, ClipReport};
 use super::deepmimic::DeepMimicClip;
 use super::MotionClip;
-use crate::export::{pose_sheet_png, write_bvh, Recording};
+use crate::export::{pose_sheet_png, write_bvh, Bvh, Recording};
 use crate::sim::CharacterModel;
 
 /// `tasktokens motion ...`.
 #[derive(clap::Subcommand, Clone, Debug)]
 pub enum MotionCommand {
-    /// Retarget motion files to the humanoid and write them as `NAME.motion.safetensors`.
+    /// Retarget motion files (DeepMimic, BVH) to the humanoid and write them as
+    /// `NAME.motion.safetensors`.
     Import(ImportArgs),
     /// Print the kinematic checks of motion files (penetration, foot float, skating, ranges).
     Check(CheckArgs),
@@ -26,6 +28,8 @@ pub enum MotionCommand {
 pub enum MotionFormat {
     /// DeepMimic's humanoid3d JSON clips (bullet3's `pybullet_data/data/motions`).
     Deepmimic,
+    /// BVH with CMU-style joint names (or SMPL's, as `tasktokens export` writes).
+    Bvh,
 }
 
 /// Arguments of `tasktokens motion import`.
@@ -34,9 +38,9 @@ pub struct ImportArgs {
     /// The motion files.
     #[arg(required = true)]
     pub inputs: Vec<PathBuf>,
-    /// Their format.
-    #[arg(long, value_enum, default_value_t = MotionFormat::Deepmimic)]
-    pub format: MotionFormat,
+    /// Their format (default: by extension, `.bvh` for BVH, else DeepMimic).
+    #[arg(long, value_enum)]
+    pub format: Option<MotionFormat>,
     /// The folder to write the clips to (created if missing).
     #[arg(long)]
     pub out: PathBuf,
@@ -129,11 +133,23 @@ fn import(model: &CharacterModel, input: &Path, args: &ImportArgs) -> Result<Mot
         .unwrap_or_default();
     let name = stem.strip_prefix(&args.strip_prefix).unwrap_or(&stem);
     let source = args.source.replace("{file}", &file);
-    match args.format {
-        MotionFormat::Deepmimic => DeepMimicClip::load(input)?
-            .retarget(model, name, &source, args.rate)
-            .with_context(|| format!("retargeting {}", input.display())),
+    let is_bvh = input
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("bvh"));
+    let format = args.format.unwrap_or(if is_bvh {
+        MotionFormat::Bvh
+    } else {
+        MotionFormat::Deepmimic
+    });
+    match format {
+        MotionFormat::Deepmimic => {
+            DeepMimicClip::load(input)?.retarget(model, name, &source, args.rate)
+        }
+        MotionFormat::Bvh => {
+            bvh_import::retarget(model, &Bvh::from_file(input)?, name, &source, args.rate)
+        }
     }
+    .with_context(|| format!("retargeting {}", input.display()))
 }
 
 /// The clip's frames as a recording of body states.

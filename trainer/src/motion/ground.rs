@@ -22,6 +22,11 @@ use crate::sim::CharacterModel;
 /// A foot whose lowest point moves slower than this (m/s, horizontally) stands on the ground.
 pub const STANCE_SPEED: f32 = 0.25;
 
+/// A toe this little below the ground (m) is left alone: bending a toe about its joint first
+/// dips the back of the toe box a few millimetres, so a toe barely below the ground would be
+/// bent far for nothing.
+pub const TOE_TOLERANCE: f32 = 0.002;
+
 /// The largest toe bend tried (rad).
 const MAX_TOE_BEND: f32 = 1.4;
 
@@ -71,7 +76,7 @@ pub fn settle_on_ground(model: &CharacterModel, clip: &mut MotionClip) {
             let height = |clip: &MotionClip| {
                 kinematics::lowest_points(model, &clip.body_poses(model, f))[toe]
             };
-            if height(clip) >= 0.0 {
+            if height(clip) >= -TOE_TOLERANCE {
                 continue;
             }
             let original = clip.local_rotation[f * joints + j];
@@ -91,14 +96,14 @@ pub fn settle_on_ground(model: &CharacterModel, clip: &mut MotionClip) {
             } else {
                 -1.0
             };
-            if bent(clip, sign * MAX_TOE_BEND) < 0.0 {
+            if bent(clip, sign * MAX_TOE_BEND) < -TOE_TOLERANCE {
                 // Even the largest bend leaves it below: keep the largest bend.
                 continue;
             }
             let (mut lo, mut hi) = (0.0f32, MAX_TOE_BEND);
             for _ in 0..30 {
                 let mid = 0.5 * (lo + hi);
-                if bent(clip, sign * mid) < 0.0 {
+                if bent(clip, sign * mid) < -TOE_TOLERANCE {
                     lo = mid;
                 } else {
                     hi = mid;

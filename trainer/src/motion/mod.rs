@@ -3,6 +3,7 @@
 //! the kinematic checks of a clip ([`check`]).
 
 pub mod bundled;
+pub mod bvh_import;
 pub mod check;
 pub mod clip;
 pub mod command;

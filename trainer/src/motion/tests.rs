@@ -242,3 +242,134 @@ fn sampling_interpolates_frames_and_continues_a_loop_by_its_cycle_offset() {
     let e = super::bundled("moonwalk").unwrap_err().to_string();
     assert!(e.contains("moonwalk") && e.contains("walk"), "{e}");
 }
+
+/// A clip written as BVH by our exporter and imported again lands where it started: the BVH
+/// importer's axes, rest alignment, scale and ground handling agree with the writer's.
+#[test]
+fn a_clip_survives_a_round_trip_through_bvh() {
+    let model = CharacterModel::default_humanoid();
+    let walk = super::bundled("walk").unwrap();
+    let rec = super::command::recording(&model, &walk).unwrap();
+    let text = crate::export::to_bvh_string(&rec).unwrap();
+    let bvh = crate::export::Bvh::parse(&text).unwrap();
+    let back = super::bvh_import::retarget(&model, &bvh, "walk", "round trip", 30.0).unwrap();
+    assert!((back.frame_time - walk.frame_time).abs() < 0.002);
+    let frames = back.num_frames().min(walk.num_frames() - 1);
+    let mut worst = 0f32;
+    for f in 0..frames {
+        let (a, b) = (walk.body_poses(&model, f), back.body_poses(&model, f));
+        for (p, q) in a.iter().zip(&b) {
+            worst = worst.max((p.translation - q.translation).length());
+        }
+    }
+    assert!(worst < 0.02, "a body moved {worst} m in the round trip");
+}
+
+#[test]
+fn a_bvh_without_known_joint_names_is_refused_by_name() {
+    let model = CharacterModel::default_humanoid();
+    let text = "HIERARCHY\nROOT Base\n{\n\tOFFSET 0 0 0\n\tCHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation\n\tEnd Site\n\t{\n\t\tOFFSET 0 1 0\n\t}\n}\nMOTION\nFrames: 2\nFrame Time: 0.033333\n0 90 0 0 0 0\n0 90 0 0 0 0\n";
+    let bvh = crate::export::Bvh::parse(text).unwrap();
+    let e = super::bvh_import::retarget(&model, &bvh, "x", "x", 30.0)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("neither SMPL nor CMU") && e.contains("Base"),
+        "{e}"
+    );
+}
+
+/// A CMU-style BVH skeleton (Y up, facing +Z, left +X, arms out in a T-pose, centimetre-ish
+/// units, the hip joints one level down): at rest it retargets to our rest pose, and a root
+/// moving along +Z walks our character forward (+x).
+#[test]
+fn a_cmu_style_t_pose_retargets_to_our_rest_pose_facing_forward() {
+    let model = CharacterModel::default_humanoid();
+    // (name, parent index, offset)
+    let joints: [(&str, Option<usize>, [f64; 3]); 20] = [
+        ("Hips", None, [0.0, 0.0, 0.0]),
+        ("LHipJoint", Some(0), [0.0, 0.0, 0.0]),
+        ("LeftUpLeg", Some(1), [9.0, -8.0, 0.0]),
+        ("LeftLeg", Some(2), [0.0, -37.0, 0.0]),
+        ("LeftFoot", Some(3), [0.0, -37.0, 0.0]),
+        ("LeftToeBase", Some(4), [0.0, -4.5, 14.0]),
+        ("RHipJoint", Some(0), [0.0, 0.0, 0.0]),
+        ("RightUpLeg", Some(6), [-9.0, -8.0, 0.0]),
+        ("RightLeg", Some(7), [0.0, -37.0, 0.0]),
+        ("RightFoot", Some(8), [0.0, -37.0, 0.0]),
+        ("RightToeBase", Some(9), [0.0, -4.5, 14.0]),
+        ("LowerBack", Some(0), [0.0, 10.0, 0.0]),
+        ("Spine", Some(11), [0.0, 12.0, 0.0]),
+        ("Spine1", Some(12), [0.0, 12.0, 0.0]),
+        ("Neck", Some(13), [0.0, 20.0, 0.0]),
+        ("Head", Some(14), [0.0, 8.0, 0.0]),
+        ("LeftShoulder", Some(13), [8.0, 12.0, 0.0]),
+        ("LeftArm", Some(16), [14.0, 0.0, 0.0]),
+        ("LeftForeArm", Some(17), [27.0, 0.0, 0.0]),
+        ("LeftHand", Some(18), [25.0, 0.0, 0.0]),
+    ];
+    // Mirror the left arm for the right one.
+    let mut all: Vec<(String, Option<usize>, [f64; 3])> = joints
+        .iter()
+        .map(|(n, p, o)| (n.to_string(), *p, *o))
+        .collect();
+    for (n, p, o) in &joints[16..] {
+        let parent = if *n == "LeftShoulder" {
+            13
+        } else {
+            all.len() - 1
+        };
+        let _ = p;
+        all.push((
+            n.replace("Left", "Right"),
+            Some(parent),
+            [-o[0], o[1], o[2]],
+        ));
+    }
+    // The hierarchy text, depth-first (parents before children, as listed).
+    fn write(all: &[(String, Option<usize>, [f64; 3])], i: usize, out: &mut String) {
+        let (n, p, o) = &all[i];
+        let kind = if p.is_none() { "ROOT" } else { "JOINT" };
+        out.push_str(&format!(
+            "{kind} {n}\n{{\nOFFSET {} {} {}\n",
+            o[0], o[1], o[2]
+        ));
+        if p.is_none() {
+            out.push_str(
+                "CHANNELS 6 Xposition Yposition Zposition Zrotation Yrotation Xrotation\n",
+            );
+        } else {
+            out.push_str("CHANNELS 3 Zrotation Yrotation Xrotation\n");
+        }
+        let children: Vec<usize> = (0..all.len()).filter(|&c| all[c].1 == Some(i)).collect();
+        if children.is_empty() {
+            out.push_str("End Site\n{\nOFFSET 0 1 0\n}\n");
+        }
+        for c in children {
+            write(all, c, out);
+        }
+        out.push_str("}\n");
+    }
+    let mut text = String::from("HIERARCHY\n");
+    write(&all, 0, &mut text);
+    let channels = 6 + 3 * (all.len() - 1);
+    text.push_str("MOTION\nFrames: 11\nFrame Time: 0.1\n");
+    for f in 0..11 {
+        let mut values = vec!["0".to_string(); channels];
+        values[1] = "90".into();
+        values[2] = format!("{}", 10 * f);
+        text.push_str(&values.join(" "));
+        text.push('\n');
+    }
+    let bvh = crate::export::Bvh::parse(&text).unwrap();
+    let clip = super::bvh_import::retarget(&model, &bvh, "t", "synthetic", 30.0).unwrap();
+    for (j, q) in clip.local(0).iter().enumerate() {
+        assert!(q.angle_between(Quat::IDENTITY) < 1e-3, "joint {j}: {q:?}");
+    }
+    let (start, end) = (clip.root_position[0], *clip.root_position.last().unwrap());
+    assert!(
+        end.x - start.x > 0.5 && (end.y - start.y).abs() < 1e-4,
+        "{start:?} -> {end:?}"
+    );
+    assert!(clip.root_rotation[0].angle_between(Quat::IDENTITY) < 1e-3);
+}
