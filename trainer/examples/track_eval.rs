@@ -1,5 +1,6 @@
 //! How well a tracking expert (`pretrain expert --track`) follows each clip: per clip, episodes
-//! from the clip's beginning at a random heading, deterministic actions, each ending when a body
+//! from the clip's beginning at a random heading, played as recorded (no time warp, no mirror),
+//! deterministic actions, each ending when a body
 //! drifts more than 0.5 m from its reference, when a clip that does not loop ends, or after
 //! `max(clip length, 5 s)`. Prints per clip the share of episodes that tracked to the end, the
 //! mean body position error and the mean largest drift, as a Markdown table.
@@ -60,6 +61,7 @@ fn main() -> Result<()> {
         let track = TrackConfig {
             clips: vec![clip.clone()],
             random_start: false,
+            time_warp: [1.0, 1.0],
             ..TrackConfig::default()
         };
         let (mut done, mut tracked, mut error, mut drift) = (0usize, 0usize, 0f64, 0f64);

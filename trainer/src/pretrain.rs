@@ -71,8 +71,9 @@ pub struct ExpertArgs {
     #[arg(long, conflicts_with = "track")]
     pub gait: bool,
     /// Train the tracking expert of the motion-capture BFM instead: the Track task on the
-    /// bundled walk and run clips (`crate::sim::tasks::Track`; reference-state starts, the
-    /// reference's joint angles added to the output, PHC's reward, episodes end at 0.5 m drift).
+    /// bundled walk and run clips and their mirror images, time-warped 0.75-1.3x
+    /// (`crate::sim::tasks::Track`; reference-state starts, the reference's joint angles added
+    /// to the output, PHC's reward, episodes end at 0.5 m drift).
     #[arg(long)]
     pub track: bool,
     /// Start the actor from another expert's checkpoint (same MLP widths); input columns the

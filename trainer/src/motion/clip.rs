@@ -290,6 +290,58 @@ impl MotionClip {
         out
     }
 
+    /// The clip mirrored left to right (through the plane y = 0 of its own frame): every left
+    /// body takes its right twin's motion and the other way round, positions and rotations
+    /// reflected. Fails when a body named `L_...` or `R_...` has no twin of the other side; the
+    /// character's rest pose must be symmetric for the result to be the same motion's mirror
+    /// image (the default humanoid's is).
+    pub fn mirrored(&self) -> Result<MotionClip> {
+        let twin: Vec<usize> = self
+            .bodies
+            .iter()
+            .map(|n| {
+                let other = if let Some(r) = n.strip_prefix("L_") {
+                    format!("R_{r}")
+                } else if let Some(l) = n.strip_prefix("R_") {
+                    format!("L_{l}")
+                } else {
+                    n.clone()
+                };
+                self.bodies
+                    .iter()
+                    .position(|b| *b == other)
+                    .with_context(|| {
+                        format!(
+                            "motion `{}`: body {n} has no mirror twin {other}",
+                            self.name
+                        )
+                    })
+            })
+            .collect::<Result<_>>()?;
+        // Reflection through y = 0: positions (x, -y, z); rotations (-x, y, -z, w).
+        let reflect = |q: Quat| Quat::from_xyzw(-q.x, q.y, -q.z, q.w);
+        let j = self.num_joints();
+        let mut local_rotation = Vec::with_capacity(self.local_rotation.len());
+        for f in 0..self.num_frames() {
+            let frame = self.local(f);
+            for k in 0..j {
+                // Joint k moves body k + 1; its mirror is the twin body's joint.
+                local_rotation.push(reflect(frame[twin[k + 1] - 1]));
+            }
+        }
+        Ok(MotionClip {
+            name: format!("{}_mirrored", self.name),
+            root_position: self
+                .root_position
+                .iter()
+                .map(|p| Vec3::new(p.x, -p.y, p.z))
+                .collect(),
+            root_rotation: self.root_rotation.iter().map(|&q| reflect(q)).collect(),
+            local_rotation,
+            ..self.clone()
+        })
+    }
+
     /// The change of the root's ground-plane pose over one cycle of a looping clip (from the
     /// first frame to the last): the offset that continues the motion into the next cycle.
     /// Identity for a clip that does not loop.

@@ -3,7 +3,7 @@
 
 use std::path::PathBuf;
 
-use rapier3d::glamx::Quat;
+use rapier3d::glamx::{Quat, Vec3};
 
 use super::check::check;
 use super::deepmimic::{DeepMimicClip, FRAME_SIZE};
@@ -372,4 +372,39 @@ fn a_cmu_style_t_pose_retargets_to_our_rest_pose_facing_forward() {
         "{start:?} -> {end:?}"
     );
     assert!(clip.root_rotation[0].angle_between(Quat::IDENTITY) < 1e-3);
+}
+
+/// Mirroring reflects every body's path through the clip's sagittal plane and swaps the sides;
+/// mirroring twice gives the clip back.
+#[test]
+fn a_mirrored_clip_is_the_reflection_of_the_original() {
+    let model = CharacterModel::default_humanoid();
+    let kick = super::bundled("kick").unwrap();
+    let m = kick.mirrored().unwrap();
+    m.validate(Some(&model)).unwrap();
+    let twin = |n: &str| {
+        n.strip_prefix("L_")
+            .map(|r| format!("R_{r}"))
+            .or_else(|| n.strip_prefix("R_").map(|l| format!("L_{l}")))
+            .unwrap_or_else(|| n.to_string())
+    };
+    for f in [0, 20, kick.num_frames() - 1] {
+        let (a, b) = (kick.body_poses(&model, f), m.body_poses(&model, f));
+        for (i, name) in kick.bodies.iter().enumerate() {
+            let t = body(&model, &twin(name));
+            let p = a[i].translation;
+            let q = b[t].translation;
+            assert!(
+                (Vec3::new(p.x, -p.y, p.z) - q).length() < 2e-3,
+                "frame {f}, {name}: {p:?} mirrored is not {q:?}"
+            );
+        }
+    }
+    let back = m.mirrored().unwrap();
+    for (a, b) in back.local_rotation.iter().zip(&kick.local_rotation) {
+        assert!(
+            (*a - *b).length() < 1e-5 || (*a + *b).length() < 1e-5,
+            "{a:?} vs {b:?}"
+        );
+    }
 }

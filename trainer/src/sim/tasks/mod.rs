@@ -175,8 +175,8 @@ pub enum TaskKind {
     Goals,
     /// Goals with the procedural reference gait (`crate::sim::gait`): the gait-assisted expert.
     GoalsGait,
-    /// Follow the bundled walk and run clips (`crate::sim::tasks::Track`): the tracking expert of
-    /// the motion-capture BFM.
+    /// Follow the bundled walk and run clips, mirrored and time-warped
+    /// (`crate::sim::tasks::Track`): the tracking expert of the motion-capture BFM.
     Track,
 }
 

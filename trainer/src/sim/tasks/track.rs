@@ -7,7 +7,8 @@
 //! ([`TrackConfig::lookahead`]), where every body should be relative to where it is and to the
 //! character's root, and its rotation error; it adds the reference's joint angles to its own
 //! output ([`Task::reference_action`]). The reward is PHC's: body positions, rotations and
-//! velocities against the reference's. The episode ends when any body drifts more than
+//! velocities against the reference's. By default the clips come with their mirror images and
+//! each episode plays its clip 0.75-1.3x as fast ([`TrackConfig::time_warp`]). The episode ends when any body drifts more than
 //! [`TrackConfig::max_drift`] from its reference (a failure), or when a clip that does not loop
 //! ends (a success).
 
@@ -41,10 +42,13 @@ pub struct TrackConfig {
     /// Start each episode at a random time of the clip (training); otherwise at its beginning
     /// (evaluation of whole clips).
     pub random_start: bool,
+    /// Range of the per-episode time warp: the clip plays this many times faster (uniform;
+    /// `[1, 1]` plays it as recorded). 0.75-1.3 turns the 3.2 m/s run into 2.4-4.1 m/s.
+    pub time_warp: [f32; 2],
 }
 
 impl TrackConfig {
-    /// The bundled clips `names` with PHC's reward numbers.
+    /// The bundled clips `names` with PHC's reward numbers, played as recorded.
     pub fn with_clips(names: &[&str]) -> anyhow::Result<Self> {
         let clips = names
             .iter()
@@ -58,14 +62,32 @@ impl TrackConfig {
             scales: [100.0, 10.0, 0.1, 0.1],
             end_margin: 0.5,
             random_start: true,
+            time_warp: [1.0, 1.0],
         })
+    }
+
+    /// Adds the left-right mirror image of every clip ([`MotionClip::mirrored`]).
+    pub fn with_mirrors(mut self) -> anyhow::Result<Self> {
+        let mirrors = self
+            .clips
+            .iter()
+            .map(|c| c.mirrored().map(Arc::new))
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        self.clips.extend(mirrors);
+        Ok(self)
     }
 }
 
 impl Default for TrackConfig {
-    /// Walk and run.
+    /// Walk and run and their mirror images, time-warped 0.75-1.3x.
     fn default() -> Self {
-        Self::with_clips(&["walk", "run"]).expect("the bundled clips load")
+        let cfg = Self::with_clips(&["walk", "run"])
+            .and_then(Self::with_mirrors)
+            .expect("the bundled clips load and mirror");
+        TrackConfig {
+            time_warp: [0.75, 1.3],
+            ..cfg
+        }
     }
 }
 
@@ -84,6 +106,8 @@ pub struct Track {
     clip: usize,
     /// Clip time of the current step (s).
     time: f32,
+    /// This episode's time warp: clip seconds per second.
+    warp: f32,
     /// The clip's placement in the world (heading and start position).
     placement: Pose,
     /// The reference now and at each lookahead.
@@ -99,6 +123,11 @@ pub struct Track {
 }
 
 impl Track {
+    /// This episode's time warp (clip seconds per second).
+    pub fn warp(&self) -> f32 {
+        self.warp
+    }
+
     /// A Track task over `cfg`'s clips.
     ///
     /// # Panics
@@ -111,6 +140,7 @@ impl Track {
             cfg,
             clip: 0,
             time: 0.0,
+            warp: 1.0,
             placement: Pose::IDENTITY,
             now: Reference::default(),
             ahead: Default::default(),
@@ -132,7 +162,8 @@ impl Track {
         self.time
     }
 
-    /// The reference at clip time `t`, placed in the world.
+    /// The reference at clip time `t`, placed in the world (velocities in world time, so
+    /// scaled by the time warp).
     fn reference(&self, world: &World, t: f32) -> Reference {
         let clip = self.clip();
         let model = &world.model;
@@ -145,7 +176,7 @@ impl Track {
         let linear = before
             .iter()
             .zip(&after)
-            .map(|(a, b)| (b.translation - a.translation) / (2.0 * h))
+            .map(|(a, b)| (b.translation - a.translation) * self.warp / (2.0 * h))
             .collect();
         let angular = before
             .iter()
@@ -154,7 +185,7 @@ impl Track {
                 let dq = (b.rotation * a.rotation.inverse()).normalize();
                 let dq = if dq.w < 0.0 { -dq } else { dq };
                 let (axis, angle) = dq.to_axis_angle();
-                axis * angle / (2.0 * h)
+                axis * angle * self.warp / (2.0 * h)
             })
             .collect();
         Reference {
@@ -168,10 +199,10 @@ impl Track {
     fn update(&mut self, world: &World) {
         self.now = self.reference(world, self.time);
         for k in 0..2 {
-            self.ahead[k] =
-                self.reference(world, self.time + self.cfg.lookahead[k] as f32 * CONTROL_DT);
+            let ahead = self.cfg.lookahead[k] as f32 * CONTROL_DT * self.warp;
+            self.ahead[k] = self.reference(world, self.time + ahead);
         }
-        let (_, local) = self.clip().sample(self.time + CONTROL_DT);
+        let (_, local) = self.clip().sample(self.time + CONTROL_DT * self.warp);
         self.reference_action = kinematics::joint_angles(&world.model, &local)
             .into_iter()
             .map(|a| a / std::f32::consts::PI)
@@ -219,6 +250,8 @@ impl Task for Track {
         } else {
             0.0
         };
+        let [lo, hi] = self.cfg.time_warp;
+        self.warp = lo + (hi - lo) * rng.random::<f32>();
         let yaw = rng.random::<f32>() * std::f32::consts::TAU;
         let (root, _) = clip.sample(self.time);
         let start = root.translation;
@@ -236,7 +269,7 @@ impl Task for Track {
     }
 
     fn step(&mut self, world: &World, _rng: &mut ChaCha8Rng) -> TaskStep {
-        self.time += CONTROL_DT;
+        self.time += CONTROL_DT * self.warp;
         self.now = self.reference(world, self.time);
         let states = world.body_states();
         let n = states.len() as f32;
@@ -380,5 +413,45 @@ mod tests {
             "a runner held at the rest pose must drift off its reference"
         );
         assert!(!task.success());
+    }
+
+    /// The default task holds walk and run and their mirrors, and a warped episode's reference
+    /// moves proportionally faster.
+    #[test]
+    fn the_default_task_mirrors_and_time_warps() {
+        let cfg = TrackConfig::default();
+        let names: Vec<&str> = cfg.clips.iter().map(|c| c.name.as_str()).collect();
+        assert_eq!(names, ["walk", "run", "walk_mirrored", "run_mirrored"]);
+        let mut task = Track::new(TrackConfig {
+            clips: vec![cfg.clips[1].clone()],
+            random_start: false,
+            ..cfg
+        });
+        let mut world = World::new(
+            CharacterModel::default_humanoid(),
+            SimConfig::default(),
+            &[],
+        );
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let mut speeds = Vec::new();
+        for _ in 0..8 {
+            world.reset([0.0, 0.0], 0.0);
+            task.reset(&mut world, &mut rng);
+            let v = task.now.linear[0];
+            speeds.push((task.warp(), Vec3::new(v.x, v.y, 0.0).length()));
+        }
+        assert!(
+            speeds.iter().all(|(w, _)| (0.75..=1.3).contains(w)),
+            "{speeds:?}"
+        );
+        // The run's start speed scales with the warp.
+        let ratio: Vec<f32> = speeds.iter().map(|(w, s)| s / w).collect();
+        let (lo, hi) = ratio
+            .iter()
+            .fold((f32::MAX, f32::MIN), |(a, b), &r| (a.min(r), b.max(r)));
+        assert!(
+            hi - lo < 1e-3 * hi,
+            "speed / warp differs between episodes: {speeds:?}"
+        );
     }
 }
