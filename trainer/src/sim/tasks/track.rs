@@ -45,6 +45,10 @@ pub struct TrackConfig {
     /// Range of the per-episode time warp: the clip plays this many times faster (uniform;
     /// `[1, 1]` plays it as recorded). 0.75-1.3 turns the 3.2 m/s run into 2.4-4.1 m/s.
     pub time_warp: [f32; 2],
+    /// Switches to another clip per second (0: never): the reference jumps to the frame of
+    /// another clip whose pose is nearest the current one, placed to continue from where the
+    /// current reference stands and faces, so that the expert learns transitions.
+    pub switch_rate: f32,
 }
 
 impl TrackConfig {
@@ -63,6 +67,7 @@ impl TrackConfig {
             end_margin: 0.5,
             random_start: true,
             time_warp: [1.0, 1.0],
+            switch_rate: 0.0,
         })
     }
 
@@ -79,13 +84,15 @@ impl TrackConfig {
 }
 
 impl Default for TrackConfig {
-    /// Walk and run and their mirror images, time-warped 0.75-1.3x.
+    /// Walk and run and their mirror images, time-warped 0.75-1.3x, switching clips every 5 s
+    /// on average.
     fn default() -> Self {
         let cfg = Self::with_clips(&["walk", "run"])
             .and_then(Self::with_mirrors)
             .expect("the bundled clips load and mirror");
         TrackConfig {
             time_warp: [0.75, 1.3],
+            switch_rate: 0.2,
             ..cfg
         }
     }
@@ -209,6 +216,44 @@ impl Track {
             .collect();
     }
 
+    /// Jumps to the frame of another clip whose pose is nearest the current reference's (joint
+    /// rotations and root height), placed so that its root continues from the current
+    /// reference's ground position and heading.
+    fn switch_clip(&mut self) {
+        let (root, local) = self.clip().sample(self.time);
+        let mut best: Option<(f32, usize, usize)> = None;
+        for (c, clip) in self.cfg.clips.iter().enumerate() {
+            if c == self.clip {
+                continue;
+            }
+            for f in 0..clip.num_frames().saturating_sub(1) {
+                let pose: f32 = local
+                    .iter()
+                    .zip(clip.local(f))
+                    .map(|(a, b)| a.angle_between(*b).powi(2))
+                    .sum();
+                let height = root.translation.z - clip.root_position[f].z;
+                let d = pose + 10.0 * height * height;
+                if best.is_none_or(|(bd, _, _)| d < bd) {
+                    best = Some((d, c, f));
+                }
+            }
+        }
+        let Some((_, c, f)) = best else { return };
+        let ground = |p: Pose| {
+            Pose::from_parts(
+                Vec3::new(p.translation.x, p.translation.y, 0.0),
+                Quat::from_rotation_z(heading_of(p.rotation)),
+            )
+        };
+        let next = &self.cfg.clips[c];
+        let t = f as f32 * next.frame_time;
+        let (next_root, _) = next.sample(t);
+        self.placement = ground(self.placement * root) * ground(next_root).inverse();
+        self.clip = c;
+        self.time = t;
+    }
+
     /// Whether a non-looping clip has reached its end.
     fn clip_over(&self) -> bool {
         !self.clip().looping && self.time >= self.clip().duration()
@@ -268,7 +313,7 @@ impl Task for Track {
         self.reset(world, rng);
     }
 
-    fn step(&mut self, world: &World, _rng: &mut ChaCha8Rng) -> TaskStep {
+    fn step(&mut self, world: &World, rng: &mut ChaCha8Rng) -> TaskStep {
         self.time += CONTROL_DT * self.warp;
         self.now = self.reference(world, self.time);
         let states = world.body_states();
@@ -293,6 +338,9 @@ impl Task for Track {
         let drifted = drift > self.cfg.max_drift;
         self.failed |= drifted;
         let over = self.clip_over();
+        if !over && rng.random::<f32>() < self.cfg.switch_rate * CONTROL_DT {
+            self.switch_clip();
+        }
         self.update(world);
         TaskStep {
             reward,
@@ -453,5 +501,40 @@ mod tests {
             hi - lo < 1e-3 * hi,
             "speed / warp differs between episodes: {speeds:?}"
         );
+    }
+
+    /// A switch continues the reference from where it stands: the root moves less than a
+    /// running step between the frames before and after, and the clip changes.
+    #[test]
+    fn a_clip_switch_continues_from_the_current_reference() {
+        let mut cfg = TrackConfig::with_clips(&["walk", "run"]).unwrap();
+        cfg.switch_rate = 0.0;
+        let mut task = Track::new(cfg);
+        let mut world = World::new(
+            CharacterModel::default_humanoid(),
+            SimConfig::default(),
+            &[],
+        );
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        world.reset([0.0, 0.0], 0.0);
+        task.reset(&mut world, &mut rng);
+        let before = task.now.poses[0];
+        let clip = task.clip;
+        task.switch_clip();
+        task.update(&world);
+        let after = task.now.poses[0];
+        assert_ne!(task.clip, clip);
+        let moved = Vec3::new(
+            after.translation.x - before.translation.x,
+            after.translation.y - before.translation.y,
+            0.0,
+        )
+        .length();
+        assert!(
+            moved < 1e-3,
+            "the root jumped {moved} m in the ground plane"
+        );
+        let turn = heading_of(after.rotation) - heading_of(before.rotation);
+        assert!(turn.sin().abs() < 1e-3, "the heading jumped {turn} rad");
     }
 }
