@@ -485,7 +485,7 @@ pub fn distill(args: DistillArgs) -> Result<()> {
     let task = expert_meta.extra["task"]
         .as_str()
         .and_then(TaskKind::parse)
-        .filter(|t| matches!(t, TaskKind::Goals | TaskKind::GoalsGait));
+        .filter(|t| matches!(t, TaskKind::Goals | TaskKind::GoalsGait | TaskKind::Track));
     let Some(task) = task.filter(|_| expert_meta.extra["mode"] == "from-scratch") else {
         bail!(
             "--expert {} is not a `pretrain expert` checkpoint (it records {})",
@@ -675,7 +675,7 @@ pub fn distill(args: DistillArgs) -> Result<()> {
 
         overwrite(&mut file.weights, student.bfm.vars())?;
         let mut out = BfmFile::new(config.clone(), file.weights.clone())?;
-        out.extra_metadata = provenance(&command, &args, iterations, env_steps);
+        out.extra_metadata = provenance(&command, &args, task, iterations, env_steps);
         out.save(&bfm_path)?;
         let meta = DistillMeta {
             iterations,
@@ -721,6 +721,7 @@ fn read_state_meta(path: &Path) -> Result<DistillMeta> {
 fn provenance(
     command: &str,
     args: &DistillArgs,
+    task: TaskKind,
     iterations: u64,
     env_steps: u64,
 ) -> HashMap<String, String> {
@@ -728,7 +729,7 @@ fn provenance(
         ("tasktokens.provenance.command".into(), command.to_string()),
         (
             "tasktokens.provenance.recipe".into(),
-            "pretrain distill (DAgger of a Goals expert)".into(),
+            format!("pretrain distill (DAgger of a {task:?} expert)"),
         ),
         (
             "tasktokens.provenance.expert".into(),

@@ -19,7 +19,9 @@ use rand_chacha::ChaCha8Rng;
 use rapier3d::glamx::{Quat, Vec3};
 use rapier3d::prelude::Pose;
 
-use super::{heading_of, pos, rot, tan_norm, to_heading, Prompt, Task, TaskStep, CONTROL_DT};
+use super::{
+    heading_of, pos, rot, tan_norm, to_heading, Prompt, PromptTarget, Task, TaskStep, CONTROL_DT,
+};
 use crate::motion::{bundled, kinematics, MotionClip};
 use crate::sim::world::World;
 
@@ -49,7 +51,24 @@ pub struct TrackConfig {
     /// another clip whose pose is nearest the current one, placed to continue from where the
     /// current reference stands and faces, so that the expert learns transitions.
     pub switch_rate: f32,
+    /// Near target poses of the distillation prompt (control steps ahead, inclusive range) and
+    /// the far one (s), as Goals' prompt has them.
+    pub prompt_near_steps: [usize; 2],
+    /// See `prompt_near_steps`.
+    pub prompt_far_seconds: f32,
 }
+
+/// The bodies a prompt may show (MaskedMimic's conditioning bodies): the full set, then the
+/// sparse prompts a student must follow. One is drawn per episode and at each clip switch.
+pub const PROMPT_BODY_SETS: [&[&str]; 7] = [
+    &["L_Ankle", "R_Ankle", "Pelvis", "Head", "L_Hand", "R_Hand"],
+    &["Pelvis"],
+    &["Pelvis", "Head"],
+    &["L_Hand"],
+    &["R_Hand"],
+    &["L_Ankle"],
+    &["R_Ankle"],
+];
 
 impl TrackConfig {
     /// The bundled clips `names` with PHC's reward numbers, played as recorded.
@@ -68,6 +87,8 @@ impl TrackConfig {
             random_start: true,
             time_warp: [1.0, 1.0],
             switch_rate: 0.0,
+            prompt_near_steps: [4, 10],
+            prompt_far_seconds: 1.0,
         })
     }
 
@@ -115,6 +136,8 @@ pub struct Track {
     time: f32,
     /// This episode's time warp: clip seconds per second.
     warp: f32,
+    /// Index into [`PROMPT_BODY_SETS`] of the bodies the prompt shows.
+    prompt_bodies: usize,
     /// The clip's placement in the world (heading and start position).
     placement: Pose,
     /// The reference now and at each lookahead.
@@ -148,6 +171,7 @@ impl Track {
             clip: 0,
             time: 0.0,
             warp: 1.0,
+            prompt_bodies: 0,
             placement: Pose::IDENTITY,
             now: Reference::default(),
             ahead: Default::default(),
@@ -295,6 +319,7 @@ impl Task for Track {
         } else {
             0.0
         };
+        self.prompt_bodies = rng.random_range(0..PROMPT_BODY_SETS.len());
         let [lo, hi] = self.cfg.time_warp;
         self.warp = lo + (hi - lo) * rng.random::<f32>();
         let yaw = rng.random::<f32>() * std::f32::consts::TAU;
@@ -340,6 +365,7 @@ impl Task for Track {
         let over = self.clip_over();
         if !over && rng.random::<f32>() < self.cfg.switch_rate * CONTROL_DT {
             self.switch_clip();
+            self.prompt_bodies = rng.random_range(0..PROMPT_BODY_SETS.len());
         }
         self.update(world);
         TaskStep {
@@ -389,8 +415,37 @@ impl Task for Track {
         ]
     }
 
-    fn prompt(&self, _world: &World) -> Option<Prompt> {
-        None
+    /// The reference's future poses of this episode's prompt bodies ([`PROMPT_BODY_SETS`]):
+    /// positions and rotations at the near steps and the far time, for distillation.
+    fn prompt(&self, world: &World) -> Option<Prompt> {
+        let c = &self.cfg;
+        let offsets = (c.prompt_near_steps[0]..=c.prompt_near_steps[1])
+            .map(|s| s as f32 * CONTROL_DT)
+            .chain(std::iter::once(c.prompt_far_seconds));
+        let bodies = PROMPT_BODY_SETS[self.prompt_bodies];
+        let names = &world.model.mjcf.bodies;
+        let mut targets = Vec::new();
+        for dt in offsets {
+            let reference = self.reference(world, self.time + dt * self.warp);
+            for &body in bodies {
+                let Some(b) = names.iter().position(|x| x.name == body) else {
+                    continue;
+                };
+                let p = reference.poses[b];
+                targets.push(PromptTarget {
+                    time_offset: dt,
+                    body,
+                    position: Some(p.translation.to_array()),
+                    rotation: Some(p.rotation.to_array()),
+                    root_heading: None,
+                    root_velocity: None,
+                });
+            }
+        }
+        Some(Prompt {
+            targets,
+            text: None,
+        })
     }
 }
 
@@ -536,5 +591,38 @@ mod tests {
         );
         let turn = heading_of(after.rotation) - heading_of(before.rotation);
         assert!(turn.sin().abs() < 1e-3, "the heading jumped {turn} rad");
+    }
+
+    /// The distillation prompt: the reference's future poses of the episode's prompt bodies at
+    /// 8 distinct times, which the simulator environment turns into target-pose tokens.
+    #[test]
+    fn the_prompt_holds_the_reference_future_poses() {
+        let (world, mut task, _) = world_and_task(&["walk"]);
+        for (set, bodies) in PROMPT_BODY_SETS.iter().enumerate() {
+            task.prompt_bodies = set;
+            let p = task.prompt(&world).unwrap();
+            assert_eq!(p.targets.len(), 8 * bodies.len());
+            let mut times: Vec<f32> = p.targets.iter().map(|t| t.time_offset).collect();
+            times.dedup();
+            assert_eq!(times.len(), 8);
+        }
+        task.prompt_bodies = 1;
+        let p = task.prompt(&world).unwrap();
+        let far = p.targets.last().unwrap();
+        let expected = task.reference(&world, task.time + far.time_offset).poses[0];
+        assert_eq!(far.position, Some(expected.translation.to_array()));
+        let config = tasktokens_runtime::config::BfmConfig::compact_smpl();
+        let cfg = crate::sim::vec_env::VecEnvConfig {
+            num_envs: 2,
+            task: crate::sim::tasks::TaskKind::Track,
+            ..Default::default()
+        };
+        let mut env = crate::sim_env::SimTaskEnv::new(cfg, &config)
+            .unwrap()
+            .with_prompt(true)
+            .unwrap();
+        use crate::ppo::VecEnv as _;
+        let obs = env.observe().unwrap();
+        assert!(obs.iter().all(|f| f.iter().all(|v| v.is_finite())));
     }
 }
