@@ -140,9 +140,9 @@ pub struct Track {
     prompt_bodies: usize,
     /// The clip's placement in the world (heading and start position).
     placement: Pose,
-    /// The reference now and at each lookahead.
+    /// The reference now, and its body poses at each lookahead.
     now: Reference,
-    ahead: [Reference; 2],
+    ahead: [Vec<Pose>; 2],
     /// The reference's joint angles one step ahead, in action units (angle / pi).
     reference_action: Vec<f32>,
     failed: bool,
@@ -196,13 +196,8 @@ impl Track {
     /// The reference at clip time `t`, placed in the world (velocities in world time, so
     /// scaled by the time warp).
     fn reference(&self, world: &World, t: f32) -> Reference {
-        let clip = self.clip();
-        let model = &world.model;
         let h = 0.5 * CONTROL_DT;
-        let at = |t: f32| {
-            let (root, local) = clip.sample(t);
-            kinematics::body_poses(model, self.placement * root, &local)
-        };
+        let at = |t: f32| self.reference_poses(world, t);
         let (poses, before, after) = (at(t), at(t - h), at(t + h));
         let linear = before
             .iter()
@@ -226,12 +221,18 @@ impl Track {
         }
     }
 
-    /// Recomputes the references of the current time.
-    fn update(&mut self, world: &World) {
-        self.now = self.reference(world, self.time);
+    /// The reference's body poses at clip time `t`, placed in the world.
+    fn reference_poses(&self, world: &World, t: f32) -> Vec<Pose> {
+        let (root, local) = self.clip().sample(t);
+        kinematics::body_poses(&world.model, self.placement * root, &local)
+    }
+
+    /// Recomputes what looks ahead of the current time: the observed reference frames and the
+    /// reference action (`now` is the caller's).
+    fn update_ahead(&mut self, world: &World) {
         for k in 0..2 {
             let ahead = self.cfg.lookahead[k] as f32 * CONTROL_DT * self.warp;
-            self.ahead[k] = self.reference(world, self.time + ahead);
+            self.ahead[k] = self.reference_poses(world, self.time + ahead);
         }
         let (_, local) = self.clip().sample(self.time + CONTROL_DT * self.warp);
         self.reference_action = kinematics::joint_angles(&world.model, &local)
@@ -329,7 +330,8 @@ impl Task for Track {
             * Pose::from_translation(Vec3::new(-start.x, -start.y, 0.0));
         self.failed = false;
         (self.error_sum, self.steps, self.worst_drift) = (0.0, 0, 0.0);
-        self.update(world);
+        self.now = self.reference(world, self.time);
+        self.update_ahead(world);
         world.set_kinematic_state(&self.now.poses, Some((&self.now.linear, &self.now.angular)));
     }
 
@@ -366,8 +368,9 @@ impl Task for Track {
         if !over && rng.random::<f32>() < self.cfg.switch_rate * CONTROL_DT {
             self.switch_clip();
             self.prompt_bodies = rng.random_range(0..PROMPT_BODY_SETS.len());
+            self.now = self.reference(world, self.time);
         }
-        self.update(world);
+        self.update_ahead(world);
         TaskStep {
             reward,
             terminate: drifted || over,
@@ -381,7 +384,7 @@ impl Task for Track {
         let mut k = 0;
         for reference in &self.ahead {
             for (b, s) in states.iter().enumerate() {
-                let r = &reference.poses[b];
+                let r = &reference[b];
                 let d = to_heading(heading, r.translation - pos(s));
                 let rel = to_heading(heading, r.translation - pos(root));
                 let turn = Quat::from_rotation_z(-heading)
@@ -426,12 +429,12 @@ impl Task for Track {
         let names = &world.model.mjcf.bodies;
         let mut targets = Vec::new();
         for dt in offsets {
-            let reference = self.reference(world, self.time + dt * self.warp);
+            let reference = self.reference_poses(world, self.time + dt * self.warp);
             for &body in bodies {
                 let Some(b) = names.iter().position(|x| x.name == body) else {
                     continue;
                 };
-                let p = reference.poses[b];
+                let p = reference[b];
                 targets.push(PromptTarget {
                     time_offset: dt,
                     body,
@@ -576,7 +579,8 @@ mod tests {
         let before = task.now.poses[0];
         let clip = task.clip;
         task.switch_clip();
-        task.update(&world);
+        task.now = task.reference(&world, task.time);
+        task.update_ahead(&world);
         let after = task.now.poses[0];
         assert_ne!(task.clip, clip);
         let moved = Vec3::new(
