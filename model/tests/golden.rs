@@ -37,13 +37,7 @@ fn inputs_for(
 ) -> BfmInputs {
     let get = |f: &str| cases.get(&format!("{c}.{f}")).cloned();
     let mut inputs = BfmInputs::new(get("self_obs").unwrap());
-    for (kind, name) in [
-        (TokenKind::History, "history"),
-        (TokenKind::TargetPose, "target_pose"),
-        (TokenKind::Text, "text"),
-        (TokenKind::Object, "object"),
-        (TokenKind::Terrain, "terrain"),
-    ] {
+    for (kind, name) in batch::GOLDEN_GROUPS {
         let spec = bfm.config.token(kind).unwrap();
         let mut values = get(name).unwrap();
         if values.rank() == 2 {

@@ -141,6 +141,15 @@ pub fn random_batch(c: &BfmConfig, b: usize, tasks: &[usize], seed: u64) -> Batc
     }
 }
 
+/// The token groups of a golden case and their tensor names in `cases.safetensors`.
+pub const GOLDEN_GROUPS: [(TokenKind, &str); 5] = [
+    (TokenKind::History, "history"),
+    (TokenKind::TargetPose, "target_pose"),
+    (TokenKind::Text, "text"),
+    (TokenKind::Object, "object"),
+    (TokenKind::Terrain, "terrain"),
+];
+
 /// Case `case` of the golden `cases.safetensors` in `dir` as a batch (task 0 when the case has
 /// a task).
 pub fn golden_batch(dir: &Path, bfm: &BfmConfig, case: &str) -> Batch {
@@ -149,13 +158,7 @@ pub fn golden_batch(dir: &Path, bfm: &BfmConfig, case: &str) -> Batch {
     let (shape, self_obs) = get("self_obs").unwrap();
     let b = shape[0];
     let mut groups = Vec::new();
-    for (kind, name) in [
-        (TokenKind::History, "history"),
-        (TokenKind::TargetPose, "target_pose"),
-        (TokenKind::Text, "text"),
-        (TokenKind::Object, "object"),
-        (TokenKind::Terrain, "terrain"),
-    ] {
+    for (kind, name) in GOLDEN_GROUPS {
         assert!(bfm.token(kind).is_some());
         let vis =
             get(&format!("{name}_visible")).map(|(_, v)| v.into_iter().map(|x| x as u8).collect());

@@ -202,10 +202,7 @@ impl MotionClip {
             .zip(a.iter().zip(&b))
             .map(|(p, (pa, pb))| {
                 let v = (pb.translation - pa.translation) / dt;
-                let dq = (pb.rotation * pa.rotation.inverse()).normalize();
-                let dq = if dq.w < 0.0 { -dq } else { dq };
-                let (axis, angle) = dq.to_axis_angle();
-                let w = axis * angle / dt;
+                let w = kinematics::angular_velocity(pa.rotation, pb.rotation, dt);
                 BodyState {
                     position: p.translation.to_array(),
                     rotation: p.rotation.to_array(),

@@ -70,6 +70,11 @@ impl DmJoint {
         DmJoint::LeftElbow,
     ];
 
+    /// The joint's place in [`Self::ALL`] (frame order).
+    fn index(self) -> usize {
+        self as usize
+    }
+
     /// Whether the joint is a one-angle hinge (about its z axis).
     fn is_hinge(self) -> bool {
         matches!(
@@ -262,9 +267,7 @@ impl DeepMimicClip {
     fn world_rotations(root: Quat, local: &[Quat; 12]) -> [Quat; 12] {
         let mut world = [Quat::IDENTITY; 12];
         for (j, joint) in DmJoint::ALL.iter().enumerate() {
-            let parent = joint.parent().map_or(root, |p| {
-                world[DmJoint::ALL.iter().position(|x| *x == p).unwrap()]
-            });
+            let parent = joint.parent().map_or(root, |p| world[p.index()]);
             world[j] = (parent * local[j]).normalize();
         }
         world
@@ -327,13 +330,9 @@ impl DeepMimicClip {
                 let parent = bodies[b].parent.map(|p| world[p]);
                 let w = match *src {
                     Source::Root => root * rest_world,
-                    Source::Aligned(j, align) => {
-                        dm_world[DmJoint::ALL.iter().position(|x| *x == j).unwrap()]
-                            * align
-                            * rest_world
-                    }
+                    Source::Aligned(j, align) => dm_world[j.index()] * align * rest_world,
                     Source::Share(j, share) => {
-                        let l = local[DmJoint::ALL.iter().position(|x| *x == j).unwrap()];
+                        let l = local[j.index()];
                         let part = Quat::IDENTITY.slerp(l, share);
                         parent.context("a shared joint has a parent")? * bodies[b].quat * part
                     }
@@ -364,5 +363,17 @@ impl DeepMimicClip {
         ground::settle_on_ground(model, &mut clip);
         clip.validate(Some(model))?;
         Ok(clip)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::DmJoint;
+
+    #[test]
+    fn a_joint_index_is_its_place_in_frame_order() {
+        for (i, j) in DmJoint::ALL.iter().enumerate() {
+            assert_eq!(j.index(), i, "{j:?}");
+        }
     }
 }

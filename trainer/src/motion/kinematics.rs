@@ -86,6 +86,15 @@ pub fn range_excess(model: &CharacterModel, angles: &[f32]) -> Vec<f32> {
         .collect()
 }
 
+/// The angular velocity (world frame, rad/s) that turns rotation `a` into `b` in `dt` seconds
+/// (the shorter way round).
+pub fn angular_velocity(a: Quat, b: Quat, dt: f32) -> Vec3 {
+    let dq = (b * a.inverse()).normalize();
+    let dq = if dq.w < 0.0 { -dq } else { dq };
+    let (axis, angle) = dq.to_axis_angle();
+    axis * angle / dt
+}
+
 /// The lowest world z of each body's geoms (`f32::INFINITY` for a body without geoms).
 pub fn lowest_points(model: &CharacterModel, poses: &[Pose]) -> Vec<f32> {
     (0..poses.len())

@@ -207,12 +207,7 @@ impl Track {
         let angular = before
             .iter()
             .zip(&after)
-            .map(|(a, b)| {
-                let dq = (b.rotation * a.rotation.inverse()).normalize();
-                let dq = if dq.w < 0.0 { -dq } else { dq };
-                let (axis, angle) = dq.to_axis_angle();
-                axis * angle * self.warp / (2.0 * h)
-            })
+            .map(|(a, b)| kinematics::angular_velocity(a.rotation, b.rotation, 2.0 * h) * self.warp)
             .collect();
         Reference {
             poses,
@@ -457,18 +452,12 @@ mod tests {
     use rand::SeedableRng;
 
     use super::*;
+    use crate::sim::tasks::test_util::world_for;
     use crate::sim::{CharacterModel, SimConfig};
 
     fn world_and_task(clips: &[&str]) -> (World, Track, ChaCha8Rng) {
         let mut task = Track::new(TrackConfig::with_clips(clips).unwrap());
-        let mut world = World::new(
-            CharacterModel::default_humanoid(),
-            SimConfig::default(),
-            &[],
-        );
-        let mut rng = ChaCha8Rng::seed_from_u64(5);
-        world.reset([0.0, 0.0], 0.0);
-        task.reset(&mut world, &mut rng);
+        let (world, rng) = world_for(&mut task);
         (world, task, rng)
     }
 
@@ -568,14 +557,7 @@ mod tests {
         let mut cfg = TrackConfig::with_clips(&["walk", "run"]).unwrap();
         cfg.switch_rate = 0.0;
         let mut task = Track::new(cfg);
-        let mut world = World::new(
-            CharacterModel::default_humanoid(),
-            SimConfig::default(),
-            &[],
-        );
-        let mut rng = ChaCha8Rng::seed_from_u64(2);
-        world.reset([0.0, 0.0], 0.0);
-        task.reset(&mut world, &mut rng);
+        let (world, _) = world_for(&mut task);
         let before = task.now.poses[0];
         let clip = task.clip;
         task.switch_clip();
