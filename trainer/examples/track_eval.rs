@@ -3,13 +3,15 @@
 //! deterministic actions, each ending when a body
 //! drifts more than 0.5 m from its reference, when a clip that does not loop ends, or after
 //! `max(clip length, 5 s)`. Prints per clip the share of episodes that tracked to the end, the
-//! mean body position error and the mean largest drift, as a Markdown table.
+//! mean time tracked, the mean body position error and the mean largest drift, as a Markdown
+//! table.
 //!
 //! ```sh
 //! cargo run --release -p tasktokens-trainer --example track_eval -- runs/track/checkpoint.safetensors [EPISODES] [CLIPS]
 //! ```
 //!
-//! EPISODES defaults to 256 per clip, CLIPS (comma separated) to the expert's: walk,run.
+//! EPISODES defaults to 256 per clip, CLIPS (comma separated) to the default Track task's
+//! ([`DEFAULT_TRACK_CLIPS`]).
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -19,7 +21,9 @@ use tasktokens_runtime::config::BfmConfig;
 use tasktokens_trainer::checkpoint;
 use tasktokens_trainer::motion::bundled;
 use tasktokens_trainer::ppo::{Policy, VecEnv as _};
-use tasktokens_trainer::sim::tasks::{TaskKind, Track, TrackConfig, CONTROL_DT};
+use tasktokens_trainer::sim::tasks::{
+    TaskKind, Track, TrackConfig, CONTROL_DT, DEFAULT_TRACK_CLIPS,
+};
 use tasktokens_trainer::sim::vec_env::VecEnvConfig;
 use tasktokens_trainer::sim_env::SimTaskEnv;
 use tasktokens_trainer::train::{mlp_policy, mlp_widths_of};
@@ -33,7 +37,10 @@ fn main() -> Result<()> {
         Some(e) => e.parse().with_context(|| format!("EPISODES `{e}`"))?,
         None => 256,
     };
-    let clips = args.next().unwrap_or_else(|| "walk,run".into());
+    let clips = args.next().unwrap_or_else(|| {
+        let names: Vec<&str> = DEFAULT_TRACK_CLIPS.iter().map(|(n, _)| *n).collect();
+        names.join(",")
+    });
     let meta = checkpoint::read_meta(&path).with_context(|| format!("{}", path.display()))?;
     if meta.extra["task"].as_str().and_then(TaskKind::parse) != Some(TaskKind::Track) {
         bail!(
@@ -48,8 +55,8 @@ fn main() -> Result<()> {
         path.display(),
         meta.updates
     );
-    println!("| clip | episode length (s) | tracked to the end | mean body error (cm) | mean largest drift (cm) |");
-    println!("|---|---|---|---|---|");
+    println!("| clip | episode length (s) | tracked to the end | mean time tracked (s) | mean body error (cm) | mean largest drift (cm) |");
+    println!("|---|---|---|---|---|---|");
     for name in clips.split(',') {
         let clip = Arc::new(bundled(name)?);
         let seconds = if clip.looping {
@@ -60,11 +67,13 @@ fn main() -> Result<()> {
         let steps = (seconds / CONTROL_DT).ceil() as usize;
         let track = TrackConfig {
             clips: vec![clip.clone()],
+            clip_weights: Vec::new(),
             random_start: false,
             time_warp: [1.0, 1.0],
             ..TrackConfig::default()
         };
         let (mut done, mut tracked, mut error, mut drift) = (0usize, 0usize, 0f64, 0f64);
+        let mut tracked_steps = 0usize;
         // One episode per environment (the first), in batches of at most 64: environments
         // whose episodes fail early would otherwise contribute more episodes.
         let mut batch = 0;
@@ -104,6 +113,7 @@ fn main() -> Result<()> {
                     ended[i] = true;
                     done += 1;
                     tracked += end.success as usize;
+                    tracked_steps += end.length;
                     let metric = |k: &str| {
                         end.metrics
                             .iter()
@@ -117,8 +127,9 @@ fn main() -> Result<()> {
         }
         let d = done as f64;
         println!(
-            "| {name} | {seconds:.2} | {:.1}% ({tracked}/{done}) | {:.1} | {:.1} |",
+            "| {name} | {seconds:.2} | {:.1}% ({tracked}/{done}) | {:.2} | {:.1} | {:.1} |",
             100.0 * tracked as f64 / d,
+            tracked_steps as f64 * CONTROL_DT as f64 / d,
             100.0 * error / d,
             100.0 * drift / d
         );

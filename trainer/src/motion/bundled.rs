@@ -6,7 +6,7 @@ use anyhow::{bail, Context, Result};
 use super::MotionClip;
 
 /// Name and file bytes of every bundled clip.
-const BUNDLED: [(&str, &[u8]); 15] = [
+const BUNDLED: [(&str, &[u8]); 19] = [
     (
         "backflip",
         include_bytes!("../../assets/motions/backflip.motion.safetensors"),
@@ -62,6 +62,22 @@ const BUNDLED: [(&str, &[u8]); 15] = [
     (
         "spinkick",
         include_bytes!("../../assets/motions/spinkick.motion.safetensors"),
+    ),
+    (
+        "turn_left0",
+        include_bytes!("../../assets/motions/turn_left0.motion.safetensors"),
+    ),
+    (
+        "turn_left1",
+        include_bytes!("../../assets/motions/turn_left1.motion.safetensors"),
+    ),
+    (
+        "turn_right0",
+        include_bytes!("../../assets/motions/turn_right0.motion.safetensors"),
+    ),
+    (
+        "turn_right1",
+        include_bytes!("../../assets/motions/turn_right1.motion.safetensors"),
     ),
     (
         "walk",

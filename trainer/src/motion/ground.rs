@@ -7,7 +7,10 @@
 //!   other stance floating. The ground line is set by the feet that stand still: the median
 //!   height of the lowest point of every foot whose touching point moves slower than
 //!   [`STANCE_SPEED`] (the lowest frame when no foot ever stands still); each frame still below
-//!   that line is lifted by its own depth.
+//!   that line is lifted by its own depth, and the frames around it by a raised-cosine ramp
+//!   of [`LIFT_RAMP`] seconds each side (around the loop's seam for a looping clip), so that a
+//!   lift never jumps between frames: DeepMimic's run needed 4.3 cm at one frame and none at the
+//!   next, a 1.3 m/s jolt of the whole body in the reference's velocities.
 //! - A source skeleton's feet seldom match ours (DeepMimic's are flat boxes shorter than our
 //!   ankle + toe), so a push-off that keeps the source's toes on the ground sinks our longer toes
 //!   into it. The lift above ignores the toes; in each frame a toe below the ground is then bent
@@ -26,6 +29,9 @@ pub const STANCE_SPEED: f32 = 0.25;
 /// dips the back of the toe box a few millimetres, so a toe barely below the ground would be
 /// bent far for nothing.
 pub const TOE_TOLERANCE: f32 = 0.002;
+
+/// How far each side of a frame that must be lifted its lift fades out (s).
+pub const LIFT_RAMP: f32 = 0.1;
 
 /// The largest toe bend tried (rad).
 const MAX_TOE_BEND: f32 = 1.4;
@@ -66,8 +72,11 @@ pub fn settle_on_ground(model: &CharacterModel, clip: &mut MotionClip) {
         Some(&z) => z.max(lowest.iter().copied().fold(f32::INFINITY, f32::min)),
         None => lowest.iter().copied().fold(f32::INFINITY, f32::min),
     };
-    for (p, low) in clip.root_position.iter_mut().zip(&lowest) {
-        p.z -= line.min(*low);
+    let depth: Vec<f32> = lowest.iter().map(|&low| (line - low).max(0.0)).collect();
+    let ramp = (LIFT_RAMP / clip.frame_time).round() as usize;
+    let lifts = smooth_lifts(&depth, ramp, clip.looping);
+    for (p, lift) in clip.root_position.iter_mut().zip(&lifts) {
+        p.z += lift - line;
     }
     let joints = clip.num_joints();
     for f in 0..clip.num_frames() {
@@ -112,4 +121,40 @@ pub fn settle_on_ground(model: &CharacterModel, clip: &mut MotionClip) {
             bent(clip, sign * hi);
         }
     }
+}
+
+/// Per frame, the least lift that raises every frame by at least its `depth` and fades out
+/// over `ramp` frames each side (the upper envelope of raised-cosine bumps). For a looping clip
+/// the last frame is the first of the next cycle: the bumps wrap around the seam and the two
+/// frames get the same lift.
+pub fn smooth_lifts(depth: &[f32], ramp: usize, looping: bool) -> Vec<f32> {
+    let n = depth.len();
+    // Frames of one cycle: a looping clip's last frame repeats its first.
+    let period = if looping && n > 1 { n - 1 } else { n };
+    let mut d = depth[..period].to_vec();
+    if period < n {
+        d[0] = d[0].max(depth[n - 1]);
+    }
+    let bump = |k: usize| {
+        if k > ramp {
+            0.0
+        } else {
+            0.5 * (1.0 + (std::f32::consts::PI * k as f32 / (ramp + 1) as f32).cos())
+        }
+    };
+    let mut lifts: Vec<f32> = (0..period)
+        .map(|f| {
+            (0..period)
+                .map(|g| {
+                    let k = f.abs_diff(g);
+                    let k = if period < n { k.min(period - k) } else { k };
+                    d[g] * bump(k)
+                })
+                .fold(0.0, f32::max)
+        })
+        .collect();
+    if period < n {
+        lifts.push(lifts[0]);
+    }
+    lifts
 }

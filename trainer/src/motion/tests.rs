@@ -198,10 +198,28 @@ fn the_bundled_clips_pass_their_kinematic_checks() {
             "run" => assert!(r.root_speed > 3.0, "{r:?}"),
             _ => {}
         }
+        // No lift jolts the whole body between two frames of the clips that stay on their
+        // feet (the run once jumped 5.9 cm between frames; the source's largest step is 3.5 cm).
+        if ["walk", "run", "kick", "punch"].contains(&clip.name.as_str())
+            || clip.name.starts_with("turn_")
+        {
+            let jump = (1..clip.num_frames())
+                .map(|f| (clip.root_position[f].z - clip.root_position[f - 1].z).abs())
+                .fold(0.0, f32::max);
+            assert!(jump < 0.04, "{}: root height jumps {jump} m", clip.name);
+        }
         names.push(clip.name);
     }
     names.sort();
-    for expected in ["jump", "kick", "punch", "run", "walk"] {
+    for expected in [
+        "jump",
+        "kick",
+        "punch",
+        "run",
+        "turn_left0",
+        "turn_right0",
+        "walk",
+    ] {
         assert!(
             names.iter().any(|n| n == expected),
             "{expected} missing: {names:?}"
@@ -407,4 +425,33 @@ fn a_mirrored_clip_is_the_reflection_of_the_original() {
             "{a:?} vs {b:?}"
         );
     }
+}
+
+/// The lift envelope raises every frame at least by its depth, fades out over the ramp, and for
+/// a looping clip wraps around the seam so that the last frame and the first agree.
+#[test]
+fn ground_lifts_cover_every_depth_and_fade_out_around_the_seam() {
+    use super::ground::smooth_lifts;
+    let mut depth = vec![0.0f32; 12];
+    depth[4] = 0.04;
+    let lifts = smooth_lifts(&depth, 3, false);
+    assert!(lifts.iter().zip(&depth).all(|(l, d)| l >= d), "{lifts:?}");
+    assert_eq!(lifts[4], 0.04);
+    assert!(lifts[3] > 0.0 && lifts[3] < 0.04 && lifts[5] == lifts[3]);
+    assert_eq!((lifts[0], lifts[8]), (0.0, 0.0), "{lifts:?}");
+    let steps = lifts.windows(2).map(|w| (w[1] - w[0]).abs());
+    assert!(steps.fold(0.0, f32::max) < 0.02, "{lifts:?}");
+    // Looping: a depth at the last frame is the first frame's too, and spreads into both ends.
+    let mut depth = vec![0.0f32; 12];
+    depth[11] = 0.04;
+    let lifts = smooth_lifts(&depth, 3, true);
+    assert_eq!((lifts[0], lifts[11]), (0.04, 0.04), "{lifts:?}");
+    assert!(
+        lifts[1] > 0.0 && lifts[10] > 0.0 && lifts[1] == lifts[10],
+        "{lifts:?}"
+    );
+    assert_eq!(lifts[5], 0.0);
+    // Without looping, the last frame's depth stays at the end.
+    let lifts = smooth_lifts(&depth, 3, false);
+    assert_eq!((lifts[0], lifts[11]), (0.0, 0.04), "{lifts:?}");
 }

@@ -28,8 +28,10 @@ use crate::sim::world::World;
 /// The Track task's numbers.
 #[derive(Clone, Debug)]
 pub struct TrackConfig {
-    /// The clips, drawn uniformly at each reset.
+    /// The clips, one drawn at each reset (by `clip_weights`).
     pub clips: Vec<Arc<MotionClip>>,
+    /// Relative chance of each clip at a reset, one per clip; empty draws them uniformly.
+    pub clip_weights: Vec<f32>,
     /// Control steps ahead of each observed reference frame.
     pub lookahead: [usize; 2],
     /// A body further than this from its reference ends the episode (m).
@@ -79,6 +81,7 @@ impl TrackConfig {
             .collect::<anyhow::Result<_>>()?;
         Ok(TrackConfig {
             clips,
+            clip_weights: Vec::new(),
             lookahead: [1, 5],
             max_drift: 0.5,
             weights: [0.5, 0.3, 0.1, 0.1],
@@ -92,7 +95,8 @@ impl TrackConfig {
         })
     }
 
-    /// Adds the left-right mirror image of every clip ([`MotionClip::mirrored`]).
+    /// Adds the left-right mirror image of every clip ([`MotionClip::mirrored`]), each
+    /// weighted as its original.
     pub fn with_mirrors(mut self) -> anyhow::Result<Self> {
         let mirrors = self
             .clips
@@ -100,15 +104,55 @@ impl TrackConfig {
             .map(|c| c.mirrored().map(Arc::new))
             .collect::<anyhow::Result<Vec<_>>>()?;
         self.clips.extend(mirrors);
+        self.clip_weights.extend_from_within(..);
         Ok(self)
+    }
+
+    /// The clips `names` with their relative chances at a reset.
+    pub fn with_weighted_clips(clips: &[(&str, f32)]) -> anyhow::Result<Self> {
+        let names: Vec<&str> = clips.iter().map(|(n, _)| *n).collect();
+        Ok(TrackConfig {
+            clip_weights: clips.iter().map(|(_, w)| *w).collect(),
+            ..Self::with_clips(&names)?
+        })
+    }
+
+    /// Draws a clip index by `clip_weights`.
+    fn draw_clip(&self, rng: &mut ChaCha8Rng) -> usize {
+        if self.clip_weights.is_empty() {
+            return rng.random_range(0..self.clips.len());
+        }
+        let total: f32 = self.clip_weights.iter().sum();
+        let mut x = rng.random::<f32>() * total;
+        for (c, w) in self.clip_weights.iter().enumerate() {
+            if x < *w {
+                return c;
+            }
+            x -= w;
+        }
+        self.clips.len() - 1
     }
 }
 
+/// The clips of the default Track task and their relative chances: walk, the run (the hardest,
+/// so drawn most), the four walking turns, kick, punch and jump.
+pub const DEFAULT_TRACK_CLIPS: [(&str, f32); 9] = [
+    ("walk", 1.0),
+    ("run", 3.0),
+    ("turn_left0", 0.5),
+    ("turn_left1", 0.5),
+    ("turn_right0", 0.5),
+    ("turn_right1", 0.5),
+    ("kick", 1.0),
+    ("punch", 1.0),
+    ("jump", 1.0),
+];
+
 impl Default for TrackConfig {
-    /// Walk and run and their mirror images, time-warped 0.75-1.3x, switching clips every 5 s
-    /// on average.
+    /// [`DEFAULT_TRACK_CLIPS`] and their mirror images, time-warped 0.75-1.3x, switching clips
+    /// every 5 s on average.
     fn default() -> Self {
-        let cfg = Self::with_clips(&["walk", "run"])
+        let cfg = Self::with_weighted_clips(&DEFAULT_TRACK_CLIPS)
             .and_then(Self::with_mirrors)
             .expect("the bundled clips load and mirror");
         TrackConfig {
@@ -164,6 +208,12 @@ impl Track {
     /// When `cfg` has no clips.
     pub fn new(cfg: TrackConfig) -> Self {
         assert!(!cfg.clips.is_empty(), "Track needs at least one clip");
+        assert!(
+            cfg.clip_weights.is_empty() || cfg.clip_weights.len() == cfg.clips.len(),
+            "Track: {} clip weights for {} clips",
+            cfg.clip_weights.len(),
+            cfg.clips.len()
+        );
         // Sized before the first reset: the environments read the sizes from a fresh task.
         let dofs = 3 * cfg.clips[0].num_joints();
         Track {
@@ -303,7 +353,7 @@ impl Task for Track {
     }
 
     fn reset(&mut self, world: &mut World, rng: &mut ChaCha8Rng) {
-        self.clip = rng.random_range(0..self.cfg.clips.len());
+        self.clip = self.cfg.draw_clip(rng);
         let clip = self.cfg.clips[self.clip].clone();
         let span = if clip.looping {
             clip.duration()
@@ -510,15 +560,40 @@ mod tests {
         assert!(!task.success());
     }
 
-    /// The default task holds walk and run and their mirrors, and a warped episode's reference
-    /// moves proportionally faster.
+    /// The default task holds its clips and their mirrors, draws them by their weights, and a
+    /// warped episode's reference moves proportionally faster.
     #[test]
     fn the_default_task_mirrors_and_time_warps() {
         let cfg = TrackConfig::default();
         let names: Vec<&str> = cfg.clips.iter().map(|c| c.name.as_str()).collect();
-        assert_eq!(names, ["walk", "run", "walk_mirrored", "run_mirrored"]);
+        let expected: Vec<String> = DEFAULT_TRACK_CLIPS
+            .iter()
+            .map(|(n, _)| n.to_string())
+            .chain(
+                DEFAULT_TRACK_CLIPS
+                    .iter()
+                    .map(|(n, _)| format!("{n}_mirrored")),
+            )
+            .collect();
+        assert_eq!(names, expected);
+        assert_eq!(cfg.clip_weights.len(), names.len());
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let mut counts = vec![0usize; names.len()];
+        for _ in 0..20_000 {
+            counts[cfg.draw_clip(&mut rng)] += 1;
+        }
+        let total: f32 = cfg.clip_weights.iter().sum();
+        for (c, w) in cfg.clip_weights.iter().enumerate() {
+            let share = counts[c] as f32 / 20_000.0;
+            assert!(
+                (share - w / total).abs() < 0.01,
+                "{}: {share} for weight {w}",
+                names[c]
+            );
+        }
         let mut task = Track::new(TrackConfig {
             clips: vec![cfg.clips[1].clone()],
+            clip_weights: Vec::new(),
             random_start: false,
             ..cfg
         });
