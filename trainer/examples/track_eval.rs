@@ -10,8 +10,9 @@
 //! cargo run --release -p tasktokens-trainer --example track_eval -- runs/track/checkpoint.safetensors [EPISODES] [CLIPS]
 //! ```
 //!
-//! EPISODES defaults to 256 per clip, CLIPS (comma separated) to the default Track task's
-//! ([`DEFAULT_TRACK_CLIPS`]).
+//! EPISODES defaults to 256 per clip. CLIPS (comma separated bundled clip names or
+//! `*.motion.safetensors` files) defaults to the motion files the expert trained on, else to the
+//! default Track task's ([`DEFAULT_TRACK_CLIPS`]).
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -19,7 +20,7 @@ use std::sync::Arc;
 use anyhow::{bail, Context, Result};
 use tasktokens_runtime::config::BfmConfig;
 use tasktokens_trainer::checkpoint;
-use tasktokens_trainer::motion::bundled;
+use tasktokens_trainer::motion::{bundled, MotionClip};
 use tasktokens_trainer::ppo::{Policy, VecEnv as _};
 use tasktokens_trainer::sim::tasks::{
     TaskKind, Track, TrackConfig, CONTROL_DT, DEFAULT_TRACK_CLIPS,
@@ -37,11 +38,22 @@ fn main() -> Result<()> {
         Some(e) => e.parse().with_context(|| format!("EPISODES `{e}`"))?,
         None => 256,
     };
-    let clips = args.next().unwrap_or_else(|| {
-        let names: Vec<&str> = DEFAULT_TRACK_CLIPS.iter().map(|(n, _)| *n).collect();
-        names.join(",")
-    });
     let meta = checkpoint::read_meta(&path).with_context(|| format!("{}", path.display()))?;
+    // The clips: as given (bundled names or motion files), else the ones the expert trained on.
+    let clips = args
+        .next()
+        .unwrap_or_else(|| match meta.extra.get("motions") {
+            Some(serde_json::Value::Array(files)) => files
+                .iter()
+                .filter_map(|f| f.as_str())
+                .collect::<Vec<_>>()
+                .join(","),
+            _ => DEFAULT_TRACK_CLIPS
+                .iter()
+                .map(|(n, _)| *n)
+                .collect::<Vec<_>>()
+                .join(","),
+        });
     if meta.extra["task"].as_str().and_then(TaskKind::parse) != Some(TaskKind::Track) {
         bail!(
             "{} is not a tracking expert ({})",
@@ -58,7 +70,11 @@ fn main() -> Result<()> {
     println!("| clip | episode length (s) | tracked to the end | mean time tracked (s) | mean body error (cm) | mean largest drift (cm) |");
     println!("|---|---|---|---|---|---|");
     for name in clips.split(',') {
-        let clip = Arc::new(bundled(name)?);
+        let clip = Arc::new(if name.ends_with(".safetensors") {
+            MotionClip::load(name)?
+        } else {
+            bundled(name)?
+        });
         let seconds = if clip.looping {
             clip.duration().max(5.0)
         } else {

@@ -35,10 +35,10 @@ use crate::checkpoint;
 use crate::ppo::adam::Adam;
 use crate::ppo::policy::{overwrite, BfmFields};
 use crate::ppo::rng::SplitMix;
-use crate::ppo::{ObsSpec, Policy, VecEnv as _};
+use crate::ppo::{EnginePolicy, ObsSpec, Policy, VecEnv as _};
 use crate::sim::tasks::TaskKind;
 use crate::sim::vec_env::VecEnvConfig;
-use crate::sim_env::{SimTaskEnv, TARGET_POSE, TARGET_POSE_VISIBLE};
+use crate::sim_env::{TARGET_POSE, TARGET_POSE_VISIBLE};
 use crate::train::{mlp_policy, mlp_widths_of, TrainArgs};
 
 /// The two stages of pretraining.
@@ -71,11 +71,16 @@ pub struct ExpertArgs {
     #[arg(long, conflicts_with = "track")]
     pub gait: bool,
     /// Train the tracking expert of the motion-capture BFM instead: the Track task on the
-    /// bundled walk and run clips and their mirror images, time-warped 0.75-1.3x
+    /// bundled clips (walk, run, the walking turns, kick, punch, jump; `DEFAULT_TRACK_CLIPS`)
+    /// and their mirror images, time-warped 0.75-1.3x
     /// (`crate::sim::tasks::Track`; reference-state starts, the reference's joint angles added
     /// to the output, PHC's reward, episodes end at 0.5 m drift).
     #[arg(long)]
     pub track: bool,
+    /// With `--track`: track these motion files (`*.motion.safetensors`) instead of the bundled
+    /// clips (`train --motions`).
+    #[arg(long, value_delimiter = ',', num_args = 1.., requires = "track")]
+    pub motions: Vec<PathBuf>,
     /// Start the actor from another expert's checkpoint (same MLP widths); input columns the
     /// other lacks (the gait's phase) start at zero weight, so the start acts as that expert
     /// plus the reference. Give it again with `--resume` (the run's checkpoint then wins).
@@ -143,6 +148,15 @@ impl ExpertArgs {
         }
         let assist = self.assist.to_string();
         argv.extend(["--assist", &assist]);
+        let motions: Vec<String> = self
+            .motions
+            .iter()
+            .map(|p| p.to_string_lossy().into_owned())
+            .collect();
+        if !motions.is_empty() {
+            argv.push("--motions");
+            argv.extend(motions.iter().map(String::as_str));
+        }
         Wrapper::parse_from(argv).args
     }
 }
@@ -521,7 +535,8 @@ pub fn distill(args: DistillArgs) -> Result<()> {
         max_episode_steps: args.episode_steps,
         ..VecEnvConfig::default()
     };
-    let mut env = SimTaskEnv::new(env_cfg, &config)?.with_prompt(true)?;
+    let motions = crate::train::recorded_motions(&expert_meta)?;
+    let mut env = crate::train::task_env(env_cfg, &config, motions.as_ref())?.with_prompt(true)?;
     let spec = env.obs_spec();
     let action = env.action_size();
     let visible_field = spec.index(TARGET_POSE_VISIBLE).expect("prompt on");
@@ -570,6 +585,8 @@ pub fn distill(args: DistillArgs) -> Result<()> {
         bfm: Bfm::new(&file, &Device::Cpu, true)?,
         fields: BfmFields::new(&spec, &file)?,
     };
+    // The student acts through the lean engine; the candle model only learns.
+    let mut actor = EnginePolicy::new(&file, &spec, n)?;
     let vars: Vec<Var> = student.bfm.vars().iter().map(|(_, v)| v.clone()).collect();
     let mut opt = Adam::new(vars, args.lr)?;
     let (mut iterations, mut env_steps) = (0u64, 0u64);
@@ -624,7 +641,7 @@ pub fn distill(args: DistillArgs) -> Result<()> {
             );
             let fields = spec.tensors(&obs)?;
             let labels: Vec<f32> = expert.mean(&fields)?.flatten_all()?.to_vec1()?;
-            let own: Vec<f32> = student.mean(&fields)?.detach().flatten_all()?.to_vec1()?;
+            let own = actor.mean(&obs)?;
             let mut a = vec![0f32; n * action];
             for i in 0..n {
                 let src = if expert_driven(i) { &labels } else { &own };
@@ -677,6 +694,7 @@ pub fn distill(args: DistillArgs) -> Result<()> {
         let mut out = BfmFile::new(config.clone(), file.weights.clone())?;
         out.extra_metadata = provenance(&command, &args, task, iterations, env_steps);
         out.save(&bfm_path)?;
+        actor.reload(&out)?;
         let meta = DistillMeta {
             iterations,
             env_steps,

@@ -23,7 +23,7 @@ use crate::ppo::policy::mean_prompt_token;
 use crate::ppo::{
     FrozenBfmPolicy, MlpPolicy, Policy, Ppo, PpoConfig, TaskTokensPolicy, UpdateStats, VecEnv as _,
 };
-use crate::sim::tasks::TaskKind;
+use crate::sim::tasks::{TaskKind, Track, TrackConfig};
 use crate::sim::vec_env::VecEnvConfig;
 use crate::sim_env::SimTaskEnv;
 use tasktokens_runtime::config::PoseInput;
@@ -150,6 +150,11 @@ pub struct TrainArgs {
     /// not part of the checkpoint's settings). Never used by `eval`.
     #[arg(long, default_value_t = 0.0)]
     pub assist: f32,
+    /// With `--task track`: the motion files to track (`*.motion.safetensors`, e.g. from
+    /// `tasktokens motion import`) instead of the bundled clips; recorded in the checkpoint,
+    /// where `pretrain distill` and `--resume` find them.
+    #[arg(long, value_delimiter = ',', num_args = 1..)]
+    pub motions: Vec<PathBuf>,
     /// Output folder: `encoder.safetensors`, `checkpoint.safetensors` and `log.jsonl`.
     #[arg(long, default_value = "runs/train")]
     pub out: PathBuf,
@@ -326,6 +331,45 @@ fn run_loop<P: Policy>(
     Ok(())
 }
 
+/// The Track task's clips from `--motions` files (`None`: the task's own, bundled), recorded
+/// in the checkpoint settings `extra` as `motions` when given.
+fn track_motions(paths: &[PathBuf], extra: &mut serde_json::Value) -> Result<Option<TrackConfig>> {
+    if paths.is_empty() {
+        return Ok(None);
+    }
+    let names: Vec<String> = paths.iter().map(|p| p.display().to_string()).collect();
+    extra["motions"] = serde_json::json!(names);
+    Ok(Some(TrackConfig::from_files(paths)?))
+}
+
+/// The Track clips a checkpoint's settings record (`motions`), or `None` for the bundled ones.
+pub fn recorded_motions(meta: &checkpoint::CheckpointMeta) -> Result<Option<TrackConfig>> {
+    match meta.extra.get("motions") {
+        None => Ok(None),
+        Some(v) => {
+            let paths: Vec<PathBuf> = serde_json::from_value(v.clone())
+                .context("the checkpoint's `motions` is not a list of paths")?;
+            Ok(Some(TrackConfig::from_files(&paths).context(
+                "the motion files this expert was trained on (recorded in its checkpoint)",
+            )?))
+        }
+    }
+}
+
+/// The environments of `cfg`; a Track task plays `motions` when given.
+pub fn task_env(
+    cfg: VecEnvConfig,
+    config: &BfmConfig,
+    motions: Option<&TrackConfig>,
+) -> Result<SimTaskEnv> {
+    match motions {
+        Some(track) if cfg.task == TaskKind::Track => {
+            SimTaskEnv::with_tasks(cfg, config, &|_| Box::new(Track::new(track.clone())))
+        }
+        _ => SimTaskEnv::new(cfg, config),
+    }
+}
+
 /// Runs `tasktokens train`.
 pub fn run(args: TrainArgs) -> Result<()> {
     let Some(task) = TaskKind::parse(&args.task) else {
@@ -424,6 +468,13 @@ pub fn run(args: TrainArgs) -> Result<()> {
             args.task
         );
     }
+    if !args.motions.is_empty() && task != TaskKind::Track {
+        bail!(
+            "--motions gives the clips of the track task; this run's task is {}",
+            args.task
+        );
+    }
+    let motions = track_motions(&args.motions, &mut extra)?;
     let env_cfg = VecEnvConfig {
         num_envs: args.num_envs,
         task,
@@ -449,7 +500,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
         Some(p) => Some(crate::sim_env::read_text_embedding(p)?),
         None => None,
     };
-    let mut env = SimTaskEnv::new(env_cfg.clone(), &bfm.config)?
+    let mut env = task_env(env_cfg.clone(), &bfm.config, motions.as_ref())?
         .with_prompt(args.prompt)?
         .with_text(text.clone())?;
     let spec = env.obs_spec();

@@ -1,5 +1,7 @@
 //! The pretraining pipeline end to end at toy size: an expert checkpoint from `pretrain expert`'s
-//! PPO, then `pretrain distill` into a BFM file the runtime loads, killed and resumed.
+//! PPO, then `pretrain distill` into a BFM file the runtime loads, killed and resumed; and the
+//! motion-capture path from a DeepMimic file through `motion import` to a tracking expert and
+//! its distilled student.
 
 use std::path::Path;
 
@@ -16,6 +18,12 @@ struct TrainCli {
 }
 
 #[derive(Parser)]
+struct MotionCli {
+    #[command(subcommand)]
+    cmd: tasktokens_trainer::motion::command::MotionCommand,
+}
+
+#[derive(Parser)]
 struct DistillCli {
     #[command(flatten)]
     args: DistillArgs,
@@ -29,7 +37,8 @@ fn log_lines(dir: &Path) -> Vec<DistillStats> {
         .collect()
 }
 
-/// `train --from-scratch` of a toy MLP on `task` for one update into `out`, plus `extra` flags.
+/// `train --from-scratch` of a toy MLP on `task` into `out` for one update (unless `extra`, more
+/// flags, gives `--updates`).
 fn toy_expert(task: &str, out: &Path, extra: &[&str]) -> anyhow::Result<()> {
     let o = out.to_string_lossy().to_string();
     let mut v = vec![
@@ -49,11 +58,12 @@ fn toy_expert(task: &str, out: &Path, extra: &[&str]) -> anyhow::Result<()> {
         "16",
         "--epochs",
         "1",
-        "--updates",
-        "1",
         "--out",
         &o,
     ];
+    if !extra.contains(&"--updates") {
+        v.extend(["--updates", "1"]);
+    }
     v.extend_from_slice(extra);
     train::run(TrainCli::parse_from(v).args)
 }
@@ -186,5 +196,99 @@ fn a_gait_expert_grows_from_a_plain_one_trains_assisted_and_distils() {
     let args = toy_distill(&gait.join("checkpoint.safetensors"), &out, "1", false);
     distill(args).unwrap();
     Controller::new(BfmFile::load(out.join("bfm.safetensors")).unwrap()).unwrap();
+    std::fs::remove_dir_all(root).ok();
+}
+
+/// A DeepMimic humanoid3d clip (JSON, y up): `frames` frames of a standing pose whose root
+/// glides forward at 0.6 m/s and sways its chest.
+fn deepmimic_json(frames: usize) -> String {
+    let identity = [1.0, 0.0, 0.0, 0.0];
+    let rows: Vec<String> = (0..frames)
+        .map(|f| {
+            let t = f as f64 / 30.0;
+            let sway = 0.1 * (t * 6.0).sin();
+            let mut v = vec![1.0 / 30.0, 0.6 * t, 0.85, 0.0];
+            v.extend(identity);
+            v.extend([(sway / 2.0).cos(), 0.0, 0.0, (sway / 2.0).sin()]); // chest
+            v.extend(identity); // neck
+            for _side in 0..2 {
+                v.extend(identity); // hip
+                v.push(0.0); // knee
+                v.extend(identity); // ankle
+                v.extend(identity); // shoulder
+                v.push(0.0); // elbow
+            }
+            assert_eq!(v.len(), 44);
+            format!(
+                "[{}]",
+                v.iter().map(f64::to_string).collect::<Vec<_>>().join(",")
+            )
+        })
+        .collect();
+    format!("{{\"Loop\": \"wrap\", \"Frames\": [{}]}}", rows.join(","))
+}
+
+/// The motion path at toy size: a DeepMimic file imported by `motion import`, a tracking expert
+/// trained on that file alone (`--motions`, recorded in its checkpoint and resumed from it),
+/// then distilled, killed and resumed, into a BFM the runtime loads.
+#[test]
+fn an_imported_clip_trains_a_tracking_expert_that_distils_and_resumes() {
+    let root = std::env::temp_dir().join(format!("tasktokens-track-e2e-{}", std::process::id()));
+    std::fs::create_dir_all(&root).unwrap();
+    let source = root.join("humanoid3d_glide.txt");
+    std::fs::write(&source, deepmimic_json(40)).unwrap();
+    let clips = root.join("clips");
+    let (s, c) = (
+        source.to_string_lossy().to_string(),
+        clips.to_string_lossy().to_string(),
+    );
+    tasktokens_trainer::motion::command::run(
+        MotionCli::parse_from(["m", "import", "--out", &c, &s]).cmd,
+    )
+    .unwrap();
+    let clip = clips.join("glide.motion.safetensors");
+    assert!(
+        clip.exists(),
+        "motion import writes NAME.motion.safetensors"
+    );
+    let clip_arg = clip.to_string_lossy().to_string();
+
+    let expert = root.join("expert");
+    let flags = ["--motions", clip_arg.as_str()];
+    toy_expert("track", &expert, &flags).unwrap();
+    let ckpt = expert.join("checkpoint.safetensors");
+    let meta = tasktokens_trainer::checkpoint::read_meta(&ckpt).unwrap();
+    assert_eq!(meta.extra["motions"], serde_json::json!([clip_arg]));
+    // Resuming without the motions is another run's settings, and is refused.
+    let mut resume = vec!["--resume", "--updates", "2"];
+    let err = format!("{:#}", toy_expert("track", &expert, &resume).unwrap_err());
+    assert!(err.contains("motions"), "{err}");
+    resume.extend(flags);
+    toy_expert("track", &expert, &resume).unwrap();
+    assert_eq!(
+        tasktokens_trainer::checkpoint::read_meta(&ckpt)
+            .unwrap()
+            .updates,
+        2
+    );
+
+    let out = root.join("bfm");
+    distill(toy_distill(&ckpt, &out, "1", false)).unwrap();
+    distill(toy_distill(&ckpt, &out, "2", true)).unwrap();
+    let log = log_lines(&out);
+    assert_eq!(
+        log.iter().map(|s| s.iteration).collect::<Vec<_>>(),
+        vec![1, 2]
+    );
+    let bfm = BfmFile::load(out.join("bfm.safetensors")).unwrap();
+    Controller::new(bfm).unwrap();
+
+    // The recorded clip is needed to distil: a missing file is named.
+    std::fs::remove_file(&clip).unwrap();
+    let err = format!(
+        "{:#}",
+        distill(toy_distill(&ckpt, &root.join("bfm2"), "1", false)).unwrap_err()
+    );
+    assert!(err.contains("glide.motion.safetensors"), "{err}");
     std::fs::remove_dir_all(root).ok();
 }

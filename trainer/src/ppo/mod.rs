@@ -5,6 +5,7 @@ pub mod adam;
 pub mod algorithm;
 pub mod critic;
 pub mod dense;
+pub mod engine_policy;
 pub mod env;
 pub mod imitate;
 pub mod normalizer;
@@ -17,5 +18,6 @@ pub mod token_grad;
 
 pub use algorithm::{gae, Ppo, PpoConfig, UpdateStats};
 pub use critic::Critic;
+pub use engine_policy::EnginePolicy;
 pub use env::{ObsSpec, StepOutcome, VecEnv};
 pub use policy::{FrozenBfmPolicy, MlpPolicy, Policy, TaskTokensPolicy};

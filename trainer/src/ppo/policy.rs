@@ -166,6 +166,16 @@ impl BfmFields {
         })
     }
 
+    /// The observation field of the self observation.
+    pub(crate) fn self_obs(&self) -> usize {
+        self.self_obs
+    }
+
+    /// Per token group fed: its kind, its values field and its visibility field.
+    pub(crate) fn groups(&self) -> &[(TokenKind, usize, Option<usize>)] {
+        &self.groups
+    }
+
     /// The token groups these fields feed, in the model's order, with the first row of each in
     /// the token sequence they make (with the task token's slot when `with_task`) and its count.
     fn layout(&self, config: &BfmConfig, with_task: bool) -> Vec<(TokenKind, usize, usize)> {

@@ -775,3 +775,59 @@ fn the_runtime_reproduces_the_trainers_normalised_encoder_input_bit_for_bit() {
         }
     }
 }
+
+/// The distillation student's rollouts run on the lean engine: on a tracking environment's
+/// fields, with some prompt tokens masked, the engine's action means equal the candle model's.
+#[test]
+fn the_engine_policy_acts_as_the_candle_model_on_the_environments_fields() {
+    use crate::sim::tasks::TaskKind;
+    use crate::sim::vec_env::VecEnvConfig;
+    use crate::sim_env::SimTaskEnv;
+
+    let bfm = BfmFile::random(BfmConfig::compact_smpl(), 5).unwrap();
+    let cfg = VecEnvConfig {
+        num_envs: 6,
+        task: TaskKind::Track,
+        seed: 3,
+        ..VecEnvConfig::default()
+    };
+    let mut env = SimTaskEnv::new(cfg, &bfm.config)
+        .unwrap()
+        .with_prompt(true)
+        .unwrap();
+    let spec = env.obs_spec();
+    let candle = FrozenBfmPolicy::new(&bfm, &spec).unwrap();
+    let mut engine = EnginePolicy::new(&bfm, &spec, 6).unwrap();
+    let visible = spec.index(crate::sim_env::TARGET_POSE_VISIBLE).unwrap();
+    for step in 0..3 {
+        let mut obs = env.observe().unwrap();
+        // Hide a different pattern of prompt tokens each step.
+        for (k, v) in obs[visible].iter_mut().enumerate() {
+            if (k + step) % 3 == 0 {
+                *v = 0.0;
+            }
+        }
+        let want: Vec<f32> = candle
+            .mean(&spec.tensors(&obs).unwrap())
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let got = engine.mean(&obs).unwrap();
+        assert_eq!(got.len(), want.len());
+        let worst = got
+            .iter()
+            .zip(&want)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f32::max);
+        assert!(worst < 1e-4, "step {step}: largest difference {worst}");
+        env.step(&got).unwrap();
+    }
+    // Reloaded weights take effect.
+    let other = BfmFile::random(BfmConfig::compact_smpl(), 6).unwrap();
+    let obs = env.observe().unwrap();
+    let before = engine.mean(&obs).unwrap();
+    engine.reload(&other).unwrap();
+    assert_ne!(before, engine.mean(&obs).unwrap());
+}

@@ -117,6 +117,32 @@ impl TrackConfig {
         })
     }
 
+    /// The default task's settings (mirror images, time warp, clip switches) on the motion
+    /// files `paths` (`*.motion.safetensors`, e.g. from `tasktokens motion import`), each
+    /// checked against the default humanoid, drawn uniformly.
+    pub fn from_files(paths: &[std::path::PathBuf]) -> anyhow::Result<Self> {
+        use anyhow::Context;
+        anyhow::ensure!(!paths.is_empty(), "no motion files given");
+        let model = crate::sim::CharacterModel::default_humanoid();
+        let clips = paths
+            .iter()
+            .map(|p| {
+                let clip =
+                    MotionClip::load(p).with_context(|| format!("motion {}", p.display()))?;
+                clip.validate(Some(&model))
+                    .with_context(|| format!("motion {}", p.display()))?;
+                Ok(Arc::new(clip))
+            })
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        let defaults = TrackConfig::default();
+        TrackConfig {
+            clips,
+            clip_weights: Vec::new(),
+            ..defaults
+        }
+        .with_mirrors()
+    }
+
     /// Draws a clip index by `clip_weights`.
     fn draw_clip(&self, rng: &mut ChaCha8Rng) -> usize {
         if self.clip_weights.is_empty() {
