@@ -85,13 +85,21 @@ const BUNDLED: [(&str, &[u8]); 19] = [
     ),
 ];
 
-/// The names of the bundled clips.
+/// The names of the bundled clips, and of the generated standing clip
+/// ([`super::standing::STAND`]).
 pub fn bundled_names() -> impl Iterator<Item = &'static str> {
-    BUNDLED.iter().map(|(n, _)| *n)
+    BUNDLED
+        .iter()
+        .map(|(n, _)| *n)
+        .chain(std::iter::once(super::standing::STAND))
 }
 
-/// The bundled clip `name`.
+/// The bundled clip `name` (`stand` is generated for the default humanoid).
 pub fn bundled(name: &str) -> Result<MotionClip> {
+    if name == super::standing::STAND {
+        let model = crate::sim::CharacterModel::default_humanoid();
+        return Ok(super::standing::standing_clip(&model));
+    }
     let Some((_, bytes)) = BUNDLED.iter().find(|(n, _)| *n == name) else {
         bail!(
             "no bundled motion clip `{name}`; the bundled ones are {}",

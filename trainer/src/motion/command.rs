@@ -66,7 +66,7 @@ pub struct CheckArgs {
 /// Arguments of `tasktokens motion export`.
 #[derive(clap::Args, Clone, Debug)]
 pub struct MotionExportArgs {
-    /// The motion file (`*.motion.safetensors`).
+    /// The motion file (`*.motion.safetensors`), or the name of a bundled clip.
     pub clip: PathBuf,
     /// Write the clip as BVH here (Y up, centimetres).
     #[arg(long)]
@@ -107,7 +107,12 @@ pub fn run(command: MotionCommand) -> Result<()> {
             if args.bvh.is_none() && args.png.is_none() {
                 bail!("nothing to write: give --bvh and/or --png");
             }
-            let clip = MotionClip::load(&args.clip)?;
+            let name = args.clip.to_string_lossy();
+            let clip = if !args.clip.exists() && super::bundled_names().any(|n| n == name) {
+                super::bundled(&name)?
+            } else {
+                MotionClip::load(&args.clip)?
+            };
             clip.validate(Some(&model))?;
             let rec = recording(&model, &clip)?;
             if let Some(p) = &args.bvh {

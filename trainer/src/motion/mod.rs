@@ -10,6 +10,7 @@ pub mod command;
 pub mod deepmimic;
 pub mod ground;
 pub mod kinematics;
+pub mod standing;
 
 pub use bundled::{bundled, bundled_names};
 pub use clip::MotionClip;

@@ -455,3 +455,39 @@ fn ground_lifts_cover_every_depth_and_fade_out_around_the_seam() {
     let lifts = smooth_lifts(&depth, 3, false);
     assert_eq!((lifts[0], lifts[11]), (0.0, 0.04), "{lifts:?}");
 }
+
+/// The generated standing clip: still, on the ground with both feet, the hands below the
+/// shoulders and beside the hips, within the joint ranges.
+#[test]
+fn the_standing_clip_stands_on_both_feet_with_lowered_arms() {
+    let model = CharacterModel::default_humanoid();
+    let clip = super::bundled("stand").unwrap();
+    clip.validate(Some(&model)).unwrap();
+    let r = check(&model, &clip);
+    assert!(r.penetration < 0.005 && r.foot_float.abs() < 0.005, "{r:?}");
+    assert!(r.root_speed < 1e-6 && r.range_excess.0 < 1e-3, "{r:?}");
+    let poses = clip.body_poses(&model, 0);
+    let z = |name: &str| {
+        let b = model
+            .mjcf
+            .bodies
+            .iter()
+            .position(|x| x.name == name)
+            .unwrap();
+        poses[b].translation
+    };
+    for side in ["L", "R"] {
+        let (hand, shoulder) = (z(&format!("{side}_Hand")), z(&format!("{side}_Shoulder")));
+        assert!(
+            hand.z < shoulder.z - 0.4,
+            "{side} hand at {hand}, shoulder at {shoulder}"
+        );
+        let pelvis = z("Pelvis");
+        let sideways = Vec3::new(hand.x - pelvis.x, hand.y - pelvis.y, 0.0).length();
+        assert!(
+            sideways < 0.35,
+            "{side} hand {sideways} m from the pelvis axis"
+        );
+    }
+    assert!((0.85..1.0).contains(&z("Pelvis").z), "{}", z("Pelvis"));
+}

@@ -22,6 +22,7 @@ use rapier3d::prelude::Pose;
 use super::{
     heading_of, pos, rot, tan_norm, to_heading, Prompt, PromptTarget, Task, TaskStep, CONTROL_DT,
 };
+use crate::motion::standing::STAND;
 use crate::motion::{bundled, kinematics, MotionClip};
 use crate::sim::world::World;
 
@@ -160,9 +161,10 @@ impl TrackConfig {
     }
 }
 
-/// The clips of the default Track task and their relative chances: walk, the run (the hardest,
-/// so drawn most), the four walking turns, kick, punch and jump.
-pub const DEFAULT_TRACK_CLIPS: [(&str, f32); 9] = [
+/// The clips of the default Track task and their relative chances: standing still, walk, the
+/// run (the hardest, so drawn most), the four walking turns, kick, punch and jump.
+pub const DEFAULT_TRACK_CLIPS: [(&str, f32); 10] = [
+    ("stand", 0.5),
     ("walk", 1.0),
     ("run", 3.0),
     ("turn_left0", 0.5),
@@ -490,8 +492,16 @@ impl Task for Track {
     }
 
     /// The reference's future poses of this episode's prompt bodies ([`PROMPT_BODY_SETS`]):
-    /// positions and rotations at the near steps and the far time, for distillation.
+    /// positions and rotations at the near steps and the far time, for distillation; empty
+    /// while the reference is the standing clip ([`crate::motion::standing`]).
     fn prompt(&self, world: &World) -> Option<Prompt> {
+        if self.clip().name.starts_with(STAND) {
+            // Standing still is what the BFM does when nothing is asked of it.
+            return Some(Prompt {
+                targets: Vec::new(),
+                text: None,
+            });
+        }
         let c = &self.cfg;
         let offsets = (c.prompt_near_steps[0]..=c.prompt_near_steps[1])
             .map(|s| s as f32 * CONTROL_DT)
@@ -711,5 +721,24 @@ mod tests {
         use crate::ppo::VecEnv as _;
         let obs = env.observe().unwrap();
         assert!(obs.iter().all(|f| f.iter().all(|v| v.is_finite())));
+    }
+
+    /// The standing clip asks nothing: its prompt is empty, and holding its pose with the PD
+    /// alone (the reference's joint angles, no policy) keeps the character standing on its
+    /// reference for 10 s.
+    #[test]
+    fn standing_has_an_empty_prompt_and_the_pd_alone_holds_it() {
+        let (mut world, mut task, mut rng) = world_and_task(&["stand"]);
+        assert!(task.prompt(&world).unwrap().targets.is_empty());
+        for step in 0..300 {
+            let a = task.reference_action().unwrap().to_vec();
+            world.step_control(&a);
+            let s = task.step(&world, &mut rng);
+            assert!(
+                !s.terminate,
+                "fell off the standing reference at step {step}"
+            );
+        }
+        assert!(task.max_drift(&world) < 0.1, "{}", task.max_drift(&world));
     }
 }
