@@ -1,27 +1,31 @@
-//! How well a tracking expert (`pretrain expert --track`) follows each clip: per clip, episodes
-//! from the clip's beginning at a random heading, played as recorded (no time warp, no mirror),
-//! deterministic actions, each ending when a body
-//! drifts more than 0.5 m from its reference, when a clip that does not loop ends, or after
-//! `max(clip length, 5 s)`. Prints per clip the share of episodes that tracked to the end, the
-//! mean time tracked, the mean body position error and the mean largest drift, as a Markdown
-//! table.
+//! How well a tracking expert (`pretrain expert --track`) or a distilled BFM
+//! (`pretrain distill`) follows each clip: per clip, episodes from the clip's beginning at a
+//! random heading, played as recorded (no time warp, no mirror), deterministic actions, each
+//! ending when a body drifts more than 0.5 m from its reference, when a clip that does not loop
+//! ends, or after `max(clip length, --seconds)`. Prints per clip, as a Markdown table: the share
+//! of episodes that tracked to the end, the mean time tracked, the mean body position error,
+//! the mean largest drift, and the share of 1-s windows whose root speed was within 20% of the
+//! reference's.
 //!
 //! ```sh
-//! cargo run --release -p tasktokens-trainer --example track_eval -- runs/track/checkpoint.safetensors [EPISODES] [CLIPS]
+//! cargo run --release -p tasktokens-trainer --example track_eval -- runs/track/checkpoint.safetensors
+//! cargo run --release -p tasktokens-trainer --example track_eval -- runs/bfm/bfm.safetensors --prompt pelvis --clips run
 //! ```
 //!
-//! EPISODES defaults to 256 per clip. CLIPS (comma separated bundled clip names or
-//! `*.motion.safetensors` files) defaults to the motion files the expert trained on, else to the
-//! default Track task's ([`DEFAULT_TRACK_CLIPS`]).
+//! A BFM acts through the runtime's engine under the prompt `--prompt` (the reference's future
+//! poses of one of Track's prompt body sets: `full`, `pelvis`, `pelvis_head`, `l_hand`,
+//! `r_hand`, `l_foot`, `r_foot`); the standing clip's prompt is always empty.
 
 use std::path::PathBuf;
 use std::sync::Arc;
 
 use anyhow::{bail, Context, Result};
+use clap::Parser;
 use tasktokens_runtime::config::BfmConfig;
+use tasktokens_runtime::BfmFile;
 use tasktokens_trainer::checkpoint;
 use tasktokens_trainer::motion::{bundled, MotionClip};
-use tasktokens_trainer::ppo::{Policy, VecEnv as _};
+use tasktokens_trainer::ppo::{EnginePolicy, MlpPolicy, Policy, VecEnv as _};
 use tasktokens_trainer::sim::tasks::{
     TaskKind, Track, TrackConfig, CONTROL_DT, DEFAULT_TRACK_CLIPS,
 };
@@ -29,54 +33,105 @@ use tasktokens_trainer::sim::vec_env::VecEnvConfig;
 use tasktokens_trainer::sim_env::SimTaskEnv;
 use tasktokens_trainer::train::{mlp_policy, mlp_widths_of};
 
+/// The prompt names of `--prompt`, in the order of Track's `PROMPT_BODY_SETS`.
+const PROMPTS: [&str; 7] = [
+    "full",
+    "pelvis",
+    "pelvis_head",
+    "l_hand",
+    "r_hand",
+    "l_foot",
+    "r_foot",
+];
+
+#[derive(Parser)]
+struct Args {
+    /// A tracking expert's checkpoint or a BFM file.
+    model: PathBuf,
+    /// Episodes per clip.
+    #[arg(long, default_value_t = 256)]
+    episodes: usize,
+    /// Comma-separated bundled clip names or `*.motion.safetensors` files; default: the motion
+    /// files the expert trained on, else the default Track task's clips.
+    #[arg(long, value_delimiter = ',')]
+    clips: Vec<String>,
+    /// The BFM's prompt (ignored for an expert).
+    #[arg(long, default_value = "full")]
+    prompt: String,
+    /// Length of a looping clip's episode (s).
+    #[arg(long, default_value_t = 5.0)]
+    seconds: f32,
+}
+
+/// What acts: the expert MLP on its fields, or a BFM through the engine.
+enum Actor {
+    Expert(Box<MlpPolicy>),
+    Bfm(Box<EnginePolicy>),
+}
+
 fn main() -> Result<()> {
-    let mut args = std::env::args().skip(1);
-    let Some(path) = args.next().map(PathBuf::from) else {
-        bail!("usage: track_eval CHECKPOINT [EPISODES] [CLIPS]");
+    let args = Args::parse();
+    let expert = checkpoint::read_meta(&args.model).ok();
+    let bfm = match &expert {
+        Some(meta) => {
+            if meta.extra["task"].as_str().and_then(TaskKind::parse) != Some(TaskKind::Track) {
+                bail!(
+                    "{} is not a tracking expert ({})",
+                    args.model.display(),
+                    meta.extra
+                );
+            }
+            None
+        }
+        None => Some(BfmFile::load(&args.model).with_context(|| {
+            format!("{}: neither a checkpoint nor a BFM", args.model.display())
+        })?),
     };
-    let episodes: usize = match args.next() {
-        Some(e) => e.parse().with_context(|| format!("EPISODES `{e}`"))?,
-        None => 256,
-    };
-    let meta = checkpoint::read_meta(&path).with_context(|| format!("{}", path.display()))?;
-    // The clips: as given (bundled names or motion files), else the ones the expert trained on.
-    let clips = args
-        .next()
-        .unwrap_or_else(|| match meta.extra.get("motions") {
+    let prompt_set = PROMPTS
+        .iter()
+        .position(|p| *p == args.prompt)
+        .with_context(|| format!("--prompt `{}`: one of {}", args.prompt, PROMPTS.join(", ")))?;
+    let clips = if !args.clips.is_empty() {
+        args.clips.clone()
+    } else {
+        match expert.as_ref().and_then(|m| m.extra.get("motions")) {
             Some(serde_json::Value::Array(files)) => files
                 .iter()
-                .filter_map(|f| f.as_str())
-                .collect::<Vec<_>>()
-                .join(","),
+                .filter_map(|f| f.as_str().map(String::from))
+                .collect(),
             _ => DEFAULT_TRACK_CLIPS
                 .iter()
-                .map(|(n, _)| *n)
-                .collect::<Vec<_>>()
-                .join(","),
-        });
-    if meta.extra["task"].as_str().and_then(TaskKind::parse) != Some(TaskKind::Track) {
-        bail!(
-            "{} is not a tracking expert ({})",
-            path.display(),
-            meta.extra
-        );
+                .map(|(n, _)| n.to_string())
+                .collect(),
+        }
+    };
+    let config = bfm
+        .as_ref()
+        .map_or_else(BfmConfig::compact_smpl, |b| b.config.clone());
+    match &expert {
+        Some(m) => println!(
+            "{} (expert, update {}), {} episodes per clip from the clip's start, random headings",
+            args.model.display(),
+            m.updates,
+            args.episodes
+        ),
+        None => println!(
+            "{} (BFM, prompt `{}`), {} episodes per clip from the clip's start, random headings",
+            args.model.display(),
+            args.prompt,
+            args.episodes
+        ),
     }
-    let config = BfmConfig::compact_smpl();
-    println!(
-        "{} (update {}), {episodes} episodes per clip from the clip's start, random headings",
-        path.display(),
-        meta.updates
-    );
-    println!("| clip | episode length (s) | tracked to the end | mean time tracked (s) | mean body error (cm) | mean largest drift (cm) |");
-    println!("|---|---|---|---|---|---|");
-    for name in clips.split(',') {
+    println!("| clip | episode length (s) | tracked to the end | mean time tracked (s) | mean body error (cm) | mean largest drift (cm) | speed windows within 20% |");
+    println!("|---|---|---|---|---|---|---|");
+    for name in &clips {
         let clip = Arc::new(if name.ends_with(".safetensors") {
             MotionClip::load(name)?
         } else {
             bundled(name)?
         });
         let seconds = if clip.looping {
-            clip.duration().max(5.0)
+            clip.duration().max(args.seconds)
         } else {
             clip.duration()
         };
@@ -86,15 +141,16 @@ fn main() -> Result<()> {
             clip_weights: Vec::new(),
             random_start: false,
             time_warp: [1.0, 1.0],
+            switch_rate: 0.0,
+            prompt_set: Some(prompt_set),
             ..TrackConfig::default()
         };
-        let (mut done, mut tracked, mut error, mut drift) = (0usize, 0usize, 0f64, 0f64);
-        let mut tracked_steps = 0usize;
+        let mut sums = Sums::default();
         // One episode per environment (the first), in batches of at most 64: environments
         // whose episodes fail early would otherwise contribute more episodes.
         let mut batch = 0;
-        while done < episodes {
-            let n = (episodes - done).min(64);
+        while sums.done < args.episodes {
+            let n = (args.episodes - sums.done).min(64);
             let cfg = VecEnvConfig {
                 num_envs: n,
                 task: TaskKind::Track,
@@ -106,49 +162,90 @@ fn main() -> Result<()> {
             };
             batch += 1;
             let mut env =
-                SimTaskEnv::with_tasks(cfg, &config, &|_| Box::new(Track::new(track.clone())))?;
+                SimTaskEnv::with_tasks(cfg, &config, &|_| Box::new(Track::new(track.clone())))?
+                    .with_prompt(bfm.is_some())?;
             let spec = env.obs_spec();
-            let policy = mlp_policy(
-                &spec,
-                &mlp_widths_of(&meta)?,
-                env.action_size(),
-                config.action_log_sigma,
-                0,
-            )?;
-            checkpoint::load_actor(&policy.trainable(), &path)?;
+            let mut actor = match (&expert, &bfm) {
+                (Some(meta), _) => {
+                    let policy = mlp_policy(
+                        &spec,
+                        &mlp_widths_of(meta)?,
+                        env.action_size(),
+                        config.action_log_sigma,
+                        0,
+                    )?;
+                    checkpoint::load_actor(&policy.trainable(), &args.model)?;
+                    Actor::Expert(Box::new(policy))
+                }
+                (None, Some(file)) => Actor::Bfm(Box::new(EnginePolicy::new(file, &spec, n)?)),
+                (None, None) => unreachable!("one of the two loaded"),
+            };
             let mut ended = vec![false; n];
             while ended.iter().any(|e| !e) {
                 let obs = env.observe()?;
-                let fields = spec.tensors(&obs)?;
-                let mu: Vec<f32> = policy.mean(&fields)?.flatten_all()?.to_vec1()?;
+                let mu: Vec<f32> = match &mut actor {
+                    Actor::Expert(p) => p.mean(&spec.tensors(&obs)?)?.flatten_all()?.to_vec1()?,
+                    Actor::Bfm(p) => p.mean(&obs)?,
+                };
                 env.step(&mu)?;
                 for (i, end) in env.sim().episode_ends().iter().enumerate() {
                     let Some(end) = end.as_ref().filter(|_| !ended[i]) else {
                         continue;
                     };
                     ended[i] = true;
-                    done += 1;
-                    tracked += end.success as usize;
-                    tracked_steps += end.length;
-                    let metric = |k: &str| {
-                        end.metrics
-                            .iter()
-                            .find(|(m, _)| *m == k)
-                            .map_or(0.0, |(_, v)| *v as f64)
-                    };
-                    error += metric("mean_body_error_m");
-                    drift += metric("max_drift_m");
+                    sums.add(end);
                 }
             }
         }
-        let d = done as f64;
+        let d = sums.done as f64;
         println!(
-            "| {name} | {seconds:.2} | {:.1}% ({tracked}/{done}) | {:.2} | {:.1} | {:.1} |",
-            100.0 * tracked as f64 / d,
-            tracked_steps as f64 * CONTROL_DT as f64 / d,
-            100.0 * error / d,
-            100.0 * drift / d
+            "| {name} | {seconds:.2} | {:.1}% ({}/{}) | {:.2} | {:.1} | {:.1} | {} |",
+            100.0 * sums.tracked as f64 / d,
+            sums.tracked,
+            sums.done,
+            sums.steps as f64 * CONTROL_DT as f64 / d,
+            100.0 * sums.error / d,
+            100.0 * sums.drift / d,
+            if sums.windows > 0.0 {
+                format!(
+                    "{:.1}% of {}",
+                    100.0 * sums.matched / sums.windows,
+                    sums.windows
+                )
+            } else {
+                "-".into()
+            }
         );
     }
     Ok(())
+}
+
+/// Totals over one clip's episodes.
+#[derive(Default)]
+struct Sums {
+    done: usize,
+    tracked: usize,
+    steps: usize,
+    error: f64,
+    drift: f64,
+    windows: f64,
+    matched: f64,
+}
+
+impl Sums {
+    fn add(&mut self, end: &tasktokens_trainer::sim::vec_env::EpisodeEnd) {
+        let metric = |k: &str| {
+            end.metrics
+                .iter()
+                .find(|(m, _)| *m == k)
+                .map_or(0.0, |(_, v)| *v as f64)
+        };
+        self.done += 1;
+        self.tracked += end.success as usize;
+        self.steps += end.length;
+        self.error += metric("mean_body_error_m");
+        self.drift += metric("max_drift_m");
+        self.windows += metric("speed_windows");
+        self.matched += metric("speed_windows_matched");
+    }
 }

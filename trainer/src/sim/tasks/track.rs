@@ -59,6 +59,9 @@ pub struct TrackConfig {
     pub prompt_near_steps: [usize; 2],
     /// See `prompt_near_steps`.
     pub prompt_far_seconds: f32,
+    /// Always prompt with this entry of [`PROMPT_BODY_SETS`] (evaluation of one prompt kind);
+    /// `None` draws one per episode and at each clip switch.
+    pub prompt_set: Option<usize>,
 }
 
 /// The bodies a prompt may show (MaskedMimic's conditioning bodies): the full set, then the
@@ -93,6 +96,7 @@ impl TrackConfig {
             switch_rate: 0.0,
             prompt_near_steps: [4, 10],
             prompt_far_seconds: 1.0,
+            prompt_set: None,
         })
     }
 
@@ -142,6 +146,12 @@ impl TrackConfig {
             ..defaults
         }
         .with_mirrors()
+    }
+
+    /// The prompt's body set for a new episode or clip: `prompt_set`, else drawn.
+    fn draw_prompt_set(&self, rng: &mut ChaCha8Rng) -> usize {
+        self.prompt_set
+            .unwrap_or_else(|| rng.random_range(0..PROMPT_BODY_SETS.len()))
     }
 
     /// Draws a clip index by `clip_weights`.
@@ -222,7 +232,24 @@ pub struct Track {
     error_sum: f32,
     steps: usize,
     worst_drift: f32,
+    /// The current speed window: where the character's and the reference's roots started it
+    /// (ground plane), and its steps so far; then the windows completed and those whose speeds
+    /// matched ([`SPEED_WINDOW_STEPS`], [`SPEED_TOLERANCE`]).
+    window_start: [Vec3; 2],
+    window_steps: usize,
+    windows: usize,
+    windows_matched: usize,
 }
+
+/// Control steps of one speed window (1 s).
+pub const SPEED_WINDOW_STEPS: usize = 30;
+
+/// A window's root speed matches the reference's within this fraction of it, or within
+/// [`SPEED_FLOOR`] where that is more (a reference that stands still).
+pub const SPEED_TOLERANCE: f32 = 0.2;
+
+/// See [`SPEED_TOLERANCE`] (m/s).
+pub const SPEED_FLOOR: f32 = 0.1;
 
 impl Track {
     /// This episode's time warp (clip seconds per second).
@@ -258,6 +285,10 @@ impl Track {
             error_sum: 0.0,
             steps: 0,
             worst_drift: 0.0,
+            window_start: [Vec3::ZERO; 2],
+            window_steps: 0,
+            windows: 0,
+            windows_matched: 0,
         }
     }
 
@@ -357,6 +388,12 @@ impl Track {
         !self.clip().looping && self.time >= self.clip().duration()
     }
 
+    /// Starts a speed window at the current step.
+    fn start_window(&mut self, world: &World) {
+        self.window_start = [pos(&world.body_states()[0]), self.now.poses[0].translation];
+        self.window_steps = 0;
+    }
+
     /// The largest distance of a body from its reference now (m).
     pub fn max_drift(&self, world: &World) -> f32 {
         world
@@ -393,7 +430,7 @@ impl Task for Track {
         } else {
             0.0
         };
-        self.prompt_bodies = rng.random_range(0..PROMPT_BODY_SETS.len());
+        self.prompt_bodies = self.cfg.draw_prompt_set(rng);
         let [lo, hi] = self.cfg.time_warp;
         self.warp = lo + (hi - lo) * rng.random::<f32>();
         let yaw = rng.random::<f32>() * std::f32::consts::TAU;
@@ -406,6 +443,8 @@ impl Task for Track {
         self.now = self.reference(world, self.time);
         self.update_ahead(world);
         world.set_kinematic_state(&self.now.poses, Some((&self.now.linear, &self.now.angular)));
+        (self.windows, self.windows_matched) = (0, 0);
+        self.start_window(world);
     }
 
     fn begin(&mut self, world: &mut World, rng: &mut ChaCha8Rng) {
@@ -431,6 +470,18 @@ impl Task for Track {
         let reward = (0..4)
             .map(|k| self.cfg.weights[k] * (-self.cfg.scales[k] * e[k] / n).exp())
             .sum();
+        self.window_steps += 1;
+        if self.window_steps == SPEED_WINDOW_STEPS {
+            let [character, reference] = self.window_start;
+            let flat = |v: Vec3| Vec3::new(v.x, v.y, 0.0);
+            let seconds = SPEED_WINDOW_STEPS as f32 * CONTROL_DT;
+            let speed = flat(pos(&states[0]) - character).length() / seconds;
+            let wanted = flat(self.now.poses[0].translation - reference).length() / seconds;
+            self.windows += 1;
+            let tolerance = (SPEED_TOLERANCE * wanted).max(SPEED_FLOOR);
+            self.windows_matched += ((speed - wanted).abs() <= tolerance) as usize;
+            self.start_window(world);
+        }
         let drift = self.max_drift(world);
         self.error_sum += distance / n;
         self.steps += 1;
@@ -440,7 +491,7 @@ impl Task for Track {
         let over = self.clip_over();
         if !over && rng.random::<f32>() < self.cfg.switch_rate * CONTROL_DT {
             self.switch_clip();
-            self.prompt_bodies = rng.random_range(0..PROMPT_BODY_SETS.len());
+            self.prompt_bodies = self.cfg.draw_prompt_set(rng);
             self.now = self.reference(world, self.time);
         }
         self.update_ahead(world);
@@ -480,9 +531,13 @@ impl Task for Track {
     }
 
     /// `mean_body_error_m`: the mean over steps and bodies of the distance to the reference;
-    /// `max_drift_m`: the largest distance of any body at any step.
+    /// `max_drift_m`: the largest distance of any body at any step; `speed_windows`: the 1-s
+    /// windows completed, `speed_windows_matched`: those whose root speed (ground plane) was
+    /// within 20% of the reference's (or 0.1 m/s).
     fn metrics(&self) -> Vec<(&'static str, f32)> {
         vec![
+            ("speed_windows", self.windows as f32),
+            ("speed_windows_matched", self.windows_matched as f32),
             (
                 "mean_body_error_m",
                 self.error_sum / self.steps.max(1) as f32,
@@ -725,7 +780,7 @@ mod tests {
 
     /// The standing clip asks nothing: its prompt is empty, and holding its pose with the PD
     /// alone (the reference's joint angles, no policy) keeps the character standing on its
-    /// reference for 10 s.
+    /// reference for 10 s, as still as the reference in every 1-s speed window.
     #[test]
     fn standing_has_an_empty_prompt_and_the_pd_alone_holds_it() {
         let (mut world, mut task, mut rng) = world_and_task(&["stand"]);
@@ -740,5 +795,10 @@ mod tests {
             );
         }
         assert!(task.max_drift(&world) < 0.1, "{}", task.max_drift(&world));
+        // Ten 1-s windows, each standing as still as the reference.
+        let metrics = task.metrics();
+        let metric = |k: &str| metrics.iter().find(|(m, _)| *m == k).unwrap().1;
+        assert_eq!(metric("speed_windows"), 10.0);
+        assert_eq!(metric("speed_windows_matched"), 10.0);
     }
 }
