@@ -339,6 +339,44 @@ impl MotionClip {
         })
     }
 
+    /// Makes a looping clip's last frame the first frame's pose, so that the loop has no seam
+    /// (DeepMimic's loops do not close: the walk's last frame is up to 28 degrees from its
+    /// first at one joint, a jolt in the reference's velocities at every cycle). The difference
+    /// is blended in over the last `seconds`: joint rotations, the root's tilt (its heading
+    /// and ground position stay, so the cycle offset is kept) and the root's height. A clip that
+    /// does not loop is left alone.
+    pub fn close_loop(&mut self, seconds: f32) {
+        let t = self.num_frames();
+        if !self.looping || t < 3 {
+            return;
+        }
+        let j = self.num_joints();
+        let last = t - 1;
+        let span = ((seconds / self.frame_time).round() as usize).clamp(1, last);
+        let turn =
+            Quat::from_rotation_z(yaw(self.root_rotation[last]) - yaw(self.root_rotation[0]));
+        let root_fix =
+            (turn * self.root_rotation[0] * self.root_rotation[last].inverse()).normalize();
+        let height_fix = self.root_position[0].z - self.root_position[last].z;
+        let joint_fix: Vec<Quat> = (0..j)
+            .map(|k| {
+                (self.local_rotation[k] * self.local_rotation[last * j + k].inverse()).normalize()
+            })
+            .collect();
+        for f in last - span + 1..=last {
+            // Smoothstep from 0 (just before the span) to 1 (the last frame).
+            let x = (f + span - last) as f32 / span as f32;
+            let w = x * x * (3.0 - 2.0 * x);
+            let part = |q: Quat| Quat::IDENTITY.slerp(q, w).normalize();
+            self.root_rotation[f] = (part(root_fix) * self.root_rotation[f]).normalize();
+            self.root_position[f].z += w * height_fix;
+            for k in 0..j {
+                let q = &mut self.local_rotation[f * j + k];
+                *q = (part(joint_fix[k]) * *q).normalize();
+            }
+        }
+    }
+
     /// The change of the root's ground-plane pose over one cycle of a looping clip (from the
     /// first frame to the last): the offset that continues the motion into the next cycle.
     /// Identity for a clip that does not loop.

@@ -360,11 +360,16 @@ impl DeepMimicClip {
         for p in &mut clip.root_position {
             *p -= Vec3::new(start.x, start.y, 0.0);
         }
+        clip.close_loop(LOOP_BLEND_SECONDS);
         ground::settle_on_ground(model, &mut clip);
         clip.validate(Some(model))?;
         Ok(clip)
     }
 }
+
+/// Over how much of its end a looping clip is blended into its first frame
+/// ([`MotionClip::close_loop`]).
+pub const LOOP_BLEND_SECONDS: f32 = 0.1;
 
 #[cfg(test)]
 mod tests {

@@ -208,6 +208,35 @@ fn the_bundled_clips_pass_their_kinematic_checks() {
                 .fold(0.0, f32::max);
             assert!(jump < 0.04, "{}: root height jumps {jump} m", clip.name);
         }
+        // A loop closes: its last frame is its first frame's pose, continued by the cycle.
+        if clip.looping {
+            let last = clip.num_frames() - 1;
+            let seam = clip
+                .local(0)
+                .iter()
+                .zip(clip.local(last))
+                .map(|(a, b)| a.angle_between(*b))
+                .fold(0.0, f32::max);
+            assert!(
+                seam < 1e-3,
+                "{}: the loop's seam turns a joint {seam} rad",
+                clip.name
+            );
+            let (first, end) = (
+                clip.root(0),
+                clip.cycle_offset().inverse() * clip.root(last),
+            );
+            assert!(
+                (first.translation - end.translation).length() < 1e-4,
+                "{}",
+                clip.name
+            );
+            assert!(
+                first.rotation.angle_between(end.rotation) < 1e-3,
+                "{}",
+                clip.name
+            );
+        }
         names.push(clip.name);
     }
     names.sort();
