@@ -370,9 +370,9 @@ impl MotionClip {
             let part = |q: Quat| Quat::IDENTITY.slerp(q, w).normalize();
             self.root_rotation[f] = (part(root_fix) * self.root_rotation[f]).normalize();
             self.root_position[f].z += w * height_fix;
-            for k in 0..j {
-                let q = &mut self.local_rotation[f * j + k];
-                *q = (part(joint_fix[k]) * *q).normalize();
+            let frame = &mut self.local_rotation[f * j..(f + 1) * j];
+            for (q, fix) in frame.iter_mut().zip(&joint_fix) {
+                *q = (part(*fix) * *q).normalize();
             }
         }
     }
