@@ -63,31 +63,58 @@ impl<'a> Params<'a> {
 }
 
 /// `y = x W^T + b` with `W` stored `[out, in]`.
+///
+/// The input's leading dimensions are flattened into rows so that one matrix product serves the
+/// whole batch, and a trainable bias is added as `ones[rows, 1] b[1, out]`. Both keep candle's
+/// backward pass on matrix products: a `broadcast_matmul` would produce one weight gradient per
+/// batch entry and reduce them, and a broadcast bias reduces its gradient over the rows with
+/// candle's single-threaded strided sum, which together took most of a distillation step.
 #[derive(Clone, Debug)]
 pub struct Linear {
     /// `W^T`, `[in, out]`: contiguous for frozen weights, a transposed view of the `Var` otherwise.
     weight_t: Tensor,
     bias: Tensor,
+    /// The bias is trained (a `Var`).
+    bias_is_var: bool,
 }
 
 impl Linear {
     /// Loads `{prefix}.weight` and `{prefix}.bias`.
     pub fn new(p: &mut Params, prefix: &str) -> Result<Self> {
         let (w, is_var) = p.param(&format!("{prefix}.weight"))?;
-        let (bias, _) = p.param(&format!("{prefix}.bias"))?;
+        let (bias, bias_is_var) = p.param(&format!("{prefix}.bias"))?;
         // A view keeps sharing the Var's storage, so optimiser updates stay visible.
         let weight_t = if is_var { w.t()? } else { w.t()?.contiguous()? };
-        Ok(Linear { weight_t, bias })
+        Ok(Linear {
+            weight_t,
+            bias,
+            bias_is_var,
+        })
     }
 
     /// Applies the layer to `[..., in]`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = if x.rank() == 2 {
-            x.matmul(&self.weight_t)?
+        let dims = x.dims().to_vec();
+        let (inputs, outputs) = self.weight_t.dims2()?;
+        let rows = x.elem_count() / inputs.max(1);
+        let flat = if x.rank() == 2 {
+            x.clone()
         } else {
-            x.broadcast_matmul(&self.weight_t)?
+            x.reshape((rows, inputs))?
         };
-        Ok(y.broadcast_add(&self.bias)?)
+        let y = flat.matmul(&self.weight_t)?;
+        let y = if self.bias_is_var {
+            let ones = Tensor::ones((rows, 1), y.dtype(), y.device())?;
+            (y + ones.matmul(&self.bias.reshape((1, outputs))?)?)?
+        } else {
+            y.broadcast_add(&self.bias)?
+        };
+        if x.rank() == 2 {
+            return Ok(y);
+        }
+        let mut out = dims;
+        *out.last_mut().expect("rank > 2") = outputs;
+        Ok(y.reshape(out)?)
     }
 }
 
@@ -167,19 +194,28 @@ impl RunningNorm {
 }
 
 /// LayerNorm over the last dimension, composed from differentiable ops.
+///
+/// Trainable gain and bias are spread over the rows as `ones[rows, 1] w[1, d]` (see [`Linear`]:
+/// their gradients then come from matrix products instead of candle's strided row sums).
 #[derive(Clone, Debug)]
 pub struct LayerNorm {
     weight: Tensor,
     bias: Tensor,
     eps: f64,
+    trainable: bool,
 }
 
 impl LayerNorm {
     /// Loads `{prefix}.weight` and `{prefix}.bias`.
     pub fn new(p: &mut Params, prefix: &str, eps: f64) -> Result<Self> {
-        let (weight, _) = p.param(&format!("{prefix}.weight"))?;
+        let (weight, trainable) = p.param(&format!("{prefix}.weight"))?;
         let (bias, _) = p.param(&format!("{prefix}.bias"))?;
-        Ok(LayerNorm { weight, bias, eps })
+        Ok(LayerNorm {
+            weight,
+            bias,
+            eps,
+            trainable,
+        })
     }
 
     /// Normalises `[..., d]`.
@@ -189,7 +225,16 @@ impl LayerNorm {
         let centered = x.broadcast_sub(&mean)?;
         let var = centered.sqr()?.mean_keepdim(last)?;
         let y = centered.broadcast_div(&(var + self.eps)?.sqrt()?)?;
-        Ok(y.broadcast_mul(&self.weight)?.broadcast_add(&self.bias)?)
+        if !self.trainable {
+            return Ok(y.broadcast_mul(&self.weight)?.broadcast_add(&self.bias)?);
+        }
+        let d = self.weight.elem_count();
+        let dims = y.dims().to_vec();
+        let rows = y.elem_count() / d.max(1);
+        let ones = Tensor::ones((rows, 1), y.dtype(), y.device())?;
+        let spread = |p: &Tensor| ones.matmul(&p.reshape((1, d))?);
+        let y = ((y.reshape((rows, d))? * spread(&self.weight)?)? + spread(&self.bias)?)?;
+        Ok(y.reshape(dims)?)
     }
 }
 
