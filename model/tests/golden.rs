@@ -10,7 +10,10 @@ use std::path::{Path, PathBuf};
 use candle_core::{DType, Device, Tensor};
 use common::batch::{self, golden_batch, golden_case_mu};
 use common::{convert_reference, fixture_dir};
-use tasktokens_model::convert::{read_state_dict, Converted};
+use tasktokens_model::convert::{
+    convert_checkpoint, convert_masked_mimic_v1, read_state_dict, Converted, Hints,
+    ProtoMotionsConfig,
+};
 use tasktokens_model::{Bfm, BfmInputs, TaskEncoder};
 use tasktokens_runtime::config::{BfmConfig, TokenKind};
 use tasktokens_runtime::engine::{Engine, Workspace};
@@ -21,6 +24,41 @@ const TOLERANCE: f32 = 1e-5;
 
 fn convert_fixture(dir: &Path) -> Converted {
     convert_reference(dir, "test_task")
+}
+
+/// The narrow SMPL reference: v1's token counts and input sizes, a two-head network.
+fn narrow_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/bfm_narrow")
+}
+
+/// The hints `tasktokens convert` finds beside a reference checkpoint: its `config.yaml`.
+fn hints_beside(dir: &Path) -> Hints {
+    let yaml = ProtoMotionsConfig::find_beside(&dir.join("checkpoint.safetensors"))
+        .expect("the reference writes config.yaml beside the checkpoint");
+    Hints {
+        heads: None,
+        protomotions: Some(ProtoMotionsConfig::read(&yaml).unwrap()),
+    }
+}
+
+/// Converts the reference checkpoint in `dir` as `tasktokens convert` does without `--config`:
+/// sizes from the shapes, heads from `config.yaml`.
+fn convert_inferred(dir: &Path) -> Converted {
+    let state = read_state_dict(&dir.join("checkpoint.safetensors")).unwrap();
+    convert_checkpoint(&state, None, &hints_beside(dir), "test_task").unwrap()
+}
+
+/// The reference checkpoint in `dir` with every tensor name passed through `rename`.
+fn renamed_state(
+    dir: &Path,
+    rename: impl Fn(&str) -> String,
+) -> tasktokens_runtime::format::Weights {
+    let state = read_state_dict(&dir.join("checkpoint.safetensors")).unwrap();
+    let mut out = tasktokens_runtime::format::Weights::new();
+    for (name, w) in state.iter() {
+        out.insert(rename(name), w.clone());
+    }
+    out
 }
 
 fn candle_cases(dir: &Path) -> HashMap<String, Tensor> {
@@ -82,10 +120,10 @@ fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
         .unwrap()
 }
 
-/// Converts the reference checkpoint in `dir` and checks action means, latents and
-/// log-probabilities of all four cases against the reference outputs.
-fn assert_matches_reference(dir: &Path) -> Converted {
-    let conv = convert_fixture(dir);
+/// Checks the converted reference checkpoint of `dir`: action means, latents and
+/// log-probabilities of all four cases (the masked ones with visibility varied per token) on the
+/// candle model, and action means on the runtime's engine.
+fn assert_matches_reference(dir: &Path, conv: &Converted) {
     let enc_file = conv
         .task_encoder
         .as_ref()
@@ -115,12 +153,120 @@ fn assert_matches_reference(dir: &Path) -> Converted {
             "{c}: log-probabilities differ by {lp_diff}"
         );
     }
-    conv
+    let engine = Engine::new(&conv.bfm, &[enc_file]).unwrap();
+    let mut workspace = Workspace::new(&engine, 8);
+    for case in ["full_task", "masked_task", "full_notask", "masked_notask"] {
+        let ours = golden_batch(dir, &conv.bfm.config, case).run(&engine, &mut workspace);
+        let d = batch::max_abs_diff(&ours, &golden_case_mu(dir, case).0);
+        eprintln!("{case}: engine vs PyTorch {d:e}");
+        assert!(d <= TOLERANCE, "{case}: the engine differs by {d}");
+    }
 }
 
 #[test]
 fn converted_model_matches_pytorch_reference_in_every_case() {
-    assert_matches_reference(&fixture_dir());
+    let dir = fixture_dir();
+    assert_matches_reference(&dir, &convert_fixture(&dir));
+}
+
+#[test]
+fn a_narrow_smpl_checkpoint_converts_from_its_shapes_and_config_yaml() {
+    let dir = narrow_dir();
+    let conv = convert_inferred(&dir);
+    assert_eq!(conv.bfm.config, common::reference_config(&dir));
+    assert_eq!(conv.bfm.config.transformer.heads, 2);
+    assert_matches_reference(&dir, &conv);
+    // Without config.yaml, `--heads` gives what the shapes cannot.
+    let state = read_state_dict(&dir.join("checkpoint.safetensors")).unwrap();
+    let hints = Hints {
+        heads: Some(2),
+        protomotions: None,
+    };
+    let by_flag = convert_checkpoint(&state, None, &hints, "test_task").unwrap();
+    assert_eq!(by_flag.bfm.content_hash(), conv.bfm.content_hash());
+}
+
+#[test]
+fn the_pre_v1_object_name_is_refused_with_the_real_one_named() {
+    let dir = narrow_dir();
+    let old = |n: &str| n.replace("object_bounding_box_obs", "object_bounding_box");
+    let state = renamed_state(&dir, old);
+    let e = convert_checkpoint(&state, None, &hints_beside(&dir), "t")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("extra_input_models.object_bounding_box`")
+            && e.contains("did you mean `object_bounding_box_obs`"),
+        "{e}"
+    );
+    // With the configuration given, the missing tensor is named with the closest names the
+    // file has.
+    let e = convert_masked_mimic_v1(&state, common::reference_config(&dir), "t")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("object_bounding_box_obs.running_obs_norm.mean")
+            && e.contains("closest names in the checkpoint")
+            && e.contains("object_bounding_box.running_obs_norm.mean"),
+        "{e}"
+    );
+}
+
+#[test]
+fn a_head_count_that_contradicts_config_yaml_is_refused() {
+    let dir = narrow_dir();
+    let state = read_state_dict(&dir.join("checkpoint.safetensors")).unwrap();
+    let mut hints = hints_beside(&dir);
+    hints.heads = Some(4);
+    let e = convert_checkpoint(&state, None, &hints, "t")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("4 contradicts") && e.contains("num_heads: 2"),
+        "{e}"
+    );
+    // A full configuration with 4 heads is refused too when config.yaml says 2.
+    let mut config = common::reference_config(&dir);
+    config.transformer.heads = 4;
+    let e = convert_checkpoint(&state, Some(config), &hints_beside(&dir), "t")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("4 heads") && e.contains("says 2"), "{e}");
+    // With neither config.yaml nor --heads, the error names both ways to give it.
+    let e = convert_checkpoint(&state, None, &Hints::default(), "t")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("--heads N") && e.contains("--protomotions-config"),
+        "{e}"
+    );
+}
+
+#[test]
+fn a_config_yaml_of_another_run_is_refused() {
+    let dir = narrow_dir();
+    let state = read_state_dict(&dir.join("checkpoint.safetensors")).unwrap();
+    let yaml = std::fs::read_to_string(dir.join("config.yaml"))
+        .unwrap()
+        .replace("ff_size: 48", "ff_size: 1024");
+    let hints = Hints {
+        heads: None,
+        protomotions: Some(ProtoMotionsConfig::parse(&yaml, "other/config.yaml").unwrap()),
+    };
+    let e = convert_checkpoint(&state, None, &hints, "t")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("ff_size: 1024") && e.contains("give 48"), "{e}");
+}
+
+#[test]
+fn a_skeleton_other_than_smpl_asks_for_the_configuration() {
+    let dir = fixture_dir();
+    let state = read_state_dict(&dir.join("checkpoint.safetensors")).unwrap();
+    let e = convert_checkpoint(&state, None, &hints_beside(&dir), "t")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("73 values") && e.contains("--config"), "{e}");
 }
 
 #[test]
@@ -248,19 +394,10 @@ fn v1_sized_reference_when_requested() {
         return;
     };
     let dir = PathBuf::from(dir);
-    let conv = assert_matches_reference(&dir);
+    // One command, no configuration: the sizes from the shapes, the heads from config.yaml.
+    let conv = convert_inferred(&dir);
     assert_eq!(conv.bfm.config, BfmConfig::masked_mimic_v1());
-    // The lean engine on the same converted files (the small fixture's engine check is
-    // `runtime/tests/engine.rs`).
-    let enc = conv.task_encoder.as_ref().unwrap();
-    let engine = Engine::new(&conv.bfm, &[enc]).unwrap();
-    let mut workspace = Workspace::new(&engine, 8);
-    for case in ["full_task", "masked_task", "full_notask", "masked_notask"] {
-        let ours = golden_batch(&dir, &conv.bfm.config, case).run(&engine, &mut workspace);
-        let d = batch::max_abs_diff(&ours, &golden_case_mu(&dir, case).0);
-        eprintln!("{case}: engine vs PyTorch {d:e}");
-        assert!(d <= TOLERANCE, "{case}: the engine differs by {d}");
-    }
+    assert_matches_reference(&dir, &conv);
 }
 
 /// The runtime's tests read the small fixture in the runtime's format

@@ -5,12 +5,14 @@ Builds a randomly initialised model with the *ProtoMotions MaskedMimic v1 actor 
 names*, runs it on random inputs and writes golden fixtures for the Rust runtime:
 
     DIR/checkpoint.safetensors   actor state dict (v1 key names; f32, counts i64 scalars)
-    DIR/checkpoint.pt            torch.save({"actor": state_dict})   (small config only)
+    DIR/checkpoint.pt            torch.save of what ProtoMotions' PPO saves: {"actor": state_dict,
+                                 "critic": ..., optimiser state, counters, None}  (small only)
     DIR/config.json              BfmConfig JSON (runtime/src/config.rs, docs/FORMAT.md)
+    DIR/config.yaml              the keys of ProtoMotions' Hydra config.yaml the converter reads
     DIR/task_encoder.json        TaskEncoderConfig JSON without bfm_hash
     DIR/cases.safetensors        inputs and expected outputs of 4 cases
 
-Usage:  python tools/reference/bfm_reference.py --config small|v1 --out DIR [--seed 0]
+Usage:  python tools/reference/bfm_reference.py --config small|narrow|v1 --out DIR [--seed 0]
 
 See tools/reference/README.md for the file contract.
 """
@@ -40,14 +42,16 @@ SMPL_BODY_NAMES = [
 SMPL_PARENTS = [None, 0, 1, 2, 3, 0, 5, 6, 7, 0, 9, 10, 11, 12, 11, 14, 15, 16, 17, 11, 19, 20,
                 21, 22]
 
-# ProtoMotions names of the extra token encoders (v1 sorts extra inputs by these names, which
-# gives the sequence order state, history, task, target_pose, text, object, terrain).
+# ProtoMotions names of the extra token encoders: the keys of the prior's `extra_inputs` in the
+# MaskedMimic v1 experiment configuration (opt/masked_mimic/*.yaml; Task Tokens adds
+# `inversion_obs`). v1 sorts extra inputs by these names, which gives the sequence order state,
+# history, task, target_pose, text, object, terrain.
 PM_NAMES = {
     "history": "historical_pose_obs",
     "task": "inversion_obs",
     "target_pose": "masked_mimic_target_poses",
     "text": "motion_text_embeddings",
-    "object": "object_bounding_box",
+    "object": "object_bounding_box_obs",
     "terrain": "terrain",
 }
 
@@ -145,7 +149,54 @@ def small_config():
     return cfg, task, 50
 
 
-CONFIGS = {"small": small_config, "v1": v1_config}
+def narrow_config():
+    """The SMPL skeleton and every v1 token count and input size, with a narrow two-head network:
+    what the converter must read off the shapes alone (plus the heads from config.yaml)."""
+    cfg, _, _ = v1_config()
+    w = [24, 32]
+    for g in cfg["tokens"]:
+        if g["kind"] != "task":
+            g["widths"] = list(w)
+    cfg["transformer"] = {"d_model": 32, "heads": 2, "layers": 2, "feed_forward": 48,
+                          "layer_norm_eps": 1e-5}
+    cfg["prior_widths"] = [24, 16, 8]
+    cfg["latent_embed_widths"] = [24, 8]
+    cfg["decoder_widths"] = [40, 40]
+    task = {"task": "test_task", "input_size": 9, "widths": [32, 32], "obs_clamp": None,
+            "norm_eps": 1e-5}
+    return cfg, task, 50
+
+
+CONFIGS = {"small": small_config, "narrow": narrow_config, "v1": v1_config}
+
+
+def hydra_config_yaml(cfg):
+    """The part of the ProtoMotions run configuration (Hydra's config.yaml, saved beside each
+    checkpoint) that the converter reads, at the keys ProtoMotions v1 uses."""
+    tr = cfg["transformer"]
+    clamp = "null" if cfg["obs_clamp"] is None else repr(float(cfg["obs_clamp"]))
+    return (
+        "# Written by tools/reference/bfm_reference.py: the keys of a ProtoMotions v1 run's\n"
+        "# config.yaml that the converter reads (the real file has many more).\n"
+        "algo:\n"
+        "  config:\n"
+        f"    obs_clamp_value: {clamp}\n"
+        "    normalize_obs: true\n"
+        "    models:\n"
+        "      prior_pre_processor:\n"
+        "        _target_: phys_anim.agents.models.transformer.TransformerWithNorm\n"
+        "        config:\n"
+        f"          latent_dim: {tr['d_model']}\n"
+        "          type_embedding_dim: 0\n"
+        f"          ff_size: {tr['feed_forward']}\n"
+        f"          num_layers: {tr['layers']}\n"
+        f"          num_heads: {tr['heads']}\n"
+        "          dropout: 0\n"
+        "          activation: ${algo.config.actor.config.activation}\n"
+        "    actor:\n"
+        "      config:\n"
+        "        activation: relu\n"
+    )
 
 
 def check_config(cfg, task):
@@ -220,7 +271,15 @@ class SinusoidalTable(nn.Module):
         div = torch.exp(torch.arange(0, d, 2, dtype=torch.float32) * (-math.log(10000.0) / d))
         pe[:, 0::2] = torch.sin(pos * div)
         pe[:, 1::2] = torch.cos(pos * div)
-        self.register_buffer("pe", pe[:, None, :].contiguous())  # [max_len, 1, d]
+        self.pe = nn.Parameter(pe[None].contiguous(), requires_grad=False)  # [1, max_len, d]
+
+
+class TypeEmbedding(nn.Module):
+    """v1's token-type embedding with `type_embedding_dim: 0`: a Linear with no outputs."""
+
+    def __init__(self, groups):
+        super().__init__()
+        self.projection = nn.Linear(groups, 0)
 
 
 class PriorTrunk(nn.Module):
@@ -240,7 +299,11 @@ class PriorTrunk(nn.Module):
                 extra[PM_NAMES[g["kind"]]] = NormMLP(g["input_size"], g["widths"],
                                                      g["normalized"], eps, clamp)
         self.extra_input_models = nn.ModuleDict(extra)
+        # v1 stores a type embedding of width 0 (one-hot over the token groups, no output), a
+        # positional table and an output mapping that the prior does not use.
+        self.type_embedding = TypeEmbedding(1 + len(extra))
         self.sequence_pos_encoder = SinusoidalTable(pe_len, tr["d_model"])
+        self.output_mapping = mlp_layers(tr["d_model"], [1, cfg["prior_widths"][-1]])
         layer = nn.TransformerEncoderLayer(
             d_model=tr["d_model"], nhead=tr["heads"], dim_feedforward=tr["feed_forward"],
             dropout=0.0, activation="relu", layer_norm_eps=tr["layer_norm_eps"],
@@ -466,6 +529,25 @@ def to(inp, dtype):
     return {k: (v.to(dtype) if v.is_floating_point() else v) for k, v in inp.items()}
 
 
+def protomotions_state_dict(actor_sd):
+    """What ProtoMotions' PPO saves: the actor beside a critic, optimiser states, counters and
+    `None` entries (the converter must find the actor among them)."""
+    critic = nn.Linear(4, 1)
+    opt = torch.optim.Adam(critic.parameters(), lr=1e-3)
+    critic(torch.ones(2, 4)).sum().backward()
+    opt.step()
+    return {
+        "actor": actor_sd,
+        "critic": critic.state_dict(),
+        "critic_optimizer": opt.state_dict(),
+        "epoch": 7,
+        "step_count": 123456,
+        "run_start_time": 1.7e9,
+        "episode_reward_meter": None,
+        "best_evaluated_score": None,
+    }
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--config", choices=sorted(CONFIGS), default="small")
@@ -493,10 +575,12 @@ def main():
         assert (v.dtype == torch.int64) == k.endswith(".count"), k
     save_file(flat, os.path.join(args.out, "checkpoint.safetensors"), metadata={"format": "pt"})
     if args.config == "small" and not args.no_pt:
-        torch.save({"actor": sd}, os.path.join(args.out, "checkpoint.pt"))
+        torch.save(protomotions_state_dict(sd), os.path.join(args.out, "checkpoint.pt"))
     with open(os.path.join(args.out, "config.json"), "w") as f:
         json.dump(cfg, f, indent=2)
         f.write("\n")
+    with open(os.path.join(args.out, "config.yaml"), "w") as f:
+        f.write(hydra_config_yaml(cfg))
     with open(os.path.join(args.out, "task_encoder.json"), "w") as f:
         json.dump(task, f, indent=2)
         f.write("\n")

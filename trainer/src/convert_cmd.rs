@@ -3,17 +3,26 @@
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
-use tasktokens_model::convert::{convert_masked_mimic_v1, read_state_dict};
-use tasktokens_runtime::config::BfmConfig;
+use tasktokens_model::convert::{convert_checkpoint, read_state_dict, Hints, ProtoMotionsConfig};
 
 /// Arguments of `tasktokens convert`.
 #[derive(clap::Args, Clone, Debug)]
 pub struct ConvertArgs {
     /// The checkpoint: a PyTorch pickle (actor under `actor`) or a safetensors dump of the state dict.
     pub checkpoint: PathBuf,
-    /// The model's configuration as JSON (`docs/FORMAT.md`); default: MaskedMimic v1.
+    /// The model's configuration as JSON (`docs/FORMAT.md`); default: read off the tensor shapes
+    /// (SMPL skeleton, MaskedMimic v1 token counts), with the heads from `--heads` or the run's
+    /// ProtoMotions `config.yaml`.
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// The run's ProtoMotions configuration (Hydra's `config.yaml`); default: `config.yaml`
+    /// beside the checkpoint, or in the folder above, when there is one.
+    #[arg(long)]
+    pub protomotions_config: Option<PathBuf>,
+    /// Attention heads of the transformer, where no ProtoMotions configuration says it (one that
+    /// does must agree).
+    #[arg(long)]
+    pub heads: Option<usize>,
     /// Where to write the BFM file.
     #[arg(long, default_value = "bfm.safetensors")]
     pub out: PathBuf,
@@ -28,14 +37,31 @@ pub struct ConvertArgs {
 /// Runs `tasktokens convert`.
 pub fn run(args: ConvertArgs) -> Result<()> {
     let config = match &args.config {
-        Some(p) => serde_json::from_str(
-            &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
-        )
-        .with_context(|| format!("{} is not a BFM configuration", p.display()))?,
-        None => BfmConfig::masked_mimic_v1(),
+        Some(p) => Some(
+            serde_json::from_str(
+                &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+            )
+            .with_context(|| format!("{} is not a BFM configuration", p.display()))?,
+        ),
+        None => None,
+    };
+    let yaml = args
+        .protomotions_config
+        .clone()
+        .or_else(|| ProtoMotionsConfig::find_beside(&args.checkpoint));
+    let protomotions = match &yaml {
+        Some(p) => {
+            println!("reading the ProtoMotions configuration {}", p.display());
+            Some(ProtoMotionsConfig::read(p)?)
+        }
+        None => None,
+    };
+    let hints = Hints {
+        heads: args.heads,
+        protomotions,
     };
     let state = read_state_dict(&args.checkpoint)?;
-    let conv = convert_masked_mimic_v1(&state, config, &args.task)?;
+    let conv = convert_checkpoint(&state, config, &hints, &args.task)?;
     conv.bfm.save(&args.out)?;
     println!(
         "wrote {} (hash {})",

@@ -1,6 +1,18 @@
 //! Conversion of a ProtoMotions MaskedMimic v1 actor state dict (from a PyTorch checkpoint or a
 //! safetensors dump) into this project's BFM file, and of a Task Tokens actor's `inversion_obs`
 //! encoder into a task-encoder file.
+//!
+//! The model's sizes are read off the tensor shapes ([`infer_config`]); what shapes cannot tell
+//! (the attention heads) comes from the run's ProtoMotions `config.yaml`
+//! ([`ProtoMotionsConfig`]) or the command line ([`Hints`]).
+
+mod infer;
+mod names;
+mod protomotions_config;
+
+pub use infer::{infer_config, Hints};
+pub use names::{v1_input_name, v1_prefix};
+pub use protomotions_config::{ProtoMotionsConfig, TransformerSettings};
 
 use std::path::Path;
 
@@ -11,27 +23,6 @@ use tasktokens_runtime::config::{BfmConfig, TaskEncoderConfig, TokenKind};
 use tasktokens_runtime::format::{
     read_safetensors, scoped, token_prefix, BfmFile, TaskEncoderFile, Weight, Weights,
 };
-
-/// The v1 name of each token group's encoder under `vae_prior.trunk.extra_input_models`
-/// (the state token is `vae_prior.trunk.obs_encoder`).
-pub fn v1_input_name(kind: TokenKind) -> &'static str {
-    match kind {
-        TokenKind::State => "obs_encoder",
-        TokenKind::History => "historical_pose_obs",
-        TokenKind::Task => "inversion_obs",
-        TokenKind::TargetPose => "masked_mimic_target_poses",
-        TokenKind::Text => "motion_text_embeddings",
-        TokenKind::Object => "object_bounding_box",
-        TokenKind::Terrain => "terrain",
-    }
-}
-
-fn v1_prefix(kind: TokenKind) -> String {
-    match kind {
-        TokenKind::State => "vae_prior.trunk.obs_encoder".into(),
-        k => format!("vae_prior.trunk.extra_input_models.{}", v1_input_name(k)),
-    }
-}
 
 /// The result of a conversion.
 #[derive(Debug)]
@@ -94,10 +85,10 @@ struct Mapper<'a> {
 
 impl Mapper<'_> {
     fn take(&mut self, name: &str) -> Result<Weight> {
-        let w = self
-            .src
-            .get(name)
-            .ok_or_else(|| Error::tensor(name, "missing from the checkpoint"))?;
+        let w = self.src.get(name).ok_or_else(|| {
+            let hint = names::missing_hint(name, self.src);
+            Error::tensor(name, format!("missing from the checkpoint{hint}"))
+        })?;
         self.used.insert(name.to_string());
         Ok(w.clone())
     }
@@ -150,6 +141,24 @@ impl Mapper<'_> {
             .take_while(|i| self.src.get(&format!("{src}.{}.weight", 2 * i)).is_some())
             .count()
     }
+}
+
+/// Converts a v1 actor state dict with the configuration `config` when given (checked against
+/// the heads in `hints`), else with the one [`infer_config`] reads off the tensors.
+pub fn convert_checkpoint(
+    state: &Weights,
+    config: Option<BfmConfig>,
+    hints: &Hints,
+    task_name: &str,
+) -> Result<Converted> {
+    let config = match config {
+        Some(c) => {
+            hints.check_heads(c.transformer.heads)?;
+            c
+        }
+        None => infer_config(state, hints)?,
+    };
+    convert_masked_mimic_v1(state, config, task_name)
 }
 
 /// Converts a v1 actor state dict. `config` describes the model (e.g.
