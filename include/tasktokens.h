@@ -137,6 +137,9 @@ typedef struct tt_body_state {
     float angular_velocity[3];
 } tt_body_state;
 
+// Which of a character's history tokens the model sees (an enum: one of `TT_HISTORY_*`).
+typedef int32_t tt_history_masking;
+
 // One body constraint of a prompt target.
 typedef struct tt_joint_target {
     // Skeleton index of the body, or -1 to name it with `body_name`. It must be one of the
@@ -245,6 +248,14 @@ typedef struct tt_step_options {
 
 // PD targets from the sampled actions (stochastic control, as in training).
 #define TT_PD_FROM_SAMPLED 1
+
+// Every history token is visible, also right after a reset when the past frames are copies of
+// the reset pose (as Task Tokens' environments; the default).
+#define TT_HISTORY_SHOW_ALL 0
+
+// A history token is hidden until the frame it reads (`1 + stride * i` steps ago) was fed after
+// the character's last reset (as MaskedMimic's environments).
+#define TT_HISTORY_MASK_INVALID 1
 
 #ifdef __cplusplus
 extern "C" {
@@ -514,7 +525,8 @@ tt_status tt_session_add_character(struct tt_session *session,
 tt_status tt_session_remove_character(struct tt_session *session, uint32_t character);
 
 // Restarts a character's history from the pose `bodies` (after a teleport or respawn). Its task,
-// prompt and random stream are kept. Does not allocate.
+// prompt, history masking and random stream are kept; under `TT_HISTORY_MASK_INVALID` its
+// history tokens are hidden again until new frames are fed. Does not allocate.
 // Thread-safety: the session's thread.
 //
 // # Safety
@@ -532,6 +544,26 @@ tt_status tt_session_reset_character(struct tt_session *session,
 // # Safety
 // `session` is NULL or a live session.
 tt_status tt_session_set_task(struct tt_session *session, uint32_t character, int32_t task);
+
+// Chooses which of a character's history tokens the model sees: `TT_HISTORY_SHOW_ALL` (the
+// default) or `TT_HISTORY_MASK_INVALID`. Takes effect at the next step; kept by
+// `tt_session_save_character`. An integer change: does not allocate.
+// Thread-safety: the session's thread.
+//
+// # Safety
+// `session` is NULL or a live session.
+tt_status tt_session_set_history_masking(struct tt_session *session,
+                                         uint32_t character,
+                                         tt_history_masking masking);
+
+// `*out_masking` receives a character's history masking (`TT_HISTORY_*`).
+// Thread-safety: the session's thread.
+//
+// # Safety
+// `session` is NULL or a live session; `out_masking` is NULL or writable.
+tt_status tt_session_get_history_masking(const struct tt_session *session,
+                                         uint32_t character,
+                                         tt_history_masking *out_masking);
 
 // `*out_task` receives a character's task index (`tt_session_add_task`), or `TT_NO_TASK` (-1)
 // when it has none: what `tt_session_set_input`'s task observation must match, e.g. after

@@ -1,6 +1,7 @@
 //! End to end across the crates: a Task Tokens encoder trained by the trainer (one toy update) on
 //! a fresh BFM gives bit-identical actions through the Rust controller and through the C ABI,
-//! and the same misuse gets the same error from both.
+//! and the same misuse gets the same error from both. The character hides its history tokens
+//! until they exist (MaskedMimic's masking), which both paths must apply alike.
 
 use std::path::Path;
 use std::ptr;
@@ -8,7 +9,7 @@ use std::ptr;
 use clap::Parser;
 use ffi::*;
 use tasktokens::config::BfmConfig;
-use tasktokens::controller::{CharacterInput, Controller};
+use tasktokens::controller::{CharacterInput, Controller, HistoryMasking};
 use tasktokens::observation::BodyState;
 use tasktokens::{BfmFile, TaskEncoderFile};
 use tasktokens_trainer::train::{run, TrainArgs};
@@ -102,6 +103,8 @@ fn a_trained_encoder_acts_the_same_through_rust_and_c() {
     let task = ctl.add_task(&encoder).unwrap();
     let id = ctl.add_character(&pose(0), 9).unwrap();
     ctl.set_task(id, Some(task)).unwrap();
+    ctl.set_history_masking(id, HistoryMasking::MaskInvalid)
+        .unwrap();
     let mut rust = Vec::new();
     for t in 1..=STEPS {
         let bodies = pose(t);
@@ -140,6 +143,18 @@ fn a_trained_encoder_acts_the_same_through_rust_and_c() {
             TT_OK
         );
         assert_eq!(tt_session_set_task(s, slot, c_task as i32), TT_OK);
+        assert_eq!(
+            tt_session_set_history_masking(s, slot, TT_HISTORY_MASK_INVALID),
+            TT_OK
+        );
+        assert_eq!(
+            tt_session_set_history_masking(s, slot, 7),
+            TT_ERROR_OUT_OF_RANGE
+        );
+        assert!(last_error().contains("masking is 7"), "{}", last_error());
+        let mut masking = -1;
+        assert_eq!(tt_session_get_history_masking(s, slot, &mut masking), TT_OK);
+        assert_eq!(masking, TT_HISTORY_MASK_INVALID);
         let opts = tt_session_default_options();
         let len = opts.max_characters * a as u32;
         let (mut mu, mut sampled) = (vec![0.0f32; len as usize], vec![0.0f32; len as usize]);

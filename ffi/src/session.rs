@@ -5,7 +5,8 @@ use std::ffi::c_char;
 
 use tasktokens_runtime::config::TokenKind;
 use tasktokens_runtime::controller::{
-    check_body_states, pd_targets, CharacterId, Controller, Prompt, PromptTarget, TaskId,
+    check_body_states, pd_targets, CharacterId, Controller, HistoryMasking, Prompt, PromptTarget,
+    TaskId,
 };
 use tasktokens_runtime::observation::{BodyState, JointTarget};
 
@@ -51,6 +52,16 @@ pub type tt_pd_source = i32;
 pub const TT_PD_FROM_MEANS: tt_pd_source = 0;
 /// PD targets from the sampled actions (stochastic control, as in training).
 pub const TT_PD_FROM_SAMPLED: tt_pd_source = 1;
+
+/// Which of a character's history tokens the model sees (an enum: one of `TT_HISTORY_*`).
+#[allow(non_camel_case_types)]
+pub type tt_history_masking = i32;
+/// Every history token is visible, also right after a reset when the past frames are copies of
+/// the reset pose (as Task Tokens' environments; the default).
+pub const TT_HISTORY_SHOW_ALL: tt_history_masking = 0;
+/// A history token is hidden until the frame it reads (`1 + stride * i` steps ago) was fed after
+/// the character's last reset (as MaskedMimic's environments).
+pub const TT_HISTORY_MASK_INVALID: tt_history_masking = 1;
 
 /// The `task` argument of `tt_session_set_task` that clears a character's task.
 pub const TT_NO_TASK: i32 = -1;
@@ -530,7 +541,8 @@ pub unsafe extern "C" fn tt_session_remove_character(
 }
 
 /// Restarts a character's history from the pose `bodies` (after a teleport or respawn). Its task,
-/// prompt and random stream are kept. Does not allocate.
+/// prompt, history masking and random stream are kept; under `TT_HISTORY_MASK_INVALID` its
+/// history tokens are hidden again until new frames are fed. Does not allocate.
 /// Thread-safety: the session's thread.
 ///
 /// # Safety
@@ -569,6 +581,60 @@ pub unsafe extern "C" fn tt_session_set_task(
         let i = s.slot(character)?;
         let t = s.task_index(task)?;
         s.controller.set_task(CharacterId(i), t)?;
+        Ok(())
+    })
+}
+
+/// Chooses which of a character's history tokens the model sees: `TT_HISTORY_SHOW_ALL` (the
+/// default) or `TT_HISTORY_MASK_INVALID`. Takes effect at the next step; kept by
+/// `tt_session_save_character`. An integer change: does not allocate.
+/// Thread-safety: the session's thread.
+///
+/// # Safety
+/// `session` is NULL or a live session.
+#[no_mangle]
+pub unsafe extern "C" fn tt_session_set_history_masking(
+    session: *mut tt_session,
+    character: u32,
+    masking: tt_history_masking,
+) -> tt_status {
+    guard("tt_session_set_history_masking", || {
+        let s = self::session(session)?;
+        let i = s.slot(character)?;
+        let m = match masking {
+            TT_HISTORY_SHOW_ALL => HistoryMasking::ShowAll,
+            TT_HISTORY_MASK_INVALID => HistoryMasking::MaskInvalid,
+            v => {
+                return Err(FfiError::range(format!(
+                    "masking is {v}, not a TT_HISTORY_* value"
+                )))
+            }
+        };
+        s.controller.set_history_masking(CharacterId(i), m)?;
+        Ok(())
+    })
+}
+
+/// `*out_masking` receives a character's history masking (`TT_HISTORY_*`).
+/// Thread-safety: the session's thread.
+///
+/// # Safety
+/// `session` is NULL or a live session; `out_masking` is NULL or writable.
+#[no_mangle]
+pub unsafe extern "C" fn tt_session_get_history_masking(
+    session: *const tt_session,
+    character: u32,
+    out_masking: *mut tt_history_masking,
+) -> tt_status {
+    guard("tt_session_get_history_masking", || {
+        // SAFETY: the API's contract.
+        let s = unsafe { box_ref(session, "session") }?;
+        let i = s.slot(character)?;
+        let m = s.controller.history_masking(CharacterId(i))?;
+        *out_ptr(out_masking, "out_masking")? = match m {
+            HistoryMasking::ShowAll => TT_HISTORY_SHOW_ALL,
+            HistoryMasking::MaskInvalid => TT_HISTORY_MASK_INVALID,
+        };
         Ok(())
     })
 }

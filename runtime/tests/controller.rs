@@ -3,10 +3,10 @@
 mod common;
 
 use tasktokens_runtime::controller::{
-    CharacterId, CharacterInput, Controller, Prompt, PromptTarget, TaskId,
+    CharacterId, CharacterInput, Controller, HistoryMasking, Prompt, PromptTarget, TaskId,
 };
 use tasktokens_runtime::format::{Weight, WeightData};
-use tasktokens_runtime::observation::{BodyState, JointTarget};
+use tasktokens_runtime::observation::{BodyState, History, JointTarget};
 use tasktokens_runtime::{BfmFile, TaskEncoderFile};
 
 fn fixture() -> (BfmFile, TaskEncoderFile) {
@@ -595,14 +595,17 @@ fn a_saved_task_is_bound_by_encoder_hash_not_by_name() {
     assert!(e.contains("is not loaded") && e.contains("encoder"), "{e}");
     assert_eq!(only_first.active_task(fid).unwrap(), None, "unchanged");
 
-    // The same state in version 1: 16 hex digits of the BFM hash, the task by name only.
+    // The same state in version 1: 16 hex digits of the BFM hash, the task by name only, no
+    // history validity.
     let name_len = state[8 + 64] as usize;
     let task_end = 8 + 64 + 1 + name_len;
+    let history_end = task_end + 64 + 32 + 16 + 4 + 4 * history_values(&ctl);
     let mut v1 = b"TTCS".to_vec();
     v1.extend_from_slice(&1u32.to_le_bytes());
     v1.extend_from_slice(&state[8..8 + 16]);
     v1.extend_from_slice(&state[8 + 64..task_end]);
-    v1.extend_from_slice(&state[task_end + 64..]);
+    v1.extend_from_slice(&state[task_end + 64..history_end]);
+    v1.extend_from_slice(&state[history_end + 5..]);
     let e = ctl.restore_character(id, &v1).unwrap_err().to_string();
     assert!(e.contains("ambiguous"), "{e}");
     only_first.restore_character(fid, &v1).unwrap();
@@ -739,4 +742,148 @@ fn staged_input_steps_the_fed_characters_into_their_rows() {
     // A buffer too small for every slot's row.
     let e = r.ctl.step_fed(true, &mut means[..a], None).unwrap_err();
     assert!(e.to_string().contains("means"), "{e}");
+}
+
+/// Stored history values per character (frames x bodies x 7).
+fn history_values(ctl: &Controller) -> usize {
+    let c = ctl.bfm().config.clone();
+    c.history_frames * c.skeleton.num_bodies() * 7
+}
+
+/// The golden masks of `tools/reference/history_mask_reference.py`: per model size, the
+/// visibility of each history token at the observation of step k after a reset.
+fn golden_history_masks() -> Vec<(usize, usize, usize, Vec<Vec<u8>>)> {
+    let path =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/history_masks.json");
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    v["sizes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| {
+            let n = |k: &str| s[k].as_u64().unwrap() as usize;
+            let masks = s["masks_after_steps"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|m| {
+                    m.as_array()
+                        .unwrap()
+                        .iter()
+                        .map(|b| b.as_u64().unwrap() as u8)
+                        .collect()
+                })
+                .collect();
+            (n("frames"), n("stride"), n("tokens"), masks)
+        })
+        .collect()
+}
+
+/// MaskedMimic's rule: after a reset only frames pushed since exist, and a history token is
+/// visible once the frame it reads does; the masks equal the reference's after 0..=frames + 10
+/// pushes, for v1's sizes and the fixture's. Showing all keeps every token visible.
+#[test]
+fn history_masks_equal_masked_mimics_after_a_reset() {
+    let golden = golden_history_masks();
+    assert_eq!(golden.len(), 2);
+    let bodies = pose(0, 0.0);
+    for (frames, stride, tokens, masks) in &golden {
+        let mut h = History::new(5, *frames, *stride, *tokens, 1.0 / 30.0).unwrap();
+        let mut vis = vec![9u8; *tokens];
+        // Never reset: full.
+        h.write_visibility(HistoryMasking::MaskInvalid, &mut vis)
+            .unwrap();
+        assert!(vis.iter().all(|&v| v == 1));
+        h.reset(&bodies).unwrap();
+        for (k, expected) in masks.iter().enumerate() {
+            h.write_visibility(HistoryMasking::MaskInvalid, &mut vis)
+                .unwrap();
+            assert_eq!(&vis, expected, "{frames} frames, step {k} after the reset");
+            h.write_visibility(HistoryMasking::ShowAll, &mut vis)
+                .unwrap();
+            assert!(vis.iter().all(|&v| v == 1));
+            h.push(&pose(k + 1, 0.0)).unwrap();
+        }
+    }
+
+    // Through the controller, on the fixture's sizes, with a reset in the middle.
+    let (frames, _, tokens, masks) = golden
+        .iter()
+        .find(|g| g.0 == fixture().0.config.history_frames)
+        .cloned()
+        .expect("the fixture's sizes are in the golden file");
+    let mut r = rig();
+    let id = r.ctl.add_character(&pose(0, 0.0), 7).unwrap();
+    assert_eq!(r.ctl.history_masking(id).unwrap(), HistoryMasking::ShowAll);
+    r.ctl
+        .set_history_masking(id, HistoryMasking::MaskInvalid)
+        .unwrap();
+    let mut vis = vec![0u8; tokens];
+    for round in 0..2 {
+        for (k, expected) in masks.iter().enumerate().take(frames + 3) {
+            r.ctl.history_visibility(id, &mut vis).unwrap();
+            assert_eq!(&vis, expected, "round {round}, step {k}");
+            step_one(&mut r.ctl, id, k, &[]);
+        }
+        r.ctl.reset_character(id, &pose(3, 0.5)).unwrap();
+    }
+}
+
+/// The masks reach the model: right after a reset a masking character acts differently from one
+/// showing all; once its history is full, bit for bit the same. A saved state keeps the masking
+/// and the valid frames.
+#[test]
+fn masked_history_tokens_reach_the_model_and_survive_a_save() {
+    let mut r = rig();
+    let show = r.ctl.add_character(&pose(0, 0.0), 1).unwrap();
+    let mask = r.ctl.add_character(&pose(0, 0.0), 1).unwrap();
+    r.ctl
+        .set_history_masking(mask, HistoryMasking::MaskInvalid)
+        .unwrap();
+    let frames = r.ctl.bfm().config.history_frames;
+    let mut saved = None;
+    for t in 0..frames + 2 {
+        let a = step_one(&mut r.ctl, show, t, &[]);
+        if t == 3 {
+            let mut buf = vec![0u8; r.ctl.character_state_size()];
+            let n = r.ctl.save_character(mask, &mut buf).unwrap();
+            saved = Some(buf[..n].to_vec());
+        }
+        let b = step_one(&mut r.ctl, mask, t, &[]);
+        if t == 0 {
+            assert_ne!(a, b, "all history hidden must change the action");
+        }
+        if t >= frames {
+            assert_eq!(a, b, "step {t}: a full history is shown whole");
+        }
+    }
+    // Restored into a fresh character: masking and valid frames come back, so it acts as the
+    // original did from step 3 on.
+    let mut other = rig();
+    let id = other.ctl.add_character(&pose(9, 0.0), 5).unwrap();
+    other
+        .ctl
+        .restore_character(id, saved.as_ref().unwrap())
+        .unwrap();
+    assert_eq!(
+        other.ctl.history_masking(id).unwrap(),
+        HistoryMasking::MaskInvalid
+    );
+    let mut replay = rig();
+    let orig = replay.ctl.add_character(&pose(0, 0.0), 1).unwrap();
+    replay
+        .ctl
+        .set_history_masking(orig, HistoryMasking::MaskInvalid)
+        .unwrap();
+    for t in 0..3 {
+        step_one(&mut replay.ctl, orig, t, &[]);
+    }
+    for t in 3..6 {
+        assert_eq!(
+            step_one(&mut other.ctl, id, t, &[]),
+            step_one(&mut replay.ctl, orig, t, &[]),
+            "step {t}"
+        );
+    }
 }

@@ -459,7 +459,9 @@ fn history_from_v1_config_and_save_restore() {
     assert_eq!(cursor, 133 % 120);
 
     let mut restored = History::from_config(&config).unwrap();
-    restored.load(&saved, cursor).unwrap();
+    assert_eq!(h.valid_frames(), 120);
+    restored.load(&saved, cursor, h.valid_frames()).unwrap();
+    assert_eq!(restored, h);
     let current = random_pose(999);
     let mut a = vec![0.0; 15 * 217];
     let mut b = vec![1.0; 15 * 217];
@@ -472,11 +474,12 @@ fn history_from_v1_config_and_save_restore() {
 
     // Bad loads leave the history untouched.
     let before = restored.clone();
-    assert!(err_text(restored.load(&saved[1..], 0)).contains("`frames`"));
-    assert!(err_text(restored.load(&saved, 120)).contains("`cursor`"));
+    assert!(err_text(restored.load(&saved[1..], 0, 0)).contains("`frames`"));
+    assert!(err_text(restored.load(&saved, 120, 0)).contains("`cursor`"));
+    assert!(err_text(restored.load(&saved, 0, 121)).contains("`valid`"));
     let mut bad = saved.clone();
     bad[3..7].copy_from_slice(&[0.0; 4]);
-    assert!(err_text(restored.load(&bad, 0)).contains("rotation"));
+    assert!(err_text(restored.load(&bad, 0, 0)).contains("rotation"));
     assert_eq!(restored, before);
 }
 

@@ -65,6 +65,7 @@ pub fn extra_inputs_in(state: &Weights) -> Vec<String> {
         .filter_map(|rest| rest.split('.').next())
         .map(String::from)
         .collect();
+    names.sort();
     names.dedup();
     names
 }

@@ -14,6 +14,7 @@ use crate::config::TokenKind;
 use crate::engine::{Engine, GroupInput, Kernel, StepInput, Workspace};
 use crate::error::{Error, Result};
 use crate::format::{BfmFile, TaskEncoderFile};
+pub use crate::observation::HistoryMasking;
 use crate::observation::{
     self_observation, task_encoder_input, write_flat_terrain, write_text_token, BodyState, History,
     JointTarget, PoseTarget, TargetPoseLayout,
@@ -201,6 +202,7 @@ struct Character {
     task: Option<TaskId>,
     prompt: Prompt,
     history: History,
+    history_masking: HistoryMasking,
     rng: ChaCha8Rng,
 }
 
@@ -393,6 +395,7 @@ impl Controller {
             task: None,
             prompt: Prompt::default(),
             history,
+            history_masking: HistoryMasking::default(),
             rng: ChaCha8Rng::seed_from_u64(seed),
         };
         let slot = match self.characters.iter().position(Option::is_none) {
@@ -437,9 +440,30 @@ impl Controller {
         Ok(())
     }
 
-    /// Restarts a character's history from `pose` (e.g. after a teleport or respawn).
+    /// Restarts a character's history from `pose` (e.g. after a teleport or respawn). Under
+    /// [`HistoryMasking::MaskInvalid`] its history tokens are hidden again until new frames
+    /// exist, as for a newly added character.
     pub fn reset_character(&mut self, id: CharacterId, pose: &[BodyState]) -> Result<()> {
         self.character_mut(id)?.history.reset(pose)
+    }
+
+    /// Chooses which of the character's history tokens the model sees (default
+    /// [`HistoryMasking::ShowAll`], as Task Tokens' environments); it takes effect on the next
+    /// step.
+    pub fn set_history_masking(&mut self, id: CharacterId, masking: HistoryMasking) -> Result<()> {
+        self.character_mut(id)?.history_masking = masking;
+        Ok(())
+    }
+
+    /// The character's history masking.
+    pub fn history_masking(&self, id: CharacterId) -> Result<HistoryMasking> {
+        Ok(self.character(id)?.history_masking)
+    }
+
+    /// One flag per history token (1 visible) as the character's next step will use them.
+    pub fn history_visibility(&self, id: CharacterId, out: &mut [u8]) -> Result<()> {
+        let ch = self.character(id)?;
+        ch.history.write_visibility(ch.history_masking, out)
     }
 
     /// Sets (or clears) the character's task; it takes effect on the next step.
@@ -643,7 +667,7 @@ impl Controller {
             match g.kind {
                 TokenKind::History => {
                     ch.history.write_tokens(inp.bodies, vals)?;
-                    vis.fill(1);
+                    ch.history.write_visibility(ch.history_masking, vis)?;
                 }
                 TokenKind::TargetPose => {
                     let layout = self

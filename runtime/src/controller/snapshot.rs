@@ -1,27 +1,29 @@
 //! Saving and restoring one character's state (task, prompt, history, random stream) into a
 //! caller's byte buffer, e.g. for rollback netcode or save games.
 //!
-//! Layout (little-endian), version 2: `b"TTCS"`, version `u32` (2), the BFM's content hash (64
+//! Layout (little-endian), version 3: `b"TTCS"`, version `u32` (3), the BFM's content hash (64
 //! hex characters), the task: name (`u8` length, bytes; 0 = no task) and, after a name, the
 //! encoder's content hash (64 hex characters), then the 32-byte RNG seed, the RNG word position
-//! (`u128`), the history cursor (`u32`) and frames (`f32` each), then the prompt: target count
+//! (`u128`), the history cursor (`u32`) and frames (`f32` each), the history's valid frames
+//! (`u32`) and masking (`u8`: 0 show all, 1 mask invalid), then the prompt: target count
 //! (`u8`), per target `time_offset`, optional root heading, optional root velocity, body count
 //! (`u8`), per body its index (`u16`) and optional position and rotation (each optional is a
 //! `u8` flag then its `f32`s); finally an optional text embedding.
 //!
-//! Version 1 (still read) had the first 16 hex characters of the BFM hash and no encoder hash:
-//! its task is found by name, and only when exactly one loaded task has that name.
+//! Version 2 (still read) had no valid-frame count or masking: its history restores as full and
+//! shown. Version 1 (still read) also had only the first 16 hex characters of the BFM hash and no
+//! encoder hash: its task is found by name, and only when exactly one loaded task has that name.
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use super::{CharacterId, Controller, Prompt, PromptTarget, TaskId};
+use super::{CharacterId, Controller, HistoryMasking, Prompt, PromptTarget, TaskId};
 use crate::config::TokenKind;
 use crate::error::{Error, Result};
 use crate::observation::{History, JointTarget};
 
 const MAGIC: &[u8; 4] = b"TTCS";
-const VERSION: u32 = 2;
+const VERSION: u32 = 3;
 /// Hex characters of a content hash (SHA-256).
 const HASH_LEN: usize = 64;
 /// Hex characters of the BFM hash in a version-1 state.
@@ -153,6 +155,8 @@ impl Controller {
             + 16
             + 4
             + 4 * frames
+            + 4
+            + 1
             + 1
             + targets * per_target
             + 1
@@ -190,6 +194,11 @@ impl Controller {
         w.put(&ch.rng.get_word_pos().to_le_bytes())?;
         w.put(&(ch.history.cursor() as u32).to_le_bytes())?;
         w.f32s(ch.history.raw_frames())?;
+        w.put(&(ch.history.valid_frames() as u32).to_le_bytes())?;
+        w.put(&[match ch.history_masking {
+            HistoryMasking::ShowAll => 0,
+            HistoryMasking::MaskInvalid => 1,
+        }])?;
         w.put(&[ch.prompt.targets.len() as u8])?;
         for t in &ch.prompt.targets {
             w.f32s(&[t.time_offset])?;
@@ -222,11 +231,11 @@ impl Controller {
         let version = u32::from_le_bytes(r.take(4)?.try_into().expect("4 bytes"));
         let hash_len = match version {
             1 => V1_HASH_PREFIX,
-            VERSION => HASH_LEN,
+            2 | VERSION => HASH_LEN,
             v => {
                 return Err(Error::argument(
                     "buffer",
-                    format!("character state version {v} is not supported (1 and {VERSION} are)"),
+                    format!("character state version {v} is not supported (1 to {VERSION} are)"),
                 ))
             }
         };
@@ -268,7 +277,23 @@ impl Controller {
         let frames: Vec<f32> = (0..history.raw_frames().len())
             .map(|_| r.f32())
             .collect::<Result<_>>()?;
-        history.load(&frames, cursor)?;
+        let (valid, masking) = if version >= 3 {
+            let valid = u32::from_le_bytes(r.take(4)?.try_into().expect("4 bytes")) as usize;
+            let masking = match r.u8()? {
+                0 => HistoryMasking::ShowAll,
+                1 => HistoryMasking::MaskInvalid,
+                m => {
+                    return Err(Error::argument(
+                        "buffer",
+                        format!("corrupt character state (history masking {m})"),
+                    ))
+                }
+            };
+            (valid, masking)
+        } else {
+            (history.frames(), HistoryMasking::ShowAll)
+        };
+        history.load(&frames, cursor, valid)?;
         let mut prompt = Prompt::default();
         for _ in 0..r.u8()? {
             let time_offset = r.f32()?;
@@ -324,6 +349,7 @@ impl Controller {
         let ch = self.character_mut(id)?;
         ch.task = task;
         ch.history = history;
+        ch.history_masking = masking;
         ch.rng = rng;
         Ok(())
     }

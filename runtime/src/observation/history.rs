@@ -14,6 +14,25 @@ use super::BodyState;
 /// Values stored per body per frame: world position xyz, then the rotation x, y, z, w as given.
 pub const HISTORY_VALUES_PER_BODY: usize = 7;
 
+/// Which history tokens a character shows the model.
+///
+/// A reset fills the whole buffer with the reset pose, so right after it the "past" frames are
+/// copies, not poses the character had. MaskedMimic hides them: its environments keep a validity
+/// flag per stored frame (`valid_hist_buf`), cleared at a reset except for the current frame and
+/// set for each new frame, and hide history token `i` while the frame it is read at (`1 +
+/// stride * i` steps ago) is not valid. Task Tokens' environments show every history token
+/// always. With the v1 layout quirk (see [`History::write_tokens`]) a token mixes several frames;
+/// the rule looks at the frame its time offset names, as MaskedMimic does.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash)]
+pub enum HistoryMasking {
+    /// Every history token is visible (Task Tokens' environments; the default).
+    #[default]
+    ShowAll,
+    /// A history token is hidden until the frame it is read at was pushed after the last reset
+    /// (MaskedMimic).
+    MaskInvalid,
+}
+
 /// A ring buffer of one character's past poses (one frame per control step), and the writer of
 /// its history tokens.
 ///
@@ -34,6 +53,9 @@ pub struct History {
     data: Vec<f32>,
     /// The slot the next [`History::push`] writes (the oldest frame).
     cursor: usize,
+    /// Frames pushed since the last reset, at most `frames`: the frames up to this many steps
+    /// ago are poses the character had.
+    valid: usize,
 }
 
 impl History {
@@ -110,6 +132,7 @@ impl History {
             control_dt,
             data,
             cursor: 0,
+            valid: frames,
         })
     }
 
@@ -164,6 +187,7 @@ impl History {
             frame.copy_from_slice(first);
         }
         self.cursor = 0;
+        self.valid = 0;
         Ok(())
     }
 
@@ -174,6 +198,25 @@ impl History {
         let start = self.cursor * fs;
         Self::store(bodies, &mut self.data[start..start + fs]);
         self.cursor = (self.cursor + 1) % self.frames;
+        self.valid = (self.valid + 1).min(self.frames);
+        Ok(())
+    }
+
+    /// Frames pushed since the last [`History::reset`], at most [`History::frames`] (a history
+    /// that was never reset counts as full).
+    pub fn valid_frames(&self) -> usize {
+        self.valid
+    }
+
+    /// Writes one visibility flag per history token (1 visible, 0 hidden) under `masking`.
+    pub fn write_visibility(&self, masking: HistoryMasking, out: &mut [u8]) -> Result<()> {
+        check_len("out", out.len(), self.tokens)?;
+        for (i, v) in out.iter_mut().enumerate() {
+            *v = match masking {
+                HistoryMasking::ShowAll => 1,
+                HistoryMasking::MaskInvalid => (self.frame_age(i) <= self.valid) as u8,
+            };
+        }
         Ok(())
     }
 
@@ -274,11 +317,21 @@ impl History {
         self.cursor
     }
 
-    /// Restores a state saved from [`History::raw_frames`] and [`History::cursor`] of a history
-    /// with the same sizes, bit for bit. Checks the length, the cursor range, finiteness and
-    /// normalisable rotations; on error the history is unchanged.
-    pub fn load(&mut self, frames: &[f32], cursor: usize) -> Result<()> {
+    /// Restores a state saved from [`History::raw_frames`], [`History::cursor`] and
+    /// [`History::valid_frames`] of a history with the same sizes, bit for bit. Checks the
+    /// length, the cursor and valid-frame ranges, finiteness and normalisable rotations; on error
+    /// the history is unchanged.
+    pub fn load(&mut self, frames: &[f32], cursor: usize, valid: usize) -> Result<()> {
         check_len("frames", frames.len(), self.data.len())?;
+        if valid > self.frames {
+            return Err(Error::argument(
+                "valid",
+                format!(
+                    "valid frames must be at most the frame count {}, found {valid}",
+                    self.frames
+                ),
+            ));
+        }
         if cursor >= self.frames {
             return Err(Error::argument(
                 "cursor",
@@ -308,6 +361,7 @@ impl History {
         }
         self.data.copy_from_slice(frames);
         self.cursor = cursor;
+        self.valid = valid;
         Ok(())
     }
 }

@@ -23,7 +23,7 @@ pub mod self_obs;
 pub mod target_pose;
 pub mod task_input;
 
-pub use history::{History, HISTORY_VALUES_PER_BODY};
+pub use history::{History, HistoryMasking, HISTORY_VALUES_PER_BODY};
 pub use math::{heading_angle, heading_quat, inverse_heading_quat, tan_norm};
 pub use self_obs::self_observation;
 pub use target_pose::{write_target_pose_token, JointTarget, PoseTarget, TargetPoseLayout};
