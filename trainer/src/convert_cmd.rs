@@ -62,6 +62,25 @@ pub fn run(args: ConvertArgs) -> Result<()> {
     };
     let state = read_state_dict(&args.checkpoint)?;
     let conv = convert_checkpoint(&state, config, &hints, &args.task)?;
+    let c = &conv.bfm.config;
+    let tokens: Vec<String> = c
+        .tokens
+        .iter()
+        .filter(|t| t.kind != tasktokens_runtime::config::TokenKind::Task)
+        .map(|t| format!("{} x{} ({} inputs)", t.kind.as_str(), t.count, t.input_size))
+        .collect();
+    println!(
+        "model: {} bodies, d_model {}, {} heads, {} layers, feed-forward {}, latent {}, \
+         {} actions; tokens: {}",
+        c.skeleton.num_bodies(),
+        c.transformer.d_model,
+        c.transformer.heads,
+        c.transformer.layers,
+        c.transformer.feed_forward,
+        c.latent_size(),
+        c.action_size,
+        tokens.join(", ")
+    );
     conv.bfm.save(&args.out)?;
     println!(
         "wrote {} (hash {})",

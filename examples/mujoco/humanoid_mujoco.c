@@ -1,0 +1,539 @@
+/*
+ * The bundled models driving the humanoid in MuJoCo, through tasktokens.h: the 30 Hz loop a
+ * game engine runs. N characters, each in its own MuJoCo world (one mjModel, N mjData), one
+ * tasktokens session stepping all of them in one batch per frame, PD targets into MuJoCo
+ * position actuators, 4 physics steps of 1/120 s per frame, tasks switched on a schedule
+ * (Direction -> Steering -> Reach).
+ *
+ * The PD law. Our trainer's simulator drives each joint with an implicit PD,
+ * tau = kp (q_target - q - h w') - kd w' (w' the end-of-step velocity, h = 1/120 s), kp and kd
+ * the joint's `stiffness` and `damping` in the MJCF. Here every hinge gets a position actuator
+ * with gain kp and velocity gain kv = kd + kp h under MuJoCo's implicit integrator, which treats
+ * the velocity term implicitly: the same law per hinge. The joint's own stiffness and damping
+ * are zeroed (else they would count twice) and hinges are unlimited, as in the trainer. One
+ * difference remains: the trainer composes a body's three targets into one rotation for a
+ * spherical joint, MuJoCo has three hinges in a row.
+ *
+ * Tasks, targets and success follow the trainer's rules (docs/TASKS.md): Direction (a target
+ * direction and speed, new every 199 steps, passing steps within 20% of the speed along it),
+ * Steering (Direction's rule plus facing within 45 degrees, grace 79), Reach (a point near the
+ * pelvis for 90-119 steps, the right hand within 0.2 m, grace 60). A segment passes when every
+ * step after its grace passes; a fall (a non-foot body on the ground and a body too low) resets
+ * the character where it stands and starts a new segment.
+ *
+ * Build (from the repository root; MJ = the mujoco wheel's folder, e.g. from `pip install
+ * mujoco`, `python -c "import mujoco, os; print(os.path.dirname(mujoco.__file__))"`):
+ *   cargo build --release -p tasktokens-ffi
+ *   make -C examples/mujoco MUJOCO=$MJ
+ * Run:
+ *   examples/mujoco/humanoid_mujoco --characters 8 --seconds 20
+ * Options: --models DIR (bfm, direction, steering, reach .safetensors; default models),
+ *   --mjcf FILE (default trainer/assets/humanoid.xml), --characters N, --seconds S per task,
+ *   --seed N, --record FILE (per frame and character: task, root x y z; for a renderer),
+ *   --idle (PD targets of the rest pose instead of the model's: does the PD alone hold it?).
+ */
+#ifndef _POSIX_C_SOURCE
+#define _POSIX_C_SOURCE 200809L /* clock_gettime under -std=c99 */
+#endif
+#include "tasktokens.h"
+
+#include <mujoco/mujoco.h>
+
+#include <math.h>
+#include <stdint.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <time.h>
+
+#define MAX_CHARACTERS 256
+#define MAX_BODIES 64
+#define MAX_DOFS 192
+#define MAX_FRAMES 100000
+#define PHYSICS_STEPS 4
+#define CONTROL_DT (1.0 / 30.0)
+#define PI 3.14159265358979323846
+
+enum task { DIRECTION, STEERING, REACH, TASKS };
+static const char *TASK_NAMES[TASKS] = {"direction", "steering", "reach"};
+
+/* ---- errors, time, random numbers --------------------------------------------------------- */
+
+static void check(tt_status s, const char *what) {
+    if (s != TT_OK) {
+        char msg[1024];
+        tt_last_error_message(msg, sizeof msg);
+        fprintf(stderr, "%s failed: %s (%s)\n", what, tt_status_name(s), msg);
+        exit(1);
+    }
+}
+
+static void die(const char *what, const char *detail) {
+    fprintf(stderr, "%s: %s\n", what, detail);
+    exit(1);
+}
+
+static double now_ms(void) {
+    struct timespec t;
+    clock_gettime(CLOCK_MONOTONIC, &t);
+    return (double)t.tv_sec * 1e3 + (double)t.tv_nsec * 1e-6;
+}
+
+/* splitmix64: one stream per character. */
+static uint64_t next_u64(uint64_t *s) {
+    uint64_t z = (*s += 0x9E3779B97F4A7C15ull);
+    z = (z ^ (z >> 30)) * 0xBF58476D1CE4E5B9ull;
+    z = (z ^ (z >> 27)) * 0x94D049BB133111EBull;
+    return z ^ (z >> 31);
+}
+
+static double uniform(uint64_t *s, double lo, double hi) {
+    return lo + (hi - lo) * ((double)(next_u64(s) >> 11) * (1.0 / 9007199254740992.0));
+}
+
+static double wrap_angle(double a) {
+    while (a >= PI) a -= 2.0 * PI;
+    while (a < -PI) a += 2.0 * PI;
+    return a;
+}
+
+static int cmp_double(const void *a, const void *b) {
+    double x = *(const double *)a, y = *(const double *)b;
+    return (x > y) - (x < y);
+}
+
+static double median(double *v, int n) {
+    if (n == 0) return 0.0;
+    qsort(v, (size_t)n, sizeof *v, cmp_double);
+    return n % 2 ? v[n / 2] : 0.5 * (v[n / 2 - 1] + v[n / 2]);
+}
+
+/* ---- the MuJoCo model ---------------------------------------------------------------------- */
+
+/* Loads the MJCF and gives every hinge a position actuator with the trainer's PD law. */
+static mjModel *load_model(const char *path, double dt) {
+    char err[1024] = "";
+    mjSpec *spec = mj_parseXML(path, NULL, err, sizeof err);
+    mjsElement *el;
+    mjModel *m;
+    if (!spec) die(path, err);
+    for (el = mjs_firstElement(spec, mjOBJ_JOINT); el; el = mjs_nextElement(spec, el)) {
+        mjsJoint *j = mjs_asJoint(el);
+        mjsActuator *a;
+        double kp, kd;
+        char name[256];
+        if (j->type != mjJNT_HINGE) continue;
+        kp = j->stiffness[0];
+        kd = j->damping[0];
+        j->stiffness[0] = 0.0;
+        j->damping[0] = 0.0;
+        j->limited = mjLIMITED_FALSE;
+        a = mjs_addActuator(spec, NULL);
+        snprintf(name, sizeof name, "pd_%s", mjs_getString(mjs_getName(el)));
+        mjs_setName(a->element, name);
+        mjs_setString(a->target, mjs_getString(mjs_getName(el)));
+        a->trntype = mjTRN_JOINT;
+        a->gaintype = mjGAIN_FIXED;
+        a->gainprm[0] = kp;
+        a->biastype = mjBIAS_AFFINE;
+        a->biasprm[0] = 0.0;
+        a->biasprm[1] = -kp;
+        a->biasprm[2] = -(kd + kp * dt);
+    }
+    spec->option.timestep = dt;
+    spec->option.integrator = mjINT_IMPLICIT;
+    m = mj_compile(spec, NULL);
+    if (!m) die(path, mjs_getError(spec));
+    mj_deleteSpec(spec);
+    return m;
+}
+
+/* Where each of the BFM's bodies and degrees of freedom is in the MuJoCo model. */
+typedef struct {
+    uint32_t bodies, dofs;
+    int body[MAX_BODIES];     /* MuJoCo body id of BFM body i */
+    int actuator[MAX_DOFS];   /* actuator of BFM dof k: body k/3 + 1, hinge "xyz"[k % 3] */
+    int pelvis, head, right_hand;
+    int is_foot[MAX_BODIES];  /* by MuJoCo body id: ankles and toes may touch the ground */
+} mapping;
+
+static int body_id(const mjModel *m, const char *name) {
+    int id = mj_name2id(m, mjOBJ_BODY, name);
+    if (id < 0) die("the MJCF has no body", name);
+    return id;
+}
+
+static void map_model(const mjModel *m, const tt_bfm *bfm, const tt_bfm_info *info,
+                      mapping *map) {
+    uint32_t i, k;
+    memset(map, 0, sizeof *map);
+    map->bodies = info->body_count;
+    map->dofs = info->action_size;
+    if (map->bodies > MAX_BODIES || map->dofs > MAX_DOFS || map->dofs != 3 * (map->bodies - 1))
+        die("the BFM", "expects a skeleton of 3-dof joints this example does not handle");
+    for (i = 0; i < map->bodies; i++) {
+        char name[128];
+        check(tt_bfm_body_name(bfm, i, name, sizeof name, NULL), "tt_bfm_body_name");
+        map->body[i] = body_id(m, name);
+        if (strstr(name, "Ankle") || strstr(name, "Toe")) map->is_foot[map->body[i]] = 1;
+        if (i == 0) continue;
+        for (k = 0; k < 3; k++) {
+            char act[160];
+            snprintf(act, sizeof act, "pd_%s_%c", name, "xyz"[k]);
+            map->actuator[3 * (i - 1) + k] = mj_name2id(m, mjOBJ_ACTUATOR, act);
+            if (map->actuator[3 * (i - 1) + k] < 0) die("the MJCF has no hinge for", act);
+        }
+    }
+    map->pelvis = map->body[0];
+    map->head = body_id(m, "Head");
+    map->right_hand = body_id(m, "R_Hand");
+}
+
+/* Body states as the trainer reports them: body origins, rotations x y z w, world velocities of
+ * the centres of mass. */
+static void read_bodies(const mjModel *m, mjData *d, const mapping *map, tt_body_state *out) {
+    uint32_t i;
+    for (i = 0; i < map->bodies; i++) {
+        int b = map->body[i], k;
+        mjtNum v[6];
+        mj_objectVelocity(m, d, mjOBJ_BODY, b, v, 0);
+        for (k = 0; k < 3; k++) {
+            out[i].position[k] = (float)d->xpos[3 * b + k];
+            out[i].angular_velocity[k] = (float)v[k];
+            out[i].linear_velocity[k] = (float)v[3 + k];
+        }
+        out[i].rotation[0] = (float)d->xquat[4 * b + 1];
+        out[i].rotation[1] = (float)d->xquat[4 * b + 2];
+        out[i].rotation[2] = (float)d->xquat[4 * b + 3];
+        out[i].rotation[3] = (float)d->xquat[4 * b + 0];
+    }
+}
+
+/* The rest pose at (x, y) facing yaw, standing on the ground as the MJCF places it. */
+static void place(const mjModel *m, mjData *d, double x, double y, double yaw) {
+    mj_resetData(m, d);
+    d->qpos[0] = x;
+    d->qpos[1] = y;
+    d->qpos[3] = cos(yaw / 2.0);
+    d->qpos[4] = 0.0;
+    d->qpos[5] = 0.0;
+    d->qpos[6] = sin(yaw / 2.0);
+    mj_forward(m, d);
+}
+
+/* The trainer's fall test: a body other than the feet touches the ground while some body is
+ * below 0.15 m or the head below 0.3 m. */
+static int fallen(const mjModel *m, const mjData *d, const mapping *map) {
+    int c, touching = 0;
+    uint32_t i;
+    for (c = 0; c < d->ncon && !touching; c++) {
+        int b1 = m->geom_bodyid[d->contact[c].geom[0]];
+        int b2 = m->geom_bodyid[d->contact[c].geom[1]];
+        int other = b1 == 0 ? b2 : (b2 == 0 ? b1 : -1);
+        if (other > 0 && !map->is_foot[other]) touching = 1;
+    }
+    if (!touching) return 0;
+    if (d->xpos[3 * map->head + 2] < 0.3) return 1;
+    for (i = 0; i < map->bodies; i++) {
+        int b = map->body[i];
+        if (!map->is_foot[b] && d->xpos[3 * b + 2] < 0.15) return 1;
+    }
+    return 0;
+}
+
+static double heading(const mjData *d, int pelvis) {
+    const mjtNum *q = d->xquat + 4 * pelvis; /* w x y z: the body's x axis in the world */
+    double xx = 1.0 - 2.0 * (q[2] * q[2] + q[3] * q[3]);
+    double xy = 2.0 * (q[1] * q[2] + q[0] * q[3]);
+    return atan2(xy, xx);
+}
+
+/* ---- tasks ------------------------------------------------------------------------------- */
+
+typedef struct {
+    enum task task;
+    double angle, speed, facing; /* Direction and Steering */
+    double target[3];            /* Reach */
+    int steps_in_segment, segment_length, grace, failed, measured;
+    double last_xy[2];
+    uint64_t rng;
+} task_state;
+
+typedef struct {
+    int segments, passed, falls, frames, standing_frames;
+    double speed_sum, speed_along_sum, height_sum;
+} outcome;
+
+static void new_target(task_state *t, const mjData *d, const mapping *map, int fresh) {
+    t->steps_in_segment = 0;
+    t->failed = 0;
+    t->measured = 0;
+    if (t->task == REACH) {
+        const mjtNum *p = d->xpos + 3 * map->pelvis;
+        t->target[0] = p[0] + uniform(&t->rng, -0.75, 0.75);
+        t->target[1] = p[1] + uniform(&t->rng, -0.75, 0.75);
+        t->target[2] = uniform(&t->rng, 0.05, 1.6);
+        t->segment_length = 90 + (int)(next_u64(&t->rng) % 30);
+        t->grace = 60;
+        return;
+    }
+    if (fresh || uniform(&t->rng, 0.0, 1.0) < 0.2) {
+        t->angle = uniform(&t->rng, -PI, PI);
+        t->speed = uniform(&t->rng, 1.2, 6.0);
+    } else {
+        t->angle = wrap_angle(t->angle + uniform(&t->rng, -1.57, 1.57));
+        t->speed = fmin(6.0, fmax(1.2, t->speed + uniform(&t->rng, -0.3, 0.3)));
+    }
+    if (uniform(&t->rng, 0.0, 1.0) < 0.05) t->speed = 0.0;
+    if (fresh || uniform(&t->rng, 0.0, 1.0) < 0.2)
+        t->facing = uniform(&t->rng, -PI, PI);
+    else
+        t->facing = wrap_angle(t->facing + uniform(&t->rng, -1.57, 1.57));
+    t->segment_length = 199;
+    t->grace = t->task == STEERING ? 79 : 59;
+}
+
+/* The task observation, in the pelvis's heading frame (the runtime appends the pose part). */
+static uint32_t task_obs(const task_state *t, const mjData *d, const mapping *map, float *obs) {
+    double h = heading(d, map->pelvis);
+    if (t->task == REACH) {
+        const mjtNum *p = d->xpos + 3 * map->pelvis;
+        double dx = t->target[0] - p[0], dy = t->target[1] - p[1];
+        obs[0] = (float)(cos(h) * dx + sin(h) * dy);
+        obs[1] = (float)(-sin(h) * dx + cos(h) * dy);
+        obs[2] = (float)(t->target[2] - p[2]);
+        return 3;
+    }
+    obs[0] = (float)cos(t->angle - h);
+    obs[1] = (float)sin(t->angle - h);
+    obs[2] = (float)t->speed;
+    if (t->task == DIRECTION) return 3;
+    obs[3] = (float)cos(t->facing - h);
+    obs[4] = (float)sin(t->facing - h);
+    return 5;
+}
+
+/* Scores the step just taken; closes the segment at its end. */
+static void score_step(task_state *t, const mjData *d, const mapping *map, outcome *o) {
+    const mjtNum *p = d->xpos + 3 * map->pelvis;
+    double vx = (p[0] - t->last_xy[0]) / CONTROL_DT, vy = (p[1] - t->last_xy[1]) / CONTROL_DT;
+    int pass;
+    o->frames++;
+    o->speed_sum += sqrt(vx * vx + vy * vy);
+    o->height_sum += p[2];
+    if (p[2] > 0.7) o->standing_frames++;
+    if (t->task == REACH) {
+        const mjtNum *r = d->xpos + 3 * map->right_hand;
+        double dx = r[0] - t->target[0], dy = r[1] - t->target[1], dz = r[2] - t->target[2];
+        pass = sqrt(dx * dx + dy * dy + dz * dz) <= 0.2;
+    } else {
+        double along = vx * cos(t->angle) + vy * sin(t->angle);
+        double e = t->speed > 1e-4 ? (t->speed - along) / t->speed : sqrt(vx * vx + vy * vy);
+        o->speed_along_sum += along;
+        pass = fabs(e) <= 0.2;
+        if (t->task == STEERING) {
+            double h = heading(d, map->pelvis);
+            pass = pass && cos(t->facing - h) >= cos(PI / 4.0);
+        }
+    }
+    t->last_xy[0] = p[0];
+    t->last_xy[1] = p[1];
+    t->steps_in_segment++;
+    if (t->steps_in_segment > t->grace) {
+        t->measured++;
+        if (!pass) t->failed = 1;
+    }
+}
+
+static void close_segment(task_state *t, outcome *o) {
+    if (t->measured >= (t->task == REACH ? 1 : 2)) {
+        o->segments++;
+        if (!t->failed) o->passed++;
+    }
+}
+
+/* ---- the game loop ----------------------------------------------------------------------- */
+
+static const char *arg_value(int argc, char **argv, int *i) {
+    if (*i + 1 >= argc) die(argv[*i], "needs a value");
+    return argv[++*i];
+}
+
+int main(int argc, char **argv) {
+    const char *models = "models", *mjcf = "trainer/assets/humanoid.xml", *record = NULL;
+    int characters = 4, i, c, idle = 0;
+    double seconds = 10.0;
+    uint64_t seed = 1;
+    char path[1024];
+    const char *files[TASKS] = {"direction", "steering", "reach"};
+    const tt_bfm *bfm = NULL;
+    const tt_task_encoder *enc[TASKS];
+    tt_bfm_info info;
+    tt_session *session = NULL;
+    tt_session_options opts;
+    uint32_t task_ids[TASKS], slots[MAX_CHARACTERS];
+    mjModel *m;
+    mjData *data[MAX_CHARACTERS];
+    mapping map;
+    task_state tasks[MAX_CHARACTERS];
+    outcome out[TASKS];
+    tt_body_state bodies[MAX_BODIES];
+    float *means, *pd, obs[8];
+    double *step_ms, *physics_ms;
+    int frames_per_task, frame, frames, t;
+    FILE *rec = NULL;
+
+    for (i = 1; i < argc; i++) {
+        if (!strcmp(argv[i], "--models")) models = arg_value(argc, argv, &i);
+        else if (!strcmp(argv[i], "--mjcf")) mjcf = arg_value(argc, argv, &i);
+        else if (!strcmp(argv[i], "--characters")) characters = atoi(arg_value(argc, argv, &i));
+        else if (!strcmp(argv[i], "--seconds")) seconds = atof(arg_value(argc, argv, &i));
+        else if (!strcmp(argv[i], "--seed")) seed = strtoull(arg_value(argc, argv, &i), NULL, 10);
+        else if (!strcmp(argv[i], "--record")) record = arg_value(argc, argv, &i);
+        else if (!strcmp(argv[i], "--idle")) idle = 1;
+        else die("unknown option (see the comment at the top of humanoid_mujoco.c)", argv[i]);
+    }
+    if (characters < 1 || characters > MAX_CHARACTERS) die("--characters", "must be 1 to 256");
+    frames_per_task = (int)(seconds / CONTROL_DT + 0.5);
+    frames = TASKS * frames_per_task;
+    if (frames < 1 || frames > MAX_FRAMES) die("--seconds", "gives no frames or too many");
+
+    /* The models, one session, one character per MuJoCo world. */
+    snprintf(path, sizeof path, "%s/bfm.safetensors", models);
+    check(tt_bfm_load_file(path, &bfm), "tt_bfm_load_file");
+    info.size = sizeof info;
+    check(tt_bfm_get_info(bfm, &info), "tt_bfm_get_info");
+    opts = tt_session_default_options();
+    opts.max_characters = (uint32_t)characters;
+    check(tt_session_create(bfm, &opts, &session), "tt_session_create");
+    for (t = 0; t < TASKS; t++) {
+        snprintf(path, sizeof path, "%s/%s.safetensors", models, files[t]);
+        check(tt_task_encoder_load_file(bfm, path, &enc[t]), "tt_task_encoder_load_file");
+        check(tt_session_add_task(session, enc[t], &task_ids[t]), "tt_session_add_task");
+    }
+    m = load_model(mjcf, CONTROL_DT / PHYSICS_STEPS);
+    map_model(m, bfm, &info, &map);
+    printf("MuJoCo %s, %s: %d bodies, %d actuators; %d characters, %.0f s per task\n",
+           mj_versionString(), mjcf, (int)m->nbody, (int)m->nu, characters, seconds);
+    for (c = 0; c < characters; c++) {
+        uint64_t s = seed * 1000003u + (uint64_t)c;
+        data[c] = mj_makeData(m);
+        if (!data[c]) die("mj_makeData", "out of memory");
+        place(m, data[c], 0.0, 0.0, uniform(&s, -PI, PI));
+        read_bodies(m, data[c], &map, bodies);
+        check(tt_session_add_character(session, bodies, map.bodies, seed + (uint64_t)c,
+                                       &slots[c]),
+              "tt_session_add_character");
+        memset(&tasks[c], 0, sizeof tasks[c]);
+        tasks[c].rng = s;
+    }
+    memset(out, 0, sizeof out);
+    means = calloc((size_t)characters * info.action_size, sizeof *means);
+    pd = calloc((size_t)characters * info.action_size, sizeof *pd);
+    step_ms = calloc((size_t)frames, sizeof *step_ms);
+    physics_ms = calloc((size_t)frames, sizeof *physics_ms);
+    if (!means || !pd || !step_ms || !physics_ms) die("calloc", "out of memory");
+    if (record && !(rec = fopen(record, "w"))) die("cannot write", record);
+    if (rec) fprintf(rec, "frame character task x y z speed\n");
+
+    for (frame = 0; frame < frames; frame++) {
+        enum task task = (enum task)(frame / frames_per_task);
+        double t0, t1, t2;
+        if (frame % frames_per_task == 0) { /* the schedule: switch every character's task */
+            for (c = 0; c < characters; c++) {
+                if (frame > 0) close_segment(&tasks[c], &out[tasks[c].task]);
+                tasks[c].task = task;
+                new_target(&tasks[c], data[c], &map, 1);
+                tasks[c].last_xy[0] = data[c]->xpos[3 * map.pelvis];
+                tasks[c].last_xy[1] = data[c]->xpos[3 * map.pelvis + 1];
+                check(tt_session_set_task(session, slots[c], (int32_t)task_ids[task]),
+                      "tt_session_set_task");
+            }
+        }
+        for (c = 0; c < characters; c++) {
+            uint32_t n = task_obs(&tasks[c], data[c], &map, obs);
+            read_bodies(m, data[c], &map, bodies);
+            check(tt_session_set_input(session, slots[c], bodies, map.bodies, 0.0f, obs, n),
+                  "tt_session_set_input");
+        }
+        t0 = now_ms();
+        check(tt_session_step(session, NULL, means, pd,
+                              NULL, (uint32_t)characters * info.action_size),
+              "tt_session_step");
+        t1 = now_ms();
+        for (c = 0; c < characters; c++) {
+            const float *row = pd + (size_t)slots[c] * info.action_size;
+            uint32_t k;
+            int s;
+            for (k = 0; k < map.dofs; k++) data[c]->ctrl[map.actuator[k]] = idle ? 0.0 : row[k];
+            for (s = 0; s < PHYSICS_STEPS; s++) mj_step(m, data[c]);
+        }
+        t2 = now_ms();
+        step_ms[frame] = t1 - t0;
+        physics_ms[frame] = t2 - t1;
+        for (c = 0; c < characters; c++) {
+            task_state *ts = &tasks[c];
+            mjData *d = data[c];
+            score_step(ts, d, &map, &out[task]);
+            if (rec) {
+                const mjtNum *p = d->xpos + 3 * map.pelvis;
+                fprintf(rec, "%d %d %s %.4f %.4f %.4f\n", frame, c, TASK_NAMES[task], p[0], p[1],
+                        p[2]);
+            }
+            if (fallen(m, d, &map)) {
+                out[task].falls++;
+                close_segment(ts, &out[task]);
+                place(m, d, d->xpos[3 * map.pelvis], d->xpos[3 * map.pelvis + 1],
+                      heading(d, map.pelvis));
+                read_bodies(m, d, &map, bodies);
+                check(tt_session_reset_character(session, slots[c], bodies, map.bodies),
+                      "tt_session_reset_character");
+                new_target(ts, d, &map, 1);
+                ts->last_xy[0] = d->xpos[3 * map.pelvis];
+                ts->last_xy[1] = d->xpos[3 * map.pelvis + 1];
+            } else if (ts->steps_in_segment >= ts->segment_length) {
+                close_segment(ts, &out[task]);
+                new_target(ts, d, &map, 0);
+            }
+        }
+    }
+    for (c = 0; c < characters; c++) close_segment(&tasks[c], &out[tasks[c].task]);
+
+    printf("task        segments  passed  passed %%  falls/min  standing %%  pelvis m  speed m/s  "
+           "along target m/s\n");
+    for (t = 0; t < TASKS; t++) {
+        const outcome *o = &out[t];
+        double minutes = o->frames * CONTROL_DT / 60.0, n = o->frames ? o->frames : 1;
+        char along[32] = "-";
+        if (t != REACH) snprintf(along, sizeof along, "%.3f", o->speed_along_sum / n);
+        printf("%-10s %9d %7d %9.1f %10.2f %11.1f %9.3f %10.3f %17s\n", TASK_NAMES[t],
+               o->segments, o->passed, o->segments ? 100.0 * o->passed / o->segments : 0.0,
+               minutes > 0 ? o->falls / minutes : 0.0, 100.0 * o->standing_frames / n,
+               o->height_sum / n, o->speed_sum / n, along);
+    }
+    {
+        double mean_step = 0.0, mean_phys = 0.0;
+        for (frame = 0; frame < frames; frame++) {
+            mean_step += step_ms[frame];
+            mean_phys += physics_ms[frame];
+        }
+        mean_step /= frames;
+        mean_phys /= frames;
+        printf("per frame, %d characters: tt_session_step median %.3f ms (mean %.3f), "
+               "MuJoCo %d x mj_step median %.3f ms (mean %.3f)\n",
+               characters, median(step_ms, frames), mean_step, PHYSICS_STEPS,
+               median(physics_ms, frames), mean_phys);
+    }
+
+    if (rec) fclose(rec);
+    free(means);
+    free(pd);
+    free(step_ms);
+    free(physics_ms);
+    for (c = 0; c < characters; c++) mj_deleteData(data[c]);
+    mj_deleteModel(m);
+    tt_session_free(session);
+    for (t = 0; t < TASKS; t++) tt_task_encoder_free(enc[t]);
+    tt_bfm_free(bfm);
+    return 0;
+}
