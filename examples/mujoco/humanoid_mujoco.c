@@ -10,9 +10,11 @@
  * the joint's `stiffness` and `damping` in the MJCF. Here every hinge gets a position actuator
  * with gain kp and velocity gain kv = kd + kp h under MuJoCo's implicit integrator, which treats
  * the velocity term implicitly: the same law per hinge. The joint's own stiffness and damping
- * are zeroed (else they would count twice) and hinges are unlimited, as in the trainer. One
- * difference remains: the trainer composes a body's three targets into one rotation for a
- * spherical joint, MuJoCo has three hinges in a row.
+ * are zeroed (else they would count twice) and hinges are unlimited, as in the trainer. The
+ * trainer composes a body's three targets into one rotation for a spherical joint; `--joints
+ * ball` does the same here: each body's three hinges become one ball joint, driven by
+ * kp times the rotation vector of target * current^-1 (applied force) and the damping kd + kp h
+ * (the joint's, implicit).
  *
  * Tasks, targets and success follow the trainer's rules (docs/TASKS.md): Direction (a target
  * direction and speed, new every 199 steps, passing steps within 20% of the speed along it),
@@ -30,7 +32,8 @@
  * Options: --models DIR (bfm, direction, steering, reach .safetensors; default models),
  *   --mjcf FILE (default trainer/assets/humanoid.xml), --characters N, --seconds S per task,
  *   --seed N, --record FILE (per frame and character: task, root x y z; for a renderer),
- *   --idle (PD targets of the rest pose instead of the model's: does the PD alone hold it?).
+ *   --idle (PD targets of the rest pose instead of the model's: does the PD alone hold it?),
+ *   --joints hinges|ball (default hinges; see the PD law above).
  */
 #ifndef _POSIX_C_SOURCE
 #define _POSIX_C_SOURCE 200809L /* clock_gettime under -std=c99 */
@@ -110,35 +113,68 @@ static double median(double *v, int n) {
 
 /* ---- the MuJoCo model ---------------------------------------------------------------------- */
 
-/* Loads the MJCF and gives every hinge a position actuator with the trainer's PD law. */
-static mjModel *load_model(const char *path, double dt) {
+/* Loads the MJCF and sets up the trainer's PD law: with `ball` 0, a position actuator per hinge;
+ * with `ball` 1, each body's three hinges replaced by one ball joint (named as the body) whose
+ * damping is kd + kp h, the stiffness term applied as a torque by `ball_pd` every physics step. */
+/* The stiffness of each ball joint (by body name), for `ball_pd`. */
+typedef struct {
+    int count;
+    char body[MAX_BODIES][64];
+    double kp[MAX_BODIES];
+} ball_gains;
+
+static mjModel *load_model(const char *path, double dt, int ball, ball_gains *gains) {
     char err[1024] = "";
     mjSpec *spec = mj_parseXML(path, NULL, err, sizeof err);
-    mjsElement *el;
+    mjsElement *el, *hinges[MAX_DOFS];
+    double hinge_kp[MAX_DOFS], hinge_kd[MAX_DOFS];
+    int n = 0, i;
     mjModel *m;
     if (!spec) die(path, err);
     for (el = mjs_firstElement(spec, mjOBJ_JOINT); el; el = mjs_nextElement(spec, el)) {
         mjsJoint *j = mjs_asJoint(el);
-        mjsActuator *a;
-        double kp, kd;
+        double kp = j->stiffness[0], kd = j->damping[0];
         char name[256];
         if (j->type != mjJNT_HINGE) continue;
-        kp = j->stiffness[0];
-        kd = j->damping[0];
+        if (n == MAX_DOFS) die(path, "too many hinges");
+        hinge_kp[n] = kp;
+        hinge_kd[n] = kd;
+        hinges[n++] = el;
         j->stiffness[0] = 0.0;
         j->damping[0] = 0.0;
         j->limited = mjLIMITED_FALSE;
-        a = mjs_addActuator(spec, NULL);
-        snprintf(name, sizeof name, "pd_%s", mjs_getString(mjs_getName(el)));
-        mjs_setName(a->element, name);
-        mjs_setString(a->target, mjs_getString(mjs_getName(el)));
-        a->trntype = mjTRN_JOINT;
-        a->gaintype = mjGAIN_FIXED;
-        a->gainprm[0] = kp;
-        a->biastype = mjBIAS_AFFINE;
-        a->biasprm[0] = 0.0;
-        a->biasprm[1] = -kp;
-        a->biasprm[2] = -(kd + kp * dt);
+        if (ball) continue;
+        {
+            mjsActuator *a = mjs_addActuator(spec, NULL);
+            snprintf(name, sizeof name, "pd_%s", mjs_getString(mjs_getName(el)));
+            mjs_setName(a->element, name);
+            mjs_setString(a->target, mjs_getString(mjs_getName(el)));
+            a->trntype = mjTRN_JOINT;
+            a->gaintype = mjGAIN_FIXED;
+            a->gainprm[0] = kp;
+            a->biastype = mjBIAS_AFFINE;
+            a->biasprm[0] = 0.0;
+            a->biasprm[1] = -kp;
+            a->biasprm[2] = -(kd + kp * dt);
+        }
+    }
+    if (ball) {
+        /* Every body's hinges are `{Body}_x`, `_y`, `_z` in a row: one ball joint per three. */
+        for (i = 0; i + 2 < n; i += 3) {
+            mjsJoint *hx = mjs_asJoint(hinges[i]);
+            mjsBody *body = mjs_getParent(hinges[i]);
+            mjsJoint *b = mjs_addJoint(body, NULL);
+            const char *name = mjs_getString(mjs_getName(body->element));
+            if (gains->count == MAX_BODIES) die(path, "too many bodies");
+            snprintf(gains->body[gains->count], sizeof gains->body[0], "%s", name);
+            gains->kp[gains->count++] = hinge_kp[i];
+            b->type = mjJNT_BALL;
+            mjs_setName(b->element, name);
+            b->armature = hx->armature;
+            b->damping[0] = hinge_kd[i] + hinge_kp[i] * dt;
+            b->limited = mjLIMITED_FALSE;
+        }
+        for (i = 0; i < n; i++) mjs_delete(spec, hinges[i]);
     }
     spec->option.timestep = dt;
     spec->option.integrator = mjINT_IMPLICIT;
@@ -153,6 +189,9 @@ typedef struct {
     uint32_t bodies, dofs;
     int body[MAX_BODIES];     /* MuJoCo body id of BFM body i */
     int actuator[MAX_DOFS];   /* actuator of BFM dof k: body k/3 + 1, hinge "xyz"[k % 3] */
+    int ball;                 /* ball joints instead of hinges (see load_model) */
+    int qpos[MAX_BODIES], qvel[MAX_BODIES]; /* ball joint of BFM body i: qpos and dof address */
+    double kp[MAX_BODIES];
     int pelvis, head, right_hand;
     int is_foot[MAX_BODIES];  /* by MuJoCo body id: ankles and toes may touch the ground */
 } mapping;
@@ -164,9 +203,10 @@ static int body_id(const mjModel *m, const char *name) {
 }
 
 static void map_model(const mjModel *m, const tt_bfm *bfm, const tt_bfm_info *info,
-                      mapping *map) {
+                      const ball_gains *gains, int ball, mapping *map) {
     uint32_t i, k;
     memset(map, 0, sizeof *map);
+    map->ball = ball;
     map->bodies = info->body_count;
     map->dofs = info->action_size;
     if (map->bodies > MAX_BODIES || map->dofs > MAX_DOFS || map->dofs != 3 * (map->bodies - 1))
@@ -177,6 +217,15 @@ static void map_model(const mjModel *m, const tt_bfm *bfm, const tt_bfm_info *in
         map->body[i] = body_id(m, name);
         if (strstr(name, "Ankle") || strstr(name, "Toe")) map->is_foot[map->body[i]] = 1;
         if (i == 0) continue;
+        if (ball) {
+            int j = mj_name2id(m, mjOBJ_JOINT, name), g;
+            if (j < 0 || m->jnt_type[j] != mjJNT_BALL) die("no ball joint for", name);
+            map->qpos[i] = m->jnt_qposadr[j];
+            map->qvel[i] = m->jnt_dofadr[j];
+            for (g = 0; g < gains->count; g++)
+                if (!strcmp(gains->body[g], name)) map->kp[i] = gains->kp[g];
+            continue;
+        }
         for (k = 0; k < 3; k++) {
             char act[160];
             snprintf(act, sizeof act, "pd_%s_%c", name, "xyz"[k]);
@@ -189,10 +238,56 @@ static void map_model(const mjModel *m, const tt_bfm *bfm, const tt_bfm_info *in
     map->right_hand = body_id(m, "R_Hand");
 }
 
+static void quat_mul(const double *a, const double *b, double *out) { /* w x y z */
+    double r[4];
+    r[0] = a[0] * b[0] - a[1] * b[1] - a[2] * b[2] - a[3] * b[3];
+    r[1] = a[0] * b[1] + a[1] * b[0] + a[2] * b[3] - a[3] * b[2];
+    r[2] = a[0] * b[2] - a[1] * b[3] + a[2] * b[0] + a[3] * b[1];
+    r[3] = a[0] * b[3] + a[1] * b[2] - a[2] * b[1] + a[3] * b[0];
+    memcpy(out, r, sizeof r);
+}
+
+/* The trainer's PD on a ball joint: the three targets of body i make the rotation
+ * Rx(t0) Ry(t1) Rz(t2); the torque is kp times the rotation vector of target * current^-1 (in the
+ * child's axes, as MuJoCo's ball dofs are); the joint's damping (kd + kp h) is implicit. */
+static void ball_pd(const mapping *map, mjData *d, const float *targets) {
+    uint32_t i;
+    for (i = 1; i < map->bodies; i++) {
+        const float *t = targets + 3 * (i - 1);
+        double qx[4] = {cos(t[0] / 2.0), sin(t[0] / 2.0), 0, 0};
+        double qy[4] = {cos(t[1] / 2.0), 0, sin(t[1] / 2.0), 0};
+        double qz[4] = {cos(t[2] / 2.0), 0, 0, sin(t[2] / 2.0)};
+        double target[4], inv[4], e[4], local[4], tmp[4], v, angle, scale;
+        const mjtNum *q = d->qpos + map->qpos[i];
+        int k;
+        quat_mul(qx, qy, target);
+        quat_mul(target, qz, target);
+        inv[0] = q[0];
+        inv[1] = -q[1];
+        inv[2] = -q[2];
+        inv[3] = -q[3];
+        quat_mul(target, inv, e); /* error in the parent's axes */
+        if (e[0] < 0) for (k = 0; k < 4; k++) e[k] = -e[k];
+        v = sqrt(e[1] * e[1] + e[2] * e[2] + e[3] * e[3]);
+        angle = 2.0 * atan2(v, e[0]);
+        scale = v > 1e-12 ? angle / v : 2.0;
+        /* into the child's axes: current^-1 * e * current */
+        e[0] = 0.0;
+        for (k = 1; k < 4; k++) e[k] *= scale;
+        quat_mul(inv, e, tmp);
+        quat_mul(tmp, q, local);
+        for (k = 0; k < 3; k++) d->qfrc_applied[map->qvel[i] + k] = map->kp[i] * local[1 + k];
+    }
+}
+
 /* Body states as the trainer reports them: body origins, rotations x y z w, world velocities of
- * the centres of mass. */
+ * the centres of mass. `mj_step` leaves the positions and velocities of `mjData` at the start of
+ * its step (it integrates last), so they are recomputed for the state it ended in. */
 static void read_bodies(const mjModel *m, mjData *d, const mapping *map, tt_body_state *out) {
     uint32_t i;
+    mj_kinematics(m, d);
+    mj_comPos(m, d);
+    mj_comVel(m, d);
     for (i = 0; i < map->bodies; i++) {
         int b = map->body[i], k;
         mjtNum v[6];
@@ -361,7 +456,9 @@ static const char *arg_value(int argc, char **argv, int *i) {
 
 int main(int argc, char **argv) {
     const char *models = "models", *mjcf = "trainer/assets/humanoid.xml", *record = NULL;
-    int characters = 4, i, c, idle = 0;
+    int characters = 4, i, c, idle = 0, ball = 0;
+    ball_gains gains;
+    static const float zeros[MAX_DOFS];
     double seconds = 10.0;
     uint64_t seed = 1;
     char path[1024];
@@ -391,6 +488,11 @@ int main(int argc, char **argv) {
         else if (!strcmp(argv[i], "--seed")) seed = strtoull(arg_value(argc, argv, &i), NULL, 10);
         else if (!strcmp(argv[i], "--record")) record = arg_value(argc, argv, &i);
         else if (!strcmp(argv[i], "--idle")) idle = 1;
+        else if (!strcmp(argv[i], "--joints")) {
+            const char *v = arg_value(argc, argv, &i);
+            if (!strcmp(v, "ball")) ball = 1;
+            else if (strcmp(v, "hinges")) die("--joints", "is hinges or ball");
+        }
         else die("unknown option (see the comment at the top of humanoid_mujoco.c)", argv[i]);
     }
     if (characters < 1 || characters > MAX_CHARACTERS) die("--characters", "must be 1 to 256");
@@ -411,10 +513,13 @@ int main(int argc, char **argv) {
         check(tt_task_encoder_load_file(bfm, path, &enc[t]), "tt_task_encoder_load_file");
         check(tt_session_add_task(session, enc[t], &task_ids[t]), "tt_session_add_task");
     }
-    m = load_model(mjcf, CONTROL_DT / PHYSICS_STEPS);
-    map_model(m, bfm, &info, &map);
-    printf("MuJoCo %s, %s: %d bodies, %d actuators; %d characters, %.0f s per task\n",
-           mj_versionString(), mjcf, (int)m->nbody, (int)m->nu, characters, seconds);
+    memset(&gains, 0, sizeof gains);
+    m = load_model(mjcf, CONTROL_DT / PHYSICS_STEPS, ball, &gains);
+    map_model(m, bfm, &info, &gains, ball, &map);
+    printf("MuJoCo %s, %s: %d bodies, %s; %d characters, %.0f s per task\n",
+           mj_versionString(), mjcf, (int)m->nbody,
+           ball ? "ball joints, PD on the rotation" : "hinges, position actuators", characters,
+           seconds);
     for (c = 0; c < characters; c++) {
         uint64_t s = seed * 1000003u + (uint64_t)c;
         data[c] = mj_makeData(m);
@@ -465,8 +570,16 @@ int main(int argc, char **argv) {
             const float *row = pd + (size_t)slots[c] * info.action_size;
             uint32_t k;
             int s;
-            for (k = 0; k < map.dofs; k++) data[c]->ctrl[map.actuator[k]] = idle ? 0.0 : row[k];
-            for (s = 0; s < PHYSICS_STEPS; s++) mj_step(m, data[c]);
+            if (idle) row = zeros;
+            if (map.ball) {
+                for (s = 0; s < PHYSICS_STEPS; s++) {
+                    ball_pd(&map, data[c], row);
+                    mj_step(m, data[c]);
+                }
+            } else {
+                for (k = 0; k < map.dofs; k++) data[c]->ctrl[map.actuator[k]] = row[k];
+                for (s = 0; s < PHYSICS_STEPS; s++) mj_step(m, data[c]);
+            }
         }
         t2 = now_ms();
         step_ms[frame] = t1 - t0;
