@@ -36,6 +36,10 @@ enum Command {
     Convert(tasktokens_trainer::convert_cmd::ConvertArgs),
     /// Simulator throughput (control steps/s per core at N = 1, 16, 64) and PD-tracking figures.
     BenchSim {
+        /// The character: an MJCF file with the 24 SMPL bodies (default: the shipped
+        /// `trainer/assets/humanoid.xml`).
+        #[arg(long)]
+        mjcf: Option<std::path::PathBuf>,
         /// Control steps per throughput measurement.
         #[arg(long, default_value_t = 3000)]
         steps: usize,
@@ -69,6 +73,8 @@ enum Command {
     },
 }
 
+use anyhow::Context;
+
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.command {
@@ -80,6 +86,7 @@ fn main() -> anyhow::Result<()> {
         Command::Convert(args) => tasktokens_trainer::convert_cmd::run(args)?,
         Command::Motion(cmd) => tasktokens_trainer::motion::command::run(cmd)?,
         Command::BenchSim {
+            mjcf,
             steps,
             solver_iterations,
             pgs_iterations,
@@ -98,6 +105,14 @@ fn main() -> anyhow::Result<()> {
                 skip_pd,
                 ..BenchOptions::default()
             };
+            if let Some(path) = &mjcf {
+                let text = std::fs::read_to_string(path)
+                    .with_context(|| format!("reading {}", path.display()))?;
+                let model = tasktokens_trainer::sim::CharacterModel::from_mjcf_str(&text)
+                    .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+                println!("character: {}", path.display());
+                opts.model = std::sync::Arc::new(model);
+            }
             if let Some(n) = solver_iterations {
                 opts.cfg.solver_iterations = n;
             }

@@ -157,3 +157,51 @@ fn defaults_radians_and_mass_are_read() {
     let e = CharacterModel::from_mjcf(m).unwrap_err();
     assert!(e.to_string().contains("SMPL"), "{e}");
 }
+
+/// The spawn height comes from the model: a file whose root sits at another height (as
+/// ProtoMotions' `smpl_humanoid.xml`, root at z 0.028 in its own frame) is raised or lowered so
+/// that its lowest foot geom touches the ground, and stands; the shipped file is left as placed.
+#[test]
+fn the_spawn_height_puts_the_feet_on_the_ground() {
+    use tasktokens_trainer::motion::kinematics::lowest_points;
+    use tasktokens_trainer::sim::{SimConfig, World};
+
+    let lowest_foot = |c: &CharacterModel| {
+        lowest_points(c, &c.rest_poses)
+            .into_iter()
+            .zip(&c.is_foot)
+            .filter(|(_, &f)| f)
+            .map(|(z, _)| z)
+            .fold(f32::INFINITY, f32::min)
+    };
+    let shipped = CharacterModel::from_mjcf_str(DEFAULT_HUMANOID_MJCF).unwrap();
+    assert_eq!(
+        shipped.rest_poses[0].translation.z, 0.89,
+        "the file's own placement"
+    );
+    assert!(lowest_foot(&shipped).abs() <= 1e-3);
+    let root = r#"<body name="Pelvis" pos="0 0 0.89">"#;
+    assert!(DEFAULT_HUMANOID_MJCF.contains(root));
+    for z in ["0.028", "1.5"] {
+        let text =
+            DEFAULT_HUMANOID_MJCF.replace(root, &format!(r#"<body name="Pelvis" pos="0 0 {z}">"#));
+        let c = std::sync::Arc::new(CharacterModel::from_mjcf_str(&text).unwrap());
+        assert!(
+            lowest_foot(&c).abs() < 1e-5,
+            "root at {z}: feet at {}",
+            lowest_foot(&c)
+        );
+        assert!(
+            (c.rest_poses[0].translation.z - shipped.rest_poses[0].translation.z).abs() < 1e-3,
+            "root at {z}: pelvis spawns at {}",
+            c.rest_poses[0].translation.z
+        );
+        let mut world = World::new(c, SimConfig::default(), &[]);
+        world.reset([0.0, 0.0], 0.0);
+        for _ in 0..60 {
+            world.step_control(&[0.0; 69]);
+            assert!(!world.has_fallen(), "root at {z}: fell");
+        }
+        assert!(world.body_states()[0].position[2] > 0.85);
+    }
+}

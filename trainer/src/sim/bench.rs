@@ -257,6 +257,8 @@ pub fn throughput_single_core(
 /// Options of [`bench`].
 #[derive(Clone, Debug)]
 pub struct BenchOptions {
+    /// The character measured (default: the shipped humanoid).
+    pub model: Arc<CharacterModel>,
     /// Simulation settings measured.
     pub cfg: SimConfig,
     /// Control steps per throughput measurement.
@@ -272,6 +274,7 @@ pub struct BenchOptions {
 impl Default for BenchOptions {
     fn default() -> Self {
         BenchOptions {
+            model: CharacterModel::default_humanoid(),
             cfg: SimConfig::default(),
             control_steps: 3000,
             sizes: vec![1, 16, 64],
@@ -310,7 +313,7 @@ pub fn pd_figures(model: &Arc<CharacterModel>, cfg: &SimConfig) -> PdFigures {
 
 /// Runs the benchmark and prints a Markdown table to stdout.
 pub fn bench(opts: &BenchOptions) {
-    let model = CharacterModel::default_humanoid();
+    let model = opts.model.clone();
     let cfg = &opts.cfg;
     println!(
         "config: dt {:.5} s x {} per control step, solver iterations {}, pgs {}, warmstart joints {}, pd {:?}, armature as inertia {}",

@@ -14,6 +14,10 @@ use rapier3d::prelude::*;
 use super::mjcf::{GeomShape, MjcfError, MjcfModel};
 use tasktokens_runtime::config::SMPL_BODY_NAMES;
 
+/// How far (m) the rest pose's lowest foot point may lie from the ground before the spawn height
+/// is corrected ([`CharacterModel::from_mjcf`]).
+pub const SPAWN_TOLERANCE: f32 = 1e-3;
+
 /// The default humanoid shipped with the trainer (`trainer/assets/humanoid.xml`).
 pub const DEFAULT_HUMANOID_MJCF: &str = include_str!("../../assets/humanoid.xml");
 
@@ -149,7 +153,8 @@ pub struct CharacterModel {
     pub mjcf: MjcfModel,
     /// Joints, one per non-root body, in body order (joint `i` moves body `i + 1`).
     pub joints: Vec<JointModel>,
-    /// Rest (zero-angle) world pose of each body with the root at its file position.
+    /// Rest (zero-angle) world pose of each body: the root at its file position, raised or
+    /// lowered so that the lowest foot geom touches the ground (see [`CharacterModel::from_mjcf`]).
     pub rest_poses: Vec<Pose>,
     /// Whether each body is a foot (ankle or toe), excluded from fall contacts.
     pub is_foot: Vec<bool>,
@@ -173,6 +178,11 @@ impl CharacterModel {
     }
 
     /// Builds a character from a parsed MJCF model (SMPL names and order required).
+    ///
+    /// The spawn height comes from the model, not from the file's root position: the rest pose
+    /// is moved up or down so that its lowest foot geom touches the ground (z = 0), unless it
+    /// already lies within [`SPAWN_TOLERANCE`] of it. MJCF files place their root in their own
+    /// frame (ProtoMotions' `smpl_humanoid.xml` at z 0.028, inside the ground).
     pub fn from_mjcf(mjcf: MjcfModel) -> Result<Self, MjcfError> {
         let names: Vec<&str> = mjcf.bodies.iter().map(|b| b.name.as_str()).collect();
         if names != SMPL_BODY_NAMES {
@@ -225,14 +235,33 @@ impl CharacterModel {
         let fall_height = (0..names.len())
             .map(|i| if i == head { 0.3 } else { 0.15 })
             .collect();
-        Ok(CharacterModel {
+        let mut model = CharacterModel {
             mjcf,
             joints,
             rest_poses,
             is_foot,
             fall_height,
             head,
-        })
+        };
+        let lowest_foot = crate::motion::kinematics::lowest_points(&model, &model.rest_poses)
+            .into_iter()
+            .zip(&model.is_foot)
+            .filter(|(_, &foot)| foot)
+            .map(|(z, _)| z)
+            .fold(f32::INFINITY, f32::min);
+        if !lowest_foot.is_finite() {
+            return Err(MjcfError {
+                element: "geom".into(),
+                attribute: None,
+                message: "the feet (the Ankle and Toe bodies) have no geoms to stand on".into(),
+            });
+        }
+        if lowest_foot.abs() > SPAWN_TOLERANCE {
+            for pose in &mut model.rest_poses {
+                pose.translation.z -= lowest_foot;
+            }
+        }
+        Ok(model)
     }
 
     /// Number of bodies.
