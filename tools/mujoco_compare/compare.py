@@ -32,6 +32,8 @@ try:
 except ImportError:  # pragma: no cover
     sys.exit("pip install mujoco")
 
+from humanoid_pd import add_pd_actuators
+
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", ".."))
 
 
@@ -40,23 +42,7 @@ def build_model(path, integrator):
         spec = mujoco.MjSpec.from_file(path)
     except Exception as e:  # report exactly why MuJoCo cannot load the file
         sys.exit(f"MuJoCo {mujoco.__version__} cannot load {path}: {e}")
-    hinges = [j for j in spec.joints if j.type == mujoco.mjtJoint.mjJNT_HINGE]
-    for j in hinges:
-        # Recent MuJoCo stores stiffness / damping as arrays (polynomial coefficients); [0] is kp / kd.
-        kp = float(np.atleast_1d(j.stiffness)[0])
-        kd = float(np.atleast_1d(j.damping)[0])
-        j.stiffness = np.zeros_like(np.atleast_1d(j.stiffness))
-        j.damping = np.zeros_like(np.atleast_1d(j.damping))
-        a = spec.add_actuator()
-        a.name = "pd_" + j.name
-        a.target = j.name
-        a.trntype = mujoco.mjtTrn.mjTRN_JOINT
-        a.gaintype = mujoco.mjtGain.mjGAIN_FIXED
-        a.biastype = mujoco.mjtBias.mjBIAS_AFFINE
-        a.gainprm[0] = kp
-        a.biasprm[0] = 0.0
-        a.biasprm[1] = -kp
-        a.biasprm[2] = -kd
+    hinges = add_pd_actuators(spec)
     spec.option.timestep = 1.0 / 120.0
     spec.option.integrator = integrator
     model = spec.compile()

@@ -16,7 +16,6 @@ Usage:  python tools/mujoco_compare/pd_step.py [--steps 30] [--kp-scale 1.0] > m
 
 import argparse
 import math
-import os
 import sys
 
 import numpy as np
@@ -26,7 +25,8 @@ try:
 except ImportError:  # pragma: no cover
     sys.exit("pip install mujoco")
 
-ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", ".."))
+from humanoid_pd import HUMANOID, add_pd_actuators
+
 H = 1.0 / 120.0
 
 # bench::second_pose (trainer/src/sim/bench.rs): per body, the x, y, z hinge targets (rad).
@@ -66,28 +66,13 @@ def main():
                          "filters the pelvis's contacts with its children (its parent filter "
                          "skips the world's bodies), so the hips and torso collide with it")
     args = ap.parse_args()
-    spec = mujoco.MjSpec.from_file(os.path.join(ROOT, "trainer/assets/humanoid.xml"))
+    spec = mujoco.MjSpec.from_file(HUMANOID)
     pelvis = spec.body("Pelvis")
     for j in list(spec.joints):
         if j.type == mujoco.mjtJoint.mjJNT_FREE:
             spec.delete(j)
     pelvis.pos = [pelvis.pos[0], pelvis.pos[1], pelvis.pos[2] + 0.5]
-    for j in [j for j in spec.joints if j.type == mujoco.mjtJoint.mjJNT_HINGE]:
-        kp = float(np.atleast_1d(j.stiffness)[0]) * args.kp_scale
-        kd = float(np.atleast_1d(j.damping)[0])
-        j.stiffness = np.zeros_like(np.atleast_1d(j.stiffness))
-        j.damping = np.zeros_like(np.atleast_1d(j.damping))
-        j.limited = mujoco.mjtLimited.mjLIMITED_FALSE
-        a = spec.add_actuator()
-        a.name = "pd_" + j.name
-        a.target = j.name
-        a.trntype = mujoco.mjtTrn.mjTRN_JOINT
-        a.gaintype = mujoco.mjtGain.mjGAIN_FIXED
-        a.biastype = mujoco.mjtBias.mjBIAS_AFFINE
-        a.gainprm[0] = kp
-        a.biasprm[0] = 0.0
-        a.biasprm[1] = -kp
-        a.biasprm[2] = -(kd + kp * H)
+    add_pd_actuators(spec, kv_step=H, kp_scale=args.kp_scale, unlimited=True)
     if not args.contacts:
         for g in spec.geoms:
             g.contype = 0

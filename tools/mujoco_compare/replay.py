@@ -13,37 +13,22 @@ Usage:  python tools/mujoco_compare/replay.py walk.csv [--kp-scale 1.0] [--frict
 import argparse
 import csv
 import math
-import os
 import sys
 
-import numpy as np
 
 try:
     import mujoco
 except ImportError:  # pragma: no cover
     sys.exit("pip install mujoco")
 
-ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", ".."))
+from humanoid_pd import HUMANOID, add_pd_actuators
+
 H = 1.0 / 120.0
 
 
 def build(kp_scale, friction):
-    spec = mujoco.MjSpec.from_file(os.path.join(ROOT, "trainer/assets/humanoid.xml"))
-    for j in [j for j in spec.joints if j.type == mujoco.mjtJoint.mjJNT_HINGE]:
-        kp = float(np.atleast_1d(j.stiffness)[0]) * kp_scale
-        kd = float(np.atleast_1d(j.damping)[0])
-        j.stiffness = np.zeros_like(np.atleast_1d(j.stiffness))
-        j.damping = np.zeros_like(np.atleast_1d(j.damping))
-        j.limited = mujoco.mjtLimited.mjLIMITED_FALSE
-        a = spec.add_actuator()
-        a.name = "pd_" + j.name
-        a.target = j.name
-        a.trntype = mujoco.mjtTrn.mjTRN_JOINT
-        a.gaintype = mujoco.mjtGain.mjGAIN_FIXED
-        a.biastype = mujoco.mjtBias.mjBIAS_AFFINE
-        a.gainprm[0] = kp
-        a.biasprm[1] = -kp
-        a.biasprm[2] = -(kd + kp * H)
+    spec = mujoco.MjSpec.from_file(HUMANOID)
+    add_pd_actuators(spec, kv_step=H, kp_scale=kp_scale, unlimited=True)
     if friction is not None:
         for g in spec.geoms:
             g.friction = [friction, g.friction[1], g.friction[2]]
