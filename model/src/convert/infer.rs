@@ -8,8 +8,8 @@ use tasktokens_runtime::config::{
 use tasktokens_runtime::format::Weights;
 
 use super::names::{
-    closest, extra_inputs_in, kind_of_input, v1_input_name, v1_prefix, EXTRA_INPUTS, EXTRA_KINDS,
-    TYPE_EMBEDDING,
+    closest, extra_inputs_in, kind_of_input, missing, v1_input_name, v1_prefix, EXTRA_INPUTS,
+    EXTRA_KINDS, TYPE_EMBEDDING,
 };
 use super::protomotions_config::{ProtoMotionsConfig, TransformerSettings, PRIOR_CONFIG};
 use crate::error::{Error, Result};
@@ -120,11 +120,7 @@ fn mlp(state: &Weights, prefix: &str) -> Result<Option<Mlp>> {
 }
 
 fn required_mlp(state: &Weights, prefix: &str) -> Result<Mlp> {
-    mlp(state, prefix)?.ok_or_else(|| {
-        let name = format!("{prefix}.0.weight");
-        let hint = super::names::missing_hint(&name, state);
-        Error::tensor(name, format!("missing from the checkpoint{hint}"))
-    })
+    mlp(state, prefix)?.ok_or_else(|| missing(&format!("{prefix}.0.weight"), state))
 }
 
 /// The configuration of the v1 actor in `state`.
@@ -226,18 +222,16 @@ pub fn infer_config(state: &Weights, hints: &Hints) -> Result<BfmConfig> {
         })
         .count();
     if layers == 0 {
-        let name = format!("{}.self_attn.in_proj_weight", layer(0));
-        let hint = super::names::missing_hint(&name, state);
-        return Err(Error::tensor(
-            name,
-            format!("missing from the checkpoint{hint}"),
+        return Err(missing(
+            &format!("{}.self_attn.in_proj_weight", layer(0)),
+            state,
         ));
     }
     let ff_name = format!("{}.linear1.weight", layer(0));
     let feed_forward = state
         .get(&ff_name)
         .and_then(|w| w.shape.first().copied())
-        .ok_or_else(|| Error::tensor(&ff_name, "missing from the checkpoint"))?;
+        .ok_or_else(|| missing(&ff_name, state))?;
     let settings = hints.settings()?;
     for (key, stated, found) in [
         ("latent_dim", settings.d_model, d_model),

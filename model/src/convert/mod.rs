@@ -85,10 +85,10 @@ struct Mapper<'a> {
 
 impl Mapper<'_> {
     fn take(&mut self, name: &str) -> Result<Weight> {
-        let w = self.src.get(name).ok_or_else(|| {
-            let hint = names::missing_hint(name, self.src);
-            Error::tensor(name, format!("missing from the checkpoint{hint}"))
-        })?;
+        let w = self
+            .src
+            .get(name)
+            .ok_or_else(|| names::missing(name, self.src))?;
         self.used.insert(name.to_string());
         Ok(w.clone())
     }

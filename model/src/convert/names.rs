@@ -87,9 +87,15 @@ pub fn closest<'a>(
     scored.into_iter().take(n).map(|(_, c)| c).collect()
 }
 
+/// The error for the tensor `name` that `state` lacks, with the closest names it has.
+pub fn missing(name: &str, state: &Weights) -> crate::error::Error {
+    let hint = missing_hint(name, state);
+    crate::error::Error::tensor(name, format!("missing from the checkpoint{hint}"))
+}
+
 /// "; closest names in the checkpoint: `a`, `b`, `c`" (or a note that the checkpoint has
 /// nothing like it), for an error about the missing tensor `name`.
-pub fn missing_hint(name: &str, state: &Weights) -> String {
+fn missing_hint(name: &str, state: &Weights) -> String {
     let near = closest(name, state.iter().map(|(n, _)| n), 3);
     if near.is_empty() {
         return format!(
