@@ -11,6 +11,7 @@
 
 use anyhow::Result;
 use tasktokens_runtime::controller::{CharacterInput, Controller};
+use tasktokens_runtime::observation::math::{heading_angle, try_normalize_xyzw};
 use tasktokens_runtime::{BfmFile, TaskEncoderFile};
 use tasktokens_trainer::sim::{CharacterModel, SimConfig, World};
 
@@ -47,10 +48,9 @@ fn main() -> Result<()> {
             .join(",")
     );
     for s in 0..steps {
-        let q = world.body_states()[0].rotation;
-        // Heading: the pelvis x axis in the ground plane; the target direction is +x.
-        let (x, y, z, w) = (q[0], q[1], q[2], q[3]);
-        let h = (2.0 * (x * y + w * z)).atan2(1.0 - 2.0 * (y * y + z * z));
+        // The pelvis heading; the target direction is +x.
+        let pelvis = try_normalize_xyzw(world.body_states()[0].rotation).unwrap_or_default();
+        let h = heading_angle(pelvis);
         let obs = [(-h).cos(), (-h).sin(), speed];
         let input = CharacterInput {
             id,

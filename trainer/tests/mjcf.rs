@@ -163,17 +163,9 @@ fn defaults_radians_and_mass_are_read() {
 /// that its lowest foot geom touches the ground, and stands; the shipped file is left as placed.
 #[test]
 fn the_spawn_height_puts_the_feet_on_the_ground() {
-    use tasktokens_trainer::motion::kinematics::lowest_points;
     use tasktokens_trainer::sim::{SimConfig, World};
 
-    let lowest_foot = |c: &CharacterModel| {
-        lowest_points(c, &c.rest_poses)
-            .into_iter()
-            .zip(&c.is_foot)
-            .filter(|(_, &f)| f)
-            .map(|(z, _)| z)
-            .fold(f32::INFINITY, f32::min)
-    };
+    let lowest_foot = |c: &CharacterModel| c.lowest_foot_point(&c.rest_poses);
     let shipped = CharacterModel::from_mjcf_str(DEFAULT_HUMANOID_MJCF).unwrap();
     assert_eq!(
         shipped.rest_poses[0].translation.z, 0.89,

@@ -243,12 +243,7 @@ impl CharacterModel {
             fall_height,
             head,
         };
-        let lowest_foot = crate::motion::kinematics::lowest_points(&model, &model.rest_poses)
-            .into_iter()
-            .zip(&model.is_foot)
-            .filter(|(_, &foot)| foot)
-            .map(|(z, _)| z)
-            .fold(f32::INFINITY, f32::min);
+        let lowest_foot = model.lowest_foot_point(&model.rest_poses);
         if !lowest_foot.is_finite() {
             return Err(MjcfError {
                 element: "geom".into(),
@@ -262,6 +257,17 @@ impl CharacterModel {
             }
         }
         Ok(model)
+    }
+
+    /// The lowest world z of the feet's geoms (the Ankle and Toe bodies) with the bodies at
+    /// `poses`; infinite when the feet have no geoms.
+    pub fn lowest_foot_point(&self, poses: &[Pose]) -> f32 {
+        crate::motion::kinematics::lowest_points(self, poses)
+            .into_iter()
+            .zip(&self.is_foot)
+            .filter(|(_, &foot)| foot)
+            .map(|(z, _)| z)
+            .fold(f32::INFINITY, f32::min)
     }
 
     /// Number of bodies.
