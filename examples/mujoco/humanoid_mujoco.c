@@ -539,7 +539,7 @@ int main(int argc, char **argv) {
     physics_ms = calloc((size_t)frames, sizeof *physics_ms);
     if (!means || !pd || !step_ms || !physics_ms) die("calloc", "out of memory");
     if (record && !(rec = fopen(record, "w"))) die("cannot write", record);
-    if (rec) fprintf(rec, "frame character task x y z speed\n");
+    if (rec) fprintf(rec, "frame character task x y z\n");
 
     for (frame = 0; frame < frames; frame++) {
         enum task task = (enum task)(frame / frames_per_task);
