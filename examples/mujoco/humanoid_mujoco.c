@@ -31,7 +31,10 @@
  *   examples/mujoco/humanoid_mujoco --characters 8 --seconds 20
  * Options: --models DIR (bfm, direction, steering, reach .safetensors; default models),
  *   --mjcf FILE (default trainer/assets/humanoid.xml), --characters N, --seconds S per task,
- *   --seed N, --record FILE (per frame and character: task, root x y z; for a renderer),
+ *   --seed N, --record FILE (character 0 as a tasktokens recording, the safetensors file the
+ *   trainer's demo writes: every body's state per frame, the task as the frame's label, Reach
+ *   targets as markers; `tasktokens export` turns it into BVH, tools/render/render.py into a
+ *   video),
  *   --idle (PD targets of the rest pose instead of the model's: does the PD alone hold it?),
  *   --joints hinges|ball (default hinges; see the PD law above).
  */
@@ -43,6 +46,7 @@
 #include <mujoco/mujoco.h>
 
 #include <math.h>
+#include <stdarg.h>
 #include <stdint.h>
 #include <stdio.h>
 #include <stdlib.h>
@@ -447,6 +451,157 @@ static void close_segment(task_state *t, outcome *o) {
     }
 }
 
+/* ---- the recording ---------------------------------------------------------------------- */
+
+/* One character's frames in the trainer's recording layout (trainer/src/export/recording.rs,
+ * format "tasktokens-recording" version 1): a safetensors file, that is an 8-byte little-endian
+ * header length, a JSON header naming each tensor's dtype, shape and byte range, and the raw
+ * little-endian data (this program assumes a little-endian host, as x86-64 and AArch64 are). */
+typedef struct {
+    uint32_t bodies;
+    int frames, markers;
+    tt_body_state *states; /* frames x bodies */
+    int32_t *label;        /* per frame: the task */
+    float *marker;         /* markers x 3: Reach targets */
+    int32_t *marker_frame;
+} recording;
+
+static void recording_init(recording *r, uint32_t bodies, int max_frames) {
+    memset(r, 0, sizeof *r);
+    r->bodies = bodies;
+    r->states = calloc((size_t)max_frames * bodies, sizeof *r->states);
+    r->label = calloc((size_t)max_frames, sizeof *r->label);
+    r->marker = calloc((size_t)max_frames * 3, sizeof *r->marker);
+    r->marker_frame = calloc((size_t)max_frames, sizeof *r->marker_frame);
+    if (!r->states || !r->label || !r->marker || !r->marker_frame) die("calloc", "out of memory");
+}
+
+static void recording_push(recording *r, const tt_body_state *states, enum task task,
+                           const double *target) {
+    memcpy(r->states + (size_t)r->frames * r->bodies, states, r->bodies * sizeof *states);
+    r->label[r->frames] = (int32_t)task;
+    if (target) {
+        int k;
+        for (k = 0; k < 3; k++) r->marker[3 * r->markers + k] = (float)target[k];
+        r->marker_frame[r->markers++] = r->frames;
+    }
+    r->frames++;
+}
+
+static void recording_free(recording *r) {
+    free(r->states);
+    free(r->label);
+    free(r->marker);
+    free(r->marker_frame);
+}
+
+/* Appends `fmt` to the header buffer; dies when it would not fit. */
+static void append(char *buf, size_t cap, size_t *len, const char *fmt, ...) {
+    va_list ap;
+    int n;
+    va_start(ap, fmt);
+    n = vsnprintf(buf + *len, cap - *len, fmt, ap);
+    va_end(ap);
+    if (n < 0 || (size_t)n >= cap - *len) die("the recording", "header too long");
+    *len += (size_t)n;
+}
+
+/* The skeleton the recording needs, from the MuJoCo model: each BFM body's parent (as a BFM
+ * index), its offset in the parent, and for a leaf the end point the trainer's Skeleton uses
+ * (twice its first geom's centre, or 5 cm along its offset). */
+static void skeleton(const mjModel *m, const mapping *map, int32_t *parent, float *offset,
+                     float *end_site) {
+    uint32_t i, j;
+    for (i = 0; i < map->bodies; i++) {
+        int b = map->body[i], k, leaf = 1;
+        parent[i] = -1;
+        for (j = 0; j < map->bodies; j++) {
+            if (i > 0 && map->body[j] == m->body_parentid[b]) parent[i] = (int32_t)j;
+            if (m->body_parentid[map->body[j]] == b && j != i) leaf = 0;
+        }
+        for (k = 0; k < 3; k++) offset[3 * i + k] = (float)m->body_pos[3 * b + k];
+        memset(end_site + 3 * i, 0, 3 * sizeof *end_site);
+        if (!leaf) continue;
+        {
+            const mjtNum *c = m->body_geomnum[b] ? m->geom_pos + 3 * m->body_geomadr[b] : NULL;
+            const mjtNum *o = m->body_pos + 3 * b;
+            double cn = c ? sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2]) : 0.0;
+            double on = sqrt(o[0] * o[0] + o[1] * o[1] + o[2] * o[2]);
+            for (k = 0; k < 3; k++) {
+                if (cn > 0.01) end_site[3 * i + k] = (float)(2.0 * c[k]);
+                else if (on > 1e-6) end_site[3 * i + k] = (float)(0.05 * o[k] / on);
+                else end_site[3 * i + k] = k == 2 ? 0.05f : 0.0f;
+            }
+        }
+    }
+}
+
+/* Writes the recording to `path` through a temporary file and a rename, so that a reader never
+ * sees half a file. */
+static void recording_save(const recording *r, const mjModel *m, const mapping *map,
+                           const tt_bfm *bfm, const char *path) {
+    enum { POS, ROT, LINVEL, ANGVEL, PARENT, OFFSET, END_SITE, LABEL, MARKER, MARKER_FRAME, N };
+    static const char *names[N] = {"position", "rotation", "linear_velocity",
+                                   "angular_velocity", "parent", "rest_offset", "end_site",
+                                   "label", "marker", "marker_frame"};
+    size_t f = (size_t)r->frames, b = r->bodies, mk = (size_t)r->markers;
+    size_t counts[N] = {f * b * 3, f * b * 4, f * b * 3, f * b * 3, b, b * 3, b * 3, f, mk * 3, mk};
+    char header[16384], tmp[1100], name[128];
+    size_t len = 0, offset = 0, i, k;
+    uint64_t header_len;
+    int32_t parent[MAX_BODIES];
+    float rest_offset[3 * MAX_BODIES], end_site[3 * MAX_BODIES];
+    FILE *out;
+    int t;
+
+    skeleton(m, map, parent, rest_offset, end_site);
+    append(header, sizeof header, &len,
+           "{\"__metadata__\":{\"format\":\"tasktokens-recording\",\"version\":\"1\","
+           "\"frame_time\":\"%.17g\",\"labels\":\"[", CONTROL_DT);
+    for (t = 0; t < TASKS; t++) append(header, sizeof header, &len, "%s\\\"%s\\\"", t ? "," : "",
+                                       TASK_NAMES[t]);
+    append(header, sizeof header, &len, "]\",\"body_names\":\"[");
+    for (i = 0; i < b; i++) {
+        check(tt_bfm_body_name(bfm, (uint32_t)i, name, sizeof name, NULL), "tt_bfm_body_name");
+        append(header, sizeof header, &len, "%s\\\"%s\\\"", i ? "," : "", name);
+    }
+    append(header, sizeof header, &len, "]\"}");
+    for (t = 0; t < N; t++) {
+        int is_int = t == PARENT || t == LABEL || t == MARKER_FRAME;
+        append(header, sizeof header, &len, ",\"%s\":{\"dtype\":\"%s\",\"shape\":[", names[t],
+               is_int ? "I32" : "F32");
+        if (t <= ANGVEL) append(header, sizeof header, &len, "%zu,%zu,%d", f, b, t == ROT ? 4 : 3);
+        else if (t == PARENT) append(header, sizeof header, &len, "%zu", b);
+        else if (t <= END_SITE) append(header, sizeof header, &len, "%zu,3", b);
+        else if (t == LABEL) append(header, sizeof header, &len, "%zu", f);
+        else if (t == MARKER) append(header, sizeof header, &len, "%zu,3", mk);
+        else append(header, sizeof header, &len, "%zu", mk);
+        append(header, sizeof header, &len, "],\"data_offsets\":[%zu,%zu]}", offset,
+               offset + 4 * counts[t]);
+        offset += 4 * counts[t];
+    }
+    append(header, sizeof header, &len, "}");
+    while (len % 8) append(header, sizeof header, &len, " "); /* the data starts 8-aligned */
+
+    snprintf(tmp, sizeof tmp, "%s.tmp", path);
+    if (!(out = fopen(tmp, "wb"))) die("cannot write", tmp);
+    header_len = len;
+    for (k = 0; k < 8; k++) fputc((int)((header_len >> (8 * k)) & 0xff), out);
+    fwrite(header, 1, len, out);
+    for (i = 0; i < f * b; i++) fwrite(r->states[i].position, sizeof(float), 3, out);
+    for (i = 0; i < f * b; i++) fwrite(r->states[i].rotation, sizeof(float), 4, out);
+    for (i = 0; i < f * b; i++) fwrite(r->states[i].linear_velocity, sizeof(float), 3, out);
+    for (i = 0; i < f * b; i++) fwrite(r->states[i].angular_velocity, sizeof(float), 3, out);
+    fwrite(parent, sizeof(int32_t), b, out);
+    fwrite(rest_offset, sizeof(float), 3 * b, out);
+    fwrite(end_site, sizeof(float), 3 * b, out);
+    fwrite(r->label, sizeof(int32_t), f, out);
+    fwrite(r->marker, sizeof(float), 3 * mk, out);
+    fwrite(r->marker_frame, sizeof(int32_t), mk, out);
+    if (ferror(out) | fclose(out)) die("cannot write", tmp);
+    if (rename(tmp, path)) die("cannot rename the recording to", path);
+}
+
 /* ---- the game loop ----------------------------------------------------------------------- */
 
 static const char *arg_value(int argc, char **argv, int *i) {
@@ -478,7 +633,7 @@ int main(int argc, char **argv) {
     float *means, *pd, obs[8];
     double *step_ms, *physics_ms;
     int frames_per_task, frame, frames, t;
-    FILE *rec = NULL;
+    recording rec;
 
     for (i = 1; i < argc; i++) {
         if (!strcmp(argv[i], "--models")) models = arg_value(argc, argv, &i);
@@ -538,8 +693,8 @@ int main(int argc, char **argv) {
     step_ms = calloc((size_t)frames, sizeof *step_ms);
     physics_ms = calloc((size_t)frames, sizeof *physics_ms);
     if (!means || !pd || !step_ms || !physics_ms) die("calloc", "out of memory");
-    if (record && !(rec = fopen(record, "w"))) die("cannot write", record);
-    if (rec) fprintf(rec, "frame character task x y z\n");
+    if (record) recording_init(&rec, map.bodies, frames);
+    else memset(&rec, 0, sizeof rec);
 
     for (frame = 0; frame < frames; frame++) {
         enum task task = (enum task)(frame / frames_per_task);
@@ -588,10 +743,9 @@ int main(int argc, char **argv) {
             task_state *ts = &tasks[c];
             mjData *d = data[c];
             score_step(ts, d, &map, &out[task]);
-            if (rec) {
-                const mjtNum *p = d->xpos + 3 * map.pelvis;
-                fprintf(rec, "%d %d %s %.4f %.4f %.4f\n", frame, c, TASK_NAMES[task], p[0], p[1],
-                        p[2]);
+            if (record && c == 0) {
+                read_bodies(m, d, &map, bodies);
+                recording_push(&rec, bodies, task, task == REACH ? ts->target : NULL);
             }
             if (fallen(m, d, &map)) {
                 out[task].falls++;
@@ -638,7 +792,11 @@ int main(int argc, char **argv) {
                median(physics_ms, frames), mean_phys);
     }
 
-    if (rec) fclose(rec);
+    if (record) {
+        recording_save(&rec, m, &map, bfm, record);
+        printf("wrote %s (character 0, %d frames)\n", record, rec.frames);
+        recording_free(&rec);
+    }
     free(means);
     free(pd);
     free(step_ms);

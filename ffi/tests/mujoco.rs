@@ -3,7 +3,9 @@
 //! AddressSanitizer + UndefinedBehaviorSanitizer for a few seconds per task.
 //!
 //! Needs `TT_MUJOCO_DIR`, the folder of the `mujoco` Python package (`.ci/run` installs it in a
-//! virtual environment and sets it); without it the test says so and passes.
+//! virtual environment and sets it); without it the test says so and passes. With
+//! `TT_RENDER_PYTHON` (a Python that imports `mujoco` and `numpy`) and ffmpeg on PATH, the
+//! program's recording is also rendered by `tools/render/render.py`.
 
 mod common;
 
@@ -127,4 +129,110 @@ fn the_bundled_models_drive_the_humanoid_in_mujoco() {
         assert!(n[5] > 0.6, "{task}: the pelvis is low\n{out}");
     }
     assert!(out.contains("tt_session_step median"), "{out}");
+
+    // The recording of character 0 reads back as the trainer's recording format.
+    let recording = scratch("mujoco_recording").join("run.safetensors");
+    let out = run(&["--record", recording.to_str().unwrap()]);
+    assert!(out.contains("wrote "), "{out}");
+    check_recording(&recording, 3 * 90);
+    render(&recording);
+}
+
+/// Checks the recording's layout (trainer/src/export/recording.rs): the metadata, the tensors'
+/// dtypes and shapes, finite states, unit rotations, a parent before each child, one task label
+/// per frame and a marker on each Reach frame.
+fn check_recording(path: &Path, frames: usize) {
+    use safetensors::{Dtype, SafeTensors};
+    let bytes = std::fs::read(path).unwrap();
+    let (_, header) = SafeTensors::read_metadata(&bytes).expect("a safetensors file");
+    let meta = header.metadata().clone().expect("metadata");
+    assert_eq!(meta["format"], "tasktokens-recording");
+    assert_eq!(meta["version"], "1");
+    assert_eq!(meta["frame_time"].parse::<f64>().unwrap(), 1.0 / 30.0);
+    let labels: Vec<String> = serde_json::from_str(&meta["labels"]).unwrap();
+    assert_eq!(labels, ["direction", "steering", "reach"]);
+    let names: Vec<String> = serde_json::from_str(&meta["body_names"]).unwrap();
+    assert_eq!(names.len(), 24);
+    assert_eq!(names[0], "Pelvis");
+    let st = SafeTensors::deserialize(&bytes).unwrap();
+    let f32s = |name: &str, shape: &[usize]| -> Vec<f32> {
+        let t = st.tensor(name).unwrap();
+        assert_eq!((t.dtype(), t.shape()), (Dtype::F32, shape), "{name}");
+        t.data()
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+            .collect()
+    };
+    let i32s = |name: &str, shape: &[usize]| -> Vec<i32> {
+        let t = st.tensor(name).unwrap();
+        assert_eq!((t.dtype(), t.shape()), (Dtype::I32, shape), "{name}");
+        t.data()
+            .chunks_exact(4)
+            .map(|c| i32::from_le_bytes(c.try_into().unwrap()))
+            .collect()
+    };
+    for (name, width) in [
+        ("position", 3),
+        ("rotation", 4),
+        ("linear_velocity", 3),
+        ("angular_velocity", 3),
+    ] {
+        let v = f32s(name, &[frames, 24, width]);
+        assert!(v.iter().all(|x| x.is_finite()), "{name}");
+        if name == "rotation" {
+            for q in v.chunks_exact(4) {
+                let norm = q.iter().map(|x| x * x).sum::<f32>().sqrt();
+                assert!((norm - 1.0).abs() < 1e-4, "rotation norm {norm}");
+            }
+        }
+    }
+    let parent = i32s("parent", &[24]);
+    assert_eq!(parent[0], -1);
+    assert!(parent[1..]
+        .iter()
+        .enumerate()
+        .all(|(i, &p)| p >= 0 && (p as usize) <= i));
+    f32s("rest_offset", &[24, 3]);
+    f32s("end_site", &[24, 3]);
+    let label = i32s("label", &[frames]);
+    let reach_frames = label.iter().filter(|&&l| l == 2).count();
+    assert_eq!(reach_frames, frames / 3);
+    assert!(
+        label.windows(2).all(|w| w[0] <= w[1]),
+        "the schedule runs in order"
+    );
+    let marker_frame = i32s("marker_frame", &[reach_frames]);
+    assert!(marker_frame.iter().all(|&f| label[f as usize] == 2));
+    f32s("marker", &[reach_frames, 3]);
+}
+
+/// Renders one second of the recording with tools/render/render.py and checks the three files
+/// by their signatures.
+fn render(recording: &Path) {
+    let Some(python) = std::env::var_os("TT_RENDER_PYTHON") else {
+        eprintln!("render skipped: TT_RENDER_PYTHON is not set");
+        return;
+    };
+    let out = recording.parent().unwrap().join("render");
+    let o = Command::new(python)
+        .arg(repo_root().join("tools/render/render.py"))
+        .arg(recording)
+        .arg("--out")
+        .arg(&out)
+        .args(["--seconds", "1", "--width", "160", "--height", "120"])
+        .output()
+        .expect("running tools/render/render.py");
+    assert!(
+        o.status.success(),
+        "render.py failed:\n{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let head = |name: &str| -> Vec<u8> {
+        let bytes = std::fs::read(out.join(name)).unwrap_or_else(|e| panic!("{name}: {e}"));
+        bytes[..12.min(bytes.len())].to_vec()
+    };
+    assert_eq!(&head("run.gif")[..6], b"GIF89a");
+    assert_eq!(&head("run_sheet.png")[..8], b"\x89PNG\r\n\x1a\n");
+    assert_eq!(&head("run.mp4")[4..8], b"ftyp");
 }
