@@ -4,6 +4,7 @@
 //! path and the raw recording (`tasktokens export` turns recordings into BVH/PNG).
 //!
 //! Run: `cargo run --release --example demo [-- --models models --out demo_out --seconds 10]`
+//! (`--mjcf FILE`: another MJCF of the BFM's skeleton instead of the shipped humanoid)
 //!
 //! The models in `models/` were made by the project's own commands (docs/RESULTS.md, "Our own
 //! BFM"); how well the character does is whatever those models can do, printed as measured.
@@ -17,6 +18,7 @@ fn options() -> Result<DemoOptions> {
         out: "demo_out".into(),
         seconds: 10.0,
         seed: 0,
+        mjcf: None,
     };
     let mut args = std::env::args().skip(1);
     while let Some(a) = args.next() {
@@ -26,8 +28,11 @@ fn options() -> Result<DemoOptions> {
             "--out" => o.out = value()?.into(),
             "--seconds" => o.seconds = value()?.parse().context("--seconds")?,
             "--seed" => o.seed = value()?.parse().context("--seed")?,
+            "--mjcf" => o.mjcf = Some(value()?.into()),
             "-h" | "--help" => {
-                println!("demo [--models DIR] [--out DIR] [--seconds PER_TASK] [--seed N]");
+                println!(
+                    "demo [--models DIR] [--out DIR] [--seconds PER_TASK] [--seed N] [--mjcf FILE]"
+                );
                 std::process::exit(0);
             }
             other => bail!("unknown argument `{other}` (try --help)"),

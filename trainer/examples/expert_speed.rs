@@ -53,6 +53,7 @@ fn main() -> Result<()> {
             assist,
             ..Default::default()
         },
+        ..VecEnvConfig::default()
     };
     let mut env = SimTaskEnv::new(cfg, &config)?;
     let spec = env.obs_spec();

@@ -157,8 +157,7 @@ fn main() -> Result<()> {
                 seed: 11 + batch,
                 max_episode_steps: steps,
                 early_termination: true,
-                pose_input: Default::default(),
-                sim: Default::default(),
+                ..VecEnvConfig::default()
             };
             batch += 1;
             let mut env =

@@ -15,7 +15,7 @@ use tasktokens_runtime::{BfmFile, TaskEncoderFile};
 
 use crate::export::{trajectory_png, write_bvh, Recording};
 use crate::sim::tasks::{heading_of, rot, Reach, ReachConfig, Task, TaskKind};
-use crate::sim::{CharacterModel, SimConfig, World};
+use crate::sim::{SimConfig, World};
 
 /// The schedule: encoder file stem (`{models}/{stem}.safetensors`) and task, in order.
 pub const SCHEDULE: [(&str, TaskKind); 3] = [
@@ -35,6 +35,8 @@ pub struct DemoOptions {
     pub seconds: f32,
     /// Seed of the task targets and the character's stream.
     pub seed: u64,
+    /// The character's MJCF (default: the shipped humanoid); it must be the BFM's skeleton.
+    pub mjcf: Option<PathBuf>,
 }
 
 /// How one scheduled task went.
@@ -121,11 +123,12 @@ pub fn run_demo(o: &DemoOptions, mut progress: impl FnMut(&str)) -> Result<DemoR
     }
     let (mut ctl, task_ids) = load_models(&o.models)?;
     let a = ctl.bfm().config.action_size;
-    let mut world = World::new(
-        CharacterModel::default_humanoid(),
-        SimConfig::default(),
-        &[],
-    );
+    let character = crate::sim_env::CharacterArgs {
+        mjcf: o.mjcf.clone(),
+    }
+    .load()?;
+    crate::sim_env::check_skeleton(&ctl.bfm().config.skeleton, &character)?;
+    let mut world = World::new(character, SimConfig::default(), &[]);
     world.reset([0.0, 0.0], 0.0);
     let id = ctl.add_character(world.body_states(), o.seed)?;
     let mut rng = ChaCha8Rng::seed_from_u64(o.seed);

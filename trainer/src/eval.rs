@@ -106,6 +106,9 @@ pub struct EvalArgs {
     /// Also write every result as JSON to this file.
     #[arg(long)]
     pub json: Option<PathBuf>,
+    /// The simulated character.
+    #[command(flatten)]
+    pub character: crate::sim_env::CharacterArgs,
 }
 
 /// A success rate with its Wilson 95% interval.
@@ -208,6 +211,8 @@ pub struct EvalOptions {
     pub seed: u64,
     /// Simulation settings (friction, gravity).
     pub sim: SimConfig,
+    /// The simulated character.
+    pub character: std::sync::Arc<crate::sim::CharacterModel>,
     /// Observe the task's joint-conditioning prompt (`target_pose` fields).
     pub prompt: bool,
     /// A text embedding for the text token (see `train --text-embedding`).
@@ -296,6 +301,7 @@ pub fn evaluate(policy: &dyn Policy, config: &BfmConfig, o: &EvalOptions) -> Res
         early_termination: o.early_termination,
         pose_input: o.pose_input,
         sim: o.sim.clone(),
+        character: o.character.clone(),
     };
     let mut env = SimTaskEnv::new(env_cfg, config)?
         .with_prompt(o.prompt)?
@@ -433,14 +439,17 @@ pub fn run(args: EvalArgs) -> Result<()> {
     if args.finetune_checkpoint.is_some() && args.encoder.is_none() {
         bail!("--finetune-checkpoint needs the run's --encoder too");
     }
+    let character = args.character.load()?;
+    let random_config = || BfmConfig {
+        skeleton: character.skeleton(),
+        ..BfmConfig::compact_smpl()
+    };
     let bfm = match (&args.bfm, args.random_bfm) {
         (Some(p), false) => BfmFile::load(p)?,
-        (None, true) => BfmFile::random(BfmConfig::compact_smpl(), args.bfm_seed)?,
+        (None, true) => BfmFile::random(random_config(), args.bfm_seed)?,
         (Some(_), true) => bail!("give either --bfm or --random-bfm, not both"),
         // `train --from-scratch` without a BFM uses this configuration for the observations.
-        (None, false) if args.mlp_checkpoint.is_some() => {
-            BfmFile::random(BfmConfig::compact_smpl(), 0)?
-        }
+        (None, false) if args.mlp_checkpoint.is_some() => BfmFile::random(random_config(), 0)?,
         (None, false) => bail!("--bfm PATH is required (or --random-bfm for a pipeline check)"),
     };
     if args.prompt && args.encoder.is_none() {
@@ -535,6 +544,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         early_termination: args.early_termination,
         seed: args.seed,
         sim,
+        character: character.clone(),
         prompt,
         text: text.clone(),
         ability,
@@ -963,6 +973,7 @@ mod tests {
             early_termination: false,
             seed: 4,
             sim: SimConfig::default(),
+            character: crate::sim::CharacterModel::default_humanoid(),
             prompt: true,
             text: None,
             ability: Some(Ability {

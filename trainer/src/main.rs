@@ -36,10 +36,9 @@ enum Command {
     Convert(tasktokens_trainer::convert_cmd::ConvertArgs),
     /// Simulator throughput (control steps/s per core at N = 1, 16, 64) and PD-tracking figures.
     BenchSim {
-        /// The character: an MJCF file with the 24 SMPL bodies (default: the shipped
-        /// `trainer/assets/humanoid.xml`).
-        #[arg(long)]
-        mjcf: Option<std::path::PathBuf>,
+        /// The simulated character.
+        #[command(flatten)]
+        character: tasktokens_trainer::sim_env::CharacterArgs,
         /// Control steps per throughput measurement.
         #[arg(long, default_value_t = 3000)]
         steps: usize,
@@ -73,8 +72,6 @@ enum Command {
     },
 }
 
-use anyhow::Context;
-
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.command {
@@ -86,7 +83,7 @@ fn main() -> anyhow::Result<()> {
         Command::Convert(args) => tasktokens_trainer::convert_cmd::run(args)?,
         Command::Motion(cmd) => tasktokens_trainer::motion::command::run(cmd)?,
         Command::BenchSim {
-            mjcf,
+            character,
             steps,
             solver_iterations,
             pgs_iterations,
@@ -105,13 +102,24 @@ fn main() -> anyhow::Result<()> {
                 skip_pd,
                 ..BenchOptions::default()
             };
-            if let Some(path) = &mjcf {
-                let text = std::fs::read_to_string(path)
-                    .with_context(|| format!("reading {}", path.display()))?;
-                let model = tasktokens_trainer::sim::CharacterModel::from_mjcf_str(&text)
-                    .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-                println!("character: {}", path.display());
-                opts.model = std::sync::Arc::new(model);
+            if let Some(path) = &character.mjcf {
+                opts.model = character.load()?;
+                let m = &opts.model.mjcf;
+                let limited = m
+                    .bodies
+                    .iter()
+                    .flat_map(|b| &b.hinges)
+                    .filter(|h| h.effort_limit.is_some())
+                    .count();
+                println!(
+                    "character: {} ({} bodies, {} hinges, {:.1} kg, spawned with the pelvis at {:.3} m; {} hinges name an effort limit, which the PD does not apply)",
+                    path.display(),
+                    m.bodies.len(),
+                    m.num_dofs(),
+                    m.total_mass(),
+                    opts.model.rest_poses[0].translation.z,
+                    limited
+                );
             }
             if let Some(n) = solver_iterations {
                 opts.cfg.solver_iterations = n;

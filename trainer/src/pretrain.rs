@@ -90,6 +90,9 @@ pub struct ExpertArgs {
     /// upright and pulls it towards the goal velocity. Lower it stage by stage with `--resume`.
     #[arg(long, default_value_t = 0.0)]
     pub assist: f32,
+    /// The simulated character.
+    #[command(flatten)]
+    pub character: crate::sim_env::CharacterArgs,
 }
 
 impl ExpertArgs {
@@ -157,6 +160,14 @@ impl ExpertArgs {
             argv.push("--motions");
             argv.extend(motions.iter().map(String::as_str));
         }
+        let mjcf = self
+            .character
+            .mjcf
+            .as_ref()
+            .map(|p| p.to_string_lossy().into_owned());
+        if let Some(p) = &mjcf {
+            argv.extend(["--mjcf", p]);
+        }
         Wrapper::parse_from(argv).args
     }
 }
@@ -213,6 +224,9 @@ pub struct DistillArgs {
     /// Continue the run in `--out`.
     #[arg(long)]
     pub resume: bool,
+    /// The simulated character (default: the one the expert was trained on).
+    #[command(flatten)]
+    pub character: crate::sim_env::CharacterArgs,
 }
 
 /// What one distillation iteration measured (a line of `log.jsonl`).
@@ -507,7 +521,25 @@ pub fn distill(args: DistillArgs) -> Result<()> {
             expert_meta.extra
         );
     };
-    let config = BfmConfig::compact_smpl();
+    // The student is simulated as its expert was: the expert's `--mjcf`, which this run's
+    // must not contradict.
+    let recorded = expert_meta.extra["mjcf"].as_str().map(PathBuf::from);
+    let character = match (&args.character.mjcf, &recorded) {
+        (Some(given), Some(r)) if given != r => bail!(
+            "--mjcf {}: the expert was trained on {} (its checkpoint records it)",
+            given.display(),
+            r.display()
+        ),
+        (None, Some(r)) => crate::sim_env::CharacterArgs {
+            mjcf: Some(r.clone()),
+        },
+        _ => args.character.clone(),
+    }
+    .load()?;
+    let config = BfmConfig {
+        skeleton: character.skeleton(),
+        ..BfmConfig::compact_smpl()
+    };
     let resumed = if args.resume {
         let meta = read_state_meta(&state_path)?;
         if meta.iterations >= args.iterations {
@@ -533,6 +565,7 @@ pub fn distill(args: DistillArgs) -> Result<()> {
         task,
         seed: env_seed,
         max_episode_steps: args.episode_steps,
+        character,
         ..VecEnvConfig::default()
     };
     let motions = crate::train::recorded_motions(&expert_meta)?;

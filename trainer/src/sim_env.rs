@@ -8,8 +8,11 @@
 //! `target_pose_visible` (`count` per environment, 1.0 visible / 0.0 masked). Prompt targets with
 //! the same time offset form one token; tasks without a prompt (Long Jump) give all-masked tokens.
 
-use anyhow::{bail, Result};
-use tasktokens_runtime::config::{BfmConfig, TokenKind};
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use anyhow::{bail, Context, Result};
+use tasktokens_runtime::config::{BfmConfig, Skeleton, TokenKind};
 use tasktokens_runtime::observation::{
     self_observation, write_flat_terrain, BodyState, History, JointTarget, PoseTarget,
     TargetPoseLayout,
@@ -19,6 +22,63 @@ use crate::ppo::{ObsSpec, StepOutcome, VecEnv as PpoVecEnv};
 use crate::sim::tasks::{Prompt, TaskKind};
 use crate::sim::vec_env::{VecEnv, VecEnvConfig};
 use crate::sim::CharacterModel;
+
+/// The simulated character, as every command that simulates takes it.
+#[derive(clap::Args, Clone, Debug, Default)]
+pub struct CharacterArgs {
+    /// The character's MJCF file (default: the shipped humanoid, trainer/assets/humanoid.xml).
+    /// Its bodies must be the BFM's skeleton (same names, parents and joints, in order).
+    #[arg(long, value_name = "FILE")]
+    pub mjcf: Option<PathBuf>,
+}
+
+impl CharacterArgs {
+    /// Loads the character: the `--mjcf` file, else the shipped humanoid.
+    pub fn load(&self) -> Result<Arc<CharacterModel>> {
+        match &self.mjcf {
+            None => Ok(CharacterModel::default_humanoid()),
+            Some(path) => {
+                let mjcf = crate::sim::MjcfModel::from_file(path)
+                    .with_context(|| format!("--mjcf {}", path.display()))?;
+                let model = CharacterModel::from_mjcf(mjcf)
+                    .with_context(|| format!("--mjcf {}", path.display()))?;
+                Ok(Arc::new(model))
+            }
+        }
+    }
+}
+
+/// Checks that a BFM's skeleton is the simulated character's: the same bodies in the same
+/// order, with the same parents and joint degrees of freedom; the error names the first
+/// difference.
+pub fn check_skeleton(bfm: &Skeleton, character: &CharacterModel) -> Result<()> {
+    let sim = character.skeleton();
+    let describe = |s: &Skeleton, i: usize| match s.bodies.get(i) {
+        None => "no body".to_string(),
+        Some(b) => format!(
+            "{:?} (parent {}, {} dofs)",
+            b.name,
+            b.parent
+                .and_then(|p| s.bodies.get(p))
+                .map_or("none".to_string(), |p| format!("{:?}", p.name)),
+            b.dofs
+        ),
+    };
+    let n = bfm.bodies.len().max(sim.bodies.len());
+    for i in 0..n {
+        let (a, b) = (bfm.bodies.get(i), sim.bodies.get(i));
+        if a != b {
+            bail!(
+                "the BFM's skeleton does not match the simulated character: body {i} is {} in the BFM and {} in the character's MJCF ({} bodies against {})",
+                describe(bfm, i),
+                describe(&sim, i),
+                bfm.bodies.len(),
+                sim.bodies.len()
+            );
+        }
+    }
+    Ok(())
+}
 
 /// Name of the target-pose observation field (the BFM's token group name).
 pub const TARGET_POSE: &str = "target_pose";
@@ -144,16 +204,11 @@ impl SimTaskEnv {
         make: &dyn Fn(usize) -> Box<dyn crate::sim::tasks::Task>,
     ) -> Result<Self> {
         let task = cfg.task;
-        let mut env = VecEnv::with_tasks(cfg, CharacterModel::default_humanoid(), make);
+        check_skeleton(&config.skeleton, &cfg.character)?;
+        let mut env = VecEnv::with_tasks(cfg, make);
         env.reset_all();
         let bodies = config.skeleton.num_bodies();
         let n = env.num_envs();
-        if env.body_states().len() != n * bodies {
-            bail!(
-                "the BFM's skeleton has {bodies} bodies but the simulated character has {}",
-                env.body_states().len() / n.max(1)
-            );
-        }
         let has_history = config.token(TokenKind::History).is_some();
         let mut histories = Vec::with_capacity(n);
         for i in 0..n {
@@ -537,5 +592,29 @@ mod tests {
             .chunks(69)
             .filter(|row| row.iter().any(|v| *v != 0.0));
         assert!(moving.count() > 0);
+    }
+
+    /// A BFM whose skeleton is not the simulated character's is refused before anything is
+    /// simulated, naming the first body that differs and how.
+    #[test]
+    fn a_bfm_of_another_skeleton_is_refused_naming_the_body() {
+        let mut config = BfmConfig::compact_smpl();
+        config.skeleton.bodies[6].dofs = 1;
+        let e = SimTaskEnv::new(VecEnvConfig::default(), &config)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(
+            e.contains("body 6 is \"R_Knee\" (parent \"R_Hip\", 1 dofs) in the BFM and \"R_Knee\" (parent \"R_Hip\", 3 dofs)"),
+            "{e}"
+        );
+        let mut config = BfmConfig::compact_smpl();
+        config.skeleton.bodies.pop();
+        let e = SimTaskEnv::new(VecEnvConfig::default(), &config)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("body 23 is no body in the BFM"), "{e}");
+        assert!(e.contains("23 bodies against 24"), "{e}");
     }
 }

@@ -162,6 +162,9 @@ pub struct TrainArgs {
     /// in all (the log is appended to; the environments restart with fresh episodes).
     #[arg(long)]
     pub resume: bool,
+    /// The simulated character.
+    #[command(flatten)]
+    pub character: crate::sim_env::CharacterArgs,
     /// PPO settings.
     #[command(flatten)]
     pub ppo: PpoConfig,
@@ -378,11 +381,16 @@ pub fn run(args: TrainArgs) -> Result<()> {
             args.task
         )
     };
+    let character = args.character.load()?;
+    let random_config = || BfmConfig {
+        skeleton: character.skeleton(),
+        ..BfmConfig::compact_smpl()
+    };
     let bfm = match (&args.bfm, args.random_bfm) {
         (Some(p), false) => BfmFile::load(p)?,
-        (None, true) => BfmFile::random(BfmConfig::compact_smpl(), args.ppo.seed)?,
+        (None, true) => BfmFile::random(random_config(), args.ppo.seed)?,
         (Some(_), true) => bail!("give either --bfm or --random-bfm, not both"),
-        (None, false) if args.from_scratch => BfmFile::random(BfmConfig::compact_smpl(), 0)?,
+        (None, false) if args.from_scratch => BfmFile::random(random_config(), 0)?,
         (None, false) => bail!("--bfm PATH is required (or --random-bfm for a pipeline check)"),
     };
     let ckpt = checkpoint_path(&args.out);
@@ -436,6 +444,10 @@ pub fn run(args: TrainArgs) -> Result<()> {
     if let Some(p) = &args.text_embedding {
         extra["text_embedding"] = p.display().to_string().into();
     }
+    // Only recorded with `--mjcf`, so that the shipped humanoid's checkpoints stay resumable.
+    if let Some(p) = &args.character.mjcf {
+        extra["mjcf"] = p.display().to_string().into();
+    }
     if args.from_scratch {
         extra["mlp_widths"] = serde_json::json!(args.mlp_widths);
     }
@@ -486,6 +498,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
             assist: args.assist,
             ..Default::default()
         },
+        character: character.clone(),
     };
     if args.assist > 0.0 {
         println!("virtual assistant at strength {}", args.assist);

@@ -18,6 +18,7 @@ fn demo_on_the_bundled_models_writes_a_bvh_that_parses_back() {
         out: out.clone(),
         seconds: 1.0,
         seed: 3,
+        mjcf: None,
     };
     let mut lines = Vec::new();
     let report = run_demo(&o, |l| lines.push(l.to_string())).expect("demo runs");
@@ -63,7 +64,65 @@ fn demo_names_a_missing_model_file() {
         out: std::env::temp_dir(),
         seconds: 1.0,
         seed: 0,
+        mjcf: None,
     };
     let e = format!("{:#}", run_demo(&o, |_| {}).unwrap_err());
     assert!(e.contains("/nonexistent-models/bfm.safetensors"), "{e}");
+}
+
+/// `--mjcf`: another file of the BFM's skeleton drives the demo (here the shipped humanoid with
+/// its root where ProtoMotions' `smpl_humanoid.xml` puts it, inside the ground: it spawns on its
+/// feet); a file whose skeleton differs from the BFM's is refused, naming the first body that
+/// differs; a malformed one names the file and the line.
+#[test]
+fn demo_takes_an_mjcf_of_the_bfms_skeleton_and_refuses_another() {
+    use tasktokens_trainer::sim::character::DEFAULT_HUMANOID_MJCF;
+    let dir = std::env::temp_dir().join(format!("tasktokens-demo-mjcf-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let root = r#"<body name="Pelvis" pos="0 0 0.89">"#;
+    let low = dir.join("low_root.xml");
+    std::fs::write(
+        &low,
+        DEFAULT_HUMANOID_MJCF.replace(root, r#"<body name="Pelvis" pos="0 0 0.028">"#),
+    )
+    .unwrap();
+    let o = |mjcf: &std::path::Path| DemoOptions {
+        models: bundled_models(),
+        out: dir.join("out"),
+        seconds: 0.5,
+        seed: 3,
+        mjcf: Some(mjcf.to_path_buf()),
+    };
+    let report = run_demo(&o(&low), |_| {}).expect("the demo runs on the lowered file");
+    assert!(report.segments.iter().all(|s| s.falls == 0), "{report:?}");
+    let rec = Recording::load(&report.recording).unwrap();
+    let z = rec.frames[0][0].position[2];
+    assert!(z > 0.8, "the pelvis starts at {z} m");
+
+    // R_Hip hung under L_Toe: the same body order, another parent.
+    let start = DEFAULT_HUMANOID_MJCF.find(r#"<body name="R_Hip""#).unwrap();
+    let end = DEFAULT_HUMANOID_MJCF.find(r#"<body name="Torso""#).unwrap();
+    let right_leg = &DEFAULT_HUMANOID_MJCF[start..end];
+    let toe = DEFAULT_HUMANOID_MJCF.find(r#"<body name="L_Toe""#).unwrap();
+    let toe_end = toe + DEFAULT_HUMANOID_MJCF[toe..].find("</body>").unwrap();
+    let moved = format!(
+        "{}{}{}{}",
+        &DEFAULT_HUMANOID_MJCF[..toe_end],
+        right_leg,
+        &DEFAULT_HUMANOID_MJCF[toe_end..start],
+        &DEFAULT_HUMANOID_MJCF[end..]
+    );
+    let other = dir.join("other_tree.xml");
+    std::fs::write(&other, moved).unwrap();
+    let e = format!("{:#}", run_demo(&o(&other), |_| {}).unwrap_err());
+    assert!(e.contains("body 5"), "{e}");
+    assert!(e.contains("\"R_Hip\" (parent \"Pelvis\""), "{e}");
+    assert!(e.contains("(parent \"L_Toe\""), "{e}");
+
+    let broken = dir.join("broken.xml");
+    std::fs::write(&broken, "<mujoco>\n<worldbody>\n<body name=\"Pelvis\">\n<freejoint/>\n<geom type=\"mesh\"/>\n</body></worldbody></mujoco>").unwrap();
+    let e = format!("{:#}", run_demo(&o(&broken), |_| {}).unwrap_err());
+    assert!(e.contains("broken.xml"), "{e}");
+    assert!(e.contains("line 5"), "{e}");
+    std::fs::remove_dir_all(dir).ok();
 }

@@ -21,6 +21,7 @@ fn run(threads: usize, task: TaskKind, steps: usize) -> (Vec<u32>, Vec<u32>, usi
             early_termination: true,
             pose_input: Default::default(),
             sim: SimConfig::default(),
+            ..VecEnvConfig::default()
         });
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         let mut actions = vec![0.0f32; env.num_envs() * env.action_size()];

@@ -40,7 +40,7 @@ const HINGES: &str =
     r#"<joint name="a" axis="1 0 0"/><joint name="b" axis="0 1 0"/><joint name="c" axis="0 0 1"/>"#;
 
 fn expect_err(text: &str, element: &str, attribute: Option<&str>) {
-    let e = MjcfModel::parse(text).expect_err("should fail");
+    let e = CharacterModel::from_mjcf_str(text).expect_err("should fail");
     assert!(
         e.element.contains(element),
         "element {:?} in {e}",
@@ -84,7 +84,7 @@ fn malformed_files_name_element_and_attribute() {
     );
     expect_err(
         &wrap(&format!(
-            r#"<body name="L_Hip" euler="0 0 90">{HINGES}<geom size="0.1"/></body>"#
+            r#"<body name="L_Hip" euler="0 0 90" quat="1 0 0 0">{HINGES}<geom size="0.1"/></body>"#
         )),
         "body \"L_Hip\"",
         Some("euler"),
@@ -113,7 +113,37 @@ fn malformed_files_name_element_and_attribute() {
             r#"<body name="L_Hip">{HINGES}<inertial mass="1"/><geom size="0.1"/></body>"#
         )),
         "inertial",
+        Some("diaginertia"),
+    );
+    expect_err(
+        &wrap(&format!(
+            r#"<body name="L_Hip">{HINGES}<inertial mass="1" diaginertia="1 1 3"/><geom size="0.1"/></body>"#
+        )),
+        "inertial",
         None,
+    );
+    expect_err(
+        &wrap(&format!(
+            r#"<body name="L_Hip">{HINGES}<geom class="missing" size="0.1"/></body>"#
+        )),
+        "geom",
+        Some("class"),
+    );
+    let with_actuator = |actuator: &str| {
+        format!(
+            r#"<mujoco><worldbody><body name="Pelvis"><freejoint/><geom size="0.1"/><body name="L_Hip">{HINGES}<geom size="0.1"/></body></body></worldbody><actuator>{actuator}</actuator></mujoco>"#
+        )
+    };
+    expect_err(&with_actuator(r#"<velocity joint="a"/>"#), "velocity", None);
+    expect_err(
+        &with_actuator(r#"<motor joint="nope"/>"#),
+        "motor",
+        Some("joint"),
+    );
+    expect_err(
+        &with_actuator(r#"<motor tendon="t"/>"#),
+        "motor",
+        Some("joint"),
     );
     expect_err(
         &wrap(&format!(
@@ -196,4 +226,261 @@ fn the_spawn_height_puts_the_feet_on_the_ground() {
         }
         assert!(world.body_states()[0].position[2] > 0.85);
     }
+}
+
+/// Every error carries the line of the element at fault, and prints it.
+#[test]
+fn errors_name_the_line() {
+    let text = "<mujoco>\n<worldbody>\n<body name=\"Pelvis\">\n<freejoint/>\n<geom type=\"ellipsoid\" size=\"1 1 1\"/>\n</body>\n</worldbody>\n</mujoco>";
+    let e = MjcfModel::parse(text).unwrap_err();
+    assert_eq!(e.line, Some(5), "{e}");
+    assert!(
+        e.to_string()
+            .starts_with("MJCF line 5 <geom in body \"Pelvis\"> attribute `type`"),
+        "{e}"
+    );
+    let e = MjcfModel::parse("<mujoco>\n<worldbody>\n<body>").unwrap_err();
+    assert!(e.line.is_some(), "{e}");
+}
+
+/// Nested default classes as MuJoCo reads them: a class starts from its parent's values; an
+/// element takes its own `class`, else the enclosing body's `childclass` (inherited by the
+/// bodies inside it), else the top-level class.
+#[test]
+fn nested_default_classes_and_childclass() {
+    let text = r#"<mujoco>
+      <default>
+        <joint damping="1" stiffness="2"/>
+        <geom density="100"/>
+        <default class="body">
+          <geom density="500"/>
+          <joint stiffness="5"/>
+          <default class="stiff"><joint stiffness="100" armature="0.5"/></default>
+        </default>
+      </default>
+      <worldbody>
+        <body name="root" childclass="body"><freejoint/><geom size="0.1"/>
+          <body name="a">
+            <joint name="a1" axis="1 0 0"/><joint name="a2" axis="0 1 0" class="stiff"/>
+            <joint name="a3" axis="0 0 1" stiffness="7"/>
+            <geom size="0.1"/><geom size="0.1" class="main"/>
+          </body>
+        </body>
+      </worldbody></mujoco>"#;
+    let m = MjcfModel::parse(text).unwrap();
+    assert_eq!(
+        m.bodies[0].geoms[0].density, 500.0,
+        "childclass on the root's own geom"
+    );
+    let a = &m.bodies[1];
+    assert_eq!(
+        a.geoms[0].density, 500.0,
+        "childclass inherited by the child body"
+    );
+    assert_eq!(a.geoms[1].density, 100.0, "an element's own class wins");
+    let h: Vec<(f32, f32, f32)> = a
+        .hinges
+        .iter()
+        .map(|h| (h.stiffness, h.damping, h.armature))
+        .collect();
+    assert_eq!(
+        h,
+        [(5.0, 1.0, 0.0), (100.0, 1.0, 0.5), (7.0, 1.0, 0.0)],
+        "class values over inherited ones, the element's own attributes over both"
+    );
+}
+
+fn body_quat(orientation: &str, compiler: &str) -> rapier3d::glamx::Quat {
+    let text = format!(
+        r#"<mujoco><compiler {compiler}/><worldbody><body name="r" {orientation}><freejoint/><geom size="0.1"/></body></worldbody></mujoco>"#
+    );
+    MjcfModel::parse(&text).unwrap().bodies[0].quat
+}
+
+/// `quat`, `axisangle`, `euler` (with `eulerseq`, degrees or radians), `xyaxes` and `zaxis` give
+/// the same frame for the same rotation.
+#[test]
+fn every_orientation_form_agrees() {
+    use rapier3d::glamx::{Quat, Vec3};
+    let close = |a: Quat, b: Quat, what: &str| {
+        assert!(a.dot(b).abs() > 1.0 - 1e-6, "{what}: {a:?} vs {b:?}");
+    };
+    let z90 = Quat::from_axis_angle(Vec3::Z, std::f32::consts::FRAC_PI_2);
+    let s = std::f32::consts::FRAC_1_SQRT_2;
+    close(
+        body_quat(&format!(r#"quat="{s} 0 0 {s}""#), ""),
+        z90,
+        "quat",
+    );
+    close(body_quat(r#"axisangle="0 0 2 90""#, ""), z90, "axisangle");
+    close(
+        body_quat(r#"axisangle="0 0 1 1.5707963""#, r#"angle="radian""#),
+        z90,
+        "radian",
+    );
+    close(body_quat(r#"euler="0 0 90""#, ""), z90, "euler");
+    close(body_quat(r#"xyaxes="0 1 0 -1 0.3 0""#, ""), z90, "xyaxes");
+    let x90 = Quat::from_axis_angle(Vec3::X, std::f32::consts::FRAC_PI_2);
+    close(body_quat(r#"zaxis="0 -1 0""#, ""), x90, "zaxis");
+    // Two rotations: intrinsic x then y is Rx * Ry; extrinsic X then Y is Ry * Rx.
+    let (rx, ry) = (
+        Quat::from_axis_angle(Vec3::X, 0.5),
+        Quat::from_axis_angle(Vec3::Y, 0.3),
+    );
+    let r = r#"angle="radian""#;
+    close(body_quat(r#"euler="0.5 0.3 0""#, r), rx * ry, "xyz");
+    close(
+        body_quat(r#"euler="0.5 0.3 0""#, &format!(r#"{r} eulerseq="XYZ""#)),
+        ry * rx,
+        "XYZ",
+    );
+}
+
+/// `<inertial>` replaces the geoms' mass: the body weighs what the file says, in the
+/// simulator too.
+#[test]
+fn inertial_gives_the_body_its_mass() {
+    use tasktokens_trainer::sim::{SimConfig, World};
+    let hip = r#"<body name="L_Hip" pos="-0.005 0.09 -0.08">"#;
+    assert!(DEFAULT_HUMANOID_MJCF.contains(hip));
+    let text = DEFAULT_HUMANOID_MJCF.replace(
+        hip,
+        &format!(r#"{hip}<inertial pos="0 0 -0.18" mass="7.5" diaginertia="0.1 0.1 0.02" quat="1 0 0 0"/>"#),
+    );
+    let m = MjcfModel::parse(&text).unwrap();
+    assert_eq!(m.body_mass(1), 7.5);
+    let shipped = MjcfModel::parse(DEFAULT_HUMANOID_MJCF).unwrap();
+    assert!((m.total_mass() - (shipped.total_mass() - shipped.body_mass(1) + 7.5)).abs() < 1e-3);
+    let c = std::sync::Arc::new(CharacterModel::from_mjcf(m).unwrap());
+    let world = World::new(c, SimConfig::default(), &[]);
+    let rb = &world.rigid_bodies()[world.character.bodies[1]];
+    assert!(
+        (rb.mass() - 7.5).abs() < 1e-4,
+        "simulated mass {}",
+        rb.mass()
+    );
+    let com = rb.center_of_mass() - rb.translation();
+    assert!((com.z + 0.18).abs() < 1e-4, "centre of mass {com:?}");
+}
+
+/// `<position>` sets the hinge's PD gains (kp gear^2, kv gear^2); `<motor>` its effort limit
+/// (gear times the largest control); sites are kept by name.
+#[test]
+fn actuators_and_sites_are_read() {
+    let text = r#"<mujoco><worldbody><body name="Pelvis"><freejoint/><geom size="0.1"/><site name="root" pos="0 0 0.2" zaxis="0 1 0"/>
+          <body name="L_Hip"><joint name="a" axis="1 0 0"/><joint name="b" axis="0 1 0" damping="3"/><joint name="c" axis="0 0 1" stiffness="9"/><geom size="0.1"/></body></body></worldbody>
+        <actuator><position joint="b" kp="300" kv="2" gear="2"/><motor joint="a" gear="200 0 0 0 0 0" ctrlrange="-1 0.5"/></actuator></mujoco>"#;
+    let m = MjcfModel::parse(text).unwrap();
+    let h = &m.bodies[1].hinges;
+    assert_eq!(h[0].effort_limit, Some(200.0));
+    assert_eq!((h[1].stiffness, h[1].damping), (1200.0, 3.0 + 8.0));
+    assert_eq!(h[1].effort_limit, None);
+    assert_eq!(m.bodies[0].sites[0].name, "root");
+    assert_eq!(m.bodies[0].sites[0].pos.z, 0.2);
+    // A position actuator on a joint that already has a stiffness: two gains for one PD.
+    let e = MjcfModel::parse(&text.replace(r#"joint="b" kp"#, r#"joint="c" kp"#)).unwrap_err();
+    assert_eq!(e.attribute.as_deref(), Some("kp"), "{e}");
+    assert!(e.to_string().contains("stiffness 9"), "{e}");
+}
+
+/// A 15-body humanoid in the style of the AMP humanoid (nested default classes, `childclass`,
+/// sites with `zaxis`, cameras with `xyaxes`, one-hinge knees and elbows, hinge-less hands,
+/// `<motor>` actuators): the file loads, and the simulator refuses it naming the first body it
+/// cannot drive and why.
+#[test]
+fn an_amp_style_humanoid_loads_and_the_simulator_names_what_it_lacks() {
+    let limb = |name: &str, pos: &str, hinges: &str, inner: &str| {
+        format!(
+            r#"<body name="{name}" pos="{pos}">{hinges}<geom fromto="0 0 0 0 0 -0.3" size="0.05"/><site name="{name}" class="touch" pos="0 0 -0.15" zaxis="0 0 -1"/>{inner}</body>"#
+        )
+    };
+    let ball = |j: &str| {
+        format!(
+            r#"<joint name="{j}_x" axis="1 0 0" range="-60 60"/><joint name="{j}_y" axis="0 1 0" range="-60 60"/><joint name="{j}_z" axis="0 0 1" range="-60 60"/>"#
+        )
+    };
+    let knee = |j: &str| format!(r#"<joint name="{j}" axis="0 1 0" range="0 160"/>"#);
+    let hand = |name: &str| {
+        format!(r#"<body name="{name}" pos="0 0 -0.26"><geom type="sphere" size="0.04"/></body>"#)
+    };
+    let arm = |side: &str, y: &str| {
+        limb(
+            &format!("{side}_upper_arm"),
+            &format!("0 {y} 0.24"),
+            &ball(&format!("{side}_shoulder")),
+            &limb(
+                &format!("{side}_lower_arm"),
+                "0 0 -0.27",
+                &knee(&format!("{side}_elbow")),
+                &hand(&format!("{side}_hand")),
+            ),
+        )
+    };
+    let leg = |side: &str, y: &str| {
+        limb(
+            &format!("{side}_thigh"),
+            &format!("0 {y} 0"),
+            &ball(&format!("{side}_hip")),
+            &limb(
+                &format!("{side}_shin"),
+                "0 0 -0.42",
+                &knee(&format!("{side}_knee")),
+                &format!(
+                    r#"<body name="{side}_foot" pos="0 0 -0.41">{}<geom type="box" pos="0.045 0 -0.02" size="0.09 0.045 0.03"/></body>"#,
+                    ball(&format!("{side}_ankle"))
+                ),
+            ),
+        )
+    };
+    let text = format!(
+        r#"<mujoco model="amp-style">
+  <default>
+    <motor ctrlrange="-1 1" ctrllimited="true"/>
+    <default class="body">
+      <geom type="capsule" condim="1" density="1000"/>
+      <joint type="hinge" damping="0.1" stiffness="5" armature="0.007" limited="true"/>
+      <site size="0.04" group="3"/>
+      <default class="touch"><site type="capsule" rgba="0 0 1 0.3"/></default>
+    </default>
+  </default>
+  <worldbody>
+    <geom name="floor" type="plane" size="100 100 0.2"/>
+    <body name="pelvis" pos="0 0 1" childclass="body">
+      <freejoint name="root"/>
+      <geom type="sphere" pos="0 0 0.07" size="0.09"/>
+      <body name="torso" pos="0 0 0.24">
+        <camera name="back" pos="-3 0 1" xyaxes="0 -1 0 1 0 2" mode="trackcom"/>
+        {abdomen}<geom type="sphere" pos="0 0 0.12" size="0.11"/>
+        <body name="head" pos="0 0 0.22">{neck}<geom type="sphere" pos="0 0 0.17" size="0.095"/><site name="head" class="touch" pos="0 0 0.17"/></body>
+        {right_arm}{left_arm}
+      </body>
+      {right_leg}{left_leg}
+    </body>
+  </worldbody>
+  <actuator><motor name="right_knee" gear="150" joint="right_knee"/><motor gear="200" joint="abdomen_x"/></actuator>
+</mujoco>"#,
+        abdomen = ball("abdomen"),
+        neck = ball("neck"),
+        right_arm = arm("right", "-0.18"),
+        left_arm = arm("left", "0.18"),
+        right_leg = leg("right", "-0.085"),
+        left_leg = leg("left", "0.085"),
+    );
+    let m = MjcfModel::parse(&text).unwrap();
+    assert_eq!(m.bodies.len(), 15);
+    assert_eq!(m.num_dofs(), 28);
+    let knee = m
+        .bodies
+        .iter()
+        .flat_map(|b| &b.hinges)
+        .find(|h| h.name == "right_knee")
+        .unwrap();
+    assert_eq!(knee.effort_limit, Some(150.0));
+    assert_eq!((knee.stiffness, knee.damping), (5.0, 0.1));
+    let head = m.body_index("head").unwrap();
+    assert_eq!(m.bodies[head].sites[0].name, "head");
+    let e = CharacterModel::from_mjcf(m).unwrap_err();
+    assert!(e.element.contains("right_lower_arm"), "{e}");
+    assert!(e.to_string().contains("1 hinge joints"), "{e}");
+    assert!(e.line.is_some(), "{e}");
 }

@@ -29,6 +29,12 @@ struct DistillCli {
     args: DistillArgs,
 }
 
+#[derive(Parser)]
+struct EvalCli {
+    #[command(flatten)]
+    args: tasktokens_trainer::eval::EvalArgs,
+}
+
 fn log_lines(dir: &Path) -> Vec<DistillStats> {
     std::fs::read_to_string(dir.join("log.jsonl"))
         .unwrap()
@@ -290,5 +296,95 @@ fn an_imported_clip_trains_a_tracking_expert_that_distils_and_resumes() {
         distill(toy_distill(&ckpt, &root.join("bfm2"), "1", false)).unwrap_err()
     );
     assert!(err.contains("glide.motion.safetensors"), "{err}");
+    std::fs::remove_dir_all(root).ok();
+}
+
+/// `--mjcf` through the whole pipeline: an expert on a user's file (the shipped humanoid with
+/// its root inside the ground, where ProtoMotions' `smpl_humanoid.xml` puts it), its student
+/// distilled on the same file without naming it again (the expert's checkpoint records it),
+/// Task Tokens trained and evaluated on it. Naming another file where the expert recorded one,
+/// or resuming without the file, is refused.
+#[test]
+fn a_users_mjcf_goes_through_pretrain_train_and_eval() {
+    use tasktokens_trainer::sim::character::DEFAULT_HUMANOID_MJCF;
+    let root = std::env::temp_dir().join(format!("tasktokens-mjcf-e2e-{}", std::process::id()));
+    std::fs::create_dir_all(&root).unwrap();
+    let mjcf = root.join("user_humanoid.xml");
+    std::fs::write(
+        &mjcf,
+        DEFAULT_HUMANOID_MJCF.replace(
+            r#"<body name="Pelvis" pos="0 0 0.89">"#,
+            r#"<body name="Pelvis" pos="0 0 0.028">"#,
+        ),
+    )
+    .unwrap();
+    let m = mjcf.to_string_lossy().to_string();
+    let expert = root.join("expert");
+    toy_expert("goals", &expert, &["--mjcf", &m]).unwrap();
+    let e = format!(
+        "{:#}",
+        toy_expert("goals", &expert, &["--resume", "--updates", "2"]).unwrap_err()
+    );
+    assert!(e.contains("mjcf"), "resumed without the file: {e}");
+
+    let ckpt = expert.join("checkpoint.safetensors");
+    let student = root.join("bfm");
+    distill(toy_distill(&ckpt, &student, "1", false)).unwrap();
+    let mut other = toy_distill(&ckpt, &root.join("bfm2"), "1", false);
+    other.character.mjcf = Some(root.join("another.xml"));
+    let e = format!("{:#}", distill(other).unwrap_err());
+    assert!(
+        e.contains("the expert was trained on") && e.contains(&m),
+        "{e}"
+    );
+
+    let bfm = student
+        .join("bfm.safetensors")
+        .to_string_lossy()
+        .to_string();
+    let run = root.join("tokens");
+    let r = run.to_string_lossy().to_string();
+    let v = [
+        "t",
+        "--task",
+        "direction",
+        "--bfm",
+        &bfm,
+        "--num-envs",
+        "2",
+        "--horizon",
+        "4",
+        "--minibatch",
+        "8",
+        "--updates",
+        "1",
+        "--out",
+        &r,
+        "--mjcf",
+        &m,
+    ];
+    train::run(TrainCli::parse_from(v).args).unwrap();
+    let encoder = run
+        .join("encoder.safetensors")
+        .to_string_lossy()
+        .to_string();
+    let v = [
+        "e",
+        "--task",
+        "direction",
+        "--bfm",
+        &bfm,
+        "--encoder",
+        &encoder,
+        "--num-envs",
+        "2",
+        "--games",
+        "1",
+        "--episode-steps",
+        "8",
+        "--mjcf",
+        &m,
+    ];
+    tasktokens_trainer::eval::run(EvalCli::parse_from(v).args).unwrap();
     std::fs::remove_dir_all(root).ok();
 }

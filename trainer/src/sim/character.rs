@@ -11,7 +11,7 @@ use std::sync::Arc;
 use rapier3d::glamx::{EulerRot, Quat, Vec3};
 use rapier3d::prelude::*;
 
-use super::mjcf::{GeomShape, MjcfError, MjcfModel};
+use super::mjcf::{BodyDef, GeomShape, MjcfError, MjcfModel};
 use tasktokens_runtime::config::SMPL_BODY_NAMES;
 
 /// How far (m) the rest pose's lowest foot point may lie from the ground before the spawn height
@@ -184,16 +184,32 @@ impl CharacterModel {
     /// already lies within [`SPAWN_TOLERANCE`] of it. MJCF files place their root in their own
     /// frame (ProtoMotions' `smpl_humanoid.xml` at z 0.028, inside the ground).
     pub fn from_mjcf(mjcf: MjcfModel) -> Result<Self, MjcfError> {
+        for b in mjcf.bodies.iter().skip(1) {
+            check_spherical_joint(b)?;
+        }
         let names: Vec<&str> = mjcf.bodies.iter().map(|b| b.name.as_str()).collect();
         if names != SMPL_BODY_NAMES {
-            return Err(MjcfError {
-                element: "worldbody".into(),
-                attribute: None,
-                message: format!(
-                    "the bodies must be the 24 SMPL bodies in docs/C_API.md order {:?}; found {:?}",
-                    SMPL_BODY_NAMES, names
+            let first = names
+                .iter()
+                .zip(SMPL_BODY_NAMES.iter())
+                .position(|(a, b)| a != b)
+                .unwrap_or(names.len().min(SMPL_BODY_NAMES.len()));
+            let found = names
+                .get(first)
+                .map_or("no body".to_string(), |n| format!("{n:?}"));
+            let want = SMPL_BODY_NAMES
+                .get(first)
+                .map_or("no body".to_string(), |n| format!("{n:?}"));
+            return Err(MjcfError::new(
+                "worldbody",
+                None,
+                mjcf.bodies.get(first).map(|b| b.line),
+                format!(
+                    "the character must be the 24 SMPL bodies in docs/C_API.md order; body {first} is {found} where {want} is expected ({} bodies found: {:?})",
+                    names.len(),
+                    names
                 ),
-            });
+            ));
         }
         let mut joints = Vec::new();
         let mut rest_poses: Vec<Pose> = Vec::new();
@@ -245,11 +261,12 @@ impl CharacterModel {
         };
         let lowest_foot = model.lowest_foot_point(&model.rest_poses);
         if !lowest_foot.is_finite() {
-            return Err(MjcfError {
-                element: "geom".into(),
-                attribute: None,
-                message: "the feet (the Ankle and Toe bodies) have no geoms to stand on".into(),
-            });
+            return Err(MjcfError::new(
+                "geom",
+                None,
+                None,
+                "the feet (the Ankle and Toe bodies) have no geoms to stand on",
+            ));
         }
         if lowest_foot.abs() > SPAWN_TOLERANCE {
             for pose in &mut model.rest_poses {
@@ -275,10 +292,54 @@ impl CharacterModel {
         self.mjcf.bodies.len()
     }
 
+    /// The character's skeleton as a BFM file records it: body names, parents and joint
+    /// degrees of freedom in body order, SMPL's conditioning bodies and head.
+    pub fn skeleton(&self) -> tasktokens_runtime::config::Skeleton {
+        let mut s = tasktokens_runtime::config::Skeleton::smpl();
+        s.bodies = self
+            .mjcf
+            .bodies
+            .iter()
+            .map(|b| tasktokens_runtime::config::BodySpec {
+                name: b.name.clone(),
+                parent: b.parent,
+                dofs: b.hinges.len(),
+            })
+            .collect();
+        s
+    }
+
     /// Number of action values (3 per joint).
     pub fn num_dofs(&self) -> usize {
         3 * self.joints.len()
     }
+}
+
+/// Checks that a non-root body's hinges make one spherical joint: exactly three, mutually
+/// orthogonal (the simulator drives each body as one 3-dof joint).
+fn check_spherical_joint(b: &BodyDef) -> Result<(), MjcfError> {
+    let label = format!("body \"{}\"", b.name);
+    if b.hinges.len() != 3 {
+        return Err(MjcfError::new(
+            &label,
+            None,
+            Some(b.line),
+            format!(
+                "has {} hinge joints; the simulator needs exactly 3 mutually orthogonal hinges per non-root body (1-dof knees and fixed hands are not supported yet)",
+                b.hinges.len()
+            ),
+        ));
+    }
+    let [a, c, d] = [b.hinges[0].axis, b.hinges[1].axis, b.hinges[2].axis];
+    if a.dot(c).abs() > 1e-3 || a.dot(d).abs() > 1e-3 || c.dot(d).abs() > 1e-3 {
+        return Err(MjcfError::new(
+            &label,
+            None,
+            Some(b.line),
+            "the 3 hinge axes must be mutually orthogonal",
+        ));
+    }
+    Ok(())
 }
 
 /// User-data tag of colliders: body index + 1 for character colliders.
@@ -324,13 +385,30 @@ impl Character {
                 .pose(pose)
                 .can_sleep(false)
                 .user_data(i as u128);
+            // Mass from `<inertial>` where the file gives one (its geoms then only collide),
+            // else from the geoms' densities; plus the armature as inertia where asked.
+            let mut extra = b
+                .inertial
+                .as_ref()
+                .map(|m| MassProperties::with_inertia_matrix(m.pos, m.mass, m.inertia));
             if cfg.armature_as_inertia && i > 0 {
                 let arm = model.joints[i - 1].armature;
                 let arm = Vec3::new(arm[0], arm[1], arm[2]);
                 if arm.length() > 0.0 {
-                    rb = rb.additional_mass_properties(MassProperties::new(Vec3::ZERO, 0.0, arm));
+                    let a = MassProperties::new(Vec3::ZERO, 0.0, arm);
+                    extra = Some(extra.map_or(a, |m| m + a));
                 }
             }
+            if let Some(m) = extra {
+                rb = rb.additional_mass_properties(m);
+            }
+            let density = |g: &super::mjcf::GeomDef| {
+                if b.inertial.is_some() {
+                    0.0
+                } else {
+                    g.density
+                }
+            };
             let h = bodies.insert(rb.build());
             for g in &b.geoms {
                 let builder = match g.shape {
@@ -343,7 +421,7 @@ impl Character {
                 };
                 let c = builder
                     .position(Pose::from_parts(g.pos, g.quat))
-                    .density(g.density)
+                    .density(density(g))
                     .friction(1.0)
                     .friction_combine_rule(CoefficientCombineRule::Multiply)
                     .restitution(0.0)
@@ -352,6 +430,9 @@ impl Character {
                     .build();
                 colliders.insert_with_parent(c, h, bodies);
             }
+            // Now rather than at the first step, so that the mass is right from the start
+            // (an `<inertial>` body has no collider mass to update it on insertion).
+            bodies[h].recompute_mass_properties_from_colliders(colliders);
             handles.push(h);
         }
         let mut joint_handles = Vec::with_capacity(model.joints.len());

@@ -34,6 +34,8 @@ pub struct VecEnvConfig {
     pub pose_input: PoseInput,
     /// Simulation settings.
     pub sim: SimConfig,
+    /// The simulated character (default: the shipped humanoid; `--mjcf` gives another).
+    pub character: Arc<CharacterModel>,
 }
 
 impl Default for VecEnvConfig {
@@ -46,6 +48,7 @@ impl Default for VecEnvConfig {
             early_termination: true,
             pose_input: PoseInput::default(),
             sim: SimConfig::default(),
+            character: CharacterModel::default_humanoid(),
         }
     }
 }
@@ -156,25 +159,17 @@ pub struct VecEnv {
 }
 
 impl VecEnv {
-    /// Builds and resets `cfg.num_envs` environments of the default humanoid.
+    /// Builds and resets `cfg.num_envs` environments of `cfg.character`.
     pub fn new(cfg: VecEnvConfig) -> Self {
-        Self::with_model(cfg, CharacterModel::default_humanoid())
-    }
-
-    /// Builds and resets the environments for a given character.
-    pub fn with_model(cfg: VecEnvConfig, model: Arc<CharacterModel>) -> Self {
         let kind = cfg.task;
-        Self::with_tasks(cfg, model, &|_| kind.build())
+        Self::with_tasks(cfg, &|_| kind.build())
     }
 
-    /// Builds and resets the environments for a given character, environment `i` running the
-    /// task `make(i)` (e.g. a task configured otherwise than its [`super::tasks::TaskKind`]'s
-    /// defaults). Every task must have the same observation and reference-action sizes.
-    pub fn with_tasks(
-        cfg: VecEnvConfig,
-        model: Arc<CharacterModel>,
-        make: &dyn Fn(usize) -> Box<dyn Task>,
-    ) -> Self {
+    /// Builds and resets the environments, environment `i` running the task `make(i)` (e.g. a
+    /// task configured otherwise than its [`super::tasks::TaskKind`]'s defaults). Every task
+    /// must have the same observation and reference-action sizes.
+    pub fn with_tasks(cfg: VecEnvConfig, make: &dyn Fn(usize) -> Box<dyn Task>) -> Self {
+        let model = cfg.character.clone();
         let envs: Vec<Env> = (0..cfg.num_envs)
             .map(|i| {
                 let task = make(i);
