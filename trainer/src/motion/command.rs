@@ -7,6 +7,7 @@ use anyhow::{bail, Context, Result};
 use super::bvh_import;
 use super::check::{check, ClipReport};
 use super::deepmimic::DeepMimicClip;
+use super::quality::{measure, PoseLibrary, Quality};
 use super::MotionClip;
 use crate::export::{pose_sheet_png, write_bvh, Bvh, Recording};
 use crate::sim::CharacterModel;
@@ -21,6 +22,21 @@ pub enum MotionCommand {
     Check(CheckArgs),
     /// Write a motion file as BVH and/or a contact sheet of its poses (PNG).
     Export(MotionExportArgs),
+    /// Motion quality of recordings (or clips, as the reference): distance of each pose to the
+    /// nearest motion-capture pose, pelvis height, foot skating, jerk; per label too.
+    Quality(QualityArgs),
+}
+
+/// Arguments of `tasktokens motion quality`.
+#[derive(clap::Args, Clone, Debug)]
+pub struct QualityArgs {
+    /// Recordings (`tasktokens-recording` safetensors: the demo's, `examples/mujoco --record`'s),
+    /// motion files (`*.motion.safetensors`) or names of bundled clips.
+    #[arg(required = true)]
+    pub inputs: Vec<PathBuf>,
+    /// Also write the results as JSON to this file.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
 }
 
 /// The formats `motion import` reads.
@@ -107,13 +123,7 @@ pub fn run(command: MotionCommand) -> Result<()> {
             if args.bvh.is_none() && args.png.is_none() {
                 bail!("nothing to write: give --bvh and/or --png");
             }
-            let name = args.clip.to_string_lossy();
-            let clip = if !args.clip.exists() && super::bundled_names().any(|n| n == name) {
-                super::bundled(&name)?
-            } else {
-                MotionClip::load(&args.clip)?
-            };
-            clip.validate(Some(&model))?;
+            let clip = clip_named(&model, &args.clip)?;
             let rec = recording(&model, &clip)?;
             if let Some(p) = &args.bvh {
                 write_bvh(&rec, p)?;
@@ -122,8 +132,54 @@ pub fn run(command: MotionCommand) -> Result<()> {
                 pose_sheet_png(&rec, args.poses, p)?;
             }
         }
+        MotionCommand::Quality(args) => {
+            let library = PoseLibrary::bundled(&model)?;
+            println!(
+                "nearest poses among {} frames of {} clips and their mirror images",
+                library.len(),
+                library.clips.len()
+            );
+            let mut all = Vec::new();
+            for input in &args.inputs {
+                let name = input.to_string_lossy();
+                let is_recording = input.exists()
+                    && !name.ends_with(".motion.safetensors")
+                    && Recording::load(input).is_ok();
+                let rec = if is_recording {
+                    Recording::load(input)?
+                } else {
+                    recording(&model, &clip_named(&model, input)?)?
+                };
+                let rows = measure(&model, &library, &rec)
+                    .with_context(|| format!("measuring {}", input.display()))?;
+                println!("{name}\n{}", Quality::HEADER);
+                for r in &rows {
+                    println!("{}", r.row());
+                }
+                all.push(serde_json::json!({"input": name, "quality": rows}));
+            }
+            if let Some(p) = &args.json {
+                tasktokens_runtime::format::write_atomically(
+                    p,
+                    serde_json::to_string_pretty(&all)?.as_bytes(),
+                )?;
+                println!("wrote {}", p.display());
+            }
+        }
     }
     Ok(())
+}
+
+/// A motion file, or a bundled clip by name, checked against the character.
+fn clip_named(model: &CharacterModel, path: &Path) -> Result<MotionClip> {
+    let name = path.to_string_lossy();
+    let clip = if !path.exists() && super::bundled_names().any(|n| n == name) {
+        super::bundled(&name)?
+    } else {
+        MotionClip::load(path)?
+    };
+    clip.validate(Some(model))?;
+    Ok(clip)
 }
 
 /// Reads and retargets one input file.

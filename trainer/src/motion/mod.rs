@@ -1,6 +1,6 @@
 //! Motion data: clips retargeted to our humanoid ([`MotionClip`], stored as safetensors), the
 //! DeepMimic importer ([`deepmimic`]), kinematics without a physics world ([`kinematics`]) and
-//! the kinematic checks of a clip ([`check`]).
+//! the kinematic checks of a clip ([`check`]) and the motion quality of a rollout ([`quality`]).
 
 pub mod bundled;
 pub mod bvh_import;
@@ -10,6 +10,7 @@ pub mod command;
 pub mod deepmimic;
 pub mod ground;
 pub mod kinematics;
+pub mod quality;
 pub mod standing;
 
 pub use bundled::{bundled, bundled_names};

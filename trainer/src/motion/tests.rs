@@ -520,3 +520,90 @@ fn the_standing_clip_stands_on_both_feet_with_lowered_arms() {
     }
     assert!((0.85..1.0).contains(&z("Pelvis").z), "{}", z("Pelvis"));
 }
+
+/// A clip measured as a recording is its own reference: its poses are in the library (distance
+/// about 0), its skating agrees with `motion check`'s, and against a library of another clip
+/// its poses are far; one joint turned by 90 degrees in every frame moves the distance by about
+/// 90 degrees over the 24 features.
+#[test]
+fn motion_quality_of_a_clip_against_libraries() {
+    use super::quality::{measure, PoseLibrary};
+    let model = CharacterModel::default_humanoid();
+    let walk = super::bundled("walk").unwrap();
+    let own = PoseLibrary::from_clips(&model, std::slice::from_ref(&walk)).unwrap();
+    assert_eq!(
+        own.len(),
+        2 * walk.num_frames(),
+        "the clip and its mirror image"
+    );
+    let rec = super::command::recording(&model, &walk).unwrap();
+    let q = &measure(&model, &own, &rec).unwrap()[0];
+    assert_eq!(q.frames, walk.num_frames());
+    assert!(q.pose_distance < 0.05, "{q:?}");
+    let report = check(&model, &walk);
+    assert!(
+        (q.skating - report.skating).abs() < 0.05,
+        "{q:?} vs {report}"
+    );
+    let run = PoseLibrary::from_clips(&model, &[super::bundled("run").unwrap()]).unwrap();
+    let far = &measure(&model, &run, &rec).unwrap()[0];
+    assert!(far.pose_distance > q.pose_distance + 2.0, "{far:?}");
+
+    let mut bent = walk.clone();
+    let elbow = body(&model, "R_Elbow") - 1;
+    let turn = Quat::from_rotation_z(std::f32::consts::FRAC_PI_2);
+    for f in 0..bent.num_frames() {
+        let k = f * bent.num_joints() + elbow;
+        bent.local_rotation[k] = (bent.local_rotation[k] * turn).normalize();
+    }
+    let bent_rec = super::command::recording(&model, &bent).unwrap();
+    let b = &measure(&model, &own, &bent_rec).unwrap()[0];
+    assert!(
+        b.pose_distance > 2.0 && b.pose_distance <= 90.0 / 24.0 + 0.05,
+        "{b:?}"
+    );
+}
+
+/// Skating and jerk from positions: the standing pose slid at 1 m/s skates at 1 m/s with no
+/// jerk; moved along a cubic, its jerk is the cubic's third derivative.
+#[test]
+fn skating_and_jerk_of_a_sliding_stand() {
+    use super::quality::{measure, PoseLibrary};
+    use crate::export::Recording;
+    use tasktokens_runtime::observation::BodyState;
+    let model = CharacterModel::default_humanoid();
+    let stand = super::bundled("stand").unwrap();
+    let poses = stand.body_poses(&model, 0);
+    let library = PoseLibrary::from_clips(&model, std::slice::from_ref(&stand)).unwrap();
+    let dt = 1.0 / 30.0;
+    let record = |x: &dyn Fn(f32) -> f32, label: &str, rec: &mut Recording| {
+        for f in 0..30 {
+            let shift = Vec3::new(x(f as f32 * dt), 0.0, 0.0);
+            let states: Vec<BodyState> = poses
+                .iter()
+                .map(|p| BodyState {
+                    position: (p.translation + shift).to_array(),
+                    rotation: p.rotation.to_array(),
+                    linear_velocity: [0.0; 3],
+                    angular_velocity: [0.0; 3],
+                })
+                .collect();
+            rec.push_states(&states, Some(label), &[]).unwrap();
+        }
+    };
+    let mut rec = Recording::new(&model, dt as f64);
+    record(&|t| t, "slide", &mut rec);
+    record(&|t| 10.0 + 2.0 * t * t * t, "cubic", &mut rec);
+    let rows = measure(&model, &library, &rec).unwrap();
+    let labels: Vec<&str> = rows.iter().map(|q| q.label.as_str()).collect();
+    assert_eq!(labels, ["all", "slide", "cubic"]);
+    let (slide, cubic) = (&rows[1], &rows[2]);
+    assert!(slide.pose_distance < 0.05, "{slide:?}");
+    assert!((slide.skating - 1.0).abs() < 1e-3, "{slide:?}");
+    assert!(slide.jerk.abs() < 1e-2, "{slide:?}");
+    assert!((cubic.jerk - 12.0).abs() < 0.05, "{cubic:?}");
+    assert!(
+        (slide.pelvis_height - poses[0].translation.z).abs() < 1e-5,
+        "{slide:?}"
+    );
+}
