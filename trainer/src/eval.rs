@@ -109,6 +109,10 @@ pub struct EvalArgs {
     /// The simulated character.
     #[command(flatten)]
     pub character: crate::sim_env::CharacterArgs,
+    /// The simulator's solver iterations (stiffer joints and contacts with more; for checking
+    /// how much a policy relies on the simulator's compliance).
+    #[command(flatten)]
+    pub solver: crate::sim_env::SolverArgs,
 }
 
 /// A success rate with its Wilson 95% interval.
@@ -535,7 +539,8 @@ pub fn run(args: EvalArgs) -> Result<()> {
             bail!("--top-speed must be >= 0 and --hand-heights two heights LOW,HIGH, got {h:?}")
         }
     };
-    let base = SimConfig::default();
+    let mut base = SimConfig::default();
+    args.solver.apply(&mut base);
     let opts = |sim: SimConfig| EvalOptions {
         task,
         num_envs: args.num_envs,

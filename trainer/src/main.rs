@@ -42,12 +42,9 @@ enum Command {
         /// Control steps per throughput measurement.
         #[arg(long, default_value_t = 3000)]
         steps: usize,
-        /// rapier solver iterations (TGS substeps) per physics step.
-        #[arg(long)]
-        solver_iterations: Option<usize>,
-        /// rapier internal PGS iterations.
-        #[arg(long)]
-        pgs_iterations: Option<usize>,
+        /// The solver's iterations.
+        #[command(flatten)]
+        solver: tasktokens_trainer::sim_env::SolverArgs,
         /// Disable rapier's joint warm-starting.
         #[arg(long)]
         no_warmstart: bool,
@@ -85,8 +82,7 @@ fn main() -> anyhow::Result<()> {
         Command::BenchSim {
             character,
             steps,
-            solver_iterations,
-            pgs_iterations,
+            solver,
             no_warmstart,
             stock_motors,
             no_feedforward,
@@ -121,12 +117,7 @@ fn main() -> anyhow::Result<()> {
                     limited
                 );
             }
-            if let Some(n) = solver_iterations {
-                opts.cfg.solver_iterations = n;
-            }
-            if let Some(n) = pgs_iterations {
-                opts.cfg.pgs_iterations = n;
-            }
+            solver.apply(&mut opts.cfg);
             opts.cfg.warmstart_joints = !no_warmstart;
             opts.cfg.armature_as_inertia = !no_armature;
             opts.cfg.feedforward = !no_feedforward;

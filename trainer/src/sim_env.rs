@@ -48,6 +48,29 @@ impl CharacterArgs {
     }
 }
 
+/// The constraint solver's effort: more iterations make the joints and contacts stiffer.
+#[derive(clap::Args, Clone, Debug, Default)]
+pub struct SolverArgs {
+    /// rapier solver iterations (TGS substeps) per physics step (default 4).
+    #[arg(long)]
+    pub solver_iterations: Option<usize>,
+    /// rapier internal PGS iterations (default 3).
+    #[arg(long)]
+    pub pgs_iterations: Option<usize>,
+}
+
+impl SolverArgs {
+    /// Sets the given iterations on `sim`.
+    pub fn apply(&self, sim: &mut crate::sim::SimConfig) {
+        if let Some(n) = self.solver_iterations {
+            sim.solver_iterations = n;
+        }
+        if let Some(n) = self.pgs_iterations {
+            sim.pgs_iterations = n;
+        }
+    }
+}
+
 /// Checks that a BFM's skeleton is the simulated character's: the same bodies in the same
 /// order, with the same parents and joint degrees of freedom; the error names the first
 /// difference.
