@@ -306,6 +306,8 @@ pub fn evaluate(policy: &dyn Policy, config: &BfmConfig, o: &EvalOptions) -> Res
         pose_input: o.pose_input,
         sim: o.sim.clone(),
         character: o.character.clone(),
+        // Evaluation runs the simulator as configured, never randomised.
+        randomization: Default::default(),
     };
     let mut env = SimTaskEnv::new(env_cfg, config)?
         .with_prompt(o.prompt)?

@@ -93,6 +93,9 @@ pub struct ExpertArgs {
     /// The simulated character.
     #[command(flatten)]
     pub character: crate::sim_env::CharacterArgs,
+    /// Simulator settings drawn per episode.
+    #[command(flatten)]
+    pub randomize: crate::sim_env::RandomizeArgs,
 }
 
 impl ExpertArgs {
@@ -168,6 +171,8 @@ impl ExpertArgs {
         if let Some(p) = &mjcf {
             argv.extend(["--mjcf", p]);
         }
+        let randomize = self.randomize.to_argv();
+        argv.extend(randomize.iter().map(String::as_str));
         Wrapper::parse_from(argv).args
     }
 }
@@ -227,6 +232,9 @@ pub struct DistillArgs {
     /// The simulated character (default: the one the expert was trained on).
     #[command(flatten)]
     pub character: crate::sim_env::CharacterArgs,
+    /// Simulator settings drawn per episode.
+    #[command(flatten)]
+    pub randomize: crate::sim_env::RandomizeArgs,
 }
 
 /// What one distillation iteration measured (a line of `log.jsonl`).
@@ -566,6 +574,7 @@ pub fn distill(args: DistillArgs) -> Result<()> {
         seed: env_seed,
         max_episode_steps: args.episode_steps,
         character,
+        randomization: args.randomize.to_randomization()?,
         ..VecEnvConfig::default()
     };
     let motions = crate::train::recorded_motions(&expert_meta)?;

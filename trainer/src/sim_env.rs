@@ -20,7 +20,7 @@ use tasktokens_runtime::observation::{
 
 use crate::ppo::{ObsSpec, StepOutcome, VecEnv as PpoVecEnv};
 use crate::sim::tasks::{Prompt, TaskKind};
-use crate::sim::vec_env::{VecEnv, VecEnvConfig};
+use crate::sim::vec_env::{SimRandomization, VecEnv, VecEnvConfig};
 use crate::sim::CharacterModel;
 
 /// The simulated character, as every command that simulates takes it.
@@ -45,6 +45,65 @@ impl CharacterArgs {
                 Ok(Arc::new(model))
             }
         }
+    }
+}
+
+/// Simulator settings drawn per training episode ([`SimRandomization`]).
+#[derive(clap::Args, Clone, Debug, Default)]
+pub struct RandomizeArgs {
+    /// Draw the scale of every PD gain per episode from LOW,HIGH (e.g. 0.6,1.4).
+    #[arg(long, value_delimiter = ',', num_args = 1, value_name = "LOW,HIGH")]
+    pub randomize_gains: Vec<f32>,
+    /// Draw the ground friction per episode from LOW,HIGH.
+    #[arg(long, value_delimiter = ',', num_args = 1, value_name = "LOW,HIGH")]
+    pub randomize_friction: Vec<f32>,
+    /// Draw the solver iterations per episode from LOW,HIGH (integers; default 4).
+    #[arg(long, value_delimiter = ',', num_args = 1, value_name = "LOW,HIGH")]
+    pub randomize_solver: Vec<usize>,
+}
+
+impl RandomizeArgs {
+    /// The ranges, checked.
+    pub fn to_randomization(&self) -> Result<SimRandomization> {
+        fn range<T: Copy>(name: &str, v: &[T]) -> Result<Option<[T; 2]>> {
+            match v {
+                [] => Ok(None),
+                [lo, hi] => Ok(Some([*lo, *hi])),
+                _ => bail!("--{name} takes two values LOW,HIGH, got {}", v.len()),
+            }
+        }
+        let r = SimRandomization {
+            gain_scale: range("randomize-gains", &self.randomize_gains)?,
+            ground_friction: range("randomize-friction", &self.randomize_friction)?,
+            solver_iterations: range("randomize-solver", &self.randomize_solver)?,
+        };
+        r.validate()
+            .map_err(|e| anyhow::anyhow!("--randomize-*: {e}"))?;
+        Ok(r)
+    }
+
+    /// The flags as command-line arguments (for a command that builds another's arguments).
+    pub fn to_argv(&self) -> Vec<String> {
+        let mut v = Vec::new();
+        let mut add = |flag: &str, values: Vec<String>| {
+            if !values.is_empty() {
+                v.push(flag.to_string());
+                v.push(values.join(","));
+            }
+        };
+        add(
+            "--randomize-gains",
+            self.randomize_gains.iter().map(f32::to_string).collect(),
+        );
+        add(
+            "--randomize-friction",
+            self.randomize_friction.iter().map(f32::to_string).collect(),
+        );
+        add(
+            "--randomize-solver",
+            self.randomize_solver.iter().map(usize::to_string).collect(),
+        );
+        v
     }
 }
 
@@ -639,5 +698,36 @@ mod tests {
             .to_string();
         assert!(e.contains("body 23 is no body in the BFM"), "{e}");
         assert!(e.contains("23 bodies against 24"), "{e}");
+    }
+
+    /// `--randomize-*` parse to their ranges, round-trip through `to_argv` (as `pretrain expert`
+    /// passes them to `train`) and a malformed one names its flag.
+    #[test]
+    fn randomize_flags_parse_and_round_trip() {
+        use clap::Parser;
+        #[derive(Parser)]
+        struct Cli {
+            #[command(flatten)]
+            r: RandomizeArgs,
+        }
+        let cli = Cli::parse_from([
+            "x",
+            "--randomize-gains",
+            "0.6,1.4",
+            "--randomize-solver",
+            "2,8",
+        ]);
+        let r = cli.r.to_randomization().unwrap();
+        assert_eq!(r.gain_scale, Some([0.6, 1.4]));
+        assert_eq!(r.solver_iterations, Some([2, 8]));
+        assert_eq!(r.ground_friction, None);
+        let argv = cli.r.to_argv();
+        let again = Cli::parse_from(std::iter::once("x".to_string()).chain(argv));
+        assert_eq!(again.r.to_randomization().unwrap(), r);
+        let one = Cli::parse_from(["x", "--randomize-friction", "0.5"]);
+        let e = one.r.to_randomization().unwrap_err().to_string();
+        assert!(e.contains("--randomize-friction"), "{e}");
+        let backwards = Cli::parse_from(["x", "--randomize-gains", "1.4,0.6"]);
+        assert!(backwards.r.to_randomization().is_err());
     }
 }

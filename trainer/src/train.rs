@@ -165,6 +165,9 @@ pub struct TrainArgs {
     /// The simulated character.
     #[command(flatten)]
     pub character: crate::sim_env::CharacterArgs,
+    /// Simulator settings drawn per episode.
+    #[command(flatten)]
+    pub randomize: crate::sim_env::RandomizeArgs,
     /// PPO settings.
     #[command(flatten)]
     pub ppo: PpoConfig,
@@ -448,6 +451,10 @@ pub fn run(args: TrainArgs) -> Result<()> {
     if let Some(p) = &args.character.mjcf {
         extra["mjcf"] = p.display().to_string().into();
     }
+    let randomization = args.randomize.to_randomization()?;
+    if randomization.is_on() {
+        extra["randomization"] = serde_json::to_value(&randomization)?;
+    }
     if args.from_scratch {
         extra["mlp_widths"] = serde_json::json!(args.mlp_widths);
     }
@@ -499,6 +506,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
             ..Default::default()
         },
         character: character.clone(),
+        randomization,
     };
     if args.assist > 0.0 {
         println!("virtual assistant at strength {}", args.assist);

@@ -36,6 +36,66 @@ pub struct VecEnvConfig {
     pub sim: SimConfig,
     /// The simulated character (default: the shipped humanoid; `--mjcf` gives another).
     pub character: Arc<CharacterModel>,
+    /// Simulator settings drawn anew for every episode (none by default).
+    pub randomization: SimRandomization,
+}
+
+/// Simulator settings drawn uniformly for every episode of every environment, from a stream of
+/// their own (the tasks' draws are the same with or without), so that a policy cannot rely on
+/// one simulator's compliance: each range is `[low, high]`, `None` keeps `sim`'s value.
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct SimRandomization {
+    /// Scale of every PD gain.
+    pub gain_scale: Option<[f32; 2]>,
+    /// Ground friction coefficient.
+    pub ground_friction: Option<[f32; 2]>,
+    /// Solver iterations per physics step (the internal PGS iterations scale with them, 3 per 4).
+    pub solver_iterations: Option<[usize; 2]>,
+}
+
+impl SimRandomization {
+    /// Whether anything is drawn.
+    pub fn is_on(&self) -> bool {
+        self != &SimRandomization::default()
+    }
+
+    /// Checks the ranges: low <= high, gains and friction positive, at least one iteration.
+    pub fn validate(&self) -> Result<(), String> {
+        for (name, r) in [
+            ("gain scale", self.gain_scale),
+            ("ground friction", self.ground_friction),
+        ] {
+            if let Some([lo, hi]) = r {
+                if !(lo > 0.0 && lo <= hi && hi.is_finite()) {
+                    return Err(format!(
+                        "{name} range [{lo}, {hi}] must be positive and low <= high"
+                    ));
+                }
+            }
+        }
+        if let Some([lo, hi]) = self.solver_iterations {
+            if lo == 0 || lo > hi {
+                return Err(format!(
+                    "solver iterations range [{lo}, {hi}] must start at 1 or more with low <= high"
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// Draws this episode's settings into `world`.
+    fn apply(&self, world: &mut World, rng: &mut ChaCha8Rng) {
+        if let Some([lo, hi]) = self.gain_scale {
+            world.set_gain_scale(rng.random_range(lo..=hi));
+        }
+        if let Some([lo, hi]) = self.ground_friction {
+            world.set_ground_friction(rng.random_range(lo..=hi));
+        }
+        if let Some([lo, hi]) = self.solver_iterations {
+            let n = rng.random_range(lo..=hi);
+            world.set_solver_iterations(n, (3 * n).div_ceil(4));
+        }
+    }
 }
 
 impl Default for VecEnvConfig {
@@ -49,6 +109,7 @@ impl Default for VecEnvConfig {
             pose_input: PoseInput::default(),
             sim: SimConfig::default(),
             character: CharacterModel::default_humanoid(),
+            randomization: SimRandomization::default(),
         }
     }
 }
@@ -80,6 +141,9 @@ struct Env {
     world: World,
     task: Box<dyn Task>,
     rng: ChaCha8Rng,
+    /// The simulator settings' own stream ([`SimRandomization`]).
+    sim_rng: ChaCha8Rng,
+    randomization: SimRandomization,
     steps: usize,
     episode_return: f32,
     reward: f32,
@@ -90,6 +154,7 @@ struct Env {
 
 impl Env {
     fn reset(&mut self, draws: &BatchDraws) {
+        self.randomization.apply(&mut self.world, &mut self.sim_rng);
         self.task.set_batch_draws(draws);
         self.task.reset(&mut self.world, &mut self.rng);
         self.world.clear_object_touches();
@@ -140,6 +205,9 @@ pub fn stream_rng(seed: u64, stream: usize) -> ChaCha8Rng {
     rng
 }
 
+/// Mixed into the seed of the simulator settings' streams ([`SimRandomization`]).
+const SIM_RANDOMIZATION_SALT: u64 = 0x51A7_D0A1_2E5E_ED01;
+
 /// N environments of one task, stepped together.
 pub struct VecEnv {
     /// Settings.
@@ -178,6 +246,8 @@ impl VecEnv {
                     world,
                     task,
                     rng: stream_rng(cfg.seed, i),
+                    sim_rng: stream_rng(cfg.seed ^ SIM_RANDOMIZATION_SALT, i),
+                    randomization: cfg.randomization.clone(),
                     steps: 0,
                     episode_return: 0.0,
                     reward: 0.0,
@@ -430,5 +500,76 @@ mod tests {
             assert!(end.rule_fired && !end.success);
             assert_eq!(end.segments.len(), 1);
         }
+    }
+
+    /// Randomised simulator settings: every episode draws its own within the ranges, from a
+    /// stream of their own (the same seed gives the same draws; the tasks' draws and the first
+    /// observations are those of an unrandomised run), and the physics follows them.
+    #[test]
+    fn simulator_settings_are_drawn_per_episode_from_their_own_stream() {
+        let make = |randomization: SimRandomization| {
+            VecEnv::new(VecEnvConfig {
+                num_envs: 6,
+                task: TaskKind::Direction,
+                seed: 5,
+                randomization,
+                ..VecEnvConfig::default()
+            })
+        };
+        let r = SimRandomization {
+            gain_scale: Some([0.5, 1.5]),
+            ground_friction: Some([0.4, 1.2]),
+            solver_iterations: Some([2, 12]),
+        };
+        assert!(r.validate().is_ok() && r.is_on());
+        let (mut a, b, mut plain) = (make(r.clone()), make(r.clone()), make(Default::default()));
+        let settings = |v: &VecEnv| -> Vec<(f32, f32, usize, usize)> {
+            v.envs
+                .iter()
+                .map(|e| {
+                    let c = &e.world.cfg;
+                    (
+                        c.gain_scale,
+                        c.ground_friction,
+                        c.solver_iterations,
+                        c.pgs_iterations,
+                    )
+                })
+                .collect()
+        };
+        let drawn = settings(&a);
+        assert_eq!(drawn, settings(&b), "the same seed draws the same settings");
+        for &(g, f, s, p) in &drawn {
+            assert!(
+                (0.5..=1.5).contains(&g) && (0.4..=1.2).contains(&f),
+                "{drawn:?}"
+            );
+            assert!(
+                (2..=12).contains(&s) && p == (3 * s).div_ceil(4),
+                "{drawn:?}"
+            );
+        }
+        assert!(drawn.windows(2).any(|w| w[0] != w[1]), "{drawn:?}");
+        assert!(settings(&plain).iter().all(|&s| s == (1.0, 1.0, 4, 3)));
+        assert_eq!(
+            a.encoder_inputs(),
+            plain.encoder_inputs(),
+            "the tasks' draws"
+        );
+        let actions = vec![0.3f32; 6 * a.action_size()];
+        for _ in 0..10 {
+            a.step(&actions);
+            plain.step(&actions);
+        }
+        assert_ne!(
+            a.body_states(),
+            plain.body_states(),
+            "the physics follows the settings"
+        );
+        let bad = SimRandomization {
+            solver_iterations: Some([0, 3]),
+            ..Default::default()
+        };
+        assert!(bad.validate().unwrap_err().contains("solver iterations"));
     }
 }

@@ -320,6 +320,18 @@ impl World {
         self.cfg.gravity = gravity;
     }
 
+    /// Sets the solver's iterations (takes effect at the next step).
+    pub fn set_solver_iterations(&mut self, solver: usize, pgs: usize) {
+        self.cfg.solver_iterations = solver;
+        self.cfg.pgs_iterations = pgs;
+        self.params = self.cfg.integration_parameters();
+    }
+
+    /// Sets the scale of every PD gain (takes effect at the next step).
+    pub fn set_gain_scale(&mut self, scale: f32) {
+        self.cfg.gain_scale = scale;
+    }
+
     /// Applies an action (69 values in [-1, 1]) and advances one control step (4 physics steps).
     pub fn step_control(&mut self, action: &[f32]) {
         self.character.set_action(&self.model, action);
