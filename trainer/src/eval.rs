@@ -446,10 +446,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         bail!("--finetune-checkpoint needs the run's --encoder too");
     }
     let character = args.character.load()?;
-    let random_config = || BfmConfig {
-        skeleton: character.skeleton(),
-        ..BfmConfig::compact_smpl()
-    };
+    let random_config = || crate::sim_env::compact_config(&character);
     let bfm = match (&args.bfm, args.random_bfm) {
         (Some(p), false) => BfmFile::load(p)?,
         (None, true) => BfmFile::random(random_config(), args.bfm_seed)?,

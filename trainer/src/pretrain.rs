@@ -4,9 +4,9 @@
 //!    stand still, or walk at a velocity while facing a heading), which sees the goal as a task
 //!    observation. It is `train --from-scratch --task goals` with this recipe's settings.
 //! 2. `pretrain distill`: online distillation (DAgger) of the expert into the masked-token
-//!    transformer ([`BfmConfig::compact_smpl`]). The student sees the goal only through the
-//!    joint-conditioning prompt (target-pose tokens), with tokens masked at random, and is trained
-//!    to reproduce the expert's action means on the states it visits itself (the expert drives a
+//!    transformer ([`tasktokens_runtime::config::BfmConfig::compact_smpl`] on the character's
+//!    skeleton). The student sees the goal only through the joint-conditioning prompt
+//!    (target-pose tokens), with tokens masked at random, and is trained to reproduce the expert's action means on the states it visits itself (the expert drives a
 //!    decreasing share of the environments during the first iterations). Standing goals carry no
 //!    prompt, so the student learns that an empty prompt means "stand still".
 //!
@@ -27,7 +27,7 @@ use safetensors::tensor::{Dtype, TensorView};
 use safetensors::SafeTensors;
 use serde::{Deserialize, Serialize};
 use tasktokens_model::Bfm;
-use tasktokens_runtime::config::{BfmConfig, TokenKind};
+use tasktokens_runtime::config::TokenKind;
 use tasktokens_runtime::format::{scoped, token_prefix, write_atomically, Weight};
 use tasktokens_runtime::BfmFile;
 
@@ -544,10 +544,7 @@ pub fn distill(args: DistillArgs) -> Result<()> {
         _ => args.character.clone(),
     }
     .load()?;
-    let config = BfmConfig {
-        skeleton: character.skeleton(),
-        ..BfmConfig::compact_smpl()
-    };
+    let config = crate::sim_env::compact_config(&character);
     let resumed = if args.resume {
         let meta = read_state_meta(&state_path)?;
         if meta.iterations >= args.iterations {

@@ -130,6 +130,15 @@ impl SolverArgs {
     }
 }
 
+/// The compact BFM configuration ([`BfmConfig::compact_smpl`]) on `character`'s skeleton: what
+/// a random BFM (`--random-bfm`) and a distilled student are made of.
+pub fn compact_config(character: &CharacterModel) -> BfmConfig {
+    BfmConfig {
+        skeleton: character.skeleton(),
+        ..BfmConfig::compact_smpl()
+    }
+}
+
 /// Checks that a BFM's skeleton is the simulated character's: the same bodies in the same
 /// order, with the same parents and joint degrees of freedom; the error names the first
 /// difference.
