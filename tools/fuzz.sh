@@ -39,7 +39,7 @@ fi
 # info make the build several minutes shorter.
 export CARGO_PROFILE_RELEASE_DEBUG=0
 cargo "${toolchain[@]}" fuzz build --features libfuzzer "${sanitizer[@]}" --codegen-units 16
-bin=target/x86_64-unknown-linux-gnu/release
+bin="${CARGO_TARGET_DIR:-target}/x86_64-unknown-linux-gnu/release"
 # `cargo fuzz build` builds the seed writer too (instrumented, which does not matter to it):
 # running it from there saves a second build of the workspace.
 if [ -x "$bin/fuzz_seeds" ]; then
