@@ -71,6 +71,10 @@ pub struct TrainArgs {
     /// Train every BFM weight too (the fine-tune baseline).
     #[arg(long)]
     pub finetune: bool,
+    /// With `--finetune`: the BFM weights' learning rate (default: the encoder's `--actor-lr`).
+    /// It keeps its ratio to the encoder's when an adaptive schedule changes that.
+    #[arg(long, requires = "finetune")]
+    pub bfm_lr: Option<f64>,
     /// Differentiate the actor with candle's autograd instead of the hand-written pass (through
     /// the frozen BFM, or the MLP with `--from-scratch`): the reference the hand-written pass is
     /// tested against; through the BFM about 13x slower to learn (docs/RESULTS.md).
@@ -448,6 +452,12 @@ pub fn run(args: TrainArgs) -> Result<()> {
     if let Some(p) = &args.character.mjcf {
         extra["mjcf"] = p.display().to_string().into();
     }
+    if let Some(lr) = args.bfm_lr {
+        if !(lr > 0.0 && lr.is_finite()) {
+            bail!("--bfm-lr must be a positive learning rate, got {lr}");
+        }
+        extra["bfm_lr"] = lr.into();
+    }
     let randomization = args.randomize.to_randomization()?;
     if randomization.is_on() {
         extra["randomization"] = serde_json::to_value(&randomization)?;
@@ -652,6 +662,14 @@ pub fn run(args: TrainArgs) -> Result<()> {
     let trainable: usize = policy.trainable().iter().map(|v| v.elem_count()).sum();
     println!("trainable actor parameters: {trainable}");
     let mut ppo = Ppo::new(policy, spec, args.ppo.clone())?;
+    if let Some(lr) = args.bfm_lr {
+        let scales = ppo.policy.lr_scales((lr / args.ppo.actor_lr) as f32);
+        ppo.actor_opt.set_lr_scales(scales);
+        println!(
+            "BFM weights at learning rate {lr} (the encoder's {})",
+            args.ppo.actor_lr
+        );
+    }
     let out = args.out.join("encoder.safetensors");
     run_loop(&mut ppo, &mut env, &args, extra, |p| {
         let mut f = p.policy.encoder_file(&template)?;

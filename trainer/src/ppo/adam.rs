@@ -15,6 +15,8 @@ pub struct Adam {
     pub t: u64,
     /// Learning rate.
     pub lr: f64,
+    /// Per variable, a factor on `lr` (1 for all unless [`Self::set_lr_scales`]).
+    lr_scales: Vec<f32>,
     beta1: f64,
     beta2: f64,
     eps: f64,
@@ -31,12 +33,14 @@ impl Adam {
             .iter()
             .map(|v| v.zeros_like())
             .collect::<candle_core::Result<_>>()?;
+        let lr_scales = vec![1.0; vars.len()];
         Ok(Adam {
             vars,
             m,
             v,
             t: 0,
             lr,
+            lr_scales,
             beta1: 0.9,
             beta2: 0.999,
             eps: 1e-8,
@@ -46,6 +50,20 @@ impl Adam {
     /// The optimised variables.
     pub fn vars(&self) -> &[Var] {
         &self.vars
+    }
+
+    /// Sets each variable's factor on the learning rate (e.g. a fine-tuned BFM's weights slower
+    /// than the task encoder's).
+    ///
+    /// # Panics
+    /// When `scales` has another length than the variables.
+    pub fn set_lr_scales(&mut self, scales: Vec<f32>) {
+        assert_eq!(
+            scales.len(),
+            self.vars.len(),
+            "one learning-rate scale per variable"
+        );
+        self.lr_scales = scales;
     }
 
     /// Each variable's gradient in `grads` as plain values.
@@ -76,11 +94,12 @@ impl Adam {
         let bc1 = (1.0 - self.beta1.powi(self.t as i32)) as f32;
         let bc2 = (1.0 - self.beta2.powi(self.t as i32)) as f32;
         let (b1, b2) = (self.beta1 as f32, self.beta2 as f32);
-        let (lr, eps) = (self.lr as f32, self.eps as f32);
+        let eps = self.eps as f32;
         for (i, (var, g)) in self.vars.iter().zip(gradients).enumerate() {
             let Some(g) = g else {
                 continue;
             };
+            let lr = self.lr as f32 * self.lr_scales[i];
             let values = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();
             let mut w = values(var.as_tensor())?;
             let mut m = values(&self.m[i])?;
@@ -153,6 +172,34 @@ mod tests {
         let m = opt.m[0].to_vec1::<f32>().unwrap();
         for (m, g) in m.iter().zip([2.0f32, -4.0, 6.0]) {
             assert!((m - 0.1 * g / 56f32.sqrt()).abs() < 1e-6, "{m}");
+        }
+    }
+
+    /// A variable's learning-rate scale scales its step (a fine-tuned BFM's weights slower than
+    /// the encoder's); the others keep the learning rate.
+    #[test]
+    fn a_variables_learning_rate_scale_scales_its_step() {
+        let a = Var::from_vec(vec![1f32, -2.0], 2, &Device::Cpu).unwrap();
+        let b = Var::from_vec(vec![3f32, -4.0], 2, &Device::Cpu).unwrap();
+        let mut opt = Adam::new(vec![a.clone(), b.clone()], 0.1).unwrap();
+        opt.set_lr_scales(vec![1.0, 0.25]);
+        let loss = ((a.as_tensor() * a.as_tensor()).unwrap().sum_all().unwrap()
+            + (b.as_tensor() * b.as_tensor()).unwrap().sum_all().unwrap())
+        .unwrap();
+        opt.step(&loss.backward().unwrap(), 1e9).unwrap();
+        let moved = |v: &Var, before: [f32; 2]| -> Vec<f32> {
+            let after = v.as_tensor().to_vec1::<f32>().unwrap();
+            after
+                .iter()
+                .zip(before)
+                .map(|(x, y)| (x - y).abs())
+                .collect()
+        };
+        for d in moved(&a, [1.0, -2.0]) {
+            assert!((d - 0.1).abs() < 1e-5, "{d}");
+        }
+        for d in moved(&b, [3.0, -4.0]) {
+            assert!((d - 0.025).abs() < 1e-5, "{d}");
         }
     }
 }

@@ -24,6 +24,13 @@ pub trait Policy {
     /// The variables PPO updates.
     fn trainable(&self) -> Vec<Var>;
 
+    /// Per trainable variable ([`Self::trainable`], same order), its factor on the actor's
+    /// learning rate: `bfm_scale` for a fine-tuned BFM's weights, 1 for everything else.
+    fn lr_scales(&self, bfm_scale: f32) -> Vec<f32> {
+        let _ = bfm_scale;
+        vec![1.0; self.trainable().len()]
+    }
+
     /// Whether PPO runs the policy's hand-written path ([`Policy::detached_mean`] and
     /// [`Policy::detached_gradients`]); otherwise it differentiates [`Policy::mean`] with
     /// candle's autograd.
@@ -464,6 +471,14 @@ impl Policy for TaskTokensPolicy {
             .iter()
             .chain(self.bfm.vars())
             .map(|(_, v)| v.clone())
+            .collect()
+    }
+
+    fn lr_scales(&self, bfm_scale: f32) -> Vec<f32> {
+        let encoder = self.encoder.vars().len();
+        let bfm = self.bfm.vars().len();
+        std::iter::repeat_n(1.0, encoder)
+            .chain(std::iter::repeat_n(bfm_scale, bfm))
             .collect()
     }
 

@@ -296,6 +296,14 @@ fn finetuning_makes_the_bfm_weights_trainable() {
     };
     let policy = TaskTokensPolicy::new(&bfm, &enc, &env.obs_spec(), true).unwrap();
     assert!(policy.trainable().len() > 2 * enc.config.widths.len() + 20);
+    // `--bfm-lr`: the encoder's variables keep the learning rate, the BFM's take the scale.
+    let scales = policy.lr_scales(0.1);
+    assert_eq!(scales.len(), policy.trainable().len());
+    let frozen = TaskTokensPolicy::new(&bfm, &enc, &env.obs_spec(), false).unwrap();
+    let encoder = frozen.trainable().len();
+    assert!(scales[..encoder].iter().all(|s| *s == 1.0), "{scales:?}");
+    assert!(scales[encoder..].iter().all(|s| *s == 0.1), "{scales:?}");
+    assert!(frozen.lr_scales(0.1).iter().all(|s| *s == 1.0));
 }
 
 fn bits(t: &Tensor) -> Vec<u32> {
