@@ -37,7 +37,7 @@ use crate::ppo::policy::{overwrite, BfmFields};
 use crate::ppo::rng::SplitMix;
 use crate::ppo::{EnginePolicy, ObsSpec, Policy, VecEnv as _};
 use crate::sim::tasks::TaskKind;
-use crate::sim::vec_env::VecEnvConfig;
+use crate::sim::vec_env::{SimRandomization, VecEnvConfig};
 use crate::sim_env::{TARGET_POSE, TARGET_POSE_VISIBLE};
 use crate::train::{mlp_policy, mlp_widths_of, TrainArgs};
 
@@ -273,6 +273,9 @@ struct DistillMeta {
     rng_state: String,
     expert: String,
     seed: u64,
+    /// The simulator settings drawn per episode (absent in states from before the option).
+    #[serde(default, skip_serializing_if = "SimRandomization::is_off")]
+    randomization: SimRandomization,
 }
 
 const STATE_KEY: &str = "tasktokens.distill_state";
@@ -545,8 +548,17 @@ pub fn distill(args: DistillArgs) -> Result<()> {
     }
     .load()?;
     let config = crate::sim_env::compact_config(&character);
+    let randomization = args.randomize.to_randomization()?;
     let resumed = if args.resume {
         let meta = read_state_meta(&state_path)?;
+        if meta.randomization != randomization {
+            bail!(
+                "{} was distilled with the simulator randomisation {:?}, this run asks for {:?} (give the same --randomize-* flags)",
+                state_path.display(),
+                meta.randomization,
+                randomization
+            );
+        }
         if meta.iterations >= args.iterations {
             println!(
                 "{} already holds {} iterations (--iterations {}): nothing to do",
@@ -571,7 +583,7 @@ pub fn distill(args: DistillArgs) -> Result<()> {
         seed: env_seed,
         max_episode_steps: args.episode_steps,
         character,
-        randomization: args.randomize.to_randomization()?,
+        randomization: randomization.clone(),
         ..VecEnvConfig::default()
     };
     let motions = crate::train::recorded_motions(&expert_meta)?;
@@ -741,6 +753,7 @@ pub fn distill(args: DistillArgs) -> Result<()> {
             rng_state: rng.state.to_string(),
             expert: args.expert.display().to_string(),
             seed: args.seed,
+            randomization: randomization.clone(),
         };
         save_state(&state_path, &opt, &meta)?;
         writeln!(log, "{}", serde_json::to_string(&stats)?)?;

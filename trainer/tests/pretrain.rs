@@ -152,6 +152,11 @@ fn distill_writes_a_loadable_bfm_and_resumes() {
     bad.expert = out.join("distill_state.safetensors");
     let err = format!("{:#}", distill(bad).unwrap_err());
     assert!(err.contains("--expert"), "{err}");
+    // A resume that asks for another simulator randomisation than the run's is refused.
+    let mut other = args("4", true);
+    other.randomize.randomize_gains = vec![0.5, 1.5];
+    let err = format!("{:#}", distill(other).unwrap_err());
+    assert!(err.contains("randomisation"), "{err}");
     std::fs::remove_dir_all(root).ok();
 }
 

@@ -59,6 +59,11 @@ impl SimRandomization {
         self != &SimRandomization::default()
     }
 
+    /// Whether nothing is drawn.
+    pub fn is_off(&self) -> bool {
+        !self.is_on()
+    }
+
     /// Checks the ranges: low <= high, gains and friction positive, at least one iteration.
     pub fn validate(&self) -> Result<(), String> {
         for (name, r) in [
