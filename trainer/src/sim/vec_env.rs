@@ -148,7 +148,6 @@ struct Env {
     rng: ChaCha8Rng,
     /// The simulator settings' own stream ([`SimRandomization`]).
     sim_rng: ChaCha8Rng,
-    randomization: SimRandomization,
     steps: usize,
     episode_return: f32,
     reward: f32,
@@ -158,8 +157,8 @@ struct Env {
 }
 
 impl Env {
-    fn reset(&mut self, draws: &BatchDraws) {
-        self.randomization.apply(&mut self.world, &mut self.sim_rng);
+    fn reset(&mut self, draws: &BatchDraws, cfg: &VecEnvConfig) {
+        cfg.randomization.apply(&mut self.world, &mut self.sim_rng);
         self.task.set_batch_draws(draws);
         self.task.reset(&mut self.world, &mut self.rng);
         self.world.clear_object_touches();
@@ -194,7 +193,7 @@ impl Env {
                 length: self.steps,
                 metrics: self.task.metrics(),
             };
-            self.reset(draws);
+            self.reset(draws, cfg);
             Some(end)
         } else {
             None
@@ -252,7 +251,6 @@ impl VecEnv {
                     task,
                     rng: stream_rng(cfg.seed, i),
                     sim_rng: stream_rng(cfg.seed ^ SIM_RANDOMIZATION_SALT, i),
-                    randomization: cfg.randomization.clone(),
                     steps: 0,
                     episode_return: 0.0,
                     reward: 0.0,
@@ -288,7 +286,8 @@ impl VecEnv {
     /// Resets every environment (new episodes) and refreshes the buffers.
     pub fn reset_all(&mut self) {
         let draws = self.draw();
-        self.envs.par_iter_mut().for_each(|e| e.reset(&draws));
+        let cfg = &self.cfg;
+        self.envs.par_iter_mut().for_each(|e| e.reset(&draws, cfg));
         self.rewards.fill(0.0);
         self.dones.fill(false);
         self.ends.fill(None);
