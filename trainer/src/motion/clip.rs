@@ -185,9 +185,7 @@ impl MotionClip {
         let poses = self.body_poses(model, f);
         (0..poses.len())
             .map(|b| {
-                let point = kinematics::lowest_point(model, b, poses[b])?;
-                let local = poses[b].inverse() * point;
-                Some((point, (after[b] * local - before[b] * local) / dt))
+                kinematics::lowest_point_velocity(model, b, [before[b], poses[b], after[b]], dt)
             })
             .collect()
     }

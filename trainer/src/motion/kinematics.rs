@@ -111,6 +111,20 @@ pub fn lowest_point(model: &CharacterModel, b: usize, pose: Pose) -> Option<Vec3
         .min_by(|a, b| a.z.total_cmp(&b.z))
 }
 
+/// The lowest point of body `b`'s geoms at pose `here`, and the velocity of that material point
+/// of the body by central differences between its poses `before` and `after`, `dt` seconds
+/// apart (None without geoms). Its horizontal part on the ground is the body's skating speed.
+pub fn lowest_point_velocity(
+    model: &CharacterModel,
+    b: usize,
+    [before, here, after]: [Pose; 3],
+    dt: f32,
+) -> Option<(Vec3, Vec3)> {
+    let point = lowest_point(model, b, here)?;
+    let local = here.inverse() * point;
+    Some((point, (after * local - before * local) / dt))
+}
+
 /// The lowest world point of one shape placed at `frame`.
 fn support_below(shape: GeomShape, frame: Pose) -> Vec3 {
     let c = frame.translation;

@@ -198,13 +198,9 @@ pub fn measure(
             }
             feet.iter()
                 .filter_map(|&b| {
-                    let point = kinematics::lowest_point(model, b, poses[f][b])?;
-                    if point.z >= CONTACT_HEIGHT {
-                        return None;
-                    }
-                    let local = poses[f][b].inverse() * point;
-                    let v = (poses[f + 1][b] * local - poses[f - 1][b] * local) / (2.0 * dt);
-                    Some(Vec3::new(v.x, v.y, 0.0).length())
+                    let around = [poses[f - 1][b], poses[f][b], poses[f + 1][b]];
+                    let (point, v) = kinematics::lowest_point_velocity(model, b, around, 2.0 * dt)?;
+                    (point.z < CONTACT_HEIGHT).then(|| Vec3::new(v.x, v.y, 0.0).length())
                 })
                 .collect()
         })
@@ -235,7 +231,10 @@ pub fn measure(
             .map(|&f| poses[f][0].translation.z)
             .sum::<f32>()
             / frames.len().max(1) as f32;
-        let mut s: Vec<f32> = frames.iter().flat_map(|&f| skating[f].clone()).collect();
+        let mut s: Vec<f32> = frames
+            .iter()
+            .flat_map(|&f| skating[f].iter().copied())
+            .collect();
         // A jerk window must lie within the label's frames (a task switch is not a motion).
         let mut j: Vec<f32> = frames
             .iter()
@@ -253,9 +252,10 @@ pub fn measure(
         }
     };
     let mut out = vec![summarise("all", &|_| true)];
-    for label in rec.distinct_labels() {
-        if rec.distinct_labels().len() > 1 {
-            out.push(summarise(&label, &|f| {
+    let labels = rec.distinct_labels();
+    if labels.len() > 1 {
+        for label in &labels {
+            out.push(summarise(label, &|f| {
                 rec.labels[f].as_deref() == Some(label.as_str())
             }));
         }
