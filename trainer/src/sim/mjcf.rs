@@ -549,6 +549,30 @@ impl Attrs<'_, '_> {
             .unwrap_or(default))
     }
 
+    /// The `[low, high]` of attribute `range` where the element is limited: attribute `flag` is
+    /// `true`, or `auto` / absent and `range` is given (MuJoCo's `autolimits`); `missing` is the
+    /// error when it is limited without a range.
+    fn limits(
+        &self,
+        flag: &str,
+        range: &str,
+        missing: &str,
+    ) -> Result<Option<[f32; 2]>, MjcfError> {
+        let limited = match self.get(flag) {
+            None | Some("auto") => self.get(range).is_some(),
+            Some("true") => true,
+            Some("false") => false,
+            Some(v) => return Err(self.error(Some(flag), format!("unexpected value {v:?}"))),
+        };
+        if !limited {
+            return Ok(None);
+        }
+        let r = self
+            .fixed::<2>(range)?
+            .ok_or_else(|| self.error(Some(range), missing))?;
+        Ok(Some(r))
+    }
+
     fn vec3(&self, name: &str) -> Result<Vec3, MjcfError> {
         Ok(self.fixed::<3>(name)?.map_or(Vec3::ZERO, Vec3::from_array))
     }
@@ -818,22 +842,12 @@ fn read_hinge(a: &Attrs, ctx: &Context) -> Result<HingeDef, MjcfError> {
     }
     let axis = a.fixed::<3>("axis")?.map_or(Vec3::Z, Vec3::from_array);
     let axis = a.nonzero_axis("axis", axis)?;
-    let limited = match a.get("limited") {
-        None | Some("auto") => a.get("range").is_some(),
-        Some("true") => true,
-        Some("false") => false,
-        Some(v) => return Err(a.error(Some("limited"), format!("unexpected value {v:?}"))),
-    };
-    let range = if limited {
-        let r = a
-            .fixed::<2>("range")?
-            .ok_or_else(|| a.error(Some("range"), "limited joint without a range"))?;
-        if r[0] > r[1] {
+    let range = match a.limits("limited", "range", "limited joint without a range")? {
+        Some([lo, hi]) if lo > hi => {
             return Err(a.error(Some("range"), "lower limit above upper limit"));
         }
-        Some([r[0] * ctx.angle_scale, r[1] * ctx.angle_scale])
-    } else {
-        None
+        Some([lo, hi]) => Some([lo * ctx.angle_scale, hi * ctx.angle_scale]),
+        None => None,
     };
     let stiffness = a.scalar("stiffness", 0.0)?;
     let damping = a.scalar("damping", 0.0)?;
@@ -893,19 +907,8 @@ fn read_actuator(node: Node, ctx: &Context, model: &mut MjcfModel) -> Result<(),
         return Err(a.error(Some("gear"), "must be positive"));
     }
     let limit = |range: &str, limited: &str| -> Result<Option<f32>, MjcfError> {
-        let on = match a.get(limited) {
-            None | Some("auto") => a.get(range).is_some(),
-            Some("true") => true,
-            Some("false") => false,
-            Some(v) => return Err(a.error(Some(limited), format!("unexpected value {v:?}"))),
-        };
-        if !on {
-            return Ok(None);
-        }
-        let [lo, hi] = a
-            .fixed::<2>(range)?
-            .ok_or_else(|| a.error(Some(range), "limited without a range"))?;
-        Ok(Some(gear * lo.abs().max(hi.abs())))
+        Ok(a.limits(limited, range, "limited without a range")?
+            .map(|[lo, hi]| gear * lo.abs().max(hi.abs())))
     };
     let force = limit("forcerange", "forcelimited")?;
     if tag == "motor" {
