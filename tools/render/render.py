@@ -97,25 +97,25 @@ def build_model(mjcf):
         width=256,
         height=1536,
     )
-    floors = set(id(g) for g in planes)
     for g in spec.geoms:
-        if id(g) not in floors:
+        if g.type != mujoco.mjtGeom.mjGEOM_PLANE:
             g.rgba = [0.80, 0.62, 0.45, 1.0]  # the character, warm against the grey floor
     spec.visual.headlight.ambient = [0.35, 0.35, 0.35]
     spec.visual.headlight.diffuse = [0.45, 0.45, 0.45]
-    spec.worldbody.add_light(pos=[0, 0, 8], dir=[0.2, 0.3, -1], type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL, castshadow=True)
+    spec.worldbody.add_light(
+        pos=[0, 0, 8],
+        dir=[0.2, 0.3, -1],
+        type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL,
+        castshadow=True,
+    )
     return spec.compile()
 
 
-def quat_to_mat(q_xyzw):
-    x, y, z, w = q_xyzw
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+def rotation_matrix(wxyz):
+    """The 3x3 rotation matrix of a unit quaternion given w, x, y, z (MuJoCo's order)."""
+    m = np.zeros(9)
+    mujoco.mju_quat2Mat(m, np.asarray(wxyz, dtype=np.float64))
+    return m.reshape(3, 3)
 
 
 class Poser:
@@ -137,20 +137,17 @@ class Poser:
             for k, b in enumerate(ids)
             for g in range(model.body_geomadr[b], model.body_geomadr[b] + model.body_geomnum[b])
         ]
-        self.geom_rot = {}
-        for _, g in self.geoms:
-            m = np.zeros(9)
-            mujoco.mju_quat2Mat(m, model.geom_quat[g])
-            self.geom_rot[g] = m.reshape(3, 3)
+        self.geom_rot = {g: rotation_matrix(model.geom_quat[g]) for _, g in self.geoms}
 
     def pose(self, positions, rotations):
+        """`rotations` as the recording stores them: x, y, z, w."""
         d = self.data
+        body_rot = [rotation_matrix(np.roll(q, 1)) for q in rotations]
         for k, b in enumerate(self.body_ids):
-            r = quat_to_mat(rotations[k])
             d.xpos[b] = positions[k]
-            d.xmat[b] = r.reshape(9)
+            d.xmat[b] = body_rot[k].reshape(9)
         for k, g in self.geoms:
-            r = quat_to_mat(rotations[k])
+            r = body_rot[k]
             d.geom_xpos[g] = positions[k] + r @ self.model.geom_pos[g]
             d.geom_xmat[g] = (r @ self.geom_rot[g]).reshape(9)
 
