@@ -155,21 +155,22 @@ fn check_recording(path: &Path, frames: usize) {
     assert_eq!(names.len(), 24);
     assert_eq!(names[0], "Pelvis");
     let st = SafeTensors::deserialize(&bytes).unwrap();
-    let f32s = |name: &str, shape: &[usize]| -> Vec<f32> {
+    // A tensor's 4-byte values, after checking its dtype and shape.
+    let words = |name: &str, dtype: Dtype, shape: &[usize]| -> Vec<[u8; 4]> {
         let t = st.tensor(name).unwrap();
-        assert_eq!((t.dtype(), t.shape()), (Dtype::F32, shape), "{name}");
+        assert_eq!((t.dtype(), t.shape()), (dtype, shape), "{name}");
         t.data()
             .chunks_exact(4)
-            .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+            .map(|c| c.try_into().unwrap())
             .collect()
     };
+    let f32s = |name: &str, shape: &[usize]| -> Vec<f32> {
+        let w = words(name, Dtype::F32, shape);
+        w.into_iter().map(f32::from_le_bytes).collect()
+    };
     let i32s = |name: &str, shape: &[usize]| -> Vec<i32> {
-        let t = st.tensor(name).unwrap();
-        assert_eq!((t.dtype(), t.shape()), (Dtype::I32, shape), "{name}");
-        t.data()
-            .chunks_exact(4)
-            .map(|c| i32::from_le_bytes(c.try_into().unwrap()))
-            .collect()
+        let w = words(name, Dtype::I32, shape);
+        w.into_iter().map(i32::from_le_bytes).collect()
     };
     for (name, width) in [
         ("position", 3),
