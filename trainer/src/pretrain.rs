@@ -6,9 +6,10 @@
 //! 2. `pretrain distill`: online distillation (DAgger) of the expert into the masked-token
 //!    transformer ([`tasktokens_runtime::config::BfmConfig::compact_smpl`] on the character's
 //!    skeleton). The student sees the goal only through the joint-conditioning prompt
-//!    (target-pose tokens), with tokens masked at random, and is trained to reproduce the expert's action means on the states it visits itself (the expert drives a
-//!    decreasing share of the environments during the first iterations). Standing goals carry no
-//!    prompt, so the student learns that an empty prompt means "stand still".
+//!    (target-pose tokens), with tokens masked at random, and is trained to reproduce the
+//!    expert's action means on the states it visits itself (the expert drives a decreasing share
+//!    of the environments during the first iterations). Standing goals carry no prompt, so the
+//!    student learns that an empty prompt means "stand still".
 //!
 //! Outputs of `distill` in `--out`: `bfm.safetensors` (the runtime's BFM format, rewritten
 //! atomically after every iteration, provenance in its metadata), `distill_state.safetensors`
