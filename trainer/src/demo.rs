@@ -125,6 +125,7 @@ pub fn run_demo(o: &DemoOptions, mut progress: impl FnMut(&str)) -> Result<DemoR
     let a = ctl.bfm().config.action_size;
     let character = crate::sim_env::CharacterArgs {
         mjcf: o.mjcf.clone(),
+        body_roles: Vec::new(),
     }
     .load()?;
     crate::sim_env::check_skeleton(&ctl.bfm().config.skeleton, &character)?;

@@ -227,11 +227,12 @@ pub struct EvalOptions {
     pub pose_input: PoseInput,
 }
 
-/// The observation layout the simulator gives `config`'s model on `task` (with the prompt fields
-/// when `prompt`).
+/// The observation layout the simulator gives `config`'s model on `task` with `character`
+/// (with the prompt fields when `prompt`).
 pub fn obs_spec(
     task: TaskKind,
     config: &BfmConfig,
+    character: std::sync::Arc<crate::sim::CharacterModel>,
     prompt: bool,
     text: Option<Vec<f32>>,
     pose_input: PoseInput,
@@ -241,6 +242,7 @@ pub fn obs_spec(
             num_envs: 1,
             task,
             pose_input,
+            character,
             ..VecEnvConfig::default()
         },
         config,
@@ -475,7 +477,14 @@ pub fn run(args: EvalArgs) -> Result<()> {
     let pose_input = encoder
         .as_ref()
         .map_or(PoseInput::default(), |e| e.config.pose_input);
-    let (spec, action_size) = obs_spec(task, &bfm.config, prompt, text.clone(), pose_input)?;
+    let (spec, action_size) = obs_spec(
+        task,
+        &bfm.config,
+        character.clone(),
+        prompt,
+        text.clone(),
+        pose_input,
+    )?;
     let policy: Box<dyn Policy> = if let (Some(p), Some(enc)) = (&args.encoder, &encoder) {
         if let Some(trained) = enc
             .config
@@ -963,6 +972,7 @@ mod tests {
         let (spec, _) = obs_spec(
             TaskKind::Direction,
             &bfm.config,
+            crate::sim::CharacterModel::default_humanoid(),
             true,
             None,
             PoseInput::default(),

@@ -98,23 +98,32 @@ fn main() -> anyhow::Result<()> {
                 skip_pd,
                 ..BenchOptions::default()
             };
-            if let Some(path) = &character.mjcf {
+            if character.mjcf.is_some() || !character.body_roles.is_empty() {
                 opts.model = character.load()?;
-                let m = &opts.model.mjcf;
+                let c = &opts.model;
+                let m = &c.mjcf;
                 let limited = m
                     .bodies
                     .iter()
                     .flat_map(|b| &b.hinges)
                     .filter(|h| h.effort_limit.is_some())
                     .count();
+                let joints = |dofs: usize| c.joints.iter().filter(|j| j.dofs == dofs).count();
                 println!(
-                    "character: {} ({} bodies, {} hinges, {:.1} kg, spawned with the pelvis at {:.3} m; {} hinges name an effort limit, which the PD does not apply)",
-                    path.display(),
+                    "character: {} ({} bodies, {} hinges in {} spherical, {} revolute and {} welded joints, {:.1} kg, spawned with the pelvis at {:.3} m; {} hinges capped by an effort limit; roles {:?})",
+                    character
+                        .mjcf
+                        .as_ref()
+                        .map_or("the shipped humanoid".into(), |p| p.display().to_string()),
                     m.bodies.len(),
-                    m.num_dofs(),
+                    c.num_dofs(),
+                    joints(3),
+                    joints(1),
+                    joints(0),
                     m.total_mass(),
-                    opts.model.rest_poses[0].translation.z,
-                    limited
+                    c.rest_poses[0].translation.z,
+                    limited,
+                    c.skeleton().conditioning_bodies
                 );
             }
             solver.apply(&mut opts.cfg);

@@ -533,19 +533,29 @@ pub fn distill(args: DistillArgs) -> Result<()> {
             expert_meta.extra
         );
     };
-    // The student is simulated as its expert was: the expert's `--mjcf`, which this run's
-    // must not contradict.
-    let recorded = expert_meta.extra["mjcf"].as_str().map(PathBuf::from);
-    let character = match (&args.character.mjcf, &recorded) {
-        (Some(given), Some(r)) if given != r => bail!(
-            "--mjcf {}: the expert was trained on {} (its checkpoint records it)",
-            given.display(),
-            r.display()
-        ),
-        (None, Some(r)) => crate::sim_env::CharacterArgs {
-            mjcf: Some(r.clone()),
-        },
-        _ => args.character.clone(),
+    // The student is simulated as its expert was: the expert's `--mjcf` and `--body-roles`,
+    // which this run's must not contradict.
+    let recorded = crate::sim_env::CharacterArgs::recorded(&expert_meta.extra);
+    let given = &args.character;
+    if let (Some(g), Some(r)) = (&given.mjcf, &recorded.mjcf) {
+        if g != r {
+            bail!(
+                "--mjcf {}: the expert was trained on {} (its checkpoint records it)",
+                g.display(),
+                r.display()
+            );
+        }
+    }
+    if !given.body_roles.is_empty() && given.body_roles != recorded.body_roles {
+        bail!(
+            "--body-roles {}: the expert was trained with {:?} (its checkpoint records it)",
+            given.body_roles.join(","),
+            recorded.body_roles.join(",")
+        );
+    }
+    let character = crate::sim_env::CharacterArgs {
+        mjcf: given.mjcf.clone().or(recorded.mjcf),
+        body_roles: recorded.body_roles,
     }
     .load()?;
     let config = crate::sim_env::compact_config(&character);

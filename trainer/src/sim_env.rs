@@ -19,6 +19,7 @@ use tasktokens_runtime::observation::{
 };
 
 use crate::ppo::{ObsSpec, StepOutcome, VecEnv as PpoVecEnv};
+use crate::sim::character::BodyRole;
 use crate::sim::tasks::{Prompt, TaskKind};
 use crate::sim::vec_env::{SimRandomization, VecEnv, VecEnvConfig};
 use crate::sim::CharacterModel;
@@ -30,20 +31,72 @@ pub struct CharacterArgs {
     /// Its bodies must be the BFM's skeleton (same names, parents and joints, in order).
     #[arg(long, value_name = "FILE")]
     pub mjcf: Option<PathBuf>,
+    /// Bodies of the roles the trainer uses, as ROLE=BODY (roles: left_foot, right_foot, head,
+    /// left_hand, right_hand), over a `<site name="ROLE">` in a body and the usual body names
+    /// (SMPL's `L_Ankle`, or `left_foot`, `LeftFoot`, ...).
+    #[arg(long, value_delimiter = ',', value_name = "ROLE=BODY")]
+    pub body_roles: Vec<String>,
 }
 
 impl CharacterArgs {
     /// Loads the character: the `--mjcf` file, else the shipped humanoid.
     pub fn load(&self) -> Result<Arc<CharacterModel>> {
-        match &self.mjcf {
-            None => Ok(CharacterModel::default_humanoid()),
-            Some(path) => {
-                let mjcf = crate::sim::MjcfModel::from_file(path)
-                    .with_context(|| format!("--mjcf {}", path.display()))?;
-                let model = CharacterModel::from_mjcf(mjcf)
-                    .with_context(|| format!("--mjcf {}", path.display()))?;
-                Ok(Arc::new(model))
-            }
+        let roles = self.roles()?;
+        let (mjcf, source) = match &self.mjcf {
+            None if roles.is_empty() => return Ok(CharacterModel::default_humanoid()),
+            None => (
+                crate::sim::MjcfModel::parse(crate::sim::character::DEFAULT_HUMANOID_MJCF)?,
+                "the shipped humanoid".to_string(),
+            ),
+            Some(path) => (
+                crate::sim::MjcfModel::from_file(path)
+                    .with_context(|| format!("--mjcf {}", path.display()))?,
+                format!("--mjcf {}", path.display()),
+            ),
+        };
+        Ok(Arc::new(
+            CharacterModel::from_mjcf(mjcf, &roles).with_context(|| source)?,
+        ))
+    }
+
+    /// `--body-roles`, parsed.
+    pub fn roles(&self) -> Result<Vec<(BodyRole, String)>> {
+        self.body_roles
+            .iter()
+            .map(|item| {
+                let (role, body) = item.split_once('=').with_context(|| {
+                    format!("--body-roles {item:?}: expected ROLE=BODY, e.g. head=head")
+                })?;
+                let role = BodyRole::parse(role.trim()).with_context(|| {
+                    format!(
+                        "--body-roles {item:?}: unknown role {role:?} (roles: {})",
+                        BodyRole::CONDITIONING.map(BodyRole::name).join(", ")
+                    )
+                })?;
+                Ok((role, body.trim().to_string()))
+            })
+            .collect()
+    }
+
+    /// What a run's checkpoint records of these options (only the ones given, so that the
+    /// shipped humanoid's checkpoints stay as they were), into `extra`.
+    pub fn record(&self, extra: &mut serde_json::Value) {
+        if let Some(p) = &self.mjcf {
+            extra["mjcf"] = p.display().to_string().into();
+        }
+        if !self.body_roles.is_empty() {
+            extra["body_roles"] = self.body_roles.join(",").into();
+        }
+    }
+
+    /// The options a run recorded with [`CharacterArgs::record`].
+    pub fn recorded(extra: &serde_json::Value) -> CharacterArgs {
+        CharacterArgs {
+            mjcf: extra["mjcf"].as_str().map(PathBuf::from),
+            body_roles: extra["body_roles"]
+                .as_str()
+                .map(|s| s.split(',').map(str::to_string).collect())
+                .unwrap_or_default(),
         }
     }
 }
@@ -133,15 +186,24 @@ impl SolverArgs {
 /// The compact BFM configuration ([`BfmConfig::compact_smpl`]) on `character`'s skeleton: what
 /// a random BFM (`--random-bfm`) and a distilled student are made of.
 pub fn compact_config(character: &CharacterModel) -> BfmConfig {
-    BfmConfig {
-        skeleton: character.skeleton(),
-        ..BfmConfig::compact_smpl()
+    let skeleton = character.skeleton();
+    let mut config = BfmConfig::compact_smpl();
+    for t in &mut config.tokens {
+        match t.kind {
+            TokenKind::State => t.input_size = skeleton.self_obs_size(),
+            TokenKind::History => t.input_size = skeleton.history_frame_size() + 1,
+            TokenKind::TargetPose => t.input_size = skeleton.target_pose_size(),
+            _ => {}
+        }
     }
+    config.action_size = character.num_dofs();
+    config.skeleton = skeleton;
+    config
 }
 
 /// Checks that a BFM's skeleton is the simulated character's: the same bodies in the same
-/// order, with the same parents and joint degrees of freedom; the error names the first
-/// difference.
+/// order, with the same parents and joint degrees of freedom, and the same conditioning bodies
+/// and head; the error names the first difference.
 pub fn check_skeleton(bfm: &Skeleton, character: &CharacterModel) -> Result<()> {
     let sim = character.skeleton();
     let describe = |s: &Skeleton, i: usize| match s.bodies.get(i) {
@@ -167,6 +229,15 @@ pub fn check_skeleton(bfm: &Skeleton, character: &CharacterModel) -> Result<()> 
                 sim.bodies.len()
             );
         }
+    }
+    if bfm.conditioning_bodies != sim.conditioning_bodies || bfm.head != sim.head {
+        bail!(
+            "the BFM's conditioning bodies {:?} (head {:?}) are not the simulated character's {:?} (head {:?}); name the character's with --body-roles",
+            bfm.conditioning_bodies,
+            bfm.head,
+            sim.conditioning_bodies,
+            sim.head
+        );
     }
     Ok(())
 }
@@ -216,7 +287,8 @@ struct PendingPose {
 }
 
 /// Groups a task's prompt targets into pose targets (one per distinct time offset, in order of
-/// first appearance), with body names resolved to skeleton indices.
+/// first appearance), with body roles resolved to skeleton indices: role `k` of
+/// [`BodyRole::CONDITIONING`] is the skeleton's conditioning body `k`.
 fn pose_targets(
     config: &BfmConfig,
     task: TaskKind,
@@ -225,10 +297,16 @@ fn pose_targets(
 ) -> Result<Vec<PendingPose>> {
     let mut poses: Vec<PendingPose> = Vec::new();
     for t in &prompt.targets {
-        let Some(body) = config.skeleton.body_index(t.body) else {
+        let Some(body) = config
+            .skeleton
+            .conditioning_bodies
+            .get(t.body.index())
+            .and_then(|name| config.skeleton.body_index(name))
+        else {
             bail!(
-                "task {task:?}: prompt body `{}` is not a body of the BFM's skeleton",
-                t.body
+                "task {task:?}: the prompt's {} body is not among the BFM's conditioning bodies {:?}",
+                t.body.name(),
+                config.skeleton.conditioning_bodies
             );
         };
         let k = match poses.iter().position(|p| p.time_offset == t.time_offset) {
@@ -296,6 +374,26 @@ impl SimTaskEnv {
     ) -> Result<Self> {
         let task = cfg.task;
         check_skeleton(&config.skeleton, &cfg.character)?;
+        if matches!(task, TaskKind::Track | TaskKind::GoalsGait) && !cfg.character.is_smpl() {
+            bail!(
+                "task {task:?} is written for the SMPL humanoid (its motion clips and reference gait name SMPL's 24 bodies with three hinges each); this character has {} bodies starting {:?}: pretrain it with the goals task",
+                cfg.character.num_bodies(),
+                cfg.character
+                    .mjcf
+                    .bodies
+                    .iter()
+                    .take(4)
+                    .map(|b| b.name.as_str())
+                    .collect::<Vec<_>>()
+            );
+        }
+        if config.action_size != cfg.character.num_dofs() {
+            bail!(
+                "the BFM acts on {} values but the character has {} hinges",
+                config.action_size,
+                cfg.character.num_dofs()
+            );
+        }
         let mut env = VecEnv::with_tasks(cfg, make);
         env.reset_all();
         let bodies = config.skeleton.num_bodies();
@@ -570,7 +668,7 @@ mod tests {
     use super::*;
     use crate::sim::tasks::PromptTarget;
 
-    fn target(time_offset: f32, body: &'static str) -> PromptTarget {
+    fn target(time_offset: f32, body: BodyRole) -> PromptTarget {
         PromptTarget {
             time_offset,
             body,
@@ -585,13 +683,13 @@ mod tests {
     fn prompt_targets_group_by_time_and_too_many_is_an_error_naming_the_task() {
         let config = BfmConfig::compact_smpl();
         let mut p = Prompt {
-            targets: vec![target(0.1, "Pelvis"), target(1.0, "Head")],
+            targets: vec![target(0.1, BodyRole::Root), target(1.0, BodyRole::Head)],
             text: None,
         };
         p.targets.push(PromptTarget {
             rotation: Some([0.0, 0.0, 0.0, 1.0]),
             root_heading: Some(0.5),
-            ..target(0.1, "Head")
+            ..target(0.1, BodyRole::Head)
         });
         let poses = pose_targets(&config, TaskKind::Steering, &p, 11).unwrap();
         assert_eq!(poses.len(), 2);
@@ -603,7 +701,9 @@ mod tests {
         );
 
         let many = Prompt {
-            targets: (0..12).map(|k| target(k as f32 * 0.1, "Pelvis")).collect(),
+            targets: (0..12)
+                .map(|k| target(k as f32 * 0.1, BodyRole::Root))
+                .collect(),
             text: None,
         };
         let e = pose_targets(&config, TaskKind::Reach, &many, 11)
@@ -611,11 +711,18 @@ mod tests {
             .unwrap()
             .to_string();
         assert!(e.contains("Reach") && e.contains("12"), "{e}");
-        let bad = Prompt {
-            targets: vec![target(0.1, "Tail")],
+        // A skeleton without a right hand among its conditioning bodies: named.
+        let hand = Prompt {
+            targets: vec![target(0.1, BodyRole::RightHand)],
             text: None,
         };
-        assert!(pose_targets(&config, TaskKind::Reach, &bad, 11).is_err());
+        let mut short = config.clone();
+        short.skeleton.conditioning_bodies.truncate(4);
+        let e = pose_targets(&short, TaskKind::Reach, &hand, 11)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("right_hand"), "{e}");
     }
 
     #[test]

@@ -448,10 +448,8 @@ pub fn run(args: TrainArgs) -> Result<()> {
     if let Some(p) = &args.text_embedding {
         extra["text_embedding"] = p.display().to_string().into();
     }
-    // Only recorded with `--mjcf`, so that the shipped humanoid's checkpoints stay resumable.
-    if let Some(p) = &args.character.mjcf {
-        extra["mjcf"] = p.display().to_string().into();
-    }
+    // Only recorded where given, so that the shipped humanoid's checkpoints stay resumable.
+    args.character.record(&mut extra);
     if let Some(lr) = args.bfm_lr {
         if !(lr > 0.0 && lr.is_finite()) {
             bail!("--bfm-lr must be a positive learning rate, got {lr}");

@@ -1,8 +1,11 @@
 //! The MJCF loader on the default humanoid and on malformed files.
 
 use tasktokens_runtime::config::SMPL_BODY_NAMES;
-use tasktokens_trainer::sim::character::{CharacterModel, DEFAULT_HUMANOID_MJCF};
+use tasktokens_trainer::sim::character::{BodyRole, CharacterModel, DEFAULT_HUMANOID_MJCF};
 use tasktokens_trainer::sim::mjcf::{GeomShape, MjcfModel};
+
+/// The AMP-style test humanoid (15 bodies, 28 hinges).
+const AMP_STYLE: &str = include_str!("data/amp_style_humanoid.xml");
 
 #[test]
 fn default_humanoid_loads() {
@@ -23,7 +26,7 @@ fn default_humanoid_loads() {
     let shoulder = &m.bodies[15].hinges[0];
     assert!((shoulder.range.unwrap()[1] - 4.0 * std::f32::consts::PI).abs() < 1e-5);
     assert!(matches!(m.bodies[0].geoms[0].shape, GeomShape::Box { .. }));
-    let c = CharacterModel::from_mjcf(m).unwrap();
+    let c = CharacterModel::from_mjcf(m, &[]).unwrap();
     assert_eq!(c.num_dofs(), 69);
     assert_eq!(c.joints.len(), 23);
     assert!(c.is_foot[3] && c.is_foot[4] && c.is_foot[7] && c.is_foot[8] && !c.is_foot[2]);
@@ -97,7 +100,9 @@ fn malformed_files_name_element_and_attribute() {
         Some("range"),
     );
     expect_err(
-        &wrap(r#"<body name="L_Hip"><joint name="a" axis="1 0 0"/><geom size="0.1"/></body>"#),
+        &wrap(
+            r#"<body name="L_Hip"><joint name="a" axis="1 0 0"/><joint name="b" axis="0 1 0"/><geom size="0.1"/></body>"#,
+        ),
         "body \"L_Hip\"",
         None,
     );
@@ -183,9 +188,13 @@ fn defaults_radians_and_mass_are_read() {
     assert_eq!(m.bodies[0].geoms[0].density, 500.0);
     let g = &m.bodies[1].geoms[0];
     assert!((g.shape.volume() * g.density - 2.0).abs() < 1e-4);
-    // Not the SMPL body list: the character refuses it with a clear error.
-    let e = CharacterModel::from_mjcf(m).unwrap_err();
-    assert!(e.to_string().contains("SMPL"), "{e}");
+    // No body to be the feet, the head or the hands: the character refuses it, naming the
+    // first role and how to give it.
+    let e = CharacterModel::from_mjcf(m, &[]).unwrap_err();
+    assert!(
+        e.to_string().contains("left_foot") && e.to_string().contains("--body-roles"),
+        "{e}"
+    );
 }
 
 /// The spawn height comes from the model: a file whose root sits at another height (as
@@ -351,7 +360,7 @@ fn inertial_gives_the_body_its_mass() {
     assert_eq!(m.body_mass(1), 7.5);
     let shipped = MjcfModel::parse(DEFAULT_HUMANOID_MJCF).unwrap();
     assert!((m.total_mass() - (shipped.total_mass() - shipped.body_mass(1) + 7.5)).abs() < 1e-3);
-    let c = std::sync::Arc::new(CharacterModel::from_mjcf(m).unwrap());
+    let c = std::sync::Arc::new(CharacterModel::from_mjcf(m, &[]).unwrap());
     let world = World::new(c, SimConfig::default(), &[]);
     let rb = &world.rigid_bodies()[world.character.bodies[1]];
     assert!(
@@ -383,90 +392,14 @@ fn actuators_and_sites_are_read() {
     assert!(e.to_string().contains("stiffness 9"), "{e}");
 }
 
-/// A 15-body humanoid in the style of the AMP humanoid (nested default classes, `childclass`,
-/// sites with `zaxis`, cameras with `xyaxes`, one-hinge knees and elbows, hinge-less hands,
-/// `<motor>` actuators): the file loads, and the simulator refuses it naming the first body it
-/// cannot drive and why.
+/// A 15-body humanoid in the style of the AMP humanoid (`tests/data/amp_style_humanoid.xml`:
+/// nested default classes, `childclass`, sites with `zaxis`, cameras with `xyaxes`, one-hinge
+/// knees and elbows, hinge-less hands, `<motor>` actuators): the file loads, its joints are
+/// built as spherical, revolute and welded ones, and its roles are found by name.
 #[test]
-fn an_amp_style_humanoid_loads_and_the_simulator_names_what_it_lacks() {
-    let limb = |name: &str, pos: &str, hinges: &str, inner: &str| {
-        format!(
-            r#"<body name="{name}" pos="{pos}">{hinges}<geom fromto="0 0 0 0 0 -0.3" size="0.05"/><site name="{name}" class="touch" pos="0 0 -0.15" zaxis="0 0 -1"/>{inner}</body>"#
-        )
-    };
-    let ball = |j: &str| {
-        format!(
-            r#"<joint name="{j}_x" axis="1 0 0" range="-60 60"/><joint name="{j}_y" axis="0 1 0" range="-60 60"/><joint name="{j}_z" axis="0 0 1" range="-60 60"/>"#
-        )
-    };
-    let knee = |j: &str| format!(r#"<joint name="{j}" axis="0 1 0" range="0 160"/>"#);
-    let hand = |name: &str| {
-        format!(r#"<body name="{name}" pos="0 0 -0.26"><geom type="sphere" size="0.04"/></body>"#)
-    };
-    let arm = |side: &str, y: &str| {
-        limb(
-            &format!("{side}_upper_arm"),
-            &format!("0 {y} 0.24"),
-            &ball(&format!("{side}_shoulder")),
-            &limb(
-                &format!("{side}_lower_arm"),
-                "0 0 -0.27",
-                &knee(&format!("{side}_elbow")),
-                &hand(&format!("{side}_hand")),
-            ),
-        )
-    };
-    let leg = |side: &str, y: &str| {
-        limb(
-            &format!("{side}_thigh"),
-            &format!("0 {y} 0"),
-            &ball(&format!("{side}_hip")),
-            &limb(
-                &format!("{side}_shin"),
-                "0 0 -0.42",
-                &knee(&format!("{side}_knee")),
-                &format!(
-                    r#"<body name="{side}_foot" pos="0 0 -0.41">{}<geom type="box" pos="0.045 0 -0.02" size="0.09 0.045 0.03"/></body>"#,
-                    ball(&format!("{side}_ankle"))
-                ),
-            ),
-        )
-    };
-    let text = format!(
-        r#"<mujoco model="amp-style">
-  <default>
-    <motor ctrlrange="-1 1" ctrllimited="true"/>
-    <default class="body">
-      <geom type="capsule" condim="1" density="1000"/>
-      <joint type="hinge" damping="0.1" stiffness="5" armature="0.007" limited="true"/>
-      <site size="0.04" group="3"/>
-      <default class="touch"><site type="capsule" rgba="0 0 1 0.3"/></default>
-    </default>
-  </default>
-  <worldbody>
-    <geom name="floor" type="plane" size="100 100 0.2"/>
-    <body name="pelvis" pos="0 0 1" childclass="body">
-      <freejoint name="root"/>
-      <geom type="sphere" pos="0 0 0.07" size="0.09"/>
-      <body name="torso" pos="0 0 0.24">
-        <camera name="back" pos="-3 0 1" xyaxes="0 -1 0 1 0 2" mode="trackcom"/>
-        {abdomen}<geom type="sphere" pos="0 0 0.12" size="0.11"/>
-        <body name="head" pos="0 0 0.22">{neck}<geom type="sphere" pos="0 0 0.17" size="0.095"/><site name="head" class="touch" pos="0 0 0.17"/></body>
-        {right_arm}{left_arm}
-      </body>
-      {right_leg}{left_leg}
-    </body>
-  </worldbody>
-  <actuator><motor name="right_knee" gear="150" joint="right_knee"/><motor gear="200" joint="abdomen_x"/></actuator>
-</mujoco>"#,
-        abdomen = ball("abdomen"),
-        neck = ball("neck"),
-        right_arm = arm("right", "-0.18"),
-        left_arm = arm("left", "0.18"),
-        right_leg = leg("right", "-0.085"),
-        left_leg = leg("left", "0.085"),
-    );
-    let m = MjcfModel::parse(&text).unwrap();
+fn an_amp_style_humanoid_loads_with_revolute_and_welded_joints() {
+    let text = AMP_STYLE;
+    let m = MjcfModel::parse(text).unwrap();
     assert_eq!(m.bodies.len(), 15);
     assert_eq!(m.num_dofs(), 28);
     let knee = m
@@ -476,11 +409,167 @@ fn an_amp_style_humanoid_loads_and_the_simulator_names_what_it_lacks() {
         .find(|h| h.name == "right_knee")
         .unwrap();
     assert_eq!(knee.effort_limit, Some(150.0));
-    assert_eq!((knee.stiffness, knee.damping), (5.0, 0.1));
+    assert_eq!((knee.stiffness, knee.damping), (300.0, 30.0));
     let head = m.body_index("head").unwrap();
     assert_eq!(m.bodies[head].sites[0].name, "head");
-    let e = CharacterModel::from_mjcf(m).unwrap_err();
-    assert!(e.element.contains("right_lower_arm"), "{e}");
-    assert!(e.to_string().contains("1 hinge joints"), "{e}");
-    assert!(e.line.is_some(), "{e}");
+
+    let c = CharacterModel::from_mjcf(m.clone(), &[]).unwrap();
+    assert_eq!(c.num_dofs(), 28);
+    let dofs: Vec<usize> = c.joints.iter().map(|j| j.dofs).collect();
+    let at = |name: &str| c.mjcf.body_index(name).unwrap();
+    assert_eq!(dofs[at("right_shin") - 1], 1);
+    assert_eq!(dofs[at("right_hand") - 1], 0);
+    assert_eq!(dofs[at("right_thigh") - 1], 3);
+    let s = c.skeleton();
+    assert_eq!(
+        s.conditioning_bodies,
+        [
+            "left_foot",
+            "right_foot",
+            "pelvis",
+            "head",
+            "left_hand",
+            "right_hand"
+        ]
+    );
+    assert_eq!(s.head, "head");
+    assert_eq!(s.num_dofs(), 28);
+    let feet: Vec<&str> = (0..c.num_bodies())
+        .filter(|&b| c.is_foot[b])
+        .map(|b| c.mjcf.bodies[b].name.as_str())
+        .collect();
+    assert_eq!(feet, ["right_foot", "left_foot"]);
+    assert!(!c.is_smpl());
+    // Roles named by the user win over names, and a wrong name is reported.
+    let c2 = CharacterModel::from_mjcf(
+        m.clone(),
+        &[(BodyRole::RightHand, "right_lower_arm".to_string())],
+    )
+    .unwrap();
+    assert_eq!(c2.body_of(BodyRole::RightHand), at("right_lower_arm"));
+    let e = CharacterModel::from_mjcf(m.clone(), &[(BodyRole::Head, "skull".into())]).unwrap_err();
+    assert!(e.to_string().contains("no body \"skull\""), "{e}");
+    // A site named for a role marks its body.
+    let renamed = text
+        .replace(r#"<body name="head""#, r#"<body name="cranium""#)
+        .replace(r#"<site name="head""#, r#"<site name="crown""#)
+        .replace(
+            r#"<body name="torso" pos="0 0 0.24">"#,
+            r#"<body name="torso" pos="0 0 0.24"><site name="head"/>"#,
+        );
+    let c3 = CharacterModel::from_mjcf(MjcfModel::parse(&renamed).unwrap(), &[]).unwrap();
+    assert_eq!(
+        c3.body_of(BodyRole::Head),
+        c3.mjcf.body_index("torso").unwrap()
+    );
+    // Without a usual name or a site, the role is an error that says how to name it.
+    let anonymous = text.replace(r#"name="left_hand""#, r#"name="left_paw""#);
+    let e = CharacterModel::from_mjcf(MjcfModel::parse(&anonymous).unwrap(), &[]).unwrap_err();
+    assert!(
+        e.to_string().contains("left_hand") && e.to_string().contains("--body-roles"),
+        "{e}"
+    );
+    // Two hinges on one body are refused, naming the body and its line.
+    let two = text.replace(r#"<joint name="neck_z" axis="0 0 1" range="-60 60"/>"#, "");
+    let e = CharacterModel::from_mjcf(MjcfModel::parse(&two).unwrap(), &[]).unwrap_err();
+    assert!(e.element.contains("head") && e.line.is_some(), "{e}");
+    assert!(e.to_string().contains("2 hinge joints"), "{e}");
+}
+
+/// The AMP-style humanoid in the simulator: its revolute knees turn about their hinge only,
+/// its welded hands stay put, and the PD tracks a pose on every hinge.
+#[test]
+fn revolute_and_welded_joints_move_as_their_hinges_allow() {
+    use std::sync::Arc;
+    use tasktokens_trainer::sim::{SimConfig, World};
+    let c = Arc::new(CharacterModel::from_mjcf_str(AMP_STYLE).unwrap());
+    let pose = tasktokens_trainer::sim::bench::second_pose(&c);
+    let worst =
+        tasktokens_trainer::sim::bench::hold_pose(&c, &SimConfig::default(), &pose, 1.0, 1.0);
+    assert!(worst < 0.06, "worst hold error {worst} rad");
+    let mut w = World::new(
+        c.clone(),
+        SimConfig {
+            pin_root: true,
+            ..SimConfig::default()
+        },
+        &[],
+    );
+    w.lift(0.5);
+    let mut target = vec![0.0; c.num_dofs()];
+    let knee = c
+        .joints
+        .iter()
+        .find(|j| c.mjcf.bodies[j.child].name == "right_shin")
+        .unwrap();
+    target[knee.dof_offset] = 1.0;
+    w.character.set_target_angles(&c, &target);
+    for _ in 0..30 {
+        w.step_control_with_targets();
+    }
+    let angles = w.joint_angles();
+    assert!(
+        (angles[knee.dof_offset] - 1.0).abs() < 0.1,
+        "knee at {}",
+        angles[knee.dof_offset]
+    );
+    // Each joint's rotation against its PD target (an x rotation for the knee, none for the
+    // hand): no rotation off the hinge, none at all for the welded hand.
+    let errors = w.tracking_errors();
+    assert!(
+        errors[knee.child - 1] < 0.1,
+        "knee off its target: {}",
+        errors[knee.child - 1]
+    );
+    let hand = c.mjcf.body_index("right_hand").unwrap();
+    assert!(
+        errors[hand - 1] < 0.02,
+        "the welded hand turned: {}",
+        errors[hand - 1]
+    );
+    assert!(
+        w.max_joint_separation() < 0.01,
+        "{}",
+        w.max_joint_separation()
+    );
+}
+
+/// A motor's effort limit caps the PD: with the AMP-style knee's `gear="150"` the pinned
+/// character holds its shin lifted back; with `gear="0.5"` (0.5 N m) gravity wins and the shin
+/// hangs, far from its target.
+#[test]
+fn effort_limits_cap_the_pd_torque() {
+    use std::sync::Arc;
+    use tasktokens_trainer::sim::{SimConfig, World};
+    let knee_error = |text: &str| {
+        let c = Arc::new(CharacterModel::from_mjcf_str(text).unwrap());
+        let knee = c
+            .joints
+            .iter()
+            .find(|j| c.mjcf.bodies[j.child].name == "right_shin")
+            .unwrap()
+            .clone();
+        let cfg = SimConfig {
+            pin_root: true,
+            ..SimConfig::default()
+        };
+        let mut w = World::new(c.clone(), cfg, &[]);
+        w.lift(0.5);
+        let mut target = vec![0.0; c.num_dofs()];
+        target[knee.dof_offset] = 1.5;
+        w.character.set_target_angles(&c, &target);
+        for _ in 0..60 {
+            w.step_control_with_targets();
+        }
+        (knee.effort_limit[0], w.tracking_errors()[knee.child - 1])
+    };
+    let (limit, held) = knee_error(AMP_STYLE);
+    assert_eq!(limit, 150.0);
+    assert!(held < 0.1, "the knee with 150 N m misses by {held} rad");
+    let (limit, hanging) = knee_error(&AMP_STYLE.replace(r#"gear="150""#, r#"gear="0.5""#));
+    assert_eq!(limit, 0.5);
+    assert!(
+        hanging > 0.8,
+        "the knee with 0.5 N m misses by only {hanging} rad"
+    );
 }

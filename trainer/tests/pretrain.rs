@@ -343,13 +343,17 @@ fn a_users_mjcf_goes_through_pretrain_train_and_eval() {
         "{e}"
     );
 
-    let bfm = student
-        .join("bfm.safetensors")
-        .to_string_lossy()
-        .to_string();
+    tokens_train_and_eval(&root, &student.join("bfm.safetensors"), &["--mjcf", &m]).unwrap();
+    std::fs::remove_dir_all(root).ok();
+}
+
+/// Task Tokens on Direction at toy size: trains an encoder on `bfm` into `root/tokens` and
+/// evaluates it, both with the `character` options.
+fn tokens_train_and_eval(root: &Path, bfm: &Path, character: &[&str]) -> anyhow::Result<()> {
+    let bfm = bfm.to_string_lossy().to_string();
     let run = root.join("tokens");
     let r = run.to_string_lossy().to_string();
-    let v = [
+    let mut v = vec![
         "t",
         "--task",
         "direction",
@@ -365,15 +369,14 @@ fn a_users_mjcf_goes_through_pretrain_train_and_eval() {
         "1",
         "--out",
         &r,
-        "--mjcf",
-        &m,
     ];
-    train::run(TrainCli::parse_from(v).args).unwrap();
+    v.extend_from_slice(character);
+    train::run(TrainCli::parse_from(v).args)?;
     let encoder = run
         .join("encoder.safetensors")
         .to_string_lossy()
         .to_string();
-    let v = [
+    let mut v = vec![
         "e",
         "--task",
         "direction",
@@ -387,9 +390,68 @@ fn a_users_mjcf_goes_through_pretrain_train_and_eval() {
         "1",
         "--episode-steps",
         "8",
-        "--mjcf",
-        &m,
     ];
-    tasktokens_trainer::eval::run(EvalCli::parse_from(v).args).unwrap();
+    v.extend_from_slice(character);
+    tasktokens_trainer::eval::run(EvalCli::parse_from(v).args)
+}
+
+/// A character that is not SMPL's through the whole pipeline: the AMP-style humanoid of
+/// `tests/data` (15 bodies, one-hinge knees and elbows, welded hands: 28 action values), with
+/// one role named on the command line. The expert is pretrained on the goals task, its student
+/// distilled (the expert's checkpoint records the file and the roles), and the student is a
+/// BFM of that skeleton that the runtime loads; Task Tokens trains and evaluates on it. A run
+/// without the roles the BFM was made with is refused, and so are the SMPL-only tasks.
+#[test]
+fn a_non_smpl_humanoid_goes_through_pretrain_train_and_eval() {
+    let root = std::env::temp_dir().join(format!("tasktokens-amp-e2e-{}", std::process::id()));
+    std::fs::create_dir_all(&root).unwrap();
+    let m = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/data/amp_style_humanoid.xml"
+    );
+    let roles = "right_hand=right_lower_arm";
+    let character = ["--mjcf", m, "--body-roles", roles];
+    let e = format!(
+        "{:#}",
+        toy_expert("track", &root.join("track"), &character).unwrap_err()
+    );
+    assert!(e.contains("SMPL") && e.contains("goals"), "{e}");
+
+    let expert = root.join("expert");
+    toy_expert("goals", &expert, &character).unwrap();
+    let student = root.join("bfm");
+    distill(toy_distill(
+        &expert.join("checkpoint.safetensors"),
+        &student,
+        "1",
+        false,
+    ))
+    .unwrap();
+    let bfm_path = student.join("bfm.safetensors");
+    let bfm = BfmFile::load(&bfm_path).unwrap();
+    assert_eq!(bfm.config.action_size, 28);
+    assert_eq!(bfm.config.skeleton.num_bodies(), 15);
+    assert_eq!(
+        bfm.config.skeleton.conditioning_bodies,
+        [
+            "left_foot",
+            "right_foot",
+            "pelvis",
+            "head",
+            "left_hand",
+            "right_lower_arm"
+        ]
+    );
+    Controller::new(bfm).unwrap();
+
+    let e = format!(
+        "{:#}",
+        tokens_train_and_eval(&root, &bfm_path, &["--mjcf", m]).unwrap_err()
+    );
+    assert!(
+        e.contains("conditioning bodies") && e.contains("--body-roles"),
+        "{e}"
+    );
+    tokens_train_and_eval(&root, &bfm_path, &character).unwrap();
     std::fs::remove_dir_all(root).ok();
 }

@@ -64,13 +64,16 @@ pub fn local_from_joint_rotation(model: &CharacterModel, joint: usize, q: Quat) 
     (basis * q * basis.inverse()).normalize()
 }
 
-/// The three hinge angles of every joint (the simulator's 69 target angles for SMPL).
+/// The hinge angles of every joint (the simulator's target angles: 69 for SMPL).
 pub fn joint_angles(model: &CharacterModel, local: &[Quat]) -> Vec<f32> {
-    local
-        .iter()
-        .enumerate()
-        .flat_map(|(j, &l)| model.joints[j].angles_from_rotation(joint_rotation(model, j, l)))
-        .collect()
+    let mut out = Vec::with_capacity(model.num_dofs());
+    for (j, &l) in local.iter().enumerate() {
+        let joint = &model.joints[j];
+        out.extend_from_slice(
+            &joint.angles_from_rotation(joint_rotation(model, j, l))[..joint.dofs],
+        );
+    }
+    out
 }
 
 /// How far each hinge angle lies outside the model's joint range (0 inside), per degree of

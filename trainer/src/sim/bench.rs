@@ -58,6 +58,8 @@ pub fn pendulum(cfg: &SimConfig, kp: f32, kd: f32, seconds: f32) -> PendulumResu
     let jm = JointModel {
         parent: 0,
         child: 1,
+        dofs: 3,
+        dof_offset: 0,
         frame1: Pose::IDENTITY,
         frame2: Pose::IDENTITY,
         third_sign: 1.0,
@@ -65,6 +67,7 @@ pub fn pendulum(cfg: &SimConfig, kp: f32, kd: f32, seconds: f32) -> PendulumResu
         kd: [kd; 3],
         range: [[-10.0, 10.0]; 3],
         armature: [0.0; 3],
+        effort_limit: [f32::INFINITY; 3],
     };
     let mut builder = GenericJointBuilder::new(JointAxesMask::LIN_AXES).contacts_enabled(false);
     for axis in [JointAxis::AngX, JointAxis::AngY, JointAxis::AngZ] {
@@ -130,7 +133,7 @@ pub fn pendulum(cfg: &SimConfig, kp: f32, kd: f32, seconds: f32) -> PendulumResu
     PendulumResult { sag, ideal: t }
 }
 
-/// Worst per-joint tracking error (rad) while holding `angles` (69) with the root pinned for
+/// Worst per-joint tracking error (rad) while holding `angles` (one per hinge) with the root pinned for
 /// `seconds`, measured after `settle` seconds. The pinned root is lifted 0.5 m off the ground.
 pub fn hold_pose(
     model: &Arc<CharacterModel>,
@@ -159,9 +162,26 @@ pub fn hold_pose(
     worst
 }
 
-/// The second test pose: arms down and forward, knees and hips bent, trunk twisted (69 angles).
+/// The second test pose. For SMPL: arms down and forward, knees and hips bent, trunk twisted
+/// (69 angles). For another character: every one-hinge joint (knees, elbows) bent by 0.5 rad
+/// and every hinge of a spherical joint at `0.15 sin(1.7 k)` rad (hinge `k`), clamped to the
+/// ranges.
 pub fn second_pose(model: &CharacterModel) -> Vec<f32> {
     let mut q = vec![0.0f32; model.num_dofs()];
+    if !model.is_smpl() {
+        for j in &model.joints {
+            for d in 0..j.dofs {
+                let k = j.dof_offset + d;
+                let a = if j.dofs == 1 {
+                    0.5
+                } else {
+                    0.15 * (1.7 * k as f32).sin()
+                };
+                q[k] = a.clamp(j.range[d][0], j.range[d][1]);
+            }
+        }
+        return q;
+    }
     let names: Vec<&str> = model.mjcf.bodies.iter().map(|b| b.name.as_str()).collect();
     let mut set = |body: &str, v: [f32; 3]| {
         if let Some(i) = names.iter().position(|n| *n == body) {

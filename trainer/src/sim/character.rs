@@ -1,10 +1,13 @@
-//! The character: an MJCF humanoid as rapier rigid bodies joined by spherical impulse joints,
-//! with our own PD controller (see [`PdMode`]).
+//! The character: an MJCF humanoid as rapier rigid bodies joined by impulse joints, with our
+//! own PD controller (see [`PdMode`]).
 //!
-//! Each non-root body hangs from its parent by one spherical impulse joint whose frames are
-//! laid out so that the joint's relative rotation is `Rx(q0) Ry(q1) Rz(q2)` in the coordinates
-//! of the three MJCF hinge axes (the hinges applied in file order, each in the frame left by the
-//! previous one). PD targets are joint rotations built the same way from the 69 target angles.
+//! Each non-root body hangs from its parent by one impulse joint of 3, 1 or 0 degrees of
+//! freedom (its MJCF hinges: three orthogonal ones make a spherical joint, one a revolute
+//! joint, none welds the body to its parent). The joint's frames are laid out so that its
+//! relative rotation is `Rx(q0) Ry(q1) Rz(q2)` in the coordinates of the MJCF hinge axes (the
+//! hinges applied in file order, each in the frame left by the previous one), or `Rx(q0)` about
+//! a single hinge. PD targets are joint rotations built the same way from the target angles,
+//! one per hinge ([`CharacterModel::num_dofs`]).
 
 use std::sync::Arc;
 
@@ -13,6 +16,77 @@ use rapier3d::prelude::*;
 
 use super::mjcf::{BodyDef, GeomShape, MjcfError, MjcfModel};
 use tasktokens_runtime::config::SMPL_BODY_NAMES;
+
+/// A body the trainer gives a meaning to: the target-pose token's conditioning bodies
+/// (MaskedMimic's, in its order: [`BodyRole::CONDITIONING`]). Tasks name their prompt targets
+/// and the bodies they score by role, so that they run on any character whose roles are known
+/// ([`CharacterModel::body_of`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum BodyRole {
+    /// The left foot (SMPL's `L_Ankle`); it and its descendants are feet.
+    LeftFoot,
+    /// The right foot (SMPL's `R_Ankle`).
+    RightFoot,
+    /// The root body (body 0, SMPL's `Pelvis`).
+    Root,
+    /// The head (fall height 0.3 m, the task encoders' head input).
+    Head,
+    /// The left hand.
+    LeftHand,
+    /// The right hand (Reach's hand).
+    RightHand,
+}
+
+impl BodyRole {
+    /// The conditioning bodies in the target-pose token's order.
+    pub const CONDITIONING: [BodyRole; 6] = [
+        BodyRole::LeftFoot,
+        BodyRole::RightFoot,
+        BodyRole::Root,
+        BodyRole::Head,
+        BodyRole::LeftHand,
+        BodyRole::RightHand,
+    ];
+
+    /// The role's name in `--body-roles` and in MJCF site names (`left_foot`, `head`, ...).
+    pub fn name(self) -> &'static str {
+        match self {
+            BodyRole::LeftFoot => "left_foot",
+            BodyRole::RightFoot => "right_foot",
+            BodyRole::Root => "root",
+            BodyRole::Head => "head",
+            BodyRole::LeftHand => "left_hand",
+            BodyRole::RightHand => "right_hand",
+        }
+    }
+
+    /// The role named `name` (see [`BodyRole::name`]).
+    pub fn parse(name: &str) -> Option<Self> {
+        Self::CONDITIONING.into_iter().find(|r| r.name() == name)
+    }
+
+    /// Index in [`BodyRole::CONDITIONING`].
+    pub fn index(self) -> usize {
+        self as usize
+    }
+
+    /// Body names that take the role when nothing names it (compared lower case without `_`,
+    /// `-` and spaces), in order of preference: SMPL's names first, then common ones.
+    fn usual_names(self) -> &'static [&'static str] {
+        match self {
+            BodyRole::LeftFoot => &["lankle", "leftankle", "leftfoot", "lfoot"],
+            BodyRole::RightFoot => &["rankle", "rightankle", "rightfoot", "rfoot"],
+            BodyRole::Root => &[],
+            BodyRole::Head => &["head"],
+            BodyRole::LeftHand => &["lhand", "lefthand", "lwrist", "leftwrist"],
+            BodyRole::RightHand => &["rhand", "righthand", "rwrist", "rightwrist"],
+        }
+    }
+}
+
+/// Bodies named for roles by the user (`--body-roles head=NAME,...`), over the MJCF's sites
+/// and the usual body names.
+pub type RoleNames = Vec<(BodyRole, String)>;
 
 /// How far (m) the rest pose's lowest foot point may lie from the ground before the spawn height
 /// is corrected ([`CharacterModel::from_mjcf`]).
@@ -117,6 +191,11 @@ pub struct JointModel {
     pub parent: usize,
     /// Child body index.
     pub child: usize,
+    /// Degrees of freedom: 3 (spherical), 1 (revolute about frame x) or 0 (welded). Only the
+    /// first `dofs` entries of the per-hinge arrays below are used.
+    pub dofs: usize,
+    /// Index of this joint's first value in an action (the sum of the earlier joints' dofs).
+    pub dof_offset: usize,
     /// Joint frame on the parent (child's rest offset times the hinge basis).
     pub frame1: Pose,
     /// Joint frame on the child (the hinge basis).
@@ -131,18 +210,59 @@ pub struct JointModel {
     pub range: [[f32; 2]; 3],
     /// Armature per hinge.
     pub armature: [f32; 3],
+    /// Largest torque magnitude per hinge (N m; infinite without one): an MJCF motor's
+    /// `gear x max |ctrl|` or a position actuator's `forcerange`. The hinge's motor is capped at
+    /// it, and a joint with a limit is driven without the feed-forward warm start (so the cap
+    /// is the whole PD torque).
+    pub effort_limit: [f32; 3],
 }
 
 impl JointModel {
-    /// The joint rotation (frame2 relative to frame1) for three hinge angles.
+    /// The joint rotation (frame2 relative to frame1) for the hinge angles (the first
+    /// [`Self::dofs`] entries of `q` are read).
     pub fn rotation_from_angles(&self, q: [f32; 3]) -> Quat {
-        Quat::from_euler(EulerRot::XYZ, q[0], q[1], self.third_sign * q[2])
+        match self.dofs {
+            3 => Quat::from_euler(EulerRot::XYZ, q[0], q[1], self.third_sign * q[2]),
+            1 => Quat::from_rotation_x(q[0]),
+            _ => Quat::IDENTITY,
+        }
     }
 
-    /// The three hinge angles of a joint rotation (inverse of [`Self::rotation_from_angles`]).
+    /// The hinge angles of a joint rotation (inverse of [`Self::rotation_from_angles`]; the
+    /// entries past [`Self::dofs`] are 0). A revolute joint's angle is the rotation's twist
+    /// about its axis.
     pub fn angles_from_rotation(&self, r: Quat) -> [f32; 3] {
-        let (a, b, c) = r.to_euler(EulerRot::XYZ);
-        [a, b, self.third_sign * c]
+        match self.dofs {
+            3 => {
+                let (a, b, c) = r.to_euler(EulerRot::XYZ);
+                [a, b, self.third_sign * c]
+            }
+            1 => {
+                let r = if r.w < 0.0 { -r } else { r };
+                [2.0 * r.x.atan2(r.w), 0.0, 0.0]
+            }
+            _ => [0.0; 3],
+        }
+    }
+
+    /// Whether any hinge of the joint has an effort limit.
+    pub fn is_effort_limited(&self) -> bool {
+        self.effort_limit[..self.dofs].iter().any(|l| l.is_finite())
+    }
+
+    /// The rapier axes this joint's PD drives (frame-1 x, y, z for a spherical joint).
+    fn driven_axes(&self) -> &'static [JointAxis] {
+        const AXES: [JointAxis; 3] = [JointAxis::AngX, JointAxis::AngY, JointAxis::AngZ];
+        &AXES[..self.dofs]
+    }
+
+    /// The axes rapier keeps fixed: the translations and every undriven rotation.
+    fn locked_axes(&self) -> JointAxesMask {
+        match self.dofs {
+            3 => JointAxesMask::LIN_AXES,
+            1 => JointAxesMask::LIN_AXES | JointAxesMask::ANG_Y | JointAxesMask::ANG_Z,
+            _ => JointAxesMask::LOCKED_FIXED_AXES,
+        }
     }
 }
 
@@ -156,12 +276,13 @@ pub struct CharacterModel {
     /// Rest (zero-angle) world pose of each body: the root at its file position, raised or
     /// lowered so that the lowest foot geom touches the ground (see [`CharacterModel::from_mjcf`]).
     pub rest_poses: Vec<Pose>,
-    /// Whether each body is a foot (ankle or toe), excluded from fall contacts.
+    /// Whether each body is a foot (a foot role's body or one of its descendants: SMPL's ankles
+    /// and toes), excluded from fall contacts.
     pub is_foot: Vec<bool>,
-    /// Termination height of each body (docs/SIMULATOR.md: 0.15 m, Head 0.3 m).
+    /// Termination height of each body (docs/SIMULATOR.md: 0.15 m, the head 0.3 m).
     pub fall_height: Vec<f32>,
-    /// Index of the head body.
-    pub head: usize,
+    /// The body of each [`BodyRole`], indexed by [`BodyRole::index`].
+    pub roles: [usize; 6],
 }
 
 impl CharacterModel {
@@ -172,47 +293,32 @@ impl CharacterModel {
         )
     }
 
-    /// Builds a character from MJCF text. The body names and order must be the SMPL ones.
+    /// Builds a character from MJCF text, its roles found in the file ([`Self::from_mjcf`]).
     pub fn from_mjcf_str(text: &str) -> Result<Self, MjcfError> {
-        Self::from_mjcf(MjcfModel::parse(text)?)
+        Self::from_mjcf(MjcfModel::parse(text)?, &[])
     }
 
-    /// Builds a character from a parsed MJCF model (SMPL names and order required).
+    /// Builds a character from a parsed MJCF model.
+    ///
+    /// Every non-root body has three mutually orthogonal hinges (a spherical joint), one (a
+    /// revolute joint) or none (welded to its parent). Each [`BodyRole`] goes to the body that
+    /// `roles` names, else to the body holding a site named for the role (`<site
+    /// name="left_hand"/>`), else to the first body with one of the role's usual names
+    /// (SMPL's `L_Ankle`, or `left_foot`, `LeftFoot`, ...); a role without a body is an error
+    /// that says how to name one.
     ///
     /// The spawn height comes from the model, not from the file's root position: the rest pose
     /// is moved up or down so that its lowest foot geom touches the ground (z = 0), unless it
     /// already lies within [`SPAWN_TOLERANCE`] of it. MJCF files place their root in their own
     /// frame (ProtoMotions' `smpl_humanoid.xml` at z 0.028, inside the ground).
-    pub fn from_mjcf(mjcf: MjcfModel) -> Result<Self, MjcfError> {
+    pub fn from_mjcf(mjcf: MjcfModel, roles: &[(BodyRole, String)]) -> Result<Self, MjcfError> {
         for b in mjcf.bodies.iter().skip(1) {
-            check_spherical_joint(b)?;
+            check_joint(b)?;
         }
-        let names: Vec<&str> = mjcf.bodies.iter().map(|b| b.name.as_str()).collect();
-        if names != SMPL_BODY_NAMES {
-            let first = names
-                .iter()
-                .zip(SMPL_BODY_NAMES.iter())
-                .position(|(a, b)| a != b)
-                .unwrap_or(names.len().min(SMPL_BODY_NAMES.len()));
-            let found = names
-                .get(first)
-                .map_or("no body".to_string(), |n| format!("{n:?}"));
-            let want = SMPL_BODY_NAMES
-                .get(first)
-                .map_or("no body".to_string(), |n| format!("{n:?}"));
-            return Err(MjcfError::new(
-                "worldbody",
-                None,
-                mjcf.bodies.get(first).map(|b| b.line),
-                format!(
-                    "the character must be the 24 SMPL bodies in docs/C_API.md order; body {first} is {found} where {want} is expected ({} bodies found: {:?})",
-                    names.len(),
-                    names
-                ),
-            ));
-        }
+        let roles = assign_roles(&mjcf, roles)?;
         let mut joints = Vec::new();
         let mut rest_poses: Vec<Pose> = Vec::new();
+        let mut dof_offset = 0;
         for (i, b) in mjcf.bodies.iter().enumerate() {
             let local = Pose::from_parts(b.pos, b.quat);
             let world = match b.parent {
@@ -221,34 +327,53 @@ impl CharacterModel {
             };
             rest_poses.push(world);
             let Some(parent) = b.parent else { continue };
-            let a0 = b.hinges[0].axis;
-            let a1 = b.hinges[1].axis;
-            let a2 = a0.cross(a1);
-            let third_sign = a2.dot(b.hinges[2].axis).signum();
-            let basis = Quat::from_mat3(&rapier3d::glamx::Mat3::from_cols(a0, a1, a2)).normalize();
-            let h = |f: &dyn Fn(&super::mjcf::HingeDef) -> f32| -> [f32; 3] {
-                [f(&b.hinges[0]), f(&b.hinges[1]), f(&b.hinges[2])]
+            let dofs = b.hinges.len();
+            let (basis, third_sign) = match dofs {
+                3 => {
+                    let a0 = b.hinges[0].axis;
+                    let a1 = b.hinges[1].axis;
+                    let a2 = a0.cross(a1);
+                    (
+                        Quat::from_mat3(&rapier3d::glamx::Mat3::from_cols(a0, a1, a2)).normalize(),
+                        a2.dot(b.hinges[2].axis).signum(),
+                    )
+                }
+                // The hinge becomes the joint frame's x axis.
+                1 => (Quat::from_rotation_arc(Vec3::X, b.hinges[0].axis), 1.0),
+                _ => (Quat::IDENTITY, 1.0),
             };
-            let range =
-                [0, 1, 2].map(|k| b.hinges[k].range.unwrap_or([-f32::INFINITY, f32::INFINITY]));
+            let h = |f: &dyn Fn(&super::mjcf::HingeDef) -> f32, unused: f32| -> [f32; 3] {
+                [0, 1, 2].map(|k| b.hinges.get(k).map_or(unused, f))
+            };
+            let range = [0, 1, 2].map(|k| {
+                b.hinges
+                    .get(k)
+                    .and_then(|h| h.range)
+                    .unwrap_or([-f32::INFINITY, f32::INFINITY])
+            });
             joints.push(JointModel {
                 parent,
                 child: i,
+                dofs,
+                dof_offset,
                 frame1: Pose::from_parts(b.pos, b.quat * basis),
                 frame2: Pose::from_parts(Vec3::ZERO, basis),
                 third_sign,
-                kp: h(&|j| j.stiffness),
-                kd: h(&|j| j.damping),
+                kp: h(&|j| j.stiffness, 0.0),
+                kd: h(&|j| j.damping, 0.0),
                 range,
-                armature: h(&|j| j.armature),
+                armature: h(&|j| j.armature, 0.0),
+                effort_limit: h(&|j| j.effort_limit.unwrap_or(f32::INFINITY), f32::INFINITY),
             });
+            dof_offset += dofs;
         }
-        let is_foot = names
-            .iter()
-            .map(|n| n.ends_with("Ankle") || n.ends_with("Toe"))
-            .collect();
-        let head = names.iter().position(|n| *n == "Head").unwrap_or(13);
-        let fall_height = (0..names.len())
+        let feet = [BodyRole::LeftFoot, BodyRole::RightFoot].map(|r| roles[r.index()]);
+        let mut is_foot = vec![false; mjcf.bodies.len()];
+        for (i, b) in mjcf.bodies.iter().enumerate() {
+            is_foot[i] = feet.contains(&i) || b.parent.is_some_and(|p| is_foot[p]);
+        }
+        let head = roles[BodyRole::Head.index()];
+        let fall_height = (0..mjcf.bodies.len())
             .map(|i| if i == head { 0.3 } else { 0.15 })
             .collect();
         let mut model = CharacterModel {
@@ -257,7 +382,7 @@ impl CharacterModel {
             rest_poses,
             is_foot,
             fall_height,
-            head,
+            roles,
         };
         let lowest_foot = model.lowest_foot_point(&model.rest_poses);
         if !lowest_foot.is_finite() {
@@ -265,7 +390,10 @@ impl CharacterModel {
                 "geom",
                 None,
                 None,
-                "the feet (the Ankle and Toe bodies) have no geoms to stand on",
+                format!(
+                    "the feet ({:?}, {:?} and their descendants) have no geoms to stand on",
+                    model.mjcf.bodies[feet[0]].name, model.mjcf.bodies[feet[1]].name
+                ),
             ));
         }
         if lowest_foot.abs() > SPAWN_TOLERANCE {
@@ -274,6 +402,23 @@ impl CharacterModel {
             }
         }
         Ok(model)
+    }
+
+    /// The body that has `role`.
+    pub fn body_of(&self, role: BodyRole) -> usize {
+        self.roles[role.index()]
+    }
+
+    /// Whether this is the SMPL humanoid: the 24 SMPL bodies in order, three hinges each
+    /// (what the bundled motion clips and the procedural gait are written for).
+    pub fn is_smpl(&self) -> bool {
+        self.mjcf.bodies.len() == SMPL_BODY_NAMES.len()
+            && self
+                .mjcf
+                .bodies
+                .iter()
+                .zip(SMPL_BODY_NAMES)
+                .all(|(b, n)| b.name == n && (b.parent.is_none() || b.hinges.len() == 3))
     }
 
     /// The lowest world z of the feet's geoms (the Ankle and Toe bodies) with the bodies at
@@ -293,53 +438,129 @@ impl CharacterModel {
     }
 
     /// The character's skeleton as a BFM file records it: body names, parents and joint
-    /// degrees of freedom in body order, SMPL's conditioning bodies and head.
+    /// degrees of freedom in body order, the conditioning bodies (the roles' bodies in
+    /// [`BodyRole::CONDITIONING`] order) and the head.
     pub fn skeleton(&self) -> tasktokens_runtime::config::Skeleton {
-        let mut s = tasktokens_runtime::config::Skeleton::smpl();
-        s.bodies = self
-            .mjcf
-            .bodies
-            .iter()
-            .map(|b| tasktokens_runtime::config::BodySpec {
-                name: b.name.clone(),
-                parent: b.parent,
-                dofs: b.hinges.len(),
-            })
-            .collect();
-        s
+        let name = |r: BodyRole| self.mjcf.bodies[self.body_of(r)].name.clone();
+        tasktokens_runtime::config::Skeleton {
+            bodies: self
+                .mjcf
+                .bodies
+                .iter()
+                .map(|b| tasktokens_runtime::config::BodySpec {
+                    name: b.name.clone(),
+                    parent: b.parent,
+                    dofs: b.hinges.len(),
+                })
+                .collect(),
+            conditioning_bodies: BodyRole::CONDITIONING.map(name).to_vec(),
+            head: name(BodyRole::Head),
+        }
     }
 
-    /// Number of action values (3 per joint).
+    /// Number of action values (one per hinge).
     pub fn num_dofs(&self) -> usize {
-        3 * self.joints.len()
+        self.joints.iter().map(|j| j.dofs).sum()
     }
 }
 
-/// Checks that a non-root body's hinges make one spherical joint: exactly three, mutually
-/// orthogonal (the simulator drives each body as one 3-dof joint).
-fn check_spherical_joint(b: &BodyDef) -> Result<(), MjcfError> {
+/// Checks that a non-root body's hinges make a joint the simulator builds: three mutually
+/// orthogonal hinges (spherical), one (revolute) or none (welded).
+fn check_joint(b: &BodyDef) -> Result<(), MjcfError> {
     let label = format!("body \"{}\"", b.name);
-    if b.hinges.len() != 3 {
-        return Err(MjcfError::new(
+    match b.hinges.len() {
+        0 | 1 => Ok(()),
+        3 => {
+            let [a, c, d] = [b.hinges[0].axis, b.hinges[1].axis, b.hinges[2].axis];
+            if a.dot(c).abs() > 1e-3 || a.dot(d).abs() > 1e-3 || c.dot(d).abs() > 1e-3 {
+                return Err(MjcfError::new(
+                    &label,
+                    None,
+                    Some(b.line),
+                    "the 3 hinge axes must be mutually orthogonal",
+                ));
+            }
+            Ok(())
+        }
+        n => Err(MjcfError::new(
             &label,
             None,
             Some(b.line),
             format!(
-                "has {} hinge joints; the simulator needs exactly 3 mutually orthogonal hinges per non-root body (1-dof knees and fixed hands are not supported yet)",
-                b.hinges.len()
+                "has {n} hinge joints; the simulator builds a body's joint from 3 mutually orthogonal hinges, 1 hinge or none (2-hinge joints are not supported)"
             ),
-        ));
+        )),
     }
-    let [a, c, d] = [b.hinges[0].axis, b.hinges[1].axis, b.hinges[2].axis];
-    if a.dot(c).abs() > 1e-3 || a.dot(d).abs() > 1e-3 || c.dot(d).abs() > 1e-3 {
-        return Err(MjcfError::new(
-            &label,
-            None,
-            Some(b.line),
-            "the 3 hinge axes must be mutually orthogonal",
-        ));
+}
+
+/// The body of every [`BodyRole`]: named in `given`, else by a site named for the role, else
+/// by one of the role's usual body names; the root is body 0.
+fn assign_roles(mjcf: &MjcfModel, given: &[(BodyRole, String)]) -> Result<[usize; 6], MjcfError> {
+    let squash = |n: &str| -> String {
+        n.chars()
+            .filter(|c| !matches!(c, '_' | '-' | ' '))
+            .flat_map(char::to_lowercase)
+            .collect()
+    };
+    let mut roles = [0usize; 6];
+    for role in BodyRole::CONDITIONING {
+        if let Some((_, name)) = given.iter().rev().find(|(r, _)| *r == role) {
+            let Some(i) = mjcf.body_index(name) else {
+                return Err(MjcfError::new(
+                    "worldbody",
+                    None,
+                    None,
+                    format!(
+                        "--body-roles {}={name}: the MJCF has no body {name:?} (its bodies: {:?})",
+                        role.name(),
+                        mjcf.bodies
+                            .iter()
+                            .map(|b| b.name.as_str())
+                            .collect::<Vec<_>>()
+                    ),
+                ));
+            };
+            if role == BodyRole::Root && i != 0 {
+                return Err(MjcfError::new(
+                    "worldbody",
+                    None,
+                    None,
+                    format!(
+                        "--body-roles root={name}: the root role is always the first body ({:?})",
+                        mjcf.bodies[0].name
+                    ),
+                ));
+            }
+            roles[role.index()] = i;
+            continue;
+        }
+        if role == BodyRole::Root {
+            continue;
+        }
+        let by_site = mjcf
+            .bodies
+            .iter()
+            .position(|b| b.sites.iter().any(|s| s.name == role.name()));
+        let by_name = || {
+            role.usual_names()
+                .iter()
+                .find_map(|usual| mjcf.bodies.iter().position(|b| squash(&b.name) == *usual))
+        };
+        let Some(i) = by_site.or_else(by_name) else {
+            return Err(MjcfError::new(
+                "worldbody",
+                None,
+                None,
+                format!(
+                    "no body has the role {role}: no site is named {role:?} and no body has one of the usual names {usual:?}; name it with --body-roles {role}=BODY or a <site name=\"{role}\"/> in its body",
+                    role = role.name(),
+                    usual = role.usual_names()
+                ),
+            ));
+        };
+        roles[role.index()] = i;
     }
-    Ok(())
+    Ok(roles)
 }
 
 /// User-data tag of colliders: body index + 1 for character colliders.
@@ -356,7 +577,7 @@ pub struct Character {
     pub joints: Vec<ImpulseJointHandle>,
     /// Current PD target rotation of each joint (frame2 relative to frame1).
     pub targets: Vec<Quat>,
-    /// Current PD target angles (3 per joint).
+    /// Current PD target angles (one per hinge, [`JointModel::dof_offset`] onwards per joint).
     pub target_angles: Vec<f32>,
     /// Per joint, the PD torque of the previous physics step (frame1 axes, N m), applied as an
     /// external torque pair so that the motors only solve for the change (our warm start).
@@ -437,14 +658,14 @@ impl Character {
         }
         let mut joint_handles = Vec::with_capacity(model.joints.len());
         for j in &model.joints {
-            let mut builder = GenericJointBuilder::new(JointAxesMask::LIN_AXES)
+            let mut builder = GenericJointBuilder::new(j.locked_axes())
                 .local_frame1(j.frame1)
                 .local_frame2(j.frame2)
                 .contacts_enabled(false);
-            for axis in [JointAxis::AngX, JointAxis::AngY, JointAxis::AngZ] {
+            for (d, &axis) in j.driven_axes().iter().enumerate() {
                 builder = builder
                     .motor_model(axis, MotorModel::ForceBased)
-                    .motor_max_force(axis, f32::MAX);
+                    .motor_max_force(axis, j.effort_limit[d].min(f32::MAX));
             }
             let jh = joints.insert(handles[j.parent], handles[j.child], builder.build(), true);
             joint_handles.push(jh);
@@ -463,15 +684,15 @@ impl Character {
         assert_eq!(action.len(), model.num_dofs(), "action length");
         for (k, j) in model.joints.iter().enumerate() {
             let mut q = [0.0; 3];
-            for d in 0..3 {
-                let a = action[3 * k + d];
+            for d in 0..j.dofs {
+                let a = action[j.dof_offset + d];
                 let a = if a.is_finite() {
                     a.clamp(-1.0, 1.0)
                 } else {
                     0.0
                 };
                 q[d] = (std::f32::consts::PI * a).clamp(j.range[d][0], j.range[d][1]);
-                self.target_angles[3 * k + d] = q[d];
+                self.target_angles[j.dof_offset + d] = q[d];
             }
             self.targets[k] = j.rotation_from_angles(q);
         }
@@ -491,11 +712,12 @@ impl Character {
         ((*p * j.frame1.rotation).inverse() * (*c * j.frame2.rotation)).normalize()
     }
 
-    /// The current hinge angles of all joints (69 values).
+    /// The current hinge angles of all joints ([`CharacterModel::num_dofs`] values).
     pub fn joint_angles(&self, model: &CharacterModel, bodies: &RigidBodySet) -> Vec<f32> {
         let mut out = Vec::with_capacity(model.num_dofs());
-        for k in 0..model.joints.len() {
-            out.extend(model.joints[k].angles_from_rotation(self.joint_rotation(model, bodies, k)));
+        for (k, j) in model.joints.iter().enumerate() {
+            let q = j.angles_from_rotation(self.joint_rotation(model, bodies, k));
+            out.extend_from_slice(&q[..j.dofs]);
         }
         out
     }
@@ -526,7 +748,7 @@ impl Character {
         }
         for (k, j) in model.joints.iter().enumerate() {
             let r = self.joint_rotation(model, bodies, k);
-            let ff = if cfg.uses_feedforward() {
+            let ff = if cfg.uses_feedforward() && !j.is_effort_limited() {
                 self.feedforward[k]
             } else {
                 Vec3::ZERO
@@ -544,12 +766,20 @@ impl Character {
     }
 
     /// After a physics step: adds the motors' torques to the feed-forward torques.
-    pub fn update_feedforward(&mut self, cfg: &SimConfig, joints: &ImpulseJointSet) {
+    pub fn update_feedforward(
+        &mut self,
+        model: &CharacterModel,
+        cfg: &SimConfig,
+        joints: &ImpulseJointSet,
+    ) {
         if !cfg.uses_feedforward() {
             return;
         }
         let inv_dt_sub = cfg.solver_iterations.max(1) as f32 / cfg.dt;
         for (k, &h) in self.joints.iter().enumerate() {
+            if model.joints[k].is_effort_limited() {
+                continue;
+            }
             if let Some(j) = joints.get(h) {
                 let m = &j.data.motors;
                 // A positive motor impulse turns the child about -axis relative to the parent.
@@ -572,14 +802,14 @@ pub fn drive_joint(
     feedforward: Vec3,
 ) {
     let h = cfg.dt;
-    let axes = [JointAxis::AngX, JointAxis::AngY, JointAxis::AngZ];
+    let axes = j.driven_axes();
     let kp = j.kp.map(|v| v * cfg.gain_scale);
     let kd = j.kd.map(|v| v * cfg.gain_scale);
     match cfg.pd_mode {
         PdMode::ImplicitVelocityMotor => {
             // Error rotation taking the current joint rotation to the target, in frame1.
             let e = quat_log(target * current.inverse());
-            for d in 0..3 {
+            for d in 0..axes.len() {
                 let c = kp[d] * h + kd[d];
                 if c > 0.0 {
                     joint.set_motor_velocity(axes[d], (kp[d] * e[d] - feedforward[d]) / c, c);
@@ -589,7 +819,7 @@ pub fn drive_joint(
         PdMode::StockPositionMotor => {
             let (a, b, cc) = target.to_euler(EulerRot::XYZ);
             let q = [a, b, cc];
-            for d in 0..3 {
+            for d in 0..axes.len() {
                 joint.set_motor_position(axes[d], q[d], kp[d], kd[d]);
             }
         }

@@ -11,8 +11,9 @@ use rayon::prelude::*;
 use tasktokens_runtime::config::PoseInput;
 use tasktokens_runtime::observation::{task_encoder_input, BodyState};
 
+use super::character::BodyRole;
 use super::character::{CharacterModel, SimConfig};
-use super::tasks::{BatchDraws, Prompt, Segment, Task, TaskKind, HEAD};
+use super::tasks::{BatchDraws, Prompt, Segment, Task, TaskKind};
 use super::world::World;
 
 /// Settings of a [`VecEnv`].
@@ -335,7 +336,7 @@ impl VecEnv {
             task_encoder_input(
                 &task_obs,
                 e.world.body_states(),
-                HEAD,
+                e.world.model.body_of(BodyRole::Head),
                 self.cfg.pose_input,
                 &mut self.obs[i * input..(i + 1) * input],
             )

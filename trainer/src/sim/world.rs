@@ -404,7 +404,8 @@ impl World {
             &(),
             &(),
         );
-        self.character.update_feedforward(&self.cfg, &self.joints);
+        self.character
+            .update_feedforward(&self.model, &self.cfg, &self.joints);
         self.collect_contacts();
     }
 

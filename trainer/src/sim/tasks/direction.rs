@@ -9,6 +9,7 @@ use super::{
     dir2, heading_of, pos, rot, to_heading, yaw_quat, BatchDraws, Prompt, PromptTarget, Task,
     TaskStep, CONTROL_DT, PELVIS,
 };
+use crate::sim::character::BodyRole;
 use crate::sim::world::World;
 
 /// Direction's numbers (docs/TASKS.md).
@@ -283,7 +284,7 @@ impl Task for Direction {
                 let xy = root.truncate() + v * t;
                 PromptTarget {
                     time_offset: t,
-                    body: "Pelvis",
+                    body: BodyRole::Root,
                     position: Some(Vec3::new(xy.x, xy.y, self.cfg.prompt_pelvis_height).to_array()),
                     rotation: Some(yaw_quat(self.target.angle)),
                     root_heading: Some(self.target.angle),

@@ -22,6 +22,7 @@ use super::{
     dir2, heading_of, pos, rot, wrap, yaw_quat, Prompt, PromptTarget, Task, TaskStep, CONTROL_DT,
     PELVIS,
 };
+use crate::sim::character::BodyRole;
 use crate::sim::gait::{GaitConfig, ACTION_SIZE, LEG_PITCH_DOFS};
 use crate::sim::world::World;
 
@@ -324,7 +325,7 @@ impl Task for Goals {
         let root = pos(&world.body_states()[PELVIS]).truncate();
         let v = self.target_velocity();
         let q = yaw_quat(self.facing);
-        let pose = |t: f32, body: &'static str, height: f32| {
+        let pose = |t: f32, body: BodyRole, height: f32| {
             let xy = root + v * t;
             PromptTarget {
                 time_offset: t,
@@ -336,10 +337,10 @@ impl Task for Goals {
             }
         };
         let mut targets: Vec<PromptTarget> = (c.prompt_near_steps[0]..=c.prompt_near_steps[1])
-            .map(|s| pose(s as f32 * CONTROL_DT, "Pelvis", c.pelvis_height))
+            .map(|s| pose(s as f32 * CONTROL_DT, BodyRole::Root, c.pelvis_height))
             .collect();
-        targets.push(pose(c.prompt_far_seconds, "Pelvis", c.pelvis_height));
-        targets.push(pose(c.prompt_far_seconds, "Head", c.head_height));
+        targets.push(pose(c.prompt_far_seconds, BodyRole::Root, c.pelvis_height));
+        targets.push(pose(c.prompt_far_seconds, BodyRole::Head, c.head_height));
         Some(Prompt {
             targets,
             text: None,
@@ -404,7 +405,7 @@ mod tests {
         // 7 near Pelvis poses, a far Pelvis and a far Head pose.
         assert_eq!(p.targets.len(), 9);
         let far = &p.targets[8];
-        assert_eq!((far.body, far.time_offset), ("Head", 1.0));
+        assert_eq!((far.body, far.time_offset), (BodyRole::Head, 1.0));
         let root = pos(&world.body_states()[PELVIS]);
         let want = root.truncate() + dir2(0.5) * 1.5;
         let got = far.position.unwrap();

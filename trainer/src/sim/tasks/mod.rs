@@ -28,17 +28,14 @@ use rand_chacha::ChaCha8Rng;
 use rapier3d::glamx::{Quat, Vec2, Vec3};
 use tasktokens_runtime::observation::BodyState;
 
+use super::character::BodyRole;
 use super::world::{SceneObject, World};
 
 /// Control time step (s): dt = 1/30 (docs/TASKS.md).
 pub const CONTROL_DT: f32 = 1.0 / 30.0;
 
-/// Index of the pelvis (root) body.
+/// Index of the pelvis (root) body: body 0 of every character.
 pub const PELVIS: usize = 0;
-/// Index of the head body.
-pub const HEAD: usize = 13;
-/// Index of the right hand body.
-pub const R_HAND: usize = 23;
 
 /// What a task reports after one control step.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -63,8 +60,8 @@ pub struct BatchDraws {
 pub struct PromptTarget {
     /// Time offset from now (s).
     pub time_offset: f32,
-    /// Body name (SMPL name).
-    pub body: &'static str,
+    /// The body, by its role (one of the conditioning bodies).
+    pub body: BodyRole,
     /// Target world position, if constrained.
     pub position: Option<[f32; 3]>,
     /// Target world rotation (x, y, z, w), if constrained.

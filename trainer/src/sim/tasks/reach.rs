@@ -7,8 +7,8 @@ use rapier3d::glamx::Vec3;
 use super::segments::{Scoring, Segment, SegmentMeter};
 use super::{
     heading_of, pos, rot, to_heading, Prompt, PromptTarget, Task, TaskStep, CONTROL_DT, PELVIS,
-    R_HAND,
 };
+use crate::sim::character::BodyRole;
 use crate::sim::world::World;
 
 /// Reach's numbers (docs/TASKS.md).
@@ -112,7 +112,7 @@ impl Task for Reach {
     }
 
     fn step(&mut self, world: &World, rng: &mut ChaCha8Rng) -> TaskStep {
-        let hand = pos(&world.body_states()[R_HAND]);
+        let hand = pos(&world.body_states()[world.model.body_of(BodyRole::RightHand)]);
         let reward = self.reward_at(hand);
         self.meter
             .record((hand - self.target).length() <= self.cfg.success_radius);
@@ -151,7 +151,7 @@ impl Task for Reach {
         Some(Prompt {
             targets: vec![PromptTarget {
                 time_offset: steps as f32 * CONTROL_DT,
-                body: "R_Hand",
+                body: BodyRole::RightHand,
                 position: Some(self.target.to_array()),
                 rotation: None,
                 root_heading: None,
@@ -171,7 +171,7 @@ mod tests {
     fn reward_and_success_on_constructed_targets() {
         let mut task = Reach::new(ReachConfig::default());
         let (world, mut rng) = world_for(&mut task);
-        let hand = pos(&world.body_states()[R_HAND]);
+        let hand = pos(&world.body_states()[world.model.body_of(BodyRole::RightHand)]);
         task.set_target(hand.to_array());
         assert!((task.reward_at(hand) - 1.0).abs() < 1e-6);
         // 0.5 m away: exp(-4 * 0.25) = exp(-1).
@@ -208,6 +208,6 @@ mod tests {
         assert!((Vec3::from_array(o).length() - d.length()).abs() < 1e-4);
         assert!((o[2] - d.z).abs() < 1e-5);
         let p = task.prompt(&world).unwrap();
-        assert_eq!(p.targets[0].body, "R_Hand");
+        assert_eq!(p.targets[0].body, BodyRole::RightHand);
     }
 }

@@ -10,6 +10,7 @@ use super::{
     dir2, heading_of, pos, rot, wrap, yaw_quat, BatchDraws, Prompt, PromptTarget, Task, TaskStep,
     CONTROL_DT, PELVIS,
 };
+use crate::sim::character::BodyRole;
 use crate::sim::world::World;
 
 /// Steering's numbers (docs/TASKS.md).
@@ -173,7 +174,7 @@ impl Task for Steering {
             let xy = root.truncate() + v * t;
             targets.push(PromptTarget {
                 time_offset: t,
-                body: "Pelvis",
+                body: BodyRole::Root,
                 position: Some(
                     Vec3::new(xy.x, xy.y, self.cfg.direction.prompt_pelvis_height).to_array(),
                 ),
@@ -186,7 +187,7 @@ impl Task for Steering {
         let xy = root.truncate() + v * t;
         targets.push(PromptTarget {
             time_offset: t,
-            body: "Head",
+            body: BodyRole::Head,
             position: Some(Vec3::new(xy.x, xy.y, self.cfg.prompt_head_height).to_array()),
             rotation: Some((Quat::from_rotation_z(self.facing)).to_array()),
             root_heading: None,
@@ -233,6 +234,6 @@ mod tests {
         assert_eq!(s.obs_size() + PoseInput::default().size(), 11);
         let p = s.prompt(&world).unwrap();
         assert_eq!(p.targets.len(), 8);
-        assert_eq!(p.targets.last().unwrap().body, "Head");
+        assert_eq!(p.targets.last().unwrap().body, BodyRole::Head);
     }
 }

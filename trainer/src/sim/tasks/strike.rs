@@ -6,8 +6,9 @@ use rapier3d::glamx::{Vec2, Vec3};
 
 use super::{
     dir2, heading_of, pos, rot, tan_norm, to_heading, yaw_quat, Prompt, PromptTarget, Task,
-    TaskStep, CONTROL_DT, HEAD, PELVIS,
+    TaskStep, CONTROL_DT, PELVIS,
 };
+use crate::sim::character::BodyRole;
 use crate::sim::world::{SceneObject, World};
 
 /// Strike's numbers (docs/TASKS.md).
@@ -211,12 +212,12 @@ impl Task for Strike {
         let yaw = to_box.y.atan2(to_box.x);
         let v = to_box / dist * self.cfg.approach_speed;
         let q = yaw_quat(yaw);
-        let head_z = pos(&world.body_states()[HEAD]).z;
+        let head_z = pos(&world.body_states()[world.model.body_of(BodyRole::Head)]).z;
         let mut targets = Vec::new();
         for s in [9usize, 10] {
             let t = s as f32 * CONTROL_DT;
             let xy = root.truncate() + v * t;
-            for (body, z) in [("Pelvis", root.z), ("Head", head_z)] {
+            for (body, z) in [(BodyRole::Root, root.z), (BodyRole::Head, head_z)] {
                 targets.push(PromptTarget {
                     time_offset: t,
                     body,
@@ -227,7 +228,7 @@ impl Task for Strike {
                 });
             }
         }
-        for body in ["Pelvis", "Head"] {
+        for body in [BodyRole::Root, BodyRole::Head] {
             targets.push(PromptTarget {
                 time_offset: 1.0,
                 body,

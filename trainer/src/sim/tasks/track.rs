@@ -24,6 +24,7 @@ use super::{
 };
 use crate::motion::standing::STAND;
 use crate::motion::{bundled, kinematics, MotionClip};
+use crate::sim::character::BodyRole;
 use crate::sim::world::World;
 
 /// The Track task's numbers.
@@ -66,14 +67,21 @@ pub struct TrackConfig {
 
 /// The bodies a prompt may show (MaskedMimic's conditioning bodies): the full set, then the
 /// sparse prompts a student must follow. One is drawn per episode and at each clip switch.
-pub const PROMPT_BODY_SETS: [&[&str]; 7] = [
-    &["L_Ankle", "R_Ankle", "Pelvis", "Head", "L_Hand", "R_Hand"],
-    &["Pelvis"],
-    &["Pelvis", "Head"],
-    &["L_Hand"],
-    &["R_Hand"],
-    &["L_Ankle"],
-    &["R_Ankle"],
+pub const PROMPT_BODY_SETS: [&[BodyRole]; 7] = [
+    &[
+        BodyRole::LeftFoot,
+        BodyRole::RightFoot,
+        BodyRole::Root,
+        BodyRole::Head,
+        BodyRole::LeftHand,
+        BodyRole::RightHand,
+    ],
+    &[BodyRole::Root],
+    &[BodyRole::Root, BodyRole::Head],
+    &[BodyRole::LeftHand],
+    &[BodyRole::RightHand],
+    &[BodyRole::LeftFoot],
+    &[BodyRole::RightFoot],
 ];
 
 impl TrackConfig {
@@ -562,15 +570,11 @@ impl Task for Track {
             .map(|s| s as f32 * CONTROL_DT)
             .chain(std::iter::once(c.prompt_far_seconds));
         let bodies = PROMPT_BODY_SETS[self.prompt_bodies];
-        let names = &world.model.mjcf.bodies;
         let mut targets = Vec::new();
         for dt in offsets {
             let reference = self.reference_poses(world, self.time + dt * self.warp);
             for &body in bodies {
-                let Some(b) = names.iter().position(|x| x.name == body) else {
-                    continue;
-                };
-                let p = reference[b];
+                let p = reference[world.model.body_of(body)];
                 targets.push(PromptTarget {
                     time_offset: dt,
                     body,
