@@ -84,10 +84,6 @@ impl BodyRole {
     }
 }
 
-/// Bodies named for roles by the user (`--body-roles head=NAME,...`), over the MJCF's sites
-/// and the usual body names.
-pub type RoleNames = Vec<(BodyRole, String)>;
-
 /// How far (m) the rest pose's lowest foot point may lie from the ground before the spawn height
 /// is corrected ([`CharacterModel::from_mjcf`]).
 pub const SPAWN_TOLERANCE: f32 = 1e-3;
