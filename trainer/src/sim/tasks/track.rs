@@ -334,6 +334,15 @@ impl Track {
     }
 
     /// The reference's body poses at clip time `t`, placed in the world.
+    /// The reference root's heading (rad) and ground velocity (m/s of wall time, over the next
+    /// control step) at clip time `t`.
+    fn reference_root_motion(&self, t: f32) -> (f32, [f32; 2]) {
+        let at = |t: f32| self.placement * self.clip().sample(t).0;
+        let (now, next) = (at(t), at(t + CONTROL_DT * self.warp));
+        let v = (next.translation - now.translation) / CONTROL_DT;
+        (heading_of(now.rotation), [v.x, v.y])
+    }
+
     fn reference_poses(&self, world: &World, t: f32) -> Vec<Pose> {
         let (root, local) = self.clip().sample(t);
         kinematics::body_poses(&world.model, self.placement * root, &local)
@@ -575,13 +584,21 @@ impl Task for Track {
             let reference = self.reference_poses(world, self.time + dt * self.warp);
             for &body in bodies {
                 let p = reference[world.model.body_of(body)];
+                // With the pelvis, the root pseudo-body too (heading and ground velocity, as a
+                // Direction- or Steering-style prompt gives them).
+                let (root_heading, root_velocity) = if body == BodyRole::Root {
+                    let (h, v) = self.reference_root_motion(self.time + dt * self.warp);
+                    (Some(h), Some(v))
+                } else {
+                    (None, None)
+                };
                 targets.push(PromptTarget {
                     time_offset: dt,
                     body,
                     position: Some(p.translation.to_array()),
                     rotation: Some(p.rotation.to_array()),
-                    root_heading: None,
-                    root_velocity: None,
+                    root_heading,
+                    root_velocity,
                 });
             }
         }
@@ -767,6 +784,26 @@ mod tests {
         let far = p.targets.last().unwrap();
         let expected = task.reference(&world, task.time + far.time_offset).poses[0];
         assert_eq!(far.position, Some(expected.translation.to_array()));
+        // The pelvis brings the root pseudo-body: the reference's heading and its ground
+        // speed (the walk clip: about 1 m/s); other bodies do not.
+        for t in &p.targets {
+            let v = t
+                .root_velocity
+                .expect("the pelvis carries the root velocity");
+            let speed = (v[0] * v[0] + v[1] * v[1]).sqrt();
+            assert!((0.6..1.5).contains(&speed), "walk at {speed} m/s");
+            let heading = t.root_heading.unwrap();
+            let reference = task
+                .reference(&world, task.time + t.time_offset * task.warp)
+                .poses[0];
+            assert!((heading - heading_of(reference.rotation)).abs() < 1e-5);
+        }
+        task.prompt_bodies = 3;
+        let p = task.prompt(&world).unwrap();
+        assert!(p
+            .targets
+            .iter()
+            .all(|t| t.root_heading.is_none() && t.root_velocity.is_none()));
         let config = tasktokens_runtime::config::BfmConfig::compact_smpl();
         let cfg = crate::sim::vec_env::VecEnvConfig {
             num_envs: 2,
