@@ -133,8 +133,10 @@ pub fn pendulum(cfg: &SimConfig, kp: f32, kd: f32, seconds: f32) -> PendulumResu
     PendulumResult { sag, ideal: t }
 }
 
-/// Worst per-joint tracking error (rad) while holding `angles` (one per hinge) with the root pinned for
-/// `seconds`, measured after `settle` seconds. The pinned root is lifted 0.5 m off the ground.
+/// Worst per-joint tracking error (rad) while holding `angles` (one per hinge) with the root
+/// pinned for `seconds`, measured after `settle` seconds. The pinned root is lifted 0.5 m off
+/// the ground, and the character's bodies do not collide with each other (a hand resting on a
+/// thigh is not a PD error).
 pub fn hold_pose(
     model: &Arc<CharacterModel>,
     cfg: &SimConfig,
@@ -144,6 +146,7 @@ pub fn hold_pose(
 ) -> f32 {
     let mut cfg = cfg.clone();
     cfg.pin_root = true;
+    cfg.self_collisions = false;
     let mut world = World::new(model.clone(), cfg.clone(), &[]);
     // Lift the pinned character 0.5 m so that only the PD holds the limbs (no ground contact).
     world.lift(0.5);

@@ -128,6 +128,9 @@ pub struct SimConfig {
     pub feedforward: bool,
     /// Fix the root body in place (for PD tests).
     pub pin_root: bool,
+    /// Whether the character's bodies collide with each other (always in training and
+    /// evaluation; off only where a PD figure must not measure a limb resting on another).
+    pub self_collisions: bool,
     /// Ground friction coefficient (the effective coefficient against the character).
     pub ground_friction: f32,
     /// Ground restitution.
@@ -153,6 +156,7 @@ impl Default for SimConfig {
             gain_scale: 1.0,
             feedforward: true,
             pin_root: false,
+            self_collisions: true,
             ground_friction: 1.0,
             ground_restitution: 0.0,
             gravity: [0.0, 0.0, -9.81],
@@ -644,6 +648,16 @@ impl Character {
                     .restitution(0.0)
                     .restitution_combine_rule(CoefficientCombineRule::Max)
                     .user_data(i as u128 + 1)
+                    .collision_groups(if cfg.self_collisions {
+                        InteractionGroups::all()
+                    } else {
+                        // Members of the character's group, colliding with all but it.
+                        InteractionGroups::new(
+                            Group::GROUP_2,
+                            Group::ALL.difference(Group::GROUP_2),
+                            InteractionTestMode::And,
+                        )
+                    })
                     .build();
                 colliders.insert_with_parent(c, h, bodies);
             }
