@@ -1,5 +1,6 @@
 //! The tasktokens trainer: the rapier3d simulator and the five tasks, PPO training, checkpoints and evaluation.
 
+pub mod allocator;
 pub mod checkpoint;
 pub mod convert_cmd;
 pub mod demo;

@@ -70,6 +70,7 @@ enum Command {
 }
 
 fn main() -> anyhow::Result<()> {
+    tasktokens_trainer::allocator::keep_freed_memory();
     let cli = Cli::parse();
     match cli.command {
         Command::Train(args) => tasktokens_trainer::train::run(*args)?,
