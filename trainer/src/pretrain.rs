@@ -374,12 +374,21 @@ fn column_stats(values: &[f32], size: usize, take: impl Fn(usize) -> bool) -> (V
     }
     let n = n.max(1.0);
     let mean: Vec<f32> = sum.iter().map(|s| (s / n) as f32).collect();
-    // Constant features (flat terrain, fixed offsets) keep a unit-scale variance floor so that a
-    // small change at run time is not blown up.
+    // Features that did not vary in the samples (flat terrain, fixed offsets, prompt slots the
+    // warm-up never showed) get unit variance, so that a value they take at run time passes
+    // at its own scale instead of being blown up (a 1e-4 floor multiplied it by 100, and a
+    // student then fell under prompts whose root heading and velocity it had not seen).
     let var = sum
         .iter()
         .zip(&sq)
-        .map(|(s, q)| ((q / n - (s / n).powi(2)).max(0.0) as f32).max(1e-4))
+        .map(|(s, q)| {
+            let v = (q / n - (s / n).powi(2)).max(0.0) as f32;
+            if v < 1e-4 {
+                1.0
+            } else {
+                v
+            }
+        })
         .collect();
     (mean, var)
 }
@@ -848,13 +857,16 @@ mod tests {
     }
 
     #[test]
-    fn column_statistics_skip_rows_and_floor_the_variance() {
+    fn column_statistics_skip_rows_and_give_constant_columns_unit_variance() {
         let values = [1.0, 5.0, 3.0, 5.0, 100.0, 0.0];
         let (m, v) = column_stats(&values, 2, |r| r < 2);
         assert_eq!(m, vec![2.0, 5.0]);
+        // Column 0 varies (variance 1); column 1 is constant and gets unit variance.
+        assert!((v[0] - 1.0).abs() < 1e-6 && v[1] == 1.0, "{v:?}");
+        let (_, v) = column_stats(&[0.0, 0.04], 1, |_| true);
         assert!(
-            (v[0] - 1.0).abs() < 1e-6 && (v[1] - 1e-4).abs() < 1e-9,
-            "{v:?}"
+            (v[0] - 4e-4).abs() < 1e-9,
+            "a small variance is kept: {v:?}"
         );
     }
 }
