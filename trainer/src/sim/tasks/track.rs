@@ -68,14 +68,7 @@ pub struct TrackConfig {
 /// The bodies a prompt may show (MaskedMimic's conditioning bodies): the full set, then the
 /// sparse prompts a student must follow. One is drawn per episode and at each clip switch.
 pub const PROMPT_BODY_SETS: [&[BodyRole]; 7] = [
-    &[
-        BodyRole::LeftFoot,
-        BodyRole::RightFoot,
-        BodyRole::Root,
-        BodyRole::Head,
-        BodyRole::LeftHand,
-        BodyRole::RightHand,
-    ],
+    &BodyRole::CONDITIONING,
     &[BodyRole::Root],
     &[BodyRole::Root, BodyRole::Head],
     &[BodyRole::LeftHand],
