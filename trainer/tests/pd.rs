@@ -1,7 +1,10 @@
 //! PD quality: pendulum sag, pose holding with the root pinned, random-action stress.
 
 use rapier3d::glamx::Quat;
-use tasktokens_trainer::sim::bench::{hold_pose, pendulum, random_actions, second_pose};
+use tasktokens_trainer::sim::bench::{
+    hold_pose, pendulum, random_actions, second_pose, POSE_ERROR_LIMIT, SEPARATION_LIMIT,
+    STRESS_SPEED_LIMIT,
+};
 use tasktokens_trainer::sim::character::{CharacterModel, JointModel, SimConfig};
 
 #[test]
@@ -22,7 +25,7 @@ fn pendulum_sag_is_close_to_ideal() {
 fn holds_rest_pose_with_root_pinned() {
     let model = CharacterModel::default_humanoid();
     let e = hold_pose(&model, &SimConfig::default(), &vec![0.0; 69], 0.0, 10.0);
-    assert!(e <= 0.05, "worst joint error {e}");
+    assert!(e <= POSE_ERROR_LIMIT, "worst joint error {e}");
 }
 
 #[test]
@@ -35,7 +38,7 @@ fn holds_second_pose_with_root_pinned() {
         1.0,
         10.0,
     );
-    assert!(e <= 0.05, "worst joint error {e}");
+    assert!(e <= POSE_ERROR_LIMIT, "worst joint error {e}");
 }
 
 #[test]
@@ -43,11 +46,15 @@ fn random_actions_keep_joints_together_and_speeds_bounded() {
     let model = CharacterModel::default_humanoid();
     let r = random_actions(&model, &SimConfig::default(), 1.5, 10.0, 1);
     assert!(
-        r.max_separation <= 0.01,
+        r.max_separation <= SEPARATION_LIMIT,
         "separation {} m",
         r.max_separation
     );
-    assert!(r.max_speed <= 20.0, "speed {} m/s", r.max_speed);
+    assert!(
+        r.max_speed <= STRESS_SPEED_LIMIT,
+        "speed {} m/s",
+        r.max_speed
+    );
 }
 
 #[test]

@@ -207,6 +207,19 @@ pub fn second_pose(model: &CharacterModel) -> Vec<f32> {
     q
 }
 
+/// Largest worst-case joint error (rad) a held pose may show: the rest and second pose figures.
+pub const POSE_ERROR_LIMIT: f32 = 0.05;
+
+/// Largest joint anchor separation (m) the random-target stress test may show.
+pub const SEPARATION_LIMIT: f32 = 0.01;
+
+/// Largest body speed (m/s) the random-target stress test may show: a bound that tells an
+/// unstable solver from the physics. MuJoCo 4.1, under the same stress with the same PD and its
+/// implicit integrator (`tools/mujoco_compare/stress.py`), reaches 26-37 m/s with the hands of the
+/// shipped humanoid and of ProtoMotions' `smpl_humanoid.xml`; a solver that diverges gives
+/// hundreds of m/s or more (MuJoCo's `implicitfast` does on both files).
+pub const STRESS_SPEED_LIMIT: f32 = 50.0;
+
 /// Result of the random-action stress test.
 #[derive(Clone, Copy, Debug)]
 pub struct StressResult {
@@ -351,19 +364,19 @@ pub fn bench(opts: &BenchOptions) {
             f.pendulum_ratio
         );
         println!(
-            "| rest pose, root pinned, worst joint error over 10 s | {:.4} rad | <= 0.05 |",
+            "| rest pose, root pinned, worst joint error over 10 s | {:.4} rad | <= {POSE_ERROR_LIMIT} |",
             f.rest_pose_error
         );
         println!(
-            "| second pose, root pinned, worst joint error over 10 s | {:.4} rad | <= 0.05 |",
+            "| second pose, root pinned, worst joint error over 10 s | {:.4} rad | <= {POSE_ERROR_LIMIT} |",
             f.second_pose_error
         );
         println!(
-            "| random +-1.5 rad targets 10 s: max joint separation | {:.4} m | <= 0.01 |",
+            "| random +-1.5 rad targets 10 s: max joint separation | {:.4} m | <= {SEPARATION_LIMIT} |",
             f.stress.max_separation
         );
         println!(
-            "| random +-1.5 rad targets 10 s: max body speed | {:.2} m/s | <= 20 |",
+            "| random +-1.5 rad targets 10 s: max body speed | {:.2} m/s | <= {STRESS_SPEED_LIMIT} |",
             f.stress.max_speed
         );
     }
