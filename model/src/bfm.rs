@@ -8,7 +8,8 @@ use crate::error::{Error, Result};
 use crate::layers::{visibility_bias, Mlp, Params, RunningNorm};
 use crate::transformer::Transformer;
 use tasktokens_runtime::config::{BfmConfig, OutputActivation, TaskEncoderConfig, TokenKind};
-use tasktokens_runtime::format::{token_prefix, BfmFile, TaskEncoderFile};
+use tasktokens_runtime::format::schema::Module;
+use tasktokens_runtime::format::{BfmFile, TaskEncoderFile};
 
 /// The input of one token group for a batch.
 #[derive(Clone, Debug)]
@@ -108,20 +109,20 @@ impl Bfm {
                 encoders.push(None);
                 continue;
             }
-            let pre = token_prefix(spec.kind);
+            let module = Module::Token(spec.kind);
             let norm = if spec.normalized {
-                Some(RunningNorm::new(&p, &pre, c.norm_eps, c.obs_clamp)?)
+                Some(RunningNorm::new(&p, module, c.norm_eps, c.obs_clamp)?)
             } else {
                 None
             };
-            let mlp = Mlp::new(&mut p, &pre, spec.widths.len())?;
+            let mlp = Mlp::new(&mut p, module, spec.widths.len())?;
             encoders.push(Some(TokenEncoder { norm, mlp }));
         }
         let trunk = Transformer::new(&mut p, &c.transformer)?;
-        let prior = Mlp::new(&mut p, "prior", c.prior_widths.len())?;
-        let latent_embed = Mlp::new(&mut p, "latent_embed", c.latent_embed_widths.len())?;
-        let decoder_norm = RunningNorm::new(&p, "decoder", c.norm_eps, c.obs_clamp)?;
-        let decoder = Mlp::new(&mut p, "decoder", c.decoder_widths.len() + 1)?;
+        let prior = Mlp::new(&mut p, Module::Prior, c.prior_widths.len())?;
+        let latent_embed = Mlp::new(&mut p, Module::LatentEmbed, c.latent_embed_widths.len())?;
+        let decoder_norm = RunningNorm::new(&p, Module::Decoder, c.norm_eps, c.obs_clamp)?;
+        let decoder = Mlp::new(&mut p, Module::Decoder, c.decoder_widths.len() + 1)?;
         Ok(Bfm {
             config: c.clone(),
             encoders,
@@ -310,8 +311,8 @@ impl TaskEncoder {
     pub fn new(file: &TaskEncoderFile, device: &Device, trainable: bool) -> Result<Self> {
         let c = &file.config;
         let mut p = Params::new(&file.weights, device, trainable);
-        let norm = RunningNorm::new(&p, "", c.norm_eps, c.obs_clamp)?;
-        let mlp = Mlp::new(&mut p, "", c.widths.len())?;
+        let norm = RunningNorm::new(&p, Module::TaskEncoder, c.norm_eps, c.obs_clamp)?;
+        let mlp = Mlp::new(&mut p, Module::TaskEncoder, c.widths.len())?;
         Ok(TaskEncoder {
             config: c.clone(),
             norm,

@@ -5,7 +5,8 @@
 use candle_core::{DType, Device, Tensor, Var};
 
 use crate::error::{Error, Result};
-use tasktokens_runtime::format::{scoped, Weights};
+use tasktokens_runtime::format::schema::{self, Module};
+use tasktokens_runtime::format::Weights;
 
 /// Where a model's parameters come from: frozen constants, or trainable `Var`s collected for an
 /// optimiser.
@@ -79,10 +80,10 @@ pub struct Linear {
 }
 
 impl Linear {
-    /// Loads `{prefix}.weight` and `{prefix}.bias`.
-    pub fn new(p: &mut Params, prefix: &str) -> Result<Self> {
-        let (w, is_var) = p.param(&format!("{prefix}.weight"))?;
-        let (bias, bias_is_var) = p.param(&format!("{prefix}.bias"))?;
+    /// Loads the layer's weight and bias.
+    pub fn new(p: &mut Params, names: &schema::Linear) -> Result<Self> {
+        let (w, is_var) = p.param(&names.weight())?;
+        let (bias, bias_is_var) = p.param(&names.bias())?;
         // A view keeps sharing the Var's storage, so optimiser updates stay visible.
         let weight_t = if is_var { w.t()? } else { w.t()?.contiguous()? };
         Ok(Linear {
@@ -125,10 +126,10 @@ pub struct Mlp {
 }
 
 impl Mlp {
-    /// Loads `{prefix}.mlp.{i}` for `i < layers`.
-    pub fn new(p: &mut Params, prefix: &str, layers: usize) -> Result<Self> {
+    /// Loads the first `layers` layers of `module`'s MLP.
+    pub fn new(p: &mut Params, module: Module, layers: usize) -> Result<Self> {
         let layers = (0..layers)
-            .map(|i| Linear::new(p, &scoped(prefix, &format!("mlp.{i}"))))
+            .map(|i| Linear::new(p, &module.mlp_layer(i)))
             .collect::<Result<_>>()?;
         Ok(Mlp { layers })
     }
@@ -155,10 +156,11 @@ pub struct RunningNorm {
 }
 
 impl RunningNorm {
-    /// Loads `{prefix}.norm.mean` and `.var` (always constants).
-    pub fn new(p: &Params, prefix: &str, eps: f32, clamp: Option<f32>) -> Result<Self> {
-        let mean = p.constant(&scoped(prefix, "norm.mean"))?;
-        let var: Vec<f32> = p.constant(&scoped(prefix, "norm.var"))?.to_vec1()?;
+    /// Loads `module`'s running mean and variance (always constants).
+    pub fn new(p: &Params, module: Module, eps: f32, clamp: Option<f32>) -> Result<Self> {
+        let stats = module.stats();
+        let mean = p.constant(&stats.mean)?;
+        let var: Vec<f32> = p.constant(&stats.var)?.to_vec1()?;
         Ok(RunningNorm {
             std: Self::std_of(&var, eps, mean.device())?,
             mean,
@@ -206,10 +208,10 @@ pub struct LayerNorm {
 }
 
 impl LayerNorm {
-    /// Loads `{prefix}.weight` and `{prefix}.bias`.
-    pub fn new(p: &mut Params, prefix: &str, eps: f64) -> Result<Self> {
-        let (weight, trainable) = p.param(&format!("{prefix}.weight"))?;
-        let (bias, _) = p.param(&format!("{prefix}.bias"))?;
+    /// Loads the scale and shift.
+    pub fn new(p: &mut Params, names: &schema::Linear, eps: f64) -> Result<Self> {
+        let (weight, trainable) = p.param(&names.weight())?;
+        let (bias, _) = p.param(&names.bias())?;
         Ok(LayerNorm {
             weight,
             bias,

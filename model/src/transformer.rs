@@ -6,6 +6,7 @@ use candle_core::{Tensor, D};
 use crate::error::Result;
 use crate::layers::{LayerNorm, Linear, Params};
 use tasktokens_runtime::config::TransformerSpec;
+use tasktokens_runtime::format::schema;
 
 /// Multi-head self-attention with a packed q/k/v projection.
 #[derive(Clone, Debug)]
@@ -52,19 +53,19 @@ pub struct EncoderLayer {
 }
 
 impl EncoderLayer {
-    /// Loads `trunk.layers.{index}.*`.
+    /// Loads transformer layer `index`.
     pub fn new(p: &mut Params, spec: &TransformerSpec, index: usize) -> Result<Self> {
-        let pre = format!("trunk.layers.{index}");
+        let names = schema::trunk_layer(index);
         Ok(EncoderLayer {
             attn: SelfAttention {
-                in_proj: Linear::new(p, &format!("{pre}.self_attn.in_proj"))?,
-                out_proj: Linear::new(p, &format!("{pre}.self_attn.out_proj"))?,
+                in_proj: Linear::new(p, &names.in_proj)?,
+                out_proj: Linear::new(p, &names.out_proj)?,
                 heads: spec.heads,
             },
-            ff0: Linear::new(p, &format!("{pre}.ff.0"))?,
-            ff1: Linear::new(p, &format!("{pre}.ff.1"))?,
-            norm1: LayerNorm::new(p, &format!("{pre}.norm1"), spec.layer_norm_eps)?,
-            norm2: LayerNorm::new(p, &format!("{pre}.norm2"), spec.layer_norm_eps)?,
+            ff0: Linear::new(p, &names.ff0)?,
+            ff1: Linear::new(p, &names.ff1)?,
+            norm1: LayerNorm::new(p, &names.norm1, spec.layer_norm_eps)?,
+            norm2: LayerNorm::new(p, &names.norm2, spec.layer_norm_eps)?,
         })
     }
 

@@ -29,7 +29,8 @@ use safetensors::SafeTensors;
 use serde::{Deserialize, Serialize};
 use tasktokens_model::Bfm;
 use tasktokens_runtime::config::TokenKind;
-use tasktokens_runtime::format::{scoped, token_prefix, write_atomically, Weight};
+use tasktokens_runtime::format::schema::Module;
+use tasktokens_runtime::format::{write_atomically, Weight};
 use tasktokens_runtime::BfmFile;
 
 use crate::checkpoint;
@@ -397,19 +398,18 @@ fn column_stats(values: &[f32], size: usize, take: impl Fn(usize) -> bool) -> (V
 fn set_statistics(file: &mut BfmFile, spec: &ObsSpec, obs: &[Vec<f32>]) -> Result<()> {
     let cfg = file.config.clone();
     let field = |name: &str| spec.index(name).map(|i| (&obs[i], spec.fields[i].1));
-    let mut put = |prefix: &str, (mean, var): (Vec<f32>, Vec<f32>)| {
+    let mut put = |module: Module, (mean, var): (Vec<f32>, Vec<f32>)| {
         let n = mean.len();
-        file.weights
-            .insert(scoped(prefix, "norm.mean"), Weight::f32(vec![n], mean));
-        file.weights
-            .insert(scoped(prefix, "norm.var"), Weight::f32(vec![n], var));
+        let names = module.stats();
+        file.weights.insert(names.mean, Weight::f32(vec![n], mean));
+        file.weights.insert(names.var, Weight::f32(vec![n], var));
     };
     let (self_obs, s) = field("self_obs").context("no self_obs field")?;
     put(
-        &token_prefix(TokenKind::State),
+        Module::Token(TokenKind::State),
         column_stats(self_obs, s, |_| true),
     );
-    put("decoder", column_stats(self_obs, s, |_| true));
+    put(Module::Decoder, column_stats(self_obs, s, |_| true));
     for t in cfg.tokens.iter().filter(|t| t.normalized) {
         let (values, visible) = match t.kind {
             TokenKind::State | TokenKind::Task => continue,
@@ -421,7 +421,7 @@ fn set_statistics(file: &mut BfmFile, spec: &ObsSpec, obs: &[Vec<f32>]) -> Resul
             Some((v, _)) => column_stats(values, t.input_size, |r| v[r] > 0.5),
             None => column_stats(values, t.input_size, |_| true),
         };
-        put(&token_prefix(t.kind), stats);
+        put(Module::Token(t.kind), stats);
     }
     *file = BfmFile::new(file.config.clone(), file.weights.clone())?;
     Ok(())

@@ -745,7 +745,9 @@ fn imitate_start(
 
 /// Adds `shift` to the bias of the encoder's last layer (its output token).
 fn shift_last_bias(encoder: &mut TaskEncoderFile, shift: &[f32]) -> Result<()> {
-    let name = format!("mlp.{}.bias", encoder.config.widths.len() - 1);
+    let name = tasktokens_runtime::format::schema::Module::TaskEncoder
+        .mlp_layer(encoder.config.widths.len() - 1)
+        .bias();
     let mut bias = encoder.weights.values(&name)?.to_vec();
     if bias.len() != shift.len() {
         bail!(

@@ -20,9 +20,8 @@ use candle_core::{DType, Tensor};
 
 use crate::error::{Error, Result};
 use tasktokens_runtime::config::{BfmConfig, TaskEncoderConfig, TokenKind};
-use tasktokens_runtime::format::{
-    read_safetensors, scoped, token_prefix, BfmFile, TaskEncoderFile, Weight, Weights,
-};
+use tasktokens_runtime::format::schema::{self, Module};
+use tasktokens_runtime::format::{read_safetensors, BfmFile, TaskEncoderFile, Weight, Weights};
 
 /// The result of a conversion.
 #[derive(Debug)]
@@ -106,31 +105,29 @@ impl Mapper<'_> {
         ))
     }
 
-    /// Copies `src.running_obs_norm.*` to `dst.norm.*`.
-    fn norm(&mut self, out: &mut Weights, src: &str, dst: &str) -> Result<()> {
-        for s in ["mean", "var"] {
-            out.insert(
-                scoped(dst, &format!("norm.{s}")),
-                self.take(&format!("{src}.running_obs_norm.{s}"))?,
-            );
+    /// Copies `src.running_obs_norm.*` to `dst`'s running statistics.
+    fn norm(&mut self, out: &mut Weights, src: &str, dst: Module) -> Result<()> {
+        let stats = dst.stats();
+        for (s, name) in [("mean", stats.mean), ("var", stats.var)] {
+            out.insert(name, self.take(&format!("{src}.running_obs_norm.{s}"))?);
         }
         out.insert(
-            scoped(dst, "norm.count"),
+            stats.count,
             self.take_count(&format!("{src}.running_obs_norm.count"))?,
         );
         Ok(())
     }
 
     /// Copies `layers` Linear layers `src.{2 i}` (PyTorch Sequential with activations between) to
-    /// `dst.mlp.{i}`.
-    fn mlp(&mut self, out: &mut Weights, src: &str, dst: &str, layers: usize) -> Result<()> {
+    /// layer `i` of `dst`'s MLP.
+    fn mlp(&mut self, out: &mut Weights, src: &str, dst: Module, layers: usize) -> Result<()> {
         for i in 0..layers {
-            for p in ["weight", "bias"] {
-                out.insert(
-                    scoped(dst, &format!("mlp.{i}.{p}")),
-                    self.take(&format!("{src}.{}.{p}", 2 * i))?,
-                );
-            }
+            let names = dst.mlp_layer(i);
+            out.insert(
+                names.weight(),
+                self.take(&format!("{src}.{}.weight", 2 * i))?,
+            );
+            out.insert(names.bias(), self.take(&format!("{src}.{}.bias", 2 * i))?);
         }
         Ok(())
     }
@@ -178,51 +175,50 @@ pub fn convert_masked_mimic_v1(
         if spec.kind == TokenKind::Task {
             continue;
         }
-        let (src, dst) = (v1_prefix(spec.kind), token_prefix(spec.kind));
+        let (src, dst) = (v1_prefix(spec.kind), Module::Token(spec.kind));
         if spec.normalized {
-            m.norm(&mut out, &src, &dst)?;
+            m.norm(&mut out, &src, dst)?;
         }
-        m.mlp(&mut out, &format!("{src}.trunk"), &dst, spec.widths.len())?;
+        m.mlp(&mut out, &format!("{src}.trunk"), dst, spec.widths.len())?;
     }
     for l in 0..config.transformer.layers {
-        let (src, dst) = (
-            format!("vae_prior.trunk.seqTransEncoder.layers.{l}"),
-            format!("trunk.layers.{l}"),
-        );
-        for (s, d) in [
-            ("self_attn.in_proj_weight", "self_attn.in_proj.weight"),
-            ("self_attn.in_proj_bias", "self_attn.in_proj.bias"),
-            ("self_attn.out_proj.weight", "self_attn.out_proj.weight"),
-            ("self_attn.out_proj.bias", "self_attn.out_proj.bias"),
-            ("linear1.weight", "ff.0.weight"),
-            ("linear1.bias", "ff.0.bias"),
-            ("linear2.weight", "ff.1.weight"),
-            ("linear2.bias", "ff.1.bias"),
-            ("norm1.weight", "norm1.weight"),
-            ("norm1.bias", "norm1.bias"),
-            ("norm2.weight", "norm2.weight"),
-            ("norm2.bias", "norm2.bias"),
-        ] {
-            out.insert(format!("{dst}.{d}"), m.take(&format!("{src}.{s}"))?);
+        let src = format!("vae_prior.trunk.seqTransEncoder.layers.{l}");
+        let dst = schema::trunk_layer(l);
+        let pairs = [
+            ("self_attn.in_proj_weight", dst.in_proj.weight()),
+            ("self_attn.in_proj_bias", dst.in_proj.bias()),
+            ("self_attn.out_proj.weight", dst.out_proj.weight()),
+            ("self_attn.out_proj.bias", dst.out_proj.bias()),
+            ("linear1.weight", dst.ff0.weight()),
+            ("linear1.bias", dst.ff0.bias()),
+            ("linear2.weight", dst.ff1.weight()),
+            ("linear2.bias", dst.ff1.bias()),
+            ("norm1.weight", dst.norm1.weight()),
+            ("norm1.bias", dst.norm1.bias()),
+            ("norm2.weight", dst.norm2.weight()),
+            ("norm2.bias", dst.norm2.bias()),
+        ];
+        for (s, d) in pairs {
+            out.insert(d, m.take(&format!("{src}.{s}"))?);
         }
     }
     m.mlp(
         &mut out,
         "vae_prior.output_models.mu.trunk",
-        "prior",
+        Module::Prior,
         config.prior_widths.len(),
     )?;
     m.mlp(
         &mut out,
         "mu_model.extra_input_models.vae_latent.trunk",
-        "latent_embed",
+        Module::LatentEmbed,
         config.latent_embed_widths.len(),
     )?;
-    m.norm(&mut out, "mu_model", "decoder")?;
+    m.norm(&mut out, "mu_model", Module::Decoder)?;
     m.mlp(
         &mut out,
         "mu_model.trunk",
-        "decoder",
+        Module::Decoder,
         config.decoder_widths.len() + 1,
     )?;
     if let Ok(logstd) = m.take("logstd") {
@@ -246,17 +242,18 @@ pub fn convert_masked_mimic_v1(
     let layers = m.count_layers(&format!("{task_src}.trunk"));
     let task_encoder = if layers > 0 && bfm.config.token(TokenKind::Task).is_some() {
         let mut w = Weights::new();
-        m.norm(&mut w, &task_src, "")?;
-        m.mlp(&mut w, &format!("{task_src}.trunk"), "", layers)?;
+        let enc = Module::TaskEncoder;
+        m.norm(&mut w, &task_src, enc)?;
+        m.mlp(&mut w, &format!("{task_src}.trunk"), enc, layers)?;
         let widths = (0..layers)
             .map(|i| {
-                w.get(&format!("mlp.{i}.bias"))
+                w.get(&enc.mlp_layer(i).bias())
                     .map(|b| b.shape[0])
                     .unwrap_or(0)
             })
             .collect();
         let input_size = w
-            .get("norm.mean")
+            .get(&enc.stats().mean)
             .map(|t| t.shape.first().copied().unwrap_or(0))
             .unwrap_or(0);
         let cfg = TaskEncoderConfig {

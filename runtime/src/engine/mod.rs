@@ -37,7 +37,8 @@ use std::sync::Arc;
 
 use crate::config::{BfmConfig, OutputActivation, TokenKind};
 use crate::error::{Error, Result};
-use crate::format::{scoped, token_prefix, BfmFile, TaskEncoderFile, Weights};
+use crate::format::schema::{self, Module};
+use crate::format::{BfmFile, TaskEncoderFile, Weights};
 use kernel::{matmul, AlignedVec, PackedLinear};
 use ops::{add_layer_norm, attend_head, AttendScratch, Norm, Rows};
 
@@ -92,7 +93,7 @@ struct Mlp {
 impl Mlp {
     fn load(
         w: &Weights,
-        prefix: &str,
+        module: Module,
         input: usize,
         widths: &[usize],
         storage: WeightStorage,
@@ -101,8 +102,9 @@ impl Mlp {
         let mut fan_in = input;
         let mut layers = Vec::with_capacity(widths.len());
         for (i, &n) in widths.iter().enumerate() {
-            let weight = w.values(&scoped(prefix, &format!("mlp.{i}.weight")))?;
-            let bias = w.values(&scoped(prefix, &format!("mlp.{i}.bias")))?;
+            let names = module.mlp_layer(i);
+            let weight = w.values(&names.weight())?;
+            let bias = w.values(&names.bias())?;
             layers.push(PackedLinear::pack(weight, bias, n, fan_in, storage, kernel));
             fan_in = n;
         }
@@ -263,11 +265,12 @@ impl Engine {
         let tr = &c.transformer;
         let d = tr.d_model;
         let load_group = |spec: &crate::config::TokenSpec| -> Result<Group> {
-            let pre = token_prefix(spec.kind);
+            let module = Module::Token(spec.kind);
             let norm = if spec.normalized {
+                let stats = module.stats();
                 Some(Norm::new(
-                    w.values(&format!("{pre}.norm.mean"))?,
-                    w.values(&format!("{pre}.norm.var"))?,
+                    w.values(&stats.mean)?,
+                    w.values(&stats.var)?,
                     c.norm_eps,
                     c.obs_clamp,
                 ))
@@ -280,7 +283,7 @@ impl Engine {
                 input: spec.input_size,
                 maskable: spec.maskable,
                 norm,
-                mlp: Mlp::load(w, &pre, spec.input_size, &spec.widths, st, kernel)?,
+                mlp: Mlp::load(w, module, spec.input_size, &spec.widths, st, kernel)?,
             })
         };
         let state = load_group(&c.tokens[0])?;
@@ -293,39 +296,41 @@ impl Engine {
         }
         let mut layers = Vec::with_capacity(tr.layers);
         for l in 0..tr.layers {
-            let p = format!("trunk.layers.{l}");
-            let lin =
-                |name: &str, rows: std::ops::Range<usize>, k: usize| -> Result<PackedLinear> {
-                    let wt = w.values(&format!("{p}.{name}.weight"))?;
-                    let b = w.values(&format!("{p}.{name}.bias"))?;
-                    let n = rows.len();
-                    Ok(PackedLinear::pack(
-                        &wt[rows.start * k..rows.end * k],
-                        &b[rows],
-                        n,
-                        k,
-                        st,
-                        kernel,
-                    ))
-                };
+            let names = schema::trunk_layer(l);
+            let lin = |names: &schema::Linear,
+                       rows: std::ops::Range<usize>,
+                       k: usize|
+             -> Result<PackedLinear> {
+                let wt = w.values(&names.weight())?;
+                let b = w.values(&names.bias())?;
+                let n = rows.len();
+                Ok(PackedLinear::pack(
+                    &wt[rows.start * k..rows.end * k],
+                    &b[rows],
+                    n,
+                    k,
+                    st,
+                    kernel,
+                ))
+            };
             let last = l + 1 == tr.layers;
-            let vec =
-                |name: &str| -> Result<Vec<f32>> { Ok(w.values(&format!("{p}.{name}"))?.to_vec()) };
+            let affine = |names: &schema::Linear| -> Result<(Vec<f32>, Vec<f32>)> {
+                Ok((
+                    w.values(&names.weight())?.to_vec(),
+                    w.values(&names.bias())?.to_vec(),
+                ))
+            };
             layers.push(Layer {
                 qkv: (!last)
-                    .then(|| lin("self_attn.in_proj", 0..3 * d, d))
+                    .then(|| lin(&names.in_proj, 0..3 * d, d))
                     .transpose()?,
-                q: last
-                    .then(|| lin("self_attn.in_proj", 0..d, d))
-                    .transpose()?,
-                kv: last
-                    .then(|| lin("self_attn.in_proj", d..3 * d, d))
-                    .transpose()?,
-                out: lin("self_attn.out_proj", 0..d, d)?,
-                ff0: lin("ff.0", 0..tr.feed_forward, d)?,
-                ff1: lin("ff.1", 0..d, tr.feed_forward)?,
-                ln1: (vec("norm1.weight")?, vec("norm1.bias")?),
-                ln2: (vec("norm2.weight")?, vec("norm2.bias")?),
+                q: last.then(|| lin(&names.in_proj, 0..d, d)).transpose()?,
+                kv: last.then(|| lin(&names.in_proj, d..3 * d, d)).transpose()?,
+                out: lin(&names.out_proj, 0..d, d)?,
+                ff0: lin(&names.ff0, 0..tr.feed_forward, d)?,
+                ff1: lin(&names.ff1, 0..d, tr.feed_forward)?,
+                ln1: affine(&names.norm1)?,
+                ln2: affine(&names.norm2)?,
             });
         }
         let mut dec_widths = c.decoder_widths.clone();
@@ -340,24 +345,24 @@ impl Engine {
             groups,
             decoder_terrain,
             layers,
-            prior: Mlp::load(w, "prior", d, &c.prior_widths, st, kernel)?,
+            prior: Mlp::load(w, Module::Prior, d, &c.prior_widths, st, kernel)?,
             latent_embed: Mlp::load(
                 w,
-                "latent_embed",
+                Module::LatentEmbed,
                 c.latent_size(),
                 &c.latent_embed_widths,
                 st,
                 kernel,
             )?,
             decoder_norm: Norm::new(
-                w.values("decoder.norm.mean")?,
-                w.values("decoder.norm.var")?,
+                w.values(&Module::Decoder.stats().mean)?,
+                w.values(&Module::Decoder.stats().var)?,
                 c.norm_eps,
                 c.obs_clamp,
             ),
             decoder: Mlp::load(
                 w,
-                "decoder",
+                Module::Decoder,
                 c.decoder_input_size(),
                 &dec_widths,
                 st,
@@ -405,14 +410,14 @@ impl Engine {
             name: c.task.clone(),
             input: c.input_size,
             norm: Norm::new(
-                w.values("norm.mean")?,
-                w.values("norm.var")?,
+                w.values(&Module::TaskEncoder.stats().mean)?,
+                w.values(&Module::TaskEncoder.stats().var)?,
                 c.norm_eps,
                 c.obs_clamp,
             ),
             mlp: Mlp::load(
                 w,
-                "",
+                Module::TaskEncoder,
                 c.input_size,
                 &c.widths,
                 self.options.storage,
@@ -807,12 +812,27 @@ impl Workspace {
         if b == 0 {
             return Ok(());
         }
-        let core = &*self.core;
-        let c = &core.config;
-        let d = core.d;
-        let task_of = |r: usize| input.tasks.get(r).copied().flatten();
+        let core = Arc::clone(&self.core);
+        let n = self.lay_out_sequence(&core, input, given);
+        self.embed_tokens(&core, engine, input, given);
+        let last = core.layers.len() - 1;
+        for (li, layer) in core.layers.iter().enumerate() {
+            if li < last {
+                self.full_layer(&core, layer, b, n);
+            } else {
+                self.last_layer(&core, layer, b);
+            }
+        }
+        self.decode(&core, input, actions);
+        Ok(())
+    }
 
-        // 1. Sequence layout: each character's visible tokens in sequence order, packed.
+    /// Phase 1, the sequence layout: each character's visible tokens in sequence order, packed
+    /// (`row_offset`, the gather lists of every group, `task_dst`). Returns the token count.
+    fn lay_out_sequence(&mut self, core: &Core, input: &StepInput<'_>, given: u64) -> usize {
+        let c = &core.config;
+        let b = input.batch;
+        let task_of = |r: usize| input.tasks.get(r).copied().flatten();
         let mut total = 0u32;
         for r in 0..b {
             self.row_offset[r] = total;
@@ -881,8 +901,16 @@ impl Workspace {
                 }
             }
         }
+        n
+    }
 
-        // 2. Token encoders: gather + normalise visible rows, one MLP pass per group, scatter.
+    /// Phase 2, the token encoders: gather and normalise the visible rows of each group, one
+    /// MLP pass per group and per task, scattered into the packed sequence `h`.
+    fn embed_tokens(&mut self, core: &Core, engine: &Engine, input: &StepInput<'_>, given: u64) {
+        let c = &core.config;
+        let d = core.d;
+        let b = input.batch;
+        let task_of = |r: usize| input.tasks.get(r).copied().flatten();
         let h = self.h.as_mut_slice();
         for (pos, spec) in c.tokens.iter().enumerate() {
             let (grp, values): (&Group, &[f32]) = match spec.kind {
@@ -962,136 +990,146 @@ impl Workspace {
                 h[t * d..(t + 1) * d].copy_from_slice(&tok[i * d..(i + 1) * d]);
             }
         }
+    }
 
-        // 3. Transformer trunk.
-        let heads = core.heads;
+    /// Phase 3, a transformer layer before the last: attention over each character's `n`
+    /// packed tokens, then the feed-forward block, in place in `h`.
+    fn full_layer(&mut self, core: &Core, layer: &Layer, b: usize, n: usize) {
+        let (d, heads, eps, ffw) = (core.d, core.heads, core.eps, core.ff);
         let hd = d / heads;
         let scale = 1.0 / (hd as f32).sqrt();
-        let eps = core.eps;
-        let ffw = core.ff;
         let offsets = &self.row_offset[..=b];
-        let last = core.layers.len() - 1;
-        for (li, layer) in core.layers.iter().enumerate() {
-            if li < last {
-                let qkv = self.qkv.as_mut_slice();
-                let attn = self.attn.as_mut_slice();
-                let scratch = &mut self.attend;
-                let wqkv = layer.qkv.as_ref().expect("qkv");
-                project_in_chunks(h, d, offsets, wqkv, qkv, |r, rows| {
-                    let (o, t) = (offsets[r] as usize, (offsets[r + 1] - offsets[r]) as usize);
-                    let at = |off| Rows {
-                        data: rows,
-                        ld: 3 * d,
-                        off,
-                    };
-                    for hh in 0..heads {
-                        attend_head(
-                            at(hh * hd),
-                            t,
-                            at(d + hh * hd),
-                            at(2 * d + hh * hd),
-                            t,
-                            hd,
-                            scale,
-                            scratch,
-                            &mut attn[o * d..(o + t) * d],
-                            d,
-                            hh * hd,
-                        );
-                    }
-                });
-                let tmp = self.tmp.as_mut_slice();
-                matmul(attn, d, n, &layer.out, false, tmp, d);
-                for i in 0..n {
-                    add_layer_norm(
-                        &mut h[i * d..(i + 1) * d],
-                        &tmp[i * d..(i + 1) * d],
-                        &layer.ln1.0,
-                        &layer.ln1.1,
-                        eps,
-                    );
-                }
-                let ff = self.ff.as_mut_slice();
-                matmul(h, d, n, &layer.ff0, true, ff, ffw);
-                matmul(ff, ffw, n, &layer.ff1, false, tmp, d);
-                for i in 0..n {
-                    add_layer_norm(
-                        &mut h[i * d..(i + 1) * d],
-                        &tmp[i * d..(i + 1) * d],
-                        &layer.ln2.0,
-                        &layer.ln2.1,
-                        eps,
-                    );
-                }
-            } else {
-                // Last layer: keys and values of every token, everything else at the state token.
-                let kvb = self.qkv.as_mut_slice();
-                let h0 = self.h0.as_mut_slice();
-                for r in 0..b {
-                    let o = offsets[r] as usize;
-                    h0[r * d..(r + 1) * d].copy_from_slice(&h[o * d..(o + 1) * d]);
-                }
-                let q0 = self.q0.as_mut_slice();
-                matmul(h0, d, b, layer.q.as_ref().expect("q"), false, q0, d);
-                let attn = self.attn.as_mut_slice();
-                let scratch = &mut self.attend;
-                let wkv = layer.kv.as_ref().expect("kv");
-                let q0: &[f32] = q0;
-                project_in_chunks(h, d, offsets, wkv, kvb, |r, kv| {
-                    let t = (offsets[r + 1] - offsets[r]) as usize;
-                    let at = |off| Rows {
-                        data: kv,
-                        ld: 2 * d,
-                        off,
-                    };
-                    for hh in 0..heads {
-                        let q = Rows {
-                            data: &q0[r * d..(r + 1) * d],
-                            ld: d,
-                            off: hh * hd,
-                        };
-                        attend_head(
-                            q,
-                            1,
-                            at(hh * hd),
-                            at(d + hh * hd),
-                            t,
-                            hd,
-                            scale,
-                            scratch,
-                            &mut attn[r * d..(r + 1) * d],
-                            d,
-                            hh * hd,
-                        );
-                    }
-                });
-                let tmp = self.tmp.as_mut_slice();
-                matmul(attn, d, b, &layer.out, false, tmp, d);
-                for r in 0..b {
-                    add_layer_norm(
-                        &mut h0[r * d..(r + 1) * d],
-                        &tmp[r * d..(r + 1) * d],
-                        &layer.ln1.0,
-                        &layer.ln1.1,
-                        eps,
-                    );
-                }
-                let ff = self.ff.as_mut_slice();
-                matmul(h0, d, b, &layer.ff0, true, ff, ffw);
-                matmul(ff, ffw, b, &layer.ff1, false, tmp, d);
-                for r in 0..b {
-                    add_layer_norm(
-                        &mut h0[r * d..(r + 1) * d],
-                        &tmp[r * d..(r + 1) * d],
-                        &layer.ln2.0,
-                        &layer.ln2.1,
-                        eps,
-                    );
-                }
+        let h = self.h.as_mut_slice();
+        let qkv = self.qkv.as_mut_slice();
+        let attn = self.attn.as_mut_slice();
+        let scratch = &mut self.attend;
+        let wqkv = layer.qkv.as_ref().expect("qkv");
+        project_in_chunks(h, d, offsets, wqkv, qkv, |r, rows| {
+            let (o, t) = (offsets[r] as usize, (offsets[r + 1] - offsets[r]) as usize);
+            let at = |off| Rows {
+                data: rows,
+                ld: 3 * d,
+                off,
+            };
+            for hh in 0..heads {
+                attend_head(
+                    at(hh * hd),
+                    t,
+                    at(d + hh * hd),
+                    at(2 * d + hh * hd),
+                    t,
+                    hd,
+                    scale,
+                    scratch,
+                    &mut attn[o * d..(o + t) * d],
+                    d,
+                    hh * hd,
+                );
             }
+        });
+        let tmp = self.tmp.as_mut_slice();
+        matmul(attn, d, n, &layer.out, false, tmp, d);
+        for i in 0..n {
+            add_layer_norm(
+                &mut h[i * d..(i + 1) * d],
+                &tmp[i * d..(i + 1) * d],
+                &layer.ln1.0,
+                &layer.ln1.1,
+                eps,
+            );
         }
+        let ff = self.ff.as_mut_slice();
+        matmul(h, d, n, &layer.ff0, true, ff, ffw);
+        matmul(ff, ffw, n, &layer.ff1, false, tmp, d);
+        for i in 0..n {
+            add_layer_norm(
+                &mut h[i * d..(i + 1) * d],
+                &tmp[i * d..(i + 1) * d],
+                &layer.ln2.0,
+                &layer.ln2.1,
+                eps,
+            );
+        }
+    }
 
-        // 4. Heads: prior mean, latent embedding, decoder.
+    /// Phase 3, the last transformer layer: keys and values of every token, everything else
+    /// at the state token only (`h0`, one row per character).
+    fn last_layer(&mut self, core: &Core, layer: &Layer, b: usize) {
+        let (d, heads, eps, ffw) = (core.d, core.heads, core.eps, core.ff);
+        let hd = d / heads;
+        let scale = 1.0 / (hd as f32).sqrt();
+        let offsets = &self.row_offset[..=b];
+        let h = self.h.as_slice();
+        // Last layer: keys and values of every token, everything else at the state token.
+        let kvb = self.qkv.as_mut_slice();
+        let h0 = self.h0.as_mut_slice();
+        for r in 0..b {
+            let o = offsets[r] as usize;
+            h0[r * d..(r + 1) * d].copy_from_slice(&h[o * d..(o + 1) * d]);
+        }
+        let q0 = self.q0.as_mut_slice();
+        matmul(h0, d, b, layer.q.as_ref().expect("q"), false, q0, d);
+        let attn = self.attn.as_mut_slice();
+        let scratch = &mut self.attend;
+        let wkv = layer.kv.as_ref().expect("kv");
+        let q0: &[f32] = q0;
+        project_in_chunks(h, d, offsets, wkv, kvb, |r, kv| {
+            let t = (offsets[r + 1] - offsets[r]) as usize;
+            let at = |off| Rows {
+                data: kv,
+                ld: 2 * d,
+                off,
+            };
+            for hh in 0..heads {
+                let q = Rows {
+                    data: &q0[r * d..(r + 1) * d],
+                    ld: d,
+                    off: hh * hd,
+                };
+                attend_head(
+                    q,
+                    1,
+                    at(hh * hd),
+                    at(d + hh * hd),
+                    t,
+                    hd,
+                    scale,
+                    scratch,
+                    &mut attn[r * d..(r + 1) * d],
+                    d,
+                    hh * hd,
+                );
+            }
+        });
+        let tmp = self.tmp.as_mut_slice();
+        matmul(attn, d, b, &layer.out, false, tmp, d);
+        for r in 0..b {
+            add_layer_norm(
+                &mut h0[r * d..(r + 1) * d],
+                &tmp[r * d..(r + 1) * d],
+                &layer.ln1.0,
+                &layer.ln1.1,
+                eps,
+            );
+        }
+        let ff = self.ff.as_mut_slice();
+        matmul(h0, d, b, &layer.ff0, true, ff, ffw);
+        matmul(ff, ffw, b, &layer.ff1, false, tmp, d);
+        for r in 0..b {
+            add_layer_norm(
+                &mut h0[r * d..(r + 1) * d],
+                &tmp[r * d..(r + 1) * d],
+                &layer.ln2.0,
+                &layer.ln2.1,
+                eps,
+            );
+        }
+    }
+
+    /// Phase 4, the heads: prior mean, latent embedding and decoder, into `actions`.
+    fn decode(&mut self, core: &Core, input: &StepInput<'_>, actions: &mut [f32]) {
+        let c = &core.config;
+        let (d, b) = (core.d, input.batch);
         let (a, bb) = (self.mlp_a.as_mut_slice(), self.mlp_b.as_mut_slice());
         let lat = c.latent_size();
         let z = self.z.as_mut_slice();
@@ -1128,7 +1166,6 @@ impl Workspace {
                 *v = v.tanh();
             }
         }
-        Ok(())
     }
 }
 

@@ -1,148 +1,18 @@
-//! Randomly initialised model files for tests and benchmarks (no trained weights are needed to
-//! measure latency or to compare implementations).
-//!
-//! The initialisation follows `tools/reference/bfm_reference.py`: Kaiming-uniform Linear weights,
-//! small biases, LayerNorm weights near 1 and running statistics near the identity, so that
-//! activations stay O(1) through the deep MLPs and the comparison tolerances are meaningful.
+//! Random inputs for tests and benchmarks (the weights come from
+//! [`BfmFile::random_with`](crate::BfmFile::random_with) with [`Init::Varied`](crate::format::Init::Varied)).
 
-use rand::rngs::StdRng;
-use rand::{Rng, SeedableRng};
-use rand_distr::{Distribution, StandardNormal};
-
-use crate::config::{BfmConfig, TaskEncoderConfig, TokenKind};
+use crate::config::{BfmConfig, PoseInput, TokenKind};
 use crate::error::Result;
-use crate::format::{scoped, token_prefix, BfmFile, TaskEncoderFile, Weight, Weights};
+pub use crate::format::random_values;
+use crate::format::{BfmFile, Init, TaskEncoderFile};
 
-struct Init {
-    rng: StdRng,
-}
-
-impl Init {
-    fn uniform(&mut self, n: usize, bound: f32) -> Vec<f32> {
-        (0..n)
-            .map(|_| self.rng.random_range(-bound..bound))
-            .collect()
-    }
-
-    fn normal(&mut self, n: usize, mean: f32, std: f32) -> Vec<f32> {
-        (0..n)
-            .map(|_| {
-                let z: f32 = StandardNormal.sample(&mut self.rng);
-                mean + std * z
-            })
-            .collect()
-    }
-
-    fn linear(&mut self, w: &mut Weights, name: &str, out: usize, input: usize, gain: f32) {
-        let bound = (6.0 / input as f32).sqrt();
-        let values = self
-            .uniform(out * input, bound)
-            .into_iter()
-            .map(|v| v * gain)
-            .collect();
-        w.insert(
-            format!("{name}.weight"),
-            Weight::f32(vec![out, input], values),
-        );
-        w.insert(
-            format!("{name}.bias"),
-            Weight::f32(vec![out], self.uniform(out, 0.2)),
-        );
-    }
-
-    fn mlp(
-        &mut self,
-        w: &mut Weights,
-        prefix: &str,
-        input: usize,
-        widths: &[usize],
-        last_gain: f32,
-    ) {
-        let mut fan_in = input;
-        for (i, &n) in widths.iter().enumerate() {
-            let gain = if i + 1 == widths.len() {
-                last_gain
-            } else {
-                1.0
-            };
-            self.linear(w, &scoped(prefix, &format!("mlp.{i}")), n, fan_in, gain);
-            fan_in = n;
-        }
-    }
-
-    fn norm(&mut self, w: &mut Weights, prefix: &str, size: usize) {
-        w.insert(
-            scoped(prefix, "norm.mean"),
-            Weight::f32(vec![size], self.normal(size, 0.0, 0.3)),
-        );
-        let var = (0..size)
-            .map(|_| 0.5 + 1.5 * self.rng.random::<f32>())
-            .collect();
-        w.insert(scoped(prefix, "norm.var"), Weight::f32(vec![size], var));
-        w.insert(
-            scoped(prefix, "norm.count"),
-            Weight::count(self.rng.random_range(1000..1_000_000_000)),
-        );
-    }
-}
-
-/// A BFM file with `config` and random weights drawn from `seed`.
+/// A BFM with `config` and [`Init::Varied`] weights drawn from `seed`.
 pub fn random_bfm(config: BfmConfig, seed: u64) -> Result<BfmFile> {
-    let mut init = Init {
-        rng: StdRng::seed_from_u64(seed),
-    };
-    let mut w = Weights::new();
-    for t in config.tokens.iter().filter(|t| t.kind != TokenKind::Task) {
-        let p = token_prefix(t.kind);
-        if t.normalized {
-            init.norm(&mut w, &p, t.input_size);
-        }
-        init.mlp(&mut w, &p, t.input_size, &t.widths, 1.0);
-    }
-    let tr = &config.transformer;
-    let d = tr.d_model;
-    for l in 0..tr.layers {
-        let p = format!("trunk.layers.{l}");
-        let b = (3.0 / d as f32).sqrt();
-        w.insert(
-            format!("{p}.self_attn.in_proj.weight"),
-            Weight::f32(vec![3 * d, d], init.uniform(3 * d * d, b)),
-        );
-        w.insert(
-            format!("{p}.self_attn.in_proj.bias"),
-            Weight::f32(vec![3 * d], init.uniform(3 * d, 0.2)),
-        );
-        init.linear(&mut w, &format!("{p}.self_attn.out_proj"), d, d, 1.0);
-        init.linear(&mut w, &format!("{p}.ff.0"), tr.feed_forward, d, 1.0);
-        init.linear(&mut w, &format!("{p}.ff.1"), d, tr.feed_forward, 1.0);
-        for n in ["norm1", "norm2"] {
-            w.insert(
-                format!("{p}.{n}.weight"),
-                Weight::f32(vec![d], init.normal(d, 1.0, 0.2)),
-            );
-            w.insert(
-                format!("{p}.{n}.bias"),
-                Weight::f32(vec![d], init.normal(d, 0.0, 0.2)),
-            );
-        }
-    }
-    init.mlp(&mut w, "prior", d, &config.prior_widths, 1.0);
-    init.mlp(
-        &mut w,
-        "latent_embed",
-        config.latent_size(),
-        &config.latent_embed_widths,
-        1.0,
-    );
-    init.norm(&mut w, "decoder", config.self_obs_size());
-    let mut dec = config.decoder_widths.clone();
-    dec.push(config.action_size);
-    init.mlp(&mut w, "decoder", config.decoder_input_size(), &dec, 0.5);
-    BfmFile::new(config, w)
+    BfmFile::random_with(config, seed, Init::Varied)
 }
 
 /// A task encoder for `bfm` called `task` with `input_size` inputs, hidden `widths` (the output
-/// layer to `d_model` is appended) and random weights drawn from `seed`.
+/// layer to `d_model` is appended) and [`Init::Varied`] weights drawn from `seed`.
 pub fn random_task_encoder(
     bfm: &BfmFile,
     task: &str,
@@ -150,33 +20,8 @@ pub fn random_task_encoder(
     hidden: &[usize],
     seed: u64,
 ) -> Result<TaskEncoderFile> {
-    let mut init = Init {
-        rng: StdRng::seed_from_u64(seed),
-    };
-    let mut widths = hidden.to_vec();
-    widths.push(bfm.config.transformer.d_model);
-    let mut w = Weights::new();
-    init.norm(&mut w, "", input_size);
-    init.mlp(&mut w, "", input_size, &widths, 1.0);
-    let config = TaskEncoderConfig {
-        task: task.to_string(),
-        input_size,
-        pose_input: Default::default(),
-        widths,
-        obs_clamp: None,
-        norm_eps: 1e-5,
-        bfm_hash: bfm.content_hash().to_string(),
-        provenance: Default::default(),
-    };
-    TaskEncoderFile::new(config, w)
-}
-
-/// `n` standard-normal values drawn from `seed` (random inputs for tests and benchmarks).
-pub fn random_values(n: usize, seed: u64) -> Vec<f32> {
-    let mut init = Init {
-        rng: StdRng::seed_from_u64(seed),
-    };
-    init.normal(n, 0.0, 1.0)
+    let pose = PoseInput::default();
+    TaskEncoderFile::random_with(bfm, task, pose, input_size, hidden, seed, Init::Varied)
 }
 
 /// Owned random inputs of a batch in which every character has the same visibility: all history

@@ -2,8 +2,10 @@
 //! task-encoder file. Loading validates every tensor against the configuration in the metadata.
 
 mod random;
+pub mod schema;
 mod weights;
 
+pub use random::{random_values, Init};
 pub use weights::{
     read_safetensors, write_atomically, StorageType, Weight, WeightData, Weights, FORMAT_VERSION,
     META_CONFIG, META_FORMAT, META_VERSION,
@@ -14,96 +16,12 @@ use std::path::Path;
 
 use crate::config::{check_input, check_widths, BfmConfig, TaskEncoderConfig, TokenKind};
 use crate::error::{Error, Result};
-use weights::{check_metadata, read_file, to_safetensors, Expected};
+use weights::{check_metadata, read_file, to_safetensors};
 
 /// Metadata value of `tasktokens.format` for a BFM file.
 pub const KIND_BFM: &str = "bfm";
 /// Metadata value of `tasktokens.format` for a task-encoder file.
 pub const KIND_TASK_ENCODER: &str = "task_encoder";
-
-/// Name prefix of the tensors of token group `kind`.
-pub fn token_prefix(kind: TokenKind) -> String {
-    format!("tokens.{}", kind.as_str())
-}
-
-/// `prefix.name`, or `name` alone for an empty prefix (task-encoder tensors have none).
-pub fn scoped(prefix: &str, name: &str) -> String {
-    if prefix.is_empty() {
-        name.to_string()
-    } else {
-        format!("{prefix}.{name}")
-    }
-}
-
-/// The tensors of an MLP `prefix.mlp.{i}` with the given input size and output widths.
-fn expect_mlp(out: &mut Vec<Expected>, prefix: &str, input: usize, widths: &[usize]) {
-    let mut fan_in = input;
-    for (i, &w) in widths.iter().enumerate() {
-        out.push(Expected::float(
-            scoped(prefix, &format!("mlp.{i}.weight")),
-            vec![w, fan_in],
-        ));
-        out.push(Expected::float(
-            scoped(prefix, &format!("mlp.{i}.bias")),
-            vec![w],
-        ));
-        fan_in = w;
-    }
-}
-
-/// The tensors of running statistics `prefix.norm.*` over `size` features.
-fn expect_norm(out: &mut Vec<Expected>, prefix: &str, size: usize) {
-    out.push(Expected::float(scoped(prefix, "norm.mean"), vec![size]));
-    out.push(Expected::float(scoped(prefix, "norm.var"), vec![size]));
-    out.push(Expected::count(scoped(prefix, "norm.count")));
-}
-
-fn expected_bfm_tensors(c: &BfmConfig) -> Vec<Expected> {
-    let mut out = Vec::new();
-    for t in c.tokens.iter().filter(|t| t.kind != TokenKind::Task) {
-        let p = token_prefix(t.kind);
-        if t.normalized {
-            expect_norm(&mut out, &p, t.input_size);
-        }
-        expect_mlp(&mut out, &p, t.input_size, &t.widths);
-    }
-    let tr = &c.transformer;
-    let (d, ff) = (tr.d_model, tr.feed_forward);
-    for l in 0..tr.layers {
-        let p = format!("trunk.layers.{l}");
-        let mut lin = |name: &str, o: usize, i: usize| {
-            out.push(Expected::float(format!("{p}.{name}.weight"), vec![o, i]));
-            out.push(Expected::float(format!("{p}.{name}.bias"), vec![o]));
-        };
-        lin("self_attn.in_proj", 3 * d, d);
-        lin("self_attn.out_proj", d, d);
-        lin("ff.0", ff, d);
-        lin("ff.1", d, ff);
-        for n in ["norm1", "norm2"] {
-            out.push(Expected::float(format!("{p}.{n}.weight"), vec![d]));
-            out.push(Expected::float(format!("{p}.{n}.bias"), vec![d]));
-        }
-    }
-    expect_mlp(&mut out, "prior", d, &c.prior_widths);
-    expect_mlp(
-        &mut out,
-        "latent_embed",
-        c.latent_size(),
-        &c.latent_embed_widths,
-    );
-    expect_norm(&mut out, "decoder", c.self_obs_size());
-    let mut dec = c.decoder_widths.clone();
-    dec.push(c.action_size);
-    expect_mlp(&mut out, "decoder", c.decoder_input_size(), &dec);
-    out
-}
-
-fn expected_encoder_tensors(c: &TaskEncoderConfig) -> Vec<Expected> {
-    let mut out = Vec::new();
-    expect_norm(&mut out, "", c.input_size);
-    expect_mlp(&mut out, "", c.input_size, &c.widths);
-    out
-}
 
 fn metadata_for(
     kind: &str,
@@ -133,7 +51,7 @@ impl BfmFile {
     /// Builds a BFM file from a configuration and weights, validating both.
     pub fn new(config: BfmConfig, weights: Weights) -> Result<Self> {
         config.validate()?;
-        weights.validate(&expected_bfm_tensors(&config))?;
+        weights.validate(&schema::bfm_tensors(&config))?;
         let hash = weights.content_hash("tasktokens-bfm-v1", &config_json(&config)?.into_bytes());
         Ok(BfmFile {
             config,
@@ -247,7 +165,7 @@ impl TaskEncoderFile {
                 config.bfm_hash.chars().take(80).collect::<String>()
             )));
         }
-        weights.validate(&expected_encoder_tensors(&config))?;
+        weights.validate(&schema::encoder_tensors(&config))?;
         Ok(TaskEncoderFile { config, weights })
     }
 

@@ -1,55 +1,131 @@
-//! Freshly initialised weights: PyTorch's default `Linear` initialisation (uniform in
-//! `±1/sqrt(fan_in)` for weights and biases), identity normalisation statistics and LayerNorm.
-//! Used for new task encoders before training, and for test and benchmark models.
+//! Freshly initialised files: one walk over the tensor schema ([`super::schema`]), with two ways
+//! of drawing the values ([`Init`]).
 
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
+use rand_distr::{Distribution, StandardNormal};
 
-use super::weights::{Expected, Weight, Weights};
-use super::{expected_bfm_tensors, expected_encoder_tensors, BfmFile, TaskEncoderFile};
+use super::schema::{self, Role, TensorSpec};
+use super::weights::{Weight, Weights};
+use super::{BfmFile, TaskEncoderFile};
 use crate::config::{BfmConfig, PoseInput, TaskEncoderConfig};
 use crate::error::Result;
 
-fn init(expected: &[Expected], seed: u64) -> Weights {
-    let mut rng = StdRng::seed_from_u64(seed);
+/// How fresh weights are drawn.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Init {
+    /// What training starts from: PyTorch's default `Linear` initialisation (uniform in
+    /// `±1/sqrt(fan_in)` for weights and biases), identity statistics and LayerNorm.
+    Fresh,
+    /// Varied values for tests and benchmarks, as `tools/reference/bfm_reference.py`:
+    /// Kaiming-uniform weights, small biases, LayerNorm weights near 1 and statistics near the
+    /// identity, so that activations stay O(1) through the deep MLPs and comparisons between
+    /// implementations are meaningful (no trained weights are needed to measure latency).
+    Varied,
+}
+
+struct Draw {
+    rng: StdRng,
+}
+
+impl Draw {
+    fn uniform(&mut self, n: usize, bound: f32) -> Vec<f32> {
+        (0..n)
+            .map(|_| self.rng.random_range(-bound..bound))
+            .collect()
+    }
+
+    fn normal(&mut self, n: usize, mean: f32, std: f32) -> Vec<f32> {
+        (0..n)
+            .map(|_| {
+                let z: f32 = StandardNormal.sample(&mut self.rng);
+                mean + std * z
+            })
+            .collect()
+    }
+
+    fn fresh(&mut self, spec: &TensorSpec, n: usize) -> Vec<f32> {
+        match spec.role {
+            Role::StatsVar | Role::LayerNormWeight => vec![1.0; n],
+            Role::StatsMean | Role::LayerNormBias => vec![0.0; n],
+            Role::LinearWeight { fan_in, .. } | Role::LinearBias { fan_in } => {
+                self.uniform(n, 1.0 / (fan_in as f32).sqrt())
+            }
+            Role::AttentionInWeight => self.uniform(n, 1.0 / (spec.shape[1] as f32).sqrt()),
+            Role::AttentionInBias => self.uniform(n, 1.0 / ((n / 3) as f32).sqrt()),
+            Role::StatsCount => unreachable!("a count holds no floats"),
+        }
+    }
+
+    fn varied(&mut self, spec: &TensorSpec, n: usize) -> Vec<f32> {
+        match spec.role {
+            Role::StatsMean => self.normal(n, 0.0, 0.3),
+            Role::StatsVar => (0..n)
+                .map(|_| 0.5 + 1.5 * self.rng.random::<f32>())
+                .collect(),
+            Role::LinearWeight {
+                fan_in,
+                action_output,
+            } => {
+                let gain = if action_output { 0.5 } else { 1.0 };
+                let bound = (6.0 / fan_in as f32).sqrt();
+                self.uniform(n, bound)
+                    .into_iter()
+                    .map(|v| v * gain)
+                    .collect()
+            }
+            Role::LinearBias { .. } | Role::AttentionInBias => self.uniform(n, 0.2),
+            Role::AttentionInWeight => self.uniform(n, (3.0 / spec.shape[1] as f32).sqrt()),
+            Role::LayerNormWeight => self.normal(n, 1.0, 0.2),
+            Role::LayerNormBias => self.normal(n, 0.0, 0.2),
+            Role::StatsCount => unreachable!("a count holds no floats"),
+        }
+    }
+}
+
+fn draw(specs: &[TensorSpec], seed: u64, init: Init) -> Weights {
+    let mut d = Draw {
+        rng: StdRng::seed_from_u64(seed),
+    };
     let mut w = Weights::new();
-    for e in expected {
-        if !e.float {
-            w.insert(&e.name, Weight::count(1));
+    for spec in specs {
+        if !spec.is_float() {
+            let count = match init {
+                Init::Fresh => 1,
+                Init::Varied => d.rng.random_range(1000..1_000_000_000),
+            };
+            w.insert(&spec.name, Weight::count(count));
             continue;
         }
-        let n: usize = e.shape.iter().product();
-        let values = if e.name.ends_with("norm.var")
-            || (e.name.contains(".norm") && e.name.ends_with(".weight"))
-        {
-            vec![1.0; n]
-        } else if e.name.ends_with("norm.mean")
-            || (e.name.contains(".norm") && e.name.ends_with(".bias"))
-        {
-            vec![0.0; n]
-        } else {
-            // Linear weight [out, in] or bias [out]: PyTorch bounds both by 1/sqrt(in).
-            let fan_in = if e.shape.len() == 2 {
-                e.shape[1]
-            } else {
-                expected
-                    .iter()
-                    .find(|o| o.name == e.name.replace(".bias", ".weight"))
-                    .map_or(n, |o| o.shape[1])
-            };
-            let bound = 1.0 / (fan_in as f32).sqrt();
-            (0..n).map(|_| rng.random_range(-bound..bound)).collect()
+        let n: usize = spec.shape.iter().product();
+        let values = match init {
+            Init::Fresh => d.fresh(spec, n),
+            Init::Varied => d.varied(spec, n),
         };
-        w.insert(&e.name, Weight::f32(e.shape.clone(), values));
+        w.insert(&spec.name, Weight::f32(spec.shape.clone(), values));
     }
     w
 }
 
+/// `n` standard-normal values drawn from `seed` (random inputs for tests and benchmarks).
+pub fn random_values(n: usize, seed: u64) -> Vec<f32> {
+    Draw {
+        rng: StdRng::seed_from_u64(seed),
+    }
+    .normal(n, 0.0, 1.0)
+}
+
 impl BfmFile {
-    /// A BFM with freshly initialised weights (for tests, benchmarks and pretraining).
+    /// A BFM with freshly initialised weights ([`Init::Fresh`]: for pretraining and for
+    /// pipeline checks).
     pub fn random(config: BfmConfig, seed: u64) -> Result<Self> {
+        Self::random_with(config, seed, Init::Fresh)
+    }
+
+    /// A BFM whose weights are drawn from `seed` as `init` says.
+    pub fn random_with(config: BfmConfig, seed: u64, init: Init) -> Result<Self> {
         config.validate()?;
-        let w = init(&expected_bfm_tensors(&config), seed);
+        let w = draw(&schema::bfm_tensors(&config), seed, init);
         BfmFile::new(config, w)
     }
 }
@@ -65,7 +141,15 @@ impl TaskEncoderFile {
         hidden: &[usize],
         seed: u64,
     ) -> Result<Self> {
-        Self::random_with_pose(bfm, task, PoseInput::default(), input_size, hidden, seed)
+        Self::random_with(
+            bfm,
+            task,
+            PoseInput::default(),
+            input_size,
+            hidden,
+            seed,
+            Init::Fresh,
+        )
     }
 
     /// [`Self::random`] with another current-pose part `pose_input`.
@@ -76,6 +160,21 @@ impl TaskEncoderFile {
         input_size: usize,
         hidden: &[usize],
         seed: u64,
+    ) -> Result<Self> {
+        Self::random_with(bfm, task, pose_input, input_size, hidden, seed, Init::Fresh)
+    }
+
+    /// A task encoder for `bfm` with current-pose part `pose_input`, `input_size` inputs in
+    /// all, hidden `widths` (the layer to `d_model` is appended), drawn from `seed` as `init`
+    /// says.
+    pub fn random_with(
+        bfm: &BfmFile,
+        task: &str,
+        pose_input: PoseInput,
+        input_size: usize,
+        hidden: &[usize],
+        seed: u64,
+        init: Init,
     ) -> Result<Self> {
         let mut widths = hidden.to_vec();
         widths.push(bfm.config.transformer.d_model);
@@ -89,7 +188,7 @@ impl TaskEncoderFile {
             bfm_hash: bfm.content_hash().to_string(),
             provenance: Default::default(),
         };
-        let w = init(&expected_encoder_tensors(&config), seed);
+        let w = draw(&schema::encoder_tensors(&config), seed, init);
         TaskEncoderFile::new(config, w)
     }
 }

@@ -8,6 +8,7 @@ use safetensors::tensor::{Dtype, TensorView};
 use safetensors::SafeTensors;
 use sha2::{Digest, Sha256};
 
+use super::schema::TensorSpec;
 use crate::error::{Error, Result};
 
 /// How a float tensor is stored on disk (computation is always f32).
@@ -105,32 +106,6 @@ impl Weight {
     }
 }
 
-/// What a tensor must look like, derived from a configuration.
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub(crate) struct Expected {
-    pub name: String,
-    pub shape: Vec<usize>,
-    /// True for a float tensor, false for an i64 count.
-    pub float: bool,
-}
-
-impl Expected {
-    pub fn float(name: impl Into<String>, shape: Vec<usize>) -> Self {
-        Expected {
-            name: name.into(),
-            shape,
-            float: true,
-        }
-    }
-    pub fn count(name: impl Into<String>) -> Self {
-        Expected {
-            name: name.into(),
-            shape: vec![],
-            float: false,
-        }
-    }
-}
-
 /// A set of named tensors.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Weights {
@@ -203,12 +178,12 @@ impl Weights {
 
     /// Checks that exactly the expected tensors are present, with their dtype kind and shape,
     /// and that every float value is finite.
-    pub(crate) fn validate(&self, expected: &[Expected]) -> Result<()> {
+    pub(crate) fn validate(&self, expected: &[TensorSpec]) -> Result<()> {
         for e in expected {
             let w = self.get(&e.name).ok_or_else(|| {
                 Error::tensor(&e.name, format!("missing (expected shape {:?})", e.shape))
             })?;
-            match (&w.data, e.float) {
+            match (&w.data, e.is_float()) {
                 (WeightData::Float { values, .. }, true) => {
                     if let Some(i) = values.iter().position(|v| !v.is_finite()) {
                         return Err(Error::tensor(

@@ -7,6 +7,7 @@ use candle_core::backprop::GradStore;
 use candle_core::{DType, Device, Tensor, Var};
 use tasktokens_model::{Bfm, BfmInputs, TaskEncoder};
 use tasktokens_runtime::config::{BfmConfig, TokenKind};
+use tasktokens_runtime::format::schema::Module;
 use tasktokens_runtime::format::{Weight, Weights};
 use tasktokens_runtime::{BfmFile, TaskEncoderFile};
 
@@ -330,10 +331,8 @@ impl TaskTokensPolicy {
         };
         let encoder_layers = (0..)
             .map_while(|i| {
-                Some((
-                    var(format!("mlp.{i}.weight"))?,
-                    var(format!("mlp.{i}.bias"))?,
-                ))
+                let names = Module::TaskEncoder.mlp_layer(i);
+                Some((var(names.weight())?, var(names.bias())?))
             })
             .collect::<Vec<_>>();
         if encoder_layers.len() != encoder.config().widths.len() {
@@ -394,9 +393,10 @@ impl TaskTokensPolicy {
         if let Some(s) = &self.input_stats {
             let (mean, var) = stats_f32(s);
             let n = mean.len();
-            w.insert("norm.mean", Weight::f32(vec![n], mean));
-            w.insert("norm.var", Weight::f32(vec![n], var));
-            w.insert("norm.count", Weight::count(s.count.round() as i64));
+            let names = Module::TaskEncoder.stats();
+            w.insert(names.mean, Weight::f32(vec![n], mean));
+            w.insert(names.var, Weight::f32(vec![n], var));
+            w.insert(names.count, Weight::count(s.count.round() as i64));
         }
         Ok(TaskEncoderFile::new(template.config.clone(), w)?)
     }
