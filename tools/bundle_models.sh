@@ -23,7 +23,7 @@ $TT pretrain expert --out "$RUNS/expert" --updates 563 --seed 1 $(resume_if "$RU
 # 2. The walking expert, grown from it: a residual on the procedural reference gait, with the
 #    virtual assistant lowered stage by stage (updates in all, assist strength).
 for stage in 215:0 394:0 693:0 950:1.0 1200:0.6 1450:0.3 1700:0.1 2000:0 3300:0; do
-  $TT pretrain expert --gait --init-actor "$RUNS/expert/checkpoint.safetensors" --seed 1 \
+  $TT pretrain expert --task goals-gait --init-actor "$RUNS/expert/checkpoint.safetensors" --seed 1 \
     --out "$RUNS/gait" --updates "${stage%%:*}" --assist "${stage##*:}" \
     $(resume_if "$RUNS/gait/checkpoint.safetensors")
 done

@@ -29,9 +29,8 @@ fn main() -> Result<()> {
         bail!("usage: expert_speed CHECKPOINT (a `pretrain expert` checkpoint.safetensors)");
     };
     let meta = checkpoint::read_meta(&path).with_context(|| format!("{}", path.display()))?;
-    let task = meta.extra["task"]
-        .as_str()
-        .and_then(TaskKind::parse)
+    let record = tasktokens_trainer::run_record::RunRecord::of_checkpoint(&meta)?;
+    let task = TaskKind::parse(&record.task)
         .filter(|t| matches!(t, TaskKind::Goals | TaskKind::GoalsGait))
         .with_context(|| format!("{} is not a Goals expert ({})", path.display(), meta.extra))?;
     let assist: f32 = match std::env::args().nth(2) {

@@ -1,4 +1,4 @@
-//! How well a tracking expert (`pretrain expert --track`) or a distilled BFM
+//! How well a tracking expert (`pretrain expert --task track`) or a distilled BFM
 //! (`pretrain distill`) follows each clip: per clip, episodes from the clip's beginning at a
 //! random heading, played as recorded (no time warp, no mirror), deterministic actions, each
 //! ending when a body drifts more than 0.5 m from its reference, when a clip that does not loop
@@ -26,6 +26,7 @@ use tasktokens_runtime::BfmFile;
 use tasktokens_trainer::checkpoint;
 use tasktokens_trainer::motion::{bundled, MotionClip};
 use tasktokens_trainer::ppo::{EnginePolicy, MlpPolicy, Policy, VecEnv as _};
+use tasktokens_trainer::run_record::RunRecord;
 use tasktokens_trainer::sim::tasks::{
     TaskKind, Track, TrackConfig, CONTROL_DT, DEFAULT_TRACK_CLIPS,
 };
@@ -74,7 +75,8 @@ fn main() -> Result<()> {
     let expert = checkpoint::read_meta(&args.model).ok();
     let bfm = match &expert {
         Some(meta) => {
-            if meta.extra["task"].as_str().and_then(TaskKind::parse) != Some(TaskKind::Track) {
+            let record = RunRecord::of_checkpoint(meta)?;
+            if TaskKind::parse(&record.task) != Some(TaskKind::Track) {
                 bail!(
                     "{} is not a tracking expert ({})",
                     args.model.display(),
@@ -94,11 +96,9 @@ fn main() -> Result<()> {
     let clips = if !args.clips.is_empty() {
         args.clips.clone()
     } else {
-        match expert.as_ref().and_then(|m| m.extra.get("motions")) {
-            Some(serde_json::Value::Array(files)) => files
-                .iter()
-                .filter_map(|f| f.as_str().map(String::from))
-                .collect(),
+        let recorded = expert.as_ref().map(RunRecord::of_checkpoint).transpose()?;
+        match recorded.and_then(|r| r.motions) {
+            Some(files) => files.iter().map(|f| f.display().to_string()).collect(),
             _ => DEFAULT_TRACK_CLIPS
                 .iter()
                 .map(|(n, _)| n.to_string())

@@ -3,7 +3,7 @@
 //! One safetensors file (written atomically: temporary file + rename) holding, bit for bit:
 //!
 //! - `actor.{i}`: the actor's trainable variables in optimiser order (the task encoder; every BFM
-//!   weight too with `--finetune`; the MLP with `--from-scratch`), and `actor.m.{i}`, `actor.v.{i}`
+//!   weight too with `--method fine-tune`; the MLP with `--method from-scratch`), and `actor.m.{i}`, `actor.v.{i}`
 //!   their Adam moments;
 //! - `critic.{i}`, `critic.m.{i}`, `critic.v.{i}`: the critic and its Adam moments;
 //! - `critic_norm.{mean,var,count}` and `value_norm.{mean,var,count}`: the running statistics,
@@ -12,7 +12,8 @@
 //!
 //! and in the metadata key `tasktokens.train_checkpoint` a JSON object with the update and step
 //! counts, both Adam step counts, the PPO generator state, the PPO settings, the actor's
-//! scheduled learning rate and whatever the caller adds (`extra`: mode, task, BFM hash).
+//! scheduled learning rate and whatever the caller adds (`extra`: `train` writes its
+//! [`crate::run_record::RunRecord`]: method, task, BFM hash, ...).
 //!
 //! The simulator's state is not checkpointed: on resume the environments start fresh episodes.
 

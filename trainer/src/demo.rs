@@ -123,7 +123,7 @@ pub fn run_demo(o: &DemoOptions, mut progress: impl FnMut(&str)) -> Result<DemoR
     }
     let (mut ctl, task_ids) = load_models(&o.models)?;
     let a = ctl.bfm().config.action_size;
-    let character = crate::sim_env::CharacterArgs {
+    let character = crate::cli::args::CharacterArgs {
         mjcf: o.mjcf.clone(),
         body_roles: Vec::new(),
     }

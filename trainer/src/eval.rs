@@ -11,21 +11,24 @@
 //! `--early-termination` runs the training rules instead (a fall or a task failure ends the
 //! episode).
 //!
-//! Policies: a trained task encoder through the frozen BFM (`--encoder`), the frozen BFM with no
-//! task token fed the task's joint-conditioning prompt through its target-pose tokens
-//! (`--prompt-only`, the "J.C. only" row), or a from-scratch MLP restored from a training
-//! checkpoint (`--mlp-checkpoint`). With `--encoder`, `--prompt` also feeds the prompt (an encoder
-//! trained with `train --prompt`, the "+ J.C." rows).
+//! Policies: a trained task encoder through the frozen BFM (`--encoder`), a from-scratch MLP
+//! restored from a training checkpoint (`--mlp-checkpoint`), or, with neither, the frozen BFM
+//! with no task token: fed the task's joint-conditioning prompt through its target-pose tokens
+//! (`--prompt task`, the "J.C. only" row) or nothing (`--prompt none`). With `--encoder`,
+//! `--prompt` also feeds the prompt (an encoder trained with `train --prompt`, the "+ J.C."
+//! rows).
 
 use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
 use serde::Serialize;
 use tasktokens_runtime::config::{BfmConfig, PoseInput};
-use tasktokens_runtime::{BfmFile, TaskEncoderFile};
+use tasktokens_runtime::TaskEncoderFile;
 
 use crate::checkpoint;
+use crate::cli::args::{BfmArgs, CharacterArgs, PromptChoice, SolverArgs};
 use crate::ppo::{FrozenBfmPolicy, ObsSpec, Policy, TaskTokensPolicy, VecEnv as _};
+use crate::run_record::{EncoderProvenance, Method, RunRecord};
 use crate::sim::tasks::ceiling::{success_ceiling, Ability, Shape};
 use crate::sim::tasks::TaskKind;
 use crate::sim::vec_env::{EpisodeEnd, VecEnvConfig};
@@ -41,39 +44,41 @@ pub struct EvalArgs {
     /// Task: direction, steering, reach, strike or long_jump (the paper's Figure 4 is steering).
     #[arg(long, default_value = "direction")]
     pub task: String,
-    /// The frozen BFM file. Without it, `--random-bfm` must be given.
-    #[arg(long)]
-    pub bfm: Option<PathBuf>,
-    /// Use a freshly initialised compact SMPL BFM (seeded with `--bfm-seed`; pipeline checks only).
-    #[arg(long)]
-    pub random_bfm: bool,
+    /// The frozen BFM (a from-scratch MLP, `--mlp-checkpoint`, needs none). `--random-bfm` is
+    /// seeded with `--bfm-seed`.
+    #[command(flatten)]
+    pub bfm: BfmArgs,
     /// Seed of the random BFM (`train --random-bfm` uses its `--seed`).
     #[arg(long, default_value_t = 0)]
     pub bfm_seed: u64,
     /// The trained task encoder (runtime task-encoder format, e.g. `runs/train/encoder.safetensors`).
-    #[arg(long)]
+    #[arg(long, group = "policy")]
     pub encoder: Option<PathBuf>,
     /// With `--encoder`: the fine-tune baseline, every BFM weight (and the encoder) restored from
-    /// this `train --finetune` checkpoint.
-    #[arg(long)]
+    /// this `train --method fine-tune` checkpoint.
+    #[arg(long, requires = "encoder")]
     pub finetune_checkpoint: Option<PathBuf>,
-    /// No task encoder: the frozen BFM with the task's joint-conditioning prompt (the "J.C. only"
-    /// baseline).
-    #[arg(long)]
-    pub prompt_only: bool,
+    /// A from-scratch MLP policy restored from this training checkpoint (`train --method
+    /// from-scratch`).
+    #[arg(long, group = "policy")]
+    pub mlp_checkpoint: Option<PathBuf>,
+    /// Whether the BFM's target-pose tokens get the task's joint-conditioning prompt (`--prompt`
+    /// alone: `task`). With `--encoder`, `task` is for encoders trained with `train --prompt`
+    /// (default `none`). Without `--encoder` or `--mlp-checkpoint` the frozen BFM acts with no
+    /// task token and this is required: `task` is the "J.C. only" baseline, `none` the BFM on
+    /// its own (every optional token masked). Not with `--mlp-checkpoint`.
+    #[arg(
+        long,
+        value_enum,
+        num_args = 0..=1,
+        default_missing_value = "task",
+        required_unless_present = "policy",
+        conflicts_with = "mlp_checkpoint"
+    )]
+    pub prompt: Option<PromptChoice>,
     /// A text embedding for the text token (see `train --text-embedding`).
     #[arg(long)]
     pub text_embedding: Option<PathBuf>,
-    /// No task encoder and no prompt: the frozen BFM on its own (every optional token masked).
-    #[arg(long)]
-    pub empty_prompt: bool,
-    /// With `--encoder`: also feed the task's joint-conditioning prompt to the BFM (for encoders
-    /// trained with `train --prompt`).
-    #[arg(long)]
-    pub prompt: bool,
-    /// A from-scratch MLP policy restored from this training checkpoint.
-    #[arg(long)]
-    pub mlp_checkpoint: Option<PathBuf>,
     /// Environments simulated together, in lock step (the authors: 1024).
     #[arg(long, default_value_t = 128)]
     pub num_envs: usize,
@@ -108,11 +113,11 @@ pub struct EvalArgs {
     pub json: Option<PathBuf>,
     /// The simulated character.
     #[command(flatten)]
-    pub character: crate::sim_env::CharacterArgs,
+    pub character: CharacterArgs,
     /// The simulator's solver iterations (stiffer joints and contacts with more; for checking
     /// how much a policy relies on the simulator's compliance).
     #[command(flatten)]
-    pub solver: crate::sim_env::SolverArgs,
+    pub solver: SolverArgs,
 }
 
 /// A success rate with its Wilson 95% interval.
@@ -435,32 +440,29 @@ pub fn run(args: EvalArgs) -> Result<()> {
             args.task
         )
     };
-    let chosen = args.encoder.is_some() as u8
-        + args.prompt_only as u8
-        + args.empty_prompt as u8
-        + args.mlp_checkpoint.is_some() as u8;
-    if chosen != 1 {
-        bail!(
-            "give exactly one of --encoder PATH, --prompt-only, --empty-prompt or --mlp-checkpoint PATH"
-        );
+    // The command line makes these one of the policies (clap's `policy` group and
+    // `required_unless_present`); checked again for callers that build the arguments.
+    if args.encoder.is_some() && args.mlp_checkpoint.is_some() {
+        bail!("give one of --encoder PATH and --mlp-checkpoint PATH");
     }
     if args.finetune_checkpoint.is_some() && args.encoder.is_none() {
         bail!("--finetune-checkpoint needs the run's --encoder too");
     }
-    let character = args.character.load()?;
-    let random_config = || crate::sim_env::compact_config(&character);
-    let bfm = match (&args.bfm, args.random_bfm) {
-        (Some(p), false) => BfmFile::load(p)?,
-        (None, true) => BfmFile::random(random_config(), args.bfm_seed)?,
-        (Some(_), true) => bail!("give either --bfm or --random-bfm, not both"),
-        // `train --from-scratch` without a BFM uses this configuration for the observations.
-        (None, false) if args.mlp_checkpoint.is_some() => BfmFile::random(random_config(), 0)?,
-        (None, false) => bail!("--bfm PATH is required (or --random-bfm for a pipeline check)"),
+    let prompt = match (args.prompt, &args.encoder, &args.mlp_checkpoint) {
+        (Some(_), _, Some(_)) => {
+            bail!("--prompt feeds the BFM's target-pose tokens; the from-scratch MLP has no BFM")
+        }
+        (None, None, None) => bail!(
+            "give --encoder PATH, --mlp-checkpoint PATH, or for the frozen BFM alone --prompt task (the prompt) or --prompt none (nothing)"
+        ),
+        (p, _, _) => p.unwrap_or_default().is_on(),
     };
-    if args.prompt && args.encoder.is_none() {
-        bail!("--prompt goes with --encoder (--prompt-only always feeds the prompt)");
-    }
-    let prompt = args.prompt || args.prompt_only;
+    let character = args.character.load()?;
+    // `train --method from-scratch` without a BFM uses the random one's configuration for the
+    // observations.
+    let bfm = args
+        .bfm
+        .load(&character, args.bfm_seed, args.mlp_checkpoint.is_some())?;
     let text = args
         .text_embedding
         .as_deref()
@@ -486,18 +488,15 @@ pub fn run(args: EvalArgs) -> Result<()> {
         pose_input,
     )?;
     let policy: Box<dyn Policy> = if let (Some(p), Some(enc)) = (&args.encoder, &encoder) {
-        if let Some(trained) = enc
-            .config
-            .provenance
-            .get("prompt")
-            .and_then(|v| v.as_bool())
-        {
-            if trained != args.prompt {
+        let provenance = EncoderProvenance::read(&enc.config.provenance)
+            .with_context(|| p.display().to_string())?;
+        if let Some(trained) = provenance.prompt {
+            if trained != prompt {
                 println!(
                     "note: {} was trained {} the prompt but is evaluated {} it",
                     p.display(),
                     if trained { "with" } else { "without" },
-                    if args.prompt { "with" } else { "without" }
+                    if prompt { "with" } else { "without" }
                 );
             }
         }
@@ -513,7 +512,9 @@ pub fn run(args: EvalArgs) -> Result<()> {
         let policy = TaskTokensPolicy::new(&bfm, enc, &spec, finetune)?;
         if let Some(c) = &args.finetune_checkpoint {
             let meta = checkpoint::load_actor(&policy.trainable(), c)?;
-            if meta.extra["mode"] != "fine-tune" || meta.extra["bfm_hash"] != bfm.content_hash() {
+            let record =
+                RunRecord::of_checkpoint(&meta).with_context(|| c.display().to_string())?;
+            if record.method != Method::FineTune || record.bfm_hash != bfm.content_hash() {
                 bail!(
                     "{} is not a fine-tune checkpoint of this BFM ({})",
                     c.display(),
@@ -624,6 +625,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
 mod tests {
     use super::*;
     use crate::train::{checkpoint_path, TrainArgs};
+    use tasktokens_runtime::BfmFile;
 
     #[test]
     fn wilson_intervals_match_hand_computed_values() {
@@ -927,7 +929,7 @@ mod tests {
         )
         .unwrap_err();
         assert!(
-            format!("{e:#}").contains("not with --from-scratch, --prompt"),
+            format!("{e:#}").contains("only with --method task-tokens, not with --prompt"),
             "{e:#}"
         );
         let e = toy_train("long_jump", &dir.join("y"), "1", &flags).unwrap_err();
@@ -944,6 +946,11 @@ mod tests {
         toy_train("direction", &dir, "1", &["--prompt"]).unwrap();
         let meta = checkpoint::read_meta(&checkpoint_path(&dir)).unwrap();
         assert_eq!(meta.extra["prompt"], true);
+        assert!(
+            crate::run_record::RunRecord::of_checkpoint(&meta)
+                .unwrap()
+                .prompt
+        );
         let enc = dir.join("encoder.safetensors");
         let eval = |extra: &[&str]| {
             let mut a = vec![
@@ -961,8 +968,21 @@ mod tests {
             run(parse::<EvalArgs>(&a))
         };
         eval(&["--encoder", enc.to_str().unwrap(), "--prompt"]).unwrap();
-        eval(&["--prompt-only"]).unwrap();
-        assert!(eval(&["--prompt-only", "--prompt"]).is_err());
+        eval(&["--encoder", enc.to_str().unwrap(), "--prompt", "task"]).unwrap();
+        // The frozen BFM alone, with the prompt ("J.C. only") and without.
+        eval(&["--prompt", "task"]).unwrap();
+        eval(&["--prompt", "none"]).unwrap();
+        // Without a policy the prompt must be chosen; an MLP takes none; one policy at most.
+        let refused = |extra: &[&str]| {
+            let mut a = vec!["t", "--random-bfm", "--task", "direction"];
+            a.extend_from_slice(extra);
+            Cli::<EvalArgs>::try_parse_from(a).is_err()
+        };
+        assert!(refused(&[]));
+        assert!(refused(&["--mlp-checkpoint", "m", "--prompt"]));
+        assert!(refused(&["--mlp-checkpoint", "m", "--encoder", "e"]));
+        assert!(refused(&["--finetune-checkpoint", "c", "--prompt", "task"]));
+        assert!(!refused(&["--mlp-checkpoint", "m"]));
         std::fs::remove_dir_all(&dir).ok();
     }
 

@@ -2,6 +2,7 @@
 
 pub mod allocator;
 pub mod checkpoint;
+pub mod cli;
 pub mod convert_cmd;
 pub mod demo;
 pub mod eval;
@@ -9,6 +10,7 @@ pub mod export;
 pub mod motion;
 pub mod ppo;
 pub mod pretrain;
+pub mod run_record;
 pub mod sim;
 pub mod sim_env;
 pub mod train;

@@ -2,7 +2,7 @@
 //!
 //! 1. `pretrain expert`: PPO of an MLP expert on the Goals task ([`crate::sim::tasks::Goals`]:
 //!    stand still, or walk at a velocity while facing a heading), which sees the goal as a task
-//!    observation. It is `train --from-scratch --task goals` with this recipe's settings.
+//!    observation. It is `train --method from-scratch --task goals` with this recipe's settings.
 //! 2. `pretrain distill`: online distillation (DAgger) of the expert into the masked-token
 //!    transformer ([`tasktokens_runtime::config::BfmConfig::compact_smpl`] on the character's
 //!    skeleton). The student sees the goal only through the joint-conditioning prompt
@@ -33,10 +33,12 @@ use tasktokens_runtime::format::{scoped, token_prefix, write_atomically, Weight}
 use tasktokens_runtime::BfmFile;
 
 use crate::checkpoint;
+use crate::cli::args::{CharacterArgs, EnvArgs, RandomizeArgs};
 use crate::ppo::adam::Adam;
 use crate::ppo::policy::{overwrite, BfmFields};
 use crate::ppo::rng::SplitMix;
 use crate::ppo::{EnginePolicy, ObsSpec, Policy, VecEnv as _};
+use crate::run_record::{DistillProvenance, Method, RunRecord};
 use crate::sim::tasks::TaskKind;
 use crate::sim::vec_env::{SimRandomization, VecEnvConfig};
 use crate::sim_env::{TARGET_POSE, TARGET_POSE_VISIBLE};
@@ -66,21 +68,12 @@ pub struct ExpertArgs {
     /// Continue the run in `--out`.
     #[arg(long)]
     pub resume: bool,
-    /// Train on Goals with the procedural reference gait (`goals_gait`): the expert observes the
-    /// gait's phase, adds the gait's joint angles to its output and is rewarded for tracking
-    /// its leg pitch angles.
-    #[arg(long, conflicts_with = "track")]
-    pub gait: bool,
-    /// Train the tracking expert of the motion-capture BFM instead: the Track task on the
-    /// bundled clips (walk, run, the walking turns, kick, punch, jump; `DEFAULT_TRACK_CLIPS`)
-    /// and their mirror images, time-warped 0.75-1.3x
-    /// (`crate::sim::tasks::Track`; reference-state starts, the reference's joint angles added
-    /// to the output, PHC's reward, episodes end at 0.5 m drift).
-    #[arg(long)]
-    pub track: bool,
-    /// With `--track`: track these motion files (`*.motion.safetensors`) instead of the bundled
-    /// clips (`train --motions`).
-    #[arg(long, value_delimiter = ',', num_args = 1.., requires = "track")]
+    /// The expert's task.
+    #[arg(long, value_enum, default_value_t = ExpertTask::Goals)]
+    pub task: ExpertTask,
+    /// With `--task track`: track these motion files (`*.motion.safetensors`) instead of the
+    /// bundled clips (`train --motions`).
+    #[arg(long, value_delimiter = ',', num_args = 1..)]
     pub motions: Vec<PathBuf>,
     /// Start the actor from another expert's checkpoint (same MLP widths); input columns the
     /// other lacks (the gait's phase) start at zero weight, so the start acts as that expert
@@ -93,10 +86,40 @@ pub struct ExpertArgs {
     pub assist: f32,
     /// The simulated character.
     #[command(flatten)]
-    pub character: crate::sim_env::CharacterArgs,
+    pub character: CharacterArgs,
     /// Simulator settings drawn per episode.
     #[command(flatten)]
-    pub randomize: crate::sim_env::RandomizeArgs,
+    pub randomize: RandomizeArgs,
+}
+
+/// The task of `pretrain expert`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
+pub enum ExpertTask {
+    /// Goals ([`crate::sim::tasks::Goals`]): stand still, or walk at a velocity while facing a
+    /// heading; the expert of the bundled BFM.
+    #[default]
+    Goals,
+    /// Goals with the procedural reference gait (`goals_gait`): the expert observes the gait's
+    /// phase, adds the gait's joint angles to its output and is rewarded for tracking its leg
+    /// pitch angles.
+    #[value(alias = "goals_gait")]
+    GoalsGait,
+    /// The tracking expert of the motion-capture BFM: the Track task on the bundled clips (walk,
+    /// run, the walking turns, kick, punch, jump; `DEFAULT_TRACK_CLIPS`) or `--motions`, and
+    /// their mirror images, time-warped 0.75-1.3x (reference-state starts, the reference's
+    /// joint angles added to the output, PHC's reward, episodes end at 0.5 m drift).
+    Track,
+}
+
+impl ExpertTask {
+    /// The task's name for `train --task`.
+    pub fn train_task(self) -> &'static str {
+        match self {
+            ExpertTask::Goals => "goals",
+            ExpertTask::GoalsGait => "goals_gait",
+            ExpertTask::Track => "track",
+        }
+    }
 }
 
 impl ExpertArgs {
@@ -113,13 +136,10 @@ impl ExpertArgs {
         let out = self.out.to_string_lossy().into_owned();
         let mut argv = vec![
             "train",
-            "--from-scratch",
+            "--method",
+            "from-scratch",
             "--task",
-            match (self.gait, self.track) {
-                (_, true) => "track",
-                (true, false) => "goals_gait",
-                (false, false) => "goals",
-            },
+            self.task.train_task(),
             "--mlp-widths",
             "256,256",
             "--critic-widths",
@@ -164,17 +184,10 @@ impl ExpertArgs {
             argv.push("--motions");
             argv.extend(motions.iter().map(String::as_str));
         }
-        let mjcf = self
-            .character
-            .mjcf
-            .as_ref()
-            .map(|p| p.to_string_lossy().into_owned());
-        if let Some(p) = &mjcf {
-            argv.extend(["--mjcf", p]);
-        }
-        let randomize = self.randomize.to_argv();
-        argv.extend(randomize.iter().map(String::as_str));
-        Wrapper::parse_from(argv).args
+        let mut args = Wrapper::parse_from(argv).args;
+        args.env.character = self.character.clone();
+        args.env.randomize = self.randomize.clone();
+        args
     }
 }
 
@@ -190,15 +203,9 @@ pub struct DistillArgs {
     /// Distillation iterations in all.
     #[arg(long, default_value_t = 300)]
     pub iterations: u64,
-    /// Parallel simulated environments.
-    #[arg(long, default_value_t = 64)]
-    pub num_envs: usize,
     /// Steps per environment per iteration.
     #[arg(long, default_value_t = 32)]
     pub horizon: usize,
-    /// Episode length in control steps.
-    #[arg(long, default_value_t = 1000)]
-    pub episode_steps: usize,
     /// Samples kept (the newest; DAgger's aggregated data set, bounded).
     #[arg(long, default_value_t = 32768)]
     pub buffer: usize,
@@ -230,12 +237,9 @@ pub struct DistillArgs {
     /// Continue the run in `--out`.
     #[arg(long)]
     pub resume: bool,
-    /// The simulated character (default: the one the expert was trained on).
+    /// The environments (the character by default the one the expert was trained on).
     #[command(flatten)]
-    pub character: crate::sim_env::CharacterArgs,
-    /// Simulator settings drawn per episode.
-    #[command(flatten)]
-    pub randomize: crate::sim_env::RandomizeArgs,
+    pub env: EnvArgs,
 }
 
 /// What one distillation iteration measured (a line of `log.jsonl`).
@@ -531,11 +535,11 @@ pub fn distill(args: DistillArgs) -> Result<()> {
     let state_path = args.out.join("distill_state.safetensors");
     let expert_meta = checkpoint::read_meta(&args.expert)
         .with_context(|| format!("--expert {}", args.expert.display()))?;
-    let task = expert_meta.extra["task"]
-        .as_str()
-        .and_then(TaskKind::parse)
+    let record = RunRecord::of_checkpoint(&expert_meta)
+        .with_context(|| format!("--expert {}", args.expert.display()))?;
+    let task = TaskKind::parse(&record.task)
         .filter(|t| matches!(t, TaskKind::Goals | TaskKind::GoalsGait | TaskKind::Track));
-    let Some(task) = task.filter(|_| expert_meta.extra["mode"] == "from-scratch") else {
+    let Some(task) = task.filter(|_| record.method == Method::FromScratch) else {
         bail!(
             "--expert {} is not a `pretrain expert` checkpoint (it records {})",
             args.expert.display(),
@@ -544,8 +548,8 @@ pub fn distill(args: DistillArgs) -> Result<()> {
     };
     // The student is simulated as its expert was: the expert's `--mjcf` and `--body-roles`,
     // which this run's must not contradict.
-    let recorded = crate::sim_env::CharacterArgs::recorded(&expert_meta.extra);
-    let given = &args.character;
+    let recorded = CharacterArgs::recorded(&record);
+    let given = &args.env.character;
     if let (Some(g), Some(r)) = (&given.mjcf, &recorded.mjcf) {
         if g != r {
             bail!(
@@ -562,13 +566,13 @@ pub fn distill(args: DistillArgs) -> Result<()> {
             recorded.body_roles.join(",")
         );
     }
-    let character = crate::sim_env::CharacterArgs {
+    let character = CharacterArgs {
         mjcf: given.mjcf.clone().or(recorded.mjcf),
         body_roles: recorded.body_roles,
     }
     .load()?;
     let config = crate::sim_env::compact_config(&character);
-    let randomization = args.randomize.to_randomization()?;
+    let randomization = args.env.randomize.to_randomization()?;
     let resumed = if args.resume {
         let meta = read_state_meta(&state_path)?;
         if meta.randomization != randomization {
@@ -598,15 +602,15 @@ pub fn distill(args: DistillArgs) -> Result<()> {
             .map_or(0, |m| m.iterations.wrapping_mul(0x9E37_79B9_7F4A_7C15)),
     );
     let env_cfg = VecEnvConfig {
-        num_envs: args.num_envs,
+        num_envs: args.env.num_envs,
         task,
         seed: env_seed,
-        max_episode_steps: args.episode_steps,
+        max_episode_steps: args.env.episode_steps,
         character,
         randomization: randomization.clone(),
         ..VecEnvConfig::default()
     };
-    let motions = crate::train::recorded_motions(&expert_meta)?;
+    let motions = crate::train::recorded_motions(&record)?;
     let mut env = crate::train::task_env(env_cfg, &config, motions.as_ref())?.with_prompt(true)?;
     let spec = env.obs_spec();
     let action = env.action_size();
@@ -622,7 +626,7 @@ pub fn distill(args: DistillArgs) -> Result<()> {
     checkpoint::load_actor(&expert.trainable(), &args.expert)?;
     let sigma = config.action_log_sigma.exp();
     let mut rng = SplitMix::new(args.seed ^ 0xD1B5_4A32_D192_ED03);
-    let n = args.num_envs;
+    let n = args.env.num_envs;
 
     // The student's file: resumed, or fresh with statistics from an expert-driven warm-up.
     let mut file = if resumed.is_some() {
@@ -763,7 +767,15 @@ pub fn distill(args: DistillArgs) -> Result<()> {
 
         overwrite(&mut file.weights, student.bfm.vars())?;
         let mut out = BfmFile::new(config.clone(), file.weights.clone())?;
-        out.extra_metadata = provenance(&command, &args, task, iterations, env_steps);
+        out.extra_metadata = DistillProvenance {
+            command: command.clone(),
+            recipe: format!("pretrain distill (DAgger of a {task:?} expert)"),
+            expert: args.expert.clone(),
+            seed: args.seed,
+            iterations,
+            env_steps,
+        }
+        .to_metadata();
         out.save(&bfm_path)?;
         actor.reload(&out)?;
         let meta = DistillMeta {
@@ -805,36 +817,6 @@ fn read_state_meta(path: &Path) -> Result<DistillMeta> {
         );
     };
     Ok(serde_json::from_str(json)?)
-}
-
-/// The provenance recorded in the distilled BFM's metadata.
-fn provenance(
-    command: &str,
-    args: &DistillArgs,
-    task: TaskKind,
-    iterations: u64,
-    env_steps: u64,
-) -> HashMap<String, String> {
-    HashMap::from([
-        ("tasktokens.provenance.command".into(), command.to_string()),
-        (
-            "tasktokens.provenance.recipe".into(),
-            format!("pretrain distill (DAgger of a {task:?} expert)"),
-        ),
-        (
-            "tasktokens.provenance.expert".into(),
-            args.expert.display().to_string(),
-        ),
-        ("tasktokens.provenance.seed".into(), args.seed.to_string()),
-        (
-            "tasktokens.provenance.iterations".into(),
-            iterations.to_string(),
-        ),
-        (
-            "tasktokens.provenance.env_steps".into(),
-            env_steps.to_string(),
-        ),
-    ])
 }
 
 #[cfg(test)]

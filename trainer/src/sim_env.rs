@@ -8,10 +8,7 @@
 //! `target_pose_visible` (`count` per environment, 1.0 visible / 0.0 masked). Prompt targets with
 //! the same time offset form one token; tasks without a prompt (Long Jump) give all-masked tokens.
 
-use std::path::PathBuf;
-use std::sync::Arc;
-
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use tasktokens_runtime::config::{BfmConfig, Skeleton, TokenKind};
 use tasktokens_runtime::observation::{
     self_observation, write_flat_terrain, BodyState, History, JointTarget, PoseTarget,
@@ -19,169 +16,9 @@ use tasktokens_runtime::observation::{
 };
 
 use crate::ppo::{ObsSpec, StepOutcome, VecEnv as PpoVecEnv};
-use crate::sim::character::BodyRole;
 use crate::sim::tasks::{Prompt, TaskKind};
-use crate::sim::vec_env::{SimRandomization, VecEnv, VecEnvConfig};
+use crate::sim::vec_env::{VecEnv, VecEnvConfig};
 use crate::sim::CharacterModel;
-
-/// The simulated character, as every command that simulates takes it.
-#[derive(clap::Args, Clone, Debug, Default)]
-pub struct CharacterArgs {
-    /// The character's MJCF file (default: the shipped humanoid, trainer/assets/humanoid.xml).
-    /// Its bodies must be the BFM's skeleton (same names, parents and joints, in order).
-    #[arg(long, value_name = "FILE")]
-    pub mjcf: Option<PathBuf>,
-    /// Bodies of the roles the trainer uses, as ROLE=BODY (roles: left_foot, right_foot, head,
-    /// left_hand, right_hand), over a `<site name="ROLE">` in a body and the usual body names
-    /// (SMPL's `L_Ankle`, or `left_foot`, `LeftFoot`, ...).
-    #[arg(long, value_delimiter = ',', value_name = "ROLE=BODY")]
-    pub body_roles: Vec<String>,
-}
-
-impl CharacterArgs {
-    /// Loads the character: the `--mjcf` file, else the shipped humanoid.
-    pub fn load(&self) -> Result<Arc<CharacterModel>> {
-        let roles = self.roles()?;
-        let (mjcf, source) = match &self.mjcf {
-            None if roles.is_empty() => return Ok(CharacterModel::default_humanoid()),
-            None => (
-                crate::sim::MjcfModel::parse(crate::sim::character::DEFAULT_HUMANOID_MJCF)?,
-                "the shipped humanoid".to_string(),
-            ),
-            Some(path) => (
-                crate::sim::MjcfModel::from_file(path)
-                    .with_context(|| format!("--mjcf {}", path.display()))?,
-                format!("--mjcf {}", path.display()),
-            ),
-        };
-        Ok(Arc::new(
-            CharacterModel::from_mjcf(mjcf, &roles).with_context(|| source)?,
-        ))
-    }
-
-    /// `--body-roles`, parsed.
-    pub fn roles(&self) -> Result<Vec<(BodyRole, String)>> {
-        self.body_roles
-            .iter()
-            .map(|item| {
-                let (role, body) = item.split_once('=').with_context(|| {
-                    format!("--body-roles {item:?}: expected ROLE=BODY, e.g. head=head")
-                })?;
-                let role = BodyRole::parse(role.trim()).with_context(|| {
-                    format!(
-                        "--body-roles {item:?}: unknown role {role:?} (roles: {})",
-                        BodyRole::CONDITIONING.map(BodyRole::name).join(", ")
-                    )
-                })?;
-                Ok((role, body.trim().to_string()))
-            })
-            .collect()
-    }
-
-    /// What a run's checkpoint records of these options (only the ones given, so that the
-    /// shipped humanoid's checkpoints stay as they were), into `extra`.
-    pub fn record(&self, extra: &mut serde_json::Value) {
-        if let Some(p) = &self.mjcf {
-            extra["mjcf"] = p.display().to_string().into();
-        }
-        if !self.body_roles.is_empty() {
-            extra["body_roles"] = self.body_roles.join(",").into();
-        }
-    }
-
-    /// The options a run recorded with [`CharacterArgs::record`].
-    pub fn recorded(extra: &serde_json::Value) -> CharacterArgs {
-        CharacterArgs {
-            mjcf: extra["mjcf"].as_str().map(PathBuf::from),
-            body_roles: extra["body_roles"]
-                .as_str()
-                .map(|s| s.split(',').map(str::to_string).collect())
-                .unwrap_or_default(),
-        }
-    }
-}
-
-/// Simulator settings drawn per training episode ([`SimRandomization`]).
-#[derive(clap::Args, Clone, Debug, Default)]
-pub struct RandomizeArgs {
-    /// Draw the scale of every PD gain per episode from LOW,HIGH (e.g. 0.6,1.4).
-    #[arg(long, value_delimiter = ',', num_args = 1, value_name = "LOW,HIGH")]
-    pub randomize_gains: Vec<f32>,
-    /// Draw the ground friction per episode from LOW,HIGH.
-    #[arg(long, value_delimiter = ',', num_args = 1, value_name = "LOW,HIGH")]
-    pub randomize_friction: Vec<f32>,
-    /// Draw the solver iterations per episode from LOW,HIGH (integers; default 4).
-    #[arg(long, value_delimiter = ',', num_args = 1, value_name = "LOW,HIGH")]
-    pub randomize_solver: Vec<usize>,
-}
-
-impl RandomizeArgs {
-    /// The ranges, checked.
-    pub fn to_randomization(&self) -> Result<SimRandomization> {
-        fn range<T: Copy>(name: &str, v: &[T]) -> Result<Option<[T; 2]>> {
-            match v {
-                [] => Ok(None),
-                [lo, hi] => Ok(Some([*lo, *hi])),
-                _ => bail!("--{name} takes two values LOW,HIGH, got {}", v.len()),
-            }
-        }
-        let r = SimRandomization {
-            gain_scale: range("randomize-gains", &self.randomize_gains)?,
-            ground_friction: range("randomize-friction", &self.randomize_friction)?,
-            solver_iterations: range("randomize-solver", &self.randomize_solver)?,
-        };
-        r.validate()
-            .map_err(|e| anyhow::anyhow!("--randomize-*: {e}"))?;
-        Ok(r)
-    }
-
-    /// The flags as command-line arguments (for a command that builds another's arguments).
-    pub fn to_argv(&self) -> Vec<String> {
-        let mut v = Vec::new();
-        let mut add = |flag: &str, values: Vec<String>| {
-            if !values.is_empty() {
-                v.push(flag.to_string());
-                v.push(values.join(","));
-            }
-        };
-        add(
-            "--randomize-gains",
-            self.randomize_gains.iter().map(f32::to_string).collect(),
-        );
-        add(
-            "--randomize-friction",
-            self.randomize_friction.iter().map(f32::to_string).collect(),
-        );
-        add(
-            "--randomize-solver",
-            self.randomize_solver.iter().map(usize::to_string).collect(),
-        );
-        v
-    }
-}
-
-/// The constraint solver's effort: more iterations make the joints and contacts stiffer.
-#[derive(clap::Args, Clone, Debug, Default)]
-pub struct SolverArgs {
-    /// rapier solver iterations (TGS substeps) per physics step (default 4).
-    #[arg(long)]
-    pub solver_iterations: Option<usize>,
-    /// rapier internal PGS iterations (default 3).
-    #[arg(long)]
-    pub pgs_iterations: Option<usize>,
-}
-
-impl SolverArgs {
-    /// Sets the given iterations on `sim`.
-    pub fn apply(&self, sim: &mut crate::sim::SimConfig) {
-        if let Some(n) = self.solver_iterations {
-            sim.solver_iterations = n;
-        }
-        if let Some(n) = self.pgs_iterations {
-            sim.pgs_iterations = n;
-        }
-    }
-}
 
 /// The compact BFM configuration ([`BfmConfig::compact_smpl`]) on `character`'s skeleton: what
 /// a random BFM (`--random-bfm`) and a distilled student are made of.
@@ -288,7 +125,7 @@ struct PendingPose {
 
 /// Groups a task's prompt targets into pose targets (one per distinct time offset, in order of
 /// first appearance), with body roles resolved to skeleton indices: role `k` of
-/// [`BodyRole::CONDITIONING`] is the skeleton's conditioning body `k`.
+/// [`crate::sim::character::BodyRole::CONDITIONING`] is the skeleton's conditioning body `k`.
 fn pose_targets(
     config: &BfmConfig,
     task: TaskKind,
@@ -666,6 +503,7 @@ impl PpoVecEnv for SimTaskEnv {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::sim::character::BodyRole;
     use crate::sim::tasks::PromptTarget;
 
     fn target(time_offset: f32, body: BodyRole) -> PromptTarget {
@@ -814,36 +652,5 @@ mod tests {
             .to_string();
         assert!(e.contains("body 23 is no body in the BFM"), "{e}");
         assert!(e.contains("23 bodies against 24"), "{e}");
-    }
-
-    /// `--randomize-*` parse to their ranges, round-trip through `to_argv` (as `pretrain expert`
-    /// passes them to `train`) and a malformed one names its flag.
-    #[test]
-    fn randomize_flags_parse_and_round_trip() {
-        use clap::Parser;
-        #[derive(Parser)]
-        struct Cli {
-            #[command(flatten)]
-            r: RandomizeArgs,
-        }
-        let cli = Cli::parse_from([
-            "x",
-            "--randomize-gains",
-            "0.6,1.4",
-            "--randomize-solver",
-            "2,8",
-        ]);
-        let r = cli.r.to_randomization().unwrap();
-        assert_eq!(r.gain_scale, Some([0.6, 1.4]));
-        assert_eq!(r.solver_iterations, Some([2, 8]));
-        assert_eq!(r.ground_friction, None);
-        let argv = cli.r.to_argv();
-        let again = Cli::parse_from(std::iter::once("x".to_string()).chain(argv));
-        assert_eq!(again.r.to_randomization().unwrap(), r);
-        let one = Cli::parse_from(["x", "--randomize-friction", "0.5"]);
-        let e = one.r.to_randomization().unwrap_err().to_string();
-        assert!(e.contains("--randomize-friction"), "{e}");
-        let backwards = Cli::parse_from(["x", "--randomize-gains", "1.4,0.6"]);
-        assert!(backwards.r.to_randomization().is_err());
     }
 }

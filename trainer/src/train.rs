@@ -18,11 +18,14 @@ use tasktokens_runtime::format::Weight;
 use tasktokens_runtime::{BfmFile, TaskEncoderFile};
 
 use crate::checkpoint;
+use crate::cli::args::{BfmArgs, EnvArgs, PromptChoice};
 use crate::ppo::imitate::{imitate_prompt, ImitateConfig};
 use crate::ppo::policy::mean_prompt_token;
 use crate::ppo::{
     FrozenBfmPolicy, MlpPolicy, Policy, Ppo, PpoConfig, TaskTokensPolicy, UpdateStats, VecEnv as _,
 };
+use crate::run_record::{EncoderNormRecord, EncoderProvenance, ImitateRecord, RunRecord};
+pub use crate::run_record::{Method, TokenStart};
 use crate::sim::tasks::{TaskKind, Track, TrackConfig};
 use crate::sim::vec_env::VecEnvConfig;
 use crate::sim_env::SimTaskEnv;
@@ -51,7 +54,8 @@ pub fn mlp_policy(
 
 /// The MLP hidden widths a from-scratch training checkpoint records.
 pub fn mlp_widths_of(meta: &checkpoint::CheckpointMeta) -> Result<Vec<usize>> {
-    serde_json::from_value(meta.extra["mlp_widths"].clone())
+    RunRecord::of_checkpoint(meta)?
+        .mlp_widths
         .context("the checkpoint records no `mlp_widths` (not a from-scratch MLP run?)")
 }
 
@@ -61,44 +65,44 @@ pub struct TrainArgs {
     /// Task: direction, steering, reach, strike or long_jump.
     #[arg(long, default_value = "direction")]
     pub task: String,
-    /// The frozen BFM file. Without it, `--random-bfm` must be given.
+    /// What is trained: a task encoder through the frozen BFM, or one of the paper's baselines.
+    #[arg(long, value_enum, default_value_t = Method::TaskTokens)]
+    pub method: Method,
+    /// The frozen BFM (`--method from-scratch` needs none: its observations follow a random
+    /// compact BFM's configuration).
+    #[command(flatten)]
+    pub bfm: BfmArgs,
+    /// With `--method fine-tune`: the BFM weights' learning rate (default: the encoder's
+    /// `--actor-lr`). It keeps its ratio to the encoder's when an adaptive schedule changes that.
     #[arg(long)]
-    pub bfm: Option<PathBuf>,
-    /// Use a freshly initialised compact SMPL BFM (pipeline and throughput checks only: an
-    /// untrained BFM cannot walk).
-    #[arg(long)]
-    pub random_bfm: bool,
-    /// Train every BFM weight too (the fine-tune baseline).
-    #[arg(long)]
-    pub finetune: bool,
-    /// With `--finetune`: the BFM weights' learning rate (default: the encoder's `--actor-lr`).
-    /// It keeps its ratio to the encoder's when an adaptive schedule changes that.
-    #[arg(long, requires = "finetune")]
     pub bfm_lr: Option<f64>,
     /// Differentiate the actor with candle's autograd instead of the hand-written pass (through
-    /// the frozen BFM, or the MLP with `--from-scratch`): the reference the hand-written pass is
-    /// tested against; through the BFM about 13x slower to learn (docs/RESULTS.md).
+    /// the frozen BFM, or the MLP with `--method from-scratch`): the reference the hand-written
+    /// pass is tested against; through the BFM about 13x slower to learn (docs/RESULTS.md).
     #[arg(long)]
     pub autograd: bool,
-    /// Train an MLP policy on [self observation, task input] with no BFM (the from-scratch baseline).
-    #[arg(long)]
-    pub from_scratch: bool,
-    /// With `--from-scratch`: start the MLP from another from-scratch run's checkpoint (same
+    /// With `--method from-scratch`: start the MLP from another from-scratch run's checkpoint (same
     /// widths; inputs it lacked, appended to the task observation, start at zero weight). The
     /// critic and the optimiser start fresh. With `--resume` the run's own checkpoint wins.
     #[arg(long)]
     pub init_actor: Option<PathBuf>,
-    /// Also feed the task's joint-conditioning prompt to the BFM's target-pose tokens (the
-    /// paper's "+ J.C." rows: Task Tokens with the prompt). Needs a BFM with target-pose tokens;
-    /// not with `--from-scratch`.
-    #[arg(long)]
-    pub prompt: bool,
+    /// `--prompt` (or `--prompt task`): also feed the task's joint-conditioning prompt to the
+    /// BFM's target-pose tokens (the paper's "+ J.C." rows: Task Tokens with the prompt). Needs a
+    /// BFM with target-pose tokens; not with `--method from-scratch`.
+    #[arg(
+        long,
+        value_enum,
+        default_value_t = PromptChoice::None,
+        num_args = 0..=1,
+        default_missing_value = "task"
+    )]
+    pub prompt: PromptChoice,
     /// A text embedding (JSON array of the BFM's text input size, e.g. a CLIP embedding of the
     /// task's text prompt) fed as the text token while the task's prompt has a text (Strike near
-    /// the box). Not with `--from-scratch`.
+    /// the box). Not with `--method from-scratch`.
     #[arg(long)]
     pub text_embedding: Option<PathBuf>,
-    /// Hidden widths of the MLP policy of `--from-scratch` (the paper's: 1024,1024,512).
+    /// Hidden widths of the MLP policy of `--method from-scratch` (the paper's: 1024,1024,512).
     #[arg(long, value_delimiter = ',', default_value = "1024,1024,512")]
     pub mlp_widths: Vec<usize>,
     /// Task encoder hidden widths (the last layer to d_model is added). Default 256,256 (the
@@ -118,9 +122,6 @@ pub struct TrainArgs {
     /// (0: none, as the authors').
     #[arg(long, default_value_t = 5.0)]
     pub encoder_obs_clamp: f32,
-    /// Parallel simulated environments (public: 1024).
-    #[arg(long, default_value_t = 64)]
-    pub num_envs: usize,
     /// Where the task encoder's output starts. `prompt`: its last bias is shifted to the mean
     /// of the BFM's embedded joint-conditioning prompt tokens of this task (visible ones, over
     /// the first observations of the environments), so the new token starts where the frozen
@@ -145,9 +146,6 @@ pub struct TrainArgs {
     /// Number of PPO updates.
     #[arg(long, default_value_t = 20)]
     pub updates: u64,
-    /// Episode length in control steps (the authors: 999 in training, docs/TASKS.md).
-    #[arg(long, default_value_t = 1000)]
-    pub episode_steps: usize,
     /// Strength of the virtual assistant (0 off, 1 full) on tasks that define one (Goals): it
     /// holds the pelvis upright and pulls it towards the goal velocity, a curriculum aid for
     /// pretraining an expert that lowers it run by run (`--resume` with a smaller value; it is
@@ -166,12 +164,9 @@ pub struct TrainArgs {
     /// in all (the log is appended to; the environments restart with fresh episodes).
     #[arg(long)]
     pub resume: bool,
-    /// The simulated character.
+    /// The environments: how many, how long an episode, the character, the randomisation.
     #[command(flatten)]
-    pub character: crate::sim_env::CharacterArgs,
-    /// Simulator settings drawn per episode.
-    #[command(flatten)]
-    pub randomize: crate::sim_env::RandomizeArgs,
+    pub env: EnvArgs,
     /// PPO settings.
     #[command(flatten)]
     pub ppo: PpoConfig,
@@ -193,18 +188,6 @@ fn parse_pose_input(s: &str) -> std::result::Result<PoseInput, String> {
             PoseInput::ALL.map(PoseInput::name).join(", ")
         )
     })
-}
-
-/// Where a new task encoder's output starts ([`TrainArgs::token_start`]).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
-pub enum TokenStart {
-    /// At the mean embedded prompt token of the task.
-    Prompt,
-    /// At the freshly initialised MLP's output.
-    Random,
-    /// At the prompt start, then fitted so that the BFM's actions under the token imitate its
-    /// actions under the task's prompt ([`crate::ppo::imitate`]).
-    Imitate,
 }
 
 fn log_line(log: &mut std::fs::File, s: &UpdateStats) -> Result<()> {
@@ -237,22 +220,6 @@ pub fn open_log(path: &std::path::Path, resume: bool) -> Result<std::fs::File> {
         .with_context(|| format!("opening {}", path.display()))
 }
 
-/// The top-level keys whose values differ between two JSON objects (or are in one only).
-fn differing_keys(a: &serde_json::Value, b: &serde_json::Value) -> Vec<String> {
-    let (Some(a), Some(b)) = (a.as_object(), b.as_object()) else {
-        return vec!["(not objects)".into()];
-    };
-    let mut keys: Vec<String> = a
-        .keys()
-        .chain(b.keys())
-        .filter(|k| a.get(*k) != b.get(*k))
-        .cloned()
-        .collect();
-    keys.sort();
-    keys.dedup();
-    keys
-}
-
 /// Path of the training checkpoint in an output folder.
 pub fn checkpoint_path(out: &std::path::Path) -> PathBuf {
     out.join("checkpoint.safetensors")
@@ -262,7 +229,7 @@ fn run_loop<P: Policy>(
     ppo: &mut Ppo<P>,
     env: &mut SimTaskEnv,
     args: &TrainArgs,
-    extra: serde_json::Value,
+    record: RunRecord,
     mut after_update: impl FnMut(&Ppo<P>) -> Result<()>,
 ) -> Result<()> {
     std::fs::create_dir_all(&args.out)
@@ -270,13 +237,15 @@ fn run_loop<P: Policy>(
     let ckpt = checkpoint_path(&args.out);
     if args.resume {
         let meta = checkpoint::load(ppo, &ckpt)?;
-        if meta.extra != extra {
+        let recorded =
+            RunRecord::of_checkpoint(&meta).with_context(|| ckpt.display().to_string())?;
+        if recorded != record {
             bail!(
                 "{} was written by a different run (settings that differ: {}); it recorded {}, this run is {}",
                 ckpt.display(),
-                differing_keys(&meta.extra, &extra).join(", "),
+                recorded.differences(&record).join(", "),
                 meta.extra,
-                extra
+                record.to_json()?
             );
         }
         if meta.config != ppo.config {
@@ -303,7 +272,7 @@ fn run_loop<P: Policy>(
         learn_s += s.learn_seconds;
         log_line(&mut log, &s)?;
         after_update(ppo)?;
-        checkpoint::save(ppo, &ckpt, extra.clone())?;
+        checkpoint::save(ppo, &ckpt, record.to_json()?)?;
         println!(
             "update {:4}  steps {:8}  {:6.0} steps/s  reward {:.4}  episodes {:4}  success {:.2}  kl {:.4}  clip {:.3}  ev {:.2}",
             s.update,
@@ -326,8 +295,9 @@ fn run_loop<P: Policy>(
     crate::export::learning_curve_png(&[named], &curve)?;
     println!("learning curve: {}", curve.display());
     let total = start.elapsed().as_secs_f64();
-    let imitated = extra["imitate"]["env_steps"]
-        .as_u64()
+    let imitated = record
+        .imitate
+        .map(|i| i.env_steps)
         .map_or(String::new(), |n| {
             format!(" after {n} steps of imitating the prompt")
         });
@@ -342,27 +312,22 @@ fn run_loop<P: Policy>(
 }
 
 /// The Track task's clips from `--motions` files (`None`: the task's own, bundled), recorded
-/// in the checkpoint settings `extra` as `motions` when given.
-fn track_motions(paths: &[PathBuf], extra: &mut serde_json::Value) -> Result<Option<TrackConfig>> {
+/// in the run's record as `motions` when given.
+fn track_motions(paths: &[PathBuf], record: &mut RunRecord) -> Result<Option<TrackConfig>> {
     if paths.is_empty() {
         return Ok(None);
     }
-    let names: Vec<String> = paths.iter().map(|p| p.display().to_string()).collect();
-    extra["motions"] = serde_json::json!(names);
+    record.motions = Some(paths.to_vec());
     Ok(Some(TrackConfig::from_files(paths)?))
 }
 
-/// The Track clips a checkpoint's settings record (`motions`), or `None` for the bundled ones.
-pub fn recorded_motions(meta: &checkpoint::CheckpointMeta) -> Result<Option<TrackConfig>> {
-    match meta.extra.get("motions") {
+/// The Track clips a run's record holds (`motions`), or `None` for the bundled ones.
+pub fn recorded_motions(record: &RunRecord) -> Result<Option<TrackConfig>> {
+    match &record.motions {
         None => Ok(None),
-        Some(v) => {
-            let paths: Vec<PathBuf> = serde_json::from_value(v.clone())
-                .context("the checkpoint's `motions` is not a list of paths")?;
-            Ok(Some(TrackConfig::from_files(&paths).context(
-                "the motion files this expert was trained on (recorded in its checkpoint)",
-            )?))
-        }
+        Some(paths) => Ok(Some(TrackConfig::from_files(paths).context(
+            "the motion files this expert was trained on (recorded in its checkpoint)",
+        )?)),
     }
 }
 
@@ -388,15 +353,11 @@ pub fn run(args: TrainArgs) -> Result<()> {
             args.task
         )
     };
-    let character = args.character.load()?;
-    let random_config = || crate::sim_env::compact_config(&character);
-    let bfm = match (&args.bfm, args.random_bfm) {
-        (Some(p), false) => BfmFile::load(p)?,
-        (None, true) => BfmFile::random(random_config(), args.ppo.seed)?,
-        (Some(_), true) => bail!("give either --bfm or --random-bfm, not both"),
-        (None, false) if args.from_scratch => BfmFile::random(random_config(), 0)?,
-        (None, false) => bail!("--bfm PATH is required (or --random-bfm for a pipeline check)"),
-    };
+    let method = args.method;
+    let from_scratch = method == Method::FromScratch;
+    let prompt = args.prompt.is_on();
+    let character = args.env.character.load()?;
+    let bfm = args.bfm.load(&character, args.ppo.seed, from_scratch)?;
     let ckpt = checkpoint_path(&args.out);
     let env_seed = if args.resume {
         let done = checkpoint::read_meta(&ckpt)
@@ -416,15 +377,11 @@ pub fn run(args: TrainArgs) -> Result<()> {
     } else {
         args.ppo.seed
     };
-    let mode = if args.from_scratch {
-        "from-scratch"
-    } else if args.finetune {
-        "fine-tune"
-    } else {
-        "task-tokens"
-    };
-    if args.init_actor.is_some() && !args.from_scratch {
-        bail!("--init-actor starts the from-scratch MLP; give --from-scratch too");
+    if args.init_actor.is_some() && !from_scratch {
+        bail!("--init-actor starts the from-scratch MLP; give --method from-scratch too");
+    }
+    if args.bfm_lr.is_some() && method != Method::FineTune {
+        bail!("--bfm-lr sets the learning rate of the BFM's weights: give --method fine-tune too");
     }
     let imitating = args.token_start == TokenStart::Imitate;
     let imitate_flags =
@@ -432,45 +389,43 @@ pub fn run(args: TrainArgs) -> Result<()> {
     if imitate_flags && !imitating {
         bail!("--imitate-rounds, --imitate-epochs and --imitate-lr set the imitating start: give --token-start imitate too");
     }
-    if imitating && (args.from_scratch || args.prompt || args.finetune || args.autograd) {
-        bail!("--token-start imitate fits a task token to replace the prompt through the hand-written pass: not with --from-scratch, --prompt, --finetune or --autograd");
+    if imitating && (method != Method::TaskTokens || prompt || args.autograd) {
+        bail!("--token-start imitate fits a task token to replace the prompt through the hand-written pass: only with --method task-tokens, not with --prompt or --autograd");
     }
-    if args.prompt && args.from_scratch {
+    if prompt && from_scratch {
         bail!("--prompt feeds the BFM's target-pose tokens; the from-scratch MLP has no BFM");
     }
-    let mut extra = serde_json::json!({
-        "mode": mode,
-        "task": args.task,
-        "bfm_hash": bfm.content_hash(),
-        "num_envs": args.num_envs,
-        "encoder_widths": args.encoder_widths,
-    });
-    if let Some(p) = &args.text_embedding {
-        extra["text_embedding"] = p.display().to_string().into();
-    }
+    let mut record = RunRecord::new(
+        method,
+        &args.task,
+        bfm.content_hash(),
+        args.env.num_envs,
+        &args.encoder_widths,
+    );
+    record.text_embedding = args.text_embedding.clone();
     // Only recorded where given, so that the shipped humanoid's checkpoints stay resumable.
-    args.character.record(&mut extra);
+    args.env.character.record(&mut record);
     if let Some(lr) = args.bfm_lr {
         if !(lr > 0.0 && lr.is_finite()) {
             bail!("--bfm-lr must be a positive learning rate, got {lr}");
         }
-        extra["bfm_lr"] = lr.into();
+        record.bfm_lr = Some(lr);
     }
-    let randomization = args.randomize.to_randomization()?;
-    if randomization.is_on() {
-        extra["randomization"] = serde_json::to_value(&randomization)?;
-    }
-    if args.from_scratch {
-        extra["mlp_widths"] = serde_json::json!(args.mlp_widths);
+    let randomization = args.env.randomize.to_randomization()?;
+    record.randomization = randomization.clone();
+    if from_scratch {
+        record.mlp_widths = Some(args.mlp_widths.clone());
     }
     // Recorded only away from what runs before these options did, so that their checkpoints
     // stay resumable (with `--encoder-norm fixed`).
-    if !args.from_scratch {
+    if !from_scratch {
         if args.encoder_norm == EncoderNorm::Running {
-            extra["encoder_norm"] = serde_json::json!({"clamp": args.encoder_obs_clamp});
+            record.encoder_norm = Some(EncoderNormRecord {
+                clamp: args.encoder_obs_clamp,
+            });
         }
         if args.pose_input != PoseInput::default() {
-            extra["pose_input"] = args.pose_input.name().into();
+            record.pose_input = Some(args.pose_input);
         }
     }
     if args.encoder_obs_clamp.is_nan() || args.encoder_obs_clamp < 0.0 {
@@ -480,9 +435,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
         );
     }
     // Only recorded when on, so that checkpoints of runs without a prompt stay resumable.
-    if args.prompt {
-        extra["prompt"] = true.into();
-    }
+    record.prompt = prompt;
     if !(0.0..=1.0).contains(&args.assist) {
         bail!("--assist must be in [0, 1], got {}", args.assist);
     }
@@ -498,12 +451,12 @@ pub fn run(args: TrainArgs) -> Result<()> {
             args.task
         );
     }
-    let motions = track_motions(&args.motions, &mut extra)?;
+    let motions = track_motions(&args.motions, &mut record)?;
     let env_cfg = VecEnvConfig {
-        num_envs: args.num_envs,
+        num_envs: args.env.num_envs,
         task,
         seed: env_seed,
-        max_episode_steps: args.episode_steps,
+        max_episode_steps: args.env.episode_steps,
         early_termination: true,
         pose_input: args.pose_input,
         sim: crate::sim::SimConfig {
@@ -517,7 +470,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
         println!("virtual assistant at strength {}", args.assist);
     }
     let text = match &args.text_embedding {
-        Some(p) if args.from_scratch => {
+        Some(p) if from_scratch => {
             bail!(
                 "--text-embedding {} feeds the BFM's text token; the from-scratch MLP has no BFM",
                 p.display()
@@ -527,22 +480,22 @@ pub fn run(args: TrainArgs) -> Result<()> {
         None => None,
     };
     let mut env = task_env(env_cfg.clone(), &bfm.config, motions.as_ref())?
-        .with_prompt(args.prompt)?
+        .with_prompt(prompt)?
         .with_text(text.clone())?;
     let spec = env.obs_spec();
     let input = spec.fields[spec.index("task_input").expect("always provided")].1;
     println!(
         "task {} ({} envs, encoder input {input}), {} mode{}",
         args.task,
-        args.num_envs,
-        mode,
-        if args.prompt {
+        args.env.num_envs,
+        method.name(),
+        if prompt {
             " with the joint-conditioning prompt"
         } else {
             ""
         }
     );
-    if args.from_scratch {
+    if from_scratch {
         let mut policy = mlp_policy(
             &spec,
             &args.mlp_widths,
@@ -556,13 +509,13 @@ pub fn run(args: TrainArgs) -> Result<()> {
         if let Some(p) = &args.init_actor {
             // Recorded either way, so that the same command with --resume continues the run
             // (whose checkpoint then holds the weights).
-            extra["init_actor"] = p.display().to_string().into();
+            record.init_actor = Some(p.clone());
             if !args.resume {
                 checkpoint::load_actor_grown(&policy.trainable(), p).context("--init-actor")?;
             }
         }
         let mut ppo = Ppo::new(policy, spec, args.ppo.clone())?;
-        return run_loop(&mut ppo, &mut env, &args, extra, |_| Ok(()));
+        return run_loop(&mut ppo, &mut env, &args, record, |_| Ok(()));
     }
     let mut template = TaskEncoderFile::random_with_pose(
         &bfm,
@@ -589,12 +542,12 @@ pub fn run(args: TrainArgs) -> Result<()> {
     };
     // What the imitating start did, in the checkpoint (a resume must match it) and in every
     // encoder file the run writes.
-    let imitate_record = serde_json::json!({
-        "rounds": imitation.rounds,
-        "epochs": imitation.epochs,
-        "lr": imitation.lr,
-        "env_steps": imitation.env_steps(args.num_envs),
-    });
+    let imitate_record = ImitateRecord {
+        rounds: imitation.rounds,
+        epochs: imitation.epochs,
+        lr: imitation.lr,
+        env_steps: imitation.env_steps(args.env.num_envs),
+    };
     if !args.resume && start != TokenStart::Random {
         let flag = format!("--token-start {}", start.name());
         match task_prompt_token(&bfm, &env_cfg).context(flag.clone())? {
@@ -626,31 +579,22 @@ pub fn run(args: TrainArgs) -> Result<()> {
             )?;
         }
     }
-    template
-        .config
-        .provenance
-        .insert("token_start".into(), start.name().into());
     // Recorded for the prompt starts only, so that random-start checkpoints, including those
     // from before the option existed, resume with `--token-start random`.
     if start != TokenStart::Random {
-        extra["token_start"] = start.name().into();
+        record.token_start = Some(start);
     }
-    if imitating {
-        extra["imitate"] = imitate_record.clone();
-        template
-            .config
-            .provenance
-            .insert("imitate".into(), imitate_record.clone());
-    }
-    template.config.provenance.insert(
-        "command".into(),
-        std::env::args().collect::<Vec<_>>().join(" ").into(),
-    );
-    template
-        .config
-        .provenance
-        .insert("prompt".into(), args.prompt.into());
-    let mut policy = TaskTokensPolicy::new(&bfm, &template, &spec, args.finetune)?;
+    let imitated = imitating.then_some(imitate_record);
+    record.imitate = imitated;
+    let provenance = EncoderProvenance {
+        command: Some(std::env::args().collect::<Vec<_>>().join(" ")),
+        prompt: Some(prompt),
+        token_start: Some(start),
+        imitate: imitated,
+        ..EncoderProvenance::default()
+    };
+    template.config.provenance = provenance.to_map();
+    let mut policy = TaskTokensPolicy::new(&bfm, &template, &spec, method == Method::FineTune)?;
     if args.autograd {
         policy = policy.with_autograd();
     }
@@ -669,28 +613,17 @@ pub fn run(args: TrainArgs) -> Result<()> {
         );
     }
     let out = args.out.join("encoder.safetensors");
-    run_loop(&mut ppo, &mut env, &args, extra, |p| {
+    run_loop(&mut ppo, &mut env, &args, record, |p| {
         let mut f = p.policy.encoder_file(&template)?;
-        f.config
-            .provenance
-            .insert("updates".into(), p.updates.into());
-        f.config
-            .provenance
-            .insert("env_steps".into(), p.env_steps.into());
+        f.config.provenance = EncoderProvenance {
+            updates: Some(p.updates),
+            env_steps: Some(p.env_steps),
+            ..provenance.clone()
+        }
+        .to_map();
         f.save(&out)?;
         Ok(())
     })
-}
-
-impl TokenStart {
-    /// The option's value on the command line.
-    pub fn name(self) -> String {
-        use clap::ValueEnum as _;
-        self.to_possible_value()
-            .expect("no variant is skipped")
-            .get_name()
-            .to_string()
-    }
 }
 
 /// A separate set of the environments of `env_cfg` (seed mixed with `salt`; the training ones

@@ -49,7 +49,8 @@ fn toy_expert(task: &str, out: &Path, extra: &[&str]) -> anyhow::Result<()> {
     let o = out.to_string_lossy().to_string();
     let mut v = vec![
         "t",
-        "--from-scratch",
+        "--method",
+        "from-scratch",
         "--task",
         task,
         "--mlp-widths",
@@ -154,7 +155,7 @@ fn distill_writes_a_loadable_bfm_and_resumes() {
     assert!(err.contains("--expert"), "{err}");
     // A resume that asks for another simulator randomisation than the run's is refused.
     let mut other = args("4", true);
-    other.randomize.randomize_gains = vec![0.5, 1.5];
+    other.env.randomize.randomize_gains = vec![0.5, 1.5];
     let err = format!("{:#}", distill(other).unwrap_err());
     assert!(err.contains("randomisation"), "{err}");
     std::fs::remove_dir_all(root).ok();
@@ -269,6 +270,11 @@ fn an_imported_clip_trains_a_tracking_expert_that_distils_and_resumes() {
     toy_expert("track", &expert, &flags).unwrap();
     let ckpt = expert.join("checkpoint.safetensors");
     let meta = tasktokens_trainer::checkpoint::read_meta(&ckpt).unwrap();
+    let record = tasktokens_trainer::run_record::RunRecord::of_checkpoint(&meta).unwrap();
+    assert_eq!(
+        record.motions,
+        Some(vec![std::path::PathBuf::from(&clip_arg)])
+    );
     assert_eq!(meta.extra["motions"], serde_json::json!([clip_arg]));
     // Resuming without the motions is another run's settings, and is refused.
     let mut resume = vec!["--resume", "--updates", "2"];
@@ -336,7 +342,7 @@ fn a_users_mjcf_goes_through_pretrain_train_and_eval() {
     let student = root.join("bfm");
     distill(toy_distill(&ckpt, &student, "1", false)).unwrap();
     let mut other = toy_distill(&ckpt, &root.join("bfm2"), "1", false);
-    other.character.mjcf = Some(root.join("another.xml"));
+    other.env.character.mjcf = Some(root.join("another.xml"));
     let e = format!("{:#}", distill(other).unwrap_err());
     assert!(
         e.contains("the expert was trained on") && e.contains(&m),
