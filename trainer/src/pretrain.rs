@@ -95,7 +95,7 @@ pub struct ExpertArgs {
 /// The task of `pretrain expert`.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
 pub enum ExpertTask {
-    /// Goals ([`crate::sim::tasks::Goals`]): stand still, or walk at a velocity while facing a
+    /// Goals (`sim::tasks::Goals`): stand still, or walk at a velocity while facing a
     /// heading; the expert of the bundled BFM.
     #[default]
     Goals,
