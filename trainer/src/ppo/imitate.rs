@@ -72,7 +72,7 @@ pub fn imitate_prompt(
     mut report: impl FnMut(&RoundStats),
 ) -> Result<u64> {
     if !student.hand_written() {
-        bail!("imitating the prompt needs the hand-written pass through the frozen BFM (not --finetune or --autograd)");
+        bail!("imitating the prompt needs the hand-written pass through the frozen BFM (not --method fine-tune or --autograd)");
     }
     if cfg.rounds == 0 || cfg.horizon == 0 || cfg.epochs == 0 || cfg.minibatch == 0 {
         bail!("imitation rounds, horizon, epochs and minibatch must all be at least 1: {cfg:?}");
