@@ -36,7 +36,8 @@ fn raw_parts(bytes: &[u8]) -> (HashMap<String, String>, Raw) {
             )
         })
         .collect();
-    (meta.metadata().clone().unwrap(), raw)
+    let meta = meta.metadata().iter().flatten();
+    (meta.map(|(k, v)| (k.clone(), v.clone())).collect(), raw)
 }
 
 fn assemble(meta: HashMap<String, String>, raw: &Raw) -> Vec<u8> {
@@ -44,7 +45,7 @@ fn assemble(meta: HashMap<String, String>, raw: &Raw) -> Vec<u8> {
         .iter()
         .map(|(n, d, s, b)| (n.clone(), TensorView::new(*d, s.clone(), b).unwrap()))
         .collect();
-    safetensors::serialize(views, Some(meta)).unwrap()
+    safetensors::serialize(views, Some(meta.into_iter().collect())).unwrap()
 }
 
 fn bfm_error(edit: impl FnOnce(&mut HashMap<String, String>, &mut Raw)) -> String {

@@ -257,7 +257,13 @@ pub const FORMAT_VERSION: &str = "1";
 pub fn read_safetensors(bytes: &[u8]) -> Result<(HashMap<String, String>, Weights)> {
     let (_, meta) =
         SafeTensors::read_metadata(bytes).map_err(|e| Error::Safetensors(e.to_string()))?;
-    let metadata = meta.metadata().clone().unwrap_or_default();
+    // Collected, not cloned: without safetensors' `std` feature its map is hashbrown's.
+    let metadata = meta
+        .metadata()
+        .iter()
+        .flatten()
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
     let st = SafeTensors::deserialize(bytes).map_err(|e| Error::Safetensors(e.to_string()))?;
     let mut weights = Weights::new();
     for (name, view) in st.iter() {
@@ -364,7 +370,8 @@ pub(crate) fn to_safetensors(
                 .map_err(|e| Error::tensor(n, e.to_string()))
         })
         .collect::<Result<Vec<_>>>()?;
-    safetensors::serialize(views, Some(metadata)).map_err(|e| Error::Safetensors(e.to_string()))
+    safetensors::serialize(views, Some(metadata.into_iter().collect()))
+        .map_err(|e| Error::Safetensors(e.to_string()))
 }
 
 /// Writes `bytes` to `path` through a temporary file in the same folder and a rename, so that a
