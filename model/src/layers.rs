@@ -81,7 +81,7 @@ pub struct Linear {
 
 impl Linear {
     /// Loads the layer's weight and bias.
-    pub fn new(p: &mut Params, names: &schema::Linear) -> Result<Self> {
+    pub fn new(p: &mut Params, names: &schema::WeightBias) -> Result<Self> {
         let (w, is_var) = p.param(&names.weight())?;
         let (bias, bias_is_var) = p.param(&names.bias())?;
         // A view keeps sharing the Var's storage, so optimiser updates stay visible.
@@ -209,7 +209,7 @@ pub struct LayerNorm {
 
 impl LayerNorm {
     /// Loads the scale and shift.
-    pub fn new(p: &mut Params, names: &schema::Linear, eps: f64) -> Result<Self> {
+    pub fn new(p: &mut Params, names: &schema::WeightBias, eps: f64) -> Result<Self> {
         let (weight, trainable) = p.param(&names.weight())?;
         let (bias, _) = p.param(&names.bias())?;
         Ok(LayerNorm {

@@ -38,11 +38,6 @@ impl Method {
             Method::FromScratch => "from-scratch",
         }
     }
-
-    /// Whether a BFM acts (every method but from-scratch).
-    pub fn uses_bfm(self) -> bool {
-        self != Method::FromScratch
-    }
 }
 
 /// Where a new task encoder's output starts (`train --token-start`).
@@ -78,7 +73,9 @@ pub struct ImitateRecord {
     pub epochs: usize,
     /// Adam's learning rate.
     pub lr: f64,
-    /// Environment steps spent (not counted in PPO's).
+    /// Environment steps spent (not counted in PPO's). Absent in records of runs before it
+    /// was recorded, which then differ from a resumed run's and are refused by the comparison.
+    #[serde(default)]
     pub env_steps: u64,
 }
 

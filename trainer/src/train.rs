@@ -92,7 +92,7 @@ pub struct TrainArgs {
     #[arg(
         long,
         value_enum,
-        default_value_t = PromptChoice::None,
+        default_value_t = PromptChoice::Off,
         num_args = 0..=1,
         default_missing_value = "task"
     )]

@@ -55,6 +55,10 @@ fn random_actions_keep_joints_together_and_speeds_bounded() {
         "speed {} m/s",
         r.max_speed
     );
+    // The bound tells divergence from physics for any character; the shipped humanoid's own
+    // figure (19.2 m/s, docs/SIMULATOR.md) is held closer, so that a change of the PD or the
+    // solver that speeds its limbs up shows here.
+    assert!(r.max_speed <= 25.0, "speed {} m/s (was 19.2)", r.max_speed);
 }
 
 #[test]

@@ -43,7 +43,7 @@ fn log_lines(dir: &Path) -> Vec<DistillStats> {
         .collect()
 }
 
-/// `train --from-scratch` of a toy MLP on `task` into `out` for one update (unless `extra`, more
+/// `train --method from-scratch` of a toy MLP on `task` into `out` for one update (unless `extra`, more
 /// flags, gives `--updates`).
 fn toy_expert(task: &str, out: &Path, extra: &[&str]) -> anyhow::Result<()> {
     let o = out.to_string_lossy().to_string();

@@ -297,7 +297,7 @@ impl Engine {
         let mut layers = Vec::with_capacity(tr.layers);
         for l in 0..tr.layers {
             let names = schema::trunk_layer(l);
-            let lin = |names: &schema::Linear,
+            let lin = |names: &schema::WeightBias,
                        rows: std::ops::Range<usize>,
                        k: usize|
              -> Result<PackedLinear> {
@@ -314,7 +314,7 @@ impl Engine {
                 ))
             };
             let last = l + 1 == tr.layers;
-            let affine = |names: &schema::Linear| -> Result<(Vec<f32>, Vec<f32>)> {
+            let affine = |names: &schema::WeightBias| -> Result<(Vec<f32>, Vec<f32>)> {
                 Ok((
                     w.values(&names.weight())?.to_vec(),
                     w.values(&names.bias())?.to_vec(),
@@ -992,8 +992,8 @@ impl Workspace {
         }
     }
 
-    /// Phase 3, a transformer layer before the last: attention over each character's `n`
-    /// packed tokens, then the feed-forward block, in place in `h`.
+    /// Phase 3, a transformer layer before the last: each character's attention over its own
+    /// tokens among the batch's `n` packed ones, then the feed-forward block, in place in `h`.
     fn full_layer(&mut self, core: &Core, layer: &Layer, b: usize, n: usize) {
         let (d, heads, eps, ffw) = (core.d, core.heads, core.eps, core.ff);
         let hd = d / heads;
@@ -1060,7 +1060,6 @@ impl Workspace {
         let scale = 1.0 / (hd as f32).sqrt();
         let offsets = &self.row_offset[..=b];
         let h = self.h.as_slice();
-        // Last layer: keys and values of every token, everything else at the state token.
         let kvb = self.qkv.as_mut_slice();
         let h0 = self.h0.as_mut_slice();
         for r in 0..b {

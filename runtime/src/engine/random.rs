@@ -3,8 +3,12 @@
 
 use crate::config::{BfmConfig, PoseInput, TokenKind};
 use crate::error::Result;
-pub use crate::format::random_values;
 use crate::format::{BfmFile, Init, TaskEncoderFile};
+
+/// `n` standard-normal values drawn from `seed` (random inputs for tests and benchmarks).
+pub fn random_values(n: usize, seed: u64) -> Vec<f32> {
+    crate::format::random_values(n, seed)
+}
 
 /// A BFM with `config` and [`Init::Varied`] weights drawn from `seed`.
 pub fn random_bfm(config: BfmConfig, seed: u64) -> Result<BfmFile> {
@@ -12,7 +16,8 @@ pub fn random_bfm(config: BfmConfig, seed: u64) -> Result<BfmFile> {
 }
 
 /// A task encoder for `bfm` called `task` with `input_size` inputs, hidden `widths` (the output
-/// layer to `d_model` is appended) and [`Init::Varied`] weights drawn from `seed`.
+/// layer to `d_model` is appended) and [`Init::Varied`] weights drawn from `seed`; its input
+/// clamp and normalisation epsilon are the BFM's.
 pub fn random_task_encoder(
     bfm: &BfmFile,
     task: &str,

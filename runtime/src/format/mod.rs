@@ -5,7 +5,8 @@ mod random;
 pub mod schema;
 mod weights;
 
-pub use random::{random_values, Init};
+pub(crate) use random::random_values;
+pub use random::Init;
 pub use weights::{
     read_safetensors, write_atomically, StorageType, Weight, WeightData, Weights, FORMAT_VERSION,
     META_CONFIG, META_FORMAT, META_VERSION,

@@ -107,8 +107,8 @@ fn draw(specs: &[TensorSpec], seed: u64, init: Init) -> Weights {
     w
 }
 
-/// `n` standard-normal values drawn from `seed` (random inputs for tests and benchmarks).
-pub fn random_values(n: usize, seed: u64) -> Vec<f32> {
+/// `n` standard-normal values drawn from `seed` (`engine::random::random_values`).
+pub(crate) fn random_values(n: usize, seed: u64) -> Vec<f32> {
     Draw {
         rng: StdRng::seed_from_u64(seed),
     }

@@ -47,8 +47,8 @@ impl Module {
     }
 
     /// Layer `i` of the module's MLP.
-    pub fn mlp_layer(self, i: usize) -> Linear {
-        Linear {
+    pub fn mlp_layer(self, i: usize) -> WeightBias {
+        WeightBias {
             prefix: self.scoped(&format!("mlp.{i}")),
         }
     }
@@ -65,12 +65,12 @@ impl Module {
 
 /// The tensors of a linear layer or a LayerNorm: `<prefix>.weight` and `<prefix>.bias`.
 #[derive(Clone, Debug, PartialEq, Eq)]
-pub struct Linear {
+pub struct WeightBias {
     /// The common prefix (what candle's `VarBuilder::pp` takes).
     pub prefix: String,
 }
 
-impl Linear {
+impl WeightBias {
     /// The weight: `[out, in]` for a linear layer, `[d]` for a LayerNorm.
     pub fn weight(&self) -> String {
         format!("{}.weight", self.prefix)
@@ -97,23 +97,23 @@ pub struct RunningStats {
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct TrunkLayer {
     /// Packed query, key and value projection `[3 d, d]`.
-    pub in_proj: Linear,
+    pub in_proj: WeightBias,
     /// Attention output projection `[d, d]`.
-    pub out_proj: Linear,
+    pub out_proj: WeightBias,
     /// Feed-forward expansion `[ff, d]`.
-    pub ff0: Linear,
+    pub ff0: WeightBias,
     /// Feed-forward contraction `[d, ff]`.
-    pub ff1: Linear,
+    pub ff1: WeightBias,
     /// LayerNorm after attention `[d]`.
-    pub norm1: Linear,
+    pub norm1: WeightBias,
     /// LayerNorm after the feed-forward block `[d]`.
-    pub norm2: Linear,
+    pub norm2: WeightBias,
 }
 
 /// Transformer layer `l`.
 pub fn trunk_layer(l: usize) -> TrunkLayer {
     let p = format!("trunk.layers.{l}");
-    let at = |name: &str| Linear {
+    let at = |name: &str| WeightBias {
         prefix: format!("{p}.{name}"),
     };
     TrunkLayer {

@@ -68,7 +68,8 @@ pub struct EnvArgs {
 pub enum PromptChoice {
     /// Every target-pose token masked: the BFM sees no prompt.
     #[default]
-    None,
+    #[value(name = "none")]
+    Off,
     /// The task's joint-conditioning prompt (the paper's "J.C." rows).
     Task,
 }
@@ -183,30 +184,6 @@ impl RandomizeArgs {
             .map_err(|e| anyhow::anyhow!("--randomize-*: {e}"))?;
         Ok(r)
     }
-
-    /// The flags as command-line arguments (for a command that builds another's arguments).
-    pub fn to_argv(&self) -> Vec<String> {
-        let mut v = Vec::new();
-        let mut add = |flag: &str, values: Vec<String>| {
-            if !values.is_empty() {
-                v.push(flag.to_string());
-                v.push(values.join(","));
-            }
-        };
-        add(
-            "--randomize-gains",
-            self.randomize_gains.iter().map(f32::to_string).collect(),
-        );
-        add(
-            "--randomize-friction",
-            self.randomize_friction.iter().map(f32::to_string).collect(),
-        );
-        add(
-            "--randomize-solver",
-            self.randomize_solver.iter().map(usize::to_string).collect(),
-        );
-        v
-    }
 }
 
 /// The constraint solver's effort: more iterations make the joints and contacts stiffer.
@@ -236,10 +213,9 @@ impl SolverArgs {
 mod tests {
     use super::*;
 
-    /// `--randomize-*` parse to their ranges, round-trip through `to_argv` (as `pretrain expert`
-    /// passes them to `train`) and a malformed one names its flag.
+    /// `--randomize-*` parse to their ranges and a malformed one names its flag.
     #[test]
-    fn randomize_flags_parse_and_round_trip() {
+    fn randomize_flags_parse() {
         use clap::Parser;
         #[derive(Parser)]
         struct Cli {
@@ -257,9 +233,6 @@ mod tests {
         assert_eq!(r.gain_scale, Some([0.6, 1.4]));
         assert_eq!(r.solver_iterations, Some([2, 8]));
         assert_eq!(r.ground_friction, None);
-        let argv = cli.r.to_argv();
-        let again = Cli::parse_from(std::iter::once("x".to_string()).chain(argv));
-        assert_eq!(again.r.to_randomization().unwrap(), r);
         let one = Cli::parse_from(["x", "--randomize-friction", "0.5"]);
         let e = one.r.to_randomization().unwrap_err().to_string();
         assert!(e.contains("--randomize-friction"), "{e}");
@@ -284,7 +257,7 @@ mod tests {
         assert!(c.bfm.random_bfm && c.bfm.bfm.is_none());
         assert_eq!(c.prompt, Some(PromptChoice::Task));
         let c = Cli::parse_from(["x", "--prompt", "none", "--bfm", "b"]);
-        assert_eq!(c.prompt, Some(PromptChoice::None));
+        assert_eq!(c.prompt, Some(PromptChoice::Off));
         assert_eq!(c.bfm.bfm, Some(PathBuf::from("b")));
         let c = Cli::parse_from(["x", "--prompt", "--bfm", "b"]);
         assert_eq!(c.prompt, Some(PromptChoice::Task));

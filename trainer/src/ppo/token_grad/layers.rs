@@ -12,7 +12,7 @@ pub(super) struct Linear {
 }
 
 impl Linear {
-    pub(super) fn load(weights: &Weights, names: &schema::Linear) -> Result<Self> {
+    pub(super) fn load(weights: &Weights, names: &schema::WeightBias) -> Result<Self> {
         let w = weights.values(&names.weight())?.to_vec();
         let b = weights.values(&names.bias())?.to_vec();
         let outputs = b.len();
@@ -143,7 +143,7 @@ pub(super) struct LayerNorm {
 }
 
 impl LayerNorm {
-    pub(super) fn load(weights: &Weights, names: &schema::Linear, eps: f64) -> Result<Self> {
+    pub(super) fn load(weights: &Weights, names: &schema::WeightBias, eps: f64) -> Result<Self> {
         Ok(LayerNorm {
             gamma: weights.values(&names.weight())?.to_vec(),
             beta: weights.values(&names.bias())?.to_vec(),
