@@ -141,15 +141,7 @@ impl TaskEncoderFile {
         hidden: &[usize],
         seed: u64,
     ) -> Result<Self> {
-        Self::random_with(
-            bfm,
-            task,
-            PoseInput::default(),
-            input_size,
-            hidden,
-            seed,
-            Init::Fresh,
-        )
+        Self::random_with_pose(bfm, task, PoseInput::default(), input_size, hidden, seed)
     }
 
     /// [`Self::random`] with another current-pose part `pose_input`.
