@@ -38,6 +38,7 @@ use crate::cli::args::{CharacterArgs, EnvArgs, RandomizeArgs};
 use crate::ppo::adam::Adam;
 use crate::ppo::policy::{overwrite, BfmFields};
 use crate::ppo::rng::SplitMix;
+use crate::ppo::weight_grad::WeightGradModel;
 use crate::ppo::{EnginePolicy, ObsSpec, Policy, VecEnv as _};
 use crate::run_record::{DistillProvenance, Method, RunRecord};
 use crate::sim::tasks::TaskKind;
@@ -238,6 +239,10 @@ pub struct DistillArgs {
     /// Continue the run in `--out`.
     #[arg(long)]
     pub resume: bool,
+    /// Learn through candle's autograd instead of the hand-written pass (`ppo::weight_grad`):
+    /// the reference that pass is tested against, slower (docs/RESULTS.md).
+    #[arg(long)]
+    pub autograd: bool,
     /// The environments (the character by default the one the expert was trained on).
     #[command(flatten)]
     pub env: EnvArgs,
@@ -325,23 +330,32 @@ impl Buffer {
         }
     }
 
+    /// The rows `idx` of every field and their labels.
+    fn rows(&self, idx: &[usize]) -> (Vec<Vec<f32>>, Vec<f32>) {
+        let gather = |values: &[f32], s: usize| {
+            let mut v = Vec::with_capacity(idx.len() * s);
+            for &k in idx {
+                v.extend_from_slice(&values[k * s..(k + 1) * s]);
+            }
+            v
+        };
+        let fields = (self.fields.iter().zip(&self.sizes))
+            .map(|(f, &s)| gather(f, s))
+            .collect();
+        (fields, gather(&self.labels, self.action))
+    }
+
     /// Tensors of the rows `idx` (one per field) and their labels.
     fn batch(&self, idx: &[usize]) -> Result<(Vec<Tensor>, Tensor)> {
         let cpu = &Device::Cpu;
-        let mut out = Vec::with_capacity(self.sizes.len());
-        for (f, &s) in self.sizes.iter().enumerate() {
-            let mut v = Vec::with_capacity(idx.len() * s);
-            for &k in idx {
-                v.extend_from_slice(&self.fields[f][k * s..(k + 1) * s]);
-            }
-            out.push(Tensor::from_vec(v, (idx.len(), s), cpu)?);
-        }
-        let a = self.action;
-        let mut l = Vec::with_capacity(idx.len() * a);
-        for &k in idx {
-            l.extend_from_slice(&self.labels[k * a..(k + 1) * a]);
-        }
-        Ok((out, Tensor::from_vec(l, (idx.len(), a), cpu)?))
+        let (fields, labels) = self.rows(idx);
+        let out = (fields.into_iter().zip(&self.sizes))
+            .map(|(v, &s)| Tensor::from_vec(v, (idx.len(), s), cpu))
+            .collect::<candle_core::Result<_>>()?;
+        Ok((
+            out,
+            Tensor::from_vec(labels, (idx.len(), self.action), cpu)?,
+        ))
     }
 }
 
@@ -750,10 +764,18 @@ pub fn distill(args: DistillArgs) -> Result<()> {
             let idx: Vec<usize> = (0..args.minibatch)
                 .map(|_| (rng.next_u64() % buffer.len as u64) as usize)
                 .collect();
-            let (fields, labels) = buffer.batch(&idx)?;
-            let loss = (student.mean(&fields)? - labels)?.sqr()?.mean_all()?;
-            stats.loss = loss.to_scalar::<f32>()? as f64;
-            let grads = loss.backward()?;
+            let grads = if args.autograd {
+                let (fields, labels) = buffer.batch(&idx)?;
+                let loss = (student.mean(&fields)? - labels)?.sqr()?.mean_all()?;
+                stats.loss = loss.to_scalar::<f32>()? as f64;
+                loss.backward()?
+            } else {
+                let (fields, labels) = buffer.rows(&idx);
+                let model = WeightGradModel::new(&file, student.bfm.vars(), &student.fields)?;
+                let (loss, grads) = model.mse_gradients(&fields, &labels)?;
+                stats.loss = loss;
+                model.grad_store(grads)?
+            };
             opt.step(&grads, args.max_grad_norm)?;
         }
         stats.learn_seconds = t1.elapsed().as_secs_f64();

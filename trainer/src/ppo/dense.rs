@@ -86,7 +86,13 @@ pub(crate) fn gemm_nn(
 
 /// `c[k, n] (+)= x[m, k]^T * g[m, n]` (a layer's weight gradient in `[in, out]` layout), all
 /// row-major and contiguous.
-pub(crate) fn gemm_tn(m: usize, k: usize, n: usize, x: &[f32], g: &[f32], c: &mut [f32]) {
+pub(crate) fn gemm_tn(
+    (m, k, n): (usize, usize, usize),
+    x: &[f32],
+    g: &[f32],
+    c: &mut [f32],
+    accumulate: bool,
+) {
     if m == 0 || n == 0 || k == 0 {
         return;
     }
@@ -107,7 +113,7 @@ pub(crate) fn gemm_tn(m: usize, k: usize, n: usize, x: &[f32], g: &[f32], c: &mu
             g.as_ptr(),
             n as isize,
             1,
-            0.0,
+            if accumulate { 1.0 } else { 0.0 },
             c.as_mut_ptr(),
             n as isize,
             1,
@@ -232,9 +238,9 @@ impl DenseMlp {
             let input = if i == 0 { x } else { &outs[i - 1] };
             let mut g_w = vec![0.0; inputs * out];
             if self.out_in {
-                gemm_tn(m, out, inputs, &g, input, &mut g_w);
+                gemm_tn((m, out, inputs), &g, input, &mut g_w, false);
             } else {
-                gemm_tn(m, inputs, out, input, &g, &mut g_w);
+                gemm_tn((m, inputs, out), input, &g, &mut g_w, false);
             }
             let mut g_b = vec![0.0; out];
             for row in g.chunks_exact(out) {
@@ -266,5 +272,48 @@ impl DenseMlp {
         }
         grads.reverse();
         grads
+    }
+}
+
+/// Softmax of the scores `a` in place (minus their maximum first).
+#[inline(always)]
+pub(crate) fn softmax(a: &mut [f32]) {
+    let max = a.iter().fold(f32::NEG_INFINITY, |m, v| m.max(*v));
+    let mut sum = 0.0;
+    for v in a.iter_mut() {
+        *v = (*v - max).exp();
+        sum += *v;
+    }
+    for v in a.iter_mut() {
+        *v /= sum;
+    }
+}
+
+/// Dot product with eight independent accumulators (a plain f32 sum is not vectorised: its
+/// order is fixed).
+#[inline(always)]
+pub(crate) fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let n = a.len().min(b.len());
+    let mut acc = [0f32; 8];
+    let (ac, bc) = (a[..n].chunks_exact(8), b[..n].chunks_exact(8));
+    let tail: f32 = ac
+        .remainder()
+        .iter()
+        .zip(bc.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in ac.zip(bc) {
+        for k in 0..8 {
+            acc[k] += x[k] * y[k];
+        }
+    }
+    acc.iter().sum::<f32>() + tail
+}
+
+/// `y += alpha x`.
+#[inline(always)]
+pub(crate) fn axpy(alpha: f32, x: &[f32], y: &mut [f32]) {
+    for (y, x) in y.iter_mut().zip(x) {
+        *y += alpha * x;
     }
 }

@@ -15,6 +15,7 @@ pub mod schedule;
 #[cfg(test)]
 mod tests;
 pub mod token_grad;
+pub mod weight_grad;
 
 pub use algorithm::{gae, Ppo, PpoConfig, UpdateStats};
 pub use critic::Critic;

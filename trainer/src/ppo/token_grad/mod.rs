@@ -19,15 +19,14 @@ use tasktokens_runtime::format::schema::{self, Module};
 use tasktokens_runtime::format::Weights;
 use tasktokens_runtime::BfmFile;
 
-use super::dense::{gemm_nn, gemm_nt};
+use super::dense::{axpy, dot, gemm_nn, gemm_nt, softmax};
 
 mod attention;
 mod layers;
 mod tape;
 #[cfg(test)]
-mod tests;
+pub(crate) mod tests;
 
-use attention::*;
 use layers::*;
 use tape::*;
 pub use tape::{Prepared, Tape};

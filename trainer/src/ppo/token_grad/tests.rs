@@ -12,7 +12,7 @@ fn normal(rng: &mut SplitMix, n: usize, scale: f32) -> Vec<f32> {
 }
 
 /// A random model whose layer norms and normalisers are not the identity.
-fn model(layers: usize, tanh: bool, seed: u64) -> BfmFile {
+pub(crate) fn model(layers: usize, tanh: bool, seed: u64) -> BfmFile {
     let mut c = BfmConfig::compact_smpl();
     c.transformer.layers = layers;
     if tanh {

@@ -1,0 +1,849 @@
+//! The whole BFM, from its observation fields to the action mean, with a hand-written backward
+//! pass to every trainable weight: what distillation (`pretrain distill`) trains, without
+//! candle's graph.
+//!
+//! It computes what `tasktokens_model::Bfm::forward` computes (the same token MLPs, running
+//! normalisation, visibility masks, post-norm transformer layers, prior, latent embedding and
+//! decoder; tests against candle's autograd in `tests`), with two shortcuts that change no
+//! value: the last transformer layer computes only the state row, the one row that reaches the
+//! action, and the first layer of an MLP that reads observations gets no input gradient. Samples
+//! go in chunks of [`CHUNK`] over rayon's threads, each thread summing its chunks' gradients.
+
+use std::collections::HashMap;
+
+use anyhow::{bail, Context, Result};
+use candle_core::backprop::GradStore;
+use candle_core::{Tensor, Var};
+use rayon::prelude::*;
+use tasktokens_runtime::config::{OutputActivation, TokenKind};
+use tasktokens_runtime::format::schema::{self, Module};
+use tasktokens_runtime::BfmFile;
+
+use super::dense::{axpy, dot, gemm_nn, gemm_nt, gemm_tn, softmax};
+use super::policy::BfmFields;
+
+#[cfg(test)]
+mod tests;
+
+/// Samples per parallel work item.
+pub const CHUNK: usize = 32;
+
+/// A linear layer `y = x W^T + b`, `W` row-major `[out, in]`; its weight's gradient is at
+/// `slot` of the gradient list, its bias's at `slot + 1`.
+struct Linear {
+    w: Vec<f32>,
+    b: Vec<f32>,
+    inputs: usize,
+    outputs: usize,
+    slot: usize,
+}
+
+impl Linear {
+    fn forward(&self, x: &[f32], m: usize) -> Vec<f32> {
+        let mut y = Vec::with_capacity(m * self.outputs);
+        for _ in 0..m {
+            y.extend_from_slice(&self.b);
+        }
+        gemm_nt(
+            m,
+            self.inputs,
+            self.outputs,
+            x,
+            self.inputs,
+            &self.w,
+            self.inputs,
+            &mut y,
+            self.outputs,
+            true,
+        );
+        y
+    }
+
+    /// Adds the weight and bias gradients of output gradient `g` (`[m, out]`) at input `x` to
+    /// `grads`; returns the input gradient where `input_grad`.
+    fn backward(
+        &self,
+        x: &[f32],
+        g: &[f32],
+        m: usize,
+        grads: &mut [Vec<f32>],
+        input_grad: bool,
+    ) -> Option<Vec<f32>> {
+        gemm_tn(
+            (m, self.outputs, self.inputs),
+            g,
+            x,
+            &mut grads[self.slot],
+            true,
+        );
+        let gb = &mut grads[self.slot + 1];
+        for row in g.chunks_exact(self.outputs) {
+            for (b, v) in gb.iter_mut().zip(row) {
+                *b += v;
+            }
+        }
+        input_grad.then(|| {
+            let mut gx = vec![0.0; m * self.inputs];
+            gemm_nn(
+                m,
+                self.outputs,
+                self.inputs,
+                g,
+                self.outputs,
+                &self.w,
+                self.inputs,
+                &mut gx,
+                self.inputs,
+                false,
+            );
+            gx
+        })
+    }
+}
+
+/// ReLU MLPs (no activation after the last layer).
+fn mlp_forward(layers: &[Linear], x: &[f32], m: usize) -> Vec<Vec<f32>> {
+    let mut outs: Vec<Vec<f32>> = Vec::with_capacity(layers.len());
+    for (i, l) in layers.iter().enumerate() {
+        let mut y = l.forward(outs.last().map_or(x, |v| v.as_slice()), m);
+        if i + 1 < layers.len() {
+            relu(&mut y);
+        }
+        outs.push(y);
+    }
+    outs
+}
+
+/// Adds an MLP's weight gradients from its output gradient `g`, given its input `x` and the
+/// outputs of [`mlp_forward`]; returns its input gradient where `input_grad`.
+fn mlp_backward(
+    layers: &[Linear],
+    x: &[f32],
+    outs: &[Vec<f32>],
+    mut g: Vec<f32>,
+    m: usize,
+    grads: &mut [Vec<f32>],
+    input_grad: bool,
+) -> Option<Vec<f32>> {
+    for i in (0..layers.len()).rev() {
+        let input = if i == 0 { x } else { &outs[i - 1] };
+        let gx = layers[i].backward(input, &g, m, grads, i > 0 || input_grad);
+        match gx {
+            Some(mut gx) if i > 0 => {
+                relu_backward(&mut gx, input);
+                g = gx;
+            }
+            gx => return gx,
+        }
+    }
+    unreachable!("an MLP has at least one layer")
+}
+
+fn relu(x: &mut [f32]) {
+    for v in x {
+        *v = v.max(0.0);
+    }
+}
+
+fn relu_backward(g: &mut [f32], y: &[f32]) {
+    for (g, y) in g.iter_mut().zip(y) {
+        if *y <= 0.0 {
+            *g = 0.0;
+        }
+    }
+}
+
+/// LayerNorm over rows of `d`; gain at `slot`, shift at `slot + 1`.
+struct LayerNorm {
+    gamma: Vec<f32>,
+    beta: Vec<f32>,
+    eps: f32,
+    slot: usize,
+}
+
+impl LayerNorm {
+    /// Normalises `u` in place; returns (normalised values, 1/std per row).
+    fn forward(&self, u: &mut [f32]) -> (Vec<f32>, Vec<f32>) {
+        let d = self.gamma.len();
+        let mut normed = vec![0.0; u.len()];
+        let mut rstd = Vec::with_capacity(u.len() / d);
+        for (row, nrow) in u.chunks_exact_mut(d).zip(normed.chunks_exact_mut(d)) {
+            let mean = row.iter().sum::<f32>() / d as f32;
+            let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / d as f32;
+            let r = 1.0 / (var + self.eps).sqrt();
+            for j in 0..d {
+                nrow[j] = (row[j] - mean) * r;
+                row[j] = nrow[j] * self.gamma[j] + self.beta[j];
+            }
+            rstd.push(r);
+        }
+        (normed, rstd)
+    }
+
+    /// Adds the gain and shift gradients and turns the output gradient `g` into the input's.
+    fn backward(&self, g: &mut [f32], normed: &[f32], rstd: &[f32], grads: &mut [Vec<f32>]) {
+        let d = self.gamma.len();
+        let (g_gamma, rest) = grads[self.slot..].split_at_mut(1);
+        let (g_gamma, g_beta) = (&mut g_gamma[0], &mut rest[0]);
+        for ((grow, nrow), r) in g.chunks_exact_mut(d).zip(normed.chunks_exact(d)).zip(rstd) {
+            let (mut mean_g, mut mean_gn) = (0.0f32, 0.0f32);
+            for j in 0..d {
+                g_gamma[j] += grow[j] * nrow[j];
+                g_beta[j] += grow[j];
+                let gn = grow[j] * self.gamma[j];
+                grow[j] = gn;
+                mean_g += gn;
+                mean_gn += gn * nrow[j];
+            }
+            mean_g /= d as f32;
+            mean_gn /= d as f32;
+            for j in 0..d {
+                grow[j] = r * (grow[j] - mean_g - nrow[j] * mean_gn);
+            }
+        }
+    }
+}
+
+/// Frozen running-statistics normalisation `clamp((x - mean) / sqrt(var + eps))`, as the
+/// candle model and the engine compute it.
+struct RunningNorm {
+    mean: Vec<f32>,
+    std: Vec<f32>,
+    clamp: Option<f32>,
+}
+
+impl RunningNorm {
+    fn load(file: &BfmFile, module: Module) -> Result<Self> {
+        let stats = module.stats();
+        let mean = file.weights.values(&stats.mean)?.to_vec();
+        let std = file
+            .weights
+            .values(&stats.var)?
+            .iter()
+            .map(|v| (v + file.config.norm_eps).sqrt())
+            .collect();
+        Ok(RunningNorm {
+            mean,
+            std,
+            clamp: file.config.obs_clamp,
+        })
+    }
+
+    fn apply(&self, x: &[f32]) -> Vec<f32> {
+        let n = self.mean.len();
+        x.chunks_exact(n)
+            .flat_map(|row| {
+                row.iter()
+                    .zip(&self.mean)
+                    .zip(&self.std)
+                    .map(|((x, m), s)| {
+                        let y = (x - m) / s;
+                        self.clamp.map_or(y, |c| y.clamp(-c, c))
+                    })
+            })
+            .collect()
+    }
+}
+
+/// One token group fed by the environment: where its values (and visibility) are, its rows in
+/// the sequence and its embedding.
+struct Group {
+    count: usize,
+    input_size: usize,
+    field: usize,
+    visible: Option<usize>,
+    row: usize,
+    norm: Option<RunningNorm>,
+    mlp: Vec<Linear>,
+}
+
+/// One post-norm transformer layer.
+struct TrunkLayer {
+    in_proj: Linear,
+    out_proj: Linear,
+    ff0: Linear,
+    ff1: Linear,
+    norm1: LayerNorm,
+    norm2: LayerNorm,
+}
+
+/// What a layer's forward pass keeps for the backward pass (`q` query rows per sample: all of
+/// them, or the state row alone in the last layer).
+struct LayerTape {
+    input: Vec<f32>,
+    qkv: Vec<f32>,
+    /// Attention weights `[n, heads, q, T]`.
+    attn: Vec<f32>,
+    /// The heads' mixed values `[n * q, d]`.
+    mixed: Vec<f32>,
+    norm1: (Vec<f32>, Vec<f32>),
+    after_norm1: Vec<f32>,
+    hidden: Vec<f32>,
+    norm2: (Vec<f32>, Vec<f32>),
+}
+
+/// The BFM with every weight trainable, differentiable by hand: built from the current values
+/// of the candle model's variables ([`WeightGradModel::new`]) once per minibatch.
+pub struct WeightGradModel {
+    vars: Vec<Var>,
+    sizes: Vec<usize>,
+    self_obs: usize,
+    /// The terrain field and its size per sample, where the decoder reads it.
+    terrain: Option<(usize, usize)>,
+    groups: Vec<Group>,
+    tokens: usize,
+    d: usize,
+    heads: usize,
+    layers: Vec<TrunkLayer>,
+    prior: Vec<Linear>,
+    latent_embed: Vec<Linear>,
+    decoder_norm: RunningNorm,
+    decoder: Vec<Linear>,
+    tanh: bool,
+    actions: usize,
+}
+
+/// Reads trainable tensors from variables by name, giving each its gradient slot.
+struct Loader<'a> {
+    by_name: HashMap<&'a str, &'a Var>,
+    used: Vec<Var>,
+}
+
+impl Loader<'_> {
+    fn take(&mut self, name: &str) -> Result<(Vec<f32>, usize)> {
+        let var = self
+            .by_name
+            .remove(name)
+            .with_context(|| format!("no trainable variable `{name}`"))?;
+        let values = var.as_tensor().flatten_all()?.to_vec1::<f32>()?;
+        self.used.push(var.clone());
+        Ok((values, self.used.len() - 1))
+    }
+
+    fn linear(&mut self, names: &schema::WeightBias) -> Result<Linear> {
+        let (w, slot) = self.take(&names.weight())?;
+        let (b, _) = self.take(&names.bias())?;
+        let outputs = b.len();
+        if outputs == 0 || w.len() % outputs != 0 {
+            bail!(
+                "`{}`: weight of {} values for {outputs} outputs",
+                names.prefix,
+                w.len()
+            );
+        }
+        Ok(Linear {
+            inputs: w.len() / outputs,
+            w,
+            b,
+            outputs,
+            slot,
+        })
+    }
+
+    fn mlp(&mut self, module: Module, layers: usize) -> Result<Vec<Linear>> {
+        if layers == 0 {
+            bail!("{module:?} has no layers");
+        }
+        (0..layers)
+            .map(|i| self.linear(&module.mlp_layer(i)))
+            .collect()
+    }
+
+    /// Drops `module`'s MLP variables (they get no gradient).
+    fn skip(&mut self, module: Module, layers: usize) {
+        for i in 0..layers {
+            let names = module.mlp_layer(i);
+            self.by_name.remove(names.weight().as_str());
+            self.by_name.remove(names.bias().as_str());
+        }
+    }
+
+    fn norm(&mut self, names: &schema::WeightBias, eps: f64) -> Result<LayerNorm> {
+        let (gamma, slot) = self.take(&names.weight())?;
+        let (beta, _) = self.take(&names.bias())?;
+        Ok(LayerNorm {
+            gamma,
+            beta,
+            eps: eps as f32,
+            slot,
+        })
+    }
+}
+
+impl WeightGradModel {
+    /// The model of `file` (its configuration and normalisation statistics) at the current
+    /// values of `vars` (`Bfm::vars` of a trainable candle model of the same file), fed by the
+    /// observation `fields`.
+    pub fn new(file: &BfmFile, vars: &[(String, Var)], fields: &BfmFields) -> Result<Self> {
+        let c = &file.config;
+        let t = &c.transformer;
+        if t.layers == 0 || t.heads == 0 || !t.d_model.is_multiple_of(t.heads) {
+            bail!(
+                "unsupported transformer: {} layers, {} heads of d_model {}",
+                t.layers,
+                t.heads,
+                t.d_model
+            );
+        }
+        let mut load = Loader {
+            by_name: vars.iter().map(|(n, v)| (n.as_str(), v)).collect(),
+            used: Vec::new(),
+        };
+        let mut groups = Vec::new();
+        let mut terrain = None;
+        let mut rows = 0;
+        for spec in &c.tokens {
+            let (field, visible) = match spec.kind {
+                TokenKind::Task => continue,
+                TokenKind::State => (fields.self_obs(), None),
+                kind => match fields.groups().iter().find(|(k, _, _)| *k == kind) {
+                    Some((_, f, v)) => (*f, *v),
+                    None => {
+                        // A group the fields do not feed is left out of the sequence: its
+                        // weights get no gradient, as under candle's autograd.
+                        load.skip(Module::Token(kind), spec.widths.len());
+                        continue;
+                    }
+                },
+            };
+            if spec.kind == TokenKind::Terrain && c.decoder_uses_terrain {
+                terrain = Some((field, spec.count * spec.input_size));
+            }
+            if groups.is_empty() && spec.kind != TokenKind::State {
+                bail!("the BFM's first token group must be the state");
+            }
+            let module = Module::Token(spec.kind);
+            groups.push(Group {
+                count: spec.count,
+                input_size: spec.input_size,
+                field,
+                visible,
+                row: rows,
+                norm: if spec.normalized {
+                    Some(RunningNorm::load(file, module)?)
+                } else {
+                    None
+                },
+                mlp: load.mlp(module, spec.widths.len())?,
+            });
+            rows += spec.count;
+        }
+        let layers = (0..t.layers)
+            .map(|l| {
+                let names = schema::trunk_layer(l);
+                Ok(TrunkLayer {
+                    in_proj: load.linear(&names.in_proj)?,
+                    out_proj: load.linear(&names.out_proj)?,
+                    ff0: load.linear(&names.ff0)?,
+                    ff1: load.linear(&names.ff1)?,
+                    norm1: load.norm(&names.norm1, t.layer_norm_eps)?,
+                    norm2: load.norm(&names.norm2, t.layer_norm_eps)?,
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let prior = load.mlp(Module::Prior, c.prior_widths.len())?;
+        let latent_embed = load.mlp(Module::LatentEmbed, c.latent_embed_widths.len())?;
+        let decoder = load.mlp(Module::Decoder, c.decoder_widths.len() + 1)?;
+        if let Some(name) = load.by_name.keys().next() {
+            bail!("trainable variable `{name}` is not part of the BFM's forward pass");
+        }
+        let sizes = load.used.iter().map(|v| v.elem_count()).collect();
+        Ok(WeightGradModel {
+            vars: load.used,
+            sizes,
+            self_obs: fields.self_obs(),
+            terrain,
+            groups,
+            tokens: rows,
+            d: t.d_model,
+            heads: t.heads,
+            layers,
+            prior,
+            latent_embed,
+            decoder_norm: RunningNorm::load(file, Module::Decoder)?,
+            decoder,
+            tanh: c.output_activation == OutputActivation::Tanh,
+            actions: c.action_size,
+        })
+    }
+
+    /// Number of samples in observation `fields` (one flat vector per field, rows of the
+    /// field's size), checked against the fields this model reads.
+    fn rows(&self, fields: &[Vec<f32>]) -> Result<usize> {
+        let state = &self.groups[0];
+        let b = fields
+            .get(self.self_obs)
+            .map_or(0, |f| f.len() / state.input_size);
+        for g in &self.groups {
+            let need = b * g.count * g.input_size;
+            match fields.get(g.field) {
+                Some(f) if f.len() == need => {}
+                f => bail!(
+                    "observation field {} holds {} values, {b} samples of {} tokens of {} need {need}",
+                    g.field,
+                    f.map_or(0, |f| f.len()),
+                    g.count,
+                    g.input_size
+                ),
+            }
+            if let Some(v) = g.visible {
+                if fields.get(v).map(|f| f.len()) != Some(b * g.count) {
+                    bail!(
+                        "visibility field {v} does not hold {} values per sample",
+                        g.count
+                    );
+                }
+            }
+        }
+        Ok(b)
+    }
+
+    /// The action means `[B, actions]` for observation `fields`.
+    pub fn forward(&self, fields: &[Vec<f32>]) -> Result<Vec<f32>> {
+        let b = self.rows(fields)?;
+        let parts: Vec<Vec<f32>> = (0..b)
+            .into_par_iter()
+            .step_by(CHUNK)
+            .map(|s0| self.forward_chunk(fields, s0, CHUNK.min(b - s0)).mu)
+            .collect();
+        Ok(parts.concat())
+    }
+
+    /// The mean squared error between the action means for `fields` and `labels`
+    /// (`[B, actions]`, averaged over every value as candle's `mean_all`) and its gradient with
+    /// respect to every trainable weight, in [`WeightGradModel::grad_store`]'s order.
+    pub fn mse_gradients(
+        &self,
+        fields: &[Vec<f32>],
+        labels: &[f32],
+    ) -> Result<(f64, Vec<Vec<f32>>)> {
+        let b = self.rows(fields)?;
+        if labels.len() != b * self.actions || b == 0 {
+            bail!(
+                "{} labels for {b} samples of {} actions",
+                labels.len(),
+                self.actions
+            );
+        }
+        let scale = 1.0 / labels.len() as f32;
+        let zero = || -> (f64, Vec<Vec<f32>>) {
+            (0.0, self.sizes.iter().map(|s| vec![0.0; *s]).collect())
+        };
+        let (sum, grads) = (0..b)
+            .into_par_iter()
+            .step_by(CHUNK)
+            .fold(zero, |(sum, mut grads), s0| {
+                let n = CHUNK.min(b - s0);
+                let tape = self.forward_chunk(fields, s0, n);
+                let labels = &labels[s0 * self.actions..(s0 + n) * self.actions];
+                let mut g_mu = vec![0.0; n * self.actions];
+                let mut part = 0f64;
+                for ((g, m), l) in g_mu.iter_mut().zip(&tape.mu).zip(labels) {
+                    let e = m - l;
+                    part += (e * e) as f64;
+                    *g = 2.0 * e * scale;
+                }
+                self.backward_chunk(&tape, g_mu, &mut grads);
+                (sum + part, grads)
+            })
+            .reduce(zero, |(a, mut ga), (b, gb)| {
+                for (x, y) in ga.iter_mut().zip(gb) {
+                    for (x, y) in x.iter_mut().zip(y) {
+                        *x += y;
+                    }
+                }
+                (a + b, ga)
+            });
+        Ok((sum * scale as f64, grads))
+    }
+
+    /// The gradients of [`WeightGradModel::mse_gradients`] keyed by the variables, for the
+    /// optimiser.
+    pub fn grad_store(&self, grads: Vec<Vec<f32>>) -> Result<GradStore> {
+        let mut store = GradStore::default();
+        for (v, g) in self.vars.iter().zip(grads) {
+            store.insert(v.as_tensor(), Tensor::from_vec(g, v.shape(), v.device())?);
+        }
+        Ok(store)
+    }
+
+    fn forward_chunk(&self, fields: &[Vec<f32>], s0: usize, n: usize) -> ChunkTape {
+        let (t, d, h) = (self.tokens, self.d, self.heads);
+        let hd = d / h;
+        let scale = 1.0 / (hd as f32).sqrt();
+        // Token embeddings and the visibility bias.
+        let mut x = vec![0.0; n * t * d];
+        let mut bias = vec![0.0; n * t];
+        let mut groups = Vec::with_capacity(self.groups.len());
+        for g in &self.groups {
+            let per = g.count * g.input_size;
+            let raw = &fields[g.field][s0 * per..(s0 + n) * per];
+            let input = match &g.norm {
+                Some(norm) => norm.apply(raw),
+                None => raw.to_vec(),
+            };
+            let outs = mlp_forward(&g.mlp, &input, n * g.count);
+            let emb = outs.last().expect("token MLP has layers");
+            for s in 0..n {
+                for k in 0..g.count {
+                    let at = (s * t + g.row + k) * d;
+                    x[at..at + d].copy_from_slice(&emb[(s * g.count + k) * d..][..d]);
+                }
+            }
+            if let Some(v) = g.visible {
+                let vis = &fields[v][s0 * g.count..(s0 + n) * g.count];
+                for s in 0..n {
+                    for k in 0..g.count {
+                        if vis[s * g.count + k] <= 0.5 {
+                            bias[s * t + g.row + k] = f32::NEG_INFINITY;
+                        }
+                    }
+                }
+            }
+            groups.push((input, outs));
+        }
+        // The trunk; the last layer computes the state row only.
+        let last = self.layers.len() - 1;
+        let mut layers = Vec::with_capacity(self.layers.len());
+        for (l, layer) in self.layers.iter().enumerate() {
+            let q = if l == last { 1 } else { t };
+            let qkv = layer.in_proj.forward(&x, n * t);
+            let mut attn = vec![0.0; n * h * q * t];
+            let mut mixed = vec![0.0; n * q * d];
+            for s in 0..n {
+                let base = s * t * 3 * d;
+                for head in 0..h {
+                    for i in 0..q {
+                        let a = &mut attn[((s * h + head) * q + i) * t..][..t];
+                        let qi = &qkv[base + i * 3 * d + head * hd..][..hd];
+                        for (j, a) in a.iter_mut().enumerate() {
+                            let kj = &qkv[base + j * 3 * d + d + head * hd..][..hd];
+                            *a = scale * dot(qi, kj) + bias[s * t + j];
+                        }
+                        softmax(a);
+                        let y = &mut mixed[(s * q + i) * d + head * hd..][..hd];
+                        for (j, a) in a.iter().enumerate() {
+                            axpy(*a, &qkv[base + j * 3 * d + 2 * d + head * hd..][..hd], y);
+                        }
+                    }
+                }
+            }
+            let mut u = layer.out_proj.forward(&mixed, n * q);
+            for s in 0..n {
+                for i in 0..q {
+                    let src = &x[(s * t + i) * d..][..d];
+                    for (u, x) in u[(s * q + i) * d..][..d].iter_mut().zip(src) {
+                        *u += x;
+                    }
+                }
+            }
+            let norm1 = layer.norm1.forward(&mut u);
+            let mut hidden = layer.ff0.forward(&u, n * q);
+            relu(&mut hidden);
+            let mut z = layer.ff1.forward(&hidden, n * q);
+            for (z, u) in z.iter_mut().zip(&u) {
+                *z += u;
+            }
+            let norm2 = layer.norm2.forward(&mut z);
+            let input = std::mem::replace(&mut x, z);
+            layers.push(LayerTape {
+                input,
+                qkv,
+                attn,
+                mixed,
+                norm1,
+                after_norm1: u,
+                hidden,
+                norm2,
+            });
+        }
+        // `x` is the state row `[n, d]`: prior, latent embedding, decoder.
+        let prior = mlp_forward(&self.prior, &x, n);
+        let latent = prior.last().expect("prior has layers");
+        let latent_embed = mlp_forward(&self.latent_embed, latent, n);
+        let le = latent_embed.last().expect("latent embedding has layers");
+        let self_size = self.groups[0].input_size;
+        let own = self
+            .decoder_norm
+            .apply(&fields[self.self_obs][s0 * self_size..(s0 + n) * self_size]);
+        let terrain = self
+            .terrain
+            .map(|(f, size)| &fields[f][s0 * size..(s0 + n) * size]);
+        let width = self.decoder[0].inputs;
+        let le_size = le.len() / n;
+        let mut decoder_input = Vec::with_capacity(n * width);
+        for s in 0..n {
+            decoder_input.extend_from_slice(&own[s * self_size..(s + 1) * self_size]);
+            if let Some(tr) = terrain {
+                let size = tr.len() / n;
+                decoder_input.extend_from_slice(&tr[s * size..(s + 1) * size]);
+            }
+            decoder_input.extend_from_slice(&le[s * le_size..(s + 1) * le_size]);
+        }
+        let decoder = mlp_forward(&self.decoder, &decoder_input, n);
+        let mut mu = decoder.last().expect("decoder has layers").clone();
+        if self.tanh {
+            for v in &mut mu {
+                *v = v.tanh();
+            }
+        }
+        ChunkTape {
+            n,
+            groups,
+            layers,
+            state: x,
+            prior,
+            latent_embed,
+            decoder_input,
+            decoder,
+            mu,
+        }
+    }
+
+    fn backward_chunk(&self, tape: &ChunkTape, mut g: Vec<f32>, grads: &mut [Vec<f32>]) {
+        let (n, t, d, h) = (tape.n, self.tokens, self.d, self.heads);
+        let hd = d / h;
+        let scale = 1.0 / (hd as f32).sqrt();
+        if self.tanh {
+            for (g, m) in g.iter_mut().zip(&tape.mu) {
+                *g *= 1.0 - m * m;
+            }
+        }
+        let width = self.decoder[0].inputs;
+        let g_in = mlp_backward(
+            &self.decoder,
+            &tape.decoder_input,
+            &tape.decoder,
+            g,
+            n,
+            grads,
+            true,
+        )
+        .expect("input gradient asked");
+        let latent_embed = tape.latent_embed.last().expect("latent embedding");
+        let le_size = latent_embed.len() / n;
+        let mut g_le = Vec::with_capacity(n * le_size);
+        for row in g_in.chunks_exact(width) {
+            g_le.extend_from_slice(&row[width - le_size..]);
+        }
+        let latent = tape.prior.last().expect("prior");
+        let g_latent = mlp_backward(
+            &self.latent_embed,
+            latent,
+            &tape.latent_embed,
+            g_le,
+            n,
+            grads,
+            true,
+        )
+        .expect("input gradient asked");
+        let mut g_x = mlp_backward(
+            &self.prior,
+            &tape.state,
+            &tape.prior,
+            g_latent,
+            n,
+            grads,
+            true,
+        )
+        .expect("input gradient asked");
+        // The trunk, last layer first; `g_x` is the gradient at the layer's output rows.
+        let last = self.layers.len() - 1;
+        for l in (0..self.layers.len()).rev() {
+            let (layer, lt) = (&self.layers[l], &tape.layers[l]);
+            let q = if l == last { 1 } else { t };
+            layer
+                .norm2
+                .backward(&mut g_x, &lt.norm2.0, &lt.norm2.1, grads);
+            let mut g_hidden = layer
+                .ff1
+                .backward(&lt.hidden, &g_x, n * q, grads, true)
+                .expect("input gradient asked");
+            relu_backward(&mut g_hidden, &lt.hidden);
+            let g_ff0 = layer
+                .ff0
+                .backward(&lt.after_norm1, &g_hidden, n * q, grads, true)
+                .expect("input gradient asked");
+            for (g, v) in g_x.iter_mut().zip(&g_ff0) {
+                *g += v;
+            }
+            layer
+                .norm1
+                .backward(&mut g_x, &lt.norm1.0, &lt.norm1.1, grads);
+            // `g_x` is now the gradient at the residual input (the query rows) and at the
+            // attention's output.
+            let g_mixed = layer
+                .out_proj
+                .backward(&lt.mixed, &g_x, n * q, grads, true)
+                .expect("input gradient asked");
+            let mut g_qkv = vec![0.0; n * t * 3 * d];
+            let mut ga = vec![0.0; t];
+            for s in 0..n {
+                let base = s * t * 3 * d;
+                for head in 0..h {
+                    for i in 0..q {
+                        let a = &lt.attn[((s * h + head) * q + i) * t..][..t];
+                        let gy = &g_mixed[(s * q + i) * d + head * hd..][..hd];
+                        let mut dotsum = 0.0;
+                        for j in 0..t {
+                            let v = &lt.qkv[base + j * 3 * d + 2 * d + head * hd..][..hd];
+                            ga[j] = dot(gy, v);
+                            dotsum += ga[j] * a[j];
+                        }
+                        let qi = &lt.qkv[base + i * 3 * d + head * hd..][..hd];
+                        for j in 0..t {
+                            if a[j] == 0.0 {
+                                continue;
+                            }
+                            let gs = a[j] * (ga[j] - dotsum) * scale;
+                            let k = &lt.qkv[base + j * 3 * d + d + head * hd..][..hd];
+                            axpy(gs, k, &mut g_qkv[base + i * 3 * d + head * hd..][..hd]);
+                            axpy(gs, qi, &mut g_qkv[base + j * 3 * d + d + head * hd..][..hd]);
+                            axpy(
+                                a[j],
+                                gy,
+                                &mut g_qkv[base + j * 3 * d + 2 * d + head * hd..][..hd],
+                            );
+                        }
+                    }
+                }
+            }
+            let mut g_input = layer
+                .in_proj
+                .backward(&lt.input, &g_qkv, n * t, grads, true)
+                .expect("input gradient asked");
+            for s in 0..n {
+                for i in 0..q {
+                    let src = &g_x[(s * q + i) * d..][..d];
+                    for (g, v) in g_input[(s * t + i) * d..][..d].iter_mut().zip(src) {
+                        *g += v;
+                    }
+                }
+            }
+            g_x = g_input;
+        }
+        // `g_x` is the gradient at the embedded tokens `[n, T, d]`.
+        for (g, (input, outs)) in self.groups.iter().zip(&tape.groups) {
+            let mut g_emb = Vec::with_capacity(n * g.count * d);
+            for s in 0..n {
+                g_emb.extend_from_slice(&g_x[(s * t + g.row) * d..][..g.count * d]);
+            }
+            mlp_backward(&g.mlp, input, outs, g_emb, n * g.count, grads, false);
+        }
+    }
+}
+
+/// What a chunk's forward pass keeps for its backward pass.
+struct ChunkTape {
+    n: usize,
+    /// Per group: the normalised input and its MLP's outputs.
+    groups: Vec<(Vec<f32>, Vec<Vec<f32>>)>,
+    layers: Vec<LayerTape>,
+    /// The last layer's state rows `[n, d]`.
+    state: Vec<f32>,
+    prior: Vec<Vec<f32>>,
+    latent_embed: Vec<Vec<f32>>,
+    decoder_input: Vec<f32>,
+    decoder: Vec<Vec<f32>>,
+    mu: Vec<f32>,
+}
