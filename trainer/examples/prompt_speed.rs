@@ -3,26 +3,47 @@
 //! own prompt: the pelvis's position, heading and ground velocity 0.5 s and 1 s ahead) and the
 //! BFM alone acts (no task token, deterministic, through the runtime's engine). Prints, over the
 //! steps after the first second of each 10-s episode, the mean root speed along the asked
-//! direction and the share of episodes that fell. The Direction ceiling at a top speed comes
+//! direction (over every episode, and over those that never fell), the share of episodes that
+//! fell and when their falls came, and the falls of episodes that start facing within 90 degrees
+//! of the asked direction against those that start facing further away. `--start stand` starts
+//! the episodes in the standing clip's pose instead of the rest pose. The Direction ceiling at a top speed comes
 //! from `examples/ceilings`.
 //!
 //! ```sh
-//! cargo run --release -p tasktokens-trainer --example prompt_speed -- runs/bfm/bfm.safetensors 1,2,3,4
+//! cargo run --release -p tasktokens-trainer --example prompt_speed -- runs/bfm/bfm.safetensors 1,2,3,4 --start stand
 //! ```
 
 use anyhow::{Context, Result};
 use tasktokens_runtime::BfmFile;
 use tasktokens_trainer::ppo::{EnginePolicy, VecEnv as _};
 use tasktokens_trainer::sim::tasks::{Direction, DirectionConfig, TaskKind, CONTROL_DT};
-use tasktokens_trainer::sim::vec_env::VecEnvConfig;
+use tasktokens_trainer::sim::vec_env::{StartPose, VecEnvConfig};
 use tasktokens_trainer::sim_env::SimTaskEnv;
 
 fn main() -> Result<()> {
     let mut args = std::env::args().skip(1);
     let path = args
         .next()
-        .context("usage: prompt_speed BFM [SPEEDS, e.g. 1,2,3,4]")?;
-    let speeds: Vec<f32> = args
+        .context("usage: prompt_speed BFM [SPEEDS, e.g. 1,2,3,4] [--start rest|stand]")?;
+    let mut rest: Vec<String> = args.collect();
+    // `--start stand` starts every episode in the standing clip's pose (default: the rest pose).
+    let start_pose = match rest.iter().position(|a| a == "--start") {
+        Some(k) => {
+            let v = rest
+                .get(k + 1)
+                .context("--start needs rest or stand")?
+                .clone();
+            rest.drain(k..k + 2);
+            match v.as_str() {
+                "rest" => StartPose::Rest,
+                "stand" => StartPose::Stand,
+                other => anyhow::bail!("--start {other}: expected rest or stand"),
+            }
+        }
+        None => StartPose::Rest,
+    };
+    let speeds: Vec<f32> = rest
+        .into_iter()
         .next()
         .unwrap_or_else(|| "1,2,3,4".into())
         .split(',')
@@ -32,9 +53,9 @@ fn main() -> Result<()> {
     let (n, steps) = (32usize, 300usize);
     println!("{path}: Direction prompt only, {n} episodes of {steps} steps per asked speed");
     println!(
-        "| asked speed (m/s) | speed along the direction (m/s), after 1 s | episodes that fell |"
+        "| asked speed (m/s) | speed along the direction (m/s), after 1 s | the same, episodes that never fell | episodes that fell | falls between (s) | fell, starting within 90 degrees of the direction / beyond |"
     );
-    println!("|---|---|---|");
+    println!("|---|---|---|---|---|---|");
     for &v in &speeds {
         let direction = DirectionConfig {
             speed_range: [v, v + 1e-3],
@@ -50,6 +71,7 @@ fn main() -> Result<()> {
             seed: 21,
             max_episode_steps: steps,
             early_termination: true,
+            start_pose,
             ..VecEnvConfig::default()
         };
         let mut env = SimTaskEnv::with_tasks(cfg, &bfm.config, &|_| {
@@ -59,9 +81,12 @@ fn main() -> Result<()> {
         let spec = env.obs_spec();
         let mut policy = EnginePolicy::new(&bfm, &spec, n)?;
         let bodies = bfm.config.skeleton.num_bodies();
-        let (mut along, mut samples) = (0f64, 0usize);
+        // Per episode: the summed speed along the direction and its samples.
+        let mut along = vec![(0f64, 0usize); n];
         let mut fell = vec![false; n];
+        let mut fall_times = Vec::new();
         let mut ended = vec![false; n];
+        let mut turn = vec![0f32; n];
         for step in 0..steps {
             // The asked direction, from the prompt's root velocity.
             let dirs: Vec<Option<[f32; 2]>> = (0..n)
@@ -74,6 +99,19 @@ fn main() -> Result<()> {
                     })
                 })
                 .collect();
+            if step == 0 {
+                for i in 0..n {
+                    // The pelvis's forward axis (x) against the asked direction.
+                    let r = env.sim().body_states()[i * bodies].rotation;
+                    let f = rapier3d::glamx::Quat::from_array(r) * rapier3d::glamx::Vec3::X;
+                    if let Some(d) = dirs[i] {
+                        turn[i] = (f.x * d[0] + f.y * d[1])
+                            .clamp(-1.0, 1.0)
+                            .acos()
+                            .to_degrees();
+                    }
+                }
+            }
             let before: Vec<[f32; 2]> = (0..n)
                 .map(|i| {
                     let p = env.sim().body_states()[i * bodies].position;
@@ -90,23 +128,49 @@ fn main() -> Result<()> {
                 if out.dones[i] {
                     ended[i] = true;
                     fell[i] = step + 1 < steps;
+                    if fell[i] {
+                        fall_times.push((step + 1) as f32 * CONTROL_DT);
+                    }
                     continue;
                 }
                 if step as f32 * CONTROL_DT >= 1.0 {
                     if let Some(d) = dirs[i] {
                         let p = env.sim().body_states()[i * bodies].position;
                         let dx = [p[0] - before[i][0], p[1] - before[i][1]];
-                        along += ((dx[0] * d[0] + dx[1] * d[1]) / CONTROL_DT) as f64;
-                        samples += 1;
+                        along[i].0 += ((dx[0] * d[0] + dx[1] * d[1]) / CONTROL_DT) as f64;
+                        along[i].1 += 1;
                     }
                 }
             }
         }
+        let mean = |keep: &dyn Fn(usize) -> bool| {
+            let (sum, count) = (0..n)
+                .filter(|i| keep(*i))
+                .fold((0f64, 0usize), |(s, c), i| (s + along[i].0, c + along[i].1));
+            match count {
+                0 => "-".to_string(),
+                c => format!("{:.2}", sum / c as f64),
+            }
+        };
+        let falls = fell.iter().filter(|f| **f).count();
+        let by_turn = |wide: bool| {
+            let ids: Vec<usize> = (0..n).filter(|i| (turn[*i] > 90.0) == wide).collect();
+            let f = ids.iter().filter(|i| fell[**i]).count();
+            format!("{f}/{}", ids.len())
+        };
+        let span = fall_times
+            .iter()
+            .fold(None, |r: Option<(f32, f32)>, t| {
+                Some(r.map_or((*t, *t), |(a, b)| (a.min(*t), b.max(*t))))
+            })
+            .map_or("-".to_string(), |(a, b)| format!("{a:.1}-{b:.1}"));
         println!(
-            "| {v:.1} | {:.2} | {:.0}% ({}/{n}) |",
-            along / samples.max(1) as f64,
-            100.0 * fell.iter().filter(|f| **f).count() as f64 / n as f64,
-            fell.iter().filter(|f| **f).count()
+            "| {v:.1} | {} | {} | {:.0}% ({falls}/{n}) | {span} | {} / {} |",
+            mean(&|_| true),
+            mean(&|i| !fell[i]),
+            100.0 * falls as f64 / n as f64,
+            by_turn(false),
+            by_turn(true),
         );
     }
     Ok(())

@@ -31,7 +31,7 @@ use crate::ppo::{FrozenBfmPolicy, ObsSpec, Policy, TaskTokensPolicy, VecEnv as _
 use crate::run_record::{EncoderProvenance, Method, RunRecord};
 use crate::sim::tasks::ceiling::{success_ceiling, Ability, Shape};
 use crate::sim::tasks::TaskKind;
-use crate::sim::vec_env::{EpisodeEnd, VecEnvConfig};
+use crate::sim::vec_env::{EpisodeEnd, StartPose, VecEnvConfig};
 use crate::sim::SimConfig;
 use crate::sim_env::SimTaskEnv;
 
@@ -96,6 +96,9 @@ pub struct EvalArgs {
     /// Seed of the episodes.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// The pose every episode starts in (see `train --start-pose`).
+    #[arg(long, value_enum, default_value_t = StartPose::Rest)]
+    pub start_pose: StartPose,
     /// Print the success ceiling of a BFM whose top speed is this (m/s) beside the result.
     #[arg(long)]
     pub top_speed: Option<f32>,
@@ -230,6 +233,8 @@ pub struct EvalOptions {
     pub ability: Option<Ability>,
     /// The current-pose part of the encoder input (the encoder file's).
     pub pose_input: PoseInput,
+    /// The pose every episode starts in.
+    pub start_pose: StartPose,
 }
 
 /// The observation layout the simulator gives `config`'s model on `task` with `character`
@@ -315,6 +320,7 @@ pub fn evaluate(policy: &dyn Policy, config: &BfmConfig, o: &EvalOptions) -> Res
         character: o.character.clone(),
         // Evaluation runs the simulator as configured, never randomised.
         randomization: Default::default(),
+        start_pose: o.start_pose,
     };
     let mut env = SimTaskEnv::new(env_cfg, config)?
         .with_prompt(o.prompt)?
@@ -563,6 +569,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         text: text.clone(),
         ability,
         pose_input,
+        start_pose: args.start_pose,
     };
     println!(
         "task {}: {} environments x {} episodes of {} steps, seed {}, deterministic actions{}{}",
@@ -1015,6 +1022,7 @@ mod tests {
                 hand_heights: [0.05, 1.6],
             }),
             pose_input: PoseInput::default(),
+            start_pose: StartPose::Rest,
         };
         let a = evaluate(&policy, &bfm.config, &o).unwrap();
         let b = evaluate(&policy, &bfm.config, &o).unwrap();

@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 use tasktokens_runtime::config::PoseInput;
 
 use crate::checkpoint::CheckpointMeta;
-use crate::sim::vec_env::SimRandomization;
+use crate::sim::vec_env::{SimRandomization, StartPose};
 
 /// What `train` trains (`--method`).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -145,6 +145,9 @@ pub struct RunRecord {
     /// What the imitating start did.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub imitate: Option<ImitateRecord>,
+    /// `--start-pose` (absent for `rest`, as before the option existed).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub start_pose: Option<StartPose>,
     /// Keys this version does not know.
     #[serde(flatten)]
     pub other: OtherKeys,
@@ -178,6 +181,7 @@ impl RunRecord {
             init_actor: None,
             token_start: None,
             imitate: None,
+            start_pose: None,
             other: OtherKeys::new(),
         }
     }
@@ -223,6 +227,7 @@ impl RunRecord {
             init_actor => "init_actor",
             token_start => "token_start",
             imitate => "imitate",
+            start_pose => "start_pose",
         );
         for k in self.other.keys().chain(other.other.keys()) {
             if self.other.get(k) != other.other.get(k) {

@@ -27,7 +27,7 @@ use crate::ppo::{
 use crate::run_record::{EncoderNormRecord, EncoderProvenance, ImitateRecord, RunRecord};
 pub use crate::run_record::{Method, TokenStart};
 use crate::sim::tasks::{TaskKind, Track, TrackConfig};
-use crate::sim::vec_env::VecEnvConfig;
+use crate::sim::vec_env::{StartPose, VecEnvConfig};
 use crate::sim_env::SimTaskEnv;
 use tasktokens_runtime::config::PoseInput;
 
@@ -413,6 +413,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
     }
     let randomization = args.env.randomize.to_randomization()?;
     record.randomization = randomization.clone();
+    record.start_pose = (args.env.start_pose != StartPose::Rest).then_some(args.env.start_pose);
     if from_scratch {
         record.mlp_widths = Some(args.mlp_widths.clone());
     }
@@ -465,6 +466,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
         },
         character: character.clone(),
         randomization,
+        start_pose: args.env.start_pose,
     };
     if args.assist > 0.0 {
         println!("virtual assistant at strength {}", args.assist);

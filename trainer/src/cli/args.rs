@@ -12,7 +12,7 @@ use tasktokens_runtime::BfmFile;
 
 use crate::run_record::RunRecord;
 use crate::sim::character::BodyRole;
-use crate::sim::vec_env::SimRandomization;
+use crate::sim::vec_env::{SimRandomization, StartPose};
 use crate::sim::CharacterModel;
 
 /// Where the frozen BFM comes from: a file or a freshly initialised one (at most one of them).
@@ -60,6 +60,11 @@ pub struct EnvArgs {
     /// Simulator settings drawn per episode.
     #[command(flatten)]
     pub randomize: RandomizeArgs,
+    /// The pose every episode starts in: `rest` (the character file's, the SMPL T-pose) or
+    /// `stand` (arms lowered, as the motion-capture student was trained to stand). Track starts
+    /// from its clip's pose either way.
+    #[arg(long, value_enum, default_value_t = StartPose::Rest)]
+    pub start_pose: StartPose,
 }
 
 /// Whether the BFM's target-pose tokens are fed the task's joint-conditioning prompt

@@ -39,6 +39,32 @@ pub struct VecEnvConfig {
     pub character: Arc<CharacterModel>,
     /// Simulator settings drawn anew for every episode (none by default).
     pub randomization: SimRandomization,
+    /// The pose a reset puts the character in (tasks that start from a clip's pose, Track,
+    /// set their own).
+    pub start_pose: StartPose,
+}
+
+/// The pose a reset puts the character in, at the episode's start position and heading.
+#[derive(
+    Clone,
+    Copy,
+    Debug,
+    Default,
+    PartialEq,
+    Eq,
+    serde::Serialize,
+    serde::Deserialize,
+    clap::ValueEnum,
+)]
+#[serde(rename_all = "snake_case")]
+pub enum StartPose {
+    /// The character file's rest pose (the SMPL humanoid's T-pose), as it is built.
+    #[default]
+    Rest,
+    /// The standing clip's pose ([`crate::motion::standing`]): arms lowered to the sides, feet
+    /// on the ground, at rest. A BFM distilled from motion capture has seen this pose and
+    /// never the T-pose.
+    Stand,
 }
 
 /// Simulator settings drawn uniformly for every episode of every environment, from a stream of
@@ -116,6 +142,7 @@ impl Default for VecEnvConfig {
             sim: SimConfig::default(),
             character: CharacterModel::default_humanoid(),
             randomization: SimRandomization::default(),
+            start_pose: StartPose::default(),
         }
     }
 }
@@ -246,7 +273,14 @@ impl VecEnv {
         let envs: Vec<Env> = (0..cfg.num_envs)
             .map(|i| {
                 let task = make(i);
-                let world = World::new(model.clone(), cfg.sim.clone(), &task.scene());
+                let mut world = World::new(model.clone(), cfg.sim.clone(), &task.scene());
+                if cfg.start_pose == StartPose::Stand {
+                    // Every later reset restores this snapshot.
+                    let (root, local) = crate::motion::standing::standing_clip(&model).sample(0.0);
+                    let poses = crate::motion::kinematics::body_poses(&model, root, &local);
+                    world.set_kinematic_state(&poses, None);
+                    world.save_snapshot();
+                }
                 Env {
                     world,
                     task,
@@ -474,6 +508,49 @@ pub fn throughput(
 mod tests {
     use super::*;
     use crate::sim::tasks::test_util::shift_character;
+
+    /// `StartPose::Stand` starts every episode, the first and later ones, in the standing
+    /// clip's pose (hands below the pelvis's height, feet on the ground), where `Rest` starts
+    /// in the T-pose (hands level with the shoulders); both at the episode's own heading.
+    #[test]
+    fn the_stand_start_pose_lowers_the_arms_at_every_reset() {
+        let model = CharacterModel::default_humanoid();
+        let body = |name: &str| {
+            model
+                .mjcf
+                .bodies
+                .iter()
+                .position(|b| b.name == name)
+                .unwrap()
+        };
+        let (hand, pelvis) = (body("L_Hand"), body("Pelvis"));
+        for pose in [StartPose::Rest, StartPose::Stand] {
+            let mut env = VecEnv::new(VecEnvConfig {
+                num_envs: 2,
+                seed: 9,
+                start_pose: pose,
+                ..VecEnvConfig::default()
+            });
+            for round in 0..2 {
+                for e in &env.envs {
+                    let states = e.world.body_states();
+                    let (h, p) = (states[hand].position[2], states[pelvis].position[2]);
+                    let lowest = states
+                        .iter()
+                        .map(|s| s.position[2])
+                        .fold(f32::MAX, f32::min);
+                    match pose {
+                        StartPose::Stand => {
+                            assert!(h < p - 0.1, "round {round}: hand {h}, pelvis {p}");
+                            assert!(lowest > 0.0 && lowest < 0.15, "lowest body {lowest}");
+                        }
+                        StartPose::Rest => assert!(h > p + 0.2, "hand {h}, pelvis {p}"),
+                    }
+                }
+                env.reset_all();
+            }
+        }
+    }
 
     /// A Long Jump character pushed out of its corridor: with early termination (training) the
     /// episode ends there, terminated; without (the paper's evaluation) it runs to its step
