@@ -77,6 +77,9 @@ pub struct ExpertArgs {
     /// bundled clips (`train --motions`).
     #[arg(long, value_delimiter = ',', num_args = 1..)]
     pub motions: Vec<PathBuf>,
+    /// With `--task track`: relative chances of clips at a reset (`train --clip-weights`).
+    #[arg(long, value_delimiter = ',')]
+    pub clip_weights: Vec<String>,
     /// Start the actor from another expert's checkpoint (same MLP widths); input columns the
     /// other lacks (the gait's phase) start at zero weight, so the start acts as that expert
     /// plus the reference. Give it again with `--resume` (the run's checkpoint then wins).
@@ -185,6 +188,10 @@ impl ExpertArgs {
         if !motions.is_empty() {
             argv.push("--motions");
             argv.extend(motions.iter().map(String::as_str));
+        }
+        let weights = self.clip_weights.join(",");
+        if !weights.is_empty() {
+            argv.extend(["--clip-weights", &weights]);
         }
         let mut args = Wrapper::parse_from(argv).args;
         args.env.character = self.character.clone();

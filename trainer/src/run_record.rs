@@ -136,6 +136,9 @@ pub struct RunRecord {
     /// `--motions` of a Track run (absent for the bundled clips).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub motions: Option<Vec<PathBuf>>,
+    /// `--clip-weights` of a Track run (absent at the clips' default chances).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub clip_weights: Option<Vec<(String, f32)>>,
     /// `--init-actor` of a from-scratch run.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub init_actor: Option<PathBuf>,
@@ -178,6 +181,7 @@ impl RunRecord {
             pose_input: None,
             prompt: false,
             motions: None,
+            clip_weights: None,
             init_actor: None,
             token_start: None,
             imitate: None,
@@ -224,6 +228,7 @@ impl RunRecord {
             pose_input => "pose_input",
             prompt => "prompt",
             motions => "motions",
+            clip_weights => "clip_weights",
             init_actor => "init_actor",
             token_start => "token_start",
             imitate => "imitate",

@@ -157,6 +157,11 @@ pub struct TrainArgs {
     /// where `pretrain distill` and `--resume` find them.
     #[arg(long, value_delimiter = ',', num_args = 1..)]
     pub motions: Vec<PathBuf>,
+    /// With `--task track`: relative chances of clips at a reset, `NAME=WEIGHT` (comma
+    /// separated; a clip's mirror image gets its weight; the others keep theirs, e.g.
+    /// `kick=4,punch=4,jump=4`); recorded in the checkpoint.
+    #[arg(long, value_delimiter = ',', value_parser = parse_clip_weight)]
+    pub clip_weights: Vec<(String, f32)>,
     /// Output folder: `encoder.safetensors`, `checkpoint.safetensors` and `log.jsonl`.
     #[arg(long, default_value = "runs/train")]
     pub out: PathBuf,
@@ -313,22 +318,47 @@ fn run_loop<P: Policy>(
 
 /// The Track task's clips from `--motions` files (`None`: the task's own, bundled), recorded
 /// in the run's record as `motions` when given.
-fn track_motions(paths: &[PathBuf], record: &mut RunRecord) -> Result<Option<TrackConfig>> {
-    if paths.is_empty() {
-        return Ok(None);
-    }
-    record.motions = Some(paths.to_vec());
-    Ok(Some(TrackConfig::from_files(paths)?))
+/// `NAME=WEIGHT` of `--clip-weights`.
+fn parse_clip_weight(s: &str) -> std::result::Result<(String, f32), String> {
+    let (name, w) = s
+        .split_once('=')
+        .ok_or_else(|| format!("`{s}`: expected NAME=WEIGHT"))?;
+    let w: f32 = w
+        .trim()
+        .parse()
+        .map_err(|e| format!("`{s}`: weight {w:?}: {e}"))?;
+    Ok((name.trim().to_string(), w))
 }
 
-/// The Track clips a run's record holds (`motions`), or `None` for the bundled ones.
-pub fn recorded_motions(record: &RunRecord) -> Result<Option<TrackConfig>> {
-    match &record.motions {
-        None => Ok(None),
-        Some(paths) => Ok(Some(TrackConfig::from_files(paths).context(
-            "the motion files this expert was trained on (recorded in its checkpoint)",
-        )?)),
+/// The Track clips of `--motions` (the bundled ones when empty) with `--clip-weights`, both
+/// written to `record`; `None` when neither is given (the task's defaults).
+fn track_motions(
+    paths: &[PathBuf],
+    weights: &[(String, f32)],
+    record: &mut RunRecord,
+) -> Result<Option<TrackConfig>> {
+    if !paths.is_empty() {
+        record.motions = Some(paths.to_vec());
     }
+    if !weights.is_empty() {
+        record.clip_weights = Some(weights.to_vec());
+    }
+    recorded_motions(record)
+}
+
+/// The Track clips a run's record holds (`motions`, `clip_weights`), or `None` for the
+/// bundled ones at their default chances.
+pub fn recorded_motions(record: &RunRecord) -> Result<Option<TrackConfig>> {
+    let mut track = match &record.motions {
+        None if record.clip_weights.is_none() => return Ok(None),
+        None => TrackConfig::default(),
+        Some(paths) => TrackConfig::from_files(paths)
+            .context("the motion files this expert was trained on (recorded in its checkpoint)")?,
+    };
+    for (name, w) in record.clip_weights.iter().flatten() {
+        track = track.with_clip_weight(name, *w).context("--clip-weights")?;
+    }
+    Ok(Some(track))
 }
 
 /// The environments of `cfg`; a Track task plays `motions` when given.
@@ -452,7 +482,13 @@ pub fn run(args: TrainArgs) -> Result<()> {
             args.task
         );
     }
-    let motions = track_motions(&args.motions, &mut record)?;
+    if !args.clip_weights.is_empty() && task != TaskKind::Track {
+        bail!(
+            "--clip-weights weighs the clips of the track task; this run's task is {}",
+            args.task
+        );
+    }
+    let motions = track_motions(&args.motions, &args.clip_weights, &mut record)?;
     let env_cfg = VecEnvConfig {
         num_envs: args.env.num_envs,
         task,

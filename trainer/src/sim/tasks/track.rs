@@ -114,6 +114,41 @@ impl TrackConfig {
         Ok(self)
     }
 
+    /// Sets the relative chance at a reset of every clip named `name` and of its mirror image
+    /// (`{name}_mirrored`); fails, naming the clips there are, when none is.
+    pub fn with_clip_weight(mut self, name: &str, weight: f32) -> anyhow::Result<Self> {
+        if !(weight >= 0.0 && weight.is_finite()) {
+            anyhow::bail!("clip weight {name}={weight}: a weight is a finite number >= 0");
+        }
+        if self.clip_weights.is_empty() {
+            self.clip_weights = vec![1.0; self.clips.len()];
+        }
+        let mirrored = format!("{name}_mirrored");
+        let mut found = false;
+        for (c, w) in self.clips.iter().zip(&mut self.clip_weights) {
+            if c.name == name || c.name == mirrored {
+                *w = weight;
+                found = true;
+            }
+        }
+        if !found {
+            let names: Vec<&str> = self
+                .clips
+                .iter()
+                .map(|c| c.name.as_str())
+                .filter(|n| !n.ends_with("_mirrored"))
+                .collect();
+            anyhow::bail!(
+                "clip weight {name}={weight}: no clip `{name}` (the clips: {})",
+                names.join(", ")
+            );
+        }
+        if self.clip_weights.iter().sum::<f32>() <= 0.0 {
+            anyhow::bail!("clip weights: at least one clip needs a weight above 0");
+        }
+        Ok(self)
+    }
+
     /// The clips `names` with their relative chances at a reset.
     pub fn with_weighted_clips(clips: &[(&str, f32)]) -> anyhow::Result<Self> {
         let names: Vec<&str> = clips.iter().map(|(n, _)| *n).collect();
@@ -732,6 +767,36 @@ mod tests {
 
     /// A switch continues the reference from where it stands: the root moves less than a
     /// running step between the frames before and after, and the clip changes.
+    /// A clip's weight applies to its mirror image too and changes only those two; an unknown
+    /// name or a negative weight is refused by name.
+    #[test]
+    fn clip_weights_reweigh_a_clip_and_its_mirror_image() {
+        let base = TrackConfig::default();
+        let cfg = base.clone().with_clip_weight("kick", 4.0).unwrap();
+        for (c, (w, w0)) in cfg
+            .clips
+            .iter()
+            .zip(cfg.clip_weights.iter().zip(&base.clip_weights))
+        {
+            if c.name == "kick" || c.name == "kick_mirrored" {
+                assert_eq!(*w, 4.0, "{}", c.name);
+            } else {
+                assert_eq!(w, w0, "{}", c.name);
+            }
+        }
+        let err = base
+            .clone()
+            .with_clip_weight("kik", 1.0)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("no clip `kik`") && err.contains("kick"),
+            "{err}"
+        );
+        let err = base.with_clip_weight("kick", -1.0).unwrap_err().to_string();
+        assert!(err.contains("kick=-1"), "{err}");
+    }
+
     #[test]
     fn a_clip_switch_continues_from_the_current_reference() {
         let mut cfg = TrackConfig::with_clips(&["walk", "run"]).unwrap();
