@@ -12,6 +12,9 @@
 //! cargo run --release -p tasktokens-trainer --example track_eval -- runs/bfm/bfm.safetensors --prompt pelvis --clips run
 //! ```
 //!
+//! `--record DIR` keeps the first episode of each clip as a recording (`tasktokens export
+//! --recording DIR/run.recording.safetensors --bvh run.bvh --sheet run.png`).
+//!
 //! A BFM acts through the runtime's engine under the prompt `--prompt` (the reference's future
 //! poses of one of Track's prompt body sets: `full`, `pelvis`, `pelvis_head`, `l_hand`,
 //! `r_hand`, `l_foot`, `r_foot`); the standing clip's prompt is always empty.
@@ -24,6 +27,7 @@ use clap::Parser;
 use tasktokens_runtime::config::BfmConfig;
 use tasktokens_runtime::BfmFile;
 use tasktokens_trainer::checkpoint;
+use tasktokens_trainer::export::Recording;
 use tasktokens_trainer::motion::{bundled, MotionClip};
 use tasktokens_trainer::ppo::{EnginePolicy, MlpPolicy, Policy, VecEnv as _};
 use tasktokens_trainer::run_record::RunRecord;
@@ -62,6 +66,10 @@ struct Args {
     /// Length of a looping clip's episode (s).
     #[arg(long, default_value_t = 5.0)]
     seconds: f32,
+    /// Record the first episode of each clip into this folder (`CLIP.recording.safetensors`,
+    /// for `tasktokens export --bvh / --sheet`).
+    #[arg(long)]
+    record: Option<PathBuf>,
 }
 
 /// What acts: the expert MLP on its fields, or a BFM through the engine.
@@ -180,6 +188,12 @@ fn main() -> Result<()> {
                 (None, None) => unreachable!("one of the two loaded"),
             };
             let mut ended = vec![false; n];
+            // The first batch's environment 0, until its episode ends.
+            let mut recording = (batch == 1 && args.record.is_some()).then(|| {
+                let mut r = Recording::for_world(env.sim().world(0));
+                r.push(env.sim().world(0), Some(name), &[]);
+                r
+            });
             while ended.iter().any(|e| !e) {
                 let obs = env.observe()?;
                 let mu: Vec<f32> = match &mut actor {
@@ -187,6 +201,11 @@ fn main() -> Result<()> {
                     Actor::Bfm(p) => p.mean(&obs)?,
                 };
                 env.step(&mu)?;
+                if let Some(r) = recording.as_mut().filter(|_| !ended[0]) {
+                    if env.sim().episode_ends()[0].is_none() {
+                        r.push(env.sim().world(0), Some(name), &[]);
+                    }
+                }
                 for (i, end) in env.sim().episode_ends().iter().enumerate() {
                     let Some(end) = end.as_ref().filter(|_| !ended[i]) else {
                         continue;
@@ -194,6 +213,16 @@ fn main() -> Result<()> {
                     ended[i] = true;
                     sums.add(end);
                 }
+            }
+            if let (Some(r), Some(dir)) = (recording, &args.record) {
+                std::fs::create_dir_all(dir)?;
+                let path = dir.join(format!("{name}.recording.safetensors"));
+                r.save(&path)?;
+                eprintln!(
+                    "recorded {} frames of {name} in {}",
+                    r.num_frames(),
+                    path.display()
+                );
             }
         }
         let d = sums.done as f64;

@@ -43,7 +43,8 @@ pub enum Command {
     /// masked-token transformer.
     #[command(subcommand)]
     Pretrain(crate::pretrain::PretrainCommand),
-    /// Write a recorded rollout as BVH (Y up, centimetres) and/or a PNG of its path.
+    /// Write a recorded rollout as BVH (Y up, centimetres), a PNG of its path and/or a contact
+    /// sheet of its poses.
     Export(crate::export::ExportArgs),
     /// Plot learning curves (mean reward, success) of training logs into one PNG.
     Plot(crate::export::PlotArgs),

@@ -52,12 +52,18 @@ pub struct ExportArgs {
     /// Write a top-down picture of the pelvis path here (PNG).
     #[arg(long)]
     pub png: Option<PathBuf>,
+    /// Write a contact sheet of its poses here (PNG, side and front views).
+    #[arg(long)]
+    pub sheet: Option<PathBuf>,
+    /// Poses on the contact sheet.
+    #[arg(long, default_value_t = 12)]
+    pub poses: usize,
 }
 
 /// Runs `tasktokens export`.
 pub fn run_export(args: ExportArgs) -> Result<()> {
-    if args.bvh.is_none() && args.png.is_none() {
-        bail!("nothing to do: give --bvh and/or --png");
+    if args.bvh.is_none() && args.png.is_none() && args.sheet.is_none() {
+        bail!("nothing to do: give --bvh, --png and/or --sheet");
     }
     let rec = Recording::load(&args.recording)?;
     println!(
@@ -73,6 +79,10 @@ pub fn run_export(args: ExportArgs) -> Result<()> {
     }
     if let Some(path) = &args.png {
         trajectory_png(&rec, path)?;
+        println!("wrote {}", path.display());
+    }
+    if let Some(path) = &args.sheet {
+        pose_sheet_png(&rec, args.poses, path)?;
         println!("wrote {}", path.display());
     }
     Ok(())

@@ -598,7 +598,7 @@ fn export_and_plot_commands_parse_their_arguments() {
 }
 
 #[test]
-fn export_command_writes_bvh_and_png() {
+fn export_command_writes_bvh_png_and_a_contact_sheet() {
     let dir = scratch("cmd");
     let rec = simulated_recording();
     let r = dir.join("r.safetensors");
@@ -607,14 +607,20 @@ fn export_command_writes_bvh_and_png() {
         recording: r.clone(),
         bvh: Some(dir.join("o.bvh")),
         png: Some(dir.join("o.png")),
+        sheet: Some(dir.join("s.png")),
+        poses: 4,
     })
     .unwrap();
     assert_eq!(Bvh::from_file(dir.join("o.bvh")).unwrap().frames.len(), 61);
     assert!(dir.join("o.png").exists());
+    let sheet = std::fs::read(dir.join("s.png")).unwrap();
+    assert_eq!(sheet, crate::export::pose_sheet_png_bytes(&rec, 4).unwrap());
     let e = run_export(ExportArgs {
         recording: r,
         bvh: None,
         png: None,
+        sheet: None,
+        poses: 4,
     })
     .unwrap_err();
     assert!(e.to_string().contains("nothing to do"), "{e}");
