@@ -77,8 +77,9 @@ pub struct TrainArgs {
     #[arg(long)]
     pub bfm_lr: Option<f64>,
     /// Differentiate the actor with candle's autograd instead of the hand-written pass (through
-    /// the frozen BFM, or the MLP with `--method from-scratch`): the reference the hand-written
-    /// pass is tested against; through the BFM about 13x slower to learn (docs/RESULTS.md).
+    /// the frozen BFM, through every BFM weight with `--method fine-tune`, or the MLP with
+    /// `--method from-scratch`): the reference the hand-written passes are tested against;
+    /// through the frozen BFM about 13x slower to learn, fine-tuning 3x (docs/RESULTS.md).
     #[arg(long)]
     pub autograd: bool,
     /// With `--method from-scratch`: start the MLP from another from-scratch run's checkpoint (same

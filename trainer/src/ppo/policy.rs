@@ -15,6 +15,7 @@ use super::dense::{grad_store, DenseMlp};
 use super::env::ObsSpec;
 use super::normalizer::RunningMeanStd;
 use super::token_grad::{self, Prepared, TokenGradModel};
+use super::weight_grad::{self, WeightGradModel};
 
 /// A differentiable policy.
 pub trait Policy {
@@ -84,6 +85,8 @@ pub trait Policy {
 /// weights, input and layer outputs, and the frozen model's tape where the MLP feeds one.
 pub struct DetachedTape {
     frozen: Option<token_grad::Tape>,
+    /// The fine-tuned model's pass and its tape.
+    tuned: Option<(WeightGradModel, weight_grad::Tape)>,
     mlp: DenseMlp,
     rows: usize,
     input: Vec<f32>,
@@ -107,6 +110,9 @@ pub struct TaskTokensPolicy {
     fields: BfmFields,
     /// The hand-written pass over the frozen model (`None` when fine-tuning).
     frozen: Option<TokenGradModel>,
+    /// When fine-tuning by hand ([`WeightGradModel`]): the BFM file, for its configuration and
+    /// normalisation statistics (the weights are the candle model's variables).
+    tuned: Option<BfmFile>,
     /// The encoder MLP's `(weight, bias)` variables per layer.
     encoder_layers: Vec<(Var, Var)>,
 }
@@ -315,11 +321,11 @@ impl TaskTokensPolicy {
                 encoder.config.input_size
             );
         }
-        let frozen = if finetune {
-            None
+        let (frozen, tuned) = if finetune {
+            (None, Some(bfm_file.clone()))
         } else {
             let (tokens, task_row) = fields.sequence(&bfm_file.config);
-            Some(TokenGradModel::new(bfm_file, tokens, task_row)?)
+            (Some(TokenGradModel::new(bfm_file, tokens, task_row)?), None)
         };
         let encoder = TaskEncoder::new(encoder, &Device::Cpu, true)?;
         let var = |name: String| {
@@ -348,6 +354,7 @@ impl TaskTokensPolicy {
             input_stats: None,
             fields,
             frozen,
+            tuned,
             encoder_layers,
         })
     }
@@ -356,7 +363,47 @@ impl TaskTokensPolicy {
     /// the hand-written pass (the reference; slower).
     pub fn with_autograd(mut self) -> Self {
         self.frozen = None;
+        self.tuned = None;
         self
+    }
+
+    /// [`Policy::detached_mean`] of the fine-tune baseline: the encoder and every BFM weight
+    /// differentiated by hand ([`WeightGradModel`]) at the variables' current values.
+    fn tuned_mean(
+        &self,
+        file: &BfmFile,
+        rows: &[u32],
+        fields: &[Tensor],
+    ) -> Result<(Vec<f32>, DetachedTape)> {
+        let index = Tensor::from_slice(rows, rows.len(), &Device::Cpu)?;
+        let values: Vec<Vec<f32>> = fields
+            .iter()
+            .map(|f| f.index_select(&index, 0)?.flatten_all()?.to_vec1())
+            .collect::<candle_core::Result<_>>()?;
+        let encoder = DenseMlp::from_vars(&self.encoder_layers, true)?;
+        let task_input = Tensor::from_slice(
+            &values[self.fields.task_input],
+            (rows.len(), self.encoder.config().input_size),
+            &Device::Cpu,
+        )?;
+        let input: Vec<f32> = self
+            .encoder
+            .normalize(&task_input)?
+            .flatten_all()?
+            .to_vec1()?;
+        let outs = encoder.forward(&input, rows.len());
+        let token = outs.last().expect("the encoder has layers");
+        let model = WeightGradModel::with_task_token(file, self.bfm.vars(), &self.fields)?;
+        let (mu, bfm_tape) = model.forward_with_tape(&values, Some(token))?;
+        let tape = DetachedTape {
+            frozen: None,
+            tuned: Some((model, bfm_tape)),
+            mlp: encoder,
+            rows: rows.len(),
+            input,
+            outs,
+        };
+        Ok((mu, tape))
     }
 
     /// The BFM inside (for tests).
@@ -495,7 +542,7 @@ impl Policy for TaskTokensPolicy {
     }
 
     fn hand_written(&self) -> bool {
-        self.frozen.is_some()
+        self.frozen.is_some() || self.tuned.is_some()
     }
 
     fn detached_mean(
@@ -504,6 +551,9 @@ impl Policy for TaskTokensPolicy {
         rows: &[u32],
         fields: &[Tensor],
     ) -> Result<(Vec<f32>, DetachedTape)> {
+        if let Some(file) = &self.tuned {
+            return self.tuned_mean(file, rows, fields);
+        }
         let (Some(frozen), Some(prepared)) = (&self.frozen, prepared) else {
             bail!("the hand-written pass needs the frozen model and the prepared batch");
         };
@@ -520,6 +570,7 @@ impl Policy for TaskTokensPolicy {
         let (mu, tape) = frozen.forward(prepared, rows, token)?;
         let tape = DetachedTape {
             frozen: Some(tape),
+            tuned: None,
             mlp: encoder,
             rows: rows.len(),
             input,
@@ -528,7 +579,21 @@ impl Policy for TaskTokensPolicy {
         Ok((mu, tape))
     }
 
-    fn detached_gradients(&self, tape: DetachedTape, grad_mu: &[f32]) -> Result<GradStore> {
+    fn detached_gradients(&self, mut tape: DetachedTape, grad_mu: &[f32]) -> Result<GradStore> {
+        if let Some((model, bfm_tape)) = tape.tuned.take() {
+            let (grads, g_task) = model.backward(&bfm_tape, grad_mu)?;
+            let mut store = model.grad_store(grads)?;
+            let g_task =
+                g_task.context("the fine-tuned model returns its task tokens' gradient")?;
+            let encoder = tape
+                .mlp
+                .backward(&tape.input, &tape.outs, g_task, tape.rows);
+            for ((w, b), (g_w, g_b)) in self.encoder_layers.iter().zip(encoder) {
+                store.insert(w.as_tensor(), Tensor::from_vec(g_w, w.shape(), w.device())?);
+                store.insert(b.as_tensor(), Tensor::from_vec(g_b, b.shape(), b.device())?);
+            }
+            return Ok(store);
+        }
         let (Some(frozen), Some(frozen_tape)) = (&self.frozen, &tape.frozen) else {
             bail!("the hand-written pass needs the frozen model and its tape");
         };
@@ -699,6 +764,7 @@ impl Policy for MlpPolicy {
         }
         let tape = DetachedTape {
             frozen: None,
+            tuned: None,
             mlp,
             rows: rows.len(),
             input,

@@ -481,6 +481,17 @@ fn task_tokens_checkpoint_restores_the_encoder() {
 
 #[test]
 fn hand_written_learning_takes_the_same_updates_as_autograd() {
+    hand_written_learning_agrees(false);
+}
+
+/// The fine-tune baseline's hand-written pass (`ppo::weight_grad` with the task token) takes
+/// the updates autograd takes, for the encoder and every BFM weight.
+#[test]
+fn hand_written_fine_tuning_takes_the_same_updates_as_autograd() {
+    hand_written_learning_agrees(true);
+}
+
+fn hand_written_learning_agrees(finetune: bool) {
     let (bfm, enc) = small_bfm();
     let config = PpoConfig {
         horizon: 4,
@@ -496,7 +507,8 @@ fn hand_written_learning_takes_the_same_updates_as_autograd() {
             n: 16,
         };
         let spec = env.obs_spec();
-        let policy = TaskTokensPolicy::new(&bfm, &enc, &spec, false).unwrap();
+        let policy = TaskTokensPolicy::new(&bfm, &enc, &spec, finetune).unwrap();
+        assert!(policy.hand_written());
         let weights = |p: &dyn Policy| -> Vec<Vec<f32>> {
             p.trainable()
                 .iter()
@@ -516,7 +528,7 @@ fn hand_written_learning_takes_the_same_updates_as_autograd() {
             n: 16,
         }
         .obs_spec();
-        let p = TaskTokensPolicy::new(&bfm, &enc, &spec, false).unwrap();
+        let p = TaskTokensPolicy::new(&bfm, &enc, &spec, finetune).unwrap();
         let before: Vec<Vec<f32>> = p
             .trainable()
             .iter()
@@ -524,18 +536,56 @@ fn hand_written_learning_takes_the_same_updates_as_autograd() {
             .collect();
         (before, run(true), run(false))
     };
+    // The attention's key bias has a gradient of exactly zero (it shifts every score of a
+    // query alike); the hand-written pass gives it 0, autograd rounding noise that Adam scales
+    // to full steps. Neither moves the outputs; those entries are left out.
+    let d = bfm.config.transformer.d_model;
+    let encoder = 2 * enc.config.widths.len();
+    let names: Vec<String> = {
+        let spec = BfmShapedEnv {
+            rng: SplitMix::new(5),
+            n: 16,
+        }
+        .obs_spec();
+        let p = TaskTokensPolicy::new(&bfm, &enc, &spec, finetune).unwrap();
+        let mut n = vec![String::new(); encoder];
+        n.extend(p.bfm().vars().iter().map(|(name, _)| name.clone()));
+        n
+    };
     let (mut moved, mut diff) = (0f32, 0f32);
-    for ((b, h), a) in before.iter().zip(&hand).zip(&auto) {
-        for ((b, h), a) in b.iter().zip(h).zip(a) {
+    for (k, ((b, h), a)) in before.iter().zip(&hand).zip(&auto).enumerate() {
+        let key_bias = names
+            .get(k)
+            .is_some_and(|n| n.contains("in_proj") && n.ends_with("bias"));
+        for (i, ((b, h), a)) in b.iter().zip(h).zip(a).enumerate() {
+            if key_bias && (d..2 * d).contains(&i) {
+                continue;
+            }
             moved = moved.max((a - b).abs());
             diff = diff.max((h - a).abs());
         }
     }
-    assert!(moved > 1e-4, "the encoder barely moved ({moved})");
+    assert!(moved > 1e-4, "the weights barely moved ({moved})");
+    // Adam scales every gradient to a step of about the learning rate, rounding noise of the
+    // near-zero ones too; with every BFM weight trained that noise is larger (the gradients
+    // themselves are compared at 1e-3 in `fine_tuning_gradients_of_one_minibatch_...`).
+    let tolerance = if finetune { 3e-3 } else { 1e-3 };
     assert!(
-        diff < 1e-3 * moved,
-        "hand-written and autograd updates differ by {diff} (the encoder moved {moved})"
+        diff < tolerance * moved,
+        "hand-written and autograd updates differ by {diff} (the weights moved {moved})"
     );
+    if finetune {
+        // The BFM's own weights moved too (the encoder's come first).
+        let bfm_moved = before[encoder..]
+            .iter()
+            .zip(&hand[encoder..])
+            .flat_map(|(b, h)| b.iter().zip(h).map(|(b, h)| (h - b).abs()))
+            .fold(0f32, f32::max);
+        assert!(
+            bfm_moved > 1e-5,
+            "the BFM's weights barely moved ({bfm_moved})"
+        );
+    }
 }
 
 /// The MLP policy's hand-written path (`ppo::dense`, `ppo::actor_loss`) takes the updates
@@ -838,4 +888,73 @@ fn the_engine_policy_acts_as_the_candle_model_on_the_environments_fields() {
     let before = engine.mean(&obs).unwrap();
     engine.reload(&other).unwrap();
     assert_ne!(before, engine.mean(&obs).unwrap());
+}
+
+/// One minibatch of the fine-tune baseline: the hand-written means and gradients (encoder and
+/// every BFM weight) of `sum(mu * w)` against autograd's.
+#[test]
+fn fine_tuning_gradients_of_one_minibatch_agree_with_autograd() {
+    let (bfm, enc) = small_bfm();
+    let mut env = BfmShapedEnv {
+        rng: SplitMix::new(8),
+        n: 40,
+    };
+    let spec = env.obs_spec();
+    let obs = env.observe().unwrap();
+    let fields = spec.tensors(&obs).unwrap();
+    let hand = TaskTokensPolicy::new(&bfm, &enc, &spec, true).unwrap();
+    let rows: Vec<u32> = (0..40).rev().step_by(2).collect();
+    let (mu, tape) = hand.detached_mean(None, &rows, &fields).unwrap();
+    let mut rng = SplitMix::new(9);
+    let w: Vec<f32> = (0..mu.len()).map(|_| rng.normal()).collect();
+    let store = hand.detached_gradients(tape, &w).unwrap();
+
+    let auto = TaskTokensPolicy::new(&bfm, &enc, &spec, true)
+        .unwrap()
+        .with_autograd();
+    let idx = Tensor::from_slice(&rows, rows.len(), &Device::Cpu).unwrap();
+    let f: Vec<Tensor> = fields
+        .iter()
+        .map(|t| t.index_select(&idx, 0).unwrap())
+        .collect();
+    let mu_auto = auto.mean(&f).unwrap();
+    let want_mu: Vec<f32> = mu_auto.flatten_all().unwrap().to_vec1().unwrap();
+    let worst = mu
+        .iter()
+        .zip(&want_mu)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    assert!(worst < 1e-5, "means differ by {worst}");
+    let wt = Tensor::from_vec(w, mu_auto.dims(), &Device::Cpu).unwrap();
+    let grads = (&mu_auto * &wt)
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .backward()
+        .unwrap();
+    for (a, h) in auto.trainable().iter().zip(hand.trainable()) {
+        let Some(want) = grads.get(a.as_tensor()) else {
+            assert!(store.get(h.as_tensor()).is_none());
+            continue;
+        };
+        let want: Vec<f32> = want.flatten_all().unwrap().to_vec1().unwrap();
+        let got: Vec<f32> = store
+            .get(h.as_tensor())
+            .expect("a hand-written gradient")
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
+        let worst = got
+            .iter()
+            .zip(&want)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(
+            worst <= 1e-3 * scale + 1e-6,
+            "{:?}: largest difference {worst} at scale {scale}",
+            a.shape()
+        );
+    }
 }

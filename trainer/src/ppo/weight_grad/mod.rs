@@ -1,6 +1,7 @@
 //! The whole BFM, from its observation fields to the action mean, with a hand-written backward
-//! pass to every trainable weight: what distillation (`pretrain distill`) trains, without
-//! candle's graph.
+//! pass to every trainable weight: what distillation (`pretrain distill`) and the fine-tune
+//! baseline (`train --method fine-tune`, with the task token's gradient for its encoder) train,
+//! without candle's graph.
 //!
 //! It computes what `tasktokens_model::Bfm::forward` computes (the same token MLPs, running
 //! normalisation, visibility masks, post-norm transformer layers, prior, latent embedding and
@@ -291,6 +292,8 @@ pub struct WeightGradModel {
     /// The terrain field and its size per sample, where the decoder reads it.
     terrain: Option<(usize, usize)>,
     groups: Vec<Group>,
+    /// The task token's row, where the model takes one ([`WeightGradModel::with_task_token`]).
+    task_row: Option<usize>,
     tokens: usize,
     d: usize,
     heads: usize,
@@ -375,6 +378,26 @@ impl WeightGradModel {
     /// values of `vars` (`Bfm::vars` of a trainable candle model of the same file), fed by the
     /// observation `fields`.
     pub fn new(file: &BfmFile, vars: &[(String, Var)], fields: &BfmFields) -> Result<Self> {
+        Self::build(file, vars, fields, false)
+    }
+
+    /// [`WeightGradModel::new`] with a task token (a Task Tokens encoder's output, given to
+    /// [`WeightGradModel::forward_with_tape`], its gradient from
+    /// [`WeightGradModel::backward`]): the fine-tune baseline.
+    pub fn with_task_token(
+        file: &BfmFile,
+        vars: &[(String, Var)],
+        fields: &BfmFields,
+    ) -> Result<Self> {
+        Self::build(file, vars, fields, true)
+    }
+
+    fn build(
+        file: &BfmFile,
+        vars: &[(String, Var)],
+        fields: &BfmFields,
+        with_task: bool,
+    ) -> Result<Self> {
         let c = &file.config;
         let t = &c.transformer;
         if t.layers == 0 || t.heads == 0 || !t.d_model.is_multiple_of(t.heads) {
@@ -391,10 +414,17 @@ impl WeightGradModel {
         };
         let mut groups = Vec::new();
         let mut terrain = None;
+        let mut task_row = None;
         let mut rows = 0;
         for spec in &c.tokens {
             let (field, visible) = match spec.kind {
-                TokenKind::Task => continue,
+                TokenKind::Task => {
+                    if with_task {
+                        task_row = Some(rows);
+                        rows += spec.count;
+                    }
+                    continue;
+                }
                 TokenKind::State => (fields.self_obs(), None),
                 kind => match fields.groups().iter().find(|(k, _, _)| *k == kind) {
                     Some((_, f, v)) => (*f, *v),
@@ -428,6 +458,9 @@ impl WeightGradModel {
             });
             rows += spec.count;
         }
+        if with_task && task_row.is_none() {
+            bail!("the BFM has no task token");
+        }
         let layers = (0..t.layers)
             .map(|l| {
                 let names = schema::trunk_layer(l);
@@ -454,6 +487,7 @@ impl WeightGradModel {
             self_obs: fields.self_obs(),
             terrain,
             groups,
+            task_row,
             tokens: rows,
             d: t.d_model,
             heads: t.heads,
@@ -465,6 +499,13 @@ impl WeightGradModel {
             tanh: c.output_activation == OutputActivation::Tanh,
             actions: c.action_size,
         })
+    }
+
+    fn no_task_token(&self) -> Result<()> {
+        if self.task_row.is_some() {
+            bail!("this model takes a task token: use forward_with_tape");
+        }
+        Ok(())
     }
 
     /// Number of samples in observation `fields` (one flat vector per field, rows of the
@@ -498,13 +539,15 @@ impl WeightGradModel {
         Ok(b)
     }
 
-    /// The action means `[B, actions]` for observation `fields`.
+    /// The action means `[B, actions]` for observation `fields` (a model without a task
+    /// token).
     pub fn forward(&self, fields: &[Vec<f32>]) -> Result<Vec<f32>> {
+        self.no_task_token()?;
         let b = self.rows(fields)?;
         let parts: Vec<Vec<f32>> = (0..b)
             .into_par_iter()
             .step_by(CHUNK)
-            .map(|s0| self.forward_chunk(fields, s0, CHUNK.min(b - s0)).mu)
+            .map(|s0| self.forward_chunk(fields, None, s0, CHUNK.min(b - s0)).mu)
             .collect();
         Ok(parts.concat())
     }
@@ -517,6 +560,7 @@ impl WeightGradModel {
         fields: &[Vec<f32>],
         labels: &[f32],
     ) -> Result<(f64, Vec<Vec<f32>>)> {
+        self.no_task_token()?;
         let b = self.rows(fields)?;
         if labels.len() != b * self.actions || b == 0 {
             bail!(
@@ -534,7 +578,7 @@ impl WeightGradModel {
             .step_by(CHUNK)
             .fold(zero, |(sum, mut grads), s0| {
                 let n = CHUNK.min(b - s0);
-                let tape = self.forward_chunk(fields, s0, n);
+                let tape = self.forward_chunk(fields, None, s0, n);
                 let labels = &labels[s0 * self.actions..(s0 + n) * self.actions];
                 let mut g_mu = vec![0.0; n * self.actions];
                 let mut part = 0f64;
@@ -557,6 +601,88 @@ impl WeightGradModel {
         Ok((sum * scale as f64, grads))
     }
 
+    /// The action means `[B, actions]` for observation `fields` and task tokens `task`
+    /// (`[B, d]`, where the model takes them), and what [`WeightGradModel::backward`] needs.
+    pub fn forward_with_tape(
+        &self,
+        fields: &[Vec<f32>],
+        task: Option<&[f32]>,
+    ) -> Result<(Vec<f32>, Tape)> {
+        let b = self.rows(fields)?;
+        match (self.task_row, task) {
+            (Some(_), Some(t)) if t.len() == b * self.d => {}
+            (None, None) => {}
+            (Some(_), t) => bail!(
+                "{} task-token values for {b} samples of {}",
+                t.map_or(0, <[f32]>::len),
+                self.d
+            ),
+            (None, Some(_)) => bail!("this model takes no task token"),
+        }
+        let chunks: Vec<ChunkTape> = (0..b)
+            .into_par_iter()
+            .step_by(CHUNK)
+            .map(|s0| self.forward_chunk(fields, task, s0, CHUNK.min(b - s0)))
+            .collect();
+        let mu = chunks.iter().flat_map(|c| c.mu.iter().copied()).collect();
+        Ok((mu, Tape { chunks }))
+    }
+
+    /// Every weight's gradient (in [`WeightGradModel::grad_store`]'s order) and the task
+    /// tokens' (where the model takes them) of a loss whose gradient at the action means of
+    /// [`WeightGradModel::forward_with_tape`] is `grad_mu` (same samples, same order).
+    pub fn backward(
+        &self,
+        tape: &Tape,
+        grad_mu: &[f32],
+    ) -> Result<(Vec<Vec<f32>>, Option<Vec<f32>>)> {
+        let b: usize = tape.chunks.iter().map(|c| c.n).sum();
+        if grad_mu.len() != b * self.actions {
+            bail!("{} action gradients for {b} samples", grad_mu.len());
+        }
+        let starts: Vec<usize> = tape
+            .chunks
+            .iter()
+            .scan(0, |s, c| {
+                let at = *s;
+                *s += c.n;
+                Some(at)
+            })
+            .collect();
+        type Part = (Vec<Vec<f32>>, Vec<(usize, Vec<f32>)>);
+        let zero = || -> Part {
+            (
+                self.sizes.iter().map(|s| vec![0.0; *s]).collect(),
+                Vec::new(),
+            )
+        };
+        let (grads, mut tokens) = tape
+            .chunks
+            .par_iter()
+            .zip(starts)
+            .fold(zero, |(mut grads, mut tokens), (c, s0)| {
+                let g = grad_mu[s0 * self.actions..(s0 + c.n) * self.actions].to_vec();
+                if let Some(gt) = self.backward_chunk(c, g, &mut grads) {
+                    tokens.push((s0, gt));
+                }
+                (grads, tokens)
+            })
+            .reduce(zero, |(mut ga, mut ta), (gb, tb)| {
+                for (x, y) in ga.iter_mut().zip(gb) {
+                    for (x, y) in x.iter_mut().zip(y) {
+                        *x += y;
+                    }
+                }
+                ta.extend(tb);
+                (ga, ta)
+            });
+        let task = self.task_row.map(|_| {
+            tokens.sort_by_key(|(s0, _)| *s0);
+            tokens.into_iter().flat_map(|(_, g)| g).collect()
+        });
+        Ok((grads, task))
+    }
+
     /// The gradients of [`WeightGradModel::mse_gradients`] keyed by the variables, for the
     /// optimiser.
     pub fn grad_store(&self, grads: Vec<Vec<f32>>) -> Result<GradStore> {
@@ -567,7 +693,13 @@ impl WeightGradModel {
         Ok(store)
     }
 
-    fn forward_chunk(&self, fields: &[Vec<f32>], s0: usize, n: usize) -> ChunkTape {
+    fn forward_chunk(
+        &self,
+        fields: &[Vec<f32>],
+        task: Option<&[f32]>,
+        s0: usize,
+        n: usize,
+    ) -> ChunkTape {
         let (t, d, h) = (self.tokens, self.d, self.heads);
         let hd = d / h;
         let scale = 1.0 / (hd as f32).sqrt();
@@ -601,6 +733,12 @@ impl WeightGradModel {
                 }
             }
             groups.push((input, outs));
+        }
+        if let (Some(row), Some(task)) = (self.task_row, task) {
+            for s in 0..n {
+                let at = (s * t + row) * d;
+                x[at..at + d].copy_from_slice(&task[(s0 + s) * d..][..d]);
+            }
         }
         // The trunk; the last layer computes the state row only.
         let last = self.layers.len() - 1;
@@ -700,7 +838,14 @@ impl WeightGradModel {
         }
     }
 
-    fn backward_chunk(&self, tape: &ChunkTape, mut g: Vec<f32>, grads: &mut [Vec<f32>]) {
+    /// Adds the chunk's weight gradients to `grads`; returns the gradient at its task tokens
+    /// (`[n, d]`) where the model takes them.
+    fn backward_chunk(
+        &self,
+        tape: &ChunkTape,
+        mut g: Vec<f32>,
+        grads: &mut [Vec<f32>],
+    ) -> Option<Vec<f32>> {
         let (n, t, d, h) = (tape.n, self.tokens, self.d, self.heads);
         let hd = d / h;
         let scale = 1.0 / (hd as f32).sqrt();
@@ -812,6 +957,9 @@ impl WeightGradModel {
                 .in_proj
                 .backward(&lt.input, &g_qkv, n * t, grads, true)
                 .expect("input gradient asked");
+            // The key bias shifts every score of a query alike: its gradient is exactly zero
+            // (the sum above cancels but for rounding, which Adam would scale to full steps).
+            grads[layer.in_proj.slot + 1][d..2 * d].fill(0.0);
             for s in 0..n {
                 for i in 0..q {
                     let src = &g_x[(s * q + i) * d..][..d];
@@ -830,7 +978,19 @@ impl WeightGradModel {
             }
             mlp_backward(&g.mlp, input, outs, g_emb, n * g.count, grads, false);
         }
+        self.task_row.map(|row| {
+            let mut g_task = Vec::with_capacity(n * d);
+            for s in 0..n {
+                g_task.extend_from_slice(&g_x[(s * t + row) * d..][..d]);
+            }
+            g_task
+        })
     }
+}
+
+/// What [`WeightGradModel::forward_with_tape`] keeps for [`WeightGradModel::backward`].
+pub struct Tape {
+    chunks: Vec<ChunkTape>,
 }
 
 /// What a chunk's forward pass keeps for its backward pass.
