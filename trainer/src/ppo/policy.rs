@@ -581,10 +581,10 @@ impl Policy for TaskTokensPolicy {
 
     fn detached_gradients(&self, mut tape: DetachedTape, grad_mu: &[f32]) -> Result<GradStore> {
         if let Some((model, bfm_tape)) = tape.tuned.take() {
-            let (grads, g_task) = model.backward(&bfm_tape, grad_mu)?;
-            let mut store = model.grad_store(grads)?;
+            let grads = model.backward(&bfm_tape, grad_mu)?;
+            let mut store = model.grad_store(grads.weights)?;
             let g_task =
-                g_task.context("the fine-tuned model returns its task tokens' gradient")?;
+                (grads.task).context("the fine-tuned model returns its task tokens' gradient")?;
             let encoder = tape
                 .mlp
                 .backward(&tape.input, &tape.outs, g_task, tape.rows);

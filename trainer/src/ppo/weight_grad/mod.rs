@@ -631,11 +631,7 @@ impl WeightGradModel {
     /// Every weight's gradient (in [`WeightGradModel::grad_store`]'s order) and the task
     /// tokens' (where the model takes them) of a loss whose gradient at the action means of
     /// [`WeightGradModel::forward_with_tape`] is `grad_mu` (same samples, same order).
-    pub fn backward(
-        &self,
-        tape: &Tape,
-        grad_mu: &[f32],
-    ) -> Result<(Vec<Vec<f32>>, Option<Vec<f32>>)> {
+    pub fn backward(&self, tape: &Tape, grad_mu: &[f32]) -> Result<Gradients> {
         let b: usize = tape.chunks.iter().map(|c| c.n).sum();
         if grad_mu.len() != b * self.actions {
             bail!("{} action gradients for {b} samples", grad_mu.len());
@@ -680,7 +676,10 @@ impl WeightGradModel {
             tokens.sort_by_key(|(s0, _)| *s0);
             tokens.into_iter().flat_map(|(_, g)| g).collect()
         });
-        Ok((grads, task))
+        Ok(Gradients {
+            weights: grads,
+            task,
+        })
     }
 
     /// The gradients of [`WeightGradModel::mse_gradients`] keyed by the variables, for the
@@ -986,6 +985,14 @@ impl WeightGradModel {
             g_task
         })
     }
+}
+
+/// What [`WeightGradModel::backward`] gives.
+pub struct Gradients {
+    /// Every weight's gradient, in [`WeightGradModel::grad_store`]'s order.
+    pub weights: Vec<Vec<f32>>,
+    /// The task tokens' gradient `[B, d]`, where the model takes them.
+    pub task: Option<Vec<f32>>,
 }
 
 /// What [`WeightGradModel::forward_with_tape`] keeps for [`WeightGradModel::backward`].
