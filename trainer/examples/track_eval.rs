@@ -12,8 +12,9 @@
 //! cargo run --release -p tasktokens-trainer --example track_eval -- runs/bfm/bfm.safetensors --prompt pelvis --clips run
 //! ```
 //!
-//! `--record DIR` keeps the first episode of each clip as a recording (`tasktokens export
-//! --recording DIR/run.recording.safetensors --bvh run.bvh --sheet run.png`).
+//! `--record DIR` keeps the first episode of each clip as a recording, named after the clip
+//! (`tasktokens export --recording DIR/run.recording.safetensors --bvh run.bvh --sheet
+//! run.png`).
 //!
 //! A BFM acts through the runtime's engine under the prompt `--prompt` (the reference's future
 //! poses of one of Track's prompt body sets: `full`, `pelvis`, `pelvis_head`, `l_hand`,
@@ -216,11 +217,12 @@ fn main() -> Result<()> {
             }
             if let (Some(r), Some(dir)) = (recording, &args.record) {
                 std::fs::create_dir_all(dir)?;
-                let path = dir.join(format!("{name}.recording.safetensors"));
+                let path = dir.join(format!("{}.recording.safetensors", clip.name));
                 r.save(&path)?;
                 eprintln!(
-                    "recorded {} frames of {name} in {}",
+                    "recorded {} frames of {} in {}",
                     r.num_frames(),
+                    clip.name,
                     path.display()
                 );
             }

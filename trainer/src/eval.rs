@@ -96,7 +96,8 @@ pub struct EvalArgs {
     /// Seed of the episodes.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// The pose every episode starts in (see `train --start-pose`).
+    /// The pose every episode starts in (see `train --start-pose`; give the one the encoder
+    /// was trained with).
     #[arg(long, value_enum, default_value_t = StartPose::Rest)]
     pub start_pose: StartPose,
     /// Print the success ceiling of a BFM whose top speed is this (m/s) beside the result.

@@ -42,7 +42,7 @@ use crate::ppo::weight_grad::WeightGradModel;
 use crate::ppo::{EnginePolicy, ObsSpec, Policy, VecEnv as _};
 use crate::run_record::{DistillProvenance, Method, RunRecord};
 use crate::sim::tasks::TaskKind;
-use crate::sim::vec_env::{SimRandomization, VecEnvConfig};
+use crate::sim::vec_env::{SimRandomization, StartPose, VecEnvConfig};
 use crate::sim_env::{TARGET_POSE, TARGET_POSE_VISIBLE};
 use crate::train::{mlp_policy, mlp_widths_of, TrainArgs};
 
@@ -622,6 +622,15 @@ pub fn distill(args: DistillArgs) -> Result<()> {
             .as_ref()
             .map_or(0, |m| m.iterations.wrapping_mul(0x9E37_79B9_7F4A_7C15)),
     );
+    // The expert's start pose unless this run names another (Track starts from its clips'
+    // poses either way).
+    let start_pose = match (args.env.start_pose, record.start_pose) {
+        (StartPose::Rest, Some(recorded)) => recorded,
+        (given, Some(recorded)) if given != recorded => bail!(
+            "--start-pose {given:?}: the expert was trained with {recorded:?} (its checkpoint records it)"
+        ),
+        (given, _) => given,
+    };
     let env_cfg = VecEnvConfig {
         num_envs: args.env.num_envs,
         task,
@@ -629,6 +638,7 @@ pub fn distill(args: DistillArgs) -> Result<()> {
         max_episode_steps: args.env.episode_steps,
         character,
         randomization: randomization.clone(),
+        start_pose,
         ..VecEnvConfig::default()
     };
     let motions = crate::train::recorded_motions(&record)?;

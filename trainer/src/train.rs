@@ -317,8 +317,6 @@ fn run_loop<P: Policy>(
     Ok(())
 }
 
-/// The Track task's clips from `--motions` files (`None`: the task's own, bundled), recorded
-/// in the run's record as `motions` when given.
 /// `NAME=WEIGHT` of `--clip-weights`.
 fn parse_clip_weight(s: &str) -> std::result::Result<(String, f32), String> {
     let (name, w) = s
@@ -342,7 +340,16 @@ fn track_motions(
         record.motions = Some(paths.to_vec());
     }
     if !weights.is_empty() {
-        record.clip_weights = Some(weights.to_vec());
+        // One entry per clip (the last given wins), by name: the record does not depend on
+        // the flag's order.
+        let by_name: std::collections::BTreeMap<&str, f32> =
+            weights.iter().map(|(n, w)| (n.as_str(), *w)).collect();
+        record.clip_weights = Some(
+            by_name
+                .into_iter()
+                .map(|(n, w)| (n.to_string(), w))
+                .collect(),
+        );
     }
     recorded_motions(record)
 }

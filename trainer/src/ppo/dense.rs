@@ -128,11 +128,21 @@ pub fn grad_store(
     grads: Vec<(Vec<f32>, Vec<f32>)>,
 ) -> candle_core::Result<GradStore> {
     let mut store = GradStore::default();
+    insert_grads(&mut store, layers, grads)?;
+    Ok(store)
+}
+
+/// Adds an MLP's `(weight, bias)` gradients to `store` (see [`grad_store`]).
+pub fn insert_grads(
+    store: &mut GradStore,
+    layers: &[(Var, Var)],
+    grads: Vec<(Vec<f32>, Vec<f32>)>,
+) -> candle_core::Result<()> {
     for ((w, b), (g_w, g_b)) in layers.iter().zip(grads) {
         store.insert(w.as_tensor(), Tensor::from_vec(g_w, w.shape(), w.device())?);
         store.insert(b.as_tensor(), Tensor::from_vec(g_b, b.shape(), b.device())?);
     }
-    Ok(store)
+    Ok(())
 }
 
 /// Fresh `(weight [in, out], bias)` variables of an MLP from `fan_in` through `sizes`, each
@@ -315,5 +325,97 @@ pub(crate) fn dot(a: &[f32], b: &[f32]) -> f32 {
 pub(crate) fn axpy(alpha: f32, x: &[f32], y: &mut [f32]) {
     for (y, x) in y.iter_mut().zip(x) {
         *y += alpha * x;
+    }
+}
+
+/// ReLU in place.
+#[inline(always)]
+pub(crate) fn relu(x: &mut [f32]) {
+    for v in x {
+        *v = v.max(0.0);
+    }
+}
+
+/// Zeroes `g` where the ReLU's output `y` is zero.
+#[inline(always)]
+pub(crate) fn relu_backward(g: &mut [f32], y: &[f32]) {
+    for (g, y) in g.iter_mut().zip(y) {
+        if *y <= 0.0 {
+            *g = 0.0;
+        }
+    }
+}
+
+/// LayerNorm over rows of `d` values (`gamma.len()`), as PyTorch's: the hand-written passes'
+/// one implementation.
+pub(crate) struct LayerNorm {
+    pub(crate) gamma: Vec<f32>,
+    pub(crate) beta: Vec<f32>,
+    pub(crate) eps: f32,
+}
+
+impl LayerNorm {
+    /// Normalises `u` in place to the layer's output; returns (normalised, 1/std per row).
+    #[inline(always)]
+    pub(crate) fn forward(&self, u: &mut [f32]) -> (Vec<f32>, Vec<f32>) {
+        let d = self.gamma.len();
+        let mut normed = vec![0.0; u.len()];
+        let mut rstd = Vec::with_capacity(u.len() / d);
+        for (row, nrow) in u.chunks_exact_mut(d).zip(normed.chunks_exact_mut(d)) {
+            let mean = row.iter().sum::<f32>() / d as f32;
+            let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / d as f32;
+            let r = 1.0 / (var + self.eps).sqrt();
+            for j in 0..d {
+                nrow[j] = (row[j] - mean) * r;
+                row[j] = nrow[j] * self.gamma[j] + self.beta[j];
+            }
+            rstd.push(r);
+        }
+        (normed, rstd)
+    }
+
+    /// Turns the output gradient `g` into the input's (in place), given [`LayerNorm::forward`]'s
+    /// normalised values and inverse deviations; adds the gain's and shift's gradients to
+    /// `params` where given.
+    #[inline(always)]
+    pub(crate) fn backward(
+        &self,
+        g: &mut [f32],
+        normed: &[f32],
+        rstd: &[f32],
+        params: Option<(&mut [f32], &mut [f32])>,
+    ) {
+        let d = self.gamma.len();
+        if let Some((g_gamma, g_beta)) = params {
+            for (grow, nrow) in g.chunks_exact(d).zip(normed.chunks_exact(d)) {
+                for j in 0..d {
+                    g_gamma[j] += grow[j] * nrow[j];
+                    g_beta[j] += grow[j];
+                }
+            }
+        }
+        for ((grow, nrow), r) in g.chunks_exact_mut(d).zip(normed.chunks_exact(d)).zip(rstd) {
+            let (mut mean_g, mut mean_gn) = (0.0f32, 0.0f32);
+            for j in 0..d {
+                let gn = grow[j] * self.gamma[j];
+                grow[j] = gn;
+                mean_g += gn;
+                mean_gn += gn * nrow[j];
+            }
+            mean_g /= d as f32;
+            mean_gn /= d as f32;
+            for j in 0..d {
+                grow[j] = r * (grow[j] - mean_g - nrow[j] * mean_gn);
+            }
+        }
+    }
+}
+
+/// Adds the gradients `b` to `a`, tensor by tensor (same layout).
+pub(crate) fn add_gradients(a: &mut [Vec<f32>], b: Vec<Vec<f32>>) {
+    for (x, y) in a.iter_mut().zip(b) {
+        for (x, y) in x.iter_mut().zip(y) {
+            *x += y;
+        }
     }
 }

@@ -11,7 +11,7 @@ use tasktokens_runtime::format::schema::Module;
 use tasktokens_runtime::format::{Weight, Weights};
 use tasktokens_runtime::{BfmFile, TaskEncoderFile};
 
-use super::dense::{grad_store, DenseMlp};
+use super::dense::{grad_store, insert_grads, DenseMlp};
 use super::env::ObsSpec;
 use super::normalizer::RunningMeanStd;
 use super::token_grad::{self, Prepared, TokenGradModel};
@@ -588,10 +588,7 @@ impl Policy for TaskTokensPolicy {
             let encoder = tape
                 .mlp
                 .backward(&tape.input, &tape.outs, g_task, tape.rows);
-            for ((w, b), (g_w, g_b)) in self.encoder_layers.iter().zip(encoder) {
-                store.insert(w.as_tensor(), Tensor::from_vec(g_w, w.shape(), w.device())?);
-                store.insert(b.as_tensor(), Tensor::from_vec(g_b, b.shape(), b.device())?);
-            }
+            insert_grads(&mut store, &self.encoder_layers, encoder)?;
             return Ok(store);
         }
         let (Some(frozen), Some(frozen_tape)) = (&self.frozen, &tape.frozen) else {

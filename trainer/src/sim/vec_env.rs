@@ -632,6 +632,28 @@ mod tests {
             );
         }
         assert!(drawn.windows(2).any(|w| w[0] != w[1]), "{drawn:?}");
+        // The ground itself has the drawn friction, episode after episode, whatever the start
+        // pose (its snapshot is taken before the first draw with `Stand`).
+        for start_pose in [StartPose::Rest, StartPose::Stand] {
+            let mut v = VecEnv::new(VecEnvConfig {
+                num_envs: 3,
+                task: TaskKind::Direction,
+                seed: 5,
+                randomization: r.clone(),
+                start_pose,
+                ..VecEnvConfig::default()
+            });
+            let mut seen = Vec::new();
+            for _ in 0..3 {
+                for e in &v.envs {
+                    assert_eq!(e.world.ground_friction(), e.world.cfg.ground_friction);
+                    seen.push(e.world.ground_friction());
+                }
+                v.reset_all();
+            }
+            seen.dedup();
+            assert!(seen.len() > 3, "{start_pose:?}: {seen:?}");
+        }
         assert!(settings(&plain).iter().all(|&s| s == (1.0, 1.0, 4, 3)));
         assert_eq!(
             a.encoder_inputs(),

@@ -205,6 +205,11 @@ impl World {
         self.narrow_phase.clone_from(&s.narrow_phase);
         // A fresh pipeline: no cached solver state survives a reset (determinism).
         self.pipeline = PhysicsPipeline::new();
+        // The snapshot's ground holds the coefficients of when it was taken; the settings
+        // drawn or set since (per-episode randomisation, an evaluation's sweep) stay.
+        let (friction, restitution) = (self.cfg.ground_friction, self.cfg.ground_restitution);
+        self.set_ground_friction(friction);
+        self.set_ground_restitution(restitution);
         let root = self.bodies[self.character.bodies[0]].translation();
         let offset = Pose::from_parts(Vec3::new(xy[0], xy[1], 0.0), Quat::from_rotation_z(yaw))
             * Pose::from_translation(Vec3::new(-root.x, -root.y, 0.0));
@@ -305,6 +310,13 @@ impl World {
         if let Some(c) = self.colliders.get_mut(self.ground) {
             c.set_friction(friction);
         }
+    }
+
+    /// The ground collider's friction coefficient.
+    pub fn ground_friction(&self) -> f32 {
+        self.colliders
+            .get(self.ground)
+            .map_or(0.0, |c| c.friction())
     }
 
     /// Sets the ground restitution (takes effect at the next step).

@@ -1,5 +1,5 @@
-//! The frozen model's layers with their hand-written backward passes to the input: linear,
-//! ReLU MLP and LayerNorm.
+//! The frozen model's layers with their hand-written backward passes to the input: linear and
+//! ReLU MLP (LayerNorm and the ReLU are `ppo::dense`'s).
 
 use super::*;
 
@@ -118,77 +118,19 @@ impl Mlp {
     }
 }
 
-#[inline(always)]
-pub(super) fn relu(x: &mut [f32]) {
-    for v in x {
-        *v = v.max(0.0);
-    }
-}
+pub(super) use crate::ppo::dense::{relu, relu_backward, LayerNorm};
 
-/// Zeroes `g` where the ReLU's output `y` is zero.
-#[inline(always)]
-pub(super) fn relu_backward(g: &mut [f32], y: &[f32]) {
-    for (g, y) in g.iter_mut().zip(y) {
-        if *y <= 0.0 {
-            *g = 0.0;
-        }
-    }
-}
-
-/// LayerNorm over rows of `d` values; keeps the normalised values and inverse deviations.
-pub(super) struct LayerNorm {
-    pub(super) gamma: Vec<f32>,
-    pub(super) beta: Vec<f32>,
-    pub(super) eps: f32,
-}
-
-impl LayerNorm {
-    pub(super) fn load(weights: &Weights, names: &schema::WeightBias, eps: f64) -> Result<Self> {
-        Ok(LayerNorm {
-            gamma: weights.values(&names.weight())?.to_vec(),
-            beta: weights.values(&names.bias())?.to_vec(),
-            eps: eps as f32,
-        })
-    }
-
-    /// Normalises `u` in place to the layer's output; returns (normalised, 1/std per row).
-    #[inline(always)]
-    pub(super) fn forward(&self, u: &mut [f32]) -> (Vec<f32>, Vec<f32>) {
-        let d = self.gamma.len();
-        let mut normed = vec![0.0; u.len()];
-        let mut rstd = Vec::with_capacity(u.len() / d);
-        for (row, nrow) in u.chunks_exact_mut(d).zip(normed.chunks_exact_mut(d)) {
-            let mean = row.iter().sum::<f32>() / d as f32;
-            let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / d as f32;
-            let r = 1.0 / (var + self.eps).sqrt();
-            for j in 0..d {
-                nrow[j] = (row[j] - mean) * r;
-                row[j] = nrow[j] * self.gamma[j] + self.beta[j];
-            }
-            rstd.push(r);
-        }
-        (normed, rstd)
-    }
-
-    /// The input gradient from the output gradient `g` (in place).
-    #[inline(always)]
-    pub(super) fn backward(&self, g: &mut [f32], normed: &[f32], rstd: &[f32]) {
-        let d = self.gamma.len();
-        for ((grow, nrow), r) in g.chunks_exact_mut(d).zip(normed.chunks_exact(d)).zip(rstd) {
-            let (mut mean_g, mut mean_gn) = (0.0f32, 0.0f32);
-            for j in 0..d {
-                let gn = grow[j] * self.gamma[j];
-                grow[j] = gn;
-                mean_g += gn;
-                mean_gn += gn * nrow[j];
-            }
-            mean_g /= d as f32;
-            mean_gn /= d as f32;
-            for j in 0..d {
-                grow[j] = r * (grow[j] - mean_g - nrow[j] * mean_gn);
-            }
-        }
-    }
+/// Loads a LayerNorm's gain and shift.
+pub(super) fn load_norm(
+    weights: &Weights,
+    names: &schema::WeightBias,
+    eps: f64,
+) -> Result<LayerNorm> {
+    Ok(LayerNorm {
+        gamma: weights.values(&names.weight())?.to_vec(),
+        beta: weights.values(&names.bias())?.to_vec(),
+        eps: eps as f32,
+    })
 }
 
 pub(super) struct EncoderLayer {

@@ -75,8 +75,8 @@ impl TokenGradModel {
                     out_proj: Linear::load(w, &names.out_proj)?,
                     ff0: Linear::load(w, &names.ff0)?,
                     ff1: Linear::load(w, &names.ff1)?,
-                    norm1: LayerNorm::load(w, &names.norm1, t.layer_norm_eps)?,
-                    norm2: LayerNorm::load(w, &names.norm2, t.layer_norm_eps)?,
+                    norm1: load_norm(w, &names.norm1, t.layer_norm_eps)?,
+                    norm2: load_norm(w, &names.norm2, t.layer_norm_eps)?,
                 })
             })
             .collect::<Result<Vec<_>>>()?;
@@ -453,7 +453,9 @@ impl TokenGradModel {
             let layer = &self.layers[l];
             let lt = &tape.layers[l];
             let q_rows = if l == last { 1 } else { t };
-            layer.norm2.backward(&mut g_x, &lt.norm2.0, &lt.norm2.1);
+            layer
+                .norm2
+                .backward(&mut g_x, &lt.norm2.0, &lt.norm2.1, None);
             let mut g_hidden = layer.ff1.backward(&g_x, n * q_rows);
             relu_backward(&mut g_hidden, &lt.hidden);
             gemm_nn(
@@ -468,7 +470,9 @@ impl TokenGradModel {
                 d,
                 true,
             );
-            layer.norm1.backward(&mut g_x, &lt.norm1.0, &lt.norm1.1);
+            layer
+                .norm1
+                .backward(&mut g_x, &lt.norm1.0, &lt.norm1.1, None);
             // `g_x` is now the gradient at the attention's residual input (the query rows) and
             // at the attention output.
             let g_y = layer.out_proj.backward(&g_x, n * q_rows);

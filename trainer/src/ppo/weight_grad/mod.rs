@@ -7,8 +7,10 @@
 //! normalisation, visibility masks, post-norm transformer layers, prior, latent embedding and
 //! decoder; tests against candle's autograd in `tests`), with two shortcuts that change no
 //! value: the last transformer layer computes only the state row, the one row that reaches the
-//! action, and the first layer of an MLP that reads observations gets no input gradient. Samples
-//! go in chunks of [`CHUNK`] over rayon's threads, each thread summing its chunks' gradients.
+//! action, and the first layer of an MLP that reads observations gets no input gradient. One
+//! difference: the attention's key bias gets its exact gradient, zero, where autograd leaves
+//! rounding noise. Samples go in chunks of [`CHUNK`] over rayon's threads, each thread summing
+//! its chunks' gradients.
 
 use std::collections::HashMap;
 
@@ -20,7 +22,9 @@ use tasktokens_runtime::config::{OutputActivation, TokenKind};
 use tasktokens_runtime::format::schema::{self, Module};
 use tasktokens_runtime::BfmFile;
 
-use super::dense::{axpy, dot, gemm_nn, gemm_nt, gemm_tn, softmax};
+use super::dense::{
+    add_gradients, axpy, dot, gemm_nn, gemm_nt, gemm_tn, relu, relu_backward, softmax, LayerNorm,
+};
 use super::policy::BfmFields;
 
 #[cfg(test)]
@@ -140,68 +144,22 @@ fn mlp_backward(
     unreachable!("an MLP has at least one layer")
 }
 
-fn relu(x: &mut [f32]) {
-    for v in x {
-        *v = v.max(0.0);
-    }
-}
-
-fn relu_backward(g: &mut [f32], y: &[f32]) {
-    for (g, y) in g.iter_mut().zip(y) {
-        if *y <= 0.0 {
-            *g = 0.0;
-        }
-    }
-}
-
-/// LayerNorm over rows of `d`; gain at `slot`, shift at `slot + 1`.
-struct LayerNorm {
-    gamma: Vec<f32>,
-    beta: Vec<f32>,
-    eps: f32,
+/// A trainable LayerNorm: gain at `slot`, shift at `slot + 1`.
+struct Norm {
+    ln: LayerNorm,
     slot: usize,
 }
 
-impl LayerNorm {
-    /// Normalises `u` in place; returns (normalised values, 1/std per row).
+impl Norm {
     fn forward(&self, u: &mut [f32]) -> (Vec<f32>, Vec<f32>) {
-        let d = self.gamma.len();
-        let mut normed = vec![0.0; u.len()];
-        let mut rstd = Vec::with_capacity(u.len() / d);
-        for (row, nrow) in u.chunks_exact_mut(d).zip(normed.chunks_exact_mut(d)) {
-            let mean = row.iter().sum::<f32>() / d as f32;
-            let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / d as f32;
-            let r = 1.0 / (var + self.eps).sqrt();
-            for j in 0..d {
-                nrow[j] = (row[j] - mean) * r;
-                row[j] = nrow[j] * self.gamma[j] + self.beta[j];
-            }
-            rstd.push(r);
-        }
-        (normed, rstd)
+        self.ln.forward(u)
     }
 
     /// Adds the gain and shift gradients and turns the output gradient `g` into the input's.
     fn backward(&self, g: &mut [f32], normed: &[f32], rstd: &[f32], grads: &mut [Vec<f32>]) {
-        let d = self.gamma.len();
-        let (g_gamma, rest) = grads[self.slot..].split_at_mut(1);
-        let (g_gamma, g_beta) = (&mut g_gamma[0], &mut rest[0]);
-        for ((grow, nrow), r) in g.chunks_exact_mut(d).zip(normed.chunks_exact(d)).zip(rstd) {
-            let (mut mean_g, mut mean_gn) = (0.0f32, 0.0f32);
-            for j in 0..d {
-                g_gamma[j] += grow[j] * nrow[j];
-                g_beta[j] += grow[j];
-                let gn = grow[j] * self.gamma[j];
-                grow[j] = gn;
-                mean_g += gn;
-                mean_gn += gn * nrow[j];
-            }
-            mean_g /= d as f32;
-            mean_gn /= d as f32;
-            for j in 0..d {
-                grow[j] = r * (grow[j] - mean_g - nrow[j] * mean_gn);
-            }
-        }
+        let (gamma, beta) = grads[self.slot..].split_at_mut(1);
+        let params = Some((gamma[0].as_mut_slice(), beta[0].as_mut_slice()));
+        self.ln.backward(g, normed, rstd, params);
     }
 }
 
@@ -264,8 +222,8 @@ struct TrunkLayer {
     out_proj: Linear,
     ff0: Linear,
     ff1: Linear,
-    norm1: LayerNorm,
-    norm2: LayerNorm,
+    norm1: Norm,
+    norm2: Norm,
 }
 
 /// What a layer's forward pass keeps for the backward pass (`q` query rows per sample: all of
@@ -361,13 +319,15 @@ impl Loader<'_> {
         }
     }
 
-    fn norm(&mut self, names: &schema::WeightBias, eps: f64) -> Result<LayerNorm> {
+    fn norm(&mut self, names: &schema::WeightBias, eps: f64) -> Result<Norm> {
         let (gamma, slot) = self.take(&names.weight())?;
         let (beta, _) = self.take(&names.bias())?;
-        Ok(LayerNorm {
-            gamma,
-            beta,
-            eps: eps as f32,
+        Ok(Norm {
+            ln: LayerNorm {
+                gamma,
+                beta,
+                eps: eps as f32,
+            },
             slot,
         })
     }
@@ -436,6 +396,12 @@ impl WeightGradModel {
                     }
                 },
             };
+            if visible.is_some() && !spec.maskable {
+                bail!(
+                    "`{}_visible`: this token can never be masked",
+                    spec.kind.as_str()
+                );
+            }
             if spec.kind == TokenKind::Terrain && c.decoder_uses_terrain {
                 terrain = Some((field, spec.count * spec.input_size));
             }
@@ -591,11 +557,7 @@ impl WeightGradModel {
                 (sum + part, grads)
             })
             .reduce(zero, |(a, mut ga), (b, gb)| {
-                for (x, y) in ga.iter_mut().zip(gb) {
-                    for (x, y) in x.iter_mut().zip(y) {
-                        *x += y;
-                    }
-                }
+                add_gradients(&mut ga, gb);
                 (a + b, ga)
             });
         Ok((sum * scale as f64, grads))
@@ -664,11 +626,7 @@ impl WeightGradModel {
                 (grads, tokens)
             })
             .reduce(zero, |(mut ga, mut ta), (gb, tb)| {
-                for (x, y) in ga.iter_mut().zip(gb) {
-                    for (x, y) in x.iter_mut().zip(y) {
-                        *x += y;
-                    }
-                }
+                add_gradients(&mut ga, gb);
                 ta.extend(tb);
                 (ga, ta)
             });

@@ -765,8 +765,6 @@ mod tests {
         );
     }
 
-    /// A switch continues the reference from where it stands: the root moves less than a
-    /// running step between the frames before and after, and the clip changes.
     /// A clip's weight applies to its mirror image too and changes only those two; an unknown
     /// name or a negative weight is refused by name.
     #[test]
@@ -797,6 +795,8 @@ mod tests {
         assert!(err.contains("kick=-1"), "{err}");
     }
 
+    /// A switch continues the reference from where it stands: the root moves less than a
+    /// running step between the frames before and after, and the clip changes.
     #[test]
     fn a_clip_switch_continues_from_the_current_reference() {
         let mut cfg = TrackConfig::with_clips(&["walk", "run"]).unwrap();
