@@ -35,6 +35,28 @@ pub struct ClipReport {
     pub contact_share: f32,
     /// The largest excess of a joint angle over its range (rad), and the body it moves.
     pub range_excess: (f32, String),
+    /// The longest span with no foot on the ground (s) and the lowest foot point's highest
+    /// height in it (m). A flight of `T` seconds rises `g T^2 / 8` (0.20 m for 0.4 s): a long
+    /// span that stays far lower is a reference that floats (a retargeting artefact), not a
+    /// jump.
+    pub airborne: (f32, f32),
+}
+
+/// The longest run of frames whose lowest foot point is above [`CONTACT_HEIGHT`]: its
+/// length (s) and the highest of those points in it (m).
+fn longest_airborne(lowest_foot: &[f32], frame_time: f32) -> (f32, f32) {
+    let (mut best, mut run) = ((0usize, 0f32), (0usize, 0f32));
+    for &z in lowest_foot {
+        run = if z > CONTACT_HEIGHT {
+            (run.0 + 1, run.1.max(z))
+        } else {
+            (0, 0.0)
+        };
+        if run.0 > best.0 {
+            best = run;
+        }
+    }
+    (best.0 as f32 * frame_time, best.1)
 }
 
 /// Measures `clip` on `model` (the clip must have been made for that skeleton).
@@ -70,7 +92,9 @@ pub fn check(model: &CharacterModel, clip: &MotionClip) -> ClipReport {
         }
     }
 
+    let airborne = longest_airborne(&lowest_foot, clip.frame_time);
     ClipReport {
+        airborne,
         name: clip.name.clone(),
         frames: clip.num_frames(),
         duration: clip.duration(),
@@ -94,7 +118,7 @@ fn median(v: &mut [f32]) -> f32 {
 
 impl ClipReport {
     /// The header of [`fmt::Display`]'s table rows.
-    pub const HEADER: &'static str = "| clip | frames | s | root m/s | penetration cm | foot float cm (median) | skating m/s (median) | feet on ground | worst range excess |\n|---|---|---|---|---|---|---|---|---|";
+    pub const HEADER: &'static str = "| clip | frames | s | root m/s | penetration cm | foot float cm (median) | skating m/s (median) | feet on ground | worst range excess | longest airborne s (highest foot cm; a flight that long rises cm) |\n|---|---|---|---|---|---|---|---|---|---|";
 }
 
 impl fmt::Display for ClipReport {
@@ -106,7 +130,7 @@ impl fmt::Display for ClipReport {
         };
         write!(
             f,
-            "| {} | {} | {:.2} | {:.2} | {:.1} | {:.1} | {:.2} | {:.0}% | {} |",
+            "| {} | {} | {:.2} | {:.2} | {:.1} | {:.1} | {:.2} | {:.0}% | {} | {:.2} ({:.1}; {:.1}) |",
             self.name,
             self.frames,
             self.duration,
@@ -115,7 +139,25 @@ impl fmt::Display for ClipReport {
             100.0 * self.foot_float,
             self.skating,
             100.0 * self.contact_share,
-            range
+            range,
+            self.airborne.0,
+            100.0 * self.airborne.1,
+            100.0 * 9.81 * self.airborne.0 * self.airborne.0 / 8.0,
         )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The longest airborne span counts consecutive frames above the contact height and keeps
+    /// that span's highest point, not another span's.
+    #[test]
+    fn the_longest_airborne_span_and_its_height() {
+        let z = [0.0, 0.05, 0.30, 0.0, 0.03, 0.04, 0.05, 0.04, 0.0];
+        let (t, h) = longest_airborne(&z, 0.1);
+        assert!((t - 0.4).abs() < 1e-6 && (h - 0.05).abs() < 1e-6, "{t} {h}");
+        assert_eq!(longest_airborne(&[0.0, 0.01], 0.1), (0.0, 0.0));
     }
 }
