@@ -15,9 +15,17 @@
 //!   ankle + toe), so a push-off that keeps the source's toes on the ground sinks our longer toes
 //!   into it. The lift above ignores the toes; in each frame a toe below the ground is then bent
 //!   up (about its pitch hinge) until it rests on it, as real toes do at push-off.
+//! - Where our legs are shorter than the source's at full stretch, a stance on one straight leg
+//!   leaves our feet above the ground: DeepMimic's kick rises onto its support leg and, on our
+//!   humanoid, floats 4-6 cm for 0.43 s, where a flight of 0.43 s would rise 23 cm. A span with
+//!   no foot on the ground whose feet rise less than [`FLOAT_SHARE`] of what a flight that long
+//!   rises is a float, not a flight: its frames are lowered until the lowest point of the body
+//!   touches the ground, the span widened to the frames around it that still clear the ground,
+//!   so that the lowering starts and ends at zero.
 
 use rapier3d::glamx::Vec3;
 
+use super::check::CONTACT_HEIGHT;
 use super::clip::MotionClip;
 use super::kinematics;
 use crate::sim::CharacterModel;
@@ -32,6 +40,10 @@ pub const TOE_TOLERANCE: f32 = 0.002;
 
 /// How far each side of a frame that must be lifted its lift fades out (s).
 pub const LIFT_RAMP: f32 = 0.1;
+
+/// A span with no foot on the ground whose feet rise less than this share of `g T^2 / 8` (the
+/// rise of a flight of its length `T`) floats and is lowered onto the ground.
+pub const FLOAT_SHARE: f32 = 0.5;
 
 /// The largest toe bend tried (rad).
 const MAX_TOE_BEND: f32 = 1.4;
@@ -78,6 +90,7 @@ pub fn settle_on_ground(model: &CharacterModel, clip: &mut MotionClip) {
     for (p, lift) in clip.root_position.iter_mut().zip(&lifts) {
         p.z += lift - line;
     }
+    lower_floats(model, clip);
     let joints = clip.num_joints();
     for f in 0..clip.num_frames() {
         for &toe in &toes {
@@ -120,6 +133,51 @@ pub fn settle_on_ground(model: &CharacterModel, clip: &mut MotionClip) {
             }
             bent(clip, sign * hi);
         }
+    }
+}
+
+/// Lowers the spans of `clip` that float (see the module docs): each frame of such a span by
+/// the height of the body's lowest point. Spans across a looping clip's seam are not joined.
+fn lower_floats(model: &CharacterModel, clip: &mut MotionClip) {
+    let bodies = model.num_bodies();
+    let (mut clearance, mut foot) = (Vec::new(), Vec::new());
+    for f in 0..clip.num_frames() {
+        let low = kinematics::lowest_points(model, &clip.body_poses(model, f));
+        clearance.push(low.iter().copied().fold(f32::INFINITY, f32::min));
+        foot.push(
+            (0..bodies)
+                .filter(|&b| model.is_foot[b])
+                .map(|b| low[b])
+                .fold(f32::INFINITY, f32::min),
+        );
+    }
+    let n = clip.num_frames();
+    let mut f = 0;
+    while f < n {
+        if foot[f] <= CONTACT_HEIGHT {
+            f += 1;
+            continue;
+        }
+        let start = f;
+        while f < n && foot[f] > CONTACT_HEIGHT {
+            f += 1;
+        }
+        let t = (f - start) as f32 * clip.frame_time;
+        let rise = foot[start..f].iter().copied().fold(0.0, f32::max);
+        if rise >= FLOAT_SHARE * 9.81 * t * t / 8.0 {
+            continue; // a flight
+        }
+        let (mut a, mut b) = (start, f);
+        while a > 0 && clearance[a - 1] > TOE_TOLERANCE {
+            a -= 1;
+        }
+        while b < n && clearance[b] > TOE_TOLERANCE {
+            b += 1;
+        }
+        for (p, c) in clip.root_position[a..b].iter_mut().zip(&clearance[a..b]) {
+            p.z -= c.max(0.0);
+        }
+        f = b;
     }
 }
 

@@ -607,3 +607,43 @@ fn skating_and_jerk_of_a_sliding_stand() {
         "{slide:?}"
     );
 }
+
+/// A standing clip raised 5 cm for 0.5 s floats (a flight that long would rise 31 cm) and is
+/// lowered back onto the ground; the same clip raised on a ballistic arc of that length (a
+/// jump) keeps its flight.
+#[test]
+fn a_floating_stance_is_lowered_and_a_flight_is_kept() {
+    use super::ground::settle_on_ground;
+    use super::kinematics::lowest_points;
+    let model = CharacterModel::default_humanoid();
+    let stand = super::standing::standing_clip(&model);
+    let lowest = |clip: &MotionClip, f: usize| {
+        lowest_points(&model, &clip.body_poses(&model, f))
+            .into_iter()
+            .fold(f32::INFINITY, f32::min)
+    };
+    let (a, b) = (10usize, 25usize); // 0.5 s at 30 frames per second
+    for flight in [false, true] {
+        let mut clip = stand.clone();
+        clip.looping = false;
+        for f in a..b {
+            let s = (f - a) as f32 / (b - a) as f32;
+            clip.root_position[f].z += if flight {
+                // The arc of a 0.5-s flight: g T^2 / 8 = 0.31 m at its top.
+                4.0 * 0.31 * s * (1.0 - s)
+            } else {
+                0.05
+            };
+        }
+        settle_on_ground(&model, &mut clip);
+        let mid = lowest(&clip, (a + b) / 2);
+        if flight {
+            assert!(mid > 0.25, "the flight was lowered to {mid}");
+        } else {
+            for f in 0..clip.num_frames() {
+                let z = lowest(&clip, f);
+                assert!(z.abs() < 0.005, "frame {f} floats at {z}");
+            }
+        }
+    }
+}
