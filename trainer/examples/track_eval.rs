@@ -102,6 +102,11 @@ fn main() -> Result<()> {
         .iter()
         .position(|p| *p == args.prompt)
         .with_context(|| format!("--prompt `{}`: one of {}", args.prompt, PROMPTS.join(", ")))?;
+    // An expert's reference action looks as far ahead as in its training.
+    let reference_lead = match &expert {
+        Some(meta) => RunRecord::of_checkpoint(meta)?.reference_lead.unwrap_or(1),
+        None => 1,
+    };
     let clips = if !args.clips.is_empty() {
         args.clips.clone()
     } else {
@@ -152,6 +157,7 @@ fn main() -> Result<()> {
             time_warp: [1.0, 1.0],
             switch_rate: 0.0,
             prompt_set: Some(prompt_set),
+            reference_lead,
             ..TrackConfig::default()
         };
         let mut sums = Sums::default();

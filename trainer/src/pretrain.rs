@@ -80,6 +80,9 @@ pub struct ExpertArgs {
     /// With `--task track`: relative chances of clips at a reset (`train --clip-weights`).
     #[arg(long, value_delimiter = ',')]
     pub clip_weights: Vec<String>,
+    /// With `--task track`: `train --reference-lead`.
+    #[arg(long, default_value_t = 1)]
+    pub reference_lead: usize,
     /// Start the actor from another expert's checkpoint (same MLP widths); input columns the
     /// other lacks (the gait's phase) start at zero weight, so the start acts as that expert
     /// plus the reference. Give it again with `--resume` (the run's checkpoint then wins).
@@ -193,6 +196,8 @@ impl ExpertArgs {
         if !weights.is_empty() {
             argv.extend(["--clip-weights", &weights]);
         }
+        let lead = self.reference_lead.to_string();
+        argv.extend(["--reference-lead", &lead]);
         let mut args = Wrapper::parse_from(argv).args;
         args.env.character = self.character.clone();
         args.env.randomize = self.randomize.clone();

@@ -139,6 +139,9 @@ pub struct RunRecord {
     /// `--clip-weights` of a Track run (absent at the clips' default chances).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub clip_weights: Option<Vec<(String, f32)>>,
+    /// `--reference-lead` of a Track run (absent at 1).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reference_lead: Option<usize>,
     /// `--init-actor` of a from-scratch run.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub init_actor: Option<PathBuf>,
@@ -182,6 +185,7 @@ impl RunRecord {
             prompt: false,
             motions: None,
             clip_weights: None,
+            reference_lead: None,
             init_actor: None,
             token_start: None,
             imitate: None,
@@ -229,6 +233,7 @@ impl RunRecord {
             prompt => "prompt",
             motions => "motions",
             clip_weights => "clip_weights",
+            reference_lead => "reference_lead",
             init_actor => "init_actor",
             token_start => "token_start",
             imitate => "imitate",

@@ -163,6 +163,10 @@ pub struct TrainArgs {
     /// `kick=4,punch=4,jump=4`); recorded in the checkpoint.
     #[arg(long, value_delimiter = ',', value_parser = parse_clip_weight)]
     pub clip_weights: Vec<(String, f32)>,
+    /// With `--task track`: control steps ahead of the reference pose whose joint angles the
+    /// expert's action adds to (1: the next step's; 3 leads the PD's 0.1-s lag); recorded.
+    #[arg(long, default_value_t = 1)]
+    pub reference_lead: usize,
     /// Output folder: `encoder.safetensors`, `checkpoint.safetensors` and `log.jsonl`.
     #[arg(long, default_value = "runs/train")]
     pub out: PathBuf,
@@ -358,13 +362,18 @@ fn track_motions(
 /// bundled ones at their default chances.
 pub fn recorded_motions(record: &RunRecord) -> Result<Option<TrackConfig>> {
     let mut track = match &record.motions {
-        None if record.clip_weights.is_none() => return Ok(None),
+        None if record.clip_weights.is_none() && record.reference_lead.is_none() => {
+            return Ok(None)
+        }
         None => TrackConfig::default(),
         Some(paths) => TrackConfig::from_files(paths)
             .context("the motion files this expert was trained on (recorded in its checkpoint)")?,
     };
     for (name, w) in record.clip_weights.iter().flatten() {
         track = track.with_clip_weight(name, *w).context("--clip-weights")?;
+    }
+    if let Some(lead) = record.reference_lead {
+        track.reference_lead = lead;
     }
     Ok(Some(track))
 }
@@ -489,6 +498,18 @@ pub fn run(args: TrainArgs) -> Result<()> {
             "--motions gives the clips of the track task; this run's task is {}",
             args.task
         );
+    }
+    if args.reference_lead != 1 && task != TaskKind::Track {
+        bail!(
+            "--reference-lead sets the track task's reference action; this run's task is {}",
+            args.task
+        );
+    }
+    if args.reference_lead == 0 {
+        bail!("--reference-lead must be at least 1 control step");
+    }
+    if args.reference_lead != 1 {
+        record.reference_lead = Some(args.reference_lead);
     }
     if !args.clip_weights.is_empty() && task != TaskKind::Track {
         bail!(

@@ -36,6 +36,10 @@ pub struct TrackConfig {
     pub clip_weights: Vec<f32>,
     /// Control steps ahead of each observed reference frame.
     pub lookahead: [usize; 2],
+    /// Control steps ahead of the reference pose whose joint angles are the reference action
+    /// (1: the next step's). The PD lags a moving target by about `kd / kp` (0.1 s, 3 steps,
+    /// on the shipped humanoid): a pose further ahead makes a zero residual lead by that lag.
+    pub reference_lead: usize,
     /// A body further than this from its reference ends the episode (m).
     pub max_drift: f32,
     /// Reward weights and error scales: `w exp(-k e)` for mean squared body position error
@@ -88,6 +92,7 @@ impl TrackConfig {
             clips,
             clip_weights: Vec::new(),
             lookahead: [1, 5],
+            reference_lead: 1,
             max_drift: 0.5,
             weights: [0.5, 0.3, 0.1, 0.1],
             scales: [100.0, 10.0, 0.1, 0.1],
@@ -383,7 +388,8 @@ impl Track {
             let ahead = self.cfg.lookahead[k] as f32 * CONTROL_DT * self.warp;
             self.ahead[k] = self.reference_poses(world, self.time + ahead);
         }
-        let (_, local) = self.clip().sample(self.time + CONTROL_DT * self.warp);
+        let lead = self.cfg.reference_lead as f32 * CONTROL_DT * self.warp;
+        let (_, local) = self.clip().sample(self.time + lead);
         self.reference_action = kinematics::joint_angles(&world.model, &local)
             .into_iter()
             .map(|a| a / std::f32::consts::PI)
@@ -659,6 +665,28 @@ mod tests {
         task.observe(&world, &mut obs);
         assert!(obs.iter().all(|v| v.is_finite()));
         assert_eq!(task.reference_action().unwrap().len(), 69);
+    }
+
+    /// The reference action holds the joint angles of the reference `reference_lead` control
+    /// steps ahead of the episode's time.
+    #[test]
+    fn the_reference_action_looks_reference_lead_steps_ahead() {
+        for lead in [1usize, 3] {
+            let mut cfg = TrackConfig::with_clips(&["run"]).unwrap();
+            cfg.reference_lead = lead;
+            let mut task = Track::new(cfg);
+            let (world, _) = world_for(&mut task);
+            let (_, local) = task.clip().sample(task.time() + lead as f32 * CONTROL_DT);
+            let want: Vec<f32> = kinematics::joint_angles(&world.model, &local)
+                .into_iter()
+                .map(|a| a / std::f32::consts::PI)
+                .collect();
+            assert_eq!(
+                task.reference_action().unwrap(),
+                want.as_slice(),
+                "lead {lead}"
+            );
+        }
     }
 
     /// Playing the reference's own joint angles as PD targets (the PD alone, no policy) tracks
