@@ -507,6 +507,14 @@ pub fn run(args: EvalArgs) -> Result<()> {
                 );
             }
         }
+        let trained_pose = provenance.start_pose.unwrap_or_default();
+        if trained_pose != args.start_pose {
+            println!(
+                "note: {} was trained from the {trained_pose:?} start pose but is evaluated from {:?} (--start-pose)",
+                p.display(),
+                args.start_pose
+            );
+        }
         if TaskKind::parse(&enc.config.task) != Some(task) {
             bail!(
                 "{} is an encoder for task `{}`, not `{}`",

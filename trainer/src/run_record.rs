@@ -275,6 +275,9 @@ pub struct EncoderProvenance {
     /// What the imitating start did.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub imitate: Option<ImitateRecord>,
+    /// The pose the training episodes started in (absent for the rest pose).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub start_pose: Option<StartPose>,
     /// PPO updates done when the file was written.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub updates: Option<u64>,

@@ -658,6 +658,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
         prompt: Some(prompt),
         token_start: Some(start),
         imitate: imitated,
+        start_pose: record.start_pose,
         ..EncoderProvenance::default()
     };
     template.config.provenance = provenance.to_map();
