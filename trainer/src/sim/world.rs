@@ -206,10 +206,19 @@ impl World {
         // A fresh pipeline: no cached solver state survives a reset (determinism).
         self.pipeline = PhysicsPipeline::new();
         // The snapshot's ground holds the coefficients of when it was taken; the settings
-        // drawn or set since (per-episode randomisation, an evaluation's sweep) stay.
+        // drawn or set since (per-episode randomisation, an evaluation's sweep) stay. Only a
+        // changed coefficient is written: a modified collider changes rapier's contact order,
+        // and with it every later step.
         let (friction, restitution) = (self.cfg.ground_friction, self.cfg.ground_restitution);
-        self.set_ground_friction(friction);
-        self.set_ground_restitution(restitution);
+        let held = (self.colliders.get(self.ground)).map(|c| (c.friction(), c.restitution()));
+        if let Some((f, r)) = held {
+            if f != friction {
+                self.set_ground_friction(friction);
+            }
+            if r != restitution {
+                self.set_ground_restitution(restitution);
+            }
+        }
         let root = self.bodies[self.character.bodies[0]].translation();
         let offset = Pose::from_parts(Vec3::new(xy[0], xy[1], 0.0), Quat::from_rotation_z(yaw))
             * Pose::from_translation(Vec3::new(-root.x, -root.y, 0.0));
