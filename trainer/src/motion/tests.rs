@@ -31,12 +31,7 @@ fn dm_text(looping: bool, frames: &[Vec<f64>]) -> String {
 }
 
 fn body(model: &CharacterModel, name: &str) -> usize {
-    model
-        .mjcf
-        .bodies
-        .iter()
-        .position(|b| b.name == name)
-        .unwrap()
+    model.mjcf.body_index(name).unwrap()
 }
 
 #[test]

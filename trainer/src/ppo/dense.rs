@@ -328,6 +328,107 @@ pub(crate) fn axpy(alpha: f32, x: &[f32], y: &mut [f32]) {
     }
 }
 
+/// A linear layer `y = x W^T + b`, `W` row-major `[out, in]` (PyTorch layout): the hand-written
+/// passes' one implementation (`token_grad` through the frozen BFM, `weight_grad` with its
+/// weights' gradients).
+pub(crate) struct Linear {
+    pub(crate) w: Vec<f32>,
+    pub(crate) b: Vec<f32>,
+    pub(crate) inputs: usize,
+    pub(crate) outputs: usize,
+}
+
+impl Linear {
+    /// The layer of weight `w` and bias `b`; fails, naming the layer `prefix`, when the weight
+    /// is not a whole number of rows of the bias's length.
+    pub(crate) fn new(prefix: &str, w: Vec<f32>, b: Vec<f32>) -> anyhow::Result<Self> {
+        let outputs = b.len();
+        if outputs == 0 || !w.len().is_multiple_of(outputs) {
+            anyhow::bail!(
+                "`{prefix}`: weight of {} values for {outputs} outputs",
+                w.len()
+            );
+        }
+        Ok(Linear {
+            inputs: w.len() / outputs,
+            w,
+            b,
+            outputs,
+        })
+    }
+
+    /// `y[m, out] = x[m, in] W^T + b`.
+    #[inline(always)]
+    pub(crate) fn forward(&self, x: &[f32], m: usize) -> Vec<f32> {
+        let mut y = bias_rows(&self.b, m);
+        gemm_nt(
+            m,
+            self.inputs,
+            self.outputs,
+            x,
+            self.inputs,
+            &self.w,
+            self.inputs,
+            &mut y,
+            self.outputs,
+            true,
+        );
+        y
+    }
+
+    /// The input gradient `gx[m, in] = gy[m, out] W`.
+    #[inline(always)]
+    pub(crate) fn backward(&self, gy: &[f32], m: usize) -> Vec<f32> {
+        let mut gx = vec![0.0; m * self.inputs];
+        gemm_nn(
+            m,
+            self.outputs,
+            self.inputs,
+            gy,
+            self.outputs,
+            &self.w,
+            self.inputs,
+            &mut gx,
+            self.inputs,
+            false,
+        );
+        gx
+    }
+}
+
+impl AsRef<Linear> for Linear {
+    fn as_ref(&self) -> &Linear {
+        self
+    }
+}
+
+/// `m` copies of the bias `b`, one per row.
+#[inline(always)]
+pub(crate) fn bias_rows(b: &[f32], m: usize) -> Vec<f32> {
+    let mut y = Vec::with_capacity(m * b.len());
+    for _ in 0..m {
+        y.extend_from_slice(b);
+    }
+    y
+}
+
+/// Every layer's output of a ReLU MLP of `layers` (no activation after the last) for `x`
+/// (`[m, in]`), hidden ones after the ReLU; the last is the MLP's output.
+#[inline(always)]
+pub(crate) fn mlp_forward<L: AsRef<Linear>>(layers: &[L], x: &[f32], m: usize) -> Vec<Vec<f32>> {
+    let mut outs: Vec<Vec<f32>> = Vec::with_capacity(layers.len());
+    for (i, l) in layers.iter().enumerate() {
+        let mut y = l
+            .as_ref()
+            .forward(outs.last().map_or(x, |v| v.as_slice()), m);
+        if i + 1 < layers.len() {
+            relu(&mut y);
+        }
+        outs.push(y);
+    }
+    outs
+}
+
 /// ReLU in place.
 #[inline(always)]
 pub(crate) fn relu(x: &mut [f32]) {

@@ -367,6 +367,23 @@ impl TaskTokensPolicy {
         self
     }
 
+    /// The encoder's current MLP, its normalised input for the samples `index` of the
+    /// task-input field `task_input`, and its layers' outputs (the task tokens last).
+    fn encode(
+        &self,
+        task_input: &Tensor,
+        index: &Tensor,
+    ) -> Result<(DenseMlp, Vec<f32>, Vec<Vec<f32>>)> {
+        let encoder = DenseMlp::from_vars(&self.encoder_layers, true)?;
+        let input: Vec<f32> = self
+            .encoder
+            .normalize(&task_input.index_select(index, 0)?)?
+            .flatten_all()?
+            .to_vec1()?;
+        let outs = encoder.forward(&input, index.elem_count());
+        Ok((encoder, input, outs))
+    }
+
     /// [`Policy::detached_mean`] of the fine-tune baseline: the encoder and every BFM weight
     /// differentiated by hand ([`WeightGradModel`]) at the variables' current values.
     fn tuned_mean(
@@ -380,18 +397,7 @@ impl TaskTokensPolicy {
             .iter()
             .map(|f| f.index_select(&index, 0)?.flatten_all()?.to_vec1())
             .collect::<candle_core::Result<_>>()?;
-        let encoder = DenseMlp::from_vars(&self.encoder_layers, true)?;
-        let task_input = Tensor::from_slice(
-            &values[self.fields.task_input],
-            (rows.len(), self.encoder.config().input_size),
-            &Device::Cpu,
-        )?;
-        let input: Vec<f32> = self
-            .encoder
-            .normalize(&task_input)?
-            .flatten_all()?
-            .to_vec1()?;
-        let outs = encoder.forward(&input, rows.len());
+        let (encoder, input, outs) = self.encode(&fields[self.fields.task_input], &index)?;
         let token = outs.last().expect("the encoder has layers");
         let model = WeightGradModel::with_task_token(file, self.bfm.vars(), &self.fields)?;
         let (mu, bfm_tape) = model.forward_with_tape(&values, Some(token))?;
@@ -557,15 +563,8 @@ impl Policy for TaskTokensPolicy {
         let (Some(frozen), Some(prepared)) = (&self.frozen, prepared) else {
             bail!("the hand-written pass needs the frozen model and the prepared batch");
         };
-        let encoder = DenseMlp::from_vars(&self.encoder_layers, true)?;
         let index = Tensor::from_slice(rows, rows.len(), &Device::Cpu)?;
-        let task_input = fields[self.fields.task_input].index_select(&index, 0)?;
-        let input: Vec<f32> = self
-            .encoder
-            .normalize(&task_input)?
-            .flatten_all()?
-            .to_vec1()?;
-        let outs = encoder.forward(&input, rows.len());
+        let (encoder, input, outs) = self.encode(&fields[self.fields.task_input], &index)?;
         let token = outs.last().expect("the encoder has layers");
         let (mu, tape) = frozen.forward(prepared, rows, token)?;
         let tape = DetachedTape {

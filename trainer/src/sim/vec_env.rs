@@ -515,14 +515,7 @@ mod tests {
     #[test]
     fn the_stand_start_pose_lowers_the_arms_at_every_reset() {
         let model = CharacterModel::default_humanoid();
-        let body = |name: &str| {
-            model
-                .mjcf
-                .bodies
-                .iter()
-                .position(|b| b.name == name)
-                .unwrap()
-        };
+        let body = |name: &str| model.mjcf.body_index(name).unwrap();
         let (hand, pelvis) = (body("L_Hand"), body("Pelvis"));
         for pose in [StartPose::Rest, StartPose::Stand] {
             let mut env = VecEnv::new(VecEnvConfig {

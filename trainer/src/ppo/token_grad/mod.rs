@@ -71,10 +71,10 @@ impl TokenGradModel {
             .map(|l| {
                 let names = schema::trunk_layer(l);
                 Ok(EncoderLayer {
-                    in_proj: Linear::load(w, &names.in_proj)?,
-                    out_proj: Linear::load(w, &names.out_proj)?,
-                    ff0: Linear::load(w, &names.ff0)?,
-                    ff1: Linear::load(w, &names.ff1)?,
+                    in_proj: load_linear(w, &names.in_proj)?,
+                    out_proj: load_linear(w, &names.out_proj)?,
+                    ff0: load_linear(w, &names.ff0)?,
+                    ff1: load_linear(w, &names.ff1)?,
                     norm1: load_norm(w, &names.norm1, t.layer_norm_eps)?,
                     norm2: load_norm(w, &names.norm2, t.layer_norm_eps)?,
                 })

@@ -23,7 +23,7 @@ use tasktokens_runtime::format::schema::{self, Module};
 use tasktokens_runtime::BfmFile;
 
 use super::dense::{
-    add_gradients, axpy, dot, gemm_nn, gemm_nt, gemm_tn, relu, relu_backward, softmax, LayerNorm,
+    add_gradients, axpy, dot, gemm_tn, mlp_forward, relu, relu_backward, softmax, LayerNorm, Linear,
 };
 use super::policy::BfmFields;
 
@@ -33,35 +33,22 @@ mod tests;
 /// Samples per parallel work item.
 pub const CHUNK: usize = 32;
 
-/// A linear layer `y = x W^T + b`, `W` row-major `[out, in]`; its weight's gradient is at
-/// `slot` of the gradient list, its bias's at `slot + 1`.
-struct Linear {
-    w: Vec<f32>,
-    b: Vec<f32>,
-    inputs: usize,
-    outputs: usize,
+/// A trainable linear layer: its weight's gradient is at `slot` of the gradient list, its
+/// bias's at `slot + 1`.
+struct Trained {
+    lin: Linear,
     slot: usize,
 }
 
-impl Linear {
+impl AsRef<Linear> for Trained {
+    fn as_ref(&self) -> &Linear {
+        &self.lin
+    }
+}
+
+impl Trained {
     fn forward(&self, x: &[f32], m: usize) -> Vec<f32> {
-        let mut y = Vec::with_capacity(m * self.outputs);
-        for _ in 0..m {
-            y.extend_from_slice(&self.b);
-        }
-        gemm_nt(
-            m,
-            self.inputs,
-            self.outputs,
-            x,
-            self.inputs,
-            &self.w,
-            self.inputs,
-            &mut y,
-            self.outputs,
-            true,
-        );
-        y
+        self.lin.forward(x, m)
     }
 
     /// Adds the weight and bias gradients of output gradient `g` (`[m, out]`) at input `x` to
@@ -74,55 +61,22 @@ impl Linear {
         grads: &mut [Vec<f32>],
         input_grad: bool,
     ) -> Option<Vec<f32>> {
-        gemm_tn(
-            (m, self.outputs, self.inputs),
-            g,
-            x,
-            &mut grads[self.slot],
-            true,
-        );
+        let (inputs, outputs) = (self.lin.inputs, self.lin.outputs);
+        gemm_tn((m, outputs, inputs), g, x, &mut grads[self.slot], true);
         let gb = &mut grads[self.slot + 1];
-        for row in g.chunks_exact(self.outputs) {
+        for row in g.chunks_exact(outputs) {
             for (b, v) in gb.iter_mut().zip(row) {
                 *b += v;
             }
         }
-        input_grad.then(|| {
-            let mut gx = vec![0.0; m * self.inputs];
-            gemm_nn(
-                m,
-                self.outputs,
-                self.inputs,
-                g,
-                self.outputs,
-                &self.w,
-                self.inputs,
-                &mut gx,
-                self.inputs,
-                false,
-            );
-            gx
-        })
+        input_grad.then(|| self.lin.backward(g, m))
     }
-}
-
-/// ReLU MLPs (no activation after the last layer).
-fn mlp_forward(layers: &[Linear], x: &[f32], m: usize) -> Vec<Vec<f32>> {
-    let mut outs: Vec<Vec<f32>> = Vec::with_capacity(layers.len());
-    for (i, l) in layers.iter().enumerate() {
-        let mut y = l.forward(outs.last().map_or(x, |v| v.as_slice()), m);
-        if i + 1 < layers.len() {
-            relu(&mut y);
-        }
-        outs.push(y);
-    }
-    outs
 }
 
 /// Adds an MLP's weight gradients from its output gradient `g`, given its input `x` and the
 /// outputs of [`mlp_forward`]; returns its input gradient where `input_grad`.
 fn mlp_backward(
-    layers: &[Linear],
+    layers: &[Trained],
     x: &[f32],
     outs: &[Vec<f32>],
     mut g: Vec<f32>,
@@ -213,15 +167,15 @@ struct Group {
     visible: Option<usize>,
     row: usize,
     norm: Option<RunningNorm>,
-    mlp: Vec<Linear>,
+    mlp: Vec<Trained>,
 }
 
 /// One post-norm transformer layer.
 struct TrunkLayer {
-    in_proj: Linear,
-    out_proj: Linear,
-    ff0: Linear,
-    ff1: Linear,
+    in_proj: Trained,
+    out_proj: Trained,
+    ff0: Trained,
+    ff1: Trained,
     norm1: Norm,
     norm2: Norm,
 }
@@ -256,10 +210,10 @@ pub struct WeightGradModel {
     d: usize,
     heads: usize,
     layers: Vec<TrunkLayer>,
-    prior: Vec<Linear>,
-    latent_embed: Vec<Linear>,
+    prior: Vec<Trained>,
+    latent_embed: Vec<Trained>,
     decoder_norm: RunningNorm,
-    decoder: Vec<Linear>,
+    decoder: Vec<Trained>,
     tanh: bool,
     actions: usize,
 }
@@ -281,27 +235,16 @@ impl Loader<'_> {
         Ok((values, self.used.len() - 1))
     }
 
-    fn linear(&mut self, names: &schema::WeightBias) -> Result<Linear> {
+    fn linear(&mut self, names: &schema::WeightBias) -> Result<Trained> {
         let (w, slot) = self.take(&names.weight())?;
         let (b, _) = self.take(&names.bias())?;
-        let outputs = b.len();
-        if outputs == 0 || w.len() % outputs != 0 {
-            bail!(
-                "`{}`: weight of {} values for {outputs} outputs",
-                names.prefix,
-                w.len()
-            );
-        }
-        Ok(Linear {
-            inputs: w.len() / outputs,
-            w,
-            b,
-            outputs,
+        Ok(Trained {
+            lin: Linear::new(&names.prefix, w, b)?,
             slot,
         })
     }
 
-    fn mlp(&mut self, module: Module, layers: usize) -> Result<Vec<Linear>> {
+    fn mlp(&mut self, module: Module, layers: usize) -> Result<Vec<Trained>> {
         if layers == 0 {
             bail!("{module:?} has no layers");
         }
@@ -764,7 +707,7 @@ impl WeightGradModel {
         let terrain = self
             .terrain
             .map(|(f, size)| &fields[f][s0 * size..(s0 + n) * size]);
-        let width = self.decoder[0].inputs;
+        let width = self.decoder[0].lin.inputs;
         let le_size = le.len() / n;
         let mut decoder_input = Vec::with_capacity(n * width);
         for s in 0..n {
@@ -811,7 +754,7 @@ impl WeightGradModel {
                 *g *= 1.0 - m * m;
             }
         }
-        let width = self.decoder[0].inputs;
+        let width = self.decoder[0].lin.inputs;
         let g_in = mlp_backward(
             &self.decoder,
             &tape.decoder_input,
