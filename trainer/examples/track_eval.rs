@@ -7,6 +7,11 @@
 //! the mean largest drift, and the share of 1-s windows whose root speed was within 20% of the
 //! reference's.
 //!
+//! `--rule mean` ends an episode instead where the mean distance of the bodies from their
+//! references exceeds 0.5 m: ProtoMotions' success test of a tracker, looser than the body
+//! test above. The table then has both: the share tracked under ProtoMotions' rule, and the
+//! share of those where no body ever drifted more than 0.5 m.
+//!
 //! ```sh
 //! cargo run --release -p tasktokens-trainer --example track_eval -- runs/track/checkpoint.safetensors
 //! cargo run --release -p tasktokens-trainer --example track_eval -- runs/bfm/bfm.safetensors --prompt pelvis --clips run
@@ -33,7 +38,7 @@ use tasktokens_trainer::motion::{bundled, MotionClip};
 use tasktokens_trainer::ppo::{EnginePolicy, MlpPolicy, Policy, VecEnv as _};
 use tasktokens_trainer::run_record::RunRecord;
 use tasktokens_trainer::sim::tasks::{
-    TaskKind, Track, TrackConfig, CONTROL_DT, DEFAULT_TRACK_CLIPS,
+    DriftRule, TaskKind, Track, TrackConfig, CONTROL_DT, DEFAULT_TRACK_CLIPS,
 };
 use tasktokens_trainer::sim::vec_env::VecEnvConfig;
 use tasktokens_trainer::sim_env::SimTaskEnv;
@@ -67,6 +72,10 @@ struct Args {
     /// Length of a looping clip's episode (s).
     #[arg(long, default_value_t = 5.0)]
     seconds: f32,
+    /// What ends an episode as lost: `any` (a body more than 0.5 m from its reference) or
+    /// `mean` (the bodies' mean distance more than 0.5 m; ProtoMotions' rule).
+    #[arg(long, default_value = "any", value_parser = ["any", "mean"])]
+    rule: String,
     /// Record the first episode of each clip into this folder (`CLIP.recording.safetensors`,
     /// for `tasktokens export --bvh / --sheet`).
     #[arg(long)]
@@ -136,8 +145,18 @@ fn main() -> Result<()> {
             args.episodes
         ),
     }
-    println!("| clip | episode length (s) | tracked to the end | mean time tracked (s) | mean body error (cm) | mean largest drift (cm) | speed windows within 20% |");
-    println!("|---|---|---|---|---|---|---|");
+    let drift_rule = match args.rule.as_str() {
+        "mean" => DriftRule::MeanOfBodies,
+        _ => DriftRule::AnyBody,
+    };
+    if drift_rule == DriftRule::MeanOfBodies {
+        println!("episodes end where the bodies' mean distance from the reference exceeds 0.5 m (ProtoMotions' rule)");
+        println!("| clip | episode length (s) | tracked to the end, mean rule | of those, no body ever > 0.5 m | mean time tracked (s) | mean body error (cm) | mean largest drift (cm) | mean largest mean drift (cm) | speed windows within 20% |");
+        println!("|---|---|---|---|---|---|---|---|---|");
+    } else {
+        println!("| clip | episode length (s) | tracked to the end | mean time tracked (s) | mean body error (cm) | mean largest drift (cm) | speed windows within 20% |");
+        println!("|---|---|---|---|---|---|---|");
+    }
     for name in &clips {
         let clip = Arc::new(if name.ends_with(".safetensors") {
             MotionClip::load(name)?
@@ -158,6 +177,7 @@ fn main() -> Result<()> {
             switch_rate: 0.0,
             prompt_set: Some(prompt_set),
             reference_lead,
+            drift_rule,
             ..TrackConfig::default()
         };
         let mut sums = Sums::default();
@@ -234,11 +254,24 @@ fn main() -> Result<()> {
             }
         }
         let d = sums.done as f64;
-        println!(
-            "| {name} | {seconds:.2} | {:.1}% ({}/{}) | {:.2} | {:.1} | {:.1} | {} |",
+        let tracked = format!(
+            "{:.1}% ({}/{})",
             100.0 * sums.tracked as f64 / d,
             sums.tracked,
-            sums.done,
+            sums.done
+        );
+        let strict = if drift_rule == DriftRule::MeanOfBodies {
+            format!(" {} |", sums.tracked_strictly)
+        } else {
+            String::new()
+        };
+        let mean_drift = if drift_rule == DriftRule::MeanOfBodies {
+            format!(" {:.1} |", 100.0 * sums.mean_drift / d)
+        } else {
+            String::new()
+        };
+        println!(
+            "| {name} | {seconds:.2} | {tracked} |{strict} {:.2} | {:.1} | {:.1} |{mean_drift} {} |",
             sums.steps as f64 * CONTROL_DT as f64 / d,
             100.0 * sums.error / d,
             100.0 * sums.drift / d,
@@ -261,9 +294,12 @@ fn main() -> Result<()> {
 struct Sums {
     done: usize,
     tracked: usize,
+    /// Tracked episodes in which no body ever drifted more than 0.5 m.
+    tracked_strictly: usize,
     steps: usize,
     error: f64,
     drift: f64,
+    mean_drift: f64,
     windows: f64,
     matched: f64,
 }
@@ -278,9 +314,11 @@ impl Sums {
         };
         self.done += 1;
         self.tracked += end.success as usize;
+        self.tracked_strictly += (end.success && metric("max_drift_m") <= 0.5) as usize;
         self.steps += end.length;
         self.error += metric("mean_body_error_m");
         self.drift += metric("max_drift_m");
+        self.mean_drift += metric("max_mean_drift_m");
         self.windows += metric("speed_windows");
         self.matched += metric("speed_windows_matched");
     }

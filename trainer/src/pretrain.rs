@@ -83,6 +83,9 @@ pub struct ExpertArgs {
     /// With `--task track`: `train --reference-lead`.
     #[arg(long, default_value_t = 1)]
     pub reference_lead: usize,
+    /// With `--task track`: `train --max-drift` (m).
+    #[arg(long, default_value_t = 0.5)]
+    pub max_drift: f32,
     /// Start the actor from another expert's checkpoint (same MLP widths); input columns the
     /// other lacks (the gait's phase) start at zero weight, so the start acts as that expert
     /// plus the reference. Give it again with `--resume` (the run's checkpoint then wins).
@@ -198,6 +201,8 @@ impl ExpertArgs {
         }
         let lead = self.reference_lead.to_string();
         argv.extend(["--reference-lead", &lead]);
+        let drift = self.max_drift.to_string();
+        argv.extend(["--max-drift", &drift]);
         let mut args = Wrapper::parse_from(argv).args;
         args.env.character = self.character.clone();
         args.env.randomize = self.randomize.clone();

@@ -142,6 +142,9 @@ pub struct RunRecord {
     /// `--reference-lead` of a Track run (absent at 1).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub reference_lead: Option<usize>,
+    /// `--max-drift` of a Track run (absent at 0.5 m).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_drift: Option<f32>,
     /// `--init-actor` of a from-scratch run.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub init_actor: Option<PathBuf>,
@@ -186,6 +189,7 @@ impl RunRecord {
             motions: None,
             clip_weights: None,
             reference_lead: None,
+            max_drift: None,
             init_actor: None,
             token_start: None,
             imitate: None,
@@ -234,6 +238,7 @@ impl RunRecord {
             motions => "motions",
             clip_weights => "clip_weights",
             reference_lead => "reference_lead",
+            max_drift => "max_drift",
             init_actor => "init_actor",
             token_start => "token_start",
             imitate => "imitate",

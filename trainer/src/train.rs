@@ -167,6 +167,10 @@ pub struct TrainArgs {
     /// expert's action adds to (1: the next step's; 3 leads the PD's 0.1-s lag); recorded.
     #[arg(long, default_value_t = 1)]
     pub reference_lead: usize,
+    /// With `--task track`: the drift of a body from its reference that ends an episode (m;
+    /// ProtoMotions trains its tracker at 0.25); recorded, and followed by `pretrain distill`.
+    #[arg(long, default_value_t = 0.5)]
+    pub max_drift: f32,
     /// Output folder: `encoder.safetensors`, `checkpoint.safetensors` and `log.jsonl`.
     #[arg(long, default_value = "runs/train")]
     pub out: PathBuf,
@@ -362,7 +366,10 @@ fn track_motions(
 /// bundled ones at their default chances.
 pub fn recorded_motions(record: &RunRecord) -> Result<Option<TrackConfig>> {
     let mut track = match &record.motions {
-        None if record.clip_weights.is_none() && record.reference_lead.is_none() => {
+        None if record.clip_weights.is_none()
+            && record.reference_lead.is_none()
+            && record.max_drift.is_none() =>
+        {
             return Ok(None)
         }
         None => TrackConfig::default(),
@@ -374,6 +381,9 @@ pub fn recorded_motions(record: &RunRecord) -> Result<Option<TrackConfig>> {
     }
     if let Some(lead) = record.reference_lead {
         track.reference_lead = lead;
+    }
+    if let Some(drift) = record.max_drift {
+        track.max_drift = drift;
     }
     Ok(Some(track))
 }
@@ -510,6 +520,18 @@ pub fn run(args: TrainArgs) -> Result<()> {
     }
     if args.reference_lead != 1 {
         record.reference_lead = Some(args.reference_lead);
+    }
+    if args.max_drift != 0.5 && task != TaskKind::Track {
+        bail!(
+            "--max-drift sets when the track task's episodes end; this run's task is {}",
+            args.task
+        );
+    }
+    if !(args.max_drift > 0.0 && args.max_drift.is_finite()) {
+        bail!("--max-drift {}: a distance above 0 m", args.max_drift);
+    }
+    if args.max_drift != 0.5 {
+        record.max_drift = Some(args.max_drift);
     }
     if !args.clip_weights.is_empty() && task != TaskKind::Track {
         bail!(
@@ -764,4 +786,22 @@ fn shift_last_bias(encoder: &mut TaskEncoderFile, shift: &[f32]) -> Result<()> {
         .weights
         .insert(&name, Weight::f32(vec![bias.len()], bias));
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::run_record::Method;
+
+    /// A Track run's recorded reference lead and drift reach the task it resumes or is
+    /// distilled on; a record with neither (nor clips) keeps the default task.
+    #[test]
+    fn recorded_track_settings_reach_the_task() {
+        let mut record = RunRecord::new(Method::FromScratch, "track", "h", 128, &[]);
+        assert!(recorded_motions(&record).unwrap().is_none());
+        record.reference_lead = Some(3);
+        record.max_drift = Some(0.25);
+        let track = recorded_motions(&record).unwrap().unwrap();
+        assert_eq!((track.reference_lead, track.max_drift), (3, 0.25));
+    }
 }

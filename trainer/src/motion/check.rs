@@ -40,7 +40,13 @@ pub struct ClipReport {
     /// span that stays far lower is a reference that floats (a retargeting artefact), not a
     /// jump.
     pub airborne: (f32, f32),
+    /// The deepest overlap of two bodies that collide in the simulator (m), the two bodies,
+    /// and the share of frames where some pair overlaps by more than [`SELF_OVERLAP`].
+    pub self_penetration: (f32, String, f32),
 }
+
+/// Two bodies that overlap by more than this (m) in a frame count as interpenetrating there.
+pub const SELF_OVERLAP: f32 = 0.01;
 
 /// The longest run of frames whose lowest foot point is above [`CONTACT_HEIGHT`]: its
 /// length (s) and the highest of those points in it (m).
@@ -68,8 +74,14 @@ pub fn check(model: &CharacterModel, clip: &MotionClip) -> ClipReport {
     let mut lowest_foot = Vec::with_capacity(clip.num_frames());
     let (mut contact_speeds, mut foot_frames) = (Vec::new(), 0usize);
     let mut worst = (0f32, String::new());
+    let (mut overlap, mut overlap_frames) = ((0f32, 0, 0), 0usize);
     for f in 0..clip.num_frames() {
         let poses = clip.body_poses(model, f);
+        let here = kinematics::self_penetration(model, &poses);
+        overlap_frames += usize::from(here.0 > SELF_OVERLAP);
+        if here.0 > overlap.0 {
+            overlap = here;
+        }
         let low = kinematics::lowest_points(model, &poses);
         penetration = penetration.max(-low.iter().copied().fold(f32::INFINITY, f32::min));
         lowest_foot.push(feet.iter().map(|&b| low[b]).fold(f32::INFINITY, f32::min));
@@ -93,8 +105,18 @@ pub fn check(model: &CharacterModel, clip: &MotionClip) -> ClipReport {
     }
 
     let airborne = longest_airborne(&lowest_foot, clip.frame_time);
+    let body = |b: usize| model.mjcf.bodies[b].name.as_str();
     ClipReport {
         airborne,
+        self_penetration: (
+            overlap.0,
+            if overlap.0 > 0.0 {
+                format!("{}-{}", body(overlap.1), body(overlap.2))
+            } else {
+                String::new()
+            },
+            overlap_frames as f32 / clip.num_frames().max(1) as f32,
+        ),
         name: clip.name.clone(),
         frames: clip.num_frames(),
         duration: clip.duration(),
@@ -118,7 +140,7 @@ fn median(v: &mut [f32]) -> f32 {
 
 impl ClipReport {
     /// The header of [`fmt::Display`]'s table rows.
-    pub const HEADER: &'static str = "| clip | frames | s | root m/s | penetration cm | foot float cm (median) | skating m/s (median) | feet on ground | worst range excess | longest airborne s (highest foot cm; a flight that long rises cm) |\n|---|---|---|---|---|---|---|---|---|---|";
+    pub const HEADER: &'static str = "| clip | frames | s | root m/s | penetration cm | foot float cm (median) | skating m/s (median) | feet on ground | worst range excess | longest airborne s (highest foot cm; a flight that long rises cm) | self-overlap cm (bodies; frames over 1 cm) |\n|---|---|---|---|---|---|---|---|---|---|---|";
 }
 
 impl fmt::Display for ClipReport {
@@ -130,7 +152,7 @@ impl fmt::Display for ClipReport {
         };
         write!(
             f,
-            "| {} | {} | {:.2} | {:.2} | {:.1} | {:.1} | {:.2} | {:.0}% | {} | {:.2} ({:.1}; {:.1}) |",
+            "| {} | {} | {:.2} | {:.2} | {:.1} | {:.1} | {:.2} | {:.0}% | {} | {:.2} ({:.1}; {:.1}) | {:.1} ({}; {:.0}%) |",
             self.name,
             self.frames,
             self.duration,
@@ -143,6 +165,9 @@ impl fmt::Display for ClipReport {
             self.airborne.0,
             100.0 * self.airborne.1,
             100.0 * 9.81 * self.airborne.0 * self.airborne.0 / 8.0,
+            100.0 * self.self_penetration.0,
+            self.self_penetration.1,
+            100.0 * self.self_penetration.2,
         )
     }
 }
@@ -159,5 +184,30 @@ mod tests {
         let (t, h) = longest_airborne(&z, 0.1);
         assert!((t - 0.4).abs() < 1e-6 && (h - 0.05).abs() < 1e-6, "{t} {h}");
         assert_eq!(longest_airborne(&[0.0, 0.01], 0.1), (0.0, 0.0));
+    }
+
+    /// The rest pose overlaps nowhere by more than the check's tolerance; a hand pushed into the
+    /// chest is found, with its depth and the two bodies.
+    #[test]
+    fn self_penetration_finds_a_hand_inside_the_chest() {
+        use crate::sim::character::BodyRole;
+        let model = CharacterModel::default_humanoid();
+        let rest = kinematics::body_poses(
+            &model,
+            rapier3d::prelude::Pose::from_translation(Vec3::new(0.0, 0.0, 0.9)),
+            &vec![rapier3d::glamx::Quat::IDENTITY; model.joints.len()],
+        );
+        let (depth, _, _) = kinematics::self_penetration(&model, &rest);
+        assert!(depth < SELF_OVERLAP, "rest pose overlaps by {depth} m");
+        let (hand, chest) = (
+            model.body_of(BodyRole::RightHand),
+            model.mjcf.body_index("Chest").unwrap(),
+        );
+        let mut poses = rest.clone();
+        poses[hand].translation = rest[chest].translation;
+        let (depth, a, b) = kinematics::self_penetration(&model, &poses);
+        assert!(depth > 0.05, "hand in the chest overlaps by {depth} m");
+        let pair = [a, b];
+        assert!(pair.contains(&hand), "pair {pair:?}, hand {hand}");
     }
 }

@@ -153,6 +153,63 @@ fn support_below(shape: GeomShape, frame: Pose) -> Vec3 {
     }
 }
 
+/// The deepest overlap between the geoms of two bodies that the simulator lets collide (every
+/// pair but a joint's parent and child) with the bodies at `poses`: its depth (m, 0 when none
+/// overlap) and the two bodies. A reference that puts a hand inside the chest asks for a pose
+/// the simulated character cannot take.
+pub fn self_penetration(model: &CharacterModel, poses: &[Pose]) -> (f32, usize, usize) {
+    use rapier3d::parry::query;
+    use rapier3d::parry::shape::{Ball, Capsule, Cuboid, Shape};
+    let placed: Vec<Vec<(Pose, Box<dyn Shape>)>> = model
+        .mjcf
+        .bodies
+        .iter()
+        .zip(poses)
+        .map(|(b, &pose)| {
+            b.geoms
+                .iter()
+                .map(|g| {
+                    let shape: Box<dyn Shape> = match g.shape {
+                        GeomShape::Sphere { radius } => Box::new(Ball::new(radius)),
+                        GeomShape::Capsule {
+                            radius,
+                            half_length,
+                        } => Box::new(Capsule::new_z(half_length, radius)),
+                        GeomShape::Box { half_extents } => {
+                            Box::new(Cuboid::new(Vec3::from(half_extents)))
+                        }
+                    };
+                    (pose * Pose::from_parts(g.pos, g.quat), shape)
+                })
+                .collect()
+        })
+        .collect();
+    let jointed = |a: usize, b: usize| {
+        model
+            .joints
+            .iter()
+            .any(|j| (j.parent, j.child) == (a, b) || (j.parent, j.child) == (b, a))
+    };
+    let mut worst = (0f32, 0, 0);
+    for a in 0..placed.len() {
+        for b in a + 1..placed.len() {
+            if jointed(a, b) {
+                continue;
+            }
+            for (pa, sa) in &placed[a] {
+                for (pb, sb) in &placed[b] {
+                    if let Ok(Some(c)) = query::contact(pa, sa.as_ref(), pb, sb.as_ref(), 0.0) {
+                        if -c.dist > worst.0 {
+                            worst = (-c.dist, a, b);
+                        }
+                    }
+                }
+            }
+        }
+    }
+    worst
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -8,9 +8,10 @@
 //! character's root, and its rotation error; it adds the reference's joint angles to its own
 //! output ([`Task::reference_action`]). The reward is PHC's: body positions, rotations and
 //! velocities against the reference's. By default the clips come with their mirror images and
-//! each episode plays its clip 0.75-1.3x as fast ([`TrackConfig::time_warp`]). The episode ends when any body drifts more than
-//! [`TrackConfig::max_drift`] from its reference (a failure), or when a clip that does not loop
-//! ends (a success).
+//! each episode plays its clip 0.75-1.3x as fast ([`TrackConfig::time_warp`]). The episode ends
+//! when the character drifts more than [`TrackConfig::max_drift`] from its reference (a failure;
+//! by default when any body does, [`DriftRule`]), or when a clip that does not loop ends (a
+//! success).
 
 use std::sync::Arc;
 
@@ -40,8 +41,10 @@ pub struct TrackConfig {
     /// (1: the next step's). The PD lags a moving target by about `kd / kp` (0.1 s, 3 steps,
     /// on the shipped humanoid): a pose further ahead makes a zero residual lead by that lag.
     pub reference_lead: usize,
-    /// A body further than this from its reference ends the episode (m).
+    /// A drift beyond this (m, measured by `drift_rule`) ends the episode as a failure.
     pub max_drift: f32,
+    /// How the drift compared with `max_drift` is measured.
+    pub drift_rule: DriftRule,
     /// Reward weights and error scales: `w exp(-k e)` for mean squared body position error
     /// (m^2), rotation error (rad^2), linear and angular velocity errors.
     pub weights: [f32; 4],
@@ -69,6 +72,18 @@ pub struct TrackConfig {
     pub prompt_set: Option<usize>,
 }
 
+/// How [`Track`] measures a character's drift from its reference at one step.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum DriftRule {
+    /// The distance of the body furthest from its reference: the success test, and
+    /// the tracker's training termination in ProtoMotions (`max_joint_err`, at 0.25 m).
+    #[default]
+    AnyBody,
+    /// The mean over bodies of their distances to the reference: ProtoMotions' success test
+    /// when it evaluates a tracker (a clip fails where this exceeds 0.5 m at any frame).
+    MeanOfBodies,
+}
+
 /// The bodies a prompt may show (MaskedMimic's conditioning bodies): the full set, then the
 /// sparse prompts a student must follow. One is drawn per episode and at each clip switch.
 pub const PROMPT_BODY_SETS: [&[BodyRole]; 7] = [
@@ -94,6 +109,7 @@ impl TrackConfig {
             lookahead: [1, 5],
             reference_lead: 1,
             max_drift: 0.5,
+            drift_rule: DriftRule::AnyBody,
             weights: [0.5, 0.3, 0.1, 0.1],
             scales: [100.0, 10.0, 0.1, 0.1],
             end_margin: 0.5,
@@ -273,6 +289,8 @@ pub struct Track {
     error_sum: f32,
     steps: usize,
     worst_drift: f32,
+    /// The largest mean distance of the bodies from their references at a step this episode.
+    worst_mean_drift: f32,
     /// The current speed window: where the character's and the reference's roots started it
     /// (ground plane), and its steps so far; then the windows completed and those whose speeds
     /// matched ([`SPEED_WINDOW_STEPS`], [`SPEED_TOLERANCE`]).
@@ -326,6 +344,7 @@ impl Track {
             error_sum: 0.0,
             steps: 0,
             worst_drift: 0.0,
+            worst_mean_drift: 0.0,
             window_start: [Vec3::ZERO; 2],
             window_steps: 0,
             windows: 0,
@@ -490,7 +509,8 @@ impl Task for Track {
         self.placement = Pose::from_rotation(Quat::from_rotation_z(yaw))
             * Pose::from_translation(Vec3::new(-start.x, -start.y, 0.0));
         self.failed = false;
-        (self.error_sum, self.steps, self.worst_drift) = (0.0, 0, 0.0);
+        (self.error_sum, self.steps) = (0.0, 0);
+        (self.worst_drift, self.worst_mean_drift) = (0.0, 0.0);
         self.now = self.reference(world, self.time);
         self.update_ahead(world);
         world.set_kinematic_state(&self.now.poses, Some((&self.now.linear, &self.now.angular)));
@@ -534,10 +554,15 @@ impl Task for Track {
             self.start_window(world);
         }
         let drift = self.max_drift(world);
-        self.error_sum += distance / n;
+        let mean_drift = distance / n;
+        self.error_sum += mean_drift;
         self.steps += 1;
         self.worst_drift = self.worst_drift.max(drift);
-        let drifted = drift > self.cfg.max_drift;
+        self.worst_mean_drift = self.worst_mean_drift.max(mean_drift);
+        let drifted = match self.cfg.drift_rule {
+            DriftRule::AnyBody => drift,
+            DriftRule::MeanOfBodies => mean_drift,
+        } > self.cfg.max_drift;
         self.failed |= drifted;
         let over = self.clip_over();
         if !over && rng.random::<f32>() < self.cfg.switch_rate * CONTROL_DT {
@@ -582,7 +607,8 @@ impl Task for Track {
     }
 
     /// `mean_body_error_m`: the mean over steps and bodies of the distance to the reference;
-    /// `max_drift_m`: the largest distance of any body at any step; `speed_windows`: the 1-s
+    /// `max_drift_m`: the largest distance of any body at any step; `max_mean_drift_m`: the
+    /// largest mean distance of the bodies at a step; `speed_windows`: the 1-s
     /// windows completed, `speed_windows_matched`: those whose root speed (ground plane) was
     /// within 20% of the reference's (or 0.1 m/s).
     fn metrics(&self) -> Vec<(&'static str, f32)> {
@@ -594,6 +620,7 @@ impl Task for Track {
                 self.error_sum / self.steps.max(1) as f32,
             ),
             ("max_drift_m", self.worst_drift),
+            ("max_mean_drift_m", self.worst_mean_drift),
         ]
     }
 
@@ -726,6 +753,41 @@ mod tests {
             "a runner held at the rest pose must drift off its reference"
         );
         assert!(!task.success());
+    }
+
+    /// One hand 0.8 m off its reference loses the episode by the body rule but not by the
+    /// bodies' mean (ProtoMotions' evaluation rule); the whole character 0.6 m off loses it by
+    /// both. The metrics report both drifts either way.
+    #[test]
+    fn the_drift_rules_measure_one_body_or_the_mean() {
+        let hand = CharacterModel::default_humanoid().body_of(BodyRole::RightHand);
+        for (rule, shift_all, lost) in [
+            (DriftRule::AnyBody, false, true),
+            (DriftRule::MeanOfBodies, false, false),
+            (DriftRule::MeanOfBodies, true, true),
+        ] {
+            let mut cfg = TrackConfig::with_clips(&["stand"]).unwrap();
+            cfg.drift_rule = rule;
+            let mut task = Track::new(cfg);
+            let (mut world, mut rng) = world_for(&mut task);
+            let mut poses = task.now.poses.clone();
+            for (b, p) in poses.iter_mut().enumerate() {
+                if shift_all || b == hand {
+                    p.translation += Vec3::new(if shift_all { 0.6 } else { 0.8 }, 0.0, 0.0);
+                }
+            }
+            world.set_kinematic_state(&poses, None);
+            let step = task.step(&world, &mut rng);
+            assert_eq!(step.terminate, lost, "{rule:?}, all shifted {shift_all}");
+            assert_eq!(task.success(), !lost);
+            let metric = |k: &str| task.metrics().iter().find(|(m, _)| *m == k).unwrap().1;
+            let (worst, mean) = (metric("max_drift_m"), metric("max_mean_drift_m"));
+            if shift_all {
+                assert!((mean - 0.6).abs() < 0.02, "{mean}");
+            } else {
+                assert!((worst - 0.8).abs() < 0.02 && mean < 0.05, "{worst} {mean}");
+            }
+        }
     }
 
     /// The default task holds its clips and their mirrors, draws them by their weights, and a
