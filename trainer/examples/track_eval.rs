@@ -72,6 +72,9 @@ struct Args {
     /// Length of a looping clip's episode (s).
     #[arg(long, default_value_t = 5.0)]
     seconds: f32,
+    /// Play every clip this many times as fast as recorded (training draws 0.75-1.3).
+    #[arg(long, default_value_t = 1.0)]
+    warp: f32,
     /// What ends an episode as lost: `any` (a body more than 0.5 m from its reference) or
     /// `mean` (the bodies' mean distance more than 0.5 m; ProtoMotions' rule).
     #[arg(long, default_value = "any", value_parser = ["any", "mean"])]
@@ -157,6 +160,10 @@ fn main() -> Result<()> {
         println!("| clip | episode length (s) | tracked to the end | mean time tracked (s) | mean body error (cm) | mean largest drift (cm) | speed windows within 20% |");
         println!("|---|---|---|---|---|---|---|");
     }
+    let mut lost_lines = Vec::new();
+    let bodies = &tasktokens_trainer::sim::CharacterModel::default_humanoid()
+        .mjcf
+        .bodies;
     for name in &clips {
         let clip = Arc::new(if name.ends_with(".safetensors") {
             MotionClip::load(name)?
@@ -166,14 +173,14 @@ fn main() -> Result<()> {
         let seconds = if clip.looping {
             clip.duration().max(args.seconds)
         } else {
-            clip.duration()
+            clip.duration() / args.warp
         };
         let steps = (seconds / CONTROL_DT).ceil() as usize;
         let track = TrackConfig {
             clips: vec![clip.clone()],
             clip_weights: Vec::new(),
             random_start: false,
-            time_warp: [1.0, 1.0],
+            time_warp: [args.warp, args.warp],
             switch_rate: 0.0,
             prompt_set: Some(prompt_set),
             reference_lead,
@@ -285,6 +292,21 @@ fn main() -> Result<()> {
                 "-".into()
             }
         );
+        if !sums.lost_by.is_empty() {
+            let mut by: Vec<_> = sums.lost_by.iter().collect();
+            by.sort_by_key(|(_, (n, _))| std::cmp::Reverse(*n));
+            let parts: Vec<String> = by
+                .iter()
+                .map(|(b, (n, t))| format!("{} {n} (at {:.2} s)", bodies[**b].name, t / *n as f64))
+                .collect();
+            lost_lines.push(format!("- {name}: {}", parts.join(", ")));
+        }
+    }
+    if !lost_lines.is_empty() {
+        println!("\nlost by (the body furthest from its reference when an episode was lost: episodes, mean time):");
+        for l in lost_lines {
+            println!("{l}");
+        }
     }
     Ok(())
 }
@@ -300,6 +322,9 @@ struct Sums {
     error: f64,
     drift: f64,
     mean_drift: f64,
+    /// Per body, the lost episodes in which it was the furthest from its reference, and the
+    /// sum of their times lost (s).
+    lost_by: std::collections::BTreeMap<usize, (usize, f64)>,
     windows: f64,
     matched: f64,
 }
@@ -319,6 +344,13 @@ impl Sums {
         self.error += metric("mean_body_error_m");
         self.drift += metric("max_drift_m");
         self.mean_drift += metric("max_mean_drift_m");
+        if metric("lost_body") >= 0.0 {
+            let e = self
+                .lost_by
+                .entry(metric("lost_body") as usize)
+                .or_default();
+            *e = (e.0 + 1, e.1 + metric("lost_at_s"));
+        }
         self.windows += metric("speed_windows");
         self.matched += metric("speed_windows_matched");
     }

@@ -226,6 +226,7 @@ pub fn retarget(
     for p in &mut clip.root_position {
         *p -= Vec3::new(start.x, start.y, 0.0);
     }
+    super::legs::separate_legs(model, &mut clip);
     ground::settle_on_ground(model, &mut clip);
     clip.validate(Some(model))?;
     Ok(clip)

@@ -361,6 +361,7 @@ impl DeepMimicClip {
             *p -= Vec3::new(start.x, start.y, 0.0);
         }
         clip.close_loop(LOOP_BLEND_SECONDS);
+        super::legs::separate_legs(model, &mut clip);
         ground::settle_on_ground(model, &mut clip);
         clip.validate(Some(model))?;
         Ok(clip)

@@ -158,6 +158,15 @@ fn support_below(shape: GeomShape, frame: Pose) -> Vec3 {
 /// overlap) and the two bodies. A reference that puts a hand inside the chest asks for a pose
 /// the simulated character cannot take.
 pub fn self_penetration(model: &CharacterModel, poses: &[Pose]) -> (f32, usize, usize) {
+    overlap_between(model, poses, &|_, _| true)
+}
+
+/// [`self_penetration`] of the body pairs `pair(a, b)` accepts (`a < b`) only.
+pub fn overlap_between(
+    model: &CharacterModel,
+    poses: &[Pose],
+    pair: &dyn Fn(usize, usize) -> bool,
+) -> (f32, usize, usize) {
     use rapier3d::parry::query;
     use rapier3d::parry::shape::{Ball, Capsule, Cuboid, Shape};
     let placed: Vec<Vec<(Pose, Box<dyn Shape>)>> = model
@@ -193,7 +202,7 @@ pub fn self_penetration(model: &CharacterModel, poses: &[Pose]) -> (f32, usize, 
     let mut worst = (0f32, 0, 0);
     for a in 0..placed.len() {
         for b in a + 1..placed.len() {
-            if jointed(a, b) {
+            if jointed(a, b) || !pair(a, b) {
                 continue;
             }
             for (pa, sa) in &placed[a] {

@@ -1,6 +1,7 @@
 //! Motion data: clips retargeted to our humanoid ([`MotionClip`], stored as safetensors), the
 //! DeepMimic importer ([`deepmimic`]), kinematics without a physics world ([`kinematics`]) and
-//! the kinematic checks of a clip ([`check`]) and the motion quality of a rollout ([`quality`]).
+//! the legs spread where they pass through each other ([`legs`]), the kinematic checks of a
+//! clip ([`check`]) and the motion quality of a rollout ([`quality`]).
 
 pub mod bundled;
 pub mod bvh_import;
@@ -10,6 +11,7 @@ pub mod command;
 pub mod deepmimic;
 pub mod ground;
 pub mod kinematics;
+pub mod legs;
 pub mod quality;
 pub mod standing;
 

@@ -231,10 +231,18 @@ impl JointModel {
     /// The hinge angles of a joint rotation (inverse of [`Self::rotation_from_angles`]; the
     /// entries past [`Self::dofs`] are 0). A revolute joint's angle is the rotation's twist
     /// about its axis.
+    ///
+    /// Every rotation has two sets of x-y-z angles, `(a, b, c)` with `|b| <= pi/2` and
+    /// `(a + pi, pi - b, c + pi)`; this returns the one with the smaller sum of squares, the one
+    /// nearer the rest pose. With `|b| <= pi/2` alone, a knee bent past 90 degrees about y
+    /// would read as turned half round about x and z, its angles jumping by pi as it bends:
+    /// the reference action of a kick would jump there, and a residual added to it would turn
+    /// the other way from one step to the next.
     pub fn angles_from_rotation(&self, r: Quat) -> [f32; 3] {
         match self.dofs {
             3 => {
                 let (a, b, c) = r.to_euler(EulerRot::XYZ);
+                let (a, b, c) = nearer_rest_euler(a, b, c);
                 [a, b, self.third_sign * c]
             }
             1 => {
@@ -836,6 +844,29 @@ pub fn drive_joint(
     }
 }
 
+/// Of the two x-y-z Euler triples of one rotation, `(a, b, c)` (as `to_euler` gives it, with
+/// `|b| <= pi/2`) and `(a + pi, pi - b, c + pi)`, wrapped into `[-pi, pi]`, the one with the
+/// smaller sum of squares.
+pub fn nearer_rest_euler(a: f32, b: f32, c: f32) -> (f32, f32, f32) {
+    use std::f32::consts::PI;
+    let wrap = |x: f32| {
+        if x > PI {
+            x - 2.0 * PI
+        } else if x < -PI {
+            x + 2.0 * PI
+        } else {
+            x
+        }
+    };
+    let other = (wrap(a + PI), wrap(PI - b), wrap(c + PI));
+    let norm = |(x, y, z): (f32, f32, f32)| x * x + y * y + z * z;
+    if norm(other) < norm((a, b, c)) {
+        other
+    } else {
+        (a, b, c)
+    }
+}
+
 /// Rotation vector (axis * angle, shortest path) of a unit quaternion.
 pub fn quat_log(q: Quat) -> Vec3 {
     let q = if q.w < 0.0 { -q } else { q };
@@ -851,4 +882,39 @@ pub fn quat_log(q: Quat) -> Vec3 {
 /// Rotation angle of a unit quaternion in [0, pi].
 pub fn quat_angle(q: Quat) -> f32 {
     quat_log(q).length()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A knee bent about y past 90 degrees reads as that bend, not as half turns about x and z;
+    /// every rotation's angles give the rotation back.
+    #[test]
+    fn hinge_angles_stay_near_the_rest_pose() {
+        let model = CharacterModel::default_humanoid();
+        let knee = &model.joints[model.mjcf.body_index("R_Knee").unwrap() - 1];
+        assert_eq!(knee.dofs, 3);
+        for bend in [0.3f32, 1.4, 1.7, 2.2, -1.7] {
+            let q = knee.angles_from_rotation(knee.rotation_from_angles([0.0, bend, 0.0]));
+            let want = [0.0, bend, 0.0];
+            for d in 0..3 {
+                assert!((q[d] - want[d]).abs() < 1e-4, "bend {bend}: {q:?}");
+            }
+        }
+        let mut previous: Option<[f32; 3]> = None;
+        for k in 0..=60 {
+            // A bend from 0 to 2.4 rad with some twist: the angles move in small steps.
+            let t = k as f32 / 60.0;
+            let r = knee.rotation_from_angles([0.2 * t, 2.4 * t, -0.1 * t]);
+            let q = knee.angles_from_rotation(r);
+            let back = knee.rotation_from_angles(q);
+            assert!(quat_angle(back * r.inverse()) < 1e-4, "{q:?}");
+            if let Some(p) = previous {
+                let step = (0..3).map(|d| (q[d] - p[d]).abs()).fold(0.0, f32::max);
+                assert!(step < 0.1, "angles jump from {p:?} to {q:?}");
+            }
+            previous = Some(q);
+        }
+    }
 }

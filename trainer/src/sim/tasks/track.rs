@@ -285,6 +285,9 @@ pub struct Track {
     /// The reference's joint angles one step ahead, in action units (angle / pi).
     reference_action: Vec<f32>,
     failed: bool,
+    /// The body furthest from its reference at the step the episode was lost, and that time
+    /// into the episode (s).
+    lost_by: Option<(usize, f32)>,
     /// Sum over steps of the mean body position error (m), the steps, and the largest drift.
     error_sum: f32,
     steps: usize,
@@ -341,6 +344,7 @@ impl Track {
             ahead: Default::default(),
             reference_action: vec![0.0; dofs],
             failed: false,
+            lost_by: None,
             error_sum: 0.0,
             steps: 0,
             worst_drift: 0.0,
@@ -509,6 +513,7 @@ impl Task for Track {
         self.placement = Pose::from_rotation(Quat::from_rotation_z(yaw))
             * Pose::from_translation(Vec3::new(-start.x, -start.y, 0.0));
         self.failed = false;
+        self.lost_by = None;
         (self.error_sum, self.steps) = (0.0, 0);
         (self.worst_drift, self.worst_mean_drift) = (0.0, 0.0);
         self.now = self.reference(world, self.time);
@@ -563,6 +568,16 @@ impl Task for Track {
             DriftRule::AnyBody => drift,
             DriftRule::MeanOfBodies => mean_drift,
         } > self.cfg.max_drift;
+        if drifted && !self.failed {
+            let worst = states
+                .iter()
+                .zip(&self.now.poses)
+                .map(|(b, r)| (pos(b) - r.translation).length())
+                .enumerate()
+                .max_by(|a, b| a.1.total_cmp(&b.1))
+                .map_or(0, |(b, _)| b);
+            self.lost_by = Some((worst, self.steps as f32 * CONTROL_DT));
+        }
         self.failed |= drifted;
         let over = self.clip_over();
         if !over && rng.random::<f32>() < self.cfg.switch_rate * CONTROL_DT {
@@ -608,7 +623,9 @@ impl Task for Track {
 
     /// `mean_body_error_m`: the mean over steps and bodies of the distance to the reference;
     /// `max_drift_m`: the largest distance of any body at any step; `max_mean_drift_m`: the
-    /// largest mean distance of the bodies at a step; `speed_windows`: the 1-s
+    /// largest mean distance of the bodies at a step; `lost_body` and `lost_at_s`: the body
+    /// furthest from its reference when the episode was lost and when (-1 when it was not);
+    /// `speed_windows`: the 1-s
     /// windows completed, `speed_windows_matched`: those whose root speed (ground plane) was
     /// within 20% of the reference's (or 0.1 m/s).
     fn metrics(&self) -> Vec<(&'static str, f32)> {
@@ -621,6 +638,8 @@ impl Task for Track {
             ),
             ("max_drift_m", self.worst_drift),
             ("max_mean_drift_m", self.worst_mean_drift),
+            ("lost_body", self.lost_by.map_or(-1.0, |(b, _)| b as f32)),
+            ("lost_at_s", self.lost_by.map_or(-1.0, |(_, t)| t)),
         ]
     }
 
@@ -780,6 +799,17 @@ mod tests {
             let step = task.step(&world, &mut rng);
             assert_eq!(step.terminate, lost, "{rule:?}, all shifted {shift_all}");
             assert_eq!(task.success(), !lost);
+            let lost_body = task
+                .metrics()
+                .iter()
+                .find(|(m, _)| *m == "lost_body")
+                .unwrap()
+                .1;
+            match (lost, shift_all) {
+                (false, _) => assert_eq!(lost_body, -1.0),
+                (true, false) => assert_eq!(lost_body, hand as f32),
+                (true, true) => assert!(lost_body >= 0.0),
+            }
             let metric = |k: &str| task.metrics().iter().find(|(m, _)| *m == k).unwrap().1;
             let (worst, mean) = (metric("max_drift_m"), metric("max_mean_drift_m"));
             if shift_all {
