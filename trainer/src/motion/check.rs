@@ -43,6 +43,10 @@ pub struct ClipReport {
     /// The deepest overlap of two bodies that collide in the simulator (m), the two bodies,
     /// and the share of frames where some pair overlaps by more than [`SELF_OVERLAP`].
     pub self_penetration: (f32, String, f32),
+    /// The largest change of one hinge angle between two frames (rad), and the body it moves:
+    /// a jump here is a reference action that jumps (a hinge chart flipping, or a retargeting
+    /// step), not a fast motion, unless the clip is very fast.
+    pub angle_step: (f32, String),
 }
 
 /// Two bodies that overlap by more than this (m) in a frame count as interpenetrating there.
@@ -75,6 +79,8 @@ pub fn check(model: &CharacterModel, clip: &MotionClip) -> ClipReport {
     let (mut contact_speeds, mut foot_frames) = (Vec::new(), 0usize);
     let mut worst = (0f32, String::new());
     let (mut overlap, mut overlap_frames) = ((0f32, 0, 0), 0usize);
+    let mut angle_step = (0f32, String::new());
+    let mut previous: Option<Vec<f32>> = None;
     for f in 0..clip.num_frames() {
         let poses = clip.body_poses(model, f);
         let here = kinematics::self_penetration(model, &poses);
@@ -92,8 +98,17 @@ pub fn check(model: &CharacterModel, clip: &MotionClip) -> ClipReport {
                 contact_speeds.push(Vec3::new(v.x, v.y, 0.0).length());
             }
         }
-        let excess =
-            kinematics::range_excess(model, &kinematics::joint_angles(model, clip.local(f)));
+        let angles = kinematics::joint_angles(model, clip.local(f));
+        if let Some(p) = &previous {
+            for (i, (a, b)) in angles.iter().zip(p).enumerate() {
+                if (a - b).abs() > angle_step.0 {
+                    let body = &model.mjcf.bodies[model.joints[i / 3].child].name;
+                    angle_step = ((a - b).abs(), body.clone());
+                }
+            }
+        }
+        let excess = kinematics::range_excess(model, &angles);
+        previous = Some(angles);
         for (i, e) in excess.iter().enumerate() {
             if *e > worst.0 {
                 worst = (
@@ -108,6 +123,7 @@ pub fn check(model: &CharacterModel, clip: &MotionClip) -> ClipReport {
     let body = |b: usize| model.mjcf.bodies[b].name.as_str();
     ClipReport {
         airborne,
+        angle_step,
         self_penetration: (
             overlap.0,
             if overlap.0 > 0.0 {
@@ -140,7 +156,7 @@ fn median(v: &mut [f32]) -> f32 {
 
 impl ClipReport {
     /// The header of [`fmt::Display`]'s table rows.
-    pub const HEADER: &'static str = "| clip | frames | s | root m/s | penetration cm | foot float cm (median) | skating m/s (median) | feet on ground | worst range excess | longest airborne s (highest foot cm; a flight that long rises cm) | self-overlap cm (bodies; frames over 1 cm) |\n|---|---|---|---|---|---|---|---|---|---|---|";
+    pub const HEADER: &'static str = "| clip | frames | s | root m/s | penetration cm | foot float cm (median) | skating m/s (median) | feet on ground | worst range excess | longest airborne s (highest foot cm; a flight that long rises cm) | self-overlap cm (bodies; frames over 1 cm) | largest hinge step between frames, rad (body) |\n|---|---|---|---|---|---|---|---|---|---|---|---|";
 }
 
 impl fmt::Display for ClipReport {
@@ -152,7 +168,7 @@ impl fmt::Display for ClipReport {
         };
         write!(
             f,
-            "| {} | {} | {:.2} | {:.2} | {:.1} | {:.1} | {:.2} | {:.0}% | {} | {:.2} ({:.1}; {:.1}) | {:.1} ({}; {:.0}%) |",
+            "| {} | {} | {:.2} | {:.2} | {:.1} | {:.1} | {:.2} | {:.0}% | {} | {:.2} ({:.1}; {:.1}) | {:.1} ({}; {:.0}%) | {:.2} ({}) |",
             self.name,
             self.frames,
             self.duration,
@@ -168,6 +184,8 @@ impl fmt::Display for ClipReport {
             100.0 * self.self_penetration.0,
             self.self_penetration.1,
             100.0 * self.self_penetration.2,
+            self.angle_step.0,
+            self.angle_step.1,
         )
     }
 }

@@ -203,6 +203,14 @@ fn the_bundled_clips_pass_their_kinematic_checks() {
                 .fold(0.0, f32::max);
             assert!(jump < 0.04, "{}: root height jumps {jump} m", clip.name);
         }
+        // No hinge angle jumps between frames of the clips that stay on their feet: a knee
+        // bent past 90 degrees once read as half turns about its other two axes, the angles
+        // jumping by pi (kick, punch, jump, every stride of the run).
+        if ["walk", "run", "punch", "jump"].contains(&clip.name.as_str())
+            || clip.name.starts_with("turn_")
+        {
+            assert!(r.angle_step.0 < 1.2, "{}: {:?}", clip.name, r.angle_step);
+        }
         // A loop closes: its last frame is its first frame's pose, continued by the cycle.
         if clip.looping {
             let last = clip.num_frames() - 1;
