@@ -6,7 +6,9 @@
 //! direction (over every episode, and over those that never fell), the share of episodes that
 //! fell and when their falls came, and the falls of episodes that start facing within 90 degrees
 //! of the asked direction against those that start facing further away. `--start stand` starts
-//! the episodes in the standing clip's pose instead of the rest pose. The Direction ceiling at a top speed comes
+//! the episodes in the standing clip's pose instead of the rest pose; `--turn-rate DEG` lets the
+//! prompt's pelvis face at most DEG degrees per second of look-ahead beyond the pelvis's own
+//! heading (`DirectionConfig::prompt_turn_rate`) instead of facing the direction at once. The Direction ceiling at a top speed comes
 //! from `examples/ceilings`.
 //!
 //! ```sh
@@ -22,9 +24,9 @@ use tasktokens_trainer::sim_env::SimTaskEnv;
 
 fn main() -> Result<()> {
     let mut args = std::env::args().skip(1);
-    let path = args
-        .next()
-        .context("usage: prompt_speed BFM [SPEEDS, e.g. 1,2,3,4] [--start rest|stand]")?;
+    let path = args.next().context(
+        "usage: prompt_speed BFM [SPEEDS, e.g. 1,2,3,4] [--start rest|stand] [--turn-rate DEG]",
+    )?;
     let mut rest: Vec<String> = args.collect();
     // `--start stand` starts every episode in the standing clip's pose (default: the rest pose).
     let start_pose = match rest.iter().position(|a| a == "--start") {
@@ -41,6 +43,14 @@ fn main() -> Result<()> {
             }
         }
         None => StartPose::Rest,
+    };
+    let turn_rate = match rest.iter().position(|a| a == "--turn-rate") {
+        Some(k) => {
+            let v: f32 = rest.get(k + 1).context("--turn-rate DEG")?.parse()?;
+            rest.drain(k..k + 2);
+            Some(v.to_radians())
+        }
+        None => None,
     };
     let speeds: Vec<f32> = rest
         .into_iter()
@@ -63,6 +73,7 @@ fn main() -> Result<()> {
             zero_speed_probability: 0.0,
             // One target per episode.
             change_every: steps + 1,
+            prompt_turn_rate: turn_rate,
             ..DirectionConfig::default()
         };
         let cfg = VecEnvConfig {

@@ -100,6 +100,9 @@ pub struct EvalArgs {
     /// was trained with).
     #[arg(long, value_enum, default_value_t = StartPose::Rest)]
     pub start_pose: StartPose,
+    /// Direction's prompt turn rate (see `train --prompt-turn-rate`; degrees per second).
+    #[arg(long, value_name = "DEG_PER_S")]
+    pub prompt_turn_rate: Option<f32>,
     /// Print the success ceiling of a BFM whose top speed is this (m/s) beside the result.
     #[arg(long)]
     pub top_speed: Option<f32>,
@@ -236,6 +239,8 @@ pub struct EvalOptions {
     pub pose_input: PoseInput,
     /// The pose every episode starts in.
     pub start_pose: StartPose,
+    /// Direction's prompt turn rate (rad/s; `None`: the authors' prompt).
+    pub prompt_turn_rate: Option<f32>,
 }
 
 /// The observation layout the simulator gives `config`'s model on `task` with `character`
@@ -322,6 +327,7 @@ pub fn evaluate(policy: &dyn Policy, config: &BfmConfig, o: &EvalOptions) -> Res
         // Evaluation runs the simulator as configured, never randomised.
         randomization: Default::default(),
         start_pose: o.start_pose,
+        prompt_turn_rate: o.prompt_turn_rate,
     };
     let mut env = SimTaskEnv::new(env_cfg, config)?
         .with_prompt(o.prompt)?
@@ -579,6 +585,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         ability,
         pose_input,
         start_pose: args.start_pose,
+        prompt_turn_rate: args.prompt_turn_rate.map(f32::to_radians),
     };
     println!(
         "task {}: {} environments x {} episodes of {} steps, seed {}, deterministic actions{}{}",
@@ -1032,6 +1039,7 @@ mod tests {
             }),
             pose_input: PoseInput::default(),
             start_pose: StartPose::Rest,
+            prompt_turn_rate: None,
         };
         let a = evaluate(&policy, &bfm.config, &o).unwrap();
         let b = evaluate(&policy, &bfm.config, &o).unwrap();

@@ -145,6 +145,9 @@ pub struct RunRecord {
     /// `--max-drift` of a Track run (absent at 0.5 m).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub max_drift: Option<f32>,
+    /// `--prompt-turn-rate` (degrees per second; absent for the authors' prompt).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub prompt_turn_rate: Option<f32>,
     /// `--init-actor` of a from-scratch run.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub init_actor: Option<PathBuf>,
@@ -190,6 +193,7 @@ impl RunRecord {
             clip_weights: None,
             reference_lead: None,
             max_drift: None,
+            prompt_turn_rate: None,
             init_actor: None,
             token_start: None,
             imitate: None,
@@ -239,6 +243,7 @@ impl RunRecord {
             clip_weights => "clip_weights",
             reference_lead => "reference_lead",
             max_drift => "max_drift",
+            prompt_turn_rate => "prompt_turn_rate",
             init_actor => "init_actor",
             token_start => "token_start",
             imitate => "imitate",

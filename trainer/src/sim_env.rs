@@ -199,8 +199,8 @@ impl SimTaskEnv {
     /// Vectorised simulator environments observed as `config`'s model expects. Fails when the
     /// model's skeleton does not match the simulated character.
     pub fn new(cfg: VecEnvConfig, config: &BfmConfig) -> Result<Self> {
-        let kind = cfg.task;
-        Self::with_tasks(cfg, config, &|_| kind.build())
+        let (kind, settings) = (cfg.task, cfg.clone());
+        Self::with_tasks(cfg, config, &|_| kind.build_for(&settings))
     }
 
     /// As [`Self::new`], environment `i` running the task `make(i)` ([`VecEnv::with_tasks`]).

@@ -471,6 +471,18 @@ pub fn run(args: TrainArgs) -> Result<()> {
     let randomization = args.env.randomize.to_randomization()?;
     record.randomization = randomization.clone();
     record.start_pose = (args.env.start_pose != StartPose::Rest).then_some(args.env.start_pose);
+    if let Some(rate) = args.env.prompt_turn_rate {
+        if task != TaskKind::Direction {
+            bail!(
+                "--prompt-turn-rate shapes Direction's prompt; this run's task is {}",
+                args.task
+            );
+        }
+        if !(rate > 0.0 && rate.is_finite()) {
+            bail!("--prompt-turn-rate {rate}: degrees per second above 0");
+        }
+    }
+    record.prompt_turn_rate = args.env.prompt_turn_rate;
     if from_scratch {
         record.mlp_widths = Some(args.mlp_widths.clone());
     }
@@ -554,6 +566,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
         character: character.clone(),
         randomization,
         start_pose: args.env.start_pose,
+        prompt_turn_rate: args.env.prompt_turn_rate.map(f32::to_radians),
     };
     if args.assist > 0.0 {
         println!("virtual assistant at strength {}", args.assist);

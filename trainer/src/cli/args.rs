@@ -65,6 +65,12 @@ pub struct EnvArgs {
     /// from its clip's pose either way.
     #[arg(long, value_enum, default_value_t = StartPose::Rest)]
     pub start_pose: StartPose,
+    /// Direction's prompt turns the pelvis towards the target direction by at most this many
+    /// degrees per second of look-ahead beyond where it faces now, instead of facing the target
+    /// at once (the authors' prompt); the prompt that `--prompt task` feeds and
+    /// `--token-start imitate` imitates. Recorded.
+    #[arg(long, value_name = "DEG_PER_S")]
+    pub prompt_turn_rate: Option<f32>,
 }
 
 /// Whether the BFM's target-pose tokens are fed the task's joint-conditioning prompt

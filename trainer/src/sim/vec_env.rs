@@ -42,6 +42,9 @@ pub struct VecEnvConfig {
     /// The pose a reset puts the character in (tasks that start from a clip's pose, Track,
     /// set their own).
     pub start_pose: StartPose,
+    /// Direction's prompt turn rate ([`super::tasks::DirectionConfig::prompt_turn_rate`],
+    /// rad/s; `None`: the authors' prompt); the other tasks ignore it.
+    pub prompt_turn_rate: Option<f32>,
 }
 
 /// The pose a reset puts the character in, at the episode's start position and heading.
@@ -143,6 +146,7 @@ impl Default for VecEnvConfig {
             character: CharacterModel::default_humanoid(),
             randomization: SimRandomization::default(),
             start_pose: StartPose::default(),
+            prompt_turn_rate: None,
         }
     }
 }

@@ -46,6 +46,14 @@ pub struct DirectionConfig {
     pub prompt_near_steps: usize,
     /// Far prompt time offset (s).
     pub prompt_far_seconds: f32,
+    /// How far the prompt's pelvis may face beyond the pelvis's current heading, per second of
+    /// the prompt pose's time ahead (rad/s), or `None` for the authors' prompt, which faces the
+    /// target direction at once. With a rate `r`, the pose `t` seconds ahead faces the current
+    /// heading turned towards the target by at most `r t`, and moves along that heading; each
+    /// step's prompt starts from where the character faces then, so the character turns as
+    /// fast as it follows. A student that learnt its turns from walking turns falls when asked
+    /// to face about on the spot (`examples/prompt_speed --turn-rate`).
+    pub prompt_turn_rate: Option<f32>,
 }
 
 impl Default for DirectionConfig {
@@ -65,6 +73,7 @@ impl Default for DirectionConfig {
             prompt_pelvis_height: 0.88,
             prompt_near_steps: 10,
             prompt_far_seconds: 1.0,
+            prompt_turn_rate: None,
         }
     }
 }
@@ -274,20 +283,28 @@ impl Task for Direction {
     }
 
     fn prompt(&self, world: &World) -> Option<Prompt> {
-        let root = pos(&world.body_states()[PELVIS]);
-        let d = dir2(self.target.angle);
-        let v = d * self.target.speed;
+        let pelvis = &world.body_states()[PELVIS];
+        let root = pos(pelvis);
+        let heading = heading_of(rot(pelvis));
         let near = self.cfg.prompt_near_steps as f32 * CONTROL_DT;
         let targets = [near, self.cfg.prompt_far_seconds]
             .into_iter()
             .map(|t| {
+                let angle = match self.cfg.prompt_turn_rate {
+                    None => self.target.angle,
+                    Some(rate) => {
+                        let d = self.target.angle - heading;
+                        heading + d.sin().atan2(d.cos()).clamp(-rate * t, rate * t)
+                    }
+                };
+                let v = dir2(angle) * self.target.speed;
                 let xy = root.truncate() + v * t;
                 PromptTarget {
                     time_offset: t,
                     body: BodyRole::Root,
                     position: Some(Vec3::new(xy.x, xy.y, self.cfg.prompt_pelvis_height).to_array()),
-                    rotation: Some(yaw_quat(self.target.angle)),
-                    root_heading: Some(self.target.angle),
+                    rotation: Some(yaw_quat(angle)),
+                    root_heading: Some(angle),
                     root_velocity: Some(v.to_array()),
                 }
             })
@@ -349,6 +366,38 @@ mod tests {
         assert!(task.success());
         task.step(&world, &mut rng);
         assert!(!task.success());
+    }
+
+    /// The authors' prompt faces the target direction at once; with a turn rate, each pose
+    /// faces the pelvis's heading turned towards it by at most rate x its time ahead, and moves
+    /// along that heading; a target within the rate's reach is faced as by the authors'.
+    #[test]
+    fn a_turn_rate_limits_how_far_the_prompt_faces_round() {
+        let rate = 0.5;
+        for (turn, limited) in [(2.5f32, true), (0.1, false)] {
+            for turn_rate in [None, Some(rate)] {
+                let mut task = Direction::new(DirectionConfig {
+                    prompt_turn_rate: turn_rate,
+                    ..DirectionConfig::default()
+                });
+                let (world, _) = world_for(&mut task);
+                let h = heading_of(rot(&world.body_states()[PELVIS]));
+                task.set_target(h + turn, 2.0);
+                let prompt = task.prompt(&world).unwrap();
+                for t in &prompt.targets {
+                    let want = match turn_rate {
+                        Some(r) if limited => h + r * t.time_offset,
+                        _ => h + turn,
+                    };
+                    let got = t.root_heading.unwrap();
+                    let d = (got - want).sin().atan2((got - want).cos());
+                    assert!(d.abs() < 1e-4, "{turn_rate:?} {turn}: {got} vs {want}");
+                    let v = t.root_velocity.unwrap();
+                    assert!((v[1].atan2(v[0]) - got).sin().abs() < 1e-4);
+                    assert!((Vec2::new(v[0], v[1]).length() - 2.0).abs() < 1e-4);
+                }
+            }
+        }
     }
 
     /// A character that stands still through a 299-step episode whose first target asks for

@@ -201,6 +201,19 @@ impl TaskKind {
         }
     }
 
+    /// [`Self::build`] with the task settings `cfg` holds (Direction's prompt turn rate).
+    pub fn build_for(self, cfg: &crate::sim::vec_env::VecEnvConfig) -> Box<dyn Task> {
+        match self {
+            TaskKind::Direction if cfg.prompt_turn_rate.is_some() => {
+                Box::new(Direction::new(DirectionConfig {
+                    prompt_turn_rate: cfg.prompt_turn_rate,
+                    ..DirectionConfig::default()
+                }))
+            }
+            _ => self.build(),
+        }
+    }
+
     /// Parses a task name (case-insensitive; "long_jump" or "longjump"; "goals" for the
     /// pretraining task, "goals_gait" for it with the reference gait, "track" for the tracking
     /// task).
