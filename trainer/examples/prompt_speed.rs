@@ -99,15 +99,20 @@ fn main() -> Result<()> {
         let mut ended = vec![false; n];
         let mut turn = vec![0f32; n];
         for step in 0..steps {
-            // The asked direction, from the prompt's root velocity.
+            // The asked direction: the task's target, which Direction's observation (the first
+            // two entries of the encoder input) holds in the pelvis's heading frame. (A prompt
+            // with a turn rate moves along a heading of its own, not the target.)
+            let width = env.sim().encoder_input_size();
             let dirs: Vec<Option<[f32; 2]>> = (0..n)
                 .map(|i| {
-                    env.sim().prompt(i).and_then(|p| {
-                        p.targets.iter().find_map(|t| t.root_velocity).map(|u| {
-                            let l = (u[0] * u[0] + u[1] * u[1]).sqrt().max(1e-6);
-                            [u[0] / l, u[1] / l]
-                        })
-                    })
+                    let r = env.sim().body_states()[i * bodies].rotation;
+                    let obs = &env.sim().encoder_inputs()[i * width..];
+                    let x = rapier3d::glamx::Quat::from_array(r) * rapier3d::glamx::Vec3::X;
+                    let h = x.y.atan2(x.x);
+                    let (s, c) = h.sin_cos();
+                    let d = [c * obs[0] - s * obs[1], s * obs[0] + c * obs[1]];
+                    let l = (d[0] * d[0] + d[1] * d[1]).sqrt();
+                    (l > 1e-6).then(|| [d[0] / l, d[1] / l])
                 })
                 .collect();
             if step == 0 {
