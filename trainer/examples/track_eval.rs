@@ -278,7 +278,7 @@ fn main() -> Result<()> {
             String::new()
         };
         println!(
-            "| {name} | {seconds:.2} | {tracked} |{strict} {:.2} | {:.1} | {:.1} |{mean_drift} {} |",
+            "| {name} | {seconds:.2} | {tracked} |{strict} {:.2} | {:.2} | {:.1} |{mean_drift} {} |",
             sums.steps as f64 * CONTROL_DT as f64 / d,
             100.0 * sums.error / d,
             100.0 * sums.drift / d,

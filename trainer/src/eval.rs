@@ -845,8 +845,9 @@ mod tests {
     }
 
     /// `--token-start imitate` fits the whole encoder towards the prompt's actions (the mean
-    /// squared difference falls over the rounds), records what it spent, resumes only as
-    /// itself, and refuses the runs where there is no prompt to replace.
+    /// squared difference falls over the rounds), hands PPO its input statistics, records what
+    /// it spent, resumes only as itself, and refuses the runs where there is no prompt to
+    /// replace.
     #[test]
     fn an_imitating_start_fits_the_token_to_the_prompt() {
         let dir = std::env::temp_dir().join(format!("tt-imitate-{}", std::process::id()));
@@ -862,9 +863,23 @@ mod tests {
             "8",
             "--imitate-lr",
             "1e-2",
+            // The fit's progress below is measured under one normalisation; running statistics
+            // of 4 inputs a round would move it between rounds (the hand-off is checked after).
+            "--encoder-norm",
+            "fixed",
         ];
         toy_train("direction", &imitate, "1", &flags).unwrap();
         toy_train("direction", &prompt, "1", &["--actor-lr", "0"]).unwrap();
+        // With running statistics, PPO's go on from the imitation's: the pseudo-sample, the 12
+        // imitated inputs (3 rounds x 2 steps x 2 envs) and PPO's 4 (once they started from
+        // the identity again, 1 + 4, and the first update moved every normalised input).
+        let handed = dir.join("handed");
+        toy_train("direction", &handed, "1", &flags[..flags.len() - 2]).unwrap();
+        let bytes = std::fs::read(handed.join("checkpoint.safetensors")).unwrap();
+        let tensors = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+        let count = tensors.tensor("encoder_norm.count").unwrap();
+        let count = f64::from_le_bytes(count.data()[..8].try_into().unwrap());
+        assert_eq!(count, 1.0 + 12.0 + 4.0);
         let log = std::fs::read_to_string(imitate.join("imitate.jsonl")).unwrap();
         let rounds: Vec<serde_json::Value> = log
             .lines()
@@ -914,7 +929,15 @@ mod tests {
                 "direction",
                 &imitate,
                 "2",
-                &["--actor-lr", "0", "--token-start", start, "--resume"],
+                &[
+                    "--actor-lr",
+                    "0",
+                    "--token-start",
+                    start,
+                    "--encoder-norm",
+                    "fixed",
+                    "--resume",
+                ],
             )
         };
         let e = resumed("prompt").unwrap_err();

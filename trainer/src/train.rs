@@ -650,6 +650,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
         lr: imitation.lr,
         env_steps: imitation.env_steps(args.env.num_envs),
     };
+    let mut imitated_stats = None;
     if !args.resume && start != TokenStart::Random {
         let flag = format!("--token-start {}", start.name());
         match task_prompt_token(&bfm, &env_cfg).context(flag.clone())? {
@@ -671,12 +672,13 @@ pub fn run(args: TrainArgs) -> Result<()> {
         }
         if imitating {
             let mut imitate_env = prompted_envs(&bfm, &env_cfg, 0x1A17_A7E5)?.with_text(text)?;
-            imitate_start(
+            imitated_stats = imitate_start(
                 &bfm,
                 &mut imitate_env,
                 &spec,
                 &mut template,
                 &imitation,
+                args.encoder_norm == EncoderNorm::Running,
                 &args.out,
             )?;
         }
@@ -703,6 +705,11 @@ pub fn run(args: TrainArgs) -> Result<()> {
     }
     if args.encoder_norm == EncoderNorm::Running {
         policy = policy.with_running_norm()?;
+        // PPO goes on from the statistics the imitation fitted under: from the identity, its
+        // first update would move every normalised input, and with them the token.
+        if let Some(stats) = imitated_stats {
+            policy.set_input_stats(stats)?;
+        }
     }
     let trainable: usize = policy.trainable().iter().map(|v| v.elem_count()).sum();
     println!("trainable actor parameters: {trainable}");
@@ -756,14 +763,18 @@ fn imitate_start(
     spec: &crate::ppo::ObsSpec,
     template: &mut TaskEncoderFile,
     cfg: &ImitateConfig,
+    running_norm: bool,
     out: &std::path::Path,
-) -> Result<()> {
+) -> Result<Option<crate::ppo::normalizer::RunningMeanStd>> {
     let teacher = FrozenBfmPolicy::new(bfm, &env.obs_spec())?;
-    let student = TaskTokensPolicy::new(bfm, template, spec, false)?;
+    let mut student = TaskTokensPolicy::new(bfm, template, spec, false)?;
+    if running_norm {
+        student = student.with_running_norm()?;
+    }
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let mut log = open_log(&out.join("imitate.jsonl"), false)?;
     let mut failed = Ok(());
-    let steps = imitate_prompt(&student, &teacher, env, spec, cfg, |r| {
+    let steps = imitate_prompt(&mut student, &teacher, env, spec, cfg, |r| {
         println!(
             "imitate round {:3}  steps {:7}  acting {:6}  reward {:.4}  mse {:.5} -> {:.5}",
             r.round, r.env_steps, r.actor, r.reward, r.mse_first, r.mse_last
@@ -776,7 +787,7 @@ fn imitate_start(
     failed?;
     *template = student.encoder_file(template)?;
     println!("the task token imitates the prompt after {steps} environment steps (not counted in PPO's steps below)");
-    Ok(())
+    Ok(student.input_stats().cloned())
 }
 
 /// Adds `shift` to the bias of the encoder's last layer (its output token).

@@ -63,8 +63,12 @@ pub struct RoundStats {
 /// on `env`, which observes the prompt (layout `env.obs_spec()`, read by `teacher`);
 /// `student_spec` is the layout `student` reads (the same fields without the prompt's).
 /// Calls `report` after every round. Returns the environment steps taken.
+///
+/// A student that keeps running input statistics ([`TaskTokensPolicy::with_running_norm`])
+/// merges each round's encoder inputs into them before the round's fit, so that PPO can go on
+/// from the normalisation the imitation fitted under.
 pub fn imitate_prompt(
-    student: &TaskTokensPolicy,
+    student: &mut TaskTokensPolicy,
     teacher: &FrozenBfmPolicy,
     env: &mut dyn VecEnv,
     student_spec: &ObsSpec,
@@ -116,6 +120,10 @@ pub fn imitate_prompt(
         let rows = cfg.horizon * n;
         steps += rows as u64;
         let fields = student_spec.tensors(&fields)?;
+        // Before the fit (PPO merges after its update, for its log-probabilities; here nothing
+        // depends on the old statistics): the first round's fit already sees its inputs
+        // normalised, not by the identity.
+        student.update_input_stats(&fields)?;
         let prepared = student.prepare(&fields)?;
         let mut order: Vec<u32> = (0..rows as u32).collect();
         let (mut mse_first, mut mse_last) = (0.0, 0.0);
