@@ -38,7 +38,7 @@ use tasktokens_trainer::motion::{bundled, MotionClip};
 use tasktokens_trainer::ppo::{EnginePolicy, MlpPolicy, Policy, VecEnv as _};
 use tasktokens_trainer::run_record::RunRecord;
 use tasktokens_trainer::sim::tasks::{
-    DriftRule, TaskKind, Track, TrackConfig, CONTROL_DT, DEFAULT_TRACK_CLIPS,
+    DriftRule, TaskKind, Track, TrackConfig, CONTROL_DT, DEFAULT_MAX_DRIFT, DEFAULT_TRACK_CLIPS,
 };
 use tasktokens_trainer::sim::vec_env::VecEnvConfig;
 use tasktokens_trainer::sim_env::SimTaskEnv;
@@ -339,7 +339,8 @@ impl Sums {
         };
         self.done += 1;
         self.tracked += end.success as usize;
-        self.tracked_strictly += (end.success && metric("max_drift_m") <= 0.5) as usize;
+        self.tracked_strictly +=
+            (end.success && metric("max_drift_m") <= DEFAULT_MAX_DRIFT as f64) as usize;
         self.steps += end.length;
         self.error += metric("mean_body_error_m");
         self.drift += metric("max_drift_m");

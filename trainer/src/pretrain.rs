@@ -84,7 +84,7 @@ pub struct ExpertArgs {
     #[arg(long, default_value_t = 1)]
     pub reference_lead: usize,
     /// With `--task track`: `train --max-drift` (m).
-    #[arg(long, default_value_t = 0.5)]
+    #[arg(long, default_value_t = crate::sim::tasks::DEFAULT_MAX_DRIFT)]
     pub max_drift: f32,
     /// Start the actor from another expert's checkpoint (same MLP widths); input columns the
     /// other lacks (the gait's phase) start at zero weight, so the start acts as that expert

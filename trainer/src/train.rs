@@ -26,7 +26,7 @@ use crate::ppo::{
 };
 use crate::run_record::{EncoderNormRecord, EncoderProvenance, ImitateRecord, RunRecord};
 pub use crate::run_record::{Method, TokenStart};
-use crate::sim::tasks::{TaskKind, Track, TrackConfig};
+use crate::sim::tasks::{TaskKind, Track, TrackConfig, DEFAULT_MAX_DRIFT};
 use crate::sim::vec_env::{StartPose, VecEnvConfig};
 use crate::sim_env::SimTaskEnv;
 use tasktokens_runtime::config::PoseInput;
@@ -169,7 +169,7 @@ pub struct TrainArgs {
     pub reference_lead: usize,
     /// With `--task track`: the drift of a body from its reference that ends an episode (m;
     /// ProtoMotions trains its tracker at 0.25); recorded, and followed by `pretrain distill`.
-    #[arg(long, default_value_t = 0.5)]
+    #[arg(long, default_value_t = DEFAULT_MAX_DRIFT)]
     pub max_drift: f32,
     /// Output folder: `encoder.safetensors`, `checkpoint.safetensors` and `log.jsonl`.
     #[arg(long, default_value = "runs/train")]
@@ -533,7 +533,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
     if args.reference_lead != 1 {
         record.reference_lead = Some(args.reference_lead);
     }
-    if args.max_drift != 0.5 && task != TaskKind::Track {
+    if args.max_drift != DEFAULT_MAX_DRIFT && task != TaskKind::Track {
         bail!(
             "--max-drift sets when the track task's episodes end; this run's task is {}",
             args.task
@@ -542,7 +542,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
     if !(args.max_drift > 0.0 && args.max_drift.is_finite()) {
         bail!("--max-drift {}: a distance above 0 m", args.max_drift);
     }
-    if args.max_drift != 0.5 {
+    if args.max_drift != DEFAULT_MAX_DRIFT {
         record.max_drift = Some(args.max_drift);
     }
     if !args.clip_weights.is_empty() && task != TaskKind::Track {

@@ -72,6 +72,10 @@ pub struct TrackConfig {
     pub prompt_set: Option<usize>,
 }
 
+/// The drift from the reference that loses a Track episode by default, and the issue's
+/// success test of a tracker (m): no body further than this.
+pub const DEFAULT_MAX_DRIFT: f32 = 0.5;
+
 /// How [`Track`] measures a character's drift from its reference at one step.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum DriftRule {
@@ -108,7 +112,7 @@ impl TrackConfig {
             clip_weights: Vec::new(),
             lookahead: [1, 5],
             reference_lead: 1,
-            max_drift: 0.5,
+            max_drift: DEFAULT_MAX_DRIFT,
             drift_rule: DriftRule::AnyBody,
             weights: [0.5, 0.3, 0.1, 0.1],
             scales: [100.0, 10.0, 0.1, 0.1],
@@ -535,9 +539,14 @@ impl Task for Track {
         let n = states.len() as f32;
         let mut e = [0f32; 4];
         let mut distance = 0f32;
+        // The body furthest from its reference, and its distance (the drift by one body).
+        let mut furthest = (0usize, 0f32);
         for (b, s) in states.iter().enumerate() {
             let d = (pos(s) - self.now.poses[b].translation).length();
             distance += d;
+            if d >= furthest.1 {
+                furthest = (b, d);
+            }
             e[0] += d * d;
             e[1] += rot(s).angle_between(self.now.poses[b].rotation).powi(2);
             e[2] += (Vec3::from_array(s.linear_velocity) - self.now.linear[b]).length_squared();
@@ -558,7 +567,7 @@ impl Task for Track {
             self.windows_matched += ((speed - wanted).abs() <= tolerance) as usize;
             self.start_window(world);
         }
-        let drift = self.max_drift(world);
+        let drift = furthest.1;
         let mean_drift = distance / n;
         self.error_sum += mean_drift;
         self.steps += 1;
@@ -569,14 +578,7 @@ impl Task for Track {
             DriftRule::MeanOfBodies => mean_drift,
         } > self.cfg.max_drift;
         if drifted && !self.failed {
-            let worst = states
-                .iter()
-                .zip(&self.now.poses)
-                .map(|(b, r)| (pos(b) - r.translation).length())
-                .enumerate()
-                .max_by(|a, b| a.1.total_cmp(&b.1))
-                .map_or(0, |(b, _)| b);
-            self.lost_by = Some((worst, self.steps as f32 * CONTROL_DT));
+            self.lost_by = Some((furthest.0, self.steps as f32 * CONTROL_DT));
         }
         self.failed |= drifted;
         let over = self.clip_over();
