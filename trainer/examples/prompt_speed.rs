@@ -16,9 +16,12 @@
 //! ```
 
 use anyhow::{Context, Result};
+use rapier3d::glamx::{Quat, Vec3};
 use tasktokens_runtime::BfmFile;
 use tasktokens_trainer::ppo::{EnginePolicy, VecEnv as _};
-use tasktokens_trainer::sim::tasks::{Direction, DirectionConfig, TaskKind, CONTROL_DT};
+use tasktokens_trainer::sim::tasks::{
+    heading_of, Direction, DirectionConfig, TaskKind, CONTROL_DT,
+};
 use tasktokens_trainer::sim::vec_env::{StartPose, VecEnvConfig};
 use tasktokens_trainer::sim_env::SimTaskEnv;
 
@@ -105,21 +108,20 @@ fn main() -> Result<()> {
             let width = env.sim().encoder_input_size();
             let dirs: Vec<Option<[f32; 2]>> = (0..n)
                 .map(|i| {
-                    let r = env.sim().body_states()[i * bodies].rotation;
+                    let r = Quat::from_array(env.sim().body_states()[i * bodies].rotation);
                     let obs = &env.sim().encoder_inputs()[i * width..];
-                    let x = rapier3d::glamx::Quat::from_array(r) * rapier3d::glamx::Vec3::X;
-                    let h = x.y.atan2(x.x);
-                    let (s, c) = h.sin_cos();
-                    let d = [c * obs[0] - s * obs[1], s * obs[0] + c * obs[1]];
-                    let l = (d[0] * d[0] + d[1] * d[1]).sqrt();
-                    (l > 1e-6).then(|| [d[0] / l, d[1] / l])
+                    let d = Quat::from_rotation_z(heading_of(r)) * Vec3::new(obs[0], obs[1], 0.0);
+                    (d.length() > 1e-6).then(|| {
+                        let d = d.normalize();
+                        [d.x, d.y]
+                    })
                 })
                 .collect();
             if step == 0 {
                 for i in 0..n {
                     // The pelvis's forward axis (x) against the asked direction.
-                    let r = env.sim().body_states()[i * bodies].rotation;
-                    let f = rapier3d::glamx::Quat::from_array(r) * rapier3d::glamx::Vec3::X;
+                    let f =
+                        Quat::from_array(env.sim().body_states()[i * bodies].rotation) * Vec3::X;
                     if let Some(d) = dirs[i] {
                         turn[i] = (f.x * d[0] + f.y * d[1])
                             .clamp(-1.0, 1.0)

@@ -247,7 +247,7 @@ pub(crate) fn rot(b: &BodyState) -> Quat {
 }
 
 /// Heading (yaw) of a rotation: the angle of its x axis projected on the ground plane.
-pub(crate) fn heading_of(q: Quat) -> f32 {
+pub fn heading_of(q: Quat) -> f32 {
     let x = q * Vec3::X;
     x.y.atan2(x.x)
 }
