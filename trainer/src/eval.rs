@@ -328,6 +328,7 @@ pub fn evaluate(policy: &dyn Policy, config: &BfmConfig, o: &EvalOptions) -> Res
         randomization: Default::default(),
         start_pose: o.start_pose,
         prompt_turn_rate: o.prompt_turn_rate,
+        adaptive_starts: None,
     };
     let mut env = SimTaskEnv::new(env_cfg, config)?
         .with_prompt(o.prompt)?

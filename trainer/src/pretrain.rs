@@ -86,6 +86,9 @@ pub struct ExpertArgs {
     /// With `--task track`: `train --max-drift` (m).
     #[arg(long, default_value_t = crate::sim::tasks::DEFAULT_MAX_DRIFT)]
     pub max_drift: f32,
+    /// With `--task track`: `train --adaptive-starts`.
+    #[arg(long)]
+    pub adaptive_starts: bool,
     /// Start the actor from another expert's checkpoint (same MLP widths); input columns the
     /// other lacks (the gait's phase) start at zero weight, so the start acts as that expert
     /// plus the reference. Give it again with `--resume` (the run's checkpoint then wins).
@@ -203,6 +206,9 @@ impl ExpertArgs {
         argv.extend(["--reference-lead", &lead]);
         let drift = self.max_drift.to_string();
         argv.extend(["--max-drift", &drift]);
+        if self.adaptive_starts {
+            argv.push("--adaptive-starts");
+        }
         let mut args = Wrapper::parse_from(argv).args;
         args.env.character = self.character.clone();
         args.env.randomize = self.randomize.clone();

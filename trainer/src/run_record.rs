@@ -13,6 +13,7 @@ use serde::{Deserialize, Serialize};
 use tasktokens_runtime::config::PoseInput;
 
 use crate::checkpoint::CheckpointMeta;
+use crate::sim::adaptive_starts::AdaptiveStartsConfig;
 use crate::sim::vec_env::{SimRandomization, StartPose};
 
 /// What `train` trains (`--method`).
@@ -148,6 +149,9 @@ pub struct RunRecord {
     /// `--prompt-turn-rate` (degrees per second; absent for the authors' prompt).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub prompt_turn_rate: Option<f32>,
+    /// `--adaptive-starts` of a Track run: its settings (absent without).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub adaptive_starts: Option<AdaptiveStartsConfig>,
     /// `--init-actor` of a from-scratch run.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub init_actor: Option<PathBuf>,
@@ -194,6 +198,7 @@ impl RunRecord {
             reference_lead: None,
             max_drift: None,
             prompt_turn_rate: None,
+            adaptive_starts: None,
             init_actor: None,
             token_start: None,
             imitate: None,
@@ -244,6 +249,7 @@ impl RunRecord {
             reference_lead => "reference_lead",
             max_drift => "max_drift",
             prompt_turn_rate => "prompt_turn_rate",
+            adaptive_starts => "adaptive_starts",
             init_actor => "init_actor",
             token_start => "token_start",
             imitate => "imitate",

@@ -196,6 +196,12 @@ pub struct SimTaskEnv {
 }
 
 impl SimTaskEnv {
+    /// The start statistics, where the environments adapt their starts
+    /// ([`crate::sim::vec_env::VecEnvConfig::adaptive_starts`]).
+    pub fn adaptive_starts(&self) -> Option<&crate::sim::adaptive_starts::AdaptiveStarts> {
+        self.env.adaptive_starts()
+    }
+
     /// Vectorised simulator environments observed as `config`'s model expects. Fails when the
     /// model's skeleton does not match the simulated character.
     pub fn new(cfg: VecEnvConfig, config: &BfmConfig) -> Result<Self> {

@@ -26,6 +26,7 @@ use crate::ppo::{
 };
 use crate::run_record::{EncoderNormRecord, EncoderProvenance, ImitateRecord, RunRecord};
 pub use crate::run_record::{Method, TokenStart};
+use crate::sim::adaptive_starts::AdaptiveStartsConfig;
 use crate::sim::tasks::{TaskKind, Track, TrackConfig, DEFAULT_MAX_DRIFT};
 use crate::sim::vec_env::{StartPose, VecEnvConfig};
 use crate::sim_env::SimTaskEnv;
@@ -171,6 +172,11 @@ pub struct TrainArgs {
     /// ProtoMotions trains its tracker at 0.25); recorded, and followed by `pretrain distill`.
     #[arg(long, default_value_t = DEFAULT_MAX_DRIFT)]
     pub max_drift: f32,
+    /// With `--task track`: start episodes more often just before where they fail (each
+    /// clip's failure rate per quarter second, half the starts still as without;
+    /// `sim::adaptive_starts`); recorded. The statistics start afresh with `--resume`.
+    #[arg(long)]
+    pub adaptive_starts: bool,
     /// Output folder: `encoder.safetensors`, `checkpoint.safetensors` and `log.jsonl`.
     #[arg(long, default_value = "runs/train")]
     pub out: PathBuf,
@@ -299,6 +305,20 @@ fn run_loop<P: Policy>(
             s.clip_fraction,
             s.explained_variance
         );
+        if let Some(starts) = env.adaptive_starts().filter(|_| s.update % 25 == 0) {
+            let top: Vec<String> = starts
+                .top(4)
+                .into_iter()
+                .map(|(clip, from, to, p, h)| {
+                    format!(
+                        "{clip} {from:.2}-{to:.2} s {:.1}% ({:.1} fails/s)",
+                        100.0 * p,
+                        h / crate::sim::tasks::CONTROL_DT
+                    )
+                })
+                .collect();
+            println!("  most drawn starts: {}", top.join(", "));
+        }
     }
     drop(log);
     let curve = args.out.join("curve.png");
@@ -551,6 +571,15 @@ pub fn run(args: TrainArgs) -> Result<()> {
             args.task
         );
     }
+    if args.adaptive_starts && task != TaskKind::Track {
+        bail!(
+            "--adaptive-starts draws the track task's start times; this run's task is {}",
+            args.task
+        );
+    }
+    if args.adaptive_starts {
+        record.adaptive_starts = Some(AdaptiveStartsConfig::default());
+    }
     let motions = track_motions(&args.motions, &args.clip_weights, &mut record)?;
     let env_cfg = VecEnvConfig {
         num_envs: args.env.num_envs,
@@ -567,6 +596,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
         randomization,
         start_pose: args.env.start_pose,
         prompt_turn_rate: args.env.prompt_turn_rate.map(f32::to_radians),
+        adaptive_starts: record.adaptive_starts.clone(),
     };
     if args.assist > 0.0 {
         println!("virtual assistant at strength {}", args.assist);

@@ -62,6 +62,53 @@ fn same_seed_same_trajectories_whatever_the_thread_count() {
     }
 }
 
+/// Adaptive starts on Track: characters that hold zero PD targets fall out of their clips, the
+/// start chances move off the task's own towards where they fail, and they are the same for
+/// one thread as for two (the counts change in the environments' order between steps).
+#[test]
+fn adaptive_starts_follow_failures_whatever_the_thread_count() {
+    use tasktokens_trainer::sim::adaptive_starts::AdaptiveStartsConfig;
+    let run = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            let mut env = VecEnv::new(VecEnvConfig {
+                num_envs: 6,
+                task: TaskKind::Track,
+                seed: 3,
+                max_episode_steps: 60,
+                adaptive_starts: Some(AdaptiveStartsConfig {
+                    memory_steps: 2000.0,
+                    ..Default::default()
+                }),
+                ..VecEnvConfig::default()
+            });
+            let first = env.adaptive_starts().unwrap().weights().to_vec();
+            let actions = vec![0.0f32; env.num_envs() * env.action_size()];
+            let mut failures = 0;
+            for _ in 0..60 {
+                env.step(&actions);
+                failures += env
+                    .episode_ends()
+                    .iter()
+                    .flatten()
+                    .filter(|e| e.terminated && !e.success)
+                    .count();
+            }
+            let last = env.adaptive_starts().unwrap().weights().to_vec();
+            (first, last, failures)
+        })
+    };
+    let (first, last, failures) = run(1);
+    assert_eq!((first.clone(), last.clone(), failures), run(2));
+    assert!(failures >= 3, "{failures} failures");
+    assert!((last.iter().sum::<f32>() - 1.0).abs() < 1e-4);
+    let moved: f32 = first.iter().zip(&last).map(|(a, b)| (a - b).abs()).sum();
+    assert!(moved > 0.1, "the chances moved by {moved}");
+}
+
 #[test]
 fn every_task_runs_with_its_sizes() {
     for (task, size) in [

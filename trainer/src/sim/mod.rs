@@ -2,6 +2,7 @@
 //! a procedural reference gait for pretraining,
 //! vectorised environments and a throughput benchmark.
 
+pub mod adaptive_starts;
 pub mod bench;
 pub mod character;
 pub mod gait;

@@ -11,6 +11,7 @@ use rayon::prelude::*;
 use tasktokens_runtime::config::PoseInput;
 use tasktokens_runtime::observation::{task_encoder_input, BodyState};
 
+use super::adaptive_starts::{AdaptiveStarts, AdaptiveStartsConfig, StartWeights};
 use super::character::BodyRole;
 use super::character::{CharacterModel, SimConfig};
 use super::tasks::{BatchDraws, Prompt, Segment, Task, TaskKind};
@@ -45,6 +46,9 @@ pub struct VecEnvConfig {
     /// Direction's prompt turn rate ([`super::tasks::DirectionConfig::prompt_turn_rate`],
     /// rad/s; `None`: the authors' prompt); the other tasks ignore it.
     pub prompt_turn_rate: Option<f32>,
+    /// Start episodes more often just before where they fail ([`AdaptiveStarts`]; tasks with
+    /// a start timeline, Track); `None` starts them as the task does.
+    pub adaptive_starts: Option<AdaptiveStartsConfig>,
 }
 
 /// The pose a reset puts the character in, at the episode's start position and heading.
@@ -147,6 +151,7 @@ impl Default for VecEnvConfig {
             randomization: SimRandomization::default(),
             start_pose: StartPose::default(),
             prompt_turn_rate: None,
+            adaptive_starts: None,
         }
     }
 }
@@ -186,12 +191,18 @@ struct Env {
     /// The strict verdict, settled when a fall or failure rule first fired.
     settled: Option<bool>,
     end: Option<EpisodeEnd>,
+    /// The task's start cell at the end of the last step, before any reset
+    /// ([`super::tasks::Task::start_cell`]).
+    cell: Option<usize>,
 }
 
 impl Env {
-    fn reset(&mut self, draws: &BatchDraws, cfg: &VecEnvConfig) {
+    fn reset(&mut self, draws: &BatchDraws, cfg: &VecEnvConfig, starts: Option<&StartWeights>) {
         cfg.randomization.apply(&mut self.world, &mut self.sim_rng);
         self.task.set_batch_draws(draws);
+        if let Some(w) = starts {
+            self.task.set_start_weights(w);
+        }
         self.task.reset(&mut self.world, &mut self.rng);
         self.world.clear_object_touches();
         self.steps = 0;
@@ -199,12 +210,19 @@ impl Env {
         self.settled = None;
     }
 
-    fn step(&mut self, action: &[f32], cfg: &VecEnvConfig, draws: &BatchDraws) {
+    fn step(
+        &mut self,
+        action: &[f32],
+        cfg: &VecEnvConfig,
+        draws: &BatchDraws,
+        starts: Option<&StartWeights>,
+    ) {
         self.world.clear_object_touches();
         self.world.set_assist_velocity(self.task.assist_velocity());
         self.world.step_control(action);
         self.task.set_batch_draws(draws);
         let t = self.task.step(&self.world, &mut self.rng);
+        self.cell = self.task.start_cell();
         self.steps += 1;
         self.reward = t.reward;
         self.episode_return += t.reward;
@@ -225,7 +243,7 @@ impl Env {
                 length: self.steps,
                 metrics: self.task.metrics(),
             };
-            self.reset(draws, cfg);
+            self.reset(draws, cfg, starts);
             Some(end)
         } else {
             None
@@ -260,6 +278,8 @@ pub struct VecEnv {
     ends: Vec<Option<EpisodeEnd>>,
     /// The batch-wide draws ([`BatchDraws`]): stream `num_envs` of the seed.
     batch_rng: ChaCha8Rng,
+    /// The start statistics, where the batch adapts its starts.
+    starts: Option<AdaptiveStarts>,
 }
 
 impl VecEnv {
@@ -295,6 +315,7 @@ impl VecEnv {
                     reward: 0.0,
                     settled: None,
                     end: None,
+                    cell: None,
                 }
             })
             .collect();
@@ -315,9 +336,26 @@ impl VecEnv {
             dones: vec![false; n],
             ends: vec![None; n],
             batch_rng: stream_rng(cfg.seed, n),
+            starts: None,
             envs,
             cfg,
         };
+        if let Some(settings) = &v.cfg.adaptive_starts {
+            let layout = v.envs.first().and_then(|e| e.task.start_layout());
+            let layout = layout.unwrap_or_else(|| {
+                panic!(
+                    "adaptive starts: the {:?} task has no start timeline",
+                    v.cfg.task
+                )
+            });
+            assert!(
+                v.envs
+                    .iter()
+                    .all(|e| e.task.start_layout().as_ref() == Some(&layout)),
+                "adaptive starts: every environment's task must start on the same timeline"
+            );
+            v.starts = Some(AdaptiveStarts::new(settings.clone(), layout));
+        }
         v.reset_all();
         v
     }
@@ -326,7 +364,10 @@ impl VecEnv {
     pub fn reset_all(&mut self) {
         let draws = self.draw();
         let cfg = &self.cfg;
-        self.envs.par_iter_mut().for_each(|e| e.reset(&draws, cfg));
+        let starts = self.starts.as_ref().map(AdaptiveStarts::weights);
+        self.envs
+            .par_iter_mut()
+            .for_each(|e| e.reset(&draws, cfg, starts));
         self.rewards.fill(0.0);
         self.dones.fill(false);
         self.ends.fill(None);
@@ -345,14 +386,25 @@ impl VecEnv {
         );
         let draws = self.draw();
         let cfg = &self.cfg;
+        let starts = self.starts.as_ref().map(AdaptiveStarts::weights);
         self.envs
             .par_iter_mut()
             .zip(actions.par_chunks(dofs))
-            .for_each(|(e, a)| e.step(a, cfg, &draws));
+            .for_each(|(e, a)| e.step(a, cfg, &draws, starts));
         for (i, e) in self.envs.iter_mut().enumerate() {
             self.rewards[i] = e.reward;
             self.dones[i] = e.end.is_some();
             self.ends[i] = e.end.take();
+            // In the environments' order, after the parallel step: the same for any threads.
+            if let (Some(s), Some(cell)) = (&mut self.starts, e.cell) {
+                let failed = self.ends[i]
+                    .as_ref()
+                    .is_some_and(|end| end.terminated && !end.success);
+                s.record(cell, failed);
+            }
+        }
+        if let Some(s) = &mut self.starts {
+            s.end_step(self.envs.len());
         }
         self.gather();
     }
@@ -390,6 +442,12 @@ impl VecEnv {
     /// ([`super::tasks::Task::reference_action`]).
     pub fn reference_actions(&self) -> Option<&[f32]> {
         (!self.references.is_empty()).then_some(self.references.as_slice())
+    }
+
+    /// The start statistics, where the batch adapts its starts
+    /// ([`VecEnvConfig::adaptive_starts`]).
+    pub fn adaptive_starts(&self) -> Option<&AdaptiveStarts> {
+        self.starts.as_ref()
     }
 
     /// Number of environments.

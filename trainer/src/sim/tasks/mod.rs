@@ -28,6 +28,7 @@ use rand_chacha::ChaCha8Rng;
 use rapier3d::glamx::{Quat, Vec2, Vec3};
 use tasktokens_runtime::observation::BodyState;
 
+use super::adaptive_starts::{StartLayout, StartWeights};
 use super::character::BodyRole;
 use super::world::{SceneObject, World};
 
@@ -111,6 +112,18 @@ pub trait Task: Send {
     /// Receives this step's batch-wide draws, before [`Task::step`] and [`Task::reset`]
     /// (ignored by tasks without shared draws).
     fn set_batch_draws(&mut self, _draws: &BatchDraws) {}
+    /// Where this task's episodes can start, cut into cells for adaptive starts
+    /// ([`crate::sim::adaptive_starts`]); `None` for tasks without such a timeline.
+    fn start_layout(&self) -> Option<StartLayout> {
+        None
+    }
+    /// The cell of [`Task::start_layout`] the episode is in now.
+    fn start_cell(&self) -> Option<usize> {
+        None
+    }
+    /// The start chances per cell that the next [`Task::reset`] draws from, where the batch
+    /// adapts its starts (tasks with a layout; the others ignore them).
+    fn set_start_weights(&mut self, _weights: &StartWeights) {}
     /// The strict per-episode verdict so far: every measured step of every target segment
     /// passed (per-episode tasks: their success test). Read at the episode's end or when an
     /// early-termination rule first fires.

@@ -25,6 +25,7 @@ use super::{
 };
 use crate::motion::standing::STAND;
 use crate::motion::{bundled, kinematics, MotionClip};
+use crate::sim::adaptive_starts::{draw_cell, StartGroup, StartLayout, StartWeights};
 use crate::sim::character::BodyRole;
 use crate::sim::world::World;
 
@@ -55,6 +56,9 @@ pub struct TrackConfig {
     /// Start each episode at a random time of the clip (training); otherwise at its beginning
     /// (evaluation of whole clips).
     pub random_start: bool,
+    /// Length of the cells the clips' start times are cut into for adaptive starts
+    /// ([`Task::start_layout`], [`crate::sim::adaptive_starts`]; s of clip time).
+    pub start_cell_seconds: f32,
     /// Range of the per-episode time warp: the clip plays this many times faster (uniform;
     /// `[1, 1]` plays it as recorded). 0.75-1.3 turns the 3.2 m/s run into 2.4-4.1 m/s.
     pub time_warp: [f32; 2],
@@ -118,6 +122,7 @@ impl TrackConfig {
             scales: [100.0, 10.0, 0.1, 0.1],
             end_margin: 0.5,
             random_start: true,
+            start_cell_seconds: 0.25,
             time_warp: [1.0, 1.0],
             switch_rate: 0.0,
             prompt_near_steps: [4, 10],
@@ -215,6 +220,21 @@ impl TrackConfig {
             .unwrap_or_else(|| rng.random_range(0..PROMPT_BODY_SETS.len()))
     }
 
+    /// The times a clip's episodes may start at: the whole of a looping clip, a non-looping
+    /// one but for `end_margin` (s).
+    fn start_span(&self, clip: &MotionClip) -> f32 {
+        if clip.looping {
+            clip.duration()
+        } else {
+            (clip.duration() - self.end_margin).max(0.0)
+        }
+    }
+
+    /// Start cells of clip `clip` ([`Self::start_cell_seconds`]; at least 1).
+    fn start_cells(&self, clip: &MotionClip) -> usize {
+        ((self.start_span(clip) / self.start_cell_seconds).ceil() as usize).max(1)
+    }
+
     /// Draws a clip index by `clip_weights`.
     fn draw_clip(&self, rng: &mut ChaCha8Rng) -> usize {
         if self.clip_weights.is_empty() {
@@ -288,6 +308,10 @@ pub struct Track {
     ahead: [Vec<Pose>; 2],
     /// The reference's joint angles one step ahead, in action units (angle / pi).
     reference_action: Vec<f32>,
+    /// The first start cell of each clip ([`Task::start_layout`]), and the chances per cell
+    /// the next reset draws from, where the batch adapts its starts.
+    cell_offsets: Vec<usize>,
+    start_weights: Option<StartWeights>,
     failed: bool,
     /// The body furthest from its reference at the step the episode was lost, and that time
     /// into the episode (s).
@@ -337,7 +361,23 @@ impl Track {
         );
         // Sized before the first reset: the environments read the sizes from a fresh task.
         let dofs = 3 * cfg.clips[0].num_joints();
+        assert!(
+            cfg.start_cell_seconds > 0.0,
+            "Track: start cells of {} s",
+            cfg.start_cell_seconds
+        );
+        let cell_offsets = cfg
+            .clips
+            .iter()
+            .scan(0, |first, c| {
+                let here = *first;
+                *first += cfg.start_cells(c);
+                Some(here)
+            })
+            .collect();
         Track {
+            cell_offsets,
+            start_weights: None,
             cfg,
             clip: 0,
             time: 0.0,
@@ -496,18 +536,27 @@ impl Task for Track {
     }
 
     fn reset(&mut self, world: &mut World, rng: &mut ChaCha8Rng) {
-        self.clip = self.cfg.draw_clip(rng);
+        match (&self.start_weights, self.cfg.random_start) {
+            (Some(weights), true) => {
+                // Adaptive starts: a cell by the batch's chances, a time within it.
+                let cell = draw_cell(weights, rng);
+                self.clip = self.cell_offsets.partition_point(|f| *f <= cell) - 1;
+                let clip = &self.cfg.clips[self.clip];
+                let k = cell - self.cell_offsets[self.clip];
+                let t = (k as f32 + rng.random::<f32>()) * self.cfg.start_cell_seconds;
+                self.time = t.min(self.cfg.start_span(clip));
+            }
+            _ => {
+                self.clip = self.cfg.draw_clip(rng);
+                let span = self.cfg.start_span(&self.cfg.clips[self.clip]);
+                self.time = if self.cfg.random_start {
+                    rng.random::<f32>() * span
+                } else {
+                    0.0
+                };
+            }
+        }
         let clip = self.cfg.clips[self.clip].clone();
-        let span = if clip.looping {
-            clip.duration()
-        } else {
-            (clip.duration() - self.cfg.end_margin).max(0.0)
-        };
-        self.time = if self.cfg.random_start {
-            rng.random::<f32>() * span
-        } else {
-            0.0
-        };
         self.prompt_bodies = self.cfg.draw_prompt_set(rng);
         let [lo, hi] = self.cfg.time_warp;
         self.warp = lo + (hi - lo) * rng.random::<f32>();
@@ -619,6 +668,45 @@ impl Task for Track {
         Some(&self.reference_action)
     }
 
+    /// One group per clip, cut into [`TrackConfig::start_cell_seconds`] cells over the times
+    /// an episode may start at, weighted as `clip_weights`; `None` where episodes start at a
+    /// clip's beginning (evaluation).
+    fn start_layout(&self) -> Option<StartLayout> {
+        self.cfg.random_start.then(|| StartLayout {
+            cell_seconds: self.cfg.start_cell_seconds,
+            groups: self
+                .cfg
+                .clips
+                .iter()
+                .enumerate()
+                .map(|(c, clip)| StartGroup {
+                    name: clip.name.clone(),
+                    cells: self.cfg.start_cells(clip),
+                    looping: clip.looping,
+                    weight: self.cfg.clip_weights.get(c).copied().unwrap_or(1.0),
+                })
+                .collect(),
+        })
+    }
+
+    /// The cell of the current clip time (a looping clip's time taken within its cycle, a
+    /// time past the start span in the last cell).
+    fn start_cell(&self) -> Option<usize> {
+        let clip = self.clip();
+        let t = if clip.looping {
+            self.time.rem_euclid(clip.duration().max(f32::MIN_POSITIVE))
+        } else {
+            self.time
+        };
+        let cells = self.cfg.start_cells(clip);
+        let k = ((t.max(0.0) / self.cfg.start_cell_seconds) as usize).min(cells - 1);
+        Some(self.cell_offsets[self.clip] + k)
+    }
+
+    fn set_start_weights(&mut self, weights: &StartWeights) {
+        self.start_weights = Some(weights.clone());
+    }
+
     fn success(&self) -> bool {
         !self.failed
     }
@@ -703,6 +791,43 @@ mod tests {
         let mut task = Track::new(TrackConfig::with_clips(clips).unwrap());
         let (world, rng) = world_for(&mut task);
         (world, task, rng)
+    }
+
+    /// The start layout cuts each clip's start span into cells; start chances given to one
+    /// cell start every episode in that cell, and the task reports the cell it is in.
+    #[test]
+    fn start_chances_pick_the_clip_and_time_of_a_cell() {
+        let (mut world, mut task, mut rng) = world_and_task(&["walk", "kick"]);
+        let layout = task.start_layout().unwrap();
+        let cells = |name: &str| {
+            let clip = bundled(name).unwrap();
+            ((clip.duration() - if clip.looping { 0.0 } else { 0.5 }) / 0.25).ceil() as usize
+        };
+        assert_eq!(layout.groups.len(), 2);
+        assert_eq!(
+            (layout.groups[0].cells, layout.groups[1].cells),
+            (cells("walk"), cells("kick"))
+        );
+        let target = layout.groups[0].cells + 2;
+        let mut weights = vec![0.0; layout.num_cells()];
+        weights[target] = 1.0;
+        task.set_start_weights(&weights.into());
+        for _ in 0..5 {
+            task.reset(&mut world, &mut rng);
+            assert_eq!(task.clip().name, "kick");
+            assert!((0.5..=0.75).contains(&task.time()), "{}", task.time());
+            assert_eq!(task.start_cell(), Some(target));
+            assert!(
+                task.max_drift(&world) < 1e-4,
+                "starts in the reference pose"
+            );
+        }
+        // Evaluation starts at a clip's beginning and has no layout to adapt.
+        let eval = Track::new(TrackConfig {
+            random_start: false,
+            ..TrackConfig::with_clips(&["walk"]).unwrap()
+        });
+        assert!(eval.start_layout().is_none());
     }
 
     #[test]
