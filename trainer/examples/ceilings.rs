@@ -4,8 +4,10 @@
 //! steps as the authors evaluate), and Reach's ceiling for a few hand-height envelopes.
 //!
 //! ```sh
-//! cargo run --release -p tasktokens-trainer --example ceilings
+//! cargo run --release -p tasktokens-trainer --example ceilings [-- SPEED,SPEED,...]
 //! ```
+//!
+//! The top speeds default to a range from standing to 4.8 m/s.
 
 use tasktokens_trainer::sim::tasks::ceiling::{success_ceiling, Ability, Shape};
 use tasktokens_trainer::sim::tasks::TaskKind;
@@ -19,7 +21,18 @@ fn main() {
     };
     println!("| top speed m/s | Direction | Steering | Strike |");
     println!("|---|---|---|---|");
-    for v in [0.0f32, 0.5, 1.0, 1.05, 1.2, 1.5, 2.0, 3.0, 4.0, 4.8] {
+    let speeds: Vec<f32> = match std::env::args().nth(1) {
+        Some(list) => list
+            .split(',')
+            .map(|v| {
+                v.trim()
+                    .parse()
+                    .unwrap_or_else(|_| panic!("top speed `{v}`: a number of m/s"))
+            })
+            .collect(),
+        None => vec![0.0, 0.5, 1.0, 1.05, 1.2, 1.5, 2.0, 3.0, 4.0, 4.8],
+    };
+    for v in speeds {
         let a = Ability {
             top_speed: v,
             hand_heights: [0.05, 1.6],
