@@ -228,6 +228,7 @@ pub fn retarget(
     }
     super::legs::separate_legs(model, &mut clip);
     ground::settle_on_ground(model, &mut clip);
+    super::stance::lock_stance_feet(model, &mut clip);
     clip.validate(Some(model))?;
     Ok(clip)
 }

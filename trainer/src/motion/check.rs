@@ -47,6 +47,9 @@ pub struct ClipReport {
     /// a jump here is a reference action that jumps (a hinge chart flipping, or a retargeting
     /// step), not a fast motion, unless the clip is very fast.
     pub angle_step: (f32, String),
+    /// The furthest a standing foot slides over one stance (m; [`super::stance`]): a tracker
+    /// whose feet grip the ground cannot follow a reference whose support foot slides.
+    pub stance_slide: f32,
 }
 
 /// Two bodies that overlap by more than this (m) in a frame count as interpenetrating there.
@@ -124,6 +127,9 @@ pub fn check(model: &CharacterModel, clip: &MotionClip) -> ClipReport {
     ClipReport {
         airborne,
         angle_step,
+        stance_slide: super::stance::stance_slides(model, clip)
+            .into_iter()
+            .fold(0.0, f32::max),
         self_penetration: (
             overlap.0,
             if overlap.0 > 0.0 {
@@ -156,7 +162,7 @@ fn median(v: &mut [f32]) -> f32 {
 
 impl ClipReport {
     /// The header of [`fmt::Display`]'s table rows.
-    pub const HEADER: &'static str = "| clip | frames | s | root m/s | penetration cm | foot float cm (median) | skating m/s (median) | feet on ground | worst range excess | longest airborne s (highest foot cm; a flight that long rises cm) | self-overlap cm (bodies; frames over 1 cm) | largest hinge step between frames, rad (body) |\n|---|---|---|---|---|---|---|---|---|---|---|---|";
+    pub const HEADER: &'static str = "| clip | frames | s | root m/s | penetration cm | foot float cm (median) | skating m/s (median) | feet on ground | worst range excess | longest airborne s (highest foot cm; a flight that long rises cm) | self-overlap cm (bodies; frames over 1 cm) | largest hinge step between frames, rad (body) | largest stance slide cm |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|";
 }
 
 impl fmt::Display for ClipReport {
@@ -168,7 +174,7 @@ impl fmt::Display for ClipReport {
         };
         write!(
             f,
-            "| {} | {} | {:.2} | {:.2} | {:.1} | {:.1} | {:.2} | {:.0}% | {} | {:.2} ({:.1}; {:.1}) | {:.1} ({}; {:.0}%) | {:.2} ({}) |",
+            "| {} | {} | {:.2} | {:.2} | {:.1} | {:.1} | {:.2} | {:.0}% | {} | {:.2} ({:.1}; {:.1}) | {:.1} ({}; {:.0}%) | {:.2} ({}) | {:.1} |",
             self.name,
             self.frames,
             self.duration,
@@ -186,6 +192,7 @@ impl fmt::Display for ClipReport {
             100.0 * self.self_penetration.2,
             self.angle_step.0,
             self.angle_step.1,
+            100.0 * self.stance_slide,
         )
     }
 }

@@ -363,6 +363,7 @@ impl DeepMimicClip {
         clip.close_loop(LOOP_BLEND_SECONDS);
         super::legs::separate_legs(model, &mut clip);
         ground::settle_on_ground(model, &mut clip);
+        super::stance::lock_stance_feet(model, &mut clip);
         clip.validate(Some(model))?;
         Ok(clip)
     }

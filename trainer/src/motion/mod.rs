@@ -1,7 +1,8 @@
 //! Motion data: clips retargeted to our humanoid ([`MotionClip`], stored as safetensors), the
 //! DeepMimic importer ([`deepmimic`]), kinematics without a physics world ([`kinematics`]) and
 //! the legs spread where they pass through each other ([`legs`]), the kinematic checks of a
-//! clip ([`check`]) and the motion quality of a rollout ([`quality`]).
+//! clip ([`check`]), the standing feet kept from sliding ([`stance`]) and the motion quality of
+//! a rollout ([`quality`]).
 
 pub mod bundled;
 pub mod bvh_import;
@@ -13,6 +14,7 @@ pub mod ground;
 pub mod kinematics;
 pub mod legs;
 pub mod quality;
+pub mod stance;
 pub mod standing;
 
 pub use bundled::{bundled, bundled_names};

@@ -37,8 +37,10 @@ fn body(model: &CharacterModel, name: &str) -> usize {
 #[test]
 fn a_rest_clip_retargets_to_a_standing_pose_with_the_arms_down() {
     let model = CharacterModel::default_humanoid();
+    // The pose glides at 2 m/s, fast enough that its feet on the ground are not standing ones
+    // (`stance::STANCE_SPEED`): the root path is the source's, scaled.
     let frames: Vec<Vec<f64>> = (0..5)
-        .map(|i| dm_frame(0.1, 0.1 * i as f64, 0.9, 0.0))
+        .map(|i| dm_frame(0.1, 0.2 * i as f64, 0.9, 0.0))
         .collect();
     let dm = DeepMimicClip::parse(&dm_text(false, &frames)).unwrap();
     let clip = dm.retarget(&model, "rest", "test", 30.0).unwrap();
@@ -60,9 +62,9 @@ fn a_rest_clip_retargets_to_a_standing_pose_with_the_arms_down() {
         assert!(s.z - h.z > 0.4, "{side}: shoulder {s:?}, hand {h:?}");
         assert!((s.x - h.x).abs() < 0.05 && (s.y - h.y).abs() < 0.05);
     }
-    // The root path (1 m/s) is scaled by the leg-length ratio (ours 0.74 m, DeepMimic's 0.83 m).
+    // The root path (2 m/s) is scaled by the leg-length ratio (ours 0.74 m, DeepMimic's 0.83 m).
     let speed = clip.root_speed();
-    assert!((speed - 0.74 / 0.8314).abs() < 0.01, "{speed}");
+    assert!((speed - 2.0 * 0.74 / 0.8314).abs() < 0.02, "{speed}");
 }
 
 #[test]
@@ -210,6 +212,13 @@ fn the_bundled_clips_pass_their_kinematic_checks() {
             || clip.name.starts_with("turn_")
         {
             assert!(r.angle_step.0 < 1.2, "{}: {:?}", clip.name, r.angle_step);
+        }
+        // The support foot stands still: the kick's slid 35 cm over the kick, the walk's
+        // stances up to 6.6 cm, before the importer locked the standing feet.
+        match clip.name.as_str() {
+            "kick" => assert!(r.stance_slide < 0.05, "kick slides {}", r.stance_slide),
+            "walk" => assert!(r.stance_slide < 0.06, "walk slides {}", r.stance_slide),
+            _ => {}
         }
         // A loop closes: its last frame is its first frame's pose, continued by the cycle.
         if clip.looping {
@@ -407,7 +416,8 @@ fn a_cmu_style_t_pose_retargets_to_our_rest_pose_facing_forward() {
     for f in 0..11 {
         let mut values = vec!["0".to_string(); channels];
         values[1] = "90".into();
-        values[2] = format!("{}", 10 * f);
+        // 2 m/s: gliding feet that fast are not standing ones (`stance::STANCE_SPEED`).
+        values[2] = format!("{}", 20 * f);
         text.push_str(&values.join(" "));
         text.push('\n');
     }
