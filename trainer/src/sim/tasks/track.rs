@@ -512,14 +512,20 @@ impl Track {
         self.window_steps = 0;
     }
 
-    /// The largest distance of a body from its reference now (m).
-    pub fn max_drift(&self, world: &World) -> f32 {
+    /// The body furthest from its reference now, and its distance (m).
+    pub fn furthest_body(&self, world: &World) -> (usize, f32) {
         world
             .body_states()
             .iter()
             .zip(&self.now.poses)
             .map(|(b, r)| (pos(b) - r.translation).length())
-            .fold(0.0, f32::max)
+            .enumerate()
+            .fold((0, 0.0), |a, (i, d)| if d > a.1 { (i, d) } else { a })
+    }
+
+    /// The largest distance of a body from its reference now (m).
+    pub fn max_drift(&self, world: &World) -> f32 {
+        self.furthest_body(world).1
     }
 }
 
