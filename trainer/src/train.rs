@@ -309,11 +309,14 @@ fn run_loop<P: Policy>(
             let top: Vec<String> = starts
                 .top(4)
                 .into_iter()
-                .map(|(clip, from, to, p, h)| {
+                .map(|c| {
                     format!(
-                        "{clip} {from:.2}-{to:.2} s {:.1}% ({:.1} fails/s)",
-                        100.0 * p,
-                        h / crate::sim::tasks::CONTROL_DT
+                        "{} {:.2}-{:.2} s {:.1}% ({:.1} fails/s)",
+                        c.group,
+                        c.seconds[0],
+                        c.seconds[1],
+                        100.0 * c.chance,
+                        c.hazard / crate::sim::tasks::CONTROL_DT
                     )
                 })
                 .collect();

@@ -135,6 +135,19 @@ impl StartLayout {
     }
 }
 
+/// One cell as [`AdaptiveStarts::top`] reports it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CellReport {
+    /// Its group's name (the clip's).
+    pub group: String,
+    /// Where the cell starts and ends on the group's timeline (s).
+    pub seconds: [f32; 2],
+    /// Its chance of being drawn as a start.
+    pub chance: f32,
+    /// Its failures per control step.
+    pub hazard: f32,
+}
+
 /// Start chances per cell, summing to 1, shared by every environment of a batch.
 pub type StartWeights = Arc<[f32]>;
 
@@ -272,9 +285,8 @@ impl AdaptiveStarts {
             .collect()
     }
 
-    /// The `n` cells most likely to be drawn now: group name, the cell's start and end on the
-    /// timeline (s), its chance, and its hazard (failures per control step).
-    pub fn top(&self, n: usize) -> Vec<(String, f32, f32, f32, f32)> {
+    /// The `n` cells most likely to be drawn now, likeliest first.
+    pub fn top(&self, n: usize) -> Vec<CellReport> {
         let hazard = self.hazards();
         let mut order: Vec<usize> = (0..self.weights.len()).collect();
         order.sort_by(|a, b| self.weights[*b].total_cmp(&self.weights[*a]));
@@ -284,13 +296,12 @@ impl AdaptiveStarts {
             .filter_map(|c| {
                 let (g, k) = self.layout.locate(c)?;
                 let s = self.layout.cell_seconds;
-                Some((
-                    self.layout.groups[g].name.clone(),
-                    k as f32 * s,
-                    (k + 1) as f32 * s,
-                    self.weights[c],
-                    hazard[c],
-                ))
+                Some(CellReport {
+                    group: self.layout.groups[g].name.clone(),
+                    seconds: [k as f32 * s, (k + 1) as f32 * s],
+                    chance: self.weights[c],
+                    hazard: hazard[c],
+                })
             })
             .collect()
     }
@@ -368,7 +379,7 @@ mod tests {
         // The uniform share still reaches every cell.
         assert!(w.iter().all(|p| *p >= 0.2 * 0.0625 - 1e-6), "{w:?}");
         let top = s.top(1);
-        assert_eq!((top[0].0.as_str(), top[0].1, top[0].2), ("a", 0.5, 0.75));
+        assert_eq!((top[0].group.as_str(), top[0].seconds), ("a", [0.5, 0.75]));
     }
 
     #[test]
