@@ -103,10 +103,14 @@ fn main() -> anyhow::Result<()> {
                 while task.time() < args.until {
                     let action = task.reference_action().expect("Track has one").to_vec();
                     world.step_control(&action);
-                    task.step(&world, &mut rng);
+                    // With no drift limit, only a clip that does not loop ending stops it.
+                    let clip_over = task.step(&world, &mut rng).terminate;
                     let (body, drift) = task.furthest_body(&world);
                     if drift > worst.0 {
                         worst = (drift, body, task.time());
+                    }
+                    if clip_over {
+                        break;
                     }
                 }
                 rows.push(format!(

@@ -51,10 +51,7 @@ const MAX_TOE_BEND: f32 = 1.4;
 /// Puts `clip` on the ground and bends toes out of it (see the module docs). Toes are the
 /// foot bodies without a foot child (`L_Toe`, `R_Toe` on SMPL).
 pub fn settle_on_ground(model: &CharacterModel, clip: &mut MotionClip) {
-    let bodies = &model.mjcf.bodies;
-    let toes: Vec<usize> = (0..bodies.len())
-        .filter(|&b| model.is_foot[b] && !bodies.iter().any(|c| c.parent == Some(b)))
-        .collect();
+    let toes = kinematics::toes(model);
     let lowest: Vec<f32> = (0..clip.num_frames())
         .map(|f| {
             let low = kinematics::lowest_points(model, &clip.body_poses(model, f));

@@ -76,6 +76,14 @@ pub fn joint_angles(model: &CharacterModel, local: &[Quat]) -> Vec<f32> {
     out
 }
 
+/// The toes: the foot bodies without a foot child (`L_Toe`, `R_Toe` on SMPL).
+pub fn toes(model: &CharacterModel) -> Vec<usize> {
+    let bodies = &model.mjcf.bodies;
+    (0..bodies.len())
+        .filter(|&b| model.is_foot[b] && !bodies.iter().any(|c| c.parent == Some(b)))
+        .collect()
+}
+
 /// How far each hinge angle lies outside the model's joint range (0 inside), per degree of
 /// freedom.
 pub fn range_excess(model: &CharacterModel, angles: &[f32]) -> Vec<f32> {

@@ -7,12 +7,13 @@
 //! A foot's anchor is its toe body's origin (the ball of the foot, which stays put when a foot
 //! stands flat and when it pivots). A foot stands between two frames when, at both, its toe or
 //! the foot body above it is on the ground (lowest point below [`CONTACT_HEIGHT`]) and its
-//! anchor moves slower than [`STANCE_SPEED`] (a swing that brushes the ground does not stand).
+//! anchor moves slower than [`BALL_SPEED`] (a swing that brushes the ground does not stand).
 //! [`lock_stance_feet`] moves the root horizontally, frame by frame, by the opposite of the
 //! slide of the stillest standing foot, so that a foot standing alone does not slide, two feet
 //! sliding alike do not either, and a foot still landing (slow, but moving) does not drag the
 //! one it lands beside; the correction is carried through the frames where no foot stands
-//! (flights keep their own path). Heights and joint rotations are unchanged.
+//! (flights keep their own path), and through those where a body other than a foot touches
+//! the ground (a crawl's hands, a roll's back). Heights and joint rotations are unchanged.
 
 use rapier3d::glamx::Vec3;
 
@@ -22,14 +23,14 @@ use super::kinematics;
 use crate::sim::CharacterModel;
 
 /// A foot on the ground whose anchor moves slower than this (m/s, horizontally) stands.
-pub const STANCE_SPEED: f32 = 1.5;
+pub const BALL_SPEED: f32 = 1.5;
 
 /// Per foot (by its toe body), the bodies whose contact makes it touch the ground: the toe and
 /// the foot bodies above it.
 fn feet(model: &CharacterModel) -> Vec<(usize, Vec<usize>)> {
     let bodies = &model.mjcf.bodies;
-    (0..bodies.len())
-        .filter(|&b| model.is_foot[b] && !bodies.iter().any(|c| c.parent == Some(b)))
+    kinematics::toes(model)
+        .into_iter()
         .map(|toe| {
             let mut chain = vec![toe];
             let mut b = toe;
@@ -42,32 +43,44 @@ fn feet(model: &CharacterModel) -> Vec<(usize, Vec<usize>)> {
         .collect()
 }
 
-/// Per frame and foot: the anchor's position and whether the foot touches the ground.
-fn anchors(model: &CharacterModel, clip: &MotionClip) -> Vec<Vec<(Vec3, bool)>> {
+/// One frame: each foot's anchor position and whether the foot touches the ground, and
+/// whether a body other than a foot touches it (a hand, a knee, the back: a crawl or a roll,
+/// where the feet are not what carries the body).
+struct Frame {
+    feet: Vec<(Vec3, bool)>,
+    other_contact: bool,
+}
+
+fn anchors(model: &CharacterModel, clip: &MotionClip) -> Vec<Frame> {
     let feet = feet(model);
     (0..clip.num_frames())
         .map(|f| {
             let poses = clip.body_poses(model, f);
             let low = kinematics::lowest_points(model, &poses);
-            feet.iter()
-                .map(|(toe, chain)| {
-                    let touches = chain.iter().any(|&b| low[b] < CONTACT_HEIGHT);
-                    (poses[*toe].translation, touches)
-                })
-                .collect()
+            Frame {
+                feet: feet
+                    .iter()
+                    .map(|(toe, chain)| {
+                        let touches = chain.iter().any(|&b| low[b] < CONTACT_HEIGHT);
+                        (poses[*toe].translation, touches)
+                    })
+                    .collect(),
+                other_contact: (0..low.len()).any(|b| !model.is_foot[b] && low[b] < CONTACT_HEIGHT),
+            }
         })
         .collect()
 }
 
 /// The horizontal slide of each standing foot from frame `f - 1` to `f` (`None` for a foot that
 /// does not stand then).
-fn slides(frames: &[Vec<(Vec3, bool)>], f: usize, dt: f32) -> Vec<Option<Vec3>> {
+fn slides(frames: &[Frame], f: usize, dt: f32) -> Vec<Option<Vec3>> {
     frames[f - 1]
+        .feet
         .iter()
-        .zip(&frames[f])
+        .zip(&frames[f].feet)
         .map(|(&(a, ta), &(b, tb))| {
             let d = Vec3::new(b.x - a.x, b.y - a.y, 0.0);
-            (ta && tb && d.length() < STANCE_SPEED * dt).then_some(d)
+            (ta && tb && d.length() < BALL_SPEED * dt).then_some(d)
         })
         .collect()
 }
@@ -76,7 +89,7 @@ fn slides(frames: &[Vec<(Vec3, bool)>], f: usize, dt: f32) -> Vec<Option<Vec3>> 
 /// every foot in the order they end: 0 for a foot that stands still.
 pub fn stance_slides(model: &CharacterModel, clip: &MotionClip) -> Vec<f32> {
     let frames = anchors(model, clip);
-    let n = frames.first().map_or(0, Vec::len);
+    let n = frames.first().map_or(0, |f| f.feet.len());
     let (mut out, mut open) = (Vec::new(), vec![None::<f32>; n]);
     for f in 1..frames.len() {
         for (k, s) in slides(&frames, f, clip.frame_time).into_iter().enumerate() {
@@ -105,7 +118,8 @@ pub fn lock_stance_feet(model: &CharacterModel, clip: &mut MotionClip) -> f32 {
             .into_iter()
             .flatten()
             .min_by(|a, b| a.length().total_cmp(&b.length()));
-        if let Some(d) = stillest {
+        let others = frames[f - 1].other_contact || frames[f].other_contact;
+        if let Some(d) = stillest.filter(|_| !others) {
             shift -= d;
         }
         clip.root_position[f] += shift;

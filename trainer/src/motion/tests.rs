@@ -38,7 +38,7 @@ fn body(model: &CharacterModel, name: &str) -> usize {
 fn a_rest_clip_retargets_to_a_standing_pose_with_the_arms_down() {
     let model = CharacterModel::default_humanoid();
     // The pose glides at 2 m/s, fast enough that its feet on the ground are not standing ones
-    // (`stance::STANCE_SPEED`): the root path is the source's, scaled.
+    // (`stance::BALL_SPEED`): the root path is the source's, scaled.
     let frames: Vec<Vec<f64>> = (0..5)
         .map(|i| dm_frame(0.1, 0.2 * i as f64, 0.9, 0.0))
         .collect();
@@ -416,7 +416,7 @@ fn a_cmu_style_t_pose_retargets_to_our_rest_pose_facing_forward() {
     for f in 0..11 {
         let mut values = vec!["0".to_string(); channels];
         values[1] = "90".into();
-        // 2 m/s: gliding feet that fast are not standing ones (`stance::STANCE_SPEED`).
+        // 2 m/s: gliding feet that fast are not standing ones (`stance::BALL_SPEED`).
         values[2] = format!("{}", 20 * f);
         text.push_str(&values.join(" "));
         text.push('\n');

@@ -84,6 +84,9 @@ pub struct StartGroup {
     pub name: String,
     /// Number of cells (at least 1).
     pub cells: usize,
+    /// The share of a whole cell the last cell covers (in (0, 1]: a timeline is seldom a whole
+    /// number of cells long).
+    pub last_width: f32,
     /// Whether the timeline continues from its end at its beginning (a looping clip): the
     /// cells after the last are the first.
     pub looping: bool,
@@ -118,18 +121,26 @@ impl StartLayout {
         None
     }
 
-    /// The task's own start chances per cell: each group's weight spread evenly over its cells.
+    /// The task's own start chances per cell: each group's weight spread over its cells by
+    /// the time each covers (uniform in time).
     fn uniform(&self) -> Vec<f32> {
         let total: f32 = self.groups.iter().map(|g| g.weight).sum();
         self.groups
             .iter()
             .flat_map(|g| {
+                let length = (g.cells - 1) as f32 + g.last_width;
                 let p = if total > 0.0 {
-                    g.weight / total / g.cells as f32
+                    g.weight / total / length
                 } else {
                     0.0
                 };
-                std::iter::repeat_n(p, g.cells)
+                (0..g.cells).map(move |k| {
+                    if k + 1 == g.cells {
+                        p * g.last_width
+                    } else {
+                        p
+                    }
+                })
             })
             .collect()
     }
@@ -247,7 +258,8 @@ impl AdaptiveStarts {
         let mut first = 0;
         for g in &self.layout.groups {
             for c in 0..g.cells {
-                let mut w = 1.0;
+                // The weighted mean hazard of the cells ahead (fewer near a clip's end).
+                let (mut w, mut used) = (1.0, 0.0);
                 for k in 0..self.cfg.lookahead_cells {
                     let ahead = if g.looping {
                         (c + k) % g.cells
@@ -257,8 +269,10 @@ impl AdaptiveStarts {
                         break;
                     };
                     score[first + c] += w * hazard[first + ahead];
+                    used += w;
                     w *= self.cfg.lookahead_decay;
                 }
+                score[first + c] /= used;
             }
             first += g.cells;
         }
@@ -319,12 +333,14 @@ mod tests {
                 StartGroup {
                     name: "a".into(),
                     cells: 4,
+                    last_width: 1.0,
                     looping: false,
                     weight: 1.0,
                 },
                 StartGroup {
                     name: "b".into(),
                     cells: 2,
+                    last_width: 1.0,
                     looping: true,
                     weight: 3.0,
                 },
@@ -343,17 +359,13 @@ mod tests {
             }
             s.end_step(6);
         }
-        // Equal hazards everywhere: the adaptive part follows the lookahead only.
+        // Equal hazards everywhere: the adaptive half is uniform over the cells, a clip's end
+        // (less ahead of it) included.
         let w = s.weights();
         assert!((w.iter().sum::<f32>() - 1.0).abs() < 1e-5);
-        assert!(
-            w[0] > w[3],
-            "a non-looping clip's last cell sees less ahead: {w:?}"
-        );
-        assert!(
-            (w[4] - w[5]).abs() < 1e-6,
-            "a looping clip's cells look alike: {w:?}"
-        );
+        assert!((w[0] - w[3]).abs() < 1e-6, "{w:?}");
+        assert!((w[4] - w[5]).abs() < 1e-6, "{w:?}");
+        assert!((w[0] - (0.5 * 0.0625 + 0.5 / 6.0)).abs() < 1e-5, "{w:?}");
     }
 
     #[test]

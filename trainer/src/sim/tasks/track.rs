@@ -230,9 +230,13 @@ impl TrackConfig {
         }
     }
 
-    /// Start cells of clip `clip` ([`Self::start_cell_seconds`]; at least 1).
-    fn start_cells(&self, clip: &MotionClip) -> usize {
-        ((self.start_span(clip) / self.start_cell_seconds).ceil() as usize).max(1)
+    /// Start cells of clip `clip` ([`Self::start_cell_seconds`]; at least 1; a last cell
+    /// thinner than a thousandth of a cell is none), and the share of a whole cell the last
+    /// covers.
+    fn start_cells(&self, clip: &MotionClip) -> (usize, f32) {
+        let length = self.start_span(clip) / self.start_cell_seconds;
+        let cells = ((length - 1e-3).ceil() as usize).max(1);
+        (cells, (length - (cells - 1) as f32).clamp(1e-3, 1.0))
     }
 
     /// Draws a clip index by `clip_weights`.
@@ -371,7 +375,7 @@ impl Track {
             .iter()
             .scan(0, |first, c| {
                 let here = *first;
-                *first += cfg.start_cells(c);
+                *first += cfg.start_cells(c).0;
                 Some(here)
             })
             .collect();
@@ -520,7 +524,7 @@ impl Track {
             .zip(&self.now.poses)
             .map(|(b, r)| (pos(b) - r.translation).length())
             .enumerate()
-            .fold((0, 0.0), |a, (i, d)| if d > a.1 { (i, d) } else { a })
+            .fold((0, 0.0), |a, (i, d)| if d >= a.1 { (i, d) } else { a })
     }
 
     /// The largest distance of a body from its reference now (m).
@@ -549,7 +553,9 @@ impl Task for Track {
                 self.clip = self.cell_offsets.partition_point(|f| *f <= cell) - 1;
                 let clip = &self.cfg.clips[self.clip];
                 let k = cell - self.cell_offsets[self.clip];
-                let t = (k as f32 + rng.random::<f32>()) * self.cfg.start_cell_seconds;
+                let (cells, last_width) = self.cfg.start_cells(clip);
+                let width = if k + 1 == cells { last_width } else { 1.0 };
+                let t = (k as f32 + width * rng.random::<f32>()) * self.cfg.start_cell_seconds;
                 self.time = t.min(self.cfg.start_span(clip));
             }
             _ => {
@@ -685,11 +691,15 @@ impl Task for Track {
                 .clips
                 .iter()
                 .enumerate()
-                .map(|(c, clip)| StartGroup {
-                    name: clip.name.clone(),
-                    cells: self.cfg.start_cells(clip),
-                    looping: clip.looping,
-                    weight: self.cfg.clip_weights.get(c).copied().unwrap_or(1.0),
+                .map(|(c, clip)| {
+                    let (cells, last_width) = self.cfg.start_cells(clip);
+                    StartGroup {
+                        name: clip.name.clone(),
+                        cells,
+                        last_width,
+                        looping: clip.looping,
+                        weight: self.cfg.clip_weights.get(c).copied().unwrap_or(1.0),
+                    }
                 })
                 .collect(),
         })
@@ -704,7 +714,7 @@ impl Task for Track {
         } else {
             self.time
         };
-        let cells = self.cfg.start_cells(clip);
+        let (cells, _) = self.cfg.start_cells(clip);
         let k = ((t.max(0.0) / self.cfg.start_cell_seconds) as usize).min(cells - 1);
         Some(self.cell_offsets[self.clip] + k)
     }
@@ -807,7 +817,8 @@ mod tests {
         let layout = task.start_layout().unwrap();
         let cells = |name: &str| {
             let clip = bundled(name).unwrap();
-            ((clip.duration() - if clip.looping { 0.0 } else { 0.5 }) / 0.25).ceil() as usize
+            let span = clip.duration() - if clip.looping { 0.0 } else { 0.5 };
+            ((span / 0.25 - 1e-3).ceil() as usize).max(1)
         };
         assert_eq!(layout.groups.len(), 2);
         assert_eq!(
