@@ -403,7 +403,12 @@ mod tests {
             );
             assert_eq!(prov.to_map(), enc.config.provenance, "{task}");
         }
-        for name in ["track_student1", "track_student2", "track_student3", "track_student4"] {
+        for name in [
+            "track_student1",
+            "track_student2",
+            "track_student3",
+            "track_student4",
+        ] {
             let p = root.join(format!("trainer/assets/students/{name}.safetensors"));
             let bfm = tasktokens_runtime::BfmFile::load(&p).unwrap();
             let prov = DistillProvenance::from_metadata(&bfm.extra_metadata).unwrap();
