@@ -192,7 +192,7 @@ struct Env {
     settled: Option<bool>,
     end: Option<EpisodeEnd>,
     /// The task's start cell at the end of the last step, before any reset
-    /// ([`super::tasks::Task::start_cell`]).
+    /// ([`super::tasks::Task::start_cell`]), where the batch adapts its starts.
     cell: Option<usize>,
 }
 
@@ -222,7 +222,7 @@ impl Env {
         self.world.step_control(action);
         self.task.set_batch_draws(draws);
         let t = self.task.step(&self.world, &mut self.rng);
-        self.cell = self.task.start_cell();
+        self.cell = starts.and_then(|_| self.task.start_cell());
         self.steps += 1;
         self.reward = t.reward;
         self.episode_return += t.reward;
