@@ -15,7 +15,7 @@ use rapier3d::glamx::{Quat, Vec3};
 use rapier3d::prelude::Pose;
 
 use super::clip::MotionClip;
-use super::{ground, kinematics};
+use super::kinematics;
 use crate::export::Bvh;
 use crate::sim::CharacterModel;
 
@@ -221,14 +221,5 @@ pub fn retarget(
         root_rotation,
         local_rotation,
     };
-    let mut clip = raw.resampled(rate);
-    let start = clip.root_position[0];
-    for p in &mut clip.root_position {
-        *p -= Vec3::new(start.x, start.y, 0.0);
-    }
-    super::legs::separate_legs(model, &mut clip);
-    ground::settle_on_ground(model, &mut clip);
-    super::stance::lock_stance_feet(model, &mut clip);
-    clip.validate(Some(model))?;
-    Ok(clip)
+    super::finish_retargeting(model, raw.resampled(rate))
 }

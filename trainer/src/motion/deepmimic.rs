@@ -21,7 +21,6 @@ use rapier3d::glamx::{Quat, Vec3};
 use rapier3d::prelude::Pose;
 
 use super::clip::MotionClip;
-use super::ground;
 use super::kinematics;
 use crate::sim::CharacterModel;
 
@@ -355,17 +354,9 @@ impl DeepMimicClip {
             root_rotation,
             local_rotation,
         };
-        // The first frame starts above the origin of the ground plane, on the ground.
-        let start = clip.root_position[0];
-        for p in &mut clip.root_position {
-            *p -= Vec3::new(start.x, start.y, 0.0);
-        }
+        // Closing the loop touches the root's rotation and height, not its ground position.
         clip.close_loop(LOOP_BLEND_SECONDS);
-        super::legs::separate_legs(model, &mut clip);
-        ground::settle_on_ground(model, &mut clip);
-        super::stance::lock_stance_feet(model, &mut clip);
-        clip.validate(Some(model))?;
-        Ok(clip)
+        super::finish_retargeting(model, clip)
     }
 }
 
