@@ -7,12 +7,17 @@ use tasktokens_trainer::sim::tasks::TaskKind;
 use tasktokens_trainer::sim::vec_env::{VecEnv, VecEnvConfig};
 use tasktokens_trainer::sim::world::World;
 
-fn run(threads: usize, task: TaskKind, steps: usize) -> (Vec<u32>, Vec<u32>, usize) {
-    let pool = rayon::ThreadPoolBuilder::new()
+/// Runs `f` on a rayon pool of `threads` threads.
+fn on_threads<T: Send>(threads: usize, f: impl FnOnce() -> T + Send) -> T {
+    rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build()
-        .unwrap();
-    pool.install(|| {
+        .unwrap()
+        .install(f)
+}
+
+fn run(threads: usize, task: TaskKind, steps: usize) -> (Vec<u32>, Vec<u32>, usize) {
+    on_threads(threads, || {
         let mut env = VecEnv::new(VecEnvConfig {
             num_envs: 6,
             task,
@@ -69,11 +74,7 @@ fn same_seed_same_trajectories_whatever_the_thread_count() {
 fn adaptive_starts_follow_failures_whatever_the_thread_count() {
     use tasktokens_trainer::sim::adaptive_starts::AdaptiveStartsConfig;
     let run = |threads: usize| {
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .build()
-            .unwrap();
-        pool.install(|| {
+        on_threads(threads, || {
             let mut env = VecEnv::new(VecEnvConfig {
                 num_envs: 6,
                 task: TaskKind::Track,

@@ -348,17 +348,23 @@ mod tests {
         }
     }
 
+    /// `steps` batch steps of one environment in each of the six cells of [`layout`], failing
+    /// in `failing`.
+    fn feed(s: &mut AdaptiveStarts, steps: usize, failing: Option<usize>) {
+        for _ in 0..steps {
+            for c in 0..6 {
+                s.record(c, Some(c) == failing);
+            }
+            s.end_step(6);
+        }
+    }
+
     #[test]
     fn without_failures_the_starts_are_the_tasks_own() {
         let mut s = AdaptiveStarts::new(AdaptiveStartsConfig::default(), layout());
         let w = s.weights().to_vec();
         assert_eq!(w, vec![0.0625, 0.0625, 0.0625, 0.0625, 0.375, 0.375]);
-        for _ in 0..100 {
-            for c in 0..6 {
-                s.record(c, false);
-            }
-            s.end_step(6);
-        }
+        feed(&mut s, 100, None);
         // Equal hazards everywhere: the adaptive half is uniform over the cells, a clip's end
         // (less ahead of it) included.
         let w = s.weights();
@@ -375,12 +381,7 @@ mod tests {
             ..Default::default()
         };
         let mut s = AdaptiveStarts::new(cfg, layout());
-        for _ in 0..200 {
-            for c in 0..6 {
-                s.record(c, c == 2);
-            }
-            s.end_step(6);
-        }
+        feed(&mut s, 200, Some(2));
         let w = s.weights();
         // Cell 2 fails every step: cells 2 and 1 (one before) lead, cell 3 (after) trails.
         assert!(w[2] > w[1] && w[1] > w[0] && w[0] > w[3], "{w:?}");
@@ -401,17 +402,9 @@ mod tests {
             ..Default::default()
         };
         let mut s = AdaptiveStarts::new(cfg, layout());
-        for c in 0..6 {
-            s.record(c, c == 2);
-        }
-        s.end_step(6);
+        feed(&mut s, 1, Some(2));
         let early = s.weights()[2];
-        for _ in 0..200 {
-            for c in 0..6 {
-                s.record(c, false);
-            }
-            s.end_step(6);
-        }
+        feed(&mut s, 200, None);
         let late = s.weights()[2];
         assert!(late < 0.5 * early, "{early} -> {late}");
     }
