@@ -220,6 +220,7 @@ pub fn retarget(
         root_position,
         root_rotation,
         local_rotation,
+        pd_targets: None,
     };
     super::finish_retargeting(model, raw.resampled(rate))
 }

@@ -4,7 +4,8 @@
 //! File layout (`*.motion.safetensors`): tensors `root_position` `[T, 3]`, `root_rotation`
 //! `[T, 4]` (x, y, z, w) and `local_rotation` `[T, J, 4]`, all f32; metadata `format`
 //! (`tasktokens-motion`), `version` (`1`), `name`, `source` (provenance), `frame_time` (s),
-//! `loop` (`wrap` or `none`) and `bodies` (the skeleton's body names, a JSON list).
+//! `loop` (`wrap` or `none`) and `bodies` (the skeleton's body names, a JSON list). An optional
+//! `pd_target` `[T, J, 4]` holds searched PD targets ([`MotionClip::pd_targets`]).
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -43,6 +44,11 @@ pub struct MotionClip {
     pub root_rotation: Vec<Quat>,
     /// Per frame, one local rotation per joint (`frames x (bodies - 1)`, frame-major).
     pub local_rotation: Vec<Quat>,
+    /// Per frame, PD targets that keep the simulated character on the clip, as local rotations
+    /// laid out as [`Self::local_rotation`]: the target of the control step that starts at the
+    /// frame's time, found by [`crate::sim::target_search`]. Where present, Track drives its
+    /// reference action from them instead of from the reference's pose ahead.
+    pub pd_targets: Option<Vec<Quat>>,
 }
 
 impl MotionClip {
@@ -65,6 +71,47 @@ impl MotionClip {
     pub fn local(&self, f: usize) -> &[Quat] {
         let j = self.num_joints();
         &self.local_rotation[f * j..(f + 1) * j]
+    }
+
+    /// The PD targets of frame `f`, if the clip has them.
+    pub fn targets(&self, f: usize) -> Option<&[Quat]> {
+        let j = self.num_joints();
+        self.pd_targets.as_ref().map(|t| &t[f * j..(f + 1) * j])
+    }
+
+    /// The PD targets at time `t` (s), slerped between the two nearest frames as
+    /// [`Self::sample`] does (a looping clip wraps round); `None` without targets.
+    pub fn sample_targets(&self, t: f32) -> Option<Vec<Quat>> {
+        self.pd_targets.as_ref()?;
+        let (i, s) = self.frame_at(t);
+        let (a, b) = (self.targets(i)?, self.targets(i + 1)?);
+        Some(
+            a.iter()
+                .zip(b)
+                .map(|(a, b)| a.slerp(*b, s).normalize())
+                .collect(),
+        )
+    }
+
+    /// The frame before time `t` (s) and how far towards the next one `t` is, within one cycle
+    /// of a looping clip (clamped to the clip otherwise), with how many cycles `t` is away.
+    fn frame_split(&self, t: f32) -> (usize, f32, i64) {
+        let last = self.num_frames() - 1;
+        let duration = self.duration();
+        let (cycles, t) = if self.looping {
+            let n = (t / duration).floor();
+            (n as i64, t - n * duration)
+        } else {
+            (0, t.clamp(0.0, duration))
+        };
+        let x = (t / self.frame_time).clamp(0.0, last as f32);
+        let i = (x.floor() as usize).min(last.saturating_sub(1));
+        (i, x - i as f32, cycles)
+    }
+
+    fn frame_at(&self, t: f32) -> (usize, f32) {
+        let (i, s, _) = self.frame_split(t);
+        (i, s)
     }
 
     /// The root's world pose at frame `f`.
@@ -102,10 +149,20 @@ impl MotionClip {
                 self.name
             );
         }
+        if let Some(targets) = &self.pd_targets {
+            ensure!(
+                targets.len() == self.local_rotation.len(),
+                "motion `{}`: {} PD targets for {t} frames of {} joints",
+                self.name,
+                targets.len(),
+                self.num_joints()
+            );
+        }
         for (i, q) in self
             .root_rotation
             .iter()
             .chain(&self.local_rotation)
+            .chain(self.pd_targets.iter().flatten())
             .enumerate()
         {
             ensure!(
@@ -216,17 +273,7 @@ impl MotionClip {
     /// past its end, each further cycle moved by [`Self::cycle_offset`]; one that does not loop
     /// holds its first frame before 0 and its last after its end.
     pub fn sample(&self, t: f32) -> (Pose, Vec<Quat>) {
-        let last = self.num_frames() - 1;
-        let duration = self.duration();
-        let (cycles, t) = if self.looping {
-            let n = (t / duration).floor();
-            (n as i64, t - n * duration)
-        } else {
-            (0, t.clamp(0.0, duration))
-        };
-        let x = (t / self.frame_time).clamp(0.0, last as f32);
-        let i = (x.floor() as usize).min(last.saturating_sub(1));
-        let s = x - i as f32;
+        let (i, s, cycles) = self.frame_split(t);
         let root = Pose::from_parts(
             self.root_position[i].lerp(self.root_position[i + 1], s),
             self.root_rotation[i]
@@ -267,6 +314,10 @@ impl MotionClip {
             root_position: Vec::with_capacity(frames),
             root_rotation: Vec::with_capacity(frames),
             local_rotation: Vec::with_capacity(frames * self.num_joints()),
+            pd_targets: self
+                .pd_targets
+                .as_ref()
+                .map(|_| Vec::with_capacity(frames * self.num_joints())),
             ..self.clone()
         };
         for f in 0..frames {
@@ -281,6 +332,14 @@ impl MotionClip {
             out.root_position.push(root.translation);
             out.root_rotation.push(root.rotation);
             out.local_rotation.extend(local);
+            if let Some(targets) = &mut out.pd_targets {
+                let at = if self.looping && f + 1 == frames {
+                    0.0
+                } else {
+                    t
+                };
+                targets.extend(self.sample_targets(at).expect("the clip has targets"));
+            }
         }
         out
     }
@@ -316,14 +375,15 @@ impl MotionClip {
         // Reflection through y = 0: positions (x, -y, z); rotations (-x, y, -z, w).
         let reflect = |q: Quat| Quat::from_xyzw(-q.x, q.y, -q.z, q.w);
         let j = self.num_joints();
-        let mut local_rotation = Vec::with_capacity(self.local_rotation.len());
-        for f in 0..self.num_frames() {
-            let frame = self.local(f);
-            for k in 0..j {
-                // Joint k moves body k + 1; its mirror is the twin body's joint.
-                local_rotation.push(reflect(frame[twin[k + 1] - 1]));
-            }
-        }
+        // Joint k moves body k + 1; its mirror is the twin body's joint.
+        let mirror_frames = |rotations: &[Quat]| -> Vec<Quat> {
+            rotations
+                .chunks_exact(j.max(1))
+                .flat_map(|frame| (0..j).map(|k| reflect(frame[twin[k + 1] - 1])))
+                .collect()
+        };
+        let local_rotation = mirror_frames(&self.local_rotation);
+        let pd_targets = self.pd_targets.as_deref().map(mirror_frames);
         Ok(MotionClip {
             name: format!("{}_mirrored", self.name),
             root_position: self
@@ -333,6 +393,7 @@ impl MotionClip {
                 .collect(),
             root_rotation: self.root_rotation.iter().map(|&q| reflect(q)).collect(),
             local_rotation,
+            pd_targets,
             ..self.clone()
         })
     }
@@ -420,7 +481,11 @@ impl MotionClip {
                 .flat_map(|q| q.to_array())
                 .collect(),
         );
-        let views = vec![
+        let pd_target = self
+            .pd_targets
+            .as_ref()
+            .map(|t| floats(t.iter().flat_map(|q| q.to_array()).collect()));
+        let mut views = vec![
             (
                 "root_position",
                 TensorView::new(Dtype::F32, vec![t, 3], &root_position)?,
@@ -434,6 +499,12 @@ impl MotionClip {
                 TensorView::new(Dtype::F32, vec![t, self.num_joints(), 4], &local_rotation)?,
             ),
         ];
+        if let Some(bytes) = &pd_target {
+            views.push((
+                "pd_target",
+                TensorView::new(Dtype::F32, vec![t, self.num_joints(), 4], bytes)?,
+            ));
+        }
         let metadata: HashMap<String, String> = [
             ("format", MOTION_FORMAT.to_string()),
             ("version", MOTION_VERSION.to_string()),
@@ -523,6 +594,10 @@ impl MotionClip {
             root_position: pos.chunks_exact(3).map(Vec3::from_slice).collect(),
             root_rotation: quats(&rot),
             local_rotation: quats(&local),
+            pd_targets: match st.tensor("pd_target") {
+                Ok(_) => Some(quats(&tensor("pd_target", &[joints, 4])?)),
+                Err(_) => None,
+            },
         };
         clip.validate(None)?;
         Ok(clip)

@@ -25,6 +25,52 @@ pub enum MotionCommand {
     /// Motion quality of recordings (or clips, as the reference): distance of each pose to the
     /// nearest motion-capture pose, pelvis height, foot skating, jerk; per label too.
     Quality(QualityArgs),
+    /// Search PD targets that keep the simulated character on a clip from its first frame (a
+    /// beam search, `sim::target_search`) and write the clip with them: a tracking policy's
+    /// residual is then added to these targets.
+    Targets(TargetsArgs),
+}
+
+/// Arguments of `tasktokens motion targets`.
+#[derive(clap::Args, Clone, Debug)]
+pub struct TargetsArgs {
+    /// The motion file (`*.motion.safetensors`), or the name of a bundled clip.
+    pub clip: PathBuf,
+    /// Write the clip with its targets here.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Search up to this clip time (s; default: the clip's end).
+    #[arg(long)]
+    pub until: Option<f32>,
+    /// States kept per control step.
+    #[arg(long, default_value_t = 16)]
+    pub beam: usize,
+    /// Samples per kept state and step.
+    #[arg(long, default_value_t = 32)]
+    pub samples: usize,
+    /// Standard deviation of a sample's fresh offset (angle / pi).
+    #[arg(long, default_value_t = 0.1)]
+    pub sigma: f32,
+    /// Share of its parent's offset a sample keeps.
+    #[arg(long, default_value_t = 0.7)]
+    pub keep: f32,
+    /// Control steps a sample is scored over.
+    #[arg(long, default_value_t = 6)]
+    pub window: usize,
+    /// Steps ahead of the reference the base targets look.
+    #[arg(long, default_value_t = 3)]
+    pub lead: usize,
+    /// Targets are kept up to the first step whose largest body drift exceeds this (m); the
+    /// frames after it drive the reference's pose `lead` steps on.
+    #[arg(long, default_value_t = 0.5)]
+    pub max_drift: f32,
+    /// Weight of a window's largest body drift (m) against its summed reward in a sample's
+    /// score.
+    #[arg(long, default_value_t = 10.0)]
+    pub drift_weight: f32,
+    /// Seed of the search.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
 }
 
 /// Arguments of `tasktokens motion quality`.
@@ -132,6 +178,7 @@ pub fn run(command: MotionCommand) -> Result<()> {
                 pose_sheet_png(&rec, args.poses, p)?;
             }
         }
+        MotionCommand::Targets(args) => targets(&model, &args)?,
         MotionCommand::Quality(args) => {
             let library = PoseLibrary::bundled(&model)?;
             println!(
@@ -220,4 +267,68 @@ pub fn recording(model: &CharacterModel, clip: &MotionClip) -> Result<Recording>
         rec.push_states(&clip.body_states(model, f), Some(&clip.name), &[])?;
     }
     Ok(rec)
+}
+
+/// `tasktokens motion targets`: the search, its drift beside the plain reference's, the file.
+fn targets(model: &std::sync::Arc<CharacterModel>, args: &TargetsArgs) -> Result<()> {
+    use crate::sim::target_search::{search_targets, with_targets, TargetSearchConfig};
+    use crate::sim::SimConfig;
+    let clip = clip_named(model, &args.clip)?;
+    let until = args.until.unwrap_or(clip.duration());
+    let cfg = TargetSearchConfig {
+        beam: args.beam,
+        samples: args.samples,
+        sigma: args.sigma,
+        keep: args.keep,
+        window: args.window,
+        lead: args.lead,
+        drift_weight: args.drift_weight,
+        seed: args.seed,
+    };
+    anyhow::ensure!(
+        cfg.beam > 0 && cfg.samples > 0 && cfg.window > 0,
+        "--beam, --samples and --window must be at least 1"
+    );
+    let sim = SimConfig::default();
+    let clip = std::sync::Arc::new(clip);
+    let started = std::time::Instant::now();
+    let found = search_targets(model, &sim, clip.clone(), until, &cfg);
+    let seconds = started.elapsed().as_secs_f32();
+    // The plain reference: one sample per step that keeps a zero offset.
+    let plain = TargetSearchConfig {
+        beam: 1,
+        samples: 1,
+        window: 1,
+        ..cfg.clone()
+    };
+    let reference = search_targets(model, &sim, clip.clone(), until, &plain);
+    println!(
+        "{}: searched {} control steps in {seconds:.1} s; largest body drift (cm) by clip time, searched targets / the reference's pose {} steps on:",
+        clip.name,
+        found.actions.len(),
+        args.lead
+    );
+    let quarter = (0.25 / crate::sim::tasks::CONTROL_DT).round() as usize;
+    for end in (quarter..=found.drift.len()).step_by(quarter) {
+        println!(
+            "  to {:.2} s: {:.1} / {:.1}",
+            end as f32 * crate::sim::tasks::CONTROL_DT,
+            100.0 * found.worst_drift(end),
+            100.0 * reference.worst_drift(end)
+        );
+    }
+    let out = with_targets(model, &clip, &found, args.lead, args.max_drift);
+    out.save(&args.out)?;
+    let kept = found
+        .drift
+        .iter()
+        .take_while(|&&d| d <= args.max_drift)
+        .count();
+    println!(
+        "wrote {} (targets for the first {:.2} s, within {:.2} m)",
+        args.out.display(),
+        kept as f32 * crate::sim::tasks::CONTROL_DT,
+        args.max_drift
+    );
+    Ok(())
 }

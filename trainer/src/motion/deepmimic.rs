@@ -353,6 +353,7 @@ impl DeepMimicClip {
             root_position,
             root_rotation,
             local_rotation,
+            pd_targets: None,
         };
         // Closing the loop touches the root's rotation and height, not its ground position.
         clip.close_loop(LOOP_BLEND_SECONDS);

@@ -46,6 +46,7 @@ pub fn standing_clip(model: &CharacterModel) -> MotionClip {
         root_position: vec![Vec3::new(0.0, 0.0, 1.0); frames],
         root_rotation: vec![Quat::IDENTITY; frames],
         local_rotation: (0..frames * joints).map(|k| local[k % joints]).collect(),
+        pd_targets: None,
     };
     ground::settle_on_ground(model, &mut clip);
     clip

@@ -660,3 +660,53 @@ fn a_floating_stance_is_lowered_and_a_flight_is_kept() {
         }
     }
 }
+
+/// PD targets travel with a clip: through its file (a file without them reads as none), its
+/// mirror image (the twin joints' targets, reflected; twice is the original), a resampling,
+/// and validation refuses a count that does not match the frames.
+#[test]
+fn pd_targets_survive_the_file_the_mirror_and_resampling() {
+    let model = CharacterModel::default_humanoid();
+    let kick = super::bundled("kick").unwrap();
+    assert!(kick.pd_targets.is_none());
+    let mut with = kick.clone();
+    // Targets that differ from the poses: each joint's rotation turned a little about x.
+    let turn = Quat::from_rotation_x(0.2);
+    with.pd_targets = Some(kick.local_rotation.iter().map(|q| *q * turn).collect());
+    with.validate(Some(&model)).unwrap();
+    let read = MotionClip::from_bytes(&with.to_bytes().unwrap()).unwrap();
+    assert_eq!(read, with);
+    let plain = MotionClip::from_bytes(&kick.to_bytes().unwrap()).unwrap();
+    assert_eq!(plain.pd_targets, None);
+    // The mirror's targets are the mirror of the targets (as its poses are of the poses).
+    let m = with.mirrored().unwrap();
+    let mut as_poses = with.clone();
+    as_poses.local_rotation = with.pd_targets.clone().unwrap();
+    let poses_mirrored = as_poses.mirrored().unwrap().local_rotation;
+    assert_eq!(m.pd_targets.as_ref().unwrap(), &poses_mirrored);
+    let back = m.mirrored().unwrap();
+    for (a, b) in back
+        .pd_targets
+        .unwrap()
+        .iter()
+        .zip(with.pd_targets.as_ref().unwrap())
+    {
+        assert!((*a - *b).length() < 1e-5 || (*a + *b).length() < 1e-5);
+    }
+    // Resampled: one frame of targets per frame, sampled as the poses are.
+    let r = with.resampled(60.0);
+    r.validate(Some(&model)).unwrap();
+    let t = 0.5;
+    let (want, got) = (
+        with.sample_targets(t).unwrap(),
+        r.sample_targets(t).unwrap(),
+    );
+    for (a, b) in want.iter().zip(&got) {
+        assert!(a.angle_between(*b) < 2e-3);
+    }
+    // A wrong count is named.
+    let mut bad = with.clone();
+    bad.pd_targets.as_mut().unwrap().pop();
+    let err = bad.validate(None).unwrap_err().to_string();
+    assert!(err.contains("PD targets"), "{err}");
+}

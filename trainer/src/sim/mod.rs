@@ -7,10 +7,11 @@ pub mod bench;
 pub mod character;
 pub mod gait;
 pub mod mjcf;
+pub mod target_search;
 pub mod tasks;
 pub mod vec_env;
 pub mod world;
 
 pub use character::{CharacterModel, JointModel, PdMode, SimConfig};
 pub use mjcf::{MjcfError, MjcfModel};
-pub use world::{SceneObject, World};
+pub use world::{SceneObject, World, WorldState};

@@ -47,6 +47,20 @@ struct Snapshot {
     narrow_phase: NarrowPhase,
 }
 
+/// Everything that decides a [`World`]'s next steps, taken by [`World::save_state`] and put
+/// back by [`World::restore_state`] (a sampling search tries many actions from one state).
+#[derive(Clone)]
+pub struct WorldState {
+    physics: Snapshot,
+    targets: Vec<Quat>,
+    target_angles: Vec<f32>,
+    feedforward: Vec<Vec3>,
+    contact_forces: Vec<Vec3>,
+    object_states: Vec<ObjectState>,
+    control_steps: u64,
+    assist_velocity: Option<Vec2>,
+}
+
 /// A rapier world holding one character.
 pub struct World {
     /// The character description.
@@ -180,14 +194,57 @@ impl World {
     /// Records the current state as the reset state (called once the world is built and the
     /// character settled where it should start).
     pub fn save_snapshot(&mut self) {
-        self.snapshot = Some(Box::new(Snapshot {
+        self.snapshot = Some(Box::new(self.physics_snapshot()));
+    }
+
+    /// The whole current state: bodies, contacts, PD targets and their warm start, counters.
+    pub fn save_state(&self) -> WorldState {
+        WorldState {
+            physics: self.physics_snapshot(),
+            targets: self.character.targets.clone(),
+            target_angles: self.character.target_angles.clone(),
+            feedforward: self.character.feedforward.clone(),
+            contact_forces: self.contact_forces.clone(),
+            object_states: self.object_states.clone(),
+            control_steps: self.control_steps,
+            assist_velocity: self.assist_velocity,
+        }
+    }
+
+    /// Puts back a state [`Self::save_state`] took from this world or from one built with the
+    /// same model, settings and scene. The steps after it are those that followed the save.
+    pub fn restore_state(&mut self, state: &WorldState) {
+        self.restore_physics(&state.physics);
+        self.character.targets.clone_from(&state.targets);
+        self.character
+            .target_angles
+            .clone_from(&state.target_angles);
+        self.character.feedforward.clone_from(&state.feedforward);
+        self.contact_forces.clone_from(&state.contact_forces);
+        self.object_states.clone_from(&state.object_states);
+        self.control_steps = state.control_steps;
+        self.assist_velocity = state.assist_velocity;
+        self.refresh_states();
+    }
+
+    fn physics_snapshot(&self) -> Snapshot {
+        Snapshot {
             bodies: self.bodies.clone(),
             colliders: self.colliders.clone(),
             joints: self.joints.clone(),
             islands: self.islands.clone(),
             broad_phase: self.broad_phase.clone(),
             narrow_phase: self.narrow_phase.clone(),
-        }));
+        }
+    }
+
+    fn restore_physics(&mut self, s: &Snapshot) {
+        self.bodies.clone_from(&s.bodies);
+        self.colliders.clone_from(&s.colliders);
+        self.joints.clone_from(&s.joints);
+        self.islands.clone_from(&s.islands);
+        self.broad_phase.clone_from(&s.broad_phase);
+        self.narrow_phase.clone_from(&s.narrow_phase);
     }
 
     /// Restores the snapshot (the rest pose if none was saved), then places the character with
@@ -196,13 +253,9 @@ impl World {
         if self.snapshot.is_none() {
             self.save_snapshot();
         }
-        let s = self.snapshot.as_ref().expect("snapshot");
-        self.bodies.clone_from(&s.bodies);
-        self.colliders.clone_from(&s.colliders);
-        self.joints.clone_from(&s.joints);
-        self.islands.clone_from(&s.islands);
-        self.broad_phase.clone_from(&s.broad_phase);
-        self.narrow_phase.clone_from(&s.narrow_phase);
+        let s = self.snapshot.take().expect("snapshot");
+        self.restore_physics(&s);
+        self.snapshot = Some(s);
         // A fresh pipeline: no cached solver state survives a reset (determinism).
         self.pipeline = PhysicsPipeline::new();
         // The snapshot's ground holds the coefficients of when it was taken; the settings
@@ -643,5 +696,47 @@ mod assist_tests {
         let (_, held) = run(1.0, None, 600);
         assert!(alone < 0.7, "stood unaided for 20 s (up.z {alone})");
         assert!(held > 0.95, "fell with the assistant (up.z {held})");
+    }
+}
+
+#[cfg(test)]
+mod saved_state_tests {
+    use super::*;
+
+    /// A deterministic sequence of varied actions.
+    fn action(step: usize, dofs: usize) -> Vec<f32> {
+        (0..dofs)
+            .map(|d| 0.3 * ((step * 7 + d * 13) as f32 * 0.37).sin())
+            .collect()
+    }
+
+    fn steps(w: &mut World, from: usize, n: usize) -> Vec<BodyState> {
+        let dofs = w.model.num_dofs();
+        for k in from..from + n {
+            w.step_control(&action(k, dofs));
+        }
+        w.body_states().to_vec()
+    }
+
+    #[test]
+    fn a_restored_state_steps_as_the_saved_one_did_in_this_world_or_another() {
+        let model = CharacterModel::default_humanoid();
+        let mut w = World::new(model.clone(), SimConfig::default(), &[]);
+        w.reset([0.0, 0.0], 0.0);
+        let at5 = steps(&mut w, 0, 5);
+        let saved = w.save_state();
+        let first = steps(&mut w, 5, 10);
+        // The same world, rewound.
+        w.restore_state(&saved);
+        assert_eq!(w.control_steps(), 5);
+        assert_eq!(steps(&mut w, 5, 10), first);
+        // Another world of the same build, in a different state before the restore.
+        let mut other = World::new(model, SimConfig::default(), &[]);
+        other.reset([1.0, 2.0], 0.5);
+        steps(&mut other, 0, 3);
+        other.restore_state(&saved);
+        assert_eq!(steps(&mut other, 5, 10), first);
+        // And the steps really move the character (the comparison is not of two rests).
+        assert_ne!(first[0].position, at5[0].position);
     }
 }

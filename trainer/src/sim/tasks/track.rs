@@ -459,8 +459,11 @@ impl Track {
             let ahead = self.cfg.lookahead[k] as f32 * CONTROL_DT * self.warp;
             self.ahead[k] = self.reference_poses(world, self.time + ahead);
         }
-        let lead = self.cfg.reference_lead as f32 * CONTROL_DT * self.warp;
-        let (_, local) = self.clip().sample(self.time + lead);
+        // Searched targets where the clip has them, else the reference's pose `lead` steps on.
+        let local = self.clip().sample_targets(self.time).unwrap_or_else(|| {
+            let lead = self.cfg.reference_lead as f32 * CONTROL_DT * self.warp;
+            self.clip().sample(self.time + lead).1
+        });
         self.reference_action = kinematics::joint_angles(&world.model, &local)
             .into_iter()
             .map(|a| a / std::f32::consts::PI)
