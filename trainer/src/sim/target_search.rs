@@ -104,7 +104,8 @@ fn offset_action(task: &Track, offset: &[f32]) -> Vec<f32> {
 }
 
 /// Searches targets for `clip` from its first frame until clip time `until` (s) or its end,
-/// with the character `model` under `sim` (see the module docs). Deterministic for a given
+/// with the character `model` under `sim` (see the module docs); targets the clip has already
+/// are ignored. Deterministic for a given
 /// configuration, whatever rayon's thread count.
 ///
 /// # Panics
@@ -124,6 +125,15 @@ pub fn search_targets(
         until
     } else {
         until.min(clip.duration())
+    };
+    // The search offsets the reference's own pose ahead, not targets the clip already has.
+    let clip = if clip.pd_targets.is_some() {
+        Arc::new(MotionClip {
+            pd_targets: None,
+            ..(*clip).clone()
+        })
+    } else {
+        clip
     };
     let track_cfg = TrackConfig {
         clips: vec![clip],
