@@ -71,6 +71,10 @@ pub struct TargetsArgs {
     /// Seed of the search.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Also write the searched path, the simulated character's states, as a recording
+    /// (`tasktokens export --recording FILE --sheet PNG` draws it).
+    #[arg(long)]
+    pub record: Option<PathBuf>,
 }
 
 /// Arguments of `tasktokens motion quality`.
@@ -316,6 +320,14 @@ fn targets(model: &std::sync::Arc<CharacterModel>, args: &TargetsArgs) -> Result
             100.0 * found.worst_drift(end),
             100.0 * reference.worst_drift(end)
         );
+    }
+    if let Some(path) = &args.record {
+        let mut rec = Recording::new(model, crate::sim::tasks::CONTROL_DT as f64);
+        let label = format!("{} (searched targets)", clip.name);
+        for states in &found.path {
+            rec.push_states(states, Some(&label), &[])?;
+        }
+        rec.save(path)?;
     }
     let out = with_targets(model, &clip, &found, args.lead, args.max_drift);
     out.save(&args.out)?;

@@ -21,6 +21,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use rapier3d::glamx::Quat;
 use rayon::prelude::*;
+use tasktokens_runtime::observation::BodyState;
 
 use super::character::{CharacterModel, SimConfig};
 use super::tasks::{Task, Track, TrackConfig, CONTROL_DT};
@@ -72,6 +73,8 @@ pub struct TargetSearch {
     pub actions: Vec<Vec<f32>>,
     /// Per control step, the largest distance of a body from its reference after it (m).
     pub drift: Vec<f32>,
+    /// The character's body states at the start, then after each control step.
+    pub path: Vec<Vec<BodyState>>,
 }
 
 impl TargetSearch {
@@ -89,6 +92,7 @@ struct Candidate {
     offset: Vec<f32>,
     actions: Vec<Vec<f32>>,
     drift: Vec<f32>,
+    path: Vec<Vec<BodyState>>,
     score: f32,
 }
 
@@ -159,6 +163,7 @@ pub fn search_targets(
         offset: vec![0.0; dofs],
         actions: Vec::new(),
         drift: Vec::new(),
+        path: vec![world.body_states().to_vec()],
         score: 0.0,
     }];
     let steps = (until / CONTROL_DT).round() as usize;
@@ -195,6 +200,8 @@ pub fn search_targets(
                 let mut score = task.step(w, &mut unused).reward;
                 let drift = task.max_drift(w);
                 let state = w.save_state();
+                let mut path = parent.path.clone();
+                path.push(w.body_states().to_vec());
                 let mut ahead = task.clone();
                 let mut worst = drift;
                 for _ in 1..cfg.window {
@@ -213,6 +220,7 @@ pub fn search_targets(
                     offset,
                     actions,
                     drift: drifts,
+                    path,
                     score,
                 }
             })
@@ -226,6 +234,7 @@ pub fn search_targets(
     TargetSearch {
         actions: best.actions,
         drift: best.drift,
+        path: best.path,
     }
 }
 
@@ -346,10 +355,13 @@ mod tests {
         world.reset([0.0, 0.0], 0.0);
         task.reset(&mut world, &mut ChaCha8Rng::seed_from_u64(0));
         let mut rng = ChaCha8Rng::seed_from_u64(0);
-        for (action, drift) in one.actions.iter().zip(&one.drift) {
+        assert_eq!(one.path.len(), steps + 1);
+        assert_eq!(one.path[0], world.body_states());
+        for ((action, drift), states) in one.actions.iter().zip(&one.drift).zip(&one.path[1..]) {
             world.step_control(action);
             task.step(&world, &mut rng);
             assert!((task.max_drift(&world) - drift).abs() < 1e-4);
+            assert_eq!(world.body_states(), states.as_slice());
         }
     }
 
@@ -365,6 +377,7 @@ mod tests {
         let search = TargetSearch {
             actions: vec![action.clone(); 10],
             drift: (0..10).map(|k| if k < 5 { 0.1 } else { 0.6 }).collect(),
+            path: Vec::new(),
         };
         let with = with_targets(&model, &clip, &search, 3, 0.5);
         with.validate(Some(&model)).unwrap();
