@@ -89,6 +89,9 @@ pub struct ExpertArgs {
     /// With `--task track`: `train --adaptive-starts`.
     #[arg(long)]
     pub adaptive_starts: bool,
+    /// With `--task track`: `train --path-starts`.
+    #[arg(long, default_value_t = 0.0)]
+    pub path_starts: f32,
     /// Start the actor from another expert's checkpoint (same MLP widths); input columns the
     /// other lacks (the gait's phase) start at zero weight, so the start acts as that expert
     /// plus the reference. Give it again with `--resume` (the run's checkpoint then wins).
@@ -209,6 +212,8 @@ impl ExpertArgs {
         if self.adaptive_starts {
             argv.push("--adaptive-starts");
         }
+        let path_starts = self.path_starts.to_string();
+        argv.extend(["--path-starts", &path_starts]);
         let mut args = Wrapper::parse_from(argv).args;
         args.env.character = self.character.clone();
         args.env.randomize = self.randomize.clone();

@@ -149,6 +149,9 @@ pub struct RunRecord {
     /// `--prompt-turn-rate` (degrees per second; absent for the authors' prompt).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub prompt_turn_rate: Option<f32>,
+    /// `--path-starts` of a Track run (absent at 0).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub path_starts: Option<f32>,
     /// `--adaptive-starts` of a Track run: its settings (absent without).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub adaptive_starts: Option<AdaptiveStartsConfig>,
@@ -199,6 +202,7 @@ impl RunRecord {
             max_drift: None,
             prompt_turn_rate: None,
             adaptive_starts: None,
+            path_starts: None,
             init_actor: None,
             token_start: None,
             imitate: None,
@@ -250,6 +254,7 @@ impl RunRecord {
             max_drift => "max_drift",
             prompt_turn_rate => "prompt_turn_rate",
             adaptive_starts => "adaptive_starts",
+            path_starts => "path_starts",
             init_actor => "init_actor",
             token_start => "token_start",
             imitate => "imitate",

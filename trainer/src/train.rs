@@ -177,6 +177,11 @@ pub struct TrainArgs {
     /// `sim::adaptive_starts`); recorded. The statistics start afresh with `--resume`.
     #[arg(long)]
     pub adaptive_starts: bool,
+    /// With `--task track`: the share of resets into a clip with a searched path (`motion
+    /// targets`; the bundled kick, punch and jump) that start on that path instead of in the
+    /// reference's state; recorded.
+    #[arg(long, default_value_t = 0.0)]
+    pub path_starts: f32,
     /// Output folder: `encoder.safetensors`, `checkpoint.safetensors` and `log.jsonl`.
     #[arg(long, default_value = "runs/train")]
     pub out: PathBuf,
@@ -391,7 +396,8 @@ pub fn recorded_motions(record: &RunRecord) -> Result<Option<TrackConfig>> {
     let mut track = match &record.motions {
         None if record.clip_weights.is_none()
             && record.reference_lead.is_none()
-            && record.max_drift.is_none() =>
+            && record.max_drift.is_none()
+            && record.path_starts.is_none() =>
         {
             return Ok(None)
         }
@@ -407,6 +413,9 @@ pub fn recorded_motions(record: &RunRecord) -> Result<Option<TrackConfig>> {
     }
     if let Some(drift) = record.max_drift {
         track.max_drift = drift;
+    }
+    if let Some(share) = record.path_starts {
+        track.path_starts = share;
     }
     Ok(Some(track))
 }
@@ -582,6 +591,18 @@ pub fn run(args: TrainArgs) -> Result<()> {
     }
     if args.adaptive_starts {
         record.adaptive_starts = Some(AdaptiveStartsConfig::default());
+    }
+    if args.path_starts != 0.0 && task != TaskKind::Track {
+        bail!(
+            "--path-starts draws the track task's start states; this run's task is {}",
+            args.task
+        );
+    }
+    if !(0.0..=1.0).contains(&args.path_starts) {
+        bail!("--path-starts {}: a share from 0 to 1", args.path_starts);
+    }
+    if args.path_starts != 0.0 {
+        record.path_starts = Some(args.path_starts);
     }
     let motions = track_motions(&args.motions, &args.clip_weights, &mut record)?;
     let env_cfg = VecEnvConfig {

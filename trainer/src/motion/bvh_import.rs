@@ -221,6 +221,7 @@ pub fn retarget(
         root_rotation,
         local_rotation,
         pd_targets: None,
+        pd_path: None,
     };
     super::finish_retargeting(model, raw.resampled(rate))
 }

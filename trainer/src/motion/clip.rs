@@ -5,7 +5,9 @@
 //! `[T, 4]` (x, y, z, w) and `local_rotation` `[T, J, 4]`, all f32; metadata `format`
 //! (`tasktokens-motion`), `version` (`1`), `name`, `source` (provenance), `frame_time` (s),
 //! `loop` (`wrap` or `none`) and `bodies` (the skeleton's body names, a JSON list). An optional
-//! `pd_target` `[T, J, 4]` holds searched PD targets ([`MotionClip::pd_targets`]).
+//! `pd_target` `[T, J, 4]` holds searched PD targets ([`MotionClip::pd_targets`]), and an
+//! optional `pd_path` `[P, B, 13]` (P <= T; position, rotation x y z w, linear and angular
+//! velocity) the path they were found on ([`MotionClip::pd_path`]).
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -49,6 +51,12 @@ pub struct MotionClip {
     /// frame's time, found by [`crate::sim::target_search`]. Where present, Track drives its
     /// reference action from them instead of from the reference's pose ahead.
     pub pd_targets: Option<Vec<Quat>>,
+    /// The simulated character's body states along the path the targets were found on (per
+    /// frame from the first, `path frames x bodies`, frame-major; in the clip's frame, linear
+    /// velocities at each body's centre of mass as the simulator reports them). It covers the
+    /// frames the search kept, which may be fewer than the clip's. Track can start episodes on
+    /// it ([`crate::sim::tasks::TrackConfig::path_starts`]).
+    pub pd_path: Option<Vec<BodyState>>,
 }
 
 impl MotionClip {
@@ -91,6 +99,35 @@ impl MotionClip {
                 .map(|(a, b)| a.slerp(*b, s).normalize())
                 .collect(),
         )
+    }
+
+    /// Frames of the searched path ([`Self::pd_path`]); 0 without one.
+    pub fn path_frames(&self) -> usize {
+        self.pd_path
+            .as_ref()
+            .map_or(0, |p| p.len() / self.bodies.len().max(1))
+    }
+
+    /// The time (s) the searched path covers: from 0 to its last frame.
+    pub fn path_duration(&self) -> f32 {
+        self.path_frames().saturating_sub(1) as f32 * self.frame_time
+    }
+
+    /// The searched path's body states at time `t` (s) within [`Self::path_duration`],
+    /// interpolated between its two nearest frames (positions and velocities linearly,
+    /// rotations by slerp); `None` without a path or outside it.
+    pub fn sample_path(&self, t: f32) -> Option<Vec<BodyState>> {
+        let path = self.pd_path.as_ref()?;
+        let frames = self.path_frames();
+        if frames < 2 || !(0.0..=self.path_duration()).contains(&t) {
+            return None;
+        }
+        let x = t / self.frame_time;
+        let i = (x.floor() as usize).min(frames - 2);
+        let s = x - i as f32;
+        let b = self.bodies.len();
+        let (a, c) = (&path[i * b..(i + 1) * b], &path[(i + 1) * b..(i + 2) * b]);
+        Some(a.iter().zip(c).map(|(a, c)| lerp_state(a, c, s)).collect())
     }
 
     /// The frame before time `t` (s) and how far towards the next one `t` is, within one cycle
@@ -157,6 +194,27 @@ impl MotionClip {
                 targets.len(),
                 self.num_joints()
             );
+        }
+        if let Some(path) = &self.pd_path {
+            let b = self.bodies.len();
+            ensure!(
+                b > 0 && path.len() % b == 0 && path.len() / b <= t,
+                "motion `{}`: {} path states are not whole frames of {b} bodies within {t} frames",
+                self.name,
+                path.len()
+            );
+            for (i, st) in path.iter().enumerate() {
+                let finite = (st.position.iter())
+                    .chain(&st.linear_velocity)
+                    .chain(&st.angular_velocity)
+                    .all(|x| x.is_finite());
+                let q = Quat::from_array(st.rotation);
+                ensure!(
+                    finite && (q.length() - 1.0).abs() < 1e-3,
+                    "motion `{}`: path state {i} is not finite or its rotation is not a unit quaternion",
+                    self.name
+                );
+            }
         }
         for (i, q) in self
             .root_rotation
@@ -318,6 +376,7 @@ impl MotionClip {
                 .pd_targets
                 .as_ref()
                 .map(|_| Vec::with_capacity(frames * self.num_joints())),
+            pd_path: self.pd_path.as_ref().map(|_| Vec::new()),
             ..self.clone()
         };
         for f in 0..frames {
@@ -339,6 +398,12 @@ impl MotionClip {
                     t
                 };
                 targets.extend(self.sample_targets(at).expect("the clip has targets"));
+            }
+            if let (Some(path), Some(states)) = (&mut out.pd_path, self.sample_path(t)) {
+                // The path's frames stop where the original's path does.
+                if path.len() == f * self.bodies.len() {
+                    path.extend(states);
+                }
             }
         }
         out
@@ -384,6 +449,25 @@ impl MotionClip {
         };
         let local_rotation = mirror_frames(&self.local_rotation);
         let pd_targets = self.pd_targets.as_deref().map(mirror_frames);
+        let b = self.bodies.len();
+        let pd_path = self.pd_path.as_deref().map(|path| {
+            let flip = |v: [f32; 3]| [v[0], -v[1], v[2]];
+            // An angular velocity is an axial vector: through y = 0 it turns to (-x, y, -z).
+            let flip_axial = |v: [f32; 3]| [-v[0], v[1], -v[2]];
+            path.chunks_exact(b)
+                .flat_map(|frame| {
+                    (0..b).map(|k| {
+                        let st = &frame[twin[k]];
+                        BodyState {
+                            position: flip(st.position),
+                            rotation: reflect(Quat::from_array(st.rotation)).to_array(),
+                            linear_velocity: flip(st.linear_velocity),
+                            angular_velocity: flip_axial(st.angular_velocity),
+                        }
+                    })
+                })
+                .collect()
+        });
         Ok(MotionClip {
             name: format!("{}_mirrored", self.name),
             root_position: self
@@ -394,6 +478,7 @@ impl MotionClip {
             root_rotation: self.root_rotation.iter().map(|&q| reflect(q)).collect(),
             local_rotation,
             pd_targets,
+            pd_path,
             ..self.clone()
         })
     }
@@ -485,6 +570,20 @@ impl MotionClip {
             .pd_targets
             .as_ref()
             .map(|t| floats(t.iter().flat_map(|q| q.to_array()).collect()));
+        let pd_path = self.pd_path.as_ref().map(|p| {
+            floats(
+                p.iter()
+                    .flat_map(|st| {
+                        (st.position.iter())
+                            .chain(&st.rotation)
+                            .chain(&st.linear_velocity)
+                            .chain(&st.angular_velocity)
+                            .copied()
+                            .collect::<Vec<f32>>()
+                    })
+                    .collect(),
+            )
+        });
         let mut views = vec![
             (
                 "root_position",
@@ -499,6 +598,13 @@ impl MotionClip {
                 TensorView::new(Dtype::F32, vec![t, self.num_joints(), 4], &local_rotation)?,
             ),
         ];
+        if let Some(bytes) = &pd_path {
+            let frames = self.path_frames();
+            views.push((
+                "pd_path",
+                TensorView::new(Dtype::F32, vec![frames, self.bodies.len(), 13], bytes)?,
+            ));
+        }
         if let Some(bytes) = &pd_target {
             views.push((
                 "pd_target",
@@ -585,6 +691,20 @@ impl MotionClip {
                 .map(|c| Quat::from_xyzw(c[0], c[1], c[2], c[3]))
                 .collect()
         };
+        let pd_path = match st.tensor("pd_path") {
+            Ok(_) => Some(
+                tensor("pd_path", &[bodies.len(), 13])?
+                    .chunks_exact(13)
+                    .map(|c| BodyState {
+                        position: [c[0], c[1], c[2]],
+                        rotation: [c[3], c[4], c[5], c[6]],
+                        linear_velocity: [c[7], c[8], c[9]],
+                        angular_velocity: [c[10], c[11], c[12]],
+                    })
+                    .collect(),
+            ),
+            Err(_) => None,
+        };
         let clip = MotionClip {
             name: get("name")?.clone(),
             source: get("source")?.clone(),
@@ -598,6 +718,7 @@ impl MotionClip {
                 Ok(_) => Some(quats(&tensor("pd_target", &[joints, 4])?)),
                 Err(_) => None,
             },
+            pd_path,
         };
         clip.validate(None)?;
         Ok(clip)
@@ -614,6 +735,20 @@ impl MotionClip {
         let path = path.as_ref();
         let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
         Self::from_bytes(&bytes).with_context(|| format!("reading {}", path.display()))
+    }
+}
+
+/// Body state `s` of the way from `a` to `b`: positions and velocities linearly, the rotation
+/// by slerp.
+pub(crate) fn lerp_state(a: &BodyState, b: &BodyState, s: f32) -> BodyState {
+    let lerp3 =
+        |x: [f32; 3], y: [f32; 3]| Vec3::from_array(x).lerp(Vec3::from_array(y), s).to_array();
+    let (qa, qb) = (Quat::from_array(a.rotation), Quat::from_array(b.rotation));
+    BodyState {
+        position: lerp3(a.position, b.position),
+        rotation: qa.slerp(qb, s).normalize().to_array(),
+        linear_velocity: lerp3(a.linear_velocity, b.linear_velocity),
+        angular_velocity: lerp3(a.angular_velocity, b.angular_velocity),
     }
 }
 

@@ -354,6 +354,7 @@ impl DeepMimicClip {
             root_rotation,
             local_rotation,
             pd_targets: None,
+            pd_path: None,
         };
         // Closing the loop touches the root's rotation and height, not its ground position.
         clip.close_loop(LOOP_BLEND_SECONDS);

@@ -47,6 +47,7 @@ pub fn standing_clip(model: &CharacterModel) -> MotionClip {
         root_rotation: vec![Quat::IDENTITY; frames],
         local_rotation: (0..frames * joints).map(|k| local[k % joints]).collect(),
         pd_targets: None,
+        pd_path: None,
     };
     ground::settle_on_ground(model, &mut clip);
     clip

@@ -667,8 +667,8 @@ fn a_floating_stance_is_lowered_and_a_flight_is_kept() {
 #[test]
 fn pd_targets_survive_the_file_the_mirror_and_resampling() {
     let model = CharacterModel::default_humanoid();
-    let kick = super::bundled("kick").unwrap();
-    assert!(kick.pd_targets.is_none());
+    let kick = super::bundled("walk").unwrap();
+    assert!(kick.pd_targets.is_none() && kick.pd_path.is_none());
     let mut with = kick.clone();
     // Targets that differ from the poses: each joint's rotation turned a little about x.
     let turn = Quat::from_rotation_x(0.2);
@@ -704,9 +704,58 @@ fn pd_targets_survive_the_file_the_mirror_and_resampling() {
     for (a, b) in want.iter().zip(&got) {
         assert!(a.angle_between(*b) < 2e-3);
     }
+    // A path: the clip's own body states over its first 20 frames. Through the file; its
+    // mirror is the mirrored clip's body states (positions, rotations, both velocities).
+    let frames = 20;
+    with.pd_path = Some(
+        (0..frames)
+            .flat_map(|f| with.body_states(&model, f))
+            .collect(),
+    );
+    with.validate(Some(&model)).unwrap();
+    assert_eq!(with.path_frames(), frames);
+    let read = MotionClip::from_bytes(&with.to_bytes().unwrap()).unwrap();
+    assert_eq!(read, with);
+    let m = with.mirrored().unwrap();
+    let b = with.bodies.len();
+    for f in [0, 7, frames - 1] {
+        let want = m.body_states(&model, f);
+        let got = &m.pd_path.as_ref().unwrap()[f * b..(f + 1) * b];
+        for (w, g) in want.iter().zip(got) {
+            let d = |x: [f32; 3], y: [f32; 3]| (Vec3::from_array(x) - Vec3::from_array(y)).length();
+            assert!(
+                d(w.position, g.position) < 2e-3,
+                "frame {f}: {w:?} vs {g:?}"
+            );
+            assert!(
+                d(w.linear_velocity, g.linear_velocity) < 2e-2,
+                "frame {f}: {w:?} vs {g:?}"
+            );
+            assert!(
+                d(w.angular_velocity, g.angular_velocity) < 2e-2,
+                "frame {f}: {w:?} vs {g:?}"
+            );
+            let (qw, qg) = (Quat::from_array(w.rotation), Quat::from_array(g.rotation));
+            assert!(qw.angle_between(qg) < 3e-3, "frame {f}: {w:?} vs {g:?}");
+        }
+    }
+    // Sampled between frames; none past its end.
+    let mid = with.sample_path(3.5 * with.frame_time).unwrap();
+    let (a, c) = (with.body_states(&model, 3), with.body_states(&model, 4));
+    let x = (a[5].position[2] + c[5].position[2]) / 2.0;
+    assert!((mid[5].position[2] - x).abs() < 1e-5);
+    assert!(with.sample_path(with.path_duration() + 0.01).is_none());
+    // Resampled, the path keeps its span.
+    let r = with.resampled(60.0);
+    r.validate(Some(&model)).unwrap();
+    assert!((r.path_duration() - with.path_duration()).abs() < 1e-3 + 1.0 / 60.0);
     // A wrong count is named.
     let mut bad = with.clone();
     bad.pd_targets.as_mut().unwrap().pop();
     let err = bad.validate(None).unwrap_err().to_string();
     assert!(err.contains("PD targets"), "{err}");
+    let mut bad = with.clone();
+    bad.pd_path.as_mut().unwrap().pop();
+    let err = bad.validate(None).unwrap_err().to_string();
+    assert!(err.contains("path states"), "{err}");
 }

@@ -19,7 +19,7 @@ use std::sync::Arc;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
-use rapier3d::glamx::Quat;
+use rapier3d::glamx::{Quat, Vec3};
 use rayon::prelude::*;
 use tasktokens_runtime::observation::BodyState;
 
@@ -73,7 +73,8 @@ pub struct TargetSearch {
     pub actions: Vec<Vec<f32>>,
     /// Per control step, the largest distance of a body from its reference after it (m).
     pub drift: Vec<f32>,
-    /// The character's body states at the start, then after each control step.
+    /// The character's body states at the start, then after each control step, in the clip's
+    /// frame.
     pub path: Vec<Vec<BodyState>>,
 }
 
@@ -156,6 +157,7 @@ pub fn search_targets(
     // Track draws a heading and a time warp at a reset; with a warp of 1 only the heading is
     // random, and the simulated ground has none.
     task.reset(&mut world, &mut ChaCha8Rng::seed_from_u64(cfg.seed));
+    let placement = task.placement();
     let dofs = model.num_dofs();
     let mut beam = vec![Candidate {
         state: world.save_state(),
@@ -231,17 +233,36 @@ pub fn search_targets(
         beam = children;
     }
     let best = beam.swap_remove(0);
+    let to_clip = placement.inverse();
+    let turn = |v: [f32; 3]| (to_clip.rotation * Vec3::from_array(v)).to_array();
+    let path = best
+        .path
+        .iter()
+        .map(|frame| {
+            frame
+                .iter()
+                .map(|s| BodyState {
+                    position: (to_clip * Vec3::from_array(s.position)).to_array(),
+                    rotation: (to_clip.rotation * Quat::from_array(s.rotation)).to_array(),
+                    linear_velocity: turn(s.linear_velocity),
+                    angular_velocity: turn(s.angular_velocity),
+                })
+                .collect()
+        })
+        .collect();
     TargetSearch {
         actions: best.actions,
         drift: best.drift,
-        path: best.path,
+        path,
     }
 }
 
 /// `clip` with [`MotionClip::pd_targets`] from `search`: per frame, the searched action of the
 /// control steps around the frame's time (slerped between them, as local rotations), for the
 /// frames up to the last step whose drift stayed within `max_drift` (m); beyond it, the
-/// reference's pose `lead` control steps ahead, as Track would drive without targets.
+/// reference's pose `lead` control steps ahead, as Track would drive without targets. The
+/// path's states over the same span become [`MotionClip::pd_path`] (none when the search's
+/// path is empty).
 pub fn with_targets(
     model: &CharacterModel,
     clip: &MotionClip,
@@ -282,8 +303,27 @@ pub fn with_targets(
             targets.extend(local);
         }
     }
+    let mut path = Vec::new();
+    if !search.path.is_empty() {
+        for f in 0..clip.num_frames() {
+            let x = f as f32 * clip.frame_time / CONTROL_DT;
+            let i = x.floor() as usize;
+            if i > kept || i >= search.path.len() {
+                break;
+            }
+            let j = (i + 1).min(kept).min(search.path.len() - 1);
+            let s = x - i as f32;
+            let (a, b) = (&search.path[i], &search.path[j]);
+            path.extend(
+                a.iter()
+                    .zip(b)
+                    .map(|(a, b)| crate::motion::clip::lerp_state(a, b, s)),
+            );
+        }
+    }
     MotionClip {
         pd_targets: Some(targets),
+        pd_path: (!path.is_empty()).then_some(path),
         ..clip.clone()
     }
 }
@@ -356,12 +396,20 @@ mod tests {
         task.reset(&mut world, &mut ChaCha8Rng::seed_from_u64(0));
         let mut rng = ChaCha8Rng::seed_from_u64(0);
         assert_eq!(one.path.len(), steps + 1);
-        assert_eq!(one.path[0], world.body_states());
+        let p = task.placement();
+        let start = &one.path[0][0];
+        assert!(
+            (p * Vec3::from_array(start.position)
+                - Vec3::from_array(world.body_states()[0].position))
+            .length()
+                < 1e-5
+        );
         for ((action, drift), states) in one.actions.iter().zip(&one.drift).zip(&one.path[1..]) {
             world.step_control(action);
             task.step(&world, &mut rng);
             assert!((task.max_drift(&world) - drift).abs() < 1e-4);
-            assert_eq!(world.body_states(), states.as_slice());
+            let here = Vec3::from_array(world.body_states()[3].position);
+            assert!((p * Vec3::from_array(states[3].position) - here).length() < 1e-4);
         }
     }
 
@@ -406,5 +454,51 @@ mod tests {
         for (a, b) in with.targets(late).unwrap().iter().zip(&ahead) {
             assert!(a.angle_between(*b) < 2e-3, "{}", a.angle_between(*b));
         }
+    }
+}
+
+#[cfg(test)]
+mod path_start_tests {
+    use super::*;
+    use crate::motion::bundled;
+
+    /// With `path_starts` 1 an episode starts in the clip's path state (placed where the clip
+    /// is, at the drawn time), with 0 in the reference's; a clip without a path ignores it.
+    #[test]
+    fn track_starts_on_the_searched_path_when_asked() {
+        let model = CharacterModel::default_humanoid();
+        let mut walk = bundled("walk").unwrap();
+        // A path 10 cm above the reference, over the first 20 frames.
+        let lifted = |f: usize| {
+            walk.body_states(&model, f).into_iter().map(|mut s| {
+                s.position[2] += 0.1;
+                s
+            })
+        };
+        walk.pd_path = Some((0..20).flat_map(lifted).collect());
+        let walk = Arc::new(walk);
+        let root_height = |share: f32, clip: Arc<MotionClip>| {
+            let mut task = Track::new(TrackConfig {
+                clips: vec![clip],
+                clip_weights: Vec::new(),
+                path_starts: share,
+                random_start: false,
+                time_warp: [1.0, 1.0],
+                switch_rate: 0.0,
+                ..TrackConfig::default()
+            });
+            let mut world = World::new(model.clone(), SimConfig::default(), &[]);
+            world.reset([0.0, 0.0], 0.0);
+            task.reset(&mut world, &mut ChaCha8Rng::seed_from_u64(4));
+            world.body_states()[0].position[2]
+        };
+        let reference = root_height(0.0, walk.clone());
+        let on_path = root_height(1.0, walk.clone());
+        assert!(
+            (on_path - reference - 0.1).abs() < 1e-4,
+            "{on_path} vs {reference}"
+        );
+        let plain = Arc::new(bundled("walk").unwrap());
+        assert_eq!(root_height(1.0, plain.clone()), root_height(0.0, plain));
     }
 }

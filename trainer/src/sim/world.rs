@@ -331,6 +331,41 @@ impl World {
         self.refresh_states();
     }
 
+    /// Places every body of the character in `states` exactly as [`Self::body_states`] reports
+    /// them (body frame poses, linear velocities at the centres of mass): a state recorded from
+    /// a simulation. The PD targets become the joints' rotations, as in
+    /// [`Self::set_kinematic_state`].
+    ///
+    /// # Panics
+    /// When `states` does not have one entry per body.
+    pub fn set_body_states(&mut self, states: &[BodyState]) {
+        assert_eq!(
+            states.len(),
+            self.character.bodies.len(),
+            "one state per body"
+        );
+        for (s, &h) in states.iter().zip(&self.character.bodies) {
+            let rb = &mut self.bodies[h];
+            rb.set_position(
+                Pose::from_parts(Vec3::from_array(s.position), Quat::from_array(s.rotation)),
+                true,
+            );
+            rb.set_linvel(Vec3::from_array(s.linear_velocity), true);
+            rb.set_angvel(Vec3::from_array(s.angular_velocity), true);
+        }
+        self.pipeline = PhysicsPipeline::new();
+        for k in 0..self.model.joints.len() {
+            let q = self.character.joint_rotation(&self.model, &self.bodies, k);
+            self.character.targets[k] = q;
+        }
+        let angles = self.character.joint_angles(&self.model, &self.bodies);
+        self.character.target_angles.copy_from_slice(&angles);
+        self.character.feedforward.fill(Vec3::ZERO);
+        self.contact_forces.fill(Vec3::ZERO);
+        self.control_steps = 0;
+        self.refresh_states();
+    }
+
     /// Moves the whole character up by `dz` (m), e.g. to hang a pinned character in the air.
     pub fn lift(&mut self, dz: f32) {
         for &h in &self.character.bodies {

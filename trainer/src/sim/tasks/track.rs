@@ -19,6 +19,7 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rapier3d::glamx::{Quat, Vec3};
 use rapier3d::prelude::Pose;
+use tasktokens_runtime::observation::BodyState;
 
 use super::{
     heading_of, pos, rot, tan_norm, to_heading, Prompt, PromptTarget, Task, TaskStep, CONTROL_DT,
@@ -42,6 +43,10 @@ pub struct TrackConfig {
     /// (1: the next step's). The PD lags a moving target by about `kd / kp` (0.1 s, 3 steps,
     /// on the shipped humanoid): a pose further ahead makes a zero residual lead by that lag.
     pub reference_lead: usize,
+    /// Share of the resets into a clip with a searched path ([`MotionClip::pd_path`]) that
+    /// start on that path, at a time drawn as usual within it, instead of in the reference's
+    /// state (0: never).
+    pub path_starts: f32,
     /// A drift beyond this (m, measured by `drift_rule`) ends the episode as a failure.
     pub max_drift: f32,
     /// How the drift compared with `max_drift` is measured.
@@ -116,6 +121,7 @@ impl TrackConfig {
             clip_weights: Vec::new(),
             lookahead: [1, 5],
             reference_lead: 1,
+            path_starts: 0.0,
             max_drift: DEFAULT_MAX_DRIFT,
             drift_rule: DriftRule::AnyBody,
             weights: [0.5, 0.3, 0.1, 0.1],
@@ -404,6 +410,27 @@ impl Track {
         }
     }
 
+    /// The clip's placement in the world this episode (clip frame to world frame).
+    pub fn placement(&self) -> Pose {
+        self.placement
+    }
+
+    /// Body states given in the clip's frame, in the world: placed as the clip is, velocities
+    /// scaled by the time warp.
+    fn placed_states(&self, states: &[BodyState]) -> Vec<BodyState> {
+        let p = self.placement;
+        let turn = |v: [f32; 3]| (p.rotation * Vec3::from_array(v) * self.warp).to_array();
+        states
+            .iter()
+            .map(|s| BodyState {
+                position: (p * Vec3::from_array(s.position)).to_array(),
+                rotation: (p.rotation * Quat::from_array(s.rotation)).to_array(),
+                linear_velocity: turn(s.linear_velocity),
+                angular_velocity: turn(s.angular_velocity),
+            })
+            .collect()
+    }
+
     /// The clip being tracked.
     pub fn clip(&self) -> &MotionClip {
         &self.cfg.clips[self.clip]
@@ -586,7 +613,16 @@ impl Task for Track {
         (self.worst_drift, self.worst_mean_drift) = (0.0, 0.0);
         self.now = self.reference(world, self.time);
         self.update_ahead(world);
-        world.set_kinematic_state(&self.now.poses, Some((&self.now.linear, &self.now.angular)));
+        // A start on the searched path (drawn only where one can be: other runs' draws stay).
+        let on_path = (self.cfg.path_starts > 0.0 && self.time <= clip.path_duration())
+            .then(|| clip.sample_path(self.time))
+            .flatten()
+            .filter(|_| rng.random::<f32>() < self.cfg.path_starts);
+        match on_path {
+            Some(states) => world.set_body_states(&self.placed_states(&states)),
+            None => world
+                .set_kinematic_state(&self.now.poses, Some((&self.now.linear, &self.now.angular))),
+        }
         (self.windows, self.windows_matched) = (0, 0);
         self.start_window(world);
     }
