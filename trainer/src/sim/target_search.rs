@@ -11,8 +11,10 @@
 //! the next beam. The result is one open-loop sequence of targets along the best path, and the
 //! largest body drift from the reference at each of its steps.
 //!
-//! [`MotionClip::pd_targets`] stores such a sequence per frame; Track then builds its reference
-//! action, the base a tracking policy's residual is added to, from it.
+//! [`MotionClip::pd_targets`] stores such a sequence per frame, and [`MotionClip::pd_path`] the
+//! states it passes through; Track then builds its reference action, the base a tracking
+//! policy's residual is added to, from the targets, and can start episodes on the path
+//! ([`TrackConfig::path_starts`]).
 
 use std::sync::Arc;
 
@@ -110,8 +112,7 @@ fn offset_action(task: &Track, offset: &[f32]) -> Vec<f32> {
 
 /// Searches targets for `clip` from its first frame until clip time `until` (s) or its end,
 /// with the character `model` under `sim` (see the module docs); targets the clip has already
-/// are ignored. Deterministic for a given
-/// configuration, whatever rayon's thread count.
+/// are ignored. Deterministic for a given configuration, whatever rayon's thread count.
 ///
 /// # Panics
 /// When `beam`, `samples` or `window` is 0.
