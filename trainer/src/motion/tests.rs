@@ -667,16 +667,16 @@ fn a_floating_stance_is_lowered_and_a_flight_is_kept() {
 #[test]
 fn pd_targets_survive_the_file_the_mirror_and_resampling() {
     let model = CharacterModel::default_humanoid();
-    let kick = super::bundled("walk").unwrap();
-    assert!(kick.pd_targets.is_none() && kick.pd_path.is_none());
-    let mut with = kick.clone();
+    let walk = super::bundled("walk").unwrap();
+    assert!(walk.pd_targets.is_none() && walk.pd_path.is_none());
+    let mut with = walk.clone();
     // Targets that differ from the poses: each joint's rotation turned a little about x.
     let turn = Quat::from_rotation_x(0.2);
-    with.pd_targets = Some(kick.local_rotation.iter().map(|q| *q * turn).collect());
+    with.pd_targets = Some(walk.local_rotation.iter().map(|q| *q * turn).collect());
     with.validate(Some(&model)).unwrap();
     let read = MotionClip::from_bytes(&with.to_bytes().unwrap()).unwrap();
     assert_eq!(read, with);
-    let plain = MotionClip::from_bytes(&kick.to_bytes().unwrap()).unwrap();
+    let plain = MotionClip::from_bytes(&walk.to_bytes().unwrap()).unwrap();
     assert_eq!(plain.pd_targets, None);
     // The mirror's targets are the mirror of the targets (as its poses are of the poses).
     let m = with.mirrored().unwrap();

@@ -774,4 +774,34 @@ mod saved_state_tests {
         // And the steps really move the character (the comparison is not of two rests).
         assert_ne!(first[0].position, at5[0].position);
     }
+
+    #[test]
+    fn body_states_set_on_another_world_read_back_as_given() {
+        let model = CharacterModel::default_humanoid();
+        let mut w = World::new(model.clone(), SimConfig::default(), &[]);
+        w.reset([0.0, 0.0], 0.0);
+        let moving = steps(&mut w, 0, 8);
+        let mut other = World::new(model, SimConfig::default(), &[]);
+        other.reset([3.0, -1.0], 1.0);
+        other.set_body_states(&moving);
+        for (a, b) in other.body_states().iter().zip(&moving) {
+            for (x, y) in a
+                .position
+                .iter()
+                .chain(&a.linear_velocity)
+                .chain(&a.angular_velocity)
+                .zip(
+                    b.position
+                        .iter()
+                        .chain(&b.linear_velocity)
+                        .chain(&b.angular_velocity),
+                )
+            {
+                assert!((x - y).abs() < 1e-5, "{a:?} vs {b:?}");
+            }
+            let (qa, qb) = (Quat::from_array(a.rotation), Quat::from_array(b.rotation));
+            assert!(qa.dot(qb).abs() > 1.0 - 1e-6);
+        }
+        assert_eq!(other.control_steps(), 0);
+    }
 }
