@@ -14,7 +14,9 @@
 //! ```
 //!
 //! `--friction` and `--no-self-collisions` tell a foot that catches on the ground or on the
-//! other leg from a motion the PD cannot keep up with.
+//! other leg from a motion the PD cannot keep up with. On a clip with searched targets
+//! (`tasktokens motion targets`) the PD drives to them whatever the lead; `--on-path` starts
+//! on the path they were found on.
 //!
 //! Arguments: a bundled clip's name or a `*.motion.safetensors` file, the start cell (cell `k`
 //! starts at `k / 4` s), and the clip time (s) where each episode stops.
@@ -50,6 +52,9 @@ struct Args {
     /// Let the character's bodies pass through each other.
     #[arg(long)]
     no_self_collisions: bool,
+    /// Start on the clip's searched path (`motion targets`) instead of in the reference's state.
+    #[arg(long)]
+    on_path: bool,
 }
 
 fn config(clip: &str) -> anyhow::Result<TrackConfig> {
@@ -74,6 +79,7 @@ fn main() -> anyhow::Result<()> {
             let mut cfg = config(&args.clip)?;
             cfg.reference_lead = lead;
             cfg.max_drift = f32::INFINITY;
+            cfg.path_starts = if args.on_path { 1.0 } else { 0.0 };
             let mut task = Track::new(cfg);
             let cells = task.start_layout().map_or(0, |l| l.num_cells());
             anyhow::ensure!(
