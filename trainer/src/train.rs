@@ -881,5 +881,11 @@ mod tests {
         record.max_drift = Some(0.25);
         let track = recorded_motions(&record).unwrap().unwrap();
         assert_eq!((track.reference_lead, track.max_drift), (3, 0.25));
+        assert_eq!(track.path_starts, 0.0);
+        // Path starts alone make a record that changes the task.
+        let mut record = RunRecord::new(Method::FromScratch, "track", "h", 128, &[]);
+        record.path_starts = Some(0.5);
+        let track = recorded_motions(&record).unwrap().unwrap();
+        assert_eq!(track.path_starts, 0.5);
     }
 }

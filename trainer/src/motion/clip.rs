@@ -195,6 +195,7 @@ impl MotionClip {
                 self.num_joints()
             );
         }
+        let unit = |q: &Quat| q.is_finite() && (q.length() - 1.0).abs() < 1e-3;
         if let Some(path) = &self.pd_path {
             let b = self.bodies.len();
             ensure!(
@@ -204,15 +205,27 @@ impl MotionClip {
                 path.len()
             );
             for (i, st) in path.iter().enumerate() {
-                let finite = (st.position.iter())
-                    .chain(&st.linear_velocity)
-                    .chain(&st.angular_velocity)
-                    .all(|x| x.is_finite());
-                let q = Quat::from_array(st.rotation);
+                let (frame, body) = (i / b, &self.bodies[i % b]);
+                // Within 1 km of the origin, moving under 1 km/s, turning under 1,000 rad/s.
+                let bounded = |v: &[f32; 3], limit: f32| v.iter().all(|x| x.abs() < limit);
                 ensure!(
-                    finite && (q.length() - 1.0).abs() < 1e-3,
-                    "motion `{}`: path state {i} is not finite or its rotation is not a unit quaternion",
-                    self.name
+                    bounded(&st.position, 1e3),
+                    "motion `{}`: path frame {frame}, {body}: position {:?} is not finite or beyond 1 km",
+                    self.name,
+                    st.position
+                );
+                ensure!(
+                    bounded(&st.linear_velocity, 1e3) && bounded(&st.angular_velocity, 1e3),
+                    "motion `{}`: path frame {frame}, {body}: velocities {:?} / {:?} are not finite or beyond 1,000",
+                    self.name,
+                    st.linear_velocity,
+                    st.angular_velocity
+                );
+                ensure!(
+                    unit(&Quat::from_array(st.rotation)),
+                    "motion `{}`: path frame {frame}, {body}: rotation {:?} is not a unit quaternion",
+                    self.name,
+                    st.rotation
                 );
             }
         }
@@ -220,13 +233,22 @@ impl MotionClip {
             .root_rotation
             .iter()
             .chain(&self.local_rotation)
-            .chain(self.pd_targets.iter().flatten())
             .enumerate()
         {
             ensure!(
-                q.is_finite() && (q.length() - 1.0).abs() < 1e-3,
+                unit(q),
                 "motion `{}`: rotation {i} is not a unit quaternion ({q:?})",
                 self.name
+            );
+        }
+        let j = self.num_joints().max(1);
+        for (i, q) in self.pd_targets.iter().flatten().enumerate() {
+            ensure!(
+                unit(q),
+                "motion `{}`: the PD target of frame {}, joint {} is not a unit quaternion ({q:?})",
+                self.name,
+                i / j,
+                i % j
             );
         }
         if let Some(m) = model {
@@ -392,8 +414,10 @@ impl MotionClip {
             out.root_rotation.push(root.rotation);
             out.local_rotation.extend(local);
             if let Some(targets) = &mut out.pd_targets {
+                // A loop's last frame keeps the original's last targets (unlike its pose, they
+                // need not equal the first frame's).
                 let at = if self.looping && f + 1 == frames {
-                    0.0
+                    d
                 } else {
                     t
                 };

@@ -293,6 +293,21 @@ fn targets(model: &std::sync::Arc<CharacterModel>, args: &TargetsArgs) -> Result
         cfg.beam > 0 && cfg.samples > 0 && cfg.window > 0,
         "--beam, --samples and --window must be at least 1"
     );
+    let finite_positive = |x: f32| x.is_finite() && x >= 0.0;
+    anyhow::ensure!(
+        finite_positive(cfg.sigma)
+            && finite_positive(cfg.keep)
+            && finite_positive(cfg.drift_weight),
+        "--sigma {}, --keep {} and --drift-weight {} must be finite and not negative",
+        cfg.sigma,
+        cfg.keep,
+        cfg.drift_weight
+    );
+    anyhow::ensure!(
+        until.is_finite() && until > 0.0 && args.max_drift > 0.0,
+        "--until {until} and --max-drift {} must be positive",
+        args.max_drift
+    );
     let sim = SimConfig::default();
     let clip = std::sync::Arc::new(clip);
     let started = std::time::Instant::now();
@@ -331,11 +346,7 @@ fn targets(model: &std::sync::Arc<CharacterModel>, args: &TargetsArgs) -> Result
     }
     let out = with_targets(model, &clip, &found, args.lead, args.max_drift);
     out.save(&args.out)?;
-    let kept = found
-        .drift
-        .iter()
-        .take_while(|&&d| d <= args.max_drift)
-        .count();
+    let kept = found.steps_within(args.max_drift);
     println!(
         "wrote {} (targets for the first {:.2} s, within {:.2} m)",
         args.out.display(),

@@ -21,12 +21,12 @@ use std::sync::Arc;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
-use rapier3d::glamx::{Quat, Vec3};
+use rapier3d::glamx::Quat;
 use rayon::prelude::*;
 use tasktokens_runtime::observation::BodyState;
 
 use super::character::{CharacterModel, SimConfig};
-use super::tasks::{Task, Track, TrackConfig, CONTROL_DT};
+use super::tasks::{place_states, Task, Track, TrackConfig, CONTROL_DT};
 use super::world::{World, WorldState};
 use crate::motion::clip::MotionClip;
 use crate::motion::kinematics;
@@ -81,6 +81,15 @@ pub struct TargetSearch {
 }
 
 impl TargetSearch {
+    /// How many steps from the start stay within `max_drift` (m) of the reference (a drift
+    /// that is not a number ends them too).
+    pub fn steps_within(&self, max_drift: f32) -> usize {
+        self.drift
+            .iter()
+            .position(|&d| d.is_nan() || d > max_drift)
+            .unwrap_or(self.drift.len())
+    }
+
     /// The largest drift over the first `steps` steps (m).
     pub fn worst_drift(&self, steps: usize) -> f32 {
         self.drift.iter().take(steps).fold(0.0, |a, &d| a.max(d))
@@ -97,6 +106,18 @@ struct Candidate {
     drift: Vec<f32>,
     path: Vec<Vec<BodyState>>,
     score: f32,
+}
+
+/// Track as the search runs it: `clip` alone from its first frame, as recorded (no time warp,
+/// no switches), the base targets `lead` steps ahead, no drift limit.
+fn search_track(clip: Arc<MotionClip>, lead: usize) -> TrackConfig {
+    TrackConfig {
+        clips: vec![clip],
+        reference_lead: lead,
+        max_drift: f32::INFINITY,
+        random_start: false,
+        ..TrackConfig::with_clips(&[]).expect("no clips to load")
+    }
 }
 
 /// The reference action plus `offset`, clamped to the action range.
@@ -141,16 +162,7 @@ pub fn search_targets(
     } else {
         clip
     };
-    let track_cfg = TrackConfig {
-        clips: vec![clip],
-        clip_weights: Vec::new(),
-        reference_lead: cfg.lead,
-        max_drift: f32::INFINITY,
-        random_start: false,
-        time_warp: [1.0, 1.0],
-        switch_rate: 0.0,
-        ..TrackConfig::default()
-    };
+    let track_cfg = search_track(clip, cfg.lead);
     let new_world = || World::new(model.clone(), sim.clone(), &[]);
     let mut world = new_world();
     let mut task = Track::new(track_cfg);
@@ -213,6 +225,12 @@ pub fn search_targets(
                     worst = worst.max(ahead.max_drift(w));
                 }
                 score -= cfg.drift_weight * worst;
+                // A sample that blew up ranks last.
+                let score = if score.is_nan() {
+                    f32::NEG_INFINITY
+                } else {
+                    score
+                };
                 let mut actions = parent.actions.clone();
                 actions.push(action);
                 let mut drifts = parent.drift.clone();
@@ -235,21 +253,10 @@ pub fn search_targets(
     }
     let best = beam.swap_remove(0);
     let to_clip = placement.inverse();
-    let turn = |v: [f32; 3]| (to_clip.rotation * Vec3::from_array(v)).to_array();
     let path = best
         .path
         .iter()
-        .map(|frame| {
-            frame
-                .iter()
-                .map(|s| BodyState {
-                    position: (to_clip * Vec3::from_array(s.position)).to_array(),
-                    rotation: (to_clip.rotation * Quat::from_array(s.rotation)).to_array(),
-                    linear_velocity: turn(s.linear_velocity),
-                    angular_velocity: turn(s.angular_velocity),
-                })
-                .collect()
-        })
+        .map(|frame| place_states(to_clip, 1.0, frame))
         .collect();
     TargetSearch {
         actions: best.actions,
@@ -271,11 +278,7 @@ pub fn with_targets(
     lead: usize,
     max_drift: f32,
 ) -> MotionClip {
-    let kept = search
-        .drift
-        .iter()
-        .position(|&d| d > max_drift)
-        .unwrap_or(search.drift.len());
+    let kept = search.steps_within(max_drift);
     let locals = |action: &[f32]| -> Vec<Quat> {
         model
             .joints
@@ -295,9 +298,10 @@ pub fn with_targets(
         let t = f as f32 * clip.frame_time;
         let x = t / CONTROL_DT;
         let i = x.floor() as usize;
-        if i + 1 < kept {
+        if i < kept {
             let s = x - i as f32;
-            let (a, b) = (locals(&search.actions[i]), locals(&search.actions[i + 1]));
+            let next = (i + 1).min(kept - 1);
+            let (a, b) = (locals(&search.actions[i]), locals(&search.actions[next]));
             targets.extend(a.iter().zip(&b).map(|(a, b)| a.slerp(*b, s).normalize()));
         } else {
             let (_, local) = clip.sample(t + lead as f32 * CONTROL_DT);
@@ -309,7 +313,7 @@ pub fn with_targets(
         for f in 0..clip.num_frames() {
             let x = f as f32 * clip.frame_time / CONTROL_DT;
             let i = x.floor() as usize;
-            if i > kept || i >= search.path.len() {
+            if x > kept as f32 || i >= search.path.len() {
                 break;
             }
             let j = (i + 1).min(kept).min(search.path.len() - 1);
@@ -333,6 +337,7 @@ pub fn with_targets(
 mod tests {
     use super::*;
     use crate::motion::bundled;
+    use rapier3d::glamx::Vec3;
 
     fn small() -> TargetSearchConfig {
         TargetSearchConfig {
@@ -383,16 +388,7 @@ mod tests {
         );
         // Replayed straight through from the same start.
         let mut world = World::new(model.clone(), sim.clone(), &[]);
-        let mut task = Track::new(TrackConfig {
-            clips: vec![clip.clone()],
-            clip_weights: Vec::new(),
-            reference_lead: 3,
-            max_drift: f32::INFINITY,
-            random_start: false,
-            time_warp: [1.0, 1.0],
-            switch_rate: 0.0,
-            ..TrackConfig::default()
-        });
+        let mut task = Track::new(search_track(clip.clone(), 3));
         world.reset([0.0, 0.0], 0.0);
         task.reset(&mut world, &mut ChaCha8Rng::seed_from_u64(0));
         let mut rng = ChaCha8Rng::seed_from_u64(0);

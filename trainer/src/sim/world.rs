@@ -212,7 +212,9 @@ impl World {
     }
 
     /// Puts back a state [`Self::save_state`] took from this world or from one built with the
-    /// same model, settings and scene. The steps after it are those that followed the save.
+    /// same model, settings and scene. The steps after it are those that followed the save
+    /// (tested bit for bit): the pipeline rapier keeps between steps holds no state that
+    /// changes them, so it is kept, where a reset builds a fresh one as a precaution.
     pub fn restore_state(&mut self, state: &WorldState) {
         self.restore_physics(&state.physics);
         self.character.targets.clone_from(&state.targets);
@@ -318,17 +320,7 @@ impl World {
             rb.set_linvel(v + w.cross(com), true);
             rb.set_angvel(w, true);
         }
-        self.pipeline = PhysicsPipeline::new();
-        for k in 0..self.model.joints.len() {
-            let q = self.character.joint_rotation(&self.model, &self.bodies, k);
-            self.character.targets[k] = q;
-        }
-        let angles = self.character.joint_angles(&self.model, &self.bodies);
-        self.character.target_angles.copy_from_slice(&angles);
-        self.character.feedforward.fill(Vec3::ZERO);
-        self.contact_forces.fill(Vec3::ZERO);
-        self.control_steps = 0;
-        self.refresh_states();
+        self.hold_placed_pose();
     }
 
     /// Places every body of the character in `states` exactly as [`Self::body_states`] reports
@@ -353,6 +345,12 @@ impl World {
             rb.set_linvel(Vec3::from_array(s.linear_velocity), true);
             rb.set_angvel(Vec3::from_array(s.angular_velocity), true);
         }
+        self.hold_placed_pose();
+    }
+
+    /// After the bodies were placed directly: a fresh pipeline, the PD targets at the joints'
+    /// rotations, no warm start or contact forces, the control-step count restarted.
+    fn hold_placed_pose(&mut self) {
         self.pipeline = PhysicsPipeline::new();
         for k in 0..self.model.joints.len() {
             let q = self.character.joint_rotation(&self.model, &self.bodies, k);

@@ -22,7 +22,9 @@ pub use reach::{Reach, ReachConfig};
 pub use segments::{Scoring, Segment, SegmentMeter};
 pub use steering::{Steering, SteeringConfig};
 pub use strike::{Strike, StrikeConfig};
-pub use track::{DriftRule, Track, TrackConfig, DEFAULT_MAX_DRIFT, DEFAULT_TRACK_CLIPS};
+pub use track::{
+    place_states, DriftRule, Track, TrackConfig, DEFAULT_MAX_DRIFT, DEFAULT_TRACK_CLIPS,
+};
 
 use rand_chacha::ChaCha8Rng;
 use rapier3d::glamx::{Quat, Vec2, Vec3};

@@ -43,9 +43,11 @@ pub struct TrackConfig {
     /// (1: the next step's). The PD lags a moving target by about `kd / kp` (0.1 s, 3 steps,
     /// on the shipped humanoid): a pose further ahead makes a zero residual lead by that lag.
     pub reference_lead: usize,
-    /// Share of the resets into a clip with a searched path ([`MotionClip::pd_path`]) that
-    /// start on that path, at a time drawn as usual within it, instead of in the reference's
-    /// state (0: never).
+    /// Chance that a reset whose start time falls within a clip's searched path
+    /// ([`MotionClip::pd_path`]) starts on that path instead of in the reference's state (0:
+    /// never). Start times are drawn as usual, over the clip's whole start span. The path and
+    /// the targets were searched at a time warp of 1; at other warps they are used as they are
+    /// (the path's velocities scaled), and the policy's residual makes up the difference.
     pub path_starts: f32,
     /// A drift beyond this (m, measured by `drift_rule`) ends the episode as a failure.
     pub max_drift: f32,
@@ -415,22 +417,6 @@ impl Track {
         self.placement
     }
 
-    /// Body states given in the clip's frame, in the world: placed as the clip is, velocities
-    /// scaled by the time warp.
-    fn placed_states(&self, states: &[BodyState]) -> Vec<BodyState> {
-        let p = self.placement;
-        let turn = |v: [f32; 3]| (p.rotation * Vec3::from_array(v) * self.warp).to_array();
-        states
-            .iter()
-            .map(|s| BodyState {
-                position: (p * Vec3::from_array(s.position)).to_array(),
-                rotation: (p.rotation * Quat::from_array(s.rotation)).to_array(),
-                linear_velocity: turn(s.linear_velocity),
-                angular_velocity: turn(s.angular_velocity),
-            })
-            .collect()
-    }
-
     /// The clip being tracked.
     pub fn clip(&self) -> &MotionClip {
         &self.cfg.clips[self.clip]
@@ -563,6 +549,21 @@ impl Track {
     }
 }
 
+/// Body states given in a frame `p` maps to the world: poses moved by `p`, velocities turned
+/// by it and scaled by `velocity_scale` (a time warp).
+pub fn place_states(p: Pose, velocity_scale: f32, states: &[BodyState]) -> Vec<BodyState> {
+    let turn = |v: [f32; 3]| (p.rotation * Vec3::from_array(v) * velocity_scale).to_array();
+    states
+        .iter()
+        .map(|s| BodyState {
+            position: (p * Vec3::from_array(s.position)).to_array(),
+            rotation: (p.rotation * Quat::from_array(s.rotation)).to_array(),
+            linear_velocity: turn(s.linear_velocity),
+            angular_velocity: turn(s.angular_velocity),
+        })
+        .collect()
+}
+
 impl Task for Track {
     fn name(&self) -> &'static str {
         "Track"
@@ -619,7 +620,9 @@ impl Task for Track {
             .flatten()
             .filter(|_| rng.random::<f32>() < self.cfg.path_starts);
         match on_path {
-            Some(states) => world.set_body_states(&self.placed_states(&states)),
+            Some(states) => {
+                world.set_body_states(&place_states(self.placement, self.warp, &states))
+            }
             None => world
                 .set_kinematic_state(&self.now.poses, Some((&self.now.linear, &self.now.angular))),
         }
