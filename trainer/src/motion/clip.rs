@@ -91,7 +91,7 @@ impl MotionClip {
     /// [`Self::sample`] does (a looping clip wraps round); `None` without targets.
     pub fn sample_targets(&self, t: f32) -> Option<Vec<Quat>> {
         self.pd_targets.as_ref()?;
-        let (i, s) = self.frame_at(t);
+        let (i, s, _) = self.frame_split(t);
         let (a, b) = (self.targets(i)?, self.targets(i + 1)?);
         Some(
             a.iter()
@@ -144,11 +144,6 @@ impl MotionClip {
         let x = (t / self.frame_time).clamp(0.0, last as f32);
         let i = (x.floor() as usize).min(last.saturating_sub(1));
         (i, x - i as f32, cycles)
-    }
-
-    fn frame_at(&self, t: f32) -> (usize, f32) {
-        let (i, s, _) = self.frame_split(t);
-        (i, s)
     }
 
     /// The root's world pose at frame `f`.

@@ -276,6 +276,7 @@ pub fn recording(model: &CharacterModel, clip: &MotionClip) -> Result<Recording>
 /// `tasktokens motion targets`: the search, its drift beside the plain reference's, the file.
 fn targets(model: &std::sync::Arc<CharacterModel>, args: &TargetsArgs) -> Result<()> {
     use crate::sim::target_search::{search_targets, with_targets, TargetSearchConfig};
+    use crate::sim::tasks::CONTROL_DT;
     use crate::sim::SimConfig;
     let clip = clip_named(model, &args.clip)?;
     let until = args.until.unwrap_or(clip.duration());
@@ -327,17 +328,17 @@ fn targets(model: &std::sync::Arc<CharacterModel>, args: &TargetsArgs) -> Result
         found.actions.len(),
         args.lead
     );
-    let quarter = (0.25 / crate::sim::tasks::CONTROL_DT).round() as usize;
+    let quarter = (0.25 / CONTROL_DT).round() as usize;
     for end in (quarter..=found.drift.len()).step_by(quarter) {
         println!(
             "  to {:.2} s: {:.1} / {:.1}",
-            end as f32 * crate::sim::tasks::CONTROL_DT,
+            end as f32 * CONTROL_DT,
             100.0 * found.worst_drift(end),
             100.0 * reference.worst_drift(end)
         );
     }
     if let Some(path) = &args.record {
-        let mut rec = Recording::new(model, crate::sim::tasks::CONTROL_DT as f64);
+        let mut rec = Recording::new(model, CONTROL_DT as f64);
         let label = format!("{} (searched targets)", clip.name);
         for states in &found.path {
             rec.push_states(states, Some(&label), &[])?;
@@ -350,7 +351,7 @@ fn targets(model: &std::sync::Arc<CharacterModel>, args: &TargetsArgs) -> Result
     println!(
         "wrote {} (targets for the first {:.2} s, within {:.2} m)",
         args.out.display(),
-        kept as f32 * crate::sim::tasks::CONTROL_DT,
+        kept as f32 * CONTROL_DT,
         args.max_drift
     );
     Ok(())

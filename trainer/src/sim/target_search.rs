@@ -426,14 +426,7 @@ mod tests {
         };
         let with = with_targets(&model, &clip, &search, 3, 0.5);
         with.validate(Some(&model)).unwrap();
-        let mut task = Track::new(TrackConfig {
-            clips: vec![Arc::new(with.clone())],
-            clip_weights: Vec::new(),
-            random_start: false,
-            time_warp: [1.0, 1.0],
-            switch_rate: 0.0,
-            ..TrackConfig::default()
-        });
+        let mut task = Track::new(search_track(Arc::new(with.clone()), 3));
         let mut world = World::new(model.clone(), SimConfig::default(), &[]);
         world.reset([0.0, 0.0], 0.0);
         let mut rng = ChaCha8Rng::seed_from_u64(1);
@@ -476,13 +469,8 @@ mod path_start_tests {
         let walk = Arc::new(walk);
         let root_height = |share: f32, clip: Arc<MotionClip>| {
             let mut task = Track::new(TrackConfig {
-                clips: vec![clip],
-                clip_weights: Vec::new(),
                 path_starts: share,
-                random_start: false,
-                time_warp: [1.0, 1.0],
-                switch_rate: 0.0,
-                ..TrackConfig::default()
+                ..search_track(clip, 1)
             });
             let mut world = World::new(model.clone(), SimConfig::default(), &[]);
             world.reset([0.0, 0.0], 0.0);

@@ -615,7 +615,7 @@ impl Task for Track {
         self.now = self.reference(world, self.time);
         self.update_ahead(world);
         // A start on the searched path (drawn only where one can be: other runs' draws stay).
-        let on_path = (self.cfg.path_starts > 0.0 && self.time <= clip.path_duration())
+        let on_path = (self.cfg.path_starts > 0.0)
             .then(|| clip.sample_path(self.time))
             .flatten()
             .filter(|_| rng.random::<f32>() < self.cfg.path_starts);
