@@ -337,8 +337,8 @@ pub struct DistillProvenance {
     pub command: String,
     /// What was distilled (`pretrain distill (DAgger of a Goals expert)`).
     pub recipe: String,
-    /// The expert's checkpoint.
-    pub expert: PathBuf,
+    /// The experts' checkpoints (one, or one per clip set).
+    pub experts: Vec<PathBuf>,
     /// `--seed`.
     pub seed: u64,
     /// Iterations done.
@@ -353,12 +353,28 @@ impl DistillProvenance {
         [
             ("command", self.command.clone()),
             ("recipe", self.recipe.clone()),
-            ("expert", self.expert.display().to_string()),
+            (
+                "expert",
+                self.experts
+                    .first()
+                    .map_or(String::new(), |p| p.display().to_string()),
+            ),
             ("seed", self.seed.to_string()),
             ("iterations", self.iterations.to_string()),
             ("env_steps", self.env_steps.to_string()),
         ]
         .into_iter()
+        .chain((self.experts.len() > 1).then(|| {
+            let all: Vec<String> = self
+                .experts
+                .iter()
+                .map(|p| p.display().to_string())
+                .collect();
+            (
+                "experts",
+                serde_json::to_string(&all).expect("strings serialise"),
+            )
+        }))
         .map(|(k, v)| (format!("{BFM_PROVENANCE_PREFIX}{k}"), v))
         .collect()
     }
@@ -370,7 +386,11 @@ impl DistillProvenance {
         Some(DistillProvenance {
             command: get("command")?.clone(),
             recipe: get("recipe")?.clone(),
-            expert: PathBuf::from(get("expert")?),
+            // `experts` (a JSON list) where there were several, else the one `expert`.
+            experts: match get("experts") {
+                Some(json) => serde_json::from_str(json).ok()?,
+                None => vec![PathBuf::from(get("expert")?)],
+            },
             seed: get("seed")?.parse().ok()?,
             iterations: get("iterations")?.parse().ok()?,
             env_steps: get("env_steps")?.parse().ok()?,
@@ -420,6 +440,28 @@ mod tests {
             assert_eq!(prov.seed, 3, "{name}");
             assert_eq!(prov.to_metadata().len(), 6);
         }
+    }
+
+    #[test]
+    fn provenance_of_several_experts_round_trips_and_one_keeps_the_old_keys() {
+        let mut prov = DistillProvenance {
+            command: "tasktokens pretrain distill".into(),
+            recipe: "r".into(),
+            experts: vec![
+                "runs/a,b/checkpoint.safetensors".into(),
+                "kick.safetensors".into(),
+            ],
+            seed: 3,
+            iterations: 7,
+            env_steps: 896,
+        };
+        let m = prov.to_metadata();
+        assert_eq!(m.len(), 7);
+        assert_eq!(DistillProvenance::from_metadata(&m).as_ref(), Some(&prov));
+        prov.experts.truncate(1);
+        let m = prov.to_metadata();
+        assert_eq!(m.len(), 6, "one expert writes no `experts` key: {m:?}");
+        assert_eq!(DistillProvenance::from_metadata(&m), Some(prov));
     }
 
     #[test]

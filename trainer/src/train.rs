@@ -354,7 +354,7 @@ fn run_loop<P: Policy>(
 }
 
 /// `NAME=WEIGHT` of `--clip-weights`.
-fn parse_clip_weight(s: &str) -> std::result::Result<(String, f32), String> {
+pub(crate) fn parse_clip_weight(s: &str) -> std::result::Result<(String, f32), String> {
     let (name, w) = s
         .split_once('=')
         .ok_or_else(|| format!("`{s}`: expected NAME=WEIGHT"))?;

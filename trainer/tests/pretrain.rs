@@ -77,14 +77,19 @@ fn toy_expert(task: &str, out: &Path, extra: &[&str]) -> anyhow::Result<()> {
 
 /// `pretrain distill` arguments of a toy run of `expert` into `out`.
 fn toy_distill(expert: &Path, out: &Path, iterations: &str, resume: bool) -> DistillArgs {
-    let (c, o) = (
-        expert.to_string_lossy().to_string(),
-        out.to_string_lossy().to_string(),
-    );
-    let mut v = vec![
-        "d",
-        "--expert",
-        &c,
+    toy_distill_of(&[expert], out, iterations, resume)
+}
+
+/// `pretrain distill` arguments of a toy run of the `experts` together into `out`.
+fn toy_distill_of(experts: &[&Path], out: &Path, iterations: &str, resume: bool) -> DistillArgs {
+    let c: Vec<String> = experts
+        .iter()
+        .map(|e| e.to_string_lossy().to_string())
+        .collect();
+    let o = out.to_string_lossy().to_string();
+    let mut v = vec!["d", "--expert"];
+    v.extend(c.iter().map(String::as_str));
+    v.extend([
         "--out",
         &o,
         "--iterations",
@@ -101,7 +106,7 @@ fn toy_distill(expert: &Path, out: &Path, iterations: &str, resume: bool) -> Dis
         "4",
         "--expert-iterations",
         "1",
-    ];
+    ]);
     if resume {
         v.push("--resume");
     }
@@ -150,9 +155,21 @@ fn distill_writes_a_loadable_bfm_and_resumes() {
     distill(args("3", true)).unwrap();
     assert_eq!(log_lines(&out).len(), 3);
     let mut bad = args("1", false);
-    bad.expert = out.join("distill_state.safetensors");
+    bad.expert = vec![out.join("distill_state.safetensors")];
     let err = format!("{:#}", distill(bad).unwrap_err());
     assert!(err.contains("--expert"), "{err}");
+    // Several experts must all track clips.
+    let err = format!(
+        "{:#}",
+        distill(toy_distill_of(
+            &[&ckpt, &ckpt],
+            &root.join("two"),
+            "1",
+            false
+        ))
+        .unwrap_err()
+    );
+    assert!(err.contains("tracking experts"), "{err}");
     // A resume that asks for another simulator randomisation than the run's is refused.
     let mut other = args("4", true);
     other.env.randomize.randomize_gains = vec![0.5, 1.5];
@@ -299,6 +316,35 @@ fn an_imported_clip_trains_a_tracking_expert_that_distils_and_resumes() {
     );
     let bfm = BfmFile::load(out.join("bfm.safetensors")).unwrap();
     Controller::new(bfm).unwrap();
+
+    // A second expert on another clip: the two teach one student, which plays both clips.
+    let hop_source = root.join("humanoid3d_hop.txt");
+    std::fs::write(&hop_source, deepmimic_json(36)).unwrap();
+    let h = hop_source.to_string_lossy().to_string();
+    tasktokens_trainer::motion::command::run(
+        MotionCli::parse_from(["m", "import", "--out", &c, &h]).cmd,
+    )
+    .unwrap();
+    let hop = clips
+        .join("hop.motion.safetensors")
+        .to_string_lossy()
+        .to_string();
+    let hop_expert = root.join("hop_expert");
+    toy_expert("track", &hop_expert, &["--motions", &hop]).unwrap();
+    let hop_ckpt = hop_expert.join("checkpoint.safetensors");
+    let both = root.join("bfm_both");
+    distill(toy_distill_of(&[&ckpt, &hop_ckpt], &both, "1", false)).unwrap();
+    let bfm = BfmFile::load(both.join("bfm.safetensors")).unwrap();
+    let prov =
+        tasktokens_trainer::run_record::DistillProvenance::from_metadata(&bfm.extra_metadata)
+            .unwrap();
+    assert_eq!(prov.experts, vec![ckpt.clone(), hop_ckpt.clone()]);
+    assert!(prov.recipe.contains("2 Track experts"), "{}", prov.recipe);
+    // Clip weights name the merged clips; an unknown one is named with the clips there are.
+    let mut args = toy_distill_of(&[&ckpt, &hop_ckpt], &root.join("bfm3"), "1", false);
+    args.clip_weights = vec![("skip".into(), 2.0)];
+    let err = format!("{:#}", distill(args).unwrap_err());
+    assert!(err.contains("glide") && err.contains("hop"), "{err}");
 
     // The recorded clip is needed to distil: a missing file is named.
     std::fs::remove_file(&clip).unwrap();

@@ -518,6 +518,11 @@ impl VecEnv {
         }
     }
 
+    /// The clip environment `i`'s task follows now ([`super::tasks::Task::reference_clip`]).
+    pub fn reference_clip(&self, i: usize) -> Option<&str> {
+        self.envs[i].task.reference_clip()
+    }
+
     /// Sets gravity of every world (m/s^2, z up).
     pub fn set_gravity(&mut self, gravity: [f32; 3]) {
         for e in &mut self.envs {

@@ -153,6 +153,11 @@ pub trait Task: Send {
     fn reference_action(&self) -> Option<&[f32]> {
         None
     }
+    /// The name of the motion clip the task's reference follows now (Track; a mirror image is
+    /// `{name}_mirrored`); `None` for tasks without one.
+    fn reference_clip(&self) -> Option<&str> {
+        None
+    }
     /// The velocity (m/s, world xy) the virtual assistant of pretraining pulls the pelvis
     /// towards ([`crate::sim::SimConfig::assist`]); `None` for the paper's tasks.
     fn assist_velocity(&self) -> Option<[f32; 2]> {

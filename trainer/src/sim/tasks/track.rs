@@ -769,6 +769,10 @@ impl Task for Track {
         !self.failed
     }
 
+    fn reference_clip(&self) -> Option<&str> {
+        Some(&self.clip().name)
+    }
+
     /// `mean_body_error_m`: the mean over steps and bodies of the distance to the reference;
     /// `max_drift_m`: the largest distance of any body at any step; `max_mean_drift_m`: the
     /// largest mean distance of the bodies at a step; `lost_body` and `lost_at_s`: the body

@@ -33,18 +33,19 @@ use tasktokens_runtime::format::schema::Module;
 use tasktokens_runtime::format::{write_atomically, Weight};
 use tasktokens_runtime::BfmFile;
 
-use crate::checkpoint;
 use crate::cli::args::{CharacterArgs, EnvArgs, RandomizeArgs};
 use crate::ppo::adam::Adam;
 use crate::ppo::policy::{overwrite, BfmFields};
 use crate::ppo::rng::SplitMix;
 use crate::ppo::weight_grad::WeightGradModel;
-use crate::ppo::{EnginePolicy, ObsSpec, Policy, VecEnv as _};
-use crate::run_record::{DistillProvenance, Method, RunRecord};
-use crate::sim::tasks::TaskKind;
+use crate::ppo::{EnginePolicy, ObsSpec, VecEnv as _};
+use crate::run_record::DistillProvenance;
 use crate::sim::vec_env::{SimRandomization, StartPose, VecEnvConfig};
 use crate::sim_env::{TARGET_POSE, TARGET_POSE_VISIBLE};
-use crate::train::{mlp_policy, mlp_widths_of, TrainArgs};
+use crate::train::TrainArgs;
+
+pub mod teachers;
+use teachers::{merged_track, read_experts, Teachers};
 
 /// The two stages of pretraining.
 #[derive(clap::Subcommand, Clone, Debug)]
@@ -224,9 +225,16 @@ impl ExpertArgs {
 /// Arguments of `tasktokens pretrain distill`.
 #[derive(clap::Args, Clone, Debug)]
 pub struct DistillArgs {
-    /// The expert's training checkpoint (`pretrain expert`'s `checkpoint.safetensors`).
-    #[arg(long)]
-    pub expert: PathBuf,
+    /// The expert's training checkpoint (`pretrain expert`'s `checkpoint.safetensors`). Give
+    /// several tracking experts (`--expert ALL KICK PUNCH`) to distil them into one student:
+    /// it plays every clip of any of them, each clip taught by the expert trained on the fewest
+    /// clips that include it (`pretrain::teachers`).
+    #[arg(long, num_args = 1.., required = true)]
+    pub expert: Vec<PathBuf>,
+    /// With tracking experts: relative chances of clips at a reset, as NAME=WEIGHT,... (a
+    /// clip's mirror image shares its weight; unnamed clips keep the experts' weights).
+    #[arg(long, value_delimiter = ',', value_parser = crate::train::parse_clip_weight)]
+    pub clip_weights: Vec<(String, f32)>,
     /// Output folder: `bfm.safetensors`, `distill_state.safetensors`, `log.jsonl`.
     #[arg(long, default_value = "runs/bfm")]
     pub out: PathBuf,
@@ -315,6 +323,9 @@ struct DistillMeta {
     /// The simulator settings drawn per episode (absent in states from before the option).
     #[serde(default, skip_serializing_if = "SimRandomization::is_off")]
     randomization: SimRandomization,
+    /// `--clip-weights` (absent in states from before the option).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    clip_weights: Vec<(String, f32)>,
 }
 
 const STATE_KEY: &str = "tasktokens.distill_state";
@@ -575,19 +586,12 @@ pub fn distill(args: DistillArgs) -> Result<()> {
         .with_context(|| format!("creating {}", args.out.display()))?;
     let bfm_path = args.out.join("bfm.safetensors");
     let state_path = args.out.join("distill_state.safetensors");
-    let expert_meta = checkpoint::read_meta(&args.expert)
-        .with_context(|| format!("--expert {}", args.expert.display()))?;
-    let record = RunRecord::of_checkpoint(&expert_meta)
-        .with_context(|| format!("--expert {}", args.expert.display()))?;
-    let task = TaskKind::parse(&record.task)
-        .filter(|t| matches!(t, TaskKind::Goals | TaskKind::GoalsGait | TaskKind::Track));
-    let Some(task) = task.filter(|_| record.method == Method::FromScratch) else {
-        bail!(
-            "--expert {} is not a `pretrain expert` checkpoint (it records {})",
-            args.expert.display(),
-            expert_meta.extra
-        );
-    };
+    let experts = read_experts(&args.expert)?;
+    let (task, record) = (experts[0].task, experts[0].record.clone());
+    let experts_label = (args.expert.iter())
+        .map(|p| p.display().to_string())
+        .collect::<Vec<_>>()
+        .join(", ");
     // The student is simulated as its expert was: the expert's `--mjcf` and `--body-roles`,
     // which this run's must not contradict.
     let recorded = CharacterArgs::recorded(&record);
@@ -623,6 +627,14 @@ pub fn distill(args: DistillArgs) -> Result<()> {
                 state_path.display(),
                 meta.randomization,
                 randomization
+            );
+        }
+        if meta.clip_weights != args.clip_weights {
+            bail!(
+                "{} was distilled with --clip-weights {:?}, this run asks for {:?} (give the same)",
+                state_path.display(),
+                meta.clip_weights,
+                args.clip_weights
             );
         }
         if meta.iterations >= args.iterations {
@@ -662,20 +674,42 @@ pub fn distill(args: DistillArgs) -> Result<()> {
         start_pose,
         ..VecEnvConfig::default()
     };
-    let motions = crate::train::recorded_motions(&record)?;
+    let tracks: Vec<_> = experts.iter().map(|e| e.track.as_ref()).collect();
+    let mut motions = merged_track(&tracks);
+    if !args.clip_weights.is_empty() {
+        let Some(mut track) = motions.take() else {
+            bail!("--clip-weights: the expert does not track clips");
+        };
+        for (name, w) in &args.clip_weights {
+            track = track.with_clip_weight(name, *w).context("--clip-weights")?;
+        }
+        motions = Some(track);
+    }
     let mut env = crate::train::task_env(env_cfg, &config, motions.as_ref())?.with_prompt(true)?;
     let spec = env.obs_spec();
     let action = env.action_size();
     let visible_field = spec.index(TARGET_POSE_VISIBLE).expect("prompt on");
     let prompt_count = spec.fields[visible_field].1;
-    let expert = mlp_policy(
+    let teachers = Teachers::load(
+        &experts,
+        motions.as_ref(),
         &spec,
-        &mlp_widths_of(&expert_meta)?,
         action,
         config.action_log_sigma,
-        0,
     )?;
-    checkpoint::load_actor(&expert.trainable(), &args.expert)?;
+    if teachers.len() > 1 {
+        println!("teachers of the clips:");
+        for (clip, path) in teachers.routing() {
+            println!("  {clip:<24} {}", path.display());
+        }
+    }
+    // Each environment's teacher for its current clip.
+    let teacher_rows = |env: &mut crate::sim_env::SimTaskEnv| -> Vec<usize> {
+        let sim = env.sim();
+        (0..sim.num_envs())
+            .map(|i| teachers.teacher_of(sim.reference_clip(i)))
+            .collect()
+    };
     let sigma = config.action_log_sigma.exp();
     let mut rng = SplitMix::new(args.seed ^ 0xD1B5_4A32_D192_ED03);
     let n = args.env.num_envs;
@@ -695,8 +729,8 @@ pub fn distill(args: DistillArgs) -> Result<()> {
         let mut warm: Vec<Vec<f32>> = vec![Vec::new(); spec.fields.len()];
         for _ in 0..args.stats_steps {
             let obs = env.observe()?;
-            let mu = expert.mean(&spec.tensors(&obs)?)?;
-            let mut a: Vec<f32> = mu.flatten_all()?.to_vec1()?;
+            let rows = teacher_rows(&mut env);
+            let mut a = teachers.means(&spec.tensors(&obs)?, &rows)?;
             for x in &mut a {
                 *x += sigma * rng.normal();
             }
@@ -719,7 +753,7 @@ pub fn distill(args: DistillArgs) -> Result<()> {
     let (mut iterations, mut env_steps) = (0u64, 0u64);
     if let Some(_m) = &resumed {
         let m = load_state(&state_path, &mut opt)?;
-        if m.expert != args.expert.display().to_string() || m.seed != args.seed {
+        if m.expert != experts_label || m.seed != args.seed {
             println!(
                 "note: the run was started with --expert {} --seed {}; continuing with this command's",
                 m.expert, m.seed
@@ -735,8 +769,7 @@ pub fn distill(args: DistillArgs) -> Result<()> {
     }
     let trainable: usize = student.bfm.vars().iter().map(|(_, v)| v.elem_count()).sum();
     println!(
-        "distilling {} into a compact BFM ({trainable} parameters), {n} envs x {} steps per iteration",
-        args.expert.display(),
+        "distilling {experts_label} into a compact BFM ({trainable} parameters), {n} envs x {} steps per iteration",
         args.horizon
     );
 
@@ -766,8 +799,8 @@ pub fn distill(args: DistillArgs) -> Result<()> {
                 args.visible_probability,
                 &mut rng,
             );
-            let fields = spec.tensors(&obs)?;
-            let labels: Vec<f32> = expert.mean(&fields)?.flatten_all()?.to_vec1()?;
+            let rows = teacher_rows(&mut env);
+            let labels = teachers.means(&spec.tensors(&obs)?, &rows)?;
             let own = actor.mean(&obs)?;
             let mut a = vec![0f32; n * action];
             for i in 0..n {
@@ -829,8 +862,11 @@ pub fn distill(args: DistillArgs) -> Result<()> {
         let mut out = BfmFile::new(config.clone(), file.weights.clone())?;
         out.extra_metadata = DistillProvenance {
             command: command.clone(),
-            recipe: format!("pretrain distill (DAgger of a {task:?} expert)"),
-            expert: args.expert.clone(),
+            recipe: match teachers.len() {
+                1 => format!("pretrain distill (DAgger of a {task:?} expert)"),
+                k => format!("pretrain distill (DAgger of {k} {task:?} experts, one per clip)"),
+            },
+            experts: args.expert.clone(),
             seed: args.seed,
             iterations,
             env_steps,
@@ -843,9 +879,10 @@ pub fn distill(args: DistillArgs) -> Result<()> {
             env_steps,
             adam_t: opt.t,
             rng_state: rng.state.to_string(),
-            expert: args.expert.display().to_string(),
+            expert: experts_label.clone(),
             seed: args.seed,
             randomization: randomization.clone(),
+            clip_weights: args.clip_weights.clone(),
         };
         save_state(&state_path, &opt, &meta)?;
         writeln!(log, "{}", serde_json::to_string(&stats)?)?;

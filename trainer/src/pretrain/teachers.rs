@@ -1,0 +1,328 @@
+//! The experts a student is distilled from, and which of them teaches which clip.
+//!
+//! One expert teaches everything it was trained on. Several tracking experts (`pretrain
+//! expert --task track`, say one on all clips and specialists on the kick, the punch and the
+//! jump) teach together: the student's environments play every clip of any of them, and each
+//! clip is taught by the expert trained on the fewest clips that include it (the specialist),
+//! the first given where two tie. The routing follows the clip an environment's reference
+//! plays now, so a clip switch hands the environment to the next clip's teacher mid-episode.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use candle_core::{Device, Tensor};
+
+use crate::checkpoint::{self, CheckpointMeta};
+use crate::cli::args::CharacterArgs;
+use crate::ppo::policy::MlpPolicy;
+use crate::ppo::{ObsSpec, Policy};
+use crate::run_record::{Method, RunRecord};
+use crate::sim::tasks::{TaskKind, TrackConfig};
+use crate::train::{mlp_policy, mlp_widths_of};
+
+/// One expert's checkpoint, read but not yet loaded into a policy.
+pub struct ExpertFile {
+    /// The checkpoint.
+    pub path: PathBuf,
+    /// Its metadata.
+    pub meta: CheckpointMeta,
+    /// Its run record.
+    pub record: RunRecord,
+    /// Its task (Goals, Goals with the gait, or Track).
+    pub task: TaskKind,
+    /// The clips it tracks (Track), with their settings as it was trained on them.
+    pub track: Option<TrackConfig>,
+}
+
+impl ExpertFile {
+    /// Reads `path`, which must be a `pretrain expert` checkpoint.
+    pub fn read(path: &std::path::Path) -> Result<Self> {
+        let context = || format!("--expert {}", path.display());
+        let meta = checkpoint::read_meta(path).with_context(context)?;
+        let record = RunRecord::of_checkpoint(&meta).with_context(context)?;
+        let task = TaskKind::parse(&record.task)
+            .filter(|t| matches!(t, TaskKind::Goals | TaskKind::GoalsGait | TaskKind::Track));
+        let Some(task) = task.filter(|_| record.method == Method::FromScratch) else {
+            bail!(
+                "--expert {} is not a `pretrain expert` checkpoint (it records {})",
+                path.display(),
+                meta.extra
+            );
+        };
+        let track = match crate::train::recorded_motions(&record).with_context(context)? {
+            Some(t) => Some(t),
+            None if task == TaskKind::Track => Some(TrackConfig::default()),
+            None => None,
+        };
+        Ok(ExpertFile {
+            path: path.to_path_buf(),
+            meta,
+            record,
+            task,
+            track,
+        })
+    }
+}
+
+/// Reads the experts `paths` and checks that they can teach one student: one task, and, where
+/// there are several, all Track experts on one character, start pose and reference lead.
+pub fn read_experts(paths: &[PathBuf]) -> Result<Vec<ExpertFile>> {
+    if paths.is_empty() {
+        bail!("--expert: give at least one expert checkpoint");
+    }
+    let experts = paths
+        .iter()
+        .map(|p| ExpertFile::read(p))
+        .collect::<Result<Vec<_>>>()?;
+    let first = &experts[0];
+    for other in &experts[1..] {
+        let clash = |what: &str, a: String, b: String| {
+            anyhow::anyhow!(
+                "--expert {} and {} cannot teach one student: {what} {a} against {b}",
+                first.path.display(),
+                other.path.display()
+            )
+        };
+        if first.task != TaskKind::Track || other.task != TaskKind::Track {
+            return Err(clash(
+                "several experts must all be tracking experts; their tasks are",
+                first.record.task.clone(),
+                other.record.task.clone(),
+            ));
+        }
+        let (a, b) = (
+            CharacterArgs::recorded(&first.record),
+            CharacterArgs::recorded(&other.record),
+        );
+        if a.mjcf != b.mjcf || a.body_roles != b.body_roles {
+            return Err(clash(
+                "they were trained on other characters:",
+                format!("{:?} {:?}", a.mjcf, a.body_roles),
+                format!("{:?} {:?}", b.mjcf, b.body_roles),
+            ));
+        }
+        if first.record.start_pose != other.record.start_pose {
+            return Err(clash(
+                "start poses",
+                format!("{:?}", first.record.start_pose),
+                format!("{:?}", other.record.start_pose),
+            ));
+        }
+        let lead = |e: &ExpertFile| e.track.as_ref().map(|t| t.reference_lead);
+        if lead(first) != lead(other) {
+            // The reference action is the base of each expert's residual: one environment
+            // cannot give two experts different bases.
+            return Err(clash(
+                "reference leads (the base of their residuals)",
+                format!("{:?}", lead(first)),
+                format!("{:?}", lead(other)),
+            ));
+        }
+    }
+    Ok(experts)
+}
+
+/// The clips of all experts (their Track settings `tracks`, `None` for other tasks) in one
+/// Track configuration: the settings of the expert with the most clips (the first given where
+/// two tie), and every clip another has that it lacks, appended with that expert's weight for
+/// it. `None` where no expert tracks clips.
+pub fn merged_track(tracks: &[Option<&TrackConfig>]) -> Option<TrackConfig> {
+    let clips = |t: &Option<&TrackConfig>| t.map_or(0, |t| t.clips.len());
+    let base = (0..tracks.len())
+        .filter(|&e| tracks[e].is_some())
+        .min_by_key(|&e| std::cmp::Reverse(clips(&tracks[e])))?;
+    let mut track = tracks[base]?.clone();
+    if tracks.len() == 1 {
+        return Some(track);
+    }
+    if track.clip_weights.is_empty() {
+        track.clip_weights = vec![1.0; track.clips.len()];
+    }
+    for e in tracks.iter().flatten() {
+        for (c, clip) in e.clips.iter().enumerate() {
+            if track.clips.iter().any(|k| k.name == clip.name) {
+                continue;
+            }
+            track.clips.push(clip.clone());
+            track
+                .clip_weights
+                .push(e.clip_weights.get(c).copied().unwrap_or(1.0));
+        }
+    }
+    Some(track)
+}
+
+/// The teacher of every clip of `merged`: of the experts (`tracks`, as [`merged_track`]'s)
+/// that track a clip of its name, the one with the fewest clips, the first given where two
+/// tie.
+pub fn route_clips(
+    tracks: &[Option<&TrackConfig>],
+    merged: &TrackConfig,
+) -> Result<BTreeMap<String, usize>> {
+    let mut route = BTreeMap::new();
+    for clip in &merged.clips {
+        let teacher = (0..tracks.len())
+            .filter_map(|e| tracks[e].map(|t| (e, t)))
+            .filter(|(_, t)| t.clips.iter().any(|c| c.name == clip.name))
+            .min_by_key(|(_, t)| t.clips.len())
+            .map(|(e, _)| e)
+            .with_context(|| format!("no expert tracks the clip `{}`", clip.name))?;
+        route.insert(clip.name.clone(), teacher);
+    }
+    Ok(route)
+}
+
+/// The loaded experts and the clip each teaches.
+pub struct Teachers {
+    policies: Vec<MlpPolicy>,
+    paths: Vec<PathBuf>,
+    /// Clip name to the index of its teacher.
+    route: BTreeMap<String, usize>,
+}
+
+impl Teachers {
+    /// Loads `experts`' actors on the environments of `spec` and routes every clip of `track`
+    /// to its teacher (see the module docs).
+    pub fn load(
+        experts: &[ExpertFile],
+        track: Option<&TrackConfig>,
+        spec: &ObsSpec,
+        action: usize,
+        log_sigma: f32,
+    ) -> Result<Self> {
+        let mut policies = Vec::new();
+        for e in experts {
+            let p = mlp_policy(spec, &mlp_widths_of(&e.meta)?, action, log_sigma, 0)?;
+            checkpoint::load_actor(&p.trainable(), &e.path)
+                .with_context(|| format!("--expert {}", e.path.display()))?;
+            policies.push(p);
+        }
+        let tracks: Vec<Option<&TrackConfig>> = experts.iter().map(|e| e.track.as_ref()).collect();
+        let route = match track {
+            Some(t) => route_clips(&tracks, t)?,
+            None => BTreeMap::new(),
+        };
+        Ok(Teachers {
+            policies,
+            paths: experts.iter().map(|e| e.path.clone()).collect(),
+            route,
+        })
+    }
+
+    /// The number of experts.
+    pub fn len(&self) -> usize {
+        self.policies.len()
+    }
+
+    /// Whether there are none (never, once loaded).
+    pub fn is_empty(&self) -> bool {
+        self.policies.is_empty()
+    }
+
+    /// The teacher of an environment whose reference plays `clip` (the first expert where
+    /// there is no clip).
+    pub fn teacher_of(&self, clip: Option<&str>) -> usize {
+        clip.and_then(|c| self.route.get(c).copied()).unwrap_or(0)
+    }
+
+    /// Each clip with the checkpoint that teaches it, for the log.
+    pub fn routing(&self) -> Vec<(&str, &std::path::Path)> {
+        self.route
+            .iter()
+            .map(|(c, &t)| (c.as_str(), self.paths[t].as_path()))
+            .collect()
+    }
+
+    /// The action means of rows taught by `teachers[r]` (`fields`: one tensor per
+    /// observation field, a row per environment), `rows x action` row-major.
+    pub fn means(&self, fields: &[Tensor], teachers: &[usize]) -> Result<Vec<f32>> {
+        if self.policies.len() == 1 {
+            return Ok(self.policies[0].mean(fields)?.flatten_all()?.to_vec1()?);
+        }
+        let mut out: Vec<f32> = Vec::new();
+        let mut action = 0;
+        for (t, policy) in self.policies.iter().enumerate() {
+            let rows: Vec<u32> = (0..teachers.len() as u32)
+                .filter(|&r| teachers[r as usize] == t)
+                .collect();
+            if rows.is_empty() {
+                continue;
+            }
+            let ids = Tensor::from_vec(rows.clone(), rows.len(), &Device::Cpu)?;
+            let picked = fields
+                .iter()
+                .map(|f| f.index_select(&ids, 0))
+                .collect::<candle_core::Result<Vec<_>>>()?;
+            let mu: Vec<Vec<f32>> = policy.mean(&picked)?.to_vec2()?;
+            action = mu[0].len();
+            if out.is_empty() {
+                out = vec![0.0; teachers.len() * action];
+            }
+            for (r, m) in rows.iter().zip(mu) {
+                let r = *r as usize;
+                out[r * action..(r + 1) * action].copy_from_slice(&m);
+            }
+        }
+        debug_assert!(action > 0 || teachers.is_empty());
+        Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn names(t: &TrackConfig) -> Vec<&str> {
+        t.clips.iter().map(|c| c.name.as_str()).collect()
+    }
+
+    #[test]
+    fn specialists_teach_their_clips_and_the_broadest_expert_the_rest() {
+        let all = TrackConfig::with_weighted_clips(&[("walk", 1.0), ("kick", 2.0)])
+            .and_then(TrackConfig::with_mirrors)
+            .unwrap();
+        let kick = TrackConfig::with_clips(&["kick"])
+            .and_then(TrackConfig::with_mirrors)
+            .unwrap();
+        let jump = TrackConfig::with_weighted_clips(&[("jump", 3.0)])
+            .and_then(TrackConfig::with_mirrors)
+            .unwrap();
+        // The specialist given first: the broad expert's settings still lead.
+        let tracks = [Some(&kick), Some(&all), None, Some(&jump)];
+        let merged = merged_track(&tracks).unwrap();
+        assert_eq!(
+            names(&merged),
+            [
+                "walk",
+                "kick",
+                "walk_mirrored",
+                "kick_mirrored",
+                "jump",
+                "jump_mirrored"
+            ]
+        );
+        assert_eq!(merged.clip_weights, [1.0, 2.0, 1.0, 2.0, 3.0, 3.0]);
+        let route = route_clips(&tracks, &merged).unwrap();
+        let teacher = |c: &str| route[c];
+        assert_eq!(
+            [teacher("walk"), teacher("walk_mirrored")],
+            [1, 1],
+            "{route:?}"
+        );
+        assert_eq!([teacher("kick"), teacher("kick_mirrored")], [0, 0]);
+        assert_eq!([teacher("jump"), teacher("jump_mirrored")], [3, 3]);
+        // Two experts on the same clips: the first given teaches.
+        let route = route_clips(&[Some(&kick), Some(&kick)], &kick).unwrap();
+        assert!(route.values().all(|&t| t == 0), "{route:?}");
+        // One expert keeps its settings untouched (uniform weights stay empty).
+        assert!(merged_track(&[Some(&kick)])
+            .unwrap()
+            .clip_weights
+            .is_empty());
+        assert!(merged_track(&[None]).is_none());
+        // A clip nobody tracks is named.
+        let err = route_clips(&[Some(&kick)], &all).unwrap_err().to_string();
+        assert!(err.contains("`walk`"), "{err}");
+    }
+}
