@@ -345,6 +345,10 @@ fn an_imported_clip_trains_a_tracking_expert_that_distils_and_resumes() {
     args.clip_weights = vec![("skip".into(), 2.0)];
     let err = format!("{:#}", distill(args).unwrap_err());
     assert!(err.contains("glide") && err.contains("hop"), "{err}");
+    let mut args = toy_distill_of(&[&ckpt, &hop_ckpt], &root.join("bfm3"), "1", false);
+    args.path_starts = Some(1.5);
+    let err = format!("{:#}", distill(args).unwrap_err());
+    assert!(err.contains("--path-starts"), "{err}");
 
     // The recorded clip is needed to distil: a missing file is named.
     std::fs::remove_file(&clip).unwrap();

@@ -233,8 +233,13 @@ pub struct DistillArgs {
     pub expert: Vec<PathBuf>,
     /// With tracking experts: relative chances of clips at a reset, as NAME=WEIGHT,... (a
     /// clip's mirror image shares its weight; unnamed clips keep the experts' weights).
+    /// May change on `--resume` (a curriculum), as may `--expert`.
     #[arg(long, value_delimiter = ',', value_parser = crate::train::parse_clip_weight)]
     pub clip_weights: Vec<(String, f32)>,
+    /// With tracking experts: the share of resets within a clip's searched path that start on
+    /// it (`train --path-starts`); default the share the broadest expert was trained with.
+    #[arg(long)]
+    pub path_starts: Option<f32>,
     /// Output folder: `bfm.safetensors`, `distill_state.safetensors`, `log.jsonl`.
     #[arg(long, default_value = "runs/bfm")]
     pub out: PathBuf,
@@ -323,9 +328,11 @@ struct DistillMeta {
     /// The simulator settings drawn per episode (absent in states from before the option).
     #[serde(default, skip_serializing_if = "SimRandomization::is_off")]
     randomization: SimRandomization,
-    /// `--clip-weights` (absent in states from before the option).
+    /// `--clip-weights` and `--path-starts` (absent in states from before the options).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     clip_weights: Vec<(String, f32)>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    path_starts: Option<f32>,
 }
 
 const STATE_KEY: &str = "tasktokens.distill_state";
@@ -629,12 +636,10 @@ pub fn distill(args: DistillArgs) -> Result<()> {
                 randomization
             );
         }
-        if meta.clip_weights != args.clip_weights {
-            bail!(
-                "{} was distilled with --clip-weights {:?}, this run asks for {:?} (give the same)",
-                state_path.display(),
-                meta.clip_weights,
-                args.clip_weights
+        if meta.clip_weights != args.clip_weights || meta.path_starts != args.path_starts {
+            println!(
+                "note: the run was distilled with --clip-weights {:?} --path-starts {:?}; continuing with {:?} {:?}",
+                meta.clip_weights, meta.path_starts, args.clip_weights, args.path_starts
             );
         }
         if meta.iterations >= args.iterations {
@@ -684,6 +689,15 @@ pub fn distill(args: DistillArgs) -> Result<()> {
             track = track.with_clip_weight(name, *w).context("--clip-weights")?;
         }
         motions = Some(track);
+    }
+    if let Some(share) = args.path_starts {
+        if !(0.0..=1.0).contains(&share) {
+            bail!("--path-starts must be in [0, 1], got {share}");
+        }
+        let Some(track) = motions.as_mut() else {
+            bail!("--path-starts: the expert does not track clips");
+        };
+        track.path_starts = share;
     }
     let mut env = crate::train::task_env(env_cfg, &config, motions.as_ref())?.with_prompt(true)?;
     let spec = env.obs_spec();
@@ -883,6 +897,7 @@ pub fn distill(args: DistillArgs) -> Result<()> {
             seed: args.seed,
             randomization: randomization.clone(),
             clip_weights: args.clip_weights.clone(),
+            path_starts: args.path_starts,
         };
         save_state(&state_path, &opt, &meta)?;
         writeln!(log, "{}", serde_json::to_string(&stats)?)?;
