@@ -253,6 +253,23 @@ impl JointModel {
         }
     }
 
+    /// The hinge angles (radians) a policy's action asks of this joint: its entries from
+    /// [`Self::dof_offset`], in units of pi, each clamped to [-1, 1] (non-finite ones read
+    /// 0) and then to the hinge's range. The entries past [`Self::dofs`] are 0.
+    pub fn angles_from_action(&self, action: &[f32]) -> [f32; 3] {
+        let mut q = [0.0; 3];
+        for (d, q) in q.iter_mut().enumerate().take(self.dofs) {
+            let a = action[self.dof_offset + d];
+            let a = if a.is_finite() {
+                a.clamp(-1.0, 1.0)
+            } else {
+                0.0
+            };
+            *q = (std::f32::consts::PI * a).clamp(self.range[d][0], self.range[d][1]);
+        }
+        q
+    }
+
     /// Whether any hinge of the joint has an effort limit.
     pub fn is_effort_limited(&self) -> bool {
         self.effort_limit[..self.dofs].iter().any(|l| l.is_finite())
@@ -701,17 +718,8 @@ impl Character {
     pub fn set_action(&mut self, model: &CharacterModel, action: &[f32]) {
         assert_eq!(action.len(), model.num_dofs(), "action length");
         for (k, j) in model.joints.iter().enumerate() {
-            let mut q = [0.0; 3];
-            for d in 0..j.dofs {
-                let a = action[j.dof_offset + d];
-                let a = if a.is_finite() {
-                    a.clamp(-1.0, 1.0)
-                } else {
-                    0.0
-                };
-                q[d] = (std::f32::consts::PI * a).clamp(j.range[d][0], j.range[d][1]);
-                self.target_angles[j.dof_offset + d] = q[d];
-            }
+            let q = j.angles_from_action(action);
+            self.target_angles[j.dof_offset..j.dof_offset + j.dofs].copy_from_slice(&q[..j.dofs]);
             self.targets[k] = j.rotation_from_angles(q);
         }
     }
@@ -887,6 +895,24 @@ pub fn quat_angle(q: Quat) -> f32 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// An action asks for pi times its entries, clamped to [-1, 1] and to the hinge's range;
+    /// a non-finite entry asks for 0.
+    #[test]
+    fn actions_become_clamped_hinge_angles() {
+        let model = CharacterModel::default_humanoid();
+        let mut j = model.joints[0].clone();
+        j.dof_offset = 1;
+        j.range = [[-3.0, 3.0], [-0.5, 0.5], [-1.0, 1.0]];
+        let q = j.angles_from_action(&[9.0, 2.0, f32::NAN, -0.1]);
+        let pi = std::f32::consts::PI;
+        assert_eq!(q, [3.0, 0.0, -0.1 * pi], "{q:?}");
+        j.range = [[-4.0, 4.0]; 3];
+        assert_eq!(
+            j.angles_from_action(&[0.0, 2.0, -1.5, 0.25]),
+            [pi, -pi, 0.25 * pi]
+        );
+    }
 
     /// A knee bent about y past 90 degrees reads as that bend, not as half turns about x and z;
     /// every rotation's angles give the rotation back.

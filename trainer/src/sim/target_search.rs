@@ -285,10 +285,8 @@ pub fn with_targets(
             .iter()
             .enumerate()
             .map(|(k, j)| {
-                let mut q = [0.0; 3];
-                for (d, a) in q.iter_mut().enumerate().take(j.dofs) {
-                    *a = std::f32::consts::PI * action[j.dof_offset + d];
-                }
+                // The rotations the simulator drives to for these actions (clamped as it does).
+                let q = j.angles_from_action(action);
                 kinematics::local_from_joint_rotation(model, k, j.rotation_from_angles(q))
             })
             .collect()
