@@ -25,6 +25,7 @@
 //! poses of one of Track's prompt body sets: `full`, `pelvis`, `pelvis_head`, `l_hand`,
 //! `r_hand`, `l_foot`, `r_foot`); the standing clip's prompt is always empty.
 
+use std::cell::RefCell;
 use std::path::PathBuf;
 use std::sync::Arc;
 
@@ -37,11 +38,8 @@ use tasktokens_trainer::export::Recording;
 use tasktokens_trainer::motion::{bundled, MotionClip};
 use tasktokens_trainer::ppo::{EnginePolicy, MlpPolicy, Policy, VecEnv as _};
 use tasktokens_trainer::run_record::RunRecord;
-use tasktokens_trainer::sim::tasks::{
-    DriftRule, TaskKind, Track, TrackConfig, CONTROL_DT, DEFAULT_MAX_DRIFT, DEFAULT_TRACK_CLIPS,
-};
-use tasktokens_trainer::sim::vec_env::VecEnvConfig;
-use tasktokens_trainer::sim_env::SimTaskEnv;
+use tasktokens_trainer::sim::tasks::{DriftRule, TaskKind, CONTROL_DT, DEFAULT_TRACK_CLIPS};
+use tasktokens_trainer::track_score::{play, WholeClip};
 use tasktokens_trainer::train::{mlp_policy, mlp_widths_of};
 
 /// The prompt names of `--prompt`, in the order of Track's `PROMPT_BODY_SETS`.
@@ -170,95 +168,80 @@ fn main() -> Result<()> {
         } else {
             bundled(name)?
         });
-        let seconds = if clip.looping {
-            clip.duration().max(args.seconds)
-        } else {
-            clip.duration() / args.warp
-        };
-        let steps = (seconds / CONTROL_DT).ceil() as usize;
-        let track = TrackConfig {
-            clips: vec![clip.clone()],
-            clip_weights: Vec::new(),
-            random_start: false,
-            time_warp: [args.warp, args.warp],
-            switch_rate: 0.0,
-            prompt_set: Some(prompt_set),
+        let whole = WholeClip::new(
+            clip.clone(),
+            args.warp,
+            args.seconds,
             reference_lead,
+            prompt_set,
             drift_rule,
-            ..TrackConfig::default()
-        };
-        let mut sums = Sums::default();
-        // One episode per environment (the first), in batches of at most 64: environments
-        // whose episodes fail early would otherwise contribute more episodes.
-        let mut batch = 0;
-        while sums.done < args.episodes {
-            let n = (args.episodes - sums.done).min(64);
-            let cfg = VecEnvConfig {
-                num_envs: n,
-                task: TaskKind::Track,
-                seed: 11 + batch,
-                max_episode_steps: steps,
-                early_termination: true,
-                ..VecEnvConfig::default()
-            };
-            batch += 1;
-            let mut env =
-                SimTaskEnv::with_tasks(cfg, &config, &|_| Box::new(Track::new(track.clone())))?
-                    .with_prompt(bfm.is_some())?;
-            let spec = env.obs_spec();
-            let mut actor = match (&expert, &bfm) {
-                (Some(meta), _) => {
-                    let policy = mlp_policy(
-                        &spec,
-                        &mlp_widths_of(meta)?,
-                        env.action_size(),
-                        config.action_log_sigma,
-                        0,
-                    )?;
-                    checkpoint::load_actor(&policy.trainable(), &args.model)?;
-                    Actor::Expert(Box::new(policy))
+        );
+        let seconds = whole.seconds;
+        let character = Arc::new(tasktokens_trainer::sim::CharacterModel::default_humanoid());
+        // The first batch's environment 0, until its episode ends.
+        let recording: RefCell<Option<Recording>> = RefCell::new(None);
+        let sums = play(
+            args.episodes,
+            |b, n| {
+                let mut env = whole.batch_env(b, n, &character, &config, bfm.is_some())?;
+                if b == 0 && args.record.is_some() {
+                    let mut r = Recording::for_world(env.sim().world(0));
+                    r.push(env.sim().world(0), Some(name), &[]);
+                    *recording.borrow_mut() = Some(r);
                 }
-                (None, Some(file)) => Actor::Bfm(Box::new(EnginePolicy::new(file, &spec, n)?)),
-                (None, None) => unreachable!("one of the two loaded"),
-            };
-            let mut ended = vec![false; n];
-            // The first batch's environment 0, until its episode ends.
-            let mut recording = (batch == 1 && args.record.is_some()).then(|| {
-                let mut r = Recording::for_world(env.sim().world(0));
-                r.push(env.sim().world(0), Some(name), &[]);
-                r
-            });
-            while ended.iter().any(|e| !e) {
-                let obs = env.observe()?;
-                let mu: Vec<f32> = match &mut actor {
-                    Actor::Expert(p) => p.mean(&spec.tensors(&obs)?)?.flatten_all()?.to_vec1()?,
-                    Actor::Bfm(p) => p.mean(&obs)?,
+                Ok(env)
+            },
+            |env| {
+                let spec = env.obs_spec();
+                let actor = match (&expert, &bfm) {
+                    (Some(meta), _) => {
+                        let policy = mlp_policy(
+                            &spec,
+                            &mlp_widths_of(meta)?,
+                            env.action_size(),
+                            config.action_log_sigma,
+                            0,
+                        )?;
+                        checkpoint::load_actor(&policy.trainable(), &args.model)?;
+                        Actor::Expert(Box::new(policy))
+                    }
+                    (None, Some(file)) => {
+                        Actor::Bfm(Box::new(EnginePolicy::new(file, &spec, env.num_envs())?))
+                    }
+                    (None, None) => unreachable!("one of the two loaded"),
                 };
-                env.step(&mu)?;
-                if let Some(r) = recording.as_mut().filter(|_| !ended[0]) {
+                let mut actor = actor;
+                Ok(move |obs: &[Vec<f32>]| -> Result<Vec<f32>> {
+                    Ok(match &mut actor {
+                        Actor::Expert(p) => {
+                            p.mean(&spec.tensors(obs)?)?.flatten_all()?.to_vec1()?
+                        }
+                        Actor::Bfm(p) => p.mean(obs)?,
+                    })
+                })
+            },
+            |b, env, ended| {
+                if let Some(r) = recording
+                    .borrow_mut()
+                    .as_mut()
+                    .filter(|_| b == 0 && !ended[0])
+                {
                     if env.sim().episode_ends()[0].is_none() {
                         r.push(env.sim().world(0), Some(name), &[]);
                     }
                 }
-                for (i, end) in env.sim().episode_ends().iter().enumerate() {
-                    let Some(end) = end.as_ref().filter(|_| !ended[i]) else {
-                        continue;
-                    };
-                    ended[i] = true;
-                    sums.add(end);
-                }
-            }
-            if let (Some(r), Some(dir)) = (recording, &args.record) {
-                std::fs::create_dir_all(dir)?;
-                let path = dir.join(format!("{}.recording.safetensors", clip.name));
-                r.save(&path)?;
-                eprintln!(
-                    "recorded {} frames of {} in {}",
-                    r.num_frames(),
-                    clip.name,
-                    path.display()
-                );
-            }
+            },
+        )?;
+        if let (Some(r), Some(dir)) = (recording.into_inner(), &args.record) {
+            std::fs::create_dir_all(dir)?;
+            let path = dir.join(format!("{}.recording.safetensors", clip.name));
+            r.save(&path)?;
+            eprintln!(
+                "recorded {} frames of {} in {}",
+                r.num_frames(),
+                clip.name,
+                path.display()
+            );
         }
         let d = sums.done as f64;
         let tracked = format!(
@@ -309,50 +292,4 @@ fn main() -> Result<()> {
         }
     }
     Ok(())
-}
-
-/// Totals over one clip's episodes.
-#[derive(Default)]
-struct Sums {
-    done: usize,
-    tracked: usize,
-    /// Tracked episodes in which no body ever drifted more than 0.5 m.
-    tracked_strictly: usize,
-    steps: usize,
-    error: f64,
-    drift: f64,
-    mean_drift: f64,
-    /// Per body, the lost episodes in which it was the furthest from its reference, and the
-    /// sum of their times lost (s).
-    lost_by: std::collections::BTreeMap<usize, (usize, f64)>,
-    windows: f64,
-    matched: f64,
-}
-
-impl Sums {
-    fn add(&mut self, end: &tasktokens_trainer::sim::vec_env::EpisodeEnd) {
-        let metric = |k: &str| {
-            end.metrics
-                .iter()
-                .find(|(m, _)| *m == k)
-                .map_or(0.0, |(_, v)| *v as f64)
-        };
-        self.done += 1;
-        self.tracked += end.success as usize;
-        self.tracked_strictly +=
-            (end.success && metric("max_drift_m") <= DEFAULT_MAX_DRIFT as f64) as usize;
-        self.steps += end.length;
-        self.error += metric("mean_body_error_m");
-        self.drift += metric("max_drift_m");
-        self.mean_drift += metric("max_mean_drift_m");
-        if metric("lost_body") >= 0.0 {
-            let e = self
-                .lost_by
-                .entry(metric("lost_body") as usize)
-                .or_default();
-            *e = (e.0 + 1, e.1 + metric("lost_at_s"));
-        }
-        self.windows += metric("speed_windows");
-        self.matched += metric("speed_windows_matched");
-    }
 }

@@ -13,4 +13,5 @@ pub mod pretrain;
 pub mod run_record;
 pub mod sim;
 pub mod sim_env;
+pub mod track_score;
 pub mod train;

@@ -182,6 +182,15 @@ pub struct TrainArgs {
     /// reference's state; recorded.
     #[arg(long, default_value_t = 0.0)]
     pub path_starts: f32,
+    /// With `--task track` and the from-scratch MLP: every this many updates, score the actor
+    /// on `--keep-best-episodes` whole episodes of each clip (from its start, as
+    /// `examples/track_eval` plays them) and keep the best so far as `best.safetensors`, its
+    /// scores in `best.json` (0: off). Not recorded: it does not change the training.
+    #[arg(long, default_value_t = 0)]
+    pub keep_best: u64,
+    /// See `--keep-best`.
+    #[arg(long, default_value_t = 32)]
+    pub keep_best_episodes: usize,
     /// Output folder: `encoder.safetensors`, `checkpoint.safetensors` and `log.jsonl`.
     #[arg(long, default_value = "runs/train")]
     pub out: PathBuf,
@@ -671,7 +680,50 @@ pub fn run(args: TrainArgs) -> Result<()> {
             }
         }
         let mut ppo = Ppo::new(policy, spec, args.ppo.clone())?;
-        return run_loop(&mut ppo, &mut env, &args, record, |_| Ok(()));
+        let mut keep = match (args.keep_best, &motions) {
+            (0, _) => None,
+            (every, track) => {
+                if task != TaskKind::Track {
+                    bail!(
+                        "--keep-best scores whole clips of the track task; this run's task is {}",
+                        args.task
+                    );
+                }
+                let default_track;
+                let track = match track {
+                    Some(t) => t,
+                    None => {
+                        default_track = crate::sim::tasks::TrackConfig::default();
+                        &default_track
+                    }
+                };
+                let k = crate::track_score::KeepBest::new(
+                    every,
+                    args.keep_best_episodes,
+                    track,
+                    character.clone(),
+                    &bfm.config,
+                    &args.out,
+                    args.resume,
+                )?;
+                if let Some(b) = k.best() {
+                    println!("best so far: {}", b.summary());
+                }
+                Some(k)
+            }
+        };
+        let record_json = record.to_json()?;
+        return run_loop(&mut ppo, &mut env, &args, record, |p| {
+            let Some(k) = keep.as_mut() else {
+                return Ok(());
+            };
+            let save = |path: &std::path::Path| checkpoint::save(p, path, record_json.clone());
+            if let Some(score) = k.after_update(p.updates, &p.policy, save)? {
+                let best = k.best().map_or(0, |b| b.update);
+                println!("  whole clips, {}; best: update {best}", score.summary());
+            }
+            Ok(())
+        });
     }
     let mut template = TaskEncoderFile::random_with_pose(
         &bfm,

@@ -284,7 +284,16 @@ fn an_imported_clip_trains_a_tracking_expert_that_distils_and_resumes() {
 
     let expert = root.join("expert");
     let flags = ["--motions", clip_arg.as_str()];
-    toy_expert("track", &expert, &flags).unwrap();
+    let keep = ["--keep-best", "1", "--keep-best-episodes", "2"];
+    toy_expert("track", &expert, &[&flags[..], &keep[..]].concat()).unwrap();
+    // `--keep-best`: the first score is the best so far, a checkpoint of that update.
+    let best: tasktokens_trainer::track_score::BestScore =
+        serde_json::from_slice(&std::fs::read(expert.join("best.json")).unwrap()).unwrap();
+    assert_eq!((best.update, best.episodes), (1, 2));
+    assert_eq!(best.clips.len(), 1, "the clip, not its mirror: {best:?}");
+    assert_eq!(best.clips[0].0, "glide");
+    let kept = tasktokens_trainer::checkpoint::read_meta(&expert.join("best.safetensors")).unwrap();
+    assert_eq!(kept.updates, 1);
     let ckpt = expert.join("checkpoint.safetensors");
     let meta = tasktokens_trainer::checkpoint::read_meta(&ckpt).unwrap();
     let record = tasktokens_trainer::run_record::RunRecord::of_checkpoint(&meta).unwrap();

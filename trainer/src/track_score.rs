@@ -1,0 +1,410 @@
+//! Whole-clip tracking scores: how `examples/track_eval` and `pretrain expert --keep-best`
+//! judge a tracker.
+//!
+//! Each clip is played from its beginning at a random heading, as recorded or at one time
+//! warp, without mirror images or clip switches, under deterministic actions; an episode ends
+//! when a body drifts more than the drift bar from its reference, when a clip that does not
+//! loop ends, or after `max(clip length, loop seconds)` of a looping one. Episodes run in
+//! batches of at most 64 environments, one episode per environment (environments whose
+//! episodes fail early would otherwise contribute more), the batches seeded 11, 12, ...: the
+//! same command scores the same episodes.
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+
+use anyhow::Result;
+use tasktokens_runtime::config::BfmConfig;
+
+use crate::motion::MotionClip;
+use crate::ppo::{Policy, VecEnv as _};
+use crate::sim::tasks::{DriftRule, TaskKind, Track, TrackConfig, CONTROL_DT, DEFAULT_MAX_DRIFT};
+use crate::sim::vec_env::{EpisodeEnd, VecEnvConfig};
+use crate::sim::CharacterModel;
+use crate::sim_env::SimTaskEnv;
+
+/// Environments per batch of episodes.
+pub const BATCH: usize = 64;
+
+/// The seed of the first batch's environments.
+pub const FIRST_SEED: u64 = 11;
+
+/// How one clip's episodes are played.
+#[derive(Clone, Debug)]
+pub struct WholeClip {
+    /// The Track settings of the episodes (the one clip, from its start).
+    pub track: TrackConfig,
+    /// The episode's length (s) and its control steps.
+    pub seconds: f32,
+    /// See `seconds`.
+    pub steps: usize,
+}
+
+impl WholeClip {
+    /// `clip` from its start, played `warp` times as fast as recorded, a looping clip for at
+    /// least `loop_seconds`; the reference action `reference_lead` steps ahead (as the expert
+    /// was trained), the prompt showing the bodies of `prompt_set`
+    /// ([`crate::sim::tasks::PROMPT_BODY_SETS`]), episodes lost by `drift_rule`.
+    pub fn new(
+        clip: Arc<MotionClip>,
+        warp: f32,
+        loop_seconds: f32,
+        reference_lead: usize,
+        prompt_set: usize,
+        drift_rule: DriftRule,
+    ) -> Self {
+        let seconds = if clip.looping {
+            clip.duration().max(loop_seconds)
+        } else {
+            clip.duration() / warp
+        };
+        WholeClip {
+            steps: (seconds / CONTROL_DT).ceil() as usize,
+            seconds,
+            track: TrackConfig {
+                clips: vec![clip],
+                clip_weights: Vec::new(),
+                random_start: false,
+                time_warp: [warp, warp],
+                switch_rate: 0.0,
+                prompt_set: Some(prompt_set),
+                reference_lead,
+                drift_rule,
+                ..TrackConfig::default()
+            },
+        }
+    }
+
+    /// The clip.
+    pub fn clip(&self) -> &MotionClip {
+        &self.track.clips[0]
+    }
+
+    /// The environments of batch `batch` (from 0): `n` of them on `character`, observing the
+    /// prompt where `prompt` is set.
+    pub fn batch_env(
+        &self,
+        batch: u64,
+        n: usize,
+        character: &Arc<CharacterModel>,
+        config: &BfmConfig,
+        prompt: bool,
+    ) -> Result<SimTaskEnv> {
+        let cfg = VecEnvConfig {
+            num_envs: n,
+            task: TaskKind::Track,
+            seed: FIRST_SEED + batch,
+            max_episode_steps: self.steps,
+            early_termination: true,
+            character: character.clone(),
+            ..VecEnvConfig::default()
+        };
+        let track = self.track.clone();
+        SimTaskEnv::with_tasks(cfg, config, &|_| Box::new(Track::new(track.clone())))?
+            .with_prompt(prompt)
+    }
+}
+
+/// Totals over one clip's episodes.
+#[derive(Clone, Debug, Default)]
+pub struct Tally {
+    /// Episodes done.
+    pub done: usize,
+    /// Episodes tracked to the end.
+    pub tracked: usize,
+    /// Tracked episodes in which no body ever drifted more than the 0.5 m (differs
+    /// from `tracked` under [`DriftRule::MeanOfBodies`]).
+    pub tracked_strictly: usize,
+    /// Control steps in all.
+    pub steps: usize,
+    /// Sums over episodes of the mean body position error, the largest drift and the largest
+    /// mean drift (m).
+    pub error: f64,
+    /// See `error`.
+    pub drift: f64,
+    /// See `error`.
+    pub mean_drift: f64,
+    /// Per body, the lost episodes in which it was the furthest from its reference, and the
+    /// sum of their times lost (s).
+    pub lost_by: BTreeMap<usize, (usize, f64)>,
+    /// 1-s speed windows completed, and those within 20% of the reference's speed.
+    pub windows: f64,
+    /// See `windows`.
+    pub matched: f64,
+}
+
+impl Tally {
+    /// Adds an episode.
+    pub fn add(&mut self, end: &EpisodeEnd) {
+        let metric = |k: &str| {
+            end.metrics
+                .iter()
+                .find(|(m, _)| *m == k)
+                .map_or(0.0, |(_, v)| *v as f64)
+        };
+        self.done += 1;
+        self.tracked += end.success as usize;
+        self.tracked_strictly +=
+            (end.success && metric("max_drift_m") <= DEFAULT_MAX_DRIFT as f64) as usize;
+        self.steps += end.length;
+        self.error += metric("mean_body_error_m");
+        self.drift += metric("max_drift_m");
+        self.mean_drift += metric("max_mean_drift_m");
+        if metric("lost_body") >= 0.0 {
+            let e = self
+                .lost_by
+                .entry(metric("lost_body") as usize)
+                .or_default();
+            *e = (e.0 + 1, e.1 + metric("lost_at_s"));
+        }
+        self.windows += metric("speed_windows");
+        self.matched += metric("speed_windows_matched");
+    }
+
+    /// The share of episodes tracked to the end.
+    pub fn tracked_share(&self) -> f64 {
+        self.tracked as f64 / self.done.max(1) as f64
+    }
+
+    /// The mean over episodes of their mean body position error (m).
+    pub fn mean_error(&self) -> f64 {
+        self.error / self.done.max(1) as f64
+    }
+
+    /// The mean time tracked (s).
+    pub fn mean_seconds(&self) -> f64 {
+        self.steps as f64 * CONTROL_DT as f64 / self.done.max(1) as f64
+    }
+}
+
+/// Plays `episodes` episodes in batches (see the module docs) of the environments
+/// `make_env(batch, n)` builds ([`WholeClip::batch_env`]), each batch acting with the actor
+/// `actor(env)` makes for it (observation fields to action means), and calling
+/// `after_step(batch, env, ended)` after every step (`ended`: the environments whose episode
+/// ended before this step). Returns the tally.
+pub fn play<A>(
+    episodes: usize,
+    mut make_env: impl FnMut(u64, usize) -> Result<SimTaskEnv>,
+    mut actor: impl FnMut(&SimTaskEnv) -> Result<A>,
+    mut after_step: impl FnMut(u64, &mut SimTaskEnv, &[bool]),
+) -> Result<Tally>
+where
+    A: FnMut(&[Vec<f32>]) -> Result<Vec<f32>>,
+{
+    let mut tally = Tally::default();
+    let mut batch = 0;
+    while tally.done < episodes {
+        let n = (episodes - tally.done).min(BATCH);
+        let mut env = make_env(batch, n)?;
+        let mut act = actor(&env)?;
+        let mut ended = vec![false; n];
+        while ended.iter().any(|e| !e) {
+            let obs = env.observe()?;
+            let mu = act(&obs)?;
+            env.step(&mu)?;
+            after_step(batch, &mut env, &ended);
+            for (i, end) in env.sim().episode_ends().iter().enumerate() {
+                let Some(end) = end.as_ref().filter(|_| !ended[i]) else {
+                    continue;
+                };
+                ended[i] = true;
+                tally.add(end);
+            }
+        }
+        batch += 1;
+    }
+    Ok(tally)
+}
+
+/// Scores a tracking expert's actor (`policy`, an MLP on the environment's fields) on `clip`
+/// over `episodes` episodes.
+pub fn score_expert(
+    policy: &impl Policy,
+    clip: &WholeClip,
+    episodes: usize,
+    character: &Arc<CharacterModel>,
+    config: &BfmConfig,
+) -> Result<Tally> {
+    play(
+        episodes,
+        |b, n| clip.batch_env(b, n, character, config, false),
+        |env| {
+            let spec = env.obs_spec();
+            Ok(move |obs: &[Vec<f32>]| -> Result<Vec<f32>> {
+                Ok(policy.mean(&spec.tensors(obs)?)?.flatten_all()?.to_vec1()?)
+            })
+        },
+        |_, _, _| {},
+    )
+}
+
+/// `pretrain expert --keep-best`: every few updates, scores the actor on whole clips and keeps
+/// the best checkpoint so far as `best.safetensors` beside the run's own, with its scores in
+/// `best.json` (read back on `--resume`). Better is more episodes tracked to the end summed
+/// over the clips, then a lower mean body error. A tracking expert's neighbouring checkpoints
+/// can differ between none and every episode tracked, so its last checkpoint is seldom its
+/// best.
+pub struct KeepBest {
+    every: u64,
+    episodes: usize,
+    clips: Vec<WholeClip>,
+    character: Arc<CharacterModel>,
+    config: BfmConfig,
+    dir: std::path::PathBuf,
+    best: Option<BestScore>,
+}
+
+/// What `best.json` holds: the kept checkpoint's update and its score per clip.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct BestScore {
+    /// The update of `best.safetensors`.
+    pub update: u64,
+    /// Episodes per clip.
+    pub episodes: usize,
+    /// Per clip: its name, the share tracked to the end and the mean body error (m).
+    pub clips: Vec<(String, f64, f64)>,
+}
+
+impl BestScore {
+    /// Episodes tracked in all, and the mean of the clips' errors (m).
+    fn key(&self) -> (f64, f64) {
+        let n = self.clips.len().max(1) as f64;
+        (
+            self.clips.iter().map(|c| c.1).sum(),
+            self.clips.iter().map(|c| c.2).sum::<f64>() / n,
+        )
+    }
+
+    /// Whether this score beats `other` (more tracked, then less error).
+    pub fn beats(&self, other: &BestScore) -> bool {
+        let ((a, ea), (b, eb)) = (self.key(), other.key());
+        a > b + 1e-9 || ((a - b).abs() <= 1e-9 && ea < eb)
+    }
+
+    /// One line: each clip's share tracked and error.
+    pub fn summary(&self) -> String {
+        let parts: Vec<String> = (self.clips.iter())
+            .map(|(c, t, e)| format!("{c} {:.0}% {:.2} cm", 100.0 * t, 100.0 * e))
+            .collect();
+        format!("update {}: {}", self.update, parts.join(", "))
+    }
+}
+
+impl KeepBest {
+    /// Scores every `every` updates on `episodes` episodes of each of `track`'s clips but
+    /// their mirror images (played as [`WholeClip::new`] at warp 1 with `reference_lead`),
+    /// keeping the best in `dir`. With `resume`, the best so far is read from `dir/best.json`
+    /// where there is one.
+    pub fn new(
+        every: u64,
+        episodes: usize,
+        track: &TrackConfig,
+        character: Arc<CharacterModel>,
+        config: &BfmConfig,
+        dir: &std::path::Path,
+        resume: bool,
+    ) -> Result<Self> {
+        anyhow::ensure!(
+            every > 0 && episodes > 0,
+            "--keep-best needs updates and episodes above 0"
+        );
+        let clips = (track.clips.iter())
+            .filter(|c| !c.name.ends_with("_mirrored"))
+            .map(|c| {
+                WholeClip::new(
+                    c.clone(),
+                    1.0,
+                    5.0,
+                    track.reference_lead,
+                    0,
+                    DriftRule::AnyBody,
+                )
+            })
+            .collect();
+        let json = dir.join("best.json");
+        let best = if resume && json.exists() {
+            let text = std::fs::read_to_string(&json)?;
+            Some(serde_json::from_str(&text).map_err(|e| {
+                anyhow::anyhow!("{}: not a best-checkpoint record ({e})", json.display())
+            })?)
+        } else {
+            None
+        };
+        Ok(KeepBest {
+            every,
+            episodes,
+            clips,
+            character,
+            config: config.clone(),
+            dir: dir.to_path_buf(),
+            best,
+        })
+    }
+
+    /// The best kept so far.
+    pub fn best(&self) -> Option<&BestScore> {
+        self.best.as_ref()
+    }
+
+    /// After update `update`: scores `policy` where the update is due and, where it beats
+    /// the best so far, writes `best.safetensors` with `save` (which writes the run's
+    /// checkpoint to the path it is given) and `best.json`. Returns the score where it scored.
+    pub fn after_update(
+        &mut self,
+        update: u64,
+        policy: &impl Policy,
+        save: impl FnOnce(&std::path::Path) -> Result<()>,
+    ) -> Result<Option<BestScore>> {
+        if !update.is_multiple_of(self.every) {
+            return Ok(None);
+        }
+        let mut score = BestScore {
+            update,
+            episodes: self.episodes,
+            clips: Vec::new(),
+        };
+        for clip in &self.clips {
+            let t = score_expert(policy, clip, self.episodes, &self.character, &self.config)?;
+            score
+                .clips
+                .push((clip.clip().name.clone(), t.tracked_share(), t.mean_error()));
+        }
+        if self.best.as_ref().is_none_or(|b| score.beats(b)) {
+            save(&self.dir.join("best.safetensors"))?;
+            let json = serde_json::to_vec_pretty(&score)?;
+            tasktokens_runtime::format::write_atomically(&self.dir.join("best.json"), &json)?;
+            self.best = Some(score.clone());
+        }
+        Ok(Some(score))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn score(update: u64, clips: &[(f64, f64)]) -> BestScore {
+        BestScore {
+            update,
+            episodes: 32,
+            clips: (clips.iter())
+                .map(|&(t, e)| ("c".to_string(), t, e))
+                .collect(),
+        }
+    }
+
+    #[test]
+    fn more_tracked_wins_then_less_error() {
+        let a = score(1, &[(1.0, 0.12), (0.5, 0.10)]);
+        let b = score(2, &[(0.75, 0.05), (0.75, 0.05)]);
+        assert!(
+            b.beats(&a) && !a.beats(&b),
+            "a tie on tracked: b has less error"
+        );
+        let b = score(2, &[(0.75, 0.05), (0.5, 0.05)]);
+        assert!(a.beats(&b) && !b.beats(&a));
+        let c = score(3, &[(1.0, 0.10), (0.5, 0.10)]);
+        assert!(c.beats(&a) && !a.beats(&c));
+        assert!(!a.beats(&a));
+        assert_eq!(a.summary(), "update 1: c 100% 12.00 cm, c 50% 10.00 cm");
+    }
+}
