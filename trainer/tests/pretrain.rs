@@ -175,6 +175,11 @@ fn distill_writes_a_loadable_bfm_and_resumes() {
     other.env.randomize.randomize_gains = vec![0.5, 1.5];
     let err = format!("{:#}", distill(other).unwrap_err());
     assert!(err.contains("randomisation"), "{err}");
+    // A floor keeps the expert driving a share of the environments.
+    let mut floor = args("4", true);
+    floor.expert_floor = 0.5;
+    distill(floor).unwrap();
+    assert_eq!(log_lines(&out)[3].beta, 0.5);
     std::fs::remove_dir_all(root).ok();
 }
 

@@ -276,6 +276,11 @@ pub struct DistillArgs {
     /// Iterations over which the expert's share of driving falls from 1 to 0 (DAgger's beta).
     #[arg(long, default_value_t = 20)]
     pub expert_iterations: u64,
+    /// The share of environments the expert drives after that (0: the student drives all,
+    /// DAgger's end state). Above 0, the samples keep states on the expert's own path, which
+    /// the student reaches only where it already follows a skill; may change on `--resume`.
+    #[arg(long, default_value_t = 0.0)]
+    pub expert_floor: f64,
     /// Probability that each prompt token stays visible (at least one always does).
     #[arg(long, default_value_t = 0.5)]
     pub visible_probability: f32,
@@ -591,6 +596,12 @@ pub fn distill(args: DistillArgs) -> Result<()> {
             args.visible_probability
         );
     }
+    if !(0.0..=1.0).contains(&args.expert_floor) {
+        bail!(
+            "--expert-floor must be in [0, 1], got {}",
+            args.expert_floor
+        );
+    }
     if args.minibatch == 0 || args.buffer < args.minibatch {
         bail!(
             "--buffer ({}) must hold at least one --minibatch ({}) of samples",
@@ -805,7 +816,8 @@ pub fn distill(args: DistillArgs) -> Result<()> {
             0.0
         } else {
             (1.0 - iterations as f64 / args.expert_iterations as f64).max(0.0)
-        };
+        }
+        .max(args.expert_floor);
         let expert_driven = |i: usize| ((i as f64 + 0.5) / n as f64) < beta;
         let t0 = Instant::now();
         let mut stats = DistillStats {
