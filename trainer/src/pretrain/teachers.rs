@@ -234,17 +234,16 @@ impl Teachers {
             .collect()
     }
 
-    /// The action means of rows taught by `teachers[r]` (`fields`: one tensor per
-    /// observation field, a row per environment), `rows x action` row-major.
-    pub fn means(&self, fields: &[Tensor], teachers: &[usize]) -> Result<Vec<f32>> {
+    /// The action means of every row by its teacher, `teacher_of_row[r]` (`fields`: one
+    /// tensor per observation field, a row per environment), `rows x action` row-major.
+    pub fn means(&self, fields: &[Tensor], teacher_of_row: &[usize]) -> Result<Vec<f32>> {
         if self.policies.len() == 1 {
             return Ok(self.policies[0].mean(fields)?.flatten_all()?.to_vec1()?);
         }
         let mut out: Vec<f32> = Vec::new();
-        let mut action = 0;
         for (t, policy) in self.policies.iter().enumerate() {
-            let rows: Vec<u32> = (0..teachers.len() as u32)
-                .filter(|&r| teachers[r as usize] == t)
+            let rows: Vec<u32> = (0..teacher_of_row.len() as u32)
+                .filter(|&r| teacher_of_row[r as usize] == t)
                 .collect();
             if rows.is_empty() {
                 continue;
@@ -255,16 +254,15 @@ impl Teachers {
                 .map(|f| f.index_select(&ids, 0))
                 .collect::<candle_core::Result<Vec<_>>>()?;
             let mu: Vec<Vec<f32>> = policy.mean(&picked)?.to_vec2()?;
-            action = mu[0].len();
+            let action = mu[0].len();
             if out.is_empty() {
-                out = vec![0.0; teachers.len() * action];
+                out = vec![0.0; teacher_of_row.len() * action];
             }
             for (r, m) in rows.iter().zip(mu) {
                 let r = *r as usize;
                 out[r * action..(r + 1) * action].copy_from_slice(&m);
             }
         }
-        debug_assert!(action > 0 || teachers.is_empty());
         Ok(out)
     }
 }
@@ -324,5 +322,37 @@ mod tests {
         // A clip nobody tracks is named.
         let err = route_clips(&[Some(&kick)], &all).unwrap_err().to_string();
         assert!(err.contains("`walk`"), "{err}");
+    }
+
+    #[test]
+    fn each_row_gets_its_own_teachers_action() {
+        let spec = ObsSpec {
+            fields: vec![("self_obs".into(), 3), ("task_obs".into(), 2)],
+            critic: Vec::new(),
+        };
+        let policy = |seed| MlpPolicy::new(&spec, &["self_obs", "task_obs"], &[8], 4, -1.0, seed);
+        let teachers = Teachers {
+            policies: vec![policy(1).unwrap(), policy(2).unwrap()],
+            paths: vec!["a".into(), "b".into()],
+            route: BTreeMap::new(),
+        };
+        let obs = vec![
+            (0..9).map(|x| x as f32 / 9.0).collect::<Vec<f32>>(),
+            vec![0.5, -0.5, 1.0, 0.0, -1.0, 0.25],
+        ];
+        let fields = spec.tensors(&obs).unwrap();
+        let own = |t: usize| -> Vec<f32> {
+            let mu = teachers.policies[t].mean(&fields).unwrap();
+            mu.flatten_all().unwrap().to_vec1().unwrap()
+        };
+        let got = teachers.means(&fields, &[1, 0, 1]).unwrap();
+        let (a, b) = (own(0), own(1));
+        assert_ne!(a, b);
+        let want: Vec<f32> = [&b[0..4], &a[4..8], &b[8..12]].concat();
+        for (g, w) in got.iter().zip(&want) {
+            assert!((g - w).abs() < 1e-6, "{got:?} against {want:?}");
+        }
+        assert_eq!(got.len(), 12);
+        assert_eq!(teachers.teacher_of(Some("unrouted")), 0);
     }
 }
