@@ -159,9 +159,8 @@ fn main() -> Result<()> {
         println!("|---|---|---|---|---|---|---|");
     }
     let mut lost_lines = Vec::new();
-    let bodies = &tasktokens_trainer::sim::CharacterModel::default_humanoid()
-        .mjcf
-        .bodies;
+    let character = tasktokens_trainer::sim::CharacterModel::default_humanoid();
+    let bodies = &character.mjcf.bodies;
     for name in &clips {
         let clip = Arc::new(if name.ends_with(".safetensors") {
             MotionClip::load(name)?
@@ -177,7 +176,6 @@ fn main() -> Result<()> {
             drift_rule,
         );
         let seconds = whole.seconds;
-        let character = Arc::new(tasktokens_trainer::sim::CharacterModel::default_humanoid());
         // The first batch's environment 0, until its episode ends.
         let recording: RefCell<Option<Recording>> = RefCell::new(None);
         let sums = play(

@@ -350,6 +350,7 @@ pub struct DistillProvenance {
 impl DistillProvenance {
     /// The metadata entries.
     pub fn to_metadata(&self) -> HashMap<String, String> {
+        debug_assert!(!self.experts.is_empty(), "a distillation has an expert");
         [
             ("command", self.command.clone()),
             ("recipe", self.recipe.clone()),

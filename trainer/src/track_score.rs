@@ -237,10 +237,10 @@ pub fn score_expert(
     )
 }
 
-/// `pretrain expert --keep-best`: every few updates, scores the actor on whole clips and keeps
-/// the best checkpoint so far as `best.safetensors` beside the run's own, with its scores in
-/// `best.json` (read back on `--resume`). Better is more episodes tracked to the end summed
-/// over the clips, then a lower mean body error. A tracking expert's neighbouring checkpoints
+/// `train` / `pretrain expert --keep-best`: every few updates, scores the actor on whole clips
+/// and keeps the best checkpoint so far as `best.safetensors` beside the run's own, with its
+/// scores in `best.json` (read back on `--resume`). Better is a larger sum over the clips of
+/// the share of episodes tracked to the end, then a lower mean body error. A tracking expert's neighbouring checkpoints
 /// can differ between none and every episode tracked, so its last checkpoint is seldom its
 /// best.
 pub struct KeepBest {
@@ -265,7 +265,7 @@ pub struct BestScore {
 }
 
 impl BestScore {
-    /// Episodes tracked in all, and the mean of the clips' errors (m).
+    /// The sum over clips of the share tracked, and the mean of the clips' errors (m).
     fn key(&self) -> (f64, f64) {
         let n = self.clips.len().max(1) as f64;
         (
@@ -321,7 +321,9 @@ impl KeepBest {
             })
             .collect();
         let json = dir.join("best.json");
-        let best = if resume && json.exists() {
+        // `best.json` is written after `best.safetensors`: without the checkpoint (a crash
+        // between the two writes of the first best) it is not a best.
+        let best = if resume && json.exists() && dir.join("best.safetensors").exists() {
             let text = std::fs::read_to_string(&json)?;
             Some(serde_json::from_str(&text).map_err(|e| {
                 anyhow::anyhow!("{}: not a best-checkpoint record ({e})", json.display())
@@ -368,13 +370,25 @@ impl KeepBest {
                 .clips
                 .push((clip.clip().name.clone(), t.tracked_share(), t.mean_error()));
         }
-        if self.best.as_ref().is_none_or(|b| score.beats(b)) {
-            save(&self.dir.join("best.safetensors"))?;
-            let json = serde_json::to_vec_pretty(&score)?;
-            tasktokens_runtime::format::write_atomically(&self.dir.join("best.json"), &json)?;
-            self.best = Some(score.clone());
-        }
+        self.consider(&score, save)?;
         Ok(Some(score))
+    }
+
+    /// Keeps `score`'s checkpoint (written by `save`) where it beats the best so far; returns
+    /// whether it did.
+    fn consider(
+        &mut self,
+        score: &BestScore,
+        save: impl FnOnce(&std::path::Path) -> Result<()>,
+    ) -> Result<bool> {
+        if self.best.as_ref().is_some_and(|b| !score.beats(b)) {
+            return Ok(false);
+        }
+        save(&self.dir.join("best.safetensors"))?;
+        let json = serde_json::to_vec_pretty(score)?;
+        tasktokens_runtime::format::write_atomically(&self.dir.join("best.json"), &json)?;
+        self.best = Some(score.clone());
+        Ok(true)
     }
 }
 
@@ -406,5 +420,47 @@ mod tests {
         assert!(c.beats(&a) && !a.beats(&c));
         assert!(!a.beats(&a));
         assert_eq!(a.summary(), "update 1: c 100% 12.00 cm, c 50% 10.00 cm");
+    }
+
+    #[test]
+    fn only_a_better_score_is_kept_and_a_resume_reads_it_back() {
+        let dir = std::env::temp_dir().join(format!("tasktokens-keep-best-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let track = TrackConfig::with_clips(&["kick"]).unwrap();
+        let character = CharacterModel::default_humanoid();
+        let config = BfmConfig::compact_smpl();
+        let make = |resume| KeepBest::new(5, 2, &track, character.clone(), &config, &dir, resume);
+        let mut keep = make(false).unwrap();
+        let saved = std::cell::Cell::new(0);
+        let save = |p: &std::path::Path| {
+            saved.set(saved.get() + 1);
+            std::fs::write(p, b"checkpoint").map_err(Into::into)
+        };
+        assert!(keep.consider(&score(5, &[(0.5, 0.1)]), save).unwrap());
+        assert!(!keep.consider(&score(10, &[(0.25, 0.05)]), save).unwrap());
+        assert!(keep.consider(&score(15, &[(0.5, 0.09)]), save).unwrap());
+        assert_eq!(saved.get(), 2);
+        assert_eq!(keep.best().unwrap().update, 15);
+        // Not on the update's multiple: nothing is scored.
+        let policy = crate::ppo::MlpPolicy::new(
+            &crate::ppo::ObsSpec {
+                fields: vec![("self_obs".into(), 1)],
+                critic: Vec::new(),
+            },
+            &["self_obs"],
+            &[2],
+            1,
+            -1.0,
+            0,
+        )
+        .unwrap();
+        assert!(keep.after_update(7, &policy, save).unwrap().is_none());
+        // A resume reads the best back; a fresh run does not.
+        assert_eq!(make(true).unwrap().best().unwrap().update, 15);
+        assert!(make(false).unwrap().best().is_none());
+        // Without the checkpoint, best.json is no best.
+        std::fs::remove_file(dir.join("best.safetensors")).unwrap();
+        assert!(make(true).unwrap().best().is_none());
+        std::fs::remove_dir_all(&dir).ok();
     }
 }

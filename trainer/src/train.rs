@@ -414,8 +414,8 @@ pub fn recorded_motions(record: &RunRecord) -> Result<Option<TrackConfig>> {
         Some(paths) => TrackConfig::from_files(paths)
             .context("the motion files this expert was trained on (recorded in its checkpoint)")?,
     };
-    for (name, w) in record.clip_weights.iter().flatten() {
-        track = track.with_clip_weight(name, *w).context("--clip-weights")?;
+    if let Some(weights) = &record.clip_weights {
+        track = track.with_clip_weights(weights).context("--clip-weights")?;
     }
     if let Some(lead) = record.reference_lead {
         track.reference_lead = lead;
@@ -613,6 +613,13 @@ pub fn run(args: TrainArgs) -> Result<()> {
     if args.path_starts != 0.0 {
         record.path_starts = Some(args.path_starts);
     }
+    if args.keep_best > 0 && !(from_scratch && task == TaskKind::Track) {
+        bail!(
+            "--keep-best scores a tracking expert (--method from-scratch --task track) on whole clips; this run is --method {} --task {}",
+            method.name(),
+            args.task
+        );
+    }
     let motions = track_motions(&args.motions, &args.clip_weights, &mut record)?;
     let env_cfg = VecEnvConfig {
         num_envs: args.env.num_envs,
@@ -683,12 +690,6 @@ pub fn run(args: TrainArgs) -> Result<()> {
         let mut keep = match (args.keep_best, &motions) {
             (0, _) => None,
             (every, track) => {
-                if task != TaskKind::Track {
-                    bail!(
-                        "--keep-best scores whole clips of the track task; this run's task is {}",
-                        args.task
-                    );
-                }
                 let default_track;
                 let track = match track {
                     Some(t) => t,

@@ -9,7 +9,8 @@
 //!    (target-pose tokens), with tokens masked at random, and is trained to reproduce the
 //!    expert's action means on the states it visits itself (the expert drives a decreasing share
 //!    of the environments during the first iterations). Standing goals carry no prompt, so the
-//!    student learns that an empty prompt means "stand still".
+//!    student learns that an empty prompt means "stand still". Several tracking experts
+//!    distil into one student, each clip taught by its specialist ([`teachers`]).
 //!
 //! Outputs of `distill` in `--out`: `bfm.safetensors` (the runtime's BFM format, rewritten
 //! atomically after every iteration, provenance in its metadata), `distill_state.safetensors`
@@ -273,7 +274,8 @@ pub struct DistillArgs {
     /// Gradient norm clip.
     #[arg(long, default_value_t = 1.0)]
     pub max_grad_norm: f64,
-    /// Iterations over which the expert's share of driving falls from 1 to 0 (DAgger's beta).
+    /// Iterations over which the expert's share of driving falls from 1 to `--expert-floor`
+    /// (DAgger's beta).
     #[arg(long, default_value_t = 20)]
     pub expert_iterations: u64,
     /// The share of environments the expert drives after that (0: the student drives all,
@@ -700,19 +702,23 @@ pub fn distill(args: DistillArgs) -> Result<()> {
         ..VecEnvConfig::default()
     };
     let tracks: Vec<_> = experts.iter().map(|e| e.track.as_ref()).collect();
-    let mut motions = merged_track(&tracks);
+    let mut motions = merged_track(&tracks)?;
+    for note in teachers::setting_differences(&tracks) {
+        println!("note: {note}");
+    }
     if !args.clip_weights.is_empty() {
-        let Some(mut track) = motions.take() else {
+        let Some(track) = motions.take() else {
             bail!("--clip-weights: the expert does not track clips");
         };
-        for (name, w) in &args.clip_weights {
-            track = track.with_clip_weight(name, *w).context("--clip-weights")?;
-        }
-        motions = Some(track);
+        motions = Some(
+            track
+                .with_clip_weights(&args.clip_weights)
+                .context("--clip-weights")?,
+        );
     }
     if let Some(share) = args.path_starts {
         if !(0.0..=1.0).contains(&share) {
-            bail!("--path-starts must be in [0, 1], got {share}");
+            bail!("--path-starts {share}: a share from 0 to 1");
         }
         let Some(track) = motions.as_mut() else {
             bail!("--path-starts: the expert does not track clips");
@@ -738,7 +744,7 @@ pub fn distill(args: DistillArgs) -> Result<()> {
         }
     }
     // Each environment's teacher for its current clip.
-    let teacher_rows = |env: &mut crate::sim_env::SimTaskEnv| -> Vec<usize> {
+    let teacher_rows = |env: &mut crate::sim_env::SimTaskEnv| -> Result<Vec<usize>> {
         let sim = env.sim();
         (0..sim.num_envs())
             .map(|i| teachers.teacher_of(sim.reference_clip(i)))
@@ -763,7 +769,7 @@ pub fn distill(args: DistillArgs) -> Result<()> {
         let mut warm: Vec<Vec<f32>> = vec![Vec::new(); spec.fields.len()];
         for _ in 0..args.stats_steps {
             let obs = env.observe()?;
-            let rows = teacher_rows(&mut env);
+            let rows = teacher_rows(&mut env)?;
             let mut a = teachers.means(&spec.tensors(&obs)?, &rows)?;
             for x in &mut a {
                 *x += sigma * rng.normal();
@@ -834,7 +840,7 @@ pub fn distill(args: DistillArgs) -> Result<()> {
                 args.visible_probability,
                 &mut rng,
             );
-            let rows = teacher_rows(&mut env);
+            let rows = teacher_rows(&mut env)?;
             let labels = teachers.means(&spec.tensors(&obs)?, &rows)?;
             let own = actor.mean(&obs)?;
             let mut a = vec![0f32; n * action];

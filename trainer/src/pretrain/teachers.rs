@@ -126,15 +126,20 @@ pub fn read_experts(paths: &[PathBuf]) -> Result<Vec<ExpertFile>> {
 /// The clips of all experts (their Track settings `tracks`, `None` for other tasks) in one
 /// Track configuration: the settings of the expert with the most clips (the first given where
 /// two tie), and every clip another has that it lacks, appended with that expert's weight for
-/// it. `None` where no expert tracks clips.
-pub fn merged_track(tracks: &[Option<&TrackConfig>]) -> Option<TrackConfig> {
+/// it. Each clip is its teacher's own copy ([`route_clips`]): the one its residual was trained
+/// on, targets and path included, where two experts' files of one name differ. `None` where
+/// no expert tracks clips.
+pub fn merged_track(tracks: &[Option<&TrackConfig>]) -> Result<Option<TrackConfig>> {
     let clips = |t: &Option<&TrackConfig>| t.map_or(0, |t| t.clips.len());
-    let base = (0..tracks.len())
+    let Some(base) = (0..tracks.len())
         .filter(|&e| tracks[e].is_some())
-        .min_by_key(|&e| std::cmp::Reverse(clips(&tracks[e])))?;
-    let mut track = tracks[base]?.clone();
+        .min_by_key(|&e| std::cmp::Reverse(clips(&tracks[e])))
+    else {
+        return Ok(None);
+    };
+    let mut track = tracks[base].expect("filtered").clone();
     if tracks.len() == 1 {
-        return Some(track);
+        return Ok(Some(track));
     }
     if track.clip_weights.is_empty() {
         track.clip_weights = vec![1.0; track.clips.len()];
@@ -150,7 +155,59 @@ pub fn merged_track(tracks: &[Option<&TrackConfig>]) -> Option<TrackConfig> {
                 .push(e.clip_weights.get(c).copied().unwrap_or(1.0));
         }
     }
-    Some(track)
+    let route = route_clips(tracks, &track)?;
+    for clip in &mut track.clips {
+        let teacher = tracks[route[&clip.name]].expect("routed to a tracking expert");
+        *clip = (teacher.clips.iter())
+            .find(|c| c.name == clip.name)
+            .expect("routed to an expert with the clip")
+            .clone();
+    }
+    Ok(Some(track))
+}
+
+/// The Track settings where the experts (`tracks`) differ from the one whose settings
+/// [`merged_track`] keeps, one line each: the student's environments follow that one's.
+pub fn setting_differences(tracks: &[Option<&TrackConfig>]) -> Vec<String> {
+    let Some(base) = (0..tracks.len())
+        .filter(|&e| tracks[e].is_some())
+        .min_by_key(|&e| std::cmp::Reverse(tracks[e].map_or(0, |t| t.clips.len())))
+    else {
+        return Vec::new();
+    };
+    let b = tracks[base].expect("filtered");
+    let mut out = Vec::new();
+    for (e, t) in tracks.iter().enumerate() {
+        let Some(t) = t.filter(|_| e != base) else {
+            continue;
+        };
+        let mut differ = Vec::new();
+        if t.max_drift != b.max_drift {
+            differ.push(format!("max drift {} m", t.max_drift));
+        }
+        if t.time_warp != b.time_warp {
+            differ.push(format!("time warp {:?}", t.time_warp));
+        }
+        if t.switch_rate != b.switch_rate {
+            differ.push(format!("clip switches {}/s", t.switch_rate));
+        }
+        if t.path_starts != b.path_starts {
+            differ.push(format!("path starts {}", t.path_starts));
+        }
+        if !differ.is_empty() {
+            out.push(format!(
+                "expert {} was trained with {}; the student's environments use expert {}'s ({} m, {:?}, {}/s, path starts {})",
+                e + 1,
+                differ.join(", "),
+                base + 1,
+                b.max_drift,
+                b.time_warp,
+                b.switch_rate,
+                b.path_starts
+            ));
+        }
+    }
+    out
 }
 
 /// The teacher of every clip of `merged`: of the experts (`tracks`, as [`merged_track`]'s)
@@ -220,10 +277,17 @@ impl Teachers {
         self.policies.is_empty()
     }
 
-    /// The teacher of an environment whose reference plays `clip` (the first expert where
-    /// there is no clip).
-    pub fn teacher_of(&self, clip: Option<&str>) -> usize {
-        clip.and_then(|c| self.route.get(c).copied()).unwrap_or(0)
+    /// The teacher of an environment whose reference plays `clip`: the first expert where
+    /// there is one, or where there is no clip (not a Track task); fails for a clip no expert
+    /// was routed for.
+    pub fn teacher_of(&self, clip: Option<&str>) -> Result<usize> {
+        match clip {
+            _ if self.policies.len() == 1 => Ok(0),
+            None => Ok(0),
+            Some(c) => self.route.get(c).copied().with_context(|| {
+                format!("the environment plays the clip `{c}`, which no expert teaches")
+            }),
+        }
     }
 
     /// Each clip with the checkpoint that teaches it, for the log.
@@ -240,6 +304,7 @@ impl Teachers {
         if self.policies.len() == 1 {
             return Ok(self.policies[0].mean(fields)?.flatten_all()?.to_vec1()?);
         }
+        debug_assert!(teacher_of_row.iter().all(|&t| t < self.policies.len()));
         let mut out: Vec<f32> = Vec::new();
         for (t, policy) in self.policies.iter().enumerate() {
             let rows: Vec<u32> = (0..teacher_of_row.len() as u32)
@@ -270,6 +335,8 @@ impl Teachers {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::motion::MotionClip;
+    use std::sync::Arc;
 
     fn names(t: &TrackConfig) -> Vec<&str> {
         t.clips.iter().map(|c| c.name.as_str()).collect()
@@ -288,7 +355,7 @@ mod tests {
             .unwrap();
         // The specialist given first: the broad expert's settings still lead.
         let tracks = [Some(&kick), Some(&all), None, Some(&jump)];
-        let merged = merged_track(&tracks).unwrap();
+        let merged = merged_track(&tracks).unwrap().unwrap();
         assert_eq!(
             names(&merged),
             [
@@ -314,11 +381,25 @@ mod tests {
         let route = route_clips(&[Some(&kick), Some(&kick)], &kick).unwrap();
         assert!(route.values().all(|&t| t == 0), "{route:?}");
         // One expert keeps its settings untouched (uniform weights stay empty).
-        assert!(merged_track(&[Some(&kick)])
-            .unwrap()
-            .clip_weights
-            .is_empty());
-        assert!(merged_track(&[None]).is_none());
+        let one = merged_track(&[Some(&kick)]).unwrap().unwrap();
+        assert!(one.clip_weights.is_empty());
+        assert!(merged_track(&[None]).unwrap().is_none());
+        // Each clip is its teacher's copy: a specialist's own kick replaces the broad one's.
+        let mut own = kick.clone();
+        own.clips[0] = Arc::new(MotionClip {
+            frame_time: 0.5 * kick.clips[0].frame_time,
+            ..(*kick.clips[0]).clone()
+        });
+        let merged = merged_track(&[Some(&all), Some(&own)]).unwrap().unwrap();
+        assert!(Arc::ptr_eq(&merged.clips[1], &own.clips[0]));
+        assert!(Arc::ptr_eq(&merged.clips[0], &all.clips[0]));
+        assert!(setting_differences(&[Some(&all), Some(&own)]).is_empty());
+        own.max_drift = 0.25;
+        let notes = setting_differences(&[Some(&all), Some(&own)]);
+        assert!(
+            notes.len() == 1 && notes[0].contains("max drift 0.25"),
+            "{notes:?}"
+        );
         // A clip nobody tracks is named.
         let err = route_clips(&[Some(&kick)], &all).unwrap_err().to_string();
         assert!(err.contains("`walk`"), "{err}");
@@ -353,6 +434,11 @@ mod tests {
             assert!((g - w).abs() < 1e-6, "{got:?} against {want:?}");
         }
         assert_eq!(got.len(), 12);
-        assert_eq!(teachers.teacher_of(Some("unrouted")), 0);
+        let err = teachers
+            .teacher_of(Some("unrouted"))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("`unrouted`"), "{err}");
+        assert_eq!(teachers.teacher_of(None).unwrap(), 0);
     }
 }

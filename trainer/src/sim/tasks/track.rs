@@ -187,6 +187,13 @@ impl TrackConfig {
         Ok(self)
     }
 
+    /// [`Self::with_clip_weight`] for each `(name, weight)` in turn.
+    pub fn with_clip_weights(self, weights: &[(String, f32)]) -> anyhow::Result<Self> {
+        weights
+            .iter()
+            .try_fold(self, |t, (name, w)| t.with_clip_weight(name, *w))
+    }
+
     /// The clips `names` with their relative chances at a reset.
     pub fn with_weighted_clips(clips: &[(&str, f32)]) -> anyhow::Result<Self> {
         let names: Vec<&str> = clips.iter().map(|(n, _)| *n).collect();
