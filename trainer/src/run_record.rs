@@ -149,6 +149,10 @@ pub struct RunRecord {
     /// `--prompt-turn-rate` (degrees per second; absent for the authors' prompt).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub prompt_turn_rate: Option<f32>,
+    /// The clips of a Track run by name (mirror images aside), each with its
+    /// [`crate::motion::MotionClip::content_hash`] (absent in runs from before the record).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub clip_hashes: Option<BTreeMap<String, String>>,
     /// `--path-starts` of a Track run (absent at 0).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub path_starts: Option<f32>,
@@ -203,6 +207,7 @@ impl RunRecord {
             prompt_turn_rate: None,
             adaptive_starts: None,
             path_starts: None,
+            clip_hashes: None,
             init_actor: None,
             token_start: None,
             imitate: None,

@@ -399,6 +399,26 @@ fn track_motions(
     recorded_motions(record)
 }
 
+/// Fails, naming the clip, where a clip of `recorded` (name to content hash) is missing from
+/// `now` or differs there: a tracker trained on one version of a clip would go on with another.
+pub fn check_clip_hashes(
+    recorded: &std::collections::BTreeMap<String, String>,
+    now: &std::collections::BTreeMap<String, String>,
+) -> Result<()> {
+    for (name, hash) in recorded {
+        match now.get(name) {
+            None => bail!("the run was trained on the clip `{name}`, which this run lacks"),
+            Some(h) if h != hash => bail!(
+                "the clip `{name}` differs from the one the run was trained on (content hash {} against {}): regenerated or re-imported since",
+                &h[..12.min(h.len())],
+                &hash[..12.min(hash.len())]
+            ),
+            Some(_) => {}
+        }
+    }
+    Ok(())
+}
+
 /// The Track clips a run's record holds (`motions`, `clip_weights`), or `None` for the
 /// bundled ones at their default chances.
 pub fn recorded_motions(record: &RunRecord) -> Result<Option<TrackConfig>> {
@@ -621,6 +641,23 @@ pub fn run(args: TrainArgs) -> Result<()> {
         );
     }
     let motions = track_motions(&args.motions, &args.clip_weights, &mut record)?;
+    if task == TaskKind::Track {
+        let hashes = motions.clone().unwrap_or_default().clip_hashes();
+        record.clip_hashes = Some(hashes);
+        if args.resume {
+            let recorded = RunRecord::of_checkpoint(&checkpoint::read_meta(&ckpt)?)?;
+            match &recorded.clip_hashes {
+                // A run from before the record: nothing to compare, and nothing added.
+                None => record.clip_hashes = None,
+                // Where the clip files themselves differ, the settings' comparison names them.
+                Some(old) if recorded.motions == record.motions => {
+                    check_clip_hashes(old, record.clip_hashes.as_ref().expect("set above"))
+                        .with_context(|| format!("--resume {}", ckpt.display()))?
+                }
+                Some(_) => {}
+            }
+        }
+    }
     let env_cfg = VecEnvConfig {
         num_envs: args.env.num_envs,
         task,

@@ -364,6 +364,23 @@ fn an_imported_clip_trains_a_tracking_expert_that_distils_and_resumes() {
     let err = format!("{:#}", distill(args).unwrap_err());
     assert!(err.contains("--path-starts"), "{err}");
 
+    // The clip re-imported with another frame: resuming or distilling the expert on it is
+    // refused, naming the clip (the record keeps each clip's content hash).
+    std::fs::write(&source, deepmimic_json(41)).unwrap();
+    tasktokens_trainer::motion::command::run(
+        MotionCli::parse_from(["m", "import", "--out", &c, &s]).cmd,
+    )
+    .unwrap();
+    let mut resume = vec!["--resume", "--updates", "3"];
+    resume.extend(flags);
+    let err = format!("{:#}", toy_expert("track", &expert, &resume).unwrap_err());
+    assert!(err.contains("`glide` differs"), "{err}");
+    let err = format!(
+        "{:#}",
+        distill(toy_distill(&ckpt, &root.join("bfm4"), "1", false)).unwrap_err()
+    );
+    assert!(err.contains("`glide` differs"), "{err}");
+
     // The recorded clip is needed to distil: a missing file is named.
     std::fs::remove_file(&clip).unwrap();
     let err = format!(

@@ -60,6 +60,51 @@ pub struct MotionClip {
 }
 
 impl MotionClip {
+    /// A SHA-256 hex digest of what a tracker learns from the clip: its name, frame time,
+    /// looping, bodies and every pose, target and path value (not its `source` text). Run
+    /// records keep it, so that a resume or a distillation on another version of a clip of
+    /// the same name is caught.
+    pub fn content_hash(&self) -> String {
+        use sha2::{Digest, Sha256};
+        let mut h = Sha256::new();
+        h.update(self.name.as_bytes());
+        h.update([0u8, self.looping as u8]);
+        h.update(self.frame_time.to_le_bytes());
+        for b in &self.bodies {
+            h.update(b.as_bytes());
+            h.update([0u8]);
+        }
+        let mut floats = |v: &[f32]| {
+            for x in v {
+                h.update(x.to_le_bytes());
+            }
+        };
+        for p in &self.root_position {
+            floats(&p.to_array());
+        }
+        for q in self.root_rotation.iter().chain(&self.local_rotation) {
+            floats(&q.to_array());
+        }
+        // Optional parts, each behind a marker, so that a clip with and one without differ.
+        if let Some(targets) = &self.pd_targets {
+            floats(&[1.0]);
+            for q in targets {
+                floats(&q.to_array());
+            }
+        }
+        if let Some(path) = &self.pd_path {
+            floats(&[2.0]);
+            for s in path {
+                floats(&s.position);
+                floats(&s.rotation);
+                floats(&s.linear_velocity);
+                floats(&s.angular_velocity);
+            }
+        }
+        drop(floats);
+        h.finalize().iter().map(|b| format!("{b:02x}")).collect()
+    }
+
     /// Number of frames.
     pub fn num_frames(&self) -> usize {
         self.root_position.len()

@@ -759,3 +759,23 @@ fn pd_targets_survive_the_file_the_mirror_and_resampling() {
     let err = bad.validate(None).unwrap_err().to_string();
     assert!(err.contains("path states"), "{err}");
 }
+
+#[test]
+fn the_content_hash_follows_every_value_but_the_source_text() {
+    let kick = crate::motion::bundled("kick").unwrap();
+    let h = kick.content_hash();
+    assert_eq!(h.len(), 64);
+    assert_eq!(kick.clone().content_hash(), h);
+    let mut other = kick.clone();
+    other.source = "elsewhere".into();
+    assert_eq!(other.content_hash(), h, "the source text is not content");
+    other.local_rotation[7].x += 1e-6;
+    assert_ne!(other.content_hash(), h);
+    let mut other = kick.clone();
+    other.pd_targets = None;
+    assert_ne!(other.content_hash(), h);
+    let mut other = kick.clone();
+    other.pd_path.as_mut().unwrap()[3].linear_velocity[1] += 1e-3;
+    assert_ne!(other.content_hash(), h);
+    assert_ne!(kick.mirrored().unwrap().content_hash(), h);
+}

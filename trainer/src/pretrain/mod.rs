@@ -737,6 +737,21 @@ pub fn distill(args: DistillArgs) -> Result<()> {
         action,
         config.action_log_sigma,
     )?;
+    // Each expert teaches the clips it was trained on, not another version of them.
+    if let Some(track) = &motions {
+        let now = track.clip_hashes();
+        for (e, expert) in experts.iter().enumerate() {
+            let Some(recorded) = &expert.record.clip_hashes else {
+                continue;
+            };
+            let taught: std::collections::BTreeMap<String, String> = (recorded.iter())
+                .filter(|(name, _)| teachers.teacher_of(Some(name.as_str())).ok() == Some(e))
+                .map(|(n, h)| (n.clone(), h.clone()))
+                .collect();
+            crate::train::check_clip_hashes(&taught, &now)
+                .with_context(|| format!("--expert {}", expert.path.display()))?;
+        }
+    }
     if teachers.len() > 1 {
         println!("teachers of the clips:");
         for (clip, path) in teachers.routing() {

@@ -187,6 +187,15 @@ impl TrackConfig {
         Ok(self)
     }
 
+    /// Each clip's [`MotionClip::content_hash`] by name, mirror images aside (a mirror is
+    /// made from its original).
+    pub fn clip_hashes(&self) -> std::collections::BTreeMap<String, String> {
+        (self.clips.iter())
+            .filter(|c| !c.name.ends_with("_mirrored"))
+            .map(|c| (c.name.clone(), c.content_hash()))
+            .collect()
+    }
+
     /// [`Self::with_clip_weight`] for each `(name, weight)` in turn.
     pub fn with_clip_weights(self, weights: &[(String, f32)]) -> anyhow::Result<Self> {
         weights
