@@ -101,7 +101,6 @@ impl MotionClip {
                 floats(&s.angular_velocity);
             }
         }
-        drop(floats);
         h.finalize().iter().map(|b| format!("{b:02x}")).collect()
     }
 
