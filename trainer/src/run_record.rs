@@ -446,6 +446,12 @@ mod tests {
             assert_eq!(prov.seed, 3, "{name}");
             assert_eq!(prov.to_metadata().len(), 6);
         }
+        // Distilled from the all-clip expert and two specialists.
+        let p = root.join("trainer/assets/students/track_student5.safetensors");
+        let bfm = tasktokens_runtime::BfmFile::load(&p).unwrap();
+        let prov = DistillProvenance::from_metadata(&bfm.extra_metadata).unwrap();
+        assert_eq!(prov.experts.len(), 3, "{:?}", prov.experts);
+        assert_eq!(prov.to_metadata(), bfm.extra_metadata);
     }
 
     #[test]
