@@ -191,7 +191,7 @@ fn main() -> Result<()> {
             },
             |env| {
                 let spec = env.obs_spec();
-                let actor = match (&expert, &bfm) {
+                let mut actor = match (&expert, &bfm) {
                     (Some(meta), _) => {
                         let policy = mlp_policy(
                             &spec,
@@ -208,7 +208,6 @@ fn main() -> Result<()> {
                     }
                     (None, None) => unreachable!("one of the two loaded"),
                 };
-                let mut actor = actor;
                 Ok(move |obs: &[Vec<f32>]| -> Result<Vec<f32>> {
                     Ok(match &mut actor {
                         Actor::Expert(p) => {

@@ -182,15 +182,9 @@ pub struct TrainArgs {
     /// reference's state; recorded.
     #[arg(long, default_value_t = 0.0)]
     pub path_starts: f32,
-    /// With `--task track` and the from-scratch MLP: every this many updates, score the actor
-    /// on `--keep-best-episodes` whole episodes of each clip (from its start, as
-    /// `examples/track_eval` plays them) and keep the best so far as `best.safetensors`, its
-    /// scores in `best.json` (0: off). Not recorded: it does not change the training.
-    #[arg(long, default_value_t = 0)]
-    pub keep_best: u64,
-    /// See `--keep-best`.
-    #[arg(long, default_value_t = 32)]
-    pub keep_best_episodes: usize,
+    /// The best checkpoint by a periodic whole-clip evaluation (`--keep-best`).
+    #[command(flatten)]
+    pub keep: KeepBestArgs,
     /// Output folder: `encoder.safetensors`, `checkpoint.safetensors` and `log.jsonl`.
     #[arg(long, default_value = "runs/train")]
     pub out: PathBuf,
@@ -360,6 +354,20 @@ fn run_loop<P: Policy>(
         100.0 * learn_s / total.max(1e-9)
     );
     Ok(())
+}
+
+/// `--keep-best` of a tracking expert's run (`train`, `pretrain expert`).
+#[derive(clap::Args, Clone, Debug)]
+pub struct KeepBestArgs {
+    /// With `--task track` and the from-scratch MLP: every this many updates, score the actor
+    /// on `--keep-best-episodes` whole episodes of each clip (from its start, as
+    /// `examples/track_eval` plays them) and keep the best so far as `best.safetensors`, its
+    /// scores in `best.json` (0: off). Not recorded: it does not change the training.
+    #[arg(long, default_value_t = 0)]
+    pub keep_best: u64,
+    /// See `--keep-best`.
+    #[arg(long, default_value_t = 32)]
+    pub keep_best_episodes: usize,
 }
 
 /// `NAME=WEIGHT` of `--clip-weights`.
@@ -633,17 +641,18 @@ pub fn run(args: TrainArgs) -> Result<()> {
     if args.path_starts != 0.0 {
         record.path_starts = Some(args.path_starts);
     }
-    if args.keep_best > 0 && !(from_scratch && task == TaskKind::Track) {
+    if args.keep.keep_best > 0 && !(from_scratch && task == TaskKind::Track) {
         bail!(
             "--keep-best scores a tracking expert (--method from-scratch --task track) on whole clips; this run is --method {} --task {}",
             method.name(),
             args.task
         );
     }
-    let motions = track_motions(&args.motions, &args.clip_weights, &mut record)?;
+    let mut motions = track_motions(&args.motions, &args.clip_weights, &mut record)?;
+    // A Track run holds its clips here (the default task's where the record names none).
     if task == TaskKind::Track {
-        let hashes = motions.clone().unwrap_or_default().clip_hashes();
-        record.clip_hashes = Some(hashes);
+        let track = motions.get_or_insert_with(TrackConfig::default);
+        record.clip_hashes = Some(track.clip_hashes());
         if args.resume {
             let recorded = RunRecord::of_checkpoint(&checkpoint::read_meta(&ckpt)?)?;
             match &recorded.clip_hashes {
@@ -724,20 +733,13 @@ pub fn run(args: TrainArgs) -> Result<()> {
             }
         }
         let mut ppo = Ppo::new(policy, spec, args.ppo.clone())?;
-        let mut keep = match (args.keep_best, &motions) {
-            (0, _) => None,
-            (every, track) => {
-                let default_track;
-                let track = match track {
-                    Some(t) => t,
-                    None => {
-                        default_track = crate::sim::tasks::TrackConfig::default();
-                        &default_track
-                    }
-                };
+        let mut keep = match args.keep.keep_best {
+            0 => None,
+            every => {
+                let track = motions.as_ref().expect("--keep-best runs are Track runs");
                 let k = crate::track_score::KeepBest::new(
                     every,
-                    args.keep_best_episodes,
+                    args.keep.keep_best_episodes,
                     track,
                     character.clone(),
                     &bfm.config,

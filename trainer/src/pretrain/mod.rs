@@ -94,13 +94,10 @@ pub struct ExpertArgs {
     /// With `--task track`: `train --path-starts`.
     #[arg(long, default_value_t = 0.0)]
     pub path_starts: f32,
-    /// With `--task track`: every this many updates, keep the best checkpoint so far by a
-    /// whole-clip evaluation (`train --keep-best`; 0: off).
-    #[arg(long, default_value_t = 0)]
-    pub keep_best: u64,
-    /// See `--keep-best` (`train --keep-best-episodes`).
-    #[arg(long, default_value_t = 32)]
-    pub keep_best_episodes: usize,
+    /// With `--task track`: the best checkpoint by a periodic whole-clip evaluation (`train
+    /// --keep-best`).
+    #[command(flatten)]
+    pub keep: crate::train::KeepBestArgs,
     /// Start the actor from another expert's checkpoint (same MLP widths); input columns the
     /// other lacks (the gait's phase) start at zero weight, so the start acts as that expert
     /// plus the reference. Give it again with `--resume` (the run's checkpoint then wins).
@@ -224,8 +221,7 @@ impl ExpertArgs {
         let path_starts = self.path_starts.to_string();
         argv.extend(["--path-starts", &path_starts]);
         let mut args = Wrapper::parse_from(argv).args;
-        args.keep_best = self.keep_best;
-        args.keep_best_episodes = self.keep_best_episodes;
+        args.keep = self.keep.clone();
         args.env.character = self.character.clone();
         args.env.randomize = self.randomize.clone();
         args

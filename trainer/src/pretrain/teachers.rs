@@ -130,14 +130,10 @@ pub fn read_experts(paths: &[PathBuf]) -> Result<Vec<ExpertFile>> {
 /// on, targets and path included, where two experts' files of one name differ. `None` where
 /// no expert tracks clips.
 pub fn merged_track(tracks: &[Option<&TrackConfig>]) -> Result<Option<TrackConfig>> {
-    let clips = |t: &Option<&TrackConfig>| t.map_or(0, |t| t.clips.len());
-    let Some(base) = (0..tracks.len())
-        .filter(|&e| tracks[e].is_some())
-        .min_by_key(|&e| std::cmp::Reverse(clips(&tracks[e])))
-    else {
+    let Some((_, base)) = base_expert(tracks) else {
         return Ok(None);
     };
-    let mut track = tracks[base].expect("filtered").clone();
+    let mut track = base.clone();
     if tracks.len() == 1 {
         return Ok(Some(track));
     }
@@ -166,16 +162,20 @@ pub fn merged_track(tracks: &[Option<&TrackConfig>]) -> Result<Option<TrackConfi
     Ok(Some(track))
 }
 
+/// The expert whose Track settings the student's environments follow: the one with the most
+/// clips, the first given where two tie; `None` where no expert tracks clips.
+fn base_expert<'a>(tracks: &[Option<&'a TrackConfig>]) -> Option<(usize, &'a TrackConfig)> {
+    (tracks.iter().enumerate())
+        .filter_map(|(e, t)| t.map(|t| (e, t)))
+        .min_by_key(|(_, t)| std::cmp::Reverse(t.clips.len()))
+}
+
 /// The Track settings where the experts (`tracks`) differ from the one whose settings
 /// [`merged_track`] keeps, one line each: the student's environments follow that one's.
 pub fn setting_differences(tracks: &[Option<&TrackConfig>]) -> Vec<String> {
-    let Some(base) = (0..tracks.len())
-        .filter(|&e| tracks[e].is_some())
-        .min_by_key(|&e| std::cmp::Reverse(tracks[e].map_or(0, |t| t.clips.len())))
-    else {
+    let Some((base, b)) = base_expert(tracks) else {
         return Vec::new();
     };
-    let b = tracks[base].expect("filtered");
     let mut out = Vec::new();
     for (e, t) in tracks.iter().enumerate() {
         let Some(t) = t.filter(|_| e != base) else {
