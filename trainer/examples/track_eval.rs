@@ -21,6 +21,13 @@
 //! (`tasktokens export --recording DIR/run.recording.safetensors --bvh run.bvh --sheet
 //! run.png`).
 //!
+//! `--teacher EXPERT` (a BFM only) compares the BFM with a tracking expert on the same states:
+//! per clip, the root mean square of the difference between the two action means, in units
+//! of the action noise's sigma, over the steps of the episodes (`--driver bfm`, the default:
+//! the BFM acts, as it does alone; `--driver teacher`: the expert acts and the BFM only
+//! answers). A student that differs from its teacher on the teacher's own states has not
+//! learned it; one that matches there but not on its own states drifts away from them.
+//!
 //! A BFM acts through the runtime's engine under the prompt `--prompt` (the reference's future
 //! poses of one of Track's prompt body sets: `full`, `pelvis`, `pelvis_head`, `l_hand`,
 //! `r_hand`, `l_foot`, `r_foot`); the standing clip's prompt is always empty.
@@ -81,6 +88,29 @@ struct Args {
     /// for `tasktokens export --bvh / --sheet`).
     #[arg(long)]
     record: Option<PathBuf>,
+    /// A tracking expert to compare a BFM with, action by action (see the module docs).
+    #[arg(long)]
+    teacher: Option<PathBuf>,
+    /// Who acts under `--teacher`: `bfm` or `teacher`.
+    #[arg(long, default_value = "bfm", value_parser = ["bfm", "teacher"])]
+    driver: String,
+}
+
+/// The squared differences between a BFM's and its teacher's action means, summed over the
+/// steps of episodes not yet ended.
+#[derive(Default)]
+struct ActionGap {
+    squares: f64,
+    values: usize,
+    /// Squared changes from one step to the next of the BFM's and the teacher's action
+    /// means, and their count.
+    own_changes: f64,
+    taught_changes: f64,
+    changes: usize,
+    /// The previous step's means of the current batch, and per environment whether its
+    /// episode has ended.
+    previous: Option<(Vec<f32>, Vec<f32>)>,
+    ended: Vec<bool>,
 }
 
 /// What acts: the expert MLP on its fields, or a BFM through the engine.
@@ -112,8 +142,28 @@ fn main() -> Result<()> {
         .iter()
         .position(|p| *p == args.prompt)
         .with_context(|| format!("--prompt `{}`: one of {}", args.prompt, PROMPTS.join(", ")))?;
+    let teacher = match (&args.teacher, &bfm) {
+        (None, _) => None,
+        (Some(_), None) => bail!(
+            "--teacher: {} is an expert, not a BFM",
+            args.model.display()
+        ),
+        (Some(path), Some(_)) => {
+            let meta = checkpoint::read_meta(path)
+                .with_context(|| format!("--teacher {}", path.display()))?;
+            let record = RunRecord::of_checkpoint(&meta)?;
+            if TaskKind::parse(&record.task) != Some(TaskKind::Track) {
+                bail!("--teacher {} is not a tracking expert", path.display());
+            }
+            Some((path.clone(), meta))
+        }
+    };
+    let teacher_drives = args.driver == "teacher";
+    if teacher_drives && teacher.is_none() {
+        bail!("--driver teacher needs --teacher");
+    }
     // An expert's reference action looks as far ahead as in its training.
-    let reference_lead = match &expert {
+    let reference_lead = match expert.as_ref().or(teacher.as_ref().map(|t| &t.1)) {
         Some(meta) => RunRecord::of_checkpoint(meta)?.reference_lead.unwrap_or(1),
         None => 1,
     };
@@ -158,7 +208,7 @@ fn main() -> Result<()> {
         println!("| clip | episode length (s) | tracked to the end | mean time tracked (s) | mean body error (cm) | mean largest drift (cm) | speed windows within 20% |");
         println!("|---|---|---|---|---|---|---|");
     }
-    let mut lost_lines = Vec::new();
+    let (mut lost_lines, mut gap_lines) = (Vec::new(), Vec::new());
     let character = tasktokens_trainer::sim::CharacterModel::default_humanoid();
     let bodies = &character.mjcf.bodies;
     for name in &clips {
@@ -178,6 +228,7 @@ fn main() -> Result<()> {
         let seconds = whole.seconds;
         // The first batch's environment 0, until its episode ends.
         let recording: RefCell<Option<Recording>> = RefCell::new(None);
+        let gap = RefCell::new(ActionGap::default());
         let sums = play(
             args.episodes,
             |b, n| {
@@ -208,16 +259,62 @@ fn main() -> Result<()> {
                     }
                     (None, None) => unreachable!("one of the two loaded"),
                 };
+                let teacher = match &teacher {
+                    Some((path, meta)) => {
+                        let policy = mlp_policy(
+                            &spec,
+                            &mlp_widths_of(meta)?,
+                            env.action_size(),
+                            config.action_log_sigma,
+                            0,
+                        )?;
+                        checkpoint::load_actor(&policy.trainable(), path)?;
+                        Some(policy)
+                    }
+                    None => None,
+                };
+                gap.borrow_mut().ended = vec![false; env.num_envs()];
+                gap.borrow_mut().previous = None;
+                let (gap, action) = (&gap, env.action_size());
                 Ok(move |obs: &[Vec<f32>]| -> Result<Vec<f32>> {
-                    Ok(match &mut actor {
+                    let own = match &mut actor {
                         Actor::Expert(p) => {
                             p.mean(&spec.tensors(obs)?)?.flatten_all()?.to_vec1()?
                         }
                         Actor::Bfm(p) => p.mean(obs)?,
-                    })
+                    };
+                    let Some(t) = &teacher else {
+                        return Ok(own);
+                    };
+                    let taught: Vec<f32> = t.mean(&spec.tensors(obs)?)?.flatten_all()?.to_vec1()?;
+                    let mut g = gap.borrow_mut();
+                    let ended = g.ended.clone();
+                    for i in (0..ended.len()).filter(|&i| !ended[i]) {
+                        let r = i * action..(i + 1) * action;
+                        g.squares += (own[r.clone()].iter().zip(&taught[r.clone()]))
+                            .map(|(a, b)| ((a - b) as f64).powi(2))
+                            .sum::<f64>();
+                        g.values += action;
+                        if let Some((po, pt)) = &g.previous {
+                            let change = |now: &[f32], before: &[f32]| -> f64 {
+                                (now[r.clone()].iter().zip(&before[r.clone()]))
+                                    .map(|(a, b)| ((a - b) as f64).powi(2))
+                                    .sum()
+                            };
+                            let (co, ct) = (change(&own, po), change(&taught, pt));
+                            g.own_changes += co;
+                            g.taught_changes += ct;
+                            g.changes += action;
+                        }
+                    }
+                    g.previous = Some((own.clone(), taught.clone()));
+                    Ok(if teacher_drives { taught } else { own })
                 })
             },
             |b, env, ended| {
+                for (i, e) in env.sim().episode_ends().iter().enumerate() {
+                    gap.borrow_mut().ended[i] = ended[i] || e.is_some();
+                }
                 if let Some(r) = recording
                     .borrow_mut()
                     .as_mut()
@@ -272,6 +369,17 @@ fn main() -> Result<()> {
                 "-".into()
             }
         );
+        let g = gap.into_inner();
+        if g.values > 0 {
+            let sigma = config.action_log_sigma.exp() as f64;
+            let per_step = |sum: f64| (sum / g.changes.max(1) as f64).sqrt() / sigma;
+            gap_lines.push(format!(
+                "- {name}: {:.3} sigma apart; step-to-step change {:.3} sigma (BFM), {:.3} (teacher)",
+                (g.squares / g.values as f64).sqrt() / sigma,
+                per_step(g.own_changes),
+                per_step(g.taught_changes)
+            ));
+        }
         if !sums.lost_by.is_empty() {
             let mut by: Vec<_> = sums.lost_by.iter().collect();
             by.sort_by_key(|(_, (n, _))| std::cmp::Reverse(*n));
@@ -280,6 +388,15 @@ fn main() -> Result<()> {
                 .map(|(b, (n, t))| format!("{} {n} (at {:.2} s)", bodies[**b].name, t / *n as f64))
                 .collect();
             lost_lines.push(format!("- {name}: {}", parts.join(", ")));
+        }
+    }
+    if !gap_lines.is_empty() {
+        println!(
+            "\nroot mean square of the BFM's action mean minus the teacher's, the {} acting:",
+            if teacher_drives { "teacher" } else { "BFM" }
+        );
+        for l in gap_lines {
+            println!("{l}");
         }
     }
     if !lost_lines.is_empty() {
