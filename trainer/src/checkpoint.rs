@@ -176,27 +176,32 @@ fn meta_of(bytes: &[u8]) -> Result<CheckpointMeta> {
     Ok(meta)
 }
 
+/// The F32 tensor `name` of `st`, which must have `shape`: a tensor missing, of another type
+/// or of another shape is an error that names it.
+pub(crate) fn f32_tensor(st: &SafeTensors, name: &str, shape: &[usize]) -> Result<Tensor> {
+    let v = st
+        .tensor(name)
+        .with_context(|| format!("tensor `{name}`"))?;
+    if v.dtype() != Dtype::F32 || v.shape() != shape {
+        bail!(
+            "tensor `{name}` is {:?} {:?} but this run needs F32 {shape:?} (different settings?)",
+            v.dtype(),
+            v.shape()
+        );
+    }
+    let values: Vec<f32> = v
+        .data()
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect();
+    Ok(Tensor::from_vec(values, shape, &Device::Cpu)?)
+}
+
 struct Reader<'a>(SafeTensors<'a>);
 
 impl Reader<'_> {
     fn f32(&self, name: &str, shape: &[usize]) -> Result<Tensor> {
-        let v = self
-            .0
-            .tensor(name)
-            .with_context(|| format!("tensor `{name}`"))?;
-        if v.dtype() != Dtype::F32 || v.shape() != shape {
-            bail!(
-                "tensor `{name}` is {:?} {:?} but this run needs F32 {shape:?} (different settings?)",
-                v.dtype(),
-                v.shape()
-            );
-        }
-        let values: Vec<f32> = v
-            .data()
-            .chunks_exact(4)
-            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-            .collect();
-        Ok(Tensor::from_vec(values, shape, &Device::Cpu)?)
+        f32_tensor(&self.0, name, shape)
     }
 
     fn f64(&self, name: &str) -> Result<Vec<f64>> {

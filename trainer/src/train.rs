@@ -180,7 +180,7 @@ pub struct TrainArgs {
     /// With `--task track`: the share of resets into a clip with a searched path (`motion
     /// targets`; the bundled kick, punch and jump) that start on that path instead of in the
     /// reference's state; recorded.
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.0, value_parser = parse_share::<f32>)]
     pub path_starts: f32,
     /// The best checkpoint by a periodic whole-clip evaluation (`--keep-best`).
     #[command(flatten)]
@@ -368,6 +368,19 @@ pub struct KeepBestArgs {
     /// See `--keep-best`.
     #[arg(long, default_value_t = 32)]
     pub keep_best_episodes: usize,
+}
+
+/// A share from 0 to 1 (`--path-starts`, `--expert-floor`, `--visible-probability`).
+pub(crate) fn parse_share<T>(s: &str) -> std::result::Result<T, String>
+where
+    T: std::str::FromStr + PartialOrd + From<f32>,
+    T::Err: std::fmt::Display,
+{
+    let v: T = s.trim().parse().map_err(|e| format!("`{s}`: {e}"))?;
+    if !(v >= T::from(0.0) && v <= T::from(1.0)) {
+        return Err(format!("`{s}`: a share from 0 to 1"));
+    }
+    Ok(v)
 }
 
 /// `NAME=WEIGHT` of `--clip-weights`.
@@ -634,9 +647,6 @@ pub fn run(args: TrainArgs) -> Result<()> {
             "--path-starts draws the track task's start states; this run's task is {}",
             args.task
         );
-    }
-    if !(0.0..=1.0).contains(&args.path_starts) {
-        bail!("--path-starts {}: a share from 0 to 1", args.path_starts);
     }
     if args.path_starts != 0.0 {
         record.path_starts = Some(args.path_starts);

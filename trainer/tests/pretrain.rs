@@ -359,10 +359,12 @@ fn an_imported_clip_trains_a_tracking_expert_that_distils_and_resumes() {
     args.clip_weights = vec![("skip".into(), 2.0)];
     let err = format!("{:#}", distill(args).unwrap_err());
     assert!(err.contains("glide") && err.contains("hop"), "{err}");
-    let mut args = toy_distill_of(&[&ckpt, &hop_ckpt], &root.join("bfm3"), "1", false);
-    args.path_starts = Some(1.5);
-    let err = format!("{:#}", distill(args).unwrap_err());
-    assert!(err.contains("--path-starts"), "{err}");
+    // Shares outside [0, 1] are refused as the command line is read, naming the flag.
+    for flag in ["--path-starts", "--expert-floor", "--visible-probability"] {
+        let argv = ["d", "--expert", "x.safetensors", flag, "1.5"];
+        let err = DistillCli::try_parse_from(argv).err().unwrap().to_string();
+        assert!(err.contains(flag) && err.contains("from 0 to 1"), "{err}");
+    }
 
     // The clip re-imported with another frame: resuming or distilling the expert on it is
     // refused, naming the clip (the record keeps each clip's content hash).

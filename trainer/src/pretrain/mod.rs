@@ -92,7 +92,7 @@ pub struct ExpertArgs {
     #[arg(long)]
     pub adaptive_starts: bool,
     /// With `--task track`: `train --path-starts`.
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.0, value_parser = crate::train::parse_share::<f32>)]
     pub path_starts: f32,
     /// With `--task track`: the best checkpoint by a periodic whole-clip evaluation (`train
     /// --keep-best`).
@@ -244,7 +244,7 @@ pub struct DistillArgs {
     pub clip_weights: Vec<(String, f32)>,
     /// With tracking experts: the share of resets within a clip's searched path that start on
     /// it (`train --path-starts`); default the share the broadest expert was trained with.
-    #[arg(long)]
+    #[arg(long, value_parser = crate::train::parse_share::<f32>)]
     pub path_starts: Option<f32>,
     /// Output folder: `bfm.safetensors`, `distill_state.safetensors`, `log.jsonl`.
     #[arg(long, default_value = "runs/bfm")]
@@ -277,10 +277,10 @@ pub struct DistillArgs {
     /// The share of environments the expert drives after that (0: the student drives all,
     /// DAgger's end state). Above 0, the samples keep states on the expert's own path, which
     /// the student reaches only where it already follows a skill; may change on `--resume`.
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.0, value_parser = crate::train::parse_share::<f64>)]
     pub expert_floor: f64,
     /// Probability that each prompt token stays visible (at least one always does).
-    #[arg(long, default_value_t = 0.5)]
+    #[arg(long, default_value_t = 0.5, value_parser = crate::train::parse_share::<f32>)]
     pub visible_probability: f32,
     /// Steps per environment of the expert-driven warm-up rollout whose samples set the
     /// student's normalisation statistics.
@@ -542,23 +542,8 @@ fn load_state(path: &Path, opt: &mut Adam) -> Result<DistillMeta> {
             (format!("m.{i}"), &mut opt.m[i]),
             (format!("v.{i}"), &mut opt.v[i]),
         ] {
-            let view = st
-                .tensor(&name)
-                .with_context(|| format!("{}: missing `{name}`", path.display()))?;
-            if view.shape() != slot.dims() {
-                bail!(
-                    "{}: `{name}` has shape {:?}, the student's variable {:?}",
-                    path.display(),
-                    view.shape(),
-                    slot.dims()
-                );
-            }
-            let v: Vec<f32> = view
-                .data()
-                .chunks_exact(4)
-                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                .collect();
-            *slot = Tensor::from_vec(v, view.shape(), &Device::Cpu)?;
+            *slot = crate::checkpoint::f32_tensor(&st, &name, slot.dims())
+                .with_context(|| format!("{} (the student's Adam moments)", path.display()))?;
         }
     }
     opt.t = meta.adam_t;
@@ -588,18 +573,6 @@ pub fn run(cmd: PretrainCommand) -> Result<()> {
 
 /// Stage 2: DAgger distillation of the expert into the masked-token BFM.
 pub fn distill(args: DistillArgs) -> Result<()> {
-    if !(0.0..=1.0).contains(&args.visible_probability) {
-        bail!(
-            "--visible-probability must be in [0, 1], got {}",
-            args.visible_probability
-        );
-    }
-    if !(0.0..=1.0).contains(&args.expert_floor) {
-        bail!(
-            "--expert-floor must be in [0, 1], got {}",
-            args.expert_floor
-        );
-    }
     if args.minibatch == 0 || args.buffer < args.minibatch {
         bail!(
             "--buffer ({}) must hold at least one --minibatch ({}) of samples",
@@ -713,9 +686,6 @@ pub fn distill(args: DistillArgs) -> Result<()> {
         );
     }
     if let Some(share) = args.path_starts {
-        if !(0.0..=1.0).contains(&share) {
-            bail!("--path-starts {share}: a share from 0 to 1");
-        }
         let Some(track) = motions.as_mut() else {
             bail!("--path-starts: the expert does not track clips");
         };
