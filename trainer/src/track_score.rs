@@ -246,7 +246,8 @@ pub fn score_expert(
 pub struct KeepBest {
     every: u64,
     episodes: usize,
-    clips: Vec<WholeClip>,
+    /// The scored entries: a label and how the clip is played.
+    clips: Vec<(String, WholeClip)>,
     character: Arc<CharacterModel>,
     config: BfmConfig,
     dir: std::path::PathBuf,
@@ -291,12 +292,15 @@ impl BestScore {
 
 impl KeepBest {
     /// Scores every `every` updates on `episodes` episodes of each of `track`'s clips but
-    /// their mirror images (played as [`WholeClip::new`] at warp 1 with `reference_lead`),
-    /// keeping the best in `dir`. With `resume`, the best so far is read from `dir/best.json`
-    /// where there is one.
+    /// their mirror images at each time warp of `warps` (played as [`WholeClip::new`] with
+    /// `reference_lead`; a score's entry is named `CLIP`, or `CLIP@WARP` at a warp other than
+    /// 1), keeping the best in `dir`. With `resume`, the best so far is read from
+    /// `dir/best.json` where there is one; it must have been scored on the same entries.
+    #[allow(clippy::too_many_arguments)]
     pub fn new(
         every: u64,
         episodes: usize,
+        warps: &[f32],
         track: &TrackConfig,
         character: Arc<CharacterModel>,
         config: &BfmConfig,
@@ -307,19 +311,33 @@ impl KeepBest {
             every > 0 && episodes > 0,
             "--keep-best needs updates and episodes above 0"
         );
-        let clips = (track.clips.iter())
+        if let Some(w) = warps.iter().find(|w| !(**w > 0.0 && w.is_finite())) {
+            anyhow::bail!("--keep-best-warps {w}: a warp is a positive speed-up");
+        }
+        anyhow::ensure!(!warps.is_empty(), "--keep-best-warps: at least one warp");
+        let mut clips = Vec::new();
+        for c in track
+            .clips
+            .iter()
             .filter(|c| !c.name.ends_with("_mirrored"))
-            .map(|c| {
-                WholeClip::new(
+        {
+            for &warp in warps {
+                let label = if warp == 1.0 {
+                    c.name.clone()
+                } else {
+                    format!("{}@{warp}", c.name)
+                };
+                let whole = WholeClip::new(
                     c.clone(),
-                    1.0,
+                    warp,
                     5.0,
                     track.reference_lead,
                     0,
                     DriftRule::AnyBody,
-                )
-            })
-            .collect();
+                );
+                clips.push((label, whole));
+            }
+        }
         let json = dir.join("best.json");
         // `best.json` is written after `best.safetensors`: without the checkpoint (a crash
         // between the two writes of the first best) it is not a best.
@@ -331,6 +349,16 @@ impl KeepBest {
         } else {
             None
         };
+        if let Some(b) = &best {
+            let b: &BestScore = b;
+            let was: Vec<&str> = b.clips.iter().map(|c| c.0.as_str()).collect();
+            let now: Vec<&str> = clips.iter().map(|c| c.0.as_str()).collect();
+            anyhow::ensure!(
+                was == now,
+                "{}: the best so far was scored on {was:?}, this run scores {now:?} (give the run's --keep-best-warps, or move best.json and best.safetensors aside)",
+                json.display()
+            );
+        }
         Ok(KeepBest {
             every,
             episodes,
@@ -364,11 +392,11 @@ impl KeepBest {
             episodes: self.episodes,
             clips: Vec::new(),
         };
-        for clip in &self.clips {
+        for (label, clip) in &self.clips {
             let t = score_expert(policy, clip, self.episodes, &self.character, &self.config)?;
             score
                 .clips
-                .push((clip.clip().name.clone(), t.tracked_share(), t.mean_error()));
+                .push((label.clone(), t.tracked_share(), t.mean_error()));
         }
         self.consider(&score, save)?;
         Ok(Some(score))
@@ -397,11 +425,15 @@ mod tests {
     use super::*;
 
     fn score(update: u64, clips: &[(f64, f64)]) -> BestScore {
+        named(update, "c", clips)
+    }
+
+    fn named(update: u64, name: &str, clips: &[(f64, f64)]) -> BestScore {
         BestScore {
             update,
             episodes: 32,
             clips: (clips.iter())
-                .map(|&(t, e)| ("c".to_string(), t, e))
+                .map(|&(t, e)| (name.to_string(), t, e))
                 .collect(),
         }
     }
@@ -429,16 +461,34 @@ mod tests {
         let track = TrackConfig::with_clips(&["kick"]).unwrap();
         let character = CharacterModel::default_humanoid();
         let config = BfmConfig::compact_smpl();
-        let make = |resume| KeepBest::new(5, 2, &track, character.clone(), &config, &dir, resume);
+        let with = |warps: &[f32], resume| {
+            KeepBest::new(
+                5,
+                2,
+                warps,
+                &track,
+                character.clone(),
+                &config,
+                &dir,
+                resume,
+            )
+        };
+        let make = |resume| with(&[1.0], resume);
         let mut keep = make(false).unwrap();
         let saved = std::cell::Cell::new(0);
         let save = |p: &std::path::Path| {
             saved.set(saved.get() + 1);
             std::fs::write(p, b"checkpoint").map_err(Into::into)
         };
-        assert!(keep.consider(&score(5, &[(0.5, 0.1)]), save).unwrap());
-        assert!(!keep.consider(&score(10, &[(0.25, 0.05)]), save).unwrap());
-        assert!(keep.consider(&score(15, &[(0.5, 0.09)]), save).unwrap());
+        assert!(keep
+            .consider(&named(5, "kick", &[(0.5, 0.1)]), save)
+            .unwrap());
+        assert!(!keep
+            .consider(&named(10, "kick", &[(0.25, 0.05)]), save)
+            .unwrap());
+        assert!(keep
+            .consider(&named(15, "kick", &[(0.5, 0.09)]), save)
+            .unwrap());
         assert_eq!(saved.get(), 2);
         assert_eq!(keep.best().unwrap().update, 15);
         // Not on the update's multiple: nothing is scored.
@@ -458,6 +508,14 @@ mod tests {
         // A resume reads the best back; a fresh run does not.
         assert_eq!(make(true).unwrap().best().unwrap().update, 15);
         assert!(make(false).unwrap().best().is_none());
+        // A resume that scores other warps is refused, naming both sets of entries; a warp
+        // that is no speed-up is refused.
+        let err = format!("{:#}", with(&[0.8, 1.0], true).err().unwrap());
+        assert!(
+            err.contains("kick@0.8") && err.contains("--keep-best-warps"),
+            "{err}"
+        );
+        assert!(with(&[0.0], false).is_err() && with(&[], false).is_err());
         // Without the checkpoint, best.json is no best.
         std::fs::remove_file(dir.join("best.safetensors")).unwrap();
         assert!(make(true).unwrap().best().is_none());

@@ -368,6 +368,11 @@ pub struct KeepBestArgs {
     /// See `--keep-best`.
     #[arg(long, default_value_t = 32)]
     pub keep_best_episodes: usize,
+    /// The time warps each clip is scored at (comma-separated; 1: as recorded). Training
+    /// draws 0.75-1.3: a checkpoint that keeps the recorded clip on its searched path alone
+    /// may lose it at another warp.
+    #[arg(long, value_delimiter = ',', default_value = "1")]
+    pub keep_best_warps: Vec<f32>,
 }
 
 /// A share from 0 to 1 (`--path-starts`, `--expert-floor`, `--visible-probability`).
@@ -750,6 +755,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
                 let k = crate::track_score::KeepBest::new(
                     every,
                     args.keep.keep_best_episodes,
+                    &args.keep.keep_best_warps,
                     track,
                     character.clone(),
                     &bfm.config,
