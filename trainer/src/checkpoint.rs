@@ -307,7 +307,12 @@ pub fn restore_bytes<P: Policy>(ppo: &mut Ppo<P>, bytes: &[u8]) -> Result<Checkp
     ppo.rng.state = rng_state;
     ppo.updates = meta.updates;
     ppo.env_steps = meta.env_steps;
-    ppo.actor_lr = meta.actor_lr.unwrap_or(ppo.config.actor_lr);
+    ppo.actor_lr = match meta.actor_lr {
+        // A resume with another configured rate (`--actor-lr`) starts from that rate.
+        Some(_) if meta.config.actor_lr != ppo.config.actor_lr => ppo.config.actor_lr,
+        Some(lr) => lr,
+        None => ppo.config.actor_lr,
+    };
     Ok(meta)
 }
 

@@ -713,7 +713,8 @@ fn truncated_episodes_are_bootstrapped_and_terminal_ones_are_not() {
 }
 
 /// With a KL target the actor's learning rate moves after each minibatch, the update reports
-/// it, and a checkpoint carries it over to the resumed learner; a warm-up scales it.
+/// it, and a checkpoint carries it over to the resumed learner unless the resumed run configures
+/// another rate; a warm-up scales it.
 #[test]
 fn the_adaptive_learning_rate_moves_and_survives_a_checkpoint() {
     let mut env = TargetEnv::new(16, 2);
@@ -745,9 +746,17 @@ fn the_adaptive_learning_rate_moves_and_survives_a_checkpoint() {
         s.actor_lr
     );
     let bytes = crate::checkpoint::to_bytes(&ppo, serde_json::json!({})).unwrap();
-    let mut resumed = Ppo::new(policy(), spec, config).unwrap();
+    let mut resumed = Ppo::new(policy(), spec.clone(), config.clone()).unwrap();
     crate::checkpoint::restore_bytes(&mut resumed, &bytes).unwrap();
     assert_eq!(resumed.actor_lr, ppo.actor_lr);
+    // Resumed with another configured rate, the learner starts from that one.
+    let changed = PpoConfig {
+        actor_lr: 3e-6,
+        ..config
+    };
+    let mut resumed = Ppo::new(policy(), spec, changed).unwrap();
+    crate::checkpoint::restore_bytes(&mut resumed, &bytes).unwrap();
+    assert_eq!(resumed.actor_lr, 3e-6);
 }
 
 /// The encoder's running input statistics, updated by PPO, written into the encoder file and
