@@ -113,6 +113,42 @@ struct ActionGap {
     ended: Vec<bool>,
 }
 
+/// The squared distance between two rows.
+fn squared_distance(a: &[f32], b: &[f32]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| ((x - y) as f64).powi(2)).sum()
+}
+
+impl ActionGap {
+    /// Adds one step's means of every environment whose episode has not ended (`action`
+    /// values per row).
+    fn add(&mut self, own: &[f32], taught: &[f32], action: usize) {
+        for i in (0..self.ended.len()).filter(|&i| !self.ended[i]) {
+            let r = i * action..(i + 1) * action;
+            self.squares += squared_distance(&own[r.clone()], &taught[r.clone()]);
+            self.values += action;
+            if let Some((own_before, taught_before)) = &self.previous {
+                self.own_changes += squared_distance(&own[r.clone()], &own_before[r.clone()]);
+                self.taught_changes += squared_distance(&taught[r.clone()], &taught_before[r]);
+                self.changes += action;
+            }
+        }
+        self.previous = Some((own.to_vec(), taught.to_vec()));
+    }
+
+    /// The clip's line of the comparison (`sigma`: the action noise's), where it has steps.
+    fn line(&self, clip: &str, sigma: f64) -> Option<String> {
+        let rms = |sum: f64, count: usize| (sum / count.max(1) as f64).sqrt() / sigma;
+        (self.values > 0).then(|| {
+            format!(
+                "- {clip}: {:.3} sigma apart; step-to-step change {:.3} sigma (BFM), {:.3} (teacher)",
+                rms(self.squares, self.values),
+                rms(self.own_changes, self.changes),
+                rms(self.taught_changes, self.changes)
+            )
+        })
+    }
+}
+
 /// What acts: the expert MLP on its fields, or a BFM through the engine.
 enum Actor {
     Expert(Box<MlpPolicy>),
@@ -287,27 +323,7 @@ fn main() -> Result<()> {
                         return Ok(own);
                     };
                     let taught: Vec<f32> = t.mean(&spec.tensors(obs)?)?.flatten_all()?.to_vec1()?;
-                    let mut g = gap.borrow_mut();
-                    let ended = g.ended.clone();
-                    for i in (0..ended.len()).filter(|&i| !ended[i]) {
-                        let r = i * action..(i + 1) * action;
-                        g.squares += (own[r.clone()].iter().zip(&taught[r.clone()]))
-                            .map(|(a, b)| ((a - b) as f64).powi(2))
-                            .sum::<f64>();
-                        g.values += action;
-                        if let Some((po, pt)) = &g.previous {
-                            let change = |now: &[f32], before: &[f32]| -> f64 {
-                                (now[r.clone()].iter().zip(&before[r.clone()]))
-                                    .map(|(a, b)| ((a - b) as f64).powi(2))
-                                    .sum()
-                            };
-                            let (co, ct) = (change(&own, po), change(&taught, pt));
-                            g.own_changes += co;
-                            g.taught_changes += ct;
-                            g.changes += action;
-                        }
-                    }
-                    g.previous = Some((own.clone(), taught.clone()));
+                    gap.borrow_mut().add(&own, &taught, action);
                     Ok(if teacher_drives { taught } else { own })
                 })
             },
@@ -369,16 +385,11 @@ fn main() -> Result<()> {
                 "-".into()
             }
         );
-        let g = gap.into_inner();
-        if g.values > 0 {
-            let sigma = config.action_log_sigma.exp() as f64;
-            let per_step = |sum: f64| (sum / g.changes.max(1) as f64).sqrt() / sigma;
-            gap_lines.push(format!(
-                "- {name}: {:.3} sigma apart; step-to-step change {:.3} sigma (BFM), {:.3} (teacher)",
-                (g.squares / g.values as f64).sqrt() / sigma,
-                per_step(g.own_changes),
-                per_step(g.taught_changes)
-            ));
+        if let Some(line) = gap
+            .into_inner()
+            .line(name, config.action_log_sigma.exp() as f64)
+        {
+            gap_lines.push(line);
         }
         if !sums.lost_by.is_empty() {
             let mut by: Vec<_> = sums.lost_by.iter().collect();
