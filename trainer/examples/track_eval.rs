@@ -25,7 +25,7 @@
 //! per clip, the root mean square of the difference between the two action means, in units
 //! of the action noise's sigma, over the steps of the episodes (`--driver bfm`, the default:
 //! the BFM acts, as it does alone; `--driver teacher`: the expert acts and the BFM only
-//! answers). A student that differs from its teacher on the teacher's own states has not
+//! answers), and each one's change from one step to the next. A student that differs from its teacher on the teacher's own states has not
 //! learned it; one that matches there but not on its own states drifts away from them.
 //!
 //! A BFM acts through the runtime's engine under the prompt `--prompt` (the reference's future
@@ -68,7 +68,7 @@ struct Args {
     #[arg(long, default_value_t = 256)]
     episodes: usize,
     /// Comma-separated bundled clip names or `*.motion.safetensors` files; default: the motion
-    /// files the expert trained on, else the default Track task's clips.
+    /// files the expert (or the `--teacher`) trained on, else the default Track task's clips.
     #[arg(long, value_delimiter = ',')]
     clips: Vec<String>,
     /// The BFM's prompt (ignored for an expert).
@@ -181,13 +181,14 @@ fn main() -> Result<()> {
     let teacher = match (&args.teacher, &bfm) {
         (None, _) => None,
         (Some(_), None) => bail!(
-            "--teacher: {} is an expert, not a BFM",
+            "--teacher compares a BFM with an expert; {} is itself an expert",
             args.model.display()
         ),
         (Some(path), Some(_)) => {
             let meta = checkpoint::read_meta(path)
                 .with_context(|| format!("--teacher {}", path.display()))?;
-            let record = RunRecord::of_checkpoint(&meta)?;
+            let record = RunRecord::of_checkpoint(&meta)
+                .with_context(|| format!("--teacher {}", path.display()))?;
             if TaskKind::parse(&record.task) != Some(TaskKind::Track) {
                 bail!("--teacher {} is not a tracking expert", path.display());
             }
@@ -206,7 +207,10 @@ fn main() -> Result<()> {
     let clips = if !args.clips.is_empty() {
         args.clips.clone()
     } else {
-        let recorded = expert.as_ref().map(RunRecord::of_checkpoint).transpose()?;
+        // The expert's clips, or the teacher's: the clip files it learnt.
+        let recorded = (expert.as_ref().or(teacher.as_ref().map(|t| &t.1)))
+            .map(RunRecord::of_checkpoint)
+            .transpose()?;
         match recorded.and_then(|r| r.motions) {
             Some(files) => files.iter().map(|f| f.display().to_string()).collect(),
             _ => DEFAULT_TRACK_CLIPS
@@ -226,9 +230,14 @@ fn main() -> Result<()> {
             args.episodes
         ),
         None => println!(
-            "{} (BFM, prompt `{}`), {} episodes per clip from the clip's start, random headings",
+            "{} (BFM, prompt `{}`{}), {} episodes per clip from the clip's start, random headings",
             args.model.display(),
             args.prompt,
+            match (&teacher, teacher_drives) {
+                (Some((path, _)), true) => format!("; acted by the teacher {}", path.display()),
+                (Some((path, _)), false) => format!("; compared with {}", path.display()),
+                (None, _) => String::new(),
+            },
             args.episodes
         ),
     }
@@ -304,7 +313,8 @@ fn main() -> Result<()> {
                             config.action_log_sigma,
                             0,
                         )?;
-                        checkpoint::load_actor(&policy.trainable(), path)?;
+                        checkpoint::load_actor(&policy.trainable(), path)
+                            .with_context(|| format!("--teacher {}", path.display()))?;
                         Some(policy)
                     }
                     None => None,

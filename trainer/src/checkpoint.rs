@@ -52,7 +52,8 @@ pub struct CheckpointMeta {
     /// The PPO settings of the run.
     pub config: PpoConfig,
     /// The actor's learning rate where the adaptive schedule left it (absent in checkpoints
-    /// written before the schedule existed: the configured rate).
+    /// written before the schedule existed: the configured rate); a resume goes on from it
+    /// only with the schedule on and the same configured rate ([`restore_bytes`]).
     #[serde(default)]
     pub actor_lr: Option<f64>,
     /// Caller's description (mode, task, BFM hash, ...).
@@ -272,7 +273,10 @@ impl Reader<'_> {
 
 /// Restores `ppo` from checkpoint bytes: every trainable variable, both optimisers, both
 /// normalisers, the generator and the counts. The PPO settings of `ppo` are kept (the caller
-/// may compare them with the returned description). Nothing is changed when validation fails.
+/// may compare them with the returned description); the actor's learning rate goes on from
+/// where the adaptive schedule left it only while `ppo` runs the schedule at the checkpoint's
+/// configured rate, and is `ppo`'s configured rate otherwise. Nothing is changed when
+/// validation fails.
 pub fn restore_bytes<P: Policy>(ppo: &mut Ppo<P>, bytes: &[u8]) -> Result<CheckpointMeta> {
     let meta = meta_of(bytes)?;
     let r = Reader(SafeTensors::deserialize(bytes)?);
@@ -308,10 +312,12 @@ pub fn restore_bytes<P: Policy>(ppo: &mut Ppo<P>, bytes: &[u8]) -> Result<Checkp
     ppo.updates = meta.updates;
     ppo.env_steps = meta.env_steps;
     ppo.actor_lr = match meta.actor_lr {
-        // A resume with another configured rate (`--actor-lr`) starts from that rate.
-        Some(_) if meta.config.actor_lr != ppo.config.actor_lr => ppo.config.actor_lr,
-        Some(lr) => lr,
-        None => ppo.config.actor_lr,
+        Some(lr)
+            if ppo.config.kl_target.is_some() && meta.config.actor_lr == ppo.config.actor_lr =>
+        {
+            lr
+        }
+        _ => ppo.config.actor_lr,
     };
     Ok(meta)
 }

@@ -238,11 +238,11 @@ pub fn score_expert(
 }
 
 /// `train` / `pretrain expert --keep-best`: every few updates, scores the actor on whole clips
-/// and keeps the best checkpoint so far as `best.safetensors` beside the run's own, with its
-/// scores in `best.json` (read back on `--resume`). Better is a larger sum over the clips of
-/// the share of episodes tracked to the end, then a lower mean body error. A tracking expert's neighbouring checkpoints
-/// can differ between none and every episode tracked, so its last checkpoint is seldom its
-/// best.
+/// at one or more time warps and keeps the best checkpoint so far as `best.safetensors` beside
+/// the run's own, with its scores in `best.json` (read back on `--resume`). Better is a larger
+/// sum over the entries (a clip at a warp) of the share of episodes tracked to the end, then a
+/// lower mean body error. A tracking expert's neighbouring checkpoints can differ between none
+/// and every episode tracked, so its last checkpoint is seldom its best.
 pub struct KeepBest {
     every: u64,
     episodes: usize,
@@ -261,12 +261,13 @@ pub struct BestScore {
     pub update: u64,
     /// Episodes per clip.
     pub episodes: usize,
-    /// Per clip: its name, the share tracked to the end and the mean body error (m).
+    /// Per entry (a clip at one warp: `CLIP`, or `CLIP@WARP` at a warp other than 1): its
+    /// label, the share tracked to the end and the mean body error (m).
     pub clips: Vec<(String, f64, f64)>,
 }
 
 impl BestScore {
-    /// The sum over clips of the share tracked, and the mean of the clips' errors (m).
+    /// The sum over entries of the share tracked, and the mean of the entries' errors (m).
     fn key(&self) -> (f64, f64) {
         let n = self.clips.len().max(1) as f64;
         (
@@ -281,7 +282,7 @@ impl BestScore {
         a > b + 1e-9 || ((a - b).abs() <= 1e-9 && ea < eb)
     }
 
-    /// One line: each clip's share tracked and error.
+    /// One line: each entry's share tracked and error.
     pub fn summary(&self) -> String {
         let parts: Vec<String> = (self.clips.iter())
             .map(|(c, t, e)| format!("{c} {:.0}% {:.2} cm", 100.0 * t, 100.0 * e))
@@ -312,16 +313,20 @@ impl KeepBest {
             "--keep-best needs updates and episodes above 0"
         );
         if let Some(w) = warps.iter().find(|w| !(**w > 0.0 && w.is_finite())) {
-            anyhow::bail!("--keep-best-warps {w}: a warp is a positive speed-up");
+            anyhow::bail!("--keep-best-warps {w}: a warp must be a finite number above 0");
         }
         anyhow::ensure!(!warps.is_empty(), "--keep-best-warps: at least one warp");
+        // In increasing order, each once: the same warps score the same entries.
+        let mut warps = warps.to_vec();
+        warps.sort_by(f32::total_cmp);
+        warps.dedup();
         let mut clips = Vec::new();
         for c in track
             .clips
             .iter()
             .filter(|c| !c.name.ends_with("_mirrored"))
         {
-            for &warp in warps {
+            for &warp in &warps {
                 let label = if warp == 1.0 {
                     c.name.clone()
                 } else {
@@ -516,6 +521,11 @@ mod tests {
             "{err}"
         );
         assert!(with(&[0.0], false).is_err() && with(&[], false).is_err());
+        // The same warps in another order, or repeated, are the same entries.
+        let labels = |k: KeepBest| k.clips.into_iter().map(|c| c.0).collect::<Vec<_>>();
+        let a = labels(with(&[1.15, 0.9, 1.0], false).unwrap());
+        assert_eq!(a, labels(with(&[0.9, 1.0, 1.15, 1.0], false).unwrap()));
+        assert_eq!(a, ["kick@0.9", "kick", "kick@1.15"]);
         // Without the checkpoint, best.json is no best.
         std::fs::remove_file(dir.join("best.safetensors")).unwrap();
         assert!(make(true).unwrap().best().is_none());

@@ -279,6 +279,12 @@ fn run_loop<P: Policy>(
         if meta.config != ppo.config {
             println!("note: PPO settings differ from the checkpoint's; using this command's");
         }
+        if let Some(lr) = meta.actor_lr.filter(|lr| *lr != ppo.actor_lr) {
+            println!(
+                "note: the actor's learning rate starts at {} (--actor-lr; --kl-target {:?}), not at the checkpoint's {lr}",
+                ppo.actor_lr, ppo.config.kl_target
+            );
+        }
         println!(
             "resumed from {} at update {} ({} env steps); environments restart with fresh episodes",
             ckpt.display(),
@@ -360,7 +366,7 @@ fn run_loop<P: Policy>(
 #[derive(clap::Args, Clone, Debug)]
 pub struct KeepBestArgs {
     /// With `--task track` and the from-scratch MLP: every this many updates, score the actor
-    /// on `--keep-best-episodes` whole episodes of each clip (from its start, as
+    /// on `--keep-best-episodes` whole episodes of each clip at each `--keep-best-warps` (from its start, as
     /// `examples/track_eval` plays them) and keep the best so far as `best.safetensors`, its
     /// scores in `best.json` (0: off). Not recorded: it does not change the training.
     #[arg(long, default_value_t = 0)]
@@ -368,9 +374,11 @@ pub struct KeepBestArgs {
     /// See `--keep-best`.
     #[arg(long, default_value_t = 32)]
     pub keep_best_episodes: usize,
-    /// The time warps each clip is scored at (comma-separated; 1: as recorded). Training
-    /// draws 0.75-1.3: a checkpoint that keeps the recorded clip on its searched path alone
-    /// may lose it at another warp.
+    /// The time warps each clip is scored at (comma-separated, each above 0; 1: as recorded),
+    /// every one an entry of the score (`CLIP`, or `CLIP@WARP` at another warp). Training draws
+    /// 0.75-1.3: a checkpoint that keeps the recorded clip on its searched path alone may lose
+    /// it at another warp. Not recorded: give the same list on `--resume` (a best scored on
+    /// other entries is refused). Each warp costs one more set of episodes.
     #[arg(long, value_delimiter = ',', default_value = "1")]
     pub keep_best_warps: Vec<f32>,
 }
@@ -381,9 +389,9 @@ where
     T: std::str::FromStr + PartialOrd + From<f32>,
     T::Err: std::fmt::Display,
 {
-    let v: T = s.trim().parse().map_err(|e| format!("`{s}`: {e}"))?;
+    let v: T = s.trim().parse().map_err(|e: T::Err| e.to_string())?;
     if !(v >= T::from(0.0) && v <= T::from(1.0)) {
-        return Err(format!("`{s}`: a share from 0 to 1"));
+        return Err("a share from 0 to 1".into());
     }
     Ok(v)
 }

@@ -361,9 +361,12 @@ fn an_imported_clip_trains_a_tracking_expert_that_distils_and_resumes() {
     assert!(err.contains("glide") && err.contains("hop"), "{err}");
     // Shares outside [0, 1] are refused as the command line is read, naming the flag.
     for flag in ["--path-starts", "--expert-floor", "--visible-probability"] {
-        let argv = ["d", "--expert", "x.safetensors", flag, "1.5"];
-        let err = DistillCli::try_parse_from(argv).err().unwrap().to_string();
-        assert!(err.contains(flag) && err.contains("from 0 to 1"), "{err}");
+        for value in ["1.5", "-0.1", "NaN"] {
+            let given = format!("{flag}={value}");
+            let argv = ["d", "--expert", "x.safetensors", &given];
+            let err = DistillCli::try_parse_from(argv).err().unwrap().to_string();
+            assert!(err.contains(flag) && err.contains("from 0 to 1"), "{err}");
+        }
     }
 
     // The clip re-imported with another frame: resuming or distilling the expert on it is

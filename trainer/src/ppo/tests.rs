@@ -714,7 +714,7 @@ fn truncated_episodes_are_bootstrapped_and_terminal_ones_are_not() {
 
 /// With a KL target the actor's learning rate moves after each minibatch, the update reports
 /// it, and a checkpoint carries it over to the resumed learner unless the resumed run configures
-/// another rate; a warm-up scales it.
+/// another rate or no schedule; a warm-up scales it.
 #[test]
 fn the_adaptive_learning_rate_moves_and_survives_a_checkpoint() {
     let mut env = TargetEnv::new(16, 2);
@@ -752,11 +752,19 @@ fn the_adaptive_learning_rate_moves_and_survives_a_checkpoint() {
     // Resumed with another configured rate, the learner starts from that one.
     let changed = PpoConfig {
         actor_lr: 3e-6,
-        ..config
+        ..config.clone()
     };
-    let mut resumed = Ppo::new(policy(), spec, changed).unwrap();
+    let mut resumed = Ppo::new(policy(), spec.clone(), changed).unwrap();
     crate::checkpoint::restore_bytes(&mut resumed, &bytes).unwrap();
     assert_eq!(resumed.actor_lr, 3e-6);
+    // Resumed without the schedule, the rate is the configured one, fixed.
+    let fixed = PpoConfig {
+        kl_target: None,
+        ..config.clone()
+    };
+    let mut resumed = Ppo::new(policy(), spec.clone(), fixed).unwrap();
+    crate::checkpoint::restore_bytes(&mut resumed, &bytes).unwrap();
+    assert_eq!(resumed.actor_lr, 1e-5);
 }
 
 /// The encoder's running input statistics, updated by PPO, written into the encoder file and
