@@ -18,7 +18,7 @@ use tasktokens_trainer::ppo::{Policy, VecEnv as _};
 use tasktokens_trainer::sim::tasks::TaskKind;
 use tasktokens_trainer::sim::vec_env::VecEnvConfig;
 use tasktokens_trainer::sim_env::{SimTaskEnv, TASK_OBS};
-use tasktokens_trainer::train::{mlp_policy, mlp_widths_of};
+use tasktokens_trainer::train::load_mlp_actor;
 
 /// Offset of the root's heading-frame linear velocity in the self observation (HUMANOID.md §3:
 /// height 1, positions 69, rotations 144).
@@ -56,14 +56,13 @@ fn main() -> Result<()> {
     };
     let mut env = SimTaskEnv::new(cfg, &config)?;
     let spec = env.obs_spec();
-    let policy = mlp_policy(
+    let policy = load_mlp_actor(
         &spec,
-        &mlp_widths_of(&meta)?,
+        &meta,
+        path.as_ref(),
         env.action_size(),
         config.action_log_sigma,
-        0,
     )?;
-    checkpoint::load_actor(&policy.trainable(), &path)?;
     let (so, to) = (
         spec.index("self_obs").unwrap(),
         spec.index(TASK_OBS).unwrap(),

@@ -47,7 +47,7 @@ use tasktokens_trainer::ppo::{EnginePolicy, MlpPolicy, Policy, VecEnv as _};
 use tasktokens_trainer::run_record::RunRecord;
 use tasktokens_trainer::sim::tasks::{DriftRule, TaskKind, CONTROL_DT, DEFAULT_TRACK_CLIPS};
 use tasktokens_trainer::track_score::{play, WholeClip};
-use tasktokens_trainer::train::{mlp_policy, mlp_widths_of};
+use tasktokens_trainer::train::load_mlp_actor;
 
 /// The prompt names of `--prompt`, in the order of Track's `PROMPT_BODY_SETS`.
 const PROMPTS: [&str; 7] = [
@@ -288,37 +288,30 @@ fn main() -> Result<()> {
             |env| {
                 let spec = env.obs_spec();
                 let mut actor = match (&expert, &bfm) {
-                    (Some(meta), _) => {
-                        let policy = mlp_policy(
-                            &spec,
-                            &mlp_widths_of(meta)?,
-                            env.action_size(),
-                            config.action_log_sigma,
-                            0,
-                        )?;
-                        checkpoint::load_actor(&policy.trainable(), &args.model)?;
-                        Actor::Expert(Box::new(policy))
-                    }
+                    (Some(meta), _) => Actor::Expert(Box::new(load_mlp_actor(
+                        &spec,
+                        meta,
+                        &args.model,
+                        env.action_size(),
+                        config.action_log_sigma,
+                    )?)),
                     (None, Some(file)) => {
                         Actor::Bfm(Box::new(EnginePolicy::new(file, &spec, env.num_envs())?))
                     }
                     (None, None) => unreachable!("one of the two loaded"),
                 };
-                let teacher = match &teacher {
-                    Some((path, meta)) => {
-                        let policy = mlp_policy(
+                let teacher = (teacher.as_ref())
+                    .map(|(path, meta)| {
+                        load_mlp_actor(
                             &spec,
-                            &mlp_widths_of(meta)?,
+                            meta,
+                            path,
                             env.action_size(),
                             config.action_log_sigma,
-                            0,
-                        )?;
-                        checkpoint::load_actor(&policy.trainable(), path)
-                            .with_context(|| format!("--teacher {}", path.display()))?;
-                        Some(policy)
-                    }
-                    None => None,
-                };
+                        )
+                        .with_context(|| format!("--teacher {}", path.display()))
+                    })
+                    .transpose()?;
                 gap.borrow_mut().ended = vec![false; env.num_envs()];
                 gap.borrow_mut().previous = None;
                 let (gap, action) = (&gap, env.action_size());

@@ -551,10 +551,14 @@ pub fn run(args: EvalArgs) -> Result<()> {
         }
         Box::new(policy)
     } else if let Some(p) = &args.mlp_checkpoint {
-        let widths = crate::train::mlp_widths_of(&checkpoint::read_meta(p)?)?;
-        let policy =
-            crate::train::mlp_policy(&spec, &widths, action_size, bfm.config.action_log_sigma, 0)?;
-        let meta = checkpoint::load_actor(&policy.trainable(), p)?;
+        let meta = checkpoint::read_meta(p)?;
+        let policy = crate::train::load_mlp_actor(
+            &spec,
+            &meta,
+            p,
+            action_size,
+            bfm.config.action_log_sigma,
+        )?;
         println!("MLP policy from {} (update {})", p.display(), meta.updates);
         Box::new(policy)
     } else {

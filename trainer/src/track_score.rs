@@ -346,16 +346,16 @@ impl KeepBest {
         let json = dir.join("best.json");
         // `best.json` is written after `best.safetensors`: without the checkpoint (a crash
         // between the two writes of the first best) it is not a best.
-        let best = if resume && json.exists() && dir.join("best.safetensors").exists() {
-            let text = std::fs::read_to_string(&json)?;
-            Some(serde_json::from_str(&text).map_err(|e| {
-                anyhow::anyhow!("{}: not a best-checkpoint record ({e})", json.display())
-            })?)
-        } else {
-            None
-        };
+        let best: Option<BestScore> =
+            if resume && json.exists() && dir.join("best.safetensors").exists() {
+                let text = std::fs::read_to_string(&json)?;
+                Some(serde_json::from_str(&text).map_err(|e| {
+                    anyhow::anyhow!("{}: not a best-checkpoint record ({e})", json.display())
+                })?)
+            } else {
+                None
+            };
         if let Some(b) = &best {
-            let b: &BestScore = b;
             let was: Vec<&str> = b.clips.iter().map(|c| c.0.as_str()).collect();
             let now: Vec<&str> = clips.iter().map(|c| c.0.as_str()).collect();
             anyhow::ensure!(

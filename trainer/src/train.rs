@@ -60,6 +60,20 @@ pub fn mlp_widths_of(meta: &checkpoint::CheckpointMeta) -> Result<Vec<usize>> {
         .context("the checkpoint records no `mlp_widths` (not a from-scratch MLP run?)")
 }
 
+/// The actor of the from-scratch MLP checkpoint at `path` (`meta`: its metadata) on the
+/// fields of `spec`: built to the widths its record names, its weights loaded.
+pub fn load_mlp_actor(
+    spec: &crate::ppo::ObsSpec,
+    meta: &checkpoint::CheckpointMeta,
+    path: &std::path::Path,
+    action_size: usize,
+    log_sigma: f32,
+) -> Result<MlpPolicy> {
+    let policy = mlp_policy(spec, &mlp_widths_of(meta)?, action_size, log_sigma, 0)?;
+    checkpoint::load_actor(&policy.trainable(), path)?;
+    Ok(policy)
+}
+
 /// Arguments of `tasktokens train`.
 #[derive(clap::Args, Clone, Debug)]
 pub struct TrainArgs {

@@ -19,7 +19,7 @@ use crate::ppo::policy::MlpPolicy;
 use crate::ppo::{ObsSpec, Policy};
 use crate::run_record::{Method, RunRecord};
 use crate::sim::tasks::{TaskKind, TrackConfig};
-use crate::train::{mlp_policy, mlp_widths_of};
+use crate::train::load_mlp_actor;
 
 /// One expert's checkpoint, read but not yet loaded into a policy.
 pub struct ExpertFile {
@@ -250,8 +250,7 @@ impl Teachers {
     ) -> Result<Self> {
         let mut policies = Vec::new();
         for e in experts {
-            let p = mlp_policy(spec, &mlp_widths_of(&e.meta)?, action, log_sigma, 0)?;
-            checkpoint::load_actor(&p.trainable(), &e.path)
+            let p = load_mlp_actor(spec, &e.meta, &e.path, action, log_sigma)
                 .with_context(|| format!("--expert {}", e.path.display()))?;
             policies.push(p);
         }
