@@ -1,5 +1,5 @@
-//! Whole-clip tracking scores: how `examples/track_eval` and `pretrain expert --keep-best`
-//! judge a tracker.
+//! Whole-clip tracking scores: how `examples/track_eval`, `pretrain expert --keep-best` and
+//! `pretrain distill --keep-best` judge a tracker.
 //!
 //! Each clip is played from its beginning at a random heading, as recorded or at one time
 //! warp, without mirror images or clip switches, under deterministic actions; an episode ends
@@ -14,9 +14,10 @@ use std::sync::Arc;
 
 use anyhow::Result;
 use tasktokens_runtime::config::BfmConfig;
+use tasktokens_runtime::BfmFile;
 
 use crate::motion::MotionClip;
-use crate::ppo::{Policy, VecEnv as _};
+use crate::ppo::{EnginePolicy, Policy, VecEnv as _};
 use crate::sim::tasks::{DriftRule, TaskKind, Track, TrackConfig, CONTROL_DT, DEFAULT_MAX_DRIFT};
 use crate::sim::vec_env::{EpisodeEnd, VecEnvConfig};
 use crate::sim::CharacterModel;
@@ -237,19 +238,38 @@ pub fn score_expert(
     )
 }
 
-/// `train` / `pretrain expert --keep-best`: every few updates, scores the actor on whole clips
+/// Scores a BFM (a student of `pretrain distill`) on `clip` over `episodes` episodes, acting
+/// through the lean engine on the prompt `clip` shows.
+pub fn score_bfm(
+    file: &BfmFile,
+    clip: &WholeClip,
+    episodes: usize,
+    character: &Arc<CharacterModel>,
+) -> Result<Tally> {
+    play(
+        episodes,
+        |b, n| clip.batch_env(b, n, character, &file.config, true),
+        |env| {
+            let mut policy = EnginePolicy::new(file, &env.obs_spec(), env.num_envs())?;
+            Ok(move |obs: &[Vec<f32>]| policy.mean(obs))
+        },
+        |_, _, _| {},
+    )
+}
+
+/// `train` / `pretrain expert --keep-best` and `pretrain distill --keep-best`: every few
+/// updates (a student's iterations), scores the tracker on whole clips
 /// at one or more time warps and keeps the best checkpoint so far as `best.safetensors` beside
 /// the run's own, with its scores in `best.json` (read back on `--resume`). Better is a larger
 /// sum over the entries (a clip at a warp) of the share of episodes tracked to the end, then a
-/// lower mean body error. A tracking expert's neighbouring checkpoints can differ between none
-/// and every episode tracked, so its last checkpoint is seldom its best.
+/// lower mean body error. A tracking expert's neighbouring checkpoints, and a student's
+/// neighbouring iterations, can differ between none and every episode tracked, so the last is
+/// seldom the best.
 pub struct KeepBest {
     every: u64,
     episodes: usize,
     /// The scored entries: a label and how the clip is played.
     clips: Vec<(String, WholeClip)>,
-    character: Arc<CharacterModel>,
-    config: BfmConfig,
     dir: std::path::PathBuf,
     best: Option<BestScore>,
 }
@@ -257,7 +277,7 @@ pub struct KeepBest {
 /// What `best.json` holds: the kept checkpoint's update and its score per clip.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct BestScore {
-    /// The update of `best.safetensors`.
+    /// The update of `best.safetensors` (a student's iteration).
     pub update: u64,
     /// Episodes per clip.
     pub episodes: usize,
@@ -282,12 +302,17 @@ impl BestScore {
         a > b + 1e-9 || ((a - b).abs() <= 1e-9 && ea < eb)
     }
 
-    /// One line: each entry's share tracked and error.
+    /// One line: the update and each entry's share tracked and error.
     pub fn summary(&self) -> String {
+        format!("update {}: {}", self.update, self.entries())
+    }
+
+    /// Each entry's share tracked and error, comma-separated.
+    pub fn entries(&self) -> String {
         let parts: Vec<String> = (self.clips.iter())
             .map(|(c, t, e)| format!("{c} {:.0}% {:.2} cm", 100.0 * t, 100.0 * e))
             .collect();
-        format!("update {}: {}", self.update, parts.join(", "))
+        parts.join(", ")
     }
 }
 
@@ -295,16 +320,14 @@ impl KeepBest {
     /// Scores every `every` updates on `episodes` episodes of each of `track`'s clips but
     /// their mirror images at each time warp of `warps` (played as [`WholeClip::new`] with
     /// `reference_lead`; a score's entry is named `CLIP`, or `CLIP@WARP` at a warp other than
-    /// 1), keeping the best in `dir`. With `resume`, the best so far is read from
-    /// `dir/best.json` where there is one; it must have been scored on the same entries.
-    #[allow(clippy::too_many_arguments)]
+    /// 1; a BFM sees the full-body prompt), keeping the best in `dir`. With `resume`, the best
+    /// so far is read from `dir/best.json` where there is one; it must have been scored on the
+    /// same entries.
     pub fn new(
         every: u64,
         episodes: usize,
         warps: &[f32],
         track: &TrackConfig,
-        character: Arc<CharacterModel>,
-        config: &BfmConfig,
         dir: &std::path::Path,
         resume: bool,
     ) -> Result<Self> {
@@ -368,8 +391,6 @@ impl KeepBest {
             every,
             episodes,
             clips,
-            character,
-            config: config.clone(),
             dir: dir.to_path_buf(),
             best,
         })
@@ -380,13 +401,14 @@ impl KeepBest {
         self.best.as_ref()
     }
 
-    /// After update `update`: scores `policy` where the update is due and, where it beats
-    /// the best so far, writes `best.safetensors` with `save` (which writes the run's
-    /// checkpoint to the path it is given) and `best.json`. Returns the score where it scored.
+    /// After update `update`: where the update is due, scores the tracker with `score(clip,
+    /// episodes)` ([`score_expert`], [`score_bfm`]) and, where it beats the best so far,
+    /// writes `best.safetensors` with `save` (which writes the run's checkpoint to the path it
+    /// is given) and `best.json`. Returns the score where it scored.
     pub fn after_update(
         &mut self,
         update: u64,
-        policy: &impl Policy,
+        mut score_clip: impl FnMut(&WholeClip, usize) -> Result<Tally>,
         save: impl FnOnce(&std::path::Path) -> Result<()>,
     ) -> Result<Option<BestScore>> {
         if !update.is_multiple_of(self.every) {
@@ -398,7 +420,7 @@ impl KeepBest {
             clips: Vec::new(),
         };
         for (label, clip) in &self.clips {
-            let t = score_expert(policy, clip, self.episodes, &self.character, &self.config)?;
+            let t = score_clip(clip, self.episodes)?;
             score
                 .clips
                 .push((label.clone(), t.tracked_share(), t.mean_error()));
@@ -464,20 +486,7 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("tasktokens-keep-best-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let track = TrackConfig::with_clips(&["kick"]).unwrap();
-        let character = CharacterModel::default_humanoid();
-        let config = BfmConfig::compact_smpl();
-        let with = |warps: &[f32], resume| {
-            KeepBest::new(
-                5,
-                2,
-                warps,
-                &track,
-                character.clone(),
-                &config,
-                &dir,
-                resume,
-            )
-        };
+        let with = |warps: &[f32], resume| KeepBest::new(5, 2, warps, &track, &dir, resume);
         let make = |resume| with(&[1.0], resume);
         let mut keep = make(false).unwrap();
         let saved = std::cell::Cell::new(0);
@@ -497,19 +506,8 @@ mod tests {
         assert_eq!(saved.get(), 2);
         assert_eq!(keep.best().unwrap().update, 15);
         // Not on the update's multiple: nothing is scored.
-        let policy = crate::ppo::MlpPolicy::new(
-            &crate::ppo::ObsSpec {
-                fields: vec![("self_obs".into(), 1)],
-                critic: Vec::new(),
-            },
-            &["self_obs"],
-            &[2],
-            1,
-            -1.0,
-            0,
-        )
-        .unwrap();
-        assert!(keep.after_update(7, &policy, save).unwrap().is_none());
+        let never = |_: &WholeClip, _: usize| -> Result<Tally> { panic!("not due") };
+        assert!(keep.after_update(7, never, save).unwrap().is_none());
         // A resume reads the best back; a fresh run does not.
         assert_eq!(make(true).unwrap().best().unwrap().update, 15);
         assert!(make(false).unwrap().best().is_none());

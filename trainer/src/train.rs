@@ -379,10 +379,12 @@ fn run_loop<P: Policy>(
 /// `--keep-best` of a tracking expert's run (`train`, `pretrain expert`).
 #[derive(clap::Args, Clone, Debug)]
 pub struct KeepBestArgs {
-    /// With `--task track` and the from-scratch MLP: every this many updates, score the actor
-    /// on `--keep-best-episodes` whole episodes of each clip at each `--keep-best-warps` (from its start, as
-    /// `examples/track_eval` plays them) and keep the best so far as `best.safetensors`, its
-    /// scores in `best.json` (0: off). Not recorded: it does not change the training.
+    /// With `--task track` and the from-scratch MLP (or `pretrain distill` of tracking
+    /// experts): every this many updates (iterations), score the actor (the student, under
+    /// the full-body prompt) on `--keep-best-episodes` whole episodes of each clip at each
+    /// `--keep-best-warps` (from its start, as `examples/track_eval` plays them) and keep the
+    /// best so far as `best.safetensors`, its scores in `best.json` (0: off). Not recorded: it
+    /// does not change the training.
     #[arg(long, default_value_t = 0)]
     pub keep_best: u64,
     /// See `--keep-best`.
@@ -779,8 +781,6 @@ pub fn run(args: TrainArgs) -> Result<()> {
                     args.keep.keep_best_episodes,
                     &args.keep.keep_best_warps,
                     track,
-                    character.clone(),
-                    &bfm.config,
                     &args.out,
                     args.resume,
                 )?;
@@ -796,7 +796,10 @@ pub fn run(args: TrainArgs) -> Result<()> {
                 return Ok(());
             };
             let save = |path: &std::path::Path| checkpoint::save(p, path, record_json.clone());
-            if let Some(score) = k.after_update(p.updates, &p.policy, save)? {
+            let score_clip = |clip: &crate::track_score::WholeClip, episodes| {
+                crate::track_score::score_expert(&p.policy, clip, episodes, &character, &bfm.config)
+            };
+            if let Some(score) = k.after_update(p.updates, score_clip, save)? {
                 let best = k.best().map_or(0, |b| b.update);
                 println!("  whole clips, {}; best: update {best}", score.summary());
             }

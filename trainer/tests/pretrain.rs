@@ -321,8 +321,13 @@ fn an_imported_clip_trains_a_tracking_expert_that_distils_and_resumes() {
     );
 
     let out = root.join("bfm");
-    distill(toy_distill(&ckpt, &out, "1", false)).unwrap();
-    distill(toy_distill(&ckpt, &out, "2", true)).unwrap();
+    let keeping = |iterations, resume| {
+        let mut a = toy_distill(&ckpt, &out, iterations, resume);
+        (a.keep.keep_best, a.keep.keep_best_episodes) = (1, 2);
+        a
+    };
+    distill(keeping("1", false)).unwrap();
+    distill(keeping("2", true)).unwrap();
     let log = log_lines(&out);
     assert_eq!(
         log.iter().map(|s| s.iteration).collect::<Vec<_>>(),
@@ -330,6 +335,20 @@ fn an_imported_clip_trains_a_tracking_expert_that_distils_and_resumes() {
     );
     let bfm = BfmFile::load(out.join("bfm.safetensors")).unwrap();
     Controller::new(bfm).unwrap();
+    // `--keep-best`: the student is scored on the clip, and the best iteration is a BFM file
+    // (the resume read the first best back: a later one is kept only where it beats it).
+    let best: tasktokens_trainer::track_score::BestScore =
+        serde_json::from_slice(&std::fs::read(out.join("best.json")).unwrap()).unwrap();
+    assert!([1, 2].contains(&best.update), "{best:?}");
+    assert_eq!((best.episodes, best.clips.len()), (2, 1));
+    assert_eq!(best.clips[0].0, "glide");
+    let kept = BfmFile::load(out.join("best.safetensors")).unwrap();
+    assert_eq!(
+        kept.extra_metadata
+            .get("tasktokens.provenance.iterations")
+            .map(String::as_str),
+        Some(best.update.to_string().as_str())
+    );
 
     // A second expert on another clip: the two teach one student, which plays both clips.
     let hop_source = root.join("humanoid3d_hop.txt");

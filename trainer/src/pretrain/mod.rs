@@ -15,7 +15,8 @@
 //! Outputs of `distill` in `--out`: `bfm.safetensors` (the runtime's BFM format, rewritten
 //! atomically after every iteration, provenance in its metadata), `distill_state.safetensors`
 //! (Adam moments, counters, generator: `--resume` continues from it; the sample buffer is not
-//! kept, so a resumed run first refills it) and `log.jsonl` (one line per iteration).
+//! kept, so a resumed run first refills it), `log.jsonl` (one line per iteration) and, with
+//! `--keep-best`, `best.safetensors` and `best.json` (the best student so far on whole clips).
 
 use std::collections::HashMap;
 use std::io::Write;
@@ -52,9 +53,9 @@ use teachers::{merged_track, read_experts, Teachers};
 #[derive(clap::Subcommand, Clone, Debug)]
 pub enum PretrainCommand {
     /// Stage 1: PPO of the MLP expert on the Goals task.
-    Expert(ExpertArgs),
+    Expert(Box<ExpertArgs>),
     /// Stage 2: DAgger distillation of the expert into the masked-token BFM.
-    Distill(DistillArgs),
+    Distill(Box<DistillArgs>),
 }
 
 /// Arguments of `tasktokens pretrain expert`.
@@ -296,6 +297,12 @@ pub struct DistillArgs {
     /// the reference that pass is tested against, slower (docs/RESULTS.md).
     #[arg(long)]
     pub autograd: bool,
+    /// With tracking experts: the best student by a periodic whole-clip evaluation under the
+    /// full-body prompt, kept as `best.safetensors` (a BFM file) with its scores in
+    /// `best.json`. Neighbouring iterations of a student can differ between tracking a clip
+    /// in none and in all episodes.
+    #[command(flatten)]
+    pub keep: crate::train::KeepBestArgs,
     /// The environments (the character by default the one the expert was trained on).
     #[command(flatten)]
     pub env: EnvArgs,
@@ -567,7 +574,7 @@ impl Student {
 pub fn run(cmd: PretrainCommand) -> Result<()> {
     match cmd {
         PretrainCommand::Expert(a) => crate::train::run(a.train_args()),
-        PretrainCommand::Distill(a) => distill(a),
+        PretrainCommand::Distill(a) => distill(*a),
     }
 }
 
@@ -665,7 +672,7 @@ pub fn distill(args: DistillArgs) -> Result<()> {
         task,
         seed: env_seed,
         max_episode_steps: args.env.episode_steps,
-        character,
+        character: character.clone(),
         randomization: randomization.clone(),
         start_pose,
         ..VecEnvConfig::default()
@@ -794,6 +801,24 @@ pub fn distill(args: DistillArgs) -> Result<()> {
         args.horizon
     );
 
+    let mut keep = match (args.keep.keep_best, &motions) {
+        (0, _) => None,
+        (_, None) => bail!("--keep-best: the expert does not track clips"),
+        (every, Some(track)) => {
+            let k = crate::track_score::KeepBest::new(
+                every,
+                args.keep.keep_best_episodes,
+                &args.keep.keep_best_warps,
+                track,
+                &args.out,
+                args.resume,
+            )?;
+            if let Some(b) = k.best() {
+                println!("best so far: iteration {}: {}", b.update, b.entries());
+            }
+            Some(k)
+        }
+    };
     let log_path = args.out.join("log.jsonl");
     let mut log = crate::train::open_log(&log_path, args.resume)?;
     let mut buffer = Buffer::new(&spec, action, args.buffer);
@@ -922,6 +947,20 @@ pub fn distill(args: DistillArgs) -> Result<()> {
             stats.rollout_seconds,
             stats.learn_seconds
         );
+        if let Some(k) = keep.as_mut() {
+            let t2 = Instant::now();
+            let score_clip = |clip: &crate::track_score::WholeClip, episodes| {
+                crate::track_score::score_bfm(&out, clip, episodes, &character)
+            };
+            if let Some(score) = k.after_update(iterations, score_clip, |p| Ok(out.save(p)?))? {
+                let best = k.best().map_or(0, |b| b.update);
+                println!(
+                    "  whole clips ({:.0} s): {}; best: iteration {best}",
+                    t2.elapsed().as_secs_f64(),
+                    score.entries()
+                );
+            }
+        }
     }
     Ok(())
 }
