@@ -324,6 +324,7 @@ fn an_imported_clip_trains_a_tracking_expert_that_distils_and_resumes() {
     let keeping = |iterations, resume| {
         let mut a = toy_distill(&ckpt, &out, iterations, resume);
         (a.keep.keep_best, a.keep.keep_best_episodes) = (1, 2);
+        a.ema = Some(0.5);
         a
     };
     distill(keeping("1", false)).unwrap();
@@ -334,6 +335,12 @@ fn an_imported_clip_trains_a_tracking_expert_that_distils_and_resumes() {
         vec![1, 2]
     );
     let bfm = BfmFile::load(out.join("bfm.safetensors")).unwrap();
+    // `--ema`: the weight average is a BFM of its own, between the iterations' weights.
+    let ema = BfmFile::load(out.join("bfm_ema.safetensors")).unwrap();
+    assert_ne!(ema.content_hash(), bfm.content_hash());
+    let key = tasktokens_trainer::pretrain::EMA_KEY;
+    assert_eq!(ema.extra_metadata.get(key).map(String::as_str), Some("0.5"));
+    Controller::new(ema).unwrap();
     Controller::new(bfm).unwrap();
     // `--keep-best`: the student is scored on the clip, and the best iteration is a BFM file
     // (the resume read the first best back: a later one is kept only where it beats it).

@@ -16,7 +16,9 @@
 //! atomically after every iteration, provenance in its metadata), `distill_state.safetensors`
 //! (Adam moments, counters, generator: `--resume` continues from it; the sample buffer is not
 //! kept, so a resumed run first refills it), `log.jsonl` (one line per iteration) and, with
-//! `--keep-best`, `best.safetensors` and `best.json` (the best student so far on whole clips).
+//! `--keep-best`, `best.safetensors` and `best.json` (the best student so far on whole clips);
+//! with `--ema`, `bfm_ema.safetensors` (the running average of the student's weights,
+//! [`average`]).
 
 use std::collections::HashMap;
 use std::io::Write;
@@ -46,7 +48,9 @@ use crate::sim::vec_env::{SimRandomization, StartPose, VecEnvConfig};
 use crate::sim_env::{TARGET_POSE, TARGET_POSE_VISIBLE};
 use crate::train::TrainArgs;
 
+pub mod average;
 pub mod teachers;
+use average::WeightAverage;
 use teachers::{merged_track, read_experts, Teachers};
 
 /// The two stages of pretraining.
@@ -297,12 +301,19 @@ pub struct DistillArgs {
     /// the reference that pass is tested against, slower (docs/RESULTS.md).
     #[arg(long)]
     pub autograd: bool,
-    /// With tracking experts: the best student by a periodic whole-clip evaluation under the
-    /// full-body prompt, kept as `best.safetensors` (a BFM file) with its scores in
-    /// `best.json`. Neighbouring iterations of a student can differ between tracking a clip
+    /// With tracking experts: the best student (with `--ema`, the best weight average) by a
+    /// periodic whole-clip evaluation under the full-body prompt, kept as `best.safetensors`
+    /// (a BFM file) with its scores in `best.json`. Neighbouring iterations of a student can differ between tracking a clip
     /// in none and in all episodes.
     #[command(flatten)]
     pub keep: crate::train::KeepBestArgs,
+    /// Also keep a running average of the student's trainable weights as
+    /// `bfm_ema.safetensors`, keeping this share of it per iteration (0.98: about the last 50
+    /// iterations); `--keep-best` then scores the average. The live weights still drive the
+    /// rollouts. On `--resume` the average continues from that file (or starts at the
+    /// student where there is none).
+    #[arg(long)]
+    pub ema: Option<f32>,
     /// The environments (the character by default the one the expert was trained on).
     #[command(flatten)]
     pub env: EnvArgs,
@@ -355,6 +366,9 @@ struct DistillMeta {
 }
 
 const STATE_KEY: &str = "tasktokens.distill_state";
+
+/// The metadata key of `bfm_ema.safetensors` that records `--ema`.
+pub const EMA_KEY: &str = "tasktokens.provenance.ema_decay";
 
 /// Samples for the student: every observation field, the expert's action mean.
 struct Buffer {
@@ -801,6 +815,35 @@ pub fn distill(args: DistillArgs) -> Result<()> {
         args.horizon
     );
 
+    let ema_path = args.out.join("bfm_ema.safetensors");
+    let mut average = match args.ema {
+        None => None,
+        Some(decay) => {
+            let names = student.bfm.vars().iter().map(|(n, _)| n.as_str());
+            let from = if args.resume && ema_path.exists() {
+                let f = BfmFile::load(&ema_path)?;
+                if f.config != config {
+                    bail!(
+                        "{} has another configuration than this recipe's",
+                        ema_path.display()
+                    );
+                }
+                println!("the weight average continues from {}", ema_path.display());
+                f.weights
+            } else {
+                if args.resume {
+                    println!(
+                        "note: no {}: the weight average starts at the student",
+                        ema_path.display()
+                    );
+                }
+                file.weights.clone()
+            };
+            let a = WeightAverage::start(decay, &from, names)
+                .with_context(|| format!("the weight average ({})", ema_path.display()))?;
+            Some((decay, a))
+        }
+    };
     let mut keep = match (args.keep.keep_best, &motions) {
         (0, _) => None,
         (_, None) => bail!("--keep-best: the expert does not track clips"),
@@ -921,6 +964,17 @@ pub fn distill(args: DistillArgs) -> Result<()> {
         .to_metadata();
         out.save(&bfm_path)?;
         actor.reload(&out)?;
+        let averaged = match average.as_mut() {
+            None => None,
+            Some((decay, a)) => {
+                a.update(&file.weights)?;
+                let mut f = BfmFile::new(config.clone(), a.apply(&file.weights))?;
+                f.extra_metadata = out.extra_metadata.clone();
+                (f.extra_metadata).insert(EMA_KEY.to_string(), decay.to_string());
+                f.save(&ema_path)?;
+                Some(f)
+            }
+        };
         let meta = DistillMeta {
             iterations,
             env_steps,
@@ -949,14 +1003,21 @@ pub fn distill(args: DistillArgs) -> Result<()> {
         );
         if let Some(k) = keep.as_mut() {
             let t2 = Instant::now();
+            // The average where there is one: it is what the run makes.
+            let scored = averaged.as_ref().unwrap_or(&out);
             let score_clip = |clip: &crate::track_score::WholeClip, episodes| {
-                crate::track_score::score_bfm(&out, clip, episodes, &character)
+                crate::track_score::score_bfm(scored, clip, episodes, &character)
             };
-            if let Some(score) = k.after_update(iterations, score_clip, |p| Ok(out.save(p)?))? {
+            if let Some(score) = k.after_update(iterations, score_clip, |p| Ok(scored.save(p)?))? {
                 let best = k.best().map_or(0, |b| b.update);
                 println!(
-                    "  whole clips ({:.0} s): {}; best: iteration {best}",
+                    "  whole clips ({:.0} s{}): {}; best: iteration {best}",
                     t2.elapsed().as_secs_f64(),
+                    if averaged.is_some() {
+                        ", the weight average"
+                    } else {
+                        ""
+                    },
                     score.entries()
                 );
             }
