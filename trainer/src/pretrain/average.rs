@@ -5,8 +5,11 @@
 //! still drive the rollouts (DAgger samples the states of the policy that learns); the average
 //! is written beside them as its own BFM file.
 
+use std::path::Path;
+
 use anyhow::{bail, Context, Result};
 use tasktokens_runtime::format::{Weight, Weights};
+use tasktokens_runtime::BfmFile;
 
 /// An exponential moving average of named float tensors, moved once per iteration.
 #[derive(Clone, Debug)]
@@ -39,6 +42,43 @@ impl WeightAverage {
             })
             .collect::<Result<_>>()?;
         Ok(WeightAverage { decay, entries })
+    }
+
+    /// The average of a run: with `resume`, continued from the BFM file at `path` where there is
+    /// one (of `student`'s configuration); otherwise started at `student`.
+    pub fn resume_or_start<'a>(
+        decay: f32,
+        path: &Path,
+        resume: bool,
+        student: &BfmFile,
+        names: impl IntoIterator<Item = &'a str>,
+    ) -> Result<Self> {
+        let from = if resume && path.exists() {
+            let f = BfmFile::load(path)?;
+            if f.config != student.config {
+                bail!(
+                    "{} has another configuration than the student's",
+                    path.display()
+                );
+            }
+            println!("the weight average continues from {}", path.display());
+            f.weights
+        } else {
+            if resume {
+                println!(
+                    "note: no {}: the weight average starts at the student",
+                    path.display()
+                );
+            }
+            student.weights.clone()
+        };
+        Self::start(decay, &from, names)
+            .with_context(|| format!("the weight average ({})", path.display()))
+    }
+
+    /// The share of the average each update keeps.
+    pub fn decay(&self) -> f32 {
+        self.decay
     }
 
     /// Moves the average towards the same tensors in `weights`: `average = decay x average

@@ -611,31 +611,7 @@ pub fn distill(args: DistillArgs) -> Result<()> {
         .map(|p| p.display().to_string())
         .collect::<Vec<_>>()
         .join(", ");
-    // The student is simulated as its expert was: the expert's `--mjcf` and `--body-roles`,
-    // which this run's must not contradict.
-    let recorded = CharacterArgs::recorded(&record);
-    let given = &args.env.character;
-    if let (Some(g), Some(r)) = (&given.mjcf, &recorded.mjcf) {
-        if g != r {
-            bail!(
-                "--mjcf {}: the expert was trained on {} (its checkpoint records it)",
-                g.display(),
-                r.display()
-            );
-        }
-    }
-    if !given.body_roles.is_empty() && given.body_roles != recorded.body_roles {
-        bail!(
-            "--body-roles {}: the expert was trained with {:?} (its checkpoint records it)",
-            given.body_roles.join(","),
-            recorded.body_roles.join(",")
-        );
-    }
-    let character = CharacterArgs {
-        mjcf: given.mjcf.clone().or(recorded.mjcf),
-        body_roles: recorded.body_roles,
-    }
-    .load()?;
+    let character = expert_character(&args.env.character, &record)?;
     let config = crate::sim_env::compact_config(&character);
     let randomization = args.env.randomize.to_randomization()?;
     let resumed = if args.resume {
@@ -816,34 +792,12 @@ pub fn distill(args: DistillArgs) -> Result<()> {
     );
 
     let ema_path = args.out.join("bfm_ema.safetensors");
-    let mut average = match args.ema {
-        None => None,
-        Some(decay) => {
+    let mut average = (args.ema)
+        .map(|decay| {
             let names = student.bfm.vars().iter().map(|(n, _)| n.as_str());
-            let from = if args.resume && ema_path.exists() {
-                let f = BfmFile::load(&ema_path)?;
-                if f.config != config {
-                    bail!(
-                        "{} has another configuration than this recipe's",
-                        ema_path.display()
-                    );
-                }
-                println!("the weight average continues from {}", ema_path.display());
-                f.weights
-            } else {
-                if args.resume {
-                    println!(
-                        "note: no {}: the weight average starts at the student",
-                        ema_path.display()
-                    );
-                }
-                file.weights.clone()
-            };
-            let a = WeightAverage::start(decay, &from, names)
-                .with_context(|| format!("the weight average ({})", ema_path.display()))?;
-            Some((decay, a))
-        }
-    };
+            WeightAverage::resume_or_start(decay, &ema_path, args.resume, &file, names)
+        })
+        .transpose()?;
     let mut keep = match (args.keep.keep_best, &motions) {
         (0, _) => None,
         (_, None) => bail!("--keep-best: the expert does not track clips"),
@@ -966,11 +920,11 @@ pub fn distill(args: DistillArgs) -> Result<()> {
         actor.reload(&out)?;
         let averaged = match average.as_mut() {
             None => None,
-            Some((decay, a)) => {
+            Some(a) => {
                 a.update(&file.weights)?;
                 let mut f = BfmFile::new(config.clone(), a.apply(&file.weights))?;
                 f.extra_metadata = out.extra_metadata.clone();
-                (f.extra_metadata).insert(EMA_KEY.to_string(), decay.to_string());
+                (f.extra_metadata).insert(EMA_KEY.to_string(), a.decay().to_string());
                 f.save(&ema_path)?;
                 Some(f)
             }
@@ -1024,6 +978,36 @@ pub fn distill(args: DistillArgs) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// The character the student is simulated on: its expert's (`--mjcf`, `--body-roles`, as its
+/// checkpoint records them), which `given` (this run's flags) must not contradict.
+fn expert_character(
+    given: &CharacterArgs,
+    record: &crate::run_record::RunRecord,
+) -> Result<std::sync::Arc<crate::sim::CharacterModel>> {
+    let recorded = CharacterArgs::recorded(record);
+    if let (Some(g), Some(r)) = (&given.mjcf, &recorded.mjcf) {
+        if g != r {
+            bail!(
+                "--mjcf {}: the expert was trained on {} (its checkpoint records it)",
+                g.display(),
+                r.display()
+            );
+        }
+    }
+    if !given.body_roles.is_empty() && given.body_roles != recorded.body_roles {
+        bail!(
+            "--body-roles {}: the expert was trained with {:?} (its checkpoint records it)",
+            given.body_roles.join(","),
+            recorded.body_roles.join(",")
+        );
+    }
+    CharacterArgs {
+        mjcf: given.mjcf.clone().or(recorded.mjcf),
+        body_roles: recorded.body_roles,
+    }
+    .load()
 }
 
 fn read_state_meta(path: &Path) -> Result<DistillMeta> {
