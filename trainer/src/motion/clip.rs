@@ -131,6 +131,34 @@ impl MotionClip {
         self.pd_targets.as_ref().map(|t| &t[f * j..(f + 1) * j])
     }
 
+    /// The clip with each joint's PD target averaged over the `frames` frames centred on each
+    /// frame (fewer at the clip's ends; quaternions sign-aligned to the centre one, summed and
+    /// normalised): searched targets without their frame-to-frame jitter. Unchanged without
+    /// targets or for `frames` <= 1.
+    pub fn with_smoothed_targets(&self, frames: usize) -> MotionClip {
+        let (Some(targets), true) = (&self.pd_targets, frames > 1) else {
+            return self.clone();
+        };
+        let (n, j) = (self.num_frames(), self.num_joints());
+        let half = frames / 2;
+        let mut out = Vec::with_capacity(targets.len());
+        for f in 0..n {
+            let (lo, hi) = (f.saturating_sub(half), (f + frames - 1 - half).min(n - 1));
+            for k in 0..j {
+                let centre = targets[f * j + k];
+                let sum = (lo..=hi).fold(Quat::from_xyzw(0.0, 0.0, 0.0, 0.0), |acc, g| {
+                    let q = targets[g * j + k];
+                    acc + if q.dot(centre) < 0.0 { -q } else { q }
+                });
+                out.push(sum.normalize());
+            }
+        }
+        MotionClip {
+            pd_targets: Some(out),
+            ..self.clone()
+        }
+    }
+
     /// The PD targets at time `t` (s), slerped between the two nearest frames as
     /// [`Self::sample`] does (a looping clip wraps round); `None` without targets.
     pub fn sample_targets(&self, t: f32) -> Option<Vec<Quat>> {

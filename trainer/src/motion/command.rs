@@ -75,6 +75,11 @@ pub struct TargetsArgs {
     /// (`tasktokens export --recording FILE --sheet PNG` draws it).
     #[arg(long)]
     pub record: Option<PathBuf>,
+    /// Refine the clip's own targets (an earlier search's) instead of searching from the
+    /// reference's pose: offsets are drawn around those targets, first averaged over this
+    /// many frames (1: as they are) to take out their frame-to-frame jitter.
+    #[arg(long, value_name = "FRAMES")]
+    pub refine: Option<usize>,
 }
 
 /// Arguments of `tasktokens motion quality`.
@@ -289,6 +294,16 @@ fn targets(model: &std::sync::Arc<CharacterModel>, args: &TargetsArgs) -> Result
         lead: args.lead,
         drift_weight: args.drift_weight,
         seed: args.seed,
+        refine: args.refine.is_some(),
+    };
+    let clip = match args.refine {
+        None => clip,
+        Some(0) => bail!("--refine 0: average the targets over at least 1 frame"),
+        Some(_) if clip.pd_targets.is_none() => bail!(
+            "--refine: {} has no targets to refine (search them first)",
+            args.clip.display()
+        ),
+        Some(frames) => clip.with_smoothed_targets(frames),
     };
     anyhow::ensure!(
         cfg.beam > 0 && cfg.samples > 0 && cfg.window > 0,
@@ -314,7 +329,8 @@ fn targets(model: &std::sync::Arc<CharacterModel>, args: &TargetsArgs) -> Result
     let started = std::time::Instant::now();
     let found = search_targets(model, &sim, clip.clone(), until, &cfg);
     let seconds = started.elapsed().as_secs_f32();
-    // The plain reference: one sample per step that keeps a zero offset.
+    // The plain reference (or the targets refined): one sample per step that keeps a zero
+    // offset.
     let plain = TargetSearchConfig {
         beam: 1,
         samples: 1,
@@ -323,10 +339,13 @@ fn targets(model: &std::sync::Arc<CharacterModel>, args: &TargetsArgs) -> Result
     };
     let reference = search_targets(model, &sim, clip.clone(), until, &plain);
     println!(
-        "{}: searched {} control steps in {seconds:.1} s; largest body drift (cm) by clip time, searched targets / the reference's pose {} steps on:",
+        "{}: searched {} control steps in {seconds:.1} s; largest body drift (cm) by clip time, searched targets / {}:",
         clip.name,
         found.actions.len(),
-        args.lead
+        match args.refine {
+            Some(frames) => format!("the clip's targets averaged over {frames} frames"),
+            None => format!("the reference's pose {} steps on", args.lead),
+        }
     );
     let quarter = (0.25 / CONTROL_DT).round() as usize;
     for end in (quarter..=found.drift.len()).step_by(quarter) {

@@ -7,7 +7,7 @@ use rapier3d::glamx::{Quat, Vec3};
 
 use super::check::check;
 use super::deepmimic::{DeepMimicClip, FRAME_SIZE};
-use super::MotionClip;
+use super::{bundled, MotionClip};
 use crate::sim::CharacterModel;
 
 /// A DeepMimic frame: the root at `height` moved `x` forward, every rotation at rest, the right
@@ -778,4 +778,38 @@ fn the_content_hash_follows_every_value_but_the_source_text() {
     other.pd_path.as_mut().unwrap()[3].linear_velocity[1] += 1e-3;
     assert_ne!(other.content_hash(), h);
     assert_ne!(kick.mirrored().unwrap().content_hash(), h);
+}
+
+/// Averaging a clip's targets over 3 frames takes out an alternating jitter and keeps a
+/// steady rotation; 1 frame, or a clip without targets, is left as it is.
+#[test]
+fn smoothing_targets_takes_out_their_jitter() {
+    let mut clip = bundled("kick").unwrap();
+    let (n, j) = (clip.num_frames(), clip.num_joints());
+    let steady = Quat::from_rotation_x(0.4);
+    // Joint 0 steady (one frame given with the opposite sign: the same rotation), joint 1
+    // alternating between +-0.2 rad about z.
+    let targets: Vec<Quat> = (0..n)
+        .flat_map(|f| {
+            (0..j).map(move |k| match k {
+                0 if f == 3 => -steady,
+                0 => steady,
+                1 => Quat::from_rotation_z(if f % 2 == 0 { 0.2 } else { -0.2 }),
+                _ => Quat::IDENTITY,
+            })
+        })
+        .collect();
+    clip.pd_targets = Some(targets);
+    let smooth = clip.with_smoothed_targets(3);
+    smooth.validate(None).unwrap();
+    for f in 1..n - 1 {
+        let t = smooth.targets(f).unwrap();
+        assert!(t[0].angle_between(steady) < 1e-3, "frame {f}");
+        // Two of three frames one way: a third of the swing is left.
+        let swing = t[1].angle_between(Quat::IDENTITY);
+        assert!((swing - 0.2 / 3.0).abs() < 1e-3, "frame {f}: {swing}");
+    }
+    assert_eq!(clip.with_smoothed_targets(1), clip);
+    let plain = bundled("walk").unwrap();
+    assert_eq!(plain.with_smoothed_targets(5), plain);
 }

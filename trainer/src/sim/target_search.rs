@@ -51,6 +51,9 @@ pub struct TargetSearchConfig {
     pub drift_weight: f32,
     /// Seed of the offsets.
     pub seed: u64,
+    /// Offset the clip's own targets ([`MotionClip::pd_targets`], e.g. an earlier search's,
+    /// smoothed) instead of the reference's pose `lead` steps ahead: a refinement of them.
+    pub refine: bool,
 }
 
 impl Default for TargetSearchConfig {
@@ -64,6 +67,7 @@ impl Default for TargetSearchConfig {
             lead: 3,
             drift_weight: 10.0,
             seed: 0,
+            refine: false,
         }
     }
 }
@@ -133,10 +137,11 @@ fn offset_action(task: &Track, offset: &[f32]) -> Vec<f32> {
 
 /// Searches targets for `clip` from its first frame until clip time `until` (s) or its end,
 /// with the character `model` under `sim` (see the module docs); targets the clip has already
-/// are ignored. Deterministic for a given configuration, whatever rayon's thread count.
+/// are ignored unless `cfg.refine` asks to offset them. Deterministic for a given
+/// configuration, whatever rayon's thread count.
 ///
 /// # Panics
-/// When `beam`, `samples` or `window` is 0.
+/// When `beam`, `samples` or `window` is 0, or `cfg.refine` is set for a clip without targets.
 pub fn search_targets(
     model: &Arc<CharacterModel>,
     sim: &SimConfig,
@@ -153,8 +158,13 @@ pub fn search_targets(
     } else {
         until.min(clip.duration())
     };
-    // The search offsets the reference's own pose ahead, not targets the clip already has.
-    let clip = if clip.pd_targets.is_some() {
+    assert!(
+        !cfg.refine || clip.pd_targets.is_some(),
+        "target search: refining needs a clip with targets"
+    );
+    // The search offsets the reference's own pose ahead, not targets the clip already has
+    // (unless it refines them).
+    let clip = if clip.pd_targets.is_some() && !cfg.refine {
         Arc::new(MotionClip {
             pd_targets: None,
             ..(*clip).clone()
@@ -442,6 +452,42 @@ mod tests {
         for (a, b) in with.targets(late).unwrap().iter().zip(&ahead) {
             assert!(a.angle_between(*b) < 2e-3, "{}", a.angle_between(*b));
         }
+    }
+
+    /// A refinement starts from the clip's own targets: with no offsets drawn it drives them,
+    /// where a fresh search drives the reference's pose ahead.
+    #[test]
+    fn a_refinement_offsets_the_clips_own_targets() {
+        let model = CharacterModel::default_humanoid();
+        let clip = bundled("kick").unwrap();
+        let action: Vec<f32> = (0..model.num_dofs())
+            .map(|d| 0.05 * ((d % 5) as f32 - 2.0))
+            .collect();
+        let search = TargetSearch {
+            actions: vec![action.clone(); 10],
+            drift: vec![0.1; 10],
+            path: Vec::new(),
+        };
+        let with = Arc::new(with_targets(&model, &clip, &search, 3, 0.5));
+        let plain = |refine| TargetSearchConfig {
+            beam: 1,
+            samples: 1,
+            window: 1,
+            refine,
+            ..small()
+        };
+        let sim = SimConfig::default();
+        let off = |a: &[f32]| {
+            a.iter()
+                .zip(&action)
+                .fold(0f32, |m, (x, y)| m.max((x - y).abs()))
+        };
+        let refined = search_targets(&model, &sim, with.clone(), 0.2, &plain(true));
+        for a in &refined.actions {
+            assert!(off(a) < 1e-4, "off the clip's targets by {}", off(a));
+        }
+        let fresh = search_targets(&model, &sim, with, 0.2, &plain(false));
+        assert!(off(&fresh.actions[0]) > 0.01);
     }
 }
 
