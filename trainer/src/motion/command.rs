@@ -297,7 +297,12 @@ fn targets(model: &std::sync::Arc<CharacterModel>, args: &TargetsArgs) -> Result
         refine: args.refine.is_some(),
     };
     let clip = match args.refine {
-        None => clip,
+        // A fresh search: the frames it does not keep drive the reference's pose ahead.
+        None => MotionClip {
+            pd_targets: None,
+            pd_path: None,
+            ..clip
+        },
         Some(0) => bail!("--refine 0: average the targets over at least 1 frame"),
         Some(_) if clip.pd_targets.is_none() => bail!(
             "--refine: {} has no targets to refine (search them first)",

@@ -277,8 +277,9 @@ pub fn search_targets(
 
 /// `clip` with [`MotionClip::pd_targets`] from `search`: per frame, the searched action of the
 /// control steps around the frame's time (slerped between them, as local rotations), for the
-/// frames up to the last step whose drift stayed within `max_drift` (m); beyond it, the
-/// reference's pose `lead` control steps ahead, as Track would drive without targets. The
+/// frames up to the last step whose drift stayed within `max_drift` (m); beyond it, what Track
+/// would drive there: `clip`'s own targets where it has them (those a refinement started
+/// from), else the reference's pose `lead` control steps ahead. The
 /// path's states over the same span become [`MotionClip::pd_path`] (none when the search's
 /// path is empty).
 pub fn with_targets(
@@ -311,6 +312,8 @@ pub fn with_targets(
             let next = (i + 1).min(kept - 1);
             let (a, b) = (locals(&search.actions[i]), locals(&search.actions[next]));
             targets.extend(a.iter().zip(&b).map(|(a, b)| a.slerp(*b, s).normalize()));
+        } else if let Some(own) = clip.targets(f) {
+            targets.extend_from_slice(own);
         } else {
             let (_, local) = clip.sample(t + lead as f32 * CONTROL_DT);
             targets.extend(local);
@@ -423,7 +426,10 @@ mod tests {
     #[test]
     fn a_clip_with_targets_gives_track_its_reference_action() {
         let model = CharacterModel::default_humanoid();
-        let clip = bundled("kick").unwrap();
+        let clip = MotionClip {
+            pd_targets: None,
+            ..bundled("kick").unwrap()
+        };
         let dofs = model.num_dofs();
         // A made-up search: 10 steps of one fixed action, the 6th step over the drift limit.
         let action: Vec<f32> = (0..dofs).map(|d| 0.05 * ((d % 5) as f32 - 2.0)).collect();
@@ -486,8 +492,12 @@ mod tests {
         for a in &refined.actions {
             assert!(off(a) < 1e-4, "off the clip's targets by {}", off(a));
         }
-        let fresh = search_targets(&model, &sim, with, 0.2, &plain(false));
+        let fresh = search_targets(&model, &sim, with.clone(), 0.2, &plain(false));
         assert!(off(&fresh.actions[0]) > 0.01);
+        // The refined clip keeps the targets it started from past the steps searched.
+        let out = with_targets(&model, &with, &refined, 3, 0.5);
+        let late = out.num_frames() - 5;
+        assert_eq!(out.targets(late), with.targets(late));
     }
 }
 
