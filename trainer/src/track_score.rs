@@ -401,8 +401,8 @@ impl KeepBest {
         self.best.as_ref()
     }
 
-    /// After update `update`: where the update is due, scores the tracker with `score(clip,
-    /// episodes)` ([`score_expert`], [`score_bfm`]) and, where it beats the best so far,
+    /// After update `update`: where the update is due, scores the tracker with
+    /// `score_clip(clip, episodes)` ([`score_expert`], [`score_bfm`]) and, where it beats the best so far,
     /// writes `best.safetensors` with `save` (which writes the run's checkpoint to the path it
     /// is given) and `best.json`. Returns the score where it scored.
     pub fn after_update(

@@ -376,7 +376,8 @@ fn run_loop<P: Policy>(
     Ok(())
 }
 
-/// `--keep-best` of a tracking expert's run (`train`, `pretrain expert`).
+/// `--keep-best` of a tracking expert's run (`train`, `pretrain expert`) or a student's
+/// (`pretrain distill`).
 #[derive(clap::Args, Clone, Debug)]
 pub struct KeepBestArgs {
     /// With `--task track` and the from-scratch MLP (or `pretrain distill` of tracking

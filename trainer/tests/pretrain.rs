@@ -328,6 +328,13 @@ fn an_imported_clip_trains_a_tracking_expert_that_distils_and_resumes() {
         a
     };
     distill(keeping("1", false)).unwrap();
+    let ema1 = BfmFile::load(out.join("bfm_ema.safetensors")).unwrap();
+    let bfm1 = BfmFile::load(out.join("bfm.safetensors")).unwrap();
+    // A trainable tensor: the average (half the start, half iteration 1) is not the student.
+    let (name, _) = (ema1.weights.iter())
+        .find(|(n, w)| w.values() != bfm1.weights.get(n).and_then(|b| b.values()))
+        .expect("the average differs from the student in a trainable tensor");
+    let name = name.to_string();
     distill(keeping("2", true)).unwrap();
     let log = log_lines(&out);
     assert_eq!(
@@ -340,6 +347,15 @@ fn an_imported_clip_trains_a_tracking_expert_that_distils_and_resumes() {
     assert_ne!(ema.content_hash(), bfm.content_hash());
     let key = tasktokens_trainer::pretrain::EMA_KEY;
     assert_eq!(ema.extra_metadata.get(key).map(String::as_str), Some("0.5"));
+    // The resume continued the average: half of iteration 1's average, half iteration 2.
+    let values = |f: &BfmFile| f.weights.values(&name).unwrap().to_vec();
+    let (a1, a2, b2) = (values(&ema1), values(&ema), values(&bfm));
+    for ((a1, a2), b2) in a1.iter().zip(&a2).zip(&b2) {
+        assert!(
+            (a2 - (0.5 * a1 + 0.5 * b2)).abs() < 1e-6,
+            "{name}: {a2} vs {a1}, {b2}"
+        );
+    }
     Controller::new(ema).unwrap();
     Controller::new(bfm).unwrap();
     // `--keep-best`: the student is scored on the clip, and the best iteration is a BFM file

@@ -132,29 +132,47 @@ impl MotionClip {
     }
 
     /// The clip with each joint's PD target averaged over the `frames` frames centred on each
-    /// frame (fewer at the clip's ends; quaternions sign-aligned to the centre one, summed and
-    /// normalised): searched targets without their frame-to-frame jitter. Unchanged without
-    /// targets or for `frames` <= 1.
+    /// frame (an odd number; an even one counts one more; quaternions sign-aligned to the
+    /// centre one, summed and normalised): searched targets without their frame-to-frame
+    /// jitter. The window wraps round a looping clip, whose last frame is its first, and
+    /// shrinks at the ends of one that does not loop. The searched path is dropped (it was
+    /// found under the old targets). Unchanged without targets or for `frames` <= 1.
     pub fn with_smoothed_targets(&self, frames: usize) -> MotionClip {
         let (Some(targets), true) = (&self.pd_targets, frames > 1) else {
             return self.clone();
         };
         let (n, j) = (self.num_frames(), self.num_joints());
-        let half = frames / 2;
+        // A looping clip's frames repeat every n - 1 (the last is the first again).
+        let period = if self.looping {
+            n.saturating_sub(1).max(1)
+        } else {
+            n
+        };
+        let half = (frames / 2).min(period) as i64;
         let mut out = Vec::with_capacity(targets.len());
         for f in 0..n {
-            let (lo, hi) = (f.saturating_sub(half), (f + frames - 1 - half).min(n - 1));
+            let window = (f as i64 - half..=f as i64 + half).filter_map(|g| {
+                if self.looping {
+                    Some(g.rem_euclid(period as i64) as usize)
+                } else {
+                    (0..n as i64).contains(&g).then_some(g as usize)
+                }
+            });
+            let frame = if self.looping { f % period } else { f };
             for k in 0..j {
-                let centre = targets[f * j + k];
-                let sum = (lo..=hi).fold(Quat::from_xyzw(0.0, 0.0, 0.0, 0.0), |acc, g| {
-                    let q = targets[g * j + k];
-                    acc + if q.dot(centre) < 0.0 { -q } else { q }
-                });
+                let centre = targets[frame * j + k];
+                let sum = window
+                    .clone()
+                    .fold(Quat::from_xyzw(0.0, 0.0, 0.0, 0.0), |acc, g| {
+                        let q = targets[g * j + k];
+                        acc + if q.dot(centre) < 0.0 { -q } else { q }
+                    });
                 out.push(sum.normalize());
             }
         }
         MotionClip {
             pd_targets: Some(out),
+            pd_path: None,
             ..self.clone()
         }
     }

@@ -77,7 +77,9 @@ pub struct TargetsArgs {
     pub record: Option<PathBuf>,
     /// Refine the clip's own targets (an earlier search's) instead of searching from the
     /// reference's pose: offsets are drawn around those targets, first averaged over this
-    /// many frames (1: as they are) to take out their frame-to-frame jitter.
+    /// many frames (odd; 1: as they are) to take out their frame-to-frame jitter. Frames past
+    /// the span the refinement keeps hold the averaged targets, so a second refinement of the
+    /// result averages them again.
     #[arg(long, value_name = "FRAMES")]
     pub refine: Option<usize>,
 }
@@ -303,7 +305,9 @@ fn targets(model: &std::sync::Arc<CharacterModel>, args: &TargetsArgs) -> Result
             pd_path: None,
             ..clip
         },
-        Some(0) => bail!("--refine 0: average the targets over at least 1 frame"),
+        Some(f) if f.is_multiple_of(2) => bail!(
+            "--refine {f}: average the targets over an odd number of frames (a window centred on each)"
+        ),
         Some(_) if clip.pd_targets.is_none() => bail!(
             "--refine: {} has no targets to refine (search them first)",
             args.clip.display()

@@ -780,21 +780,23 @@ fn the_content_hash_follows_every_value_but_the_source_text() {
     assert_ne!(kick.mirrored().unwrap().content_hash(), h);
 }
 
-/// Averaging a clip's targets over 3 frames takes out an alternating jitter and keeps a
-/// steady rotation; 1 frame, or a clip without targets, is left as it is.
+/// Averaging a clip's targets over 3 frames takes out an alternating jitter whatever the sign
+/// a rotation is stored with, and keeps a steady rotation; a looping clip's window wraps round
+/// its seam; 1 frame, or a clip without targets, is left as it is; even counts are refused.
 #[test]
 fn smoothing_targets_takes_out_their_jitter() {
     let mut clip = bundled("kick").unwrap();
     let (n, j) = (clip.num_frames(), clip.num_joints());
     let steady = Quat::from_rotation_x(0.4);
-    // Joint 0 steady (one frame given with the opposite sign: the same rotation), joint 1
-    // alternating between +-0.2 rad about z.
+    // Joint 0 steady, joint 1 alternating between +-0.2 rad about z (frame 3 stored with the
+    // opposite sign: the same rotation).
+    let swing = |f: usize| Quat::from_rotation_z(if f.is_multiple_of(2) { 0.2 } else { -0.2 });
     let targets: Vec<Quat> = (0..n)
         .flat_map(|f| {
             (0..j).map(move |k| match k {
-                0 if f == 3 => -steady,
                 0 => steady,
-                1 => Quat::from_rotation_z(if f % 2 == 0 { 0.2 } else { -0.2 }),
+                1 if f == 3 => -swing(f),
+                1 => swing(f),
                 _ => Quat::IDENTITY,
             })
         })
@@ -802,13 +804,21 @@ fn smoothing_targets_takes_out_their_jitter() {
     clip.pd_targets = Some(targets);
     let smooth = clip.with_smoothed_targets(3);
     smooth.validate(None).unwrap();
+    assert!(smooth.pd_path.is_none());
     for f in 1..n - 1 {
         let t = smooth.targets(f).unwrap();
         assert!(t[0].angle_between(steady) < 1e-3, "frame {f}");
-        // Two of three frames one way: a third of the swing is left.
-        let swing = t[1].angle_between(Quat::IDENTITY);
-        assert!((swing - 0.2 / 3.0).abs() < 1e-3, "frame {f}: {swing}");
+        // Two of three frames on the neighbours' side: a third of their swing is left.
+        let q = if t[1].w < 0.0 { -t[1] } else { t[1] };
+        let about_z = 2.0 * q.z.atan2(q.w);
+        let want = if f.is_multiple_of(2) { -0.2 } else { 0.2 } / 3.0;
+        assert!((about_z - want).abs() < 1e-3, "frame {f}: {about_z}");
     }
+    // Looping: the first and the last frame (the same time) get the same average.
+    let mut looping = clip.clone();
+    looping.looping = true;
+    let smooth = looping.with_smoothed_targets(5);
+    assert_eq!(smooth.targets(0), smooth.targets(n - 1));
     assert_eq!(clip.with_smoothed_targets(1), clip);
     let plain = bundled("walk").unwrap();
     assert_eq!(plain.with_smoothed_targets(5), plain);

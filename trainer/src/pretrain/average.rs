@@ -44,34 +44,50 @@ impl WeightAverage {
         Ok(WeightAverage { decay, entries })
     }
 
-    /// The average of a run: with `resume`, continued from the BFM file at `path` where there is
-    /// one (of `student`'s configuration); otherwise started at `student`.
+    /// The average of a run: on a resume at iteration `resumed`, continued from the BFM file at
+    /// `path` where there is one of `student`'s configuration written at that iteration (as
+    /// `written_at` reads it from the file); otherwise started at `student`, with a note on a
+    /// resume.
     pub fn resume_or_start<'a>(
         decay: f32,
         path: &Path,
-        resume: bool,
+        resumed: Option<u64>,
+        written_at: impl Fn(&BfmFile) -> Option<u64>,
         student: &BfmFile,
         names: impl IntoIterator<Item = &'a str>,
     ) -> Result<Self> {
-        let from = if resume && path.exists() {
-            let f = BfmFile::load(path)?;
-            if f.config != student.config {
-                bail!(
-                    "{} has another configuration than the student's",
-                    path.display()
-                );
+        let kept = match resumed {
+            Some(iteration) if path.exists() => {
+                let f = BfmFile::load(path)?;
+                if f.config != student.config {
+                    bail!(
+                        "{} has another configuration than the student's",
+                        path.display()
+                    );
+                }
+                let written = written_at(&f);
+                if written == Some(iteration) {
+                    println!("the weight average continues from {}", path.display());
+                    Some(f.weights)
+                } else {
+                    println!(
+                        "note: {} was written at iteration {}, the run resumes at {iteration}: the weight average starts at the student",
+                        path.display(),
+                        written.map_or("unknown".into(), |w| w.to_string())
+                    );
+                    None
+                }
             }
-            println!("the weight average continues from {}", path.display());
-            f.weights
-        } else {
-            if resume {
+            Some(_) => {
                 println!(
                     "note: no {}: the weight average starts at the student",
                     path.display()
                 );
+                None
             }
-            student.weights.clone()
+            None => None,
         };
+        let from = kept.unwrap_or_else(|| student.weights.clone());
         Self::start(decay, &from, names)
             .with_context(|| format!("the weight average ({})", path.display()))
     }

@@ -302,9 +302,7 @@ pub struct DistillArgs {
     #[arg(long)]
     pub autograd: bool,
     /// With tracking experts: the best student (with `--ema`, the best weight average) by a
-    /// periodic whole-clip evaluation under the full-body prompt, kept as `best.safetensors`
-    /// (a BFM file) with its scores in `best.json`. Neighbouring iterations of a student can differ between tracking a clip
-    /// in none and in all episodes.
+    /// periodic whole-clip evaluation under the full-body prompt (`best.safetensors`).
     #[command(flatten)]
     pub keep: crate::train::KeepBestArgs,
     /// Also keep a running average of the student's trainable weights as
@@ -688,6 +686,28 @@ pub fn distill(args: DistillArgs) -> Result<()> {
         };
         track.path_starts = share;
     }
+    // The flags that need no rollout are checked before any.
+    if let Some(d) = args.ema.filter(|d| !(0.0..1.0).contains(d)) {
+        bail!("--ema {d}: the share of the average kept per iteration must be from 0 to below 1");
+    }
+    let mut keep = match (args.keep.keep_best, &motions) {
+        (0, _) => None,
+        (_, None) => bail!("--keep-best: the expert does not track clips"),
+        (every, Some(track)) => {
+            let k = crate::track_score::KeepBest::new(
+                every,
+                args.keep.keep_best_episodes,
+                &args.keep.keep_best_warps,
+                track,
+                &args.out,
+                args.resume,
+            )?;
+            if let Some(b) = k.best() {
+                println!("best so far: iteration {}: {}", b.update, b.entries());
+            }
+            Some(k)
+        }
+    };
     let mut env = crate::train::task_env(env_cfg, &config, motions.as_ref())?.with_prompt(true)?;
     let spec = env.obs_spec();
     let action = env.action_size();
@@ -795,27 +815,13 @@ pub fn distill(args: DistillArgs) -> Result<()> {
     let mut average = (args.ema)
         .map(|decay| {
             let names = student.bfm.vars().iter().map(|(n, _)| n.as_str());
-            WeightAverage::resume_or_start(decay, &ema_path, args.resume, &file, names)
+            let resumed = resumed.as_ref().map(|m| m.iterations);
+            let written_at = |f: &BfmFile| {
+                DistillProvenance::from_metadata(&f.extra_metadata).map(|p| p.iterations)
+            };
+            WeightAverage::resume_or_start(decay, &ema_path, resumed, written_at, &file, names)
         })
         .transpose()?;
-    let mut keep = match (args.keep.keep_best, &motions) {
-        (0, _) => None,
-        (_, None) => bail!("--keep-best: the expert does not track clips"),
-        (every, Some(track)) => {
-            let k = crate::track_score::KeepBest::new(
-                every,
-                args.keep.keep_best_episodes,
-                &args.keep.keep_best_warps,
-                track,
-                &args.out,
-                args.resume,
-            )?;
-            if let Some(b) = k.best() {
-                println!("best so far: iteration {}: {}", b.update, b.entries());
-            }
-            Some(k)
-        }
-    };
     let log_path = args.out.join("log.jsonl");
     let mut log = crate::train::open_log(&log_path, args.resume)?;
     let mut buffer = Buffer::new(&spec, action, args.buffer);

@@ -494,10 +494,12 @@ mod tests {
         }
         let fresh = search_targets(&model, &sim, with.clone(), 0.2, &plain(false));
         assert!(off(&fresh.actions[0]) > 0.01);
-        // The refined clip keeps the targets it started from past the steps searched.
+        // Past the steps kept, a clip keeps the targets it had: the refined one those it
+        // started from, and those the bundled kick's own (not the reference's pose ahead).
         let out = with_targets(&model, &with, &refined, 3, 0.5);
         let late = out.num_frames() - 5;
         assert_eq!(out.targets(late), with.targets(late));
+        assert_eq!(out.targets(late), clip.targets(late));
     }
 }
 
