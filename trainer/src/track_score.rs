@@ -272,6 +272,7 @@ pub struct KeepBest {
     clips: Vec<(String, WholeClip)>,
     dir: std::path::PathBuf,
     best: Option<BestScore>,
+    weights: Option<String>,
 }
 
 /// What `best.json` holds: the kept checkpoint's update and its score per clip.
@@ -284,6 +285,10 @@ pub struct BestScore {
     /// Per entry (a clip at one warp: `CLIP`, or `CLIP@WARP` at a warp other than 1): its
     /// label, the share tracked to the end and the mean body error (m).
     pub clips: Vec<(String, f64, f64)>,
+    /// What was scored where it was not the run's own weights: `weight average` for
+    /// `pretrain distill --ema` (absent in records from before the field).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub weights: Option<String>,
 }
 
 impl BestScore {
@@ -393,7 +398,26 @@ impl KeepBest {
             clips,
             dir: dir.to_path_buf(),
             best,
+            weights: None,
         })
+    }
+
+    /// Scores `weights` (see [`BestScore::weights`]; `None`: the run's own) from now on; a
+    /// best so far that scored other weights is refused, as a best on other entries is.
+    pub fn scoring(mut self, weights: Option<&str>) -> Result<Self> {
+        let weights = weights.map(str::to_string);
+        if let Some(b) = self.best.as_ref().filter(|b| b.weights != weights) {
+            let name =
+                |w: &Option<String>| w.clone().unwrap_or_else(|| "the run's own weights".into());
+            anyhow::bail!(
+                "{}: the best so far scored {}, this run scores {} (move best.json and best.safetensors aside)",
+                self.dir.join("best.json").display(),
+                name(&b.weights),
+                name(&weights)
+            );
+        }
+        self.weights = weights;
+        Ok(self)
     }
 
     /// The best kept so far.
@@ -418,6 +442,7 @@ impl KeepBest {
             update,
             episodes: self.episodes,
             clips: Vec::new(),
+            weights: self.weights.clone(),
         };
         for (label, clip) in &self.clips {
             let t = score_clip(clip, self.episodes)?;
@@ -462,6 +487,7 @@ mod tests {
             clips: (clips.iter())
                 .map(|&(t, e)| (name.to_string(), t, e))
                 .collect(),
+            weights: None,
         }
     }
 
@@ -524,6 +550,29 @@ mod tests {
         let a = labels(with(&[1.15, 0.9, 1.0], false).unwrap());
         assert_eq!(a, labels(with(&[0.9, 1.0, 1.15, 1.0], false).unwrap()));
         assert_eq!(a, ["kick@0.9", "kick", "kick@1.15"]);
+        // A best of the run's own weights is not one of a weight average's.
+        let err = format!(
+            "{:#}",
+            make(true)
+                .unwrap()
+                .scoring(Some("weight average"))
+                .err()
+                .unwrap()
+        );
+        assert!(
+            err.contains("weight average") && err.contains("aside"),
+            "{err}"
+        );
+        assert_eq!(
+            make(true)
+                .unwrap()
+                .scoring(None)
+                .unwrap()
+                .best()
+                .unwrap()
+                .update,
+            15
+        );
         // Without the checkpoint, best.json is no best.
         std::fs::remove_file(dir.join("best.safetensors")).unwrap();
         assert!(make(true).unwrap().best().is_none());

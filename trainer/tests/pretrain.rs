@@ -364,6 +364,7 @@ fn an_imported_clip_trains_a_tracking_expert_that_distils_and_resumes() {
         serde_json::from_slice(&std::fs::read(out.join("best.json")).unwrap()).unwrap();
     assert!([1, 2].contains(&best.update), "{best:?}");
     assert_eq!((best.episodes, best.clips.len()), (2, 1));
+    assert_eq!(best.weights.as_deref(), Some("weight average"));
     assert_eq!(best.clips[0].0, "glide");
     let kept = BfmFile::load(out.join("best.safetensors")).unwrap();
     assert_eq!(

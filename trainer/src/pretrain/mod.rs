@@ -701,7 +701,8 @@ pub fn distill(args: DistillArgs) -> Result<()> {
                 track,
                 &args.out,
                 args.resume,
-            )?;
+            )?
+            .scoring(args.ema.map(|_| "weight average"))?;
             if let Some(b) = k.best() {
                 println!("best so far: iteration {}: {}", b.update, b.entries());
             }
