@@ -400,6 +400,34 @@ pub struct KeepBestArgs {
     pub keep_best_warps: Vec<f32>,
 }
 
+impl KeepBestArgs {
+    /// The keeper these flags ask for, scoring `track`'s clips and keeping the best in `dir`
+    /// (none at `--keep-best 0`); `track` is `None` where the run tracks no clips, which
+    /// `--keep-best` refuses.
+    pub fn keeper(
+        &self,
+        track: Option<&TrackConfig>,
+        dir: &std::path::Path,
+        resume: bool,
+    ) -> Result<Option<crate::track_score::KeepBest>> {
+        if self.keep_best == 0 {
+            return Ok(None);
+        }
+        let Some(track) = track else {
+            bail!("--keep-best: the expert does not track clips");
+        };
+        let k = crate::track_score::KeepBest::new(
+            self.keep_best,
+            self.keep_best_episodes,
+            &self.keep_best_warps,
+            track,
+            dir,
+            resume,
+        )?;
+        Ok(Some(k))
+    }
+}
+
 /// A share from 0 to 1 (`--path-starts`, `--expert-floor`, `--visible-probability`).
 pub(crate) fn parse_share<T>(s: &str) -> std::result::Result<T, String>
 where
@@ -773,24 +801,10 @@ pub fn run(args: TrainArgs) -> Result<()> {
             }
         }
         let mut ppo = Ppo::new(policy, spec, args.ppo.clone())?;
-        let mut keep = match args.keep.keep_best {
-            0 => None,
-            every => {
-                let track = motions.as_ref().expect("--keep-best runs are Track runs");
-                let k = crate::track_score::KeepBest::new(
-                    every,
-                    args.keep.keep_best_episodes,
-                    &args.keep.keep_best_warps,
-                    track,
-                    &args.out,
-                    args.resume,
-                )?;
-                if let Some(b) = k.best() {
-                    println!("best so far: {}", b.summary());
-                }
-                Some(k)
-            }
-        };
+        let mut keep = args.keep.keeper(motions.as_ref(), &args.out, args.resume)?;
+        if let Some(b) = keep.as_ref().and_then(|k| k.best()) {
+            println!("best so far: {}", b.summary());
+        }
         let record_json = record.to_json()?;
         return run_loop(&mut ppo, &mut env, &args, record, |p| {
             let Some(k) = keep.as_mut() else {

@@ -11,6 +11,16 @@ use anyhow::{bail, Context, Result};
 use tasktokens_runtime::format::{Weight, Weights};
 use tasktokens_runtime::BfmFile;
 
+/// Checks `--ema`'s decay: the share of the average kept per update, from 0 to below 1.
+pub fn check_decay(decay: f32) -> Result<()> {
+    if !(0.0..1.0).contains(&decay) {
+        bail!(
+            "--ema {decay}: the share of the average kept per iteration must be from 0 to below 1"
+        );
+    }
+    Ok(())
+}
+
 /// An exponential moving average of named float tensors, moved once per iteration.
 #[derive(Clone, Debug)]
 pub struct WeightAverage {
@@ -27,9 +37,7 @@ impl WeightAverage {
         weights: &Weights,
         names: impl IntoIterator<Item = &'a str>,
     ) -> Result<Self> {
-        if !(0.0..1.0).contains(&decay) {
-            bail!("--ema {decay}: the share of the average kept per iteration must be from 0 to below 1");
-        }
+        check_decay(decay)?;
         let entries = (names.into_iter())
             .map(|name| {
                 let w = weights

@@ -687,28 +687,15 @@ pub fn distill(args: DistillArgs) -> Result<()> {
         track.path_starts = share;
     }
     // The flags that need no rollout are checked before any.
-    if let Some(d) = args.ema.filter(|d| !(0.0..1.0).contains(d)) {
-        bail!("--ema {d}: the share of the average kept per iteration must be from 0 to below 1");
+    if let Some(decay) = args.ema {
+        average::check_decay(decay)?;
     }
-    let mut keep = match (args.keep.keep_best, &motions) {
-        (0, _) => None,
-        (_, None) => bail!("--keep-best: the expert does not track clips"),
-        (every, Some(track)) => {
-            let k = crate::track_score::KeepBest::new(
-                every,
-                args.keep.keep_best_episodes,
-                &args.keep.keep_best_warps,
-                track,
-                &args.out,
-                args.resume,
-            )?
-            .scoring(args.ema.map(|_| "weight average"))?;
-            if let Some(b) = k.best() {
-                println!("best so far: iteration {}: {}", b.update, b.entries());
-            }
-            Some(k)
-        }
-    };
+    let mut keep = (args.keep.keeper(motions.as_ref(), &args.out, args.resume)?)
+        .map(|k| k.scoring(args.ema.map(|_| "weight average")))
+        .transpose()?;
+    if let Some(b) = keep.as_ref().and_then(|k| k.best()) {
+        println!("best so far: iteration {}: {}", b.update, b.entries());
+    }
     let mut env = crate::train::task_env(env_cfg, &config, motions.as_ref())?.with_prompt(true)?;
     let spec = env.obs_spec();
     let action = env.action_size();
