@@ -1,21 +1,26 @@
 //! The demo behind the README's first command (`cargo run --release --example demo`): one
 //! simulated humanoid driven by BFM and task-encoder files through the runtime's
-//! [`Controller`], switching tasks on a schedule (Direction, then Steering, then Reach), with the
-//! step latency and each segment's outcome measured and the motion written as BVH, a PNG of the
-//! path and the raw recording.
+//! [`Controller`], switching tasks on a schedule (Direction, then Steering, then Reach), then
+//! following a motion-capture kick from its prompt alone, with the step latency and each
+//! segment's outcome measured and the motion written as BVH, a PNG of the path and the raw
+//! recording.
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use tasktokens_runtime::controller::{CharacterInput, Controller};
+use tasktokens_runtime::controller::{CharacterId, CharacterInput, Controller, Prompt};
 use tasktokens_runtime::{BfmFile, TaskEncoderFile};
 
 use crate::export::{trajectory_png, write_bvh, Recording};
-use crate::sim::tasks::{heading_of, rot, Reach, ReachConfig, Task, TaskKind};
+use crate::run_record::EncoderProvenance;
+use crate::sim::tasks::{heading_of, rot, DriftRule, Reach, ReachConfig, Task, TaskKind, Track};
+use crate::sim::vec_env::StartPose;
 use crate::sim::{SimConfig, World};
+use crate::track_score::WholeClip;
 
 /// The schedule: encoder file stem (`{models}/{stem}.safetensors`) and task, in order.
 pub const SCHEDULE: [(&str, TaskKind); 3] = [
@@ -23,6 +28,11 @@ pub const SCHEDULE: [(&str, TaskKind); 3] = [
     ("steering", TaskKind::Steering),
     ("reach", TaskKind::Reach),
 ];
+
+/// The bundled clip the last segment plays from its prompt alone, with no task encoder: the
+/// BFM is shown the clip's future poses (every conditioning body), as a game would drive it
+/// from authored animation, and the segment succeeds where no body strays 0.5 m from the clip.
+pub const PROMPTED_CLIP: &str = "kick";
 
 /// Settings of [`run_demo`].
 #[derive(Clone, Debug)]
@@ -52,6 +62,8 @@ pub struct SegmentReport {
     pub falls: usize,
     /// Distance between the pelvis at the segment's start and end (m).
     pub moved: f32,
+    /// Control steps run.
+    pub steps: usize,
 }
 
 /// What the demo measured and wrote.
@@ -101,19 +113,132 @@ pub fn percentile(sorted: &[f64], p: f64) -> f64 {
     sorted[((sorted.len() - 1) as f64 * p).round() as usize]
 }
 
-fn load_models(models: &Path) -> Result<(Controller, Vec<tasktokens_runtime::controller::TaskId>)> {
+/// The controller with the BFM and the scheduled encoders, their task ids, and the start pose
+/// the encoders were trained from (their provenance; every one must name the same).
+fn load_models(
+    models: &Path,
+) -> Result<(
+    Controller,
+    Vec<tasktokens_runtime::controller::TaskId>,
+    StartPose,
+)> {
     let bfm_path = models.join("bfm.safetensors");
     let bfm = BfmFile::load(&bfm_path)
         .with_context(|| format!("loading the BFM {}", bfm_path.display()))?;
     let mut ctl = Controller::new(bfm)?;
     let mut ids = Vec::new();
+    let mut start: Option<(StartPose, PathBuf)> = None;
     for (stem, _) in SCHEDULE {
         let p = models.join(format!("{stem}.safetensors"));
         let enc = TaskEncoderFile::load(&p)
             .with_context(|| format!("loading the task encoder {}", p.display()))?;
+        let pose = EncoderProvenance::read(&enc.config.provenance)
+            .with_context(|| p.display().to_string())?
+            .start_pose
+            .unwrap_or_default();
+        match &start {
+            Some((first, q)) if *first != pose => anyhow::bail!(
+                "{} was trained from the {first:?} start pose and {} from the {pose:?} one: the demo's character starts in one pose",
+                q.display(),
+                p.display()
+            ),
+            Some(_) => {}
+            None => start = Some((pose, p)),
+        }
         ids.push(ctl.add_task(&enc)?);
     }
-    Ok((ctl, ids))
+    Ok((ctl, ids, start.map(|s| s.0).unwrap_or_default()))
+}
+
+/// Plays [`PROMPTED_CLIP`] from where the character stands, the BFM following its prompt alone;
+/// stops where the clip ends or the character loses it. Returns the segment's report.
+struct PromptedClip<'a> {
+    ctl: &'a mut Controller,
+    id: CharacterId,
+    world: &'a mut World,
+    rng: &'a mut ChaCha8Rng,
+    rec: &'a mut Recording,
+    means: &'a mut [f32],
+    latencies: &'a mut Vec<f64>,
+}
+
+impl PromptedClip<'_> {
+    fn play(self) -> Result<(SegmentReport, String)> {
+        let clip = crate::motion::bundled(PROMPTED_CLIP)?;
+        let whole = WholeClip::new(Arc::new(clip), 1.0, 0.0, 1, 0, DriftRule::AnyBody);
+        let mut track = Track::new(whole.track.clone());
+        let pelvis = &self.world.body_states()[0];
+        let start = pelvis.position;
+        track.anchor_at([start[0], start[1]], heading_of(rot(pelvis)));
+        // The character is set in the clip's first pose where it stands.
+        track.begin(self.world, self.rng);
+        self.ctl.set_task(self.id, None)?;
+        self.ctl
+            .reset_character(self.id, self.world.body_states())?;
+        let config = self.ctl.bfm().config.clone();
+        let (mut reward, mut steps, mut fell) = (0f64, 0usize, false);
+        let label = format!("{PROMPTED_CLIP} (prompt)");
+        for _ in 0..whole.steps {
+            let prompt = track.prompt(self.world).unwrap_or_default();
+            let prompt = crate::sim_env::runtime_prompt(&config, TaskKind::Track, &prompt)?;
+            self.ctl.set_prompt(self.id, prompt)?;
+            let input = CharacterInput {
+                id: self.id,
+                bodies: self.world.body_states(),
+                ground_height: self.world.ground_height(),
+                task_obs: &[],
+            };
+            let t0 = Instant::now();
+            self.ctl.step(&[input], self.means, None)?;
+            self.latencies.push(t0.elapsed().as_secs_f64() * 1e3);
+            self.world.step_control(self.means);
+            let step = track.step(self.world, self.rng);
+            reward += step.reward as f64;
+            steps += 1;
+            self.rec.push(self.world, Some(&label), &[]);
+            fell = self.world.has_fallen();
+            if step.terminate || fell {
+                break;
+            }
+        }
+        self.ctl.set_prompt(self.id, Prompt::default())?;
+        let end = self.world.body_states()[0].position;
+        let tracked = track.success() && !fell;
+        let (body, drift) = track.furthest_body(self.world);
+        let how = if tracked {
+            format!(
+                "tracked to the clip's end ({:.1} s), mean body error {:.1} cm",
+                steps as f32 / 30.0,
+                100.0 * track_mean_error(&track)
+            )
+        } else {
+            format!(
+                "lost after {:.2} s of {:.2} s ({} {:.2} m from the clip)",
+                steps as f32 / 30.0,
+                whole.seconds,
+                self.world.model.mjcf.bodies[body].name,
+                drift
+            )
+        };
+        let report = SegmentReport {
+            task: label,
+            success: tracked,
+            mean_reward: reward / steps.max(1) as f64,
+            falls: fell as usize,
+            moved: ((end[0] - start[0]).powi(2) + (end[1] - start[1]).powi(2)).sqrt(),
+            steps,
+        };
+        Ok((report, how))
+    }
+}
+
+/// The mean over steps of the mean body position error a Track episode reports (m).
+fn track_mean_error(track: &Track) -> f32 {
+    track
+        .metrics()
+        .into_iter()
+        .find(|(k, _)| *k == "mean_body_error_m")
+        .map_or(f32::NAN, |(_, v)| v)
 }
 
 /// Runs the schedule and writes the motion; `progress` receives one line per event.
@@ -121,7 +246,7 @@ pub fn run_demo(o: &DemoOptions, mut progress: impl FnMut(&str)) -> Result<DemoR
     if o.seconds.is_nan() || o.seconds <= 0.0 {
         anyhow::bail!("seconds per task must be positive, got {}", o.seconds);
     }
-    let (mut ctl, task_ids) = load_models(&o.models)?;
+    let (mut ctl, task_ids, start_pose) = load_models(&o.models)?;
     let a = ctl.bfm().config.action_size;
     let character = crate::cli::args::CharacterArgs {
         mjcf: o.mjcf.clone(),
@@ -130,6 +255,7 @@ pub fn run_demo(o: &DemoOptions, mut progress: impl FnMut(&str)) -> Result<DemoR
     .load()?;
     crate::sim_env::check_skeleton(&ctl.bfm().config.skeleton, &character)?;
     let mut world = World::new(character, SimConfig::default(), &[]);
+    start_pose.apply(&mut world);
     world.reset([0.0, 0.0], 0.0);
     let id = ctl.add_character(world.body_states(), o.seed)?;
     let mut rng = ChaCha8Rng::seed_from_u64(o.seed);
@@ -137,10 +263,10 @@ pub fn run_demo(o: &DemoOptions, mut progress: impl FnMut(&str)) -> Result<DemoR
     let steps = (o.seconds * 30.0).round().max(1.0) as usize;
     let mut means = vec![0f32; a];
     let mut obs = vec![0f32; 64];
-    let mut latencies = Vec::with_capacity(steps * SCHEDULE.len());
+    let mut latencies = Vec::with_capacity(steps * (SCHEDULE.len() + 1));
     let mut segments = Vec::new();
     progress(&format!(
-        "{} with {} task encoders; {steps} control steps (30 Hz) per task",
+        "{} with {} task encoders; {steps} control steps (30 Hz) per task, from the {start_pose:?} pose; then the {PROMPTED_CLIP} clip from its prompt alone",
         o.models.join("bfm.safetensors").display(),
         SCHEDULE.len()
     ));
@@ -184,6 +310,7 @@ pub fn run_demo(o: &DemoOptions, mut progress: impl FnMut(&str)) -> Result<DemoR
             mean_reward: reward / steps as f64,
             falls,
             moved: ((end[0] - start[0]).powi(2) + (end[1] - start[1]).powi(2)).sqrt(),
+            steps,
         };
         progress(&format!(
             "{:>9}: success {:5}  mean reward {:.3}  falls {}  pelvis moved {:.2} m",
@@ -191,6 +318,21 @@ pub fn run_demo(o: &DemoOptions, mut progress: impl FnMut(&str)) -> Result<DemoR
         ));
         segments.push(s);
     }
+    let (s, how) = PromptedClip {
+        ctl: &mut ctl,
+        id,
+        world: &mut world,
+        rng: &mut rng,
+        rec: &mut rec,
+        means: &mut means,
+        latencies: &mut latencies,
+    }
+    .play()?;
+    progress(&format!(
+        "{:>9}: success {:5}  {how}  pelvis moved {:.2} m",
+        s.task, s.success, s.moved
+    ));
+    segments.push(s);
     latencies.sort_by(|x, y| x.total_cmp(y));
     progress(&format!(
         "runtime step latency (1 character, {} steps): median {:.3} ms, p99 {:.3} ms",

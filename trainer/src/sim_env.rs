@@ -10,6 +10,7 @@
 
 use anyhow::{bail, Result};
 use tasktokens_runtime::config::{BfmConfig, Skeleton, TokenKind};
+use tasktokens_runtime::controller::{Prompt as RuntimePrompt, PromptTarget};
 use tasktokens_runtime::observation::{
     self_observation, write_flat_terrain, BodyState, History, JointTarget, PoseTarget,
     TargetPoseLayout,
@@ -115,14 +116,6 @@ struct PromptFields {
     size: usize,
 }
 
-/// One target-pose token being assembled from prompt targets of one time offset.
-struct PendingPose {
-    time_offset: f32,
-    bodies: Vec<JointTarget>,
-    root_heading: Option<f32>,
-    root_velocity: Option<[f32; 2]>,
-}
-
 /// Groups a task's prompt targets into pose targets (one per distinct time offset, in order of
 /// first appearance), with body roles resolved to skeleton indices: role `k` of
 /// [`crate::sim::character::BodyRole::CONDITIONING`] is the skeleton's conditioning body `k`.
@@ -131,8 +124,8 @@ fn pose_targets(
     task: TaskKind,
     prompt: &Prompt,
     count: usize,
-) -> Result<Vec<PendingPose>> {
-    let mut poses: Vec<PendingPose> = Vec::new();
+) -> Result<Vec<PromptTarget>> {
+    let mut poses: Vec<PromptTarget> = Vec::new();
     for t in &prompt.targets {
         let Some(body) = config
             .skeleton
@@ -149,7 +142,7 @@ fn pose_targets(
         let k = match poses.iter().position(|p| p.time_offset == t.time_offset) {
             Some(k) => k,
             None => {
-                poses.push(PendingPose {
+                poses.push(PromptTarget {
                     time_offset: t.time_offset,
                     bodies: Vec::new(),
                     root_heading: None,
@@ -180,6 +173,23 @@ fn pose_targets(
         );
     }
     Ok(poses)
+}
+
+/// A task's prompt as the runtime takes it ([`Controller::set_prompt`]), for a BFM of `config`:
+/// one target per distinct time offset, body roles resolved to skeleton indices. The text
+/// prompt is not carried (the runtime takes an embedding, not a name).
+///
+/// [`Controller::set_prompt`]: tasktokens_runtime::controller::Controller::set_prompt
+pub fn runtime_prompt(
+    config: &BfmConfig,
+    task: TaskKind,
+    prompt: &Prompt,
+) -> Result<RuntimePrompt> {
+    let count = config.token(TokenKind::TargetPose).map_or(0, |t| t.count);
+    Ok(RuntimePrompt {
+        targets: pose_targets(config, task, prompt, count)?,
+        text: None,
+    })
 }
 
 /// A simulator task as a PPO environment.

@@ -3,7 +3,7 @@
 
 use std::path::PathBuf;
 
-use tasktokens_trainer::demo::{run_demo, DemoOptions, SCHEDULE};
+use tasktokens_trainer::demo::{run_demo, DemoOptions, PROMPTED_CLIP, SCHEDULE};
 use tasktokens_trainer::export::{Bvh, Recording};
 
 fn bundled_models() -> PathBuf {
@@ -22,8 +22,14 @@ fn demo_on_the_bundled_models_writes_a_bvh_that_parses_back() {
     };
     let mut lines = Vec::new();
     let report = run_demo(&o, |l| lines.push(l.to_string())).expect("demo runs");
-    assert_eq!(report.segments.len(), SCHEDULE.len());
-    assert_eq!(report.latencies_ms.len(), 3 * 30);
+    // The scheduled tasks, 1 s each, then the prompted clip until it ends or is lost.
+    assert_eq!(report.segments.len(), SCHEDULE.len() + 1);
+    assert!(report.segments[..3].iter().all(|s| s.steps == 30));
+    let prompted = report.segments.last().unwrap();
+    assert!(prompted.task.starts_with(PROMPTED_CLIP), "{prompted:?}");
+    assert!(prompted.steps >= 1, "{prompted:?}");
+    let steps: usize = report.segments.iter().map(|s| s.steps).sum();
+    assert_eq!(report.latencies_ms.len(), steps);
     assert!(report
         .latencies_ms
         .iter()
@@ -33,11 +39,11 @@ fn demo_on_the_bundled_models_writes_a_bvh_that_parses_back() {
     let bvh = Bvh::from_file(&report.bvh).expect("the demo's BVH parses");
     let rec = Recording::load(&report.recording).expect("the recording loads");
     assert_eq!(bvh.frames.len(), rec.num_frames());
-    assert_eq!(bvh.frames.len(), 90);
+    assert_eq!(bvh.frames.len(), steps);
     assert_eq!(bvh.joints.len(), 24);
     assert!((bvh.frame_time - 1.0 / 30.0).abs() < 1e-6);
     // The pelvis of the parsed motion is where the simulation put it (BVH: Y up, centimetres).
-    for f in [0, 45, 89] {
+    for f in [0, 45, steps - 1] {
         let pose = bvh.forward_kinematics(f);
         let want = rec.frames[f][0].position;
         let got = tasktokens_trainer::export::bvh_to_world([
@@ -124,5 +130,53 @@ fn demo_takes_an_mjcf_of_the_bfms_skeleton_and_refuses_another() {
     let e = format!("{:#}", run_demo(&o(&broken), |_| {}).unwrap_err());
     assert!(e.contains("broken.xml"), "{e}");
     assert!(e.contains("line 5"), "{e}");
+    std::fs::remove_dir_all(dir).ok();
+}
+
+/// The character starts in the pose the encoders were trained from (their provenance), so
+/// encoders trained from different start poses are refused, naming both files.
+#[test]
+fn demo_refuses_encoders_trained_from_different_start_poses() {
+    use tasktokens_runtime::TaskEncoderFile;
+    let dir = std::env::temp_dir().join(format!("tasktokens-demo-poses-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::copy(
+        bundled_models().join("bfm.safetensors"),
+        dir.join("bfm.safetensors"),
+    )
+    .unwrap();
+    let pose_of = |enc: &TaskEncoderFile| {
+        enc.config
+            .provenance
+            .get("start_pose")
+            .and_then(|v| v.as_str())
+            .unwrap_or("rest")
+            .to_string()
+    };
+    let mut first = None;
+    for (k, (stem, _)) in SCHEDULE.iter().enumerate() {
+        let mut enc =
+            TaskEncoderFile::load(bundled_models().join(format!("{stem}.safetensors"))).unwrap();
+        let pose = pose_of(&enc);
+        first.get_or_insert(pose.clone());
+        if k == 1 {
+            let other = if pose == "stand" { "rest" } else { "stand" };
+            enc.config
+                .provenance
+                .insert("start_pose".into(), other.into());
+        }
+        enc.save(dir.join(format!("{stem}.safetensors"))).unwrap();
+    }
+    let o = DemoOptions {
+        models: dir.clone(),
+        out: dir.join("out"),
+        seconds: 0.5,
+        seed: 0,
+        mjcf: None,
+    };
+    let e = format!("{:#}", run_demo(&o, |_| {}).unwrap_err());
+    assert!(e.contains("direction.safetensors"), "{e}");
+    assert!(e.contains("steering.safetensors"), "{e}");
+    assert!(e.contains("start pose"), "{e}");
     std::fs::remove_dir_all(dir).ok();
 }

@@ -74,6 +74,20 @@ pub enum StartPose {
     Stand,
 }
 
+impl StartPose {
+    /// Puts `world`'s character in this pose, at rest, and makes it what later resets restore
+    /// ([`World::reset`]); the rest pose is how a world is built, so it changes nothing.
+    pub fn apply(self, world: &mut World) {
+        if self == StartPose::Stand {
+            let model = world.model.clone();
+            let (root, local) = crate::motion::standing::standing_clip(&model).sample(0.0);
+            let poses = crate::motion::kinematics::body_poses(&model, root, &local);
+            world.set_kinematic_state(&poses, None);
+            world.save_snapshot();
+        }
+    }
+}
+
 /// Simulator settings drawn uniformly for every episode of every environment, from a stream of
 /// their own (the tasks' draws are the same with or without), so that a policy cannot rely on
 /// one simulator's compliance: each range is `[low, high]`, `None` keeps `sim`'s value.
@@ -298,13 +312,7 @@ impl VecEnv {
             .map(|i| {
                 let task = make(i);
                 let mut world = World::new(model.clone(), cfg.sim.clone(), &task.scene());
-                if cfg.start_pose == StartPose::Stand {
-                    // Every later reset restores this snapshot.
-                    let (root, local) = crate::motion::standing::standing_clip(&model).sample(0.0);
-                    let poses = crate::motion::kinematics::body_poses(&model, root, &local);
-                    world.set_kinematic_state(&poses, None);
-                    world.save_snapshot();
-                }
+                cfg.start_pose.apply(&mut world);
                 Env {
                     world,
                     task,

@@ -331,6 +331,9 @@ pub struct Track {
     prompt_bodies: usize,
     /// The clip's placement in the world (heading and start position).
     placement: Pose,
+    /// Where, and facing which way, resets place the clip's start ([`Track::anchor_at`]);
+    /// `None`: at the origin, facing a random way.
+    anchor: Option<([f32; 2], f32)>,
     /// The reference now, and its body poses at each lookahead.
     now: Reference,
     ahead: [Vec<Pose>; 2],
@@ -412,6 +415,7 @@ impl Track {
             warp: 1.0,
             prompt_bodies: 0,
             placement: Pose::IDENTITY,
+            anchor: None,
             now: Reference::default(),
             ahead: Default::default(),
             reference_action: vec![0.0; dofs],
@@ -426,6 +430,13 @@ impl Track {
             windows: 0,
             windows_matched: 0,
         }
+    }
+
+    /// Makes the next resets start the clip with its root at `xy` (world ground plane, m) and
+    /// its pelvis facing `heading` (yaw about world z, rad), e.g. where a character stands,
+    /// instead of at the origin facing a random way. The random draws stay the same.
+    pub fn anchor_at(&mut self, xy: [f32; 2], heading: f32) {
+        self.anchor = Some((xy, heading));
     }
 
     /// The clip's placement in the world this episode (clip frame to world frame).
@@ -622,8 +633,16 @@ impl Task for Track {
         let yaw = rng.random::<f32>() * std::f32::consts::TAU;
         let (root, _) = clip.sample(self.time);
         let start = root.translation;
-        self.placement = Pose::from_rotation(Quat::from_rotation_z(yaw))
-            * Pose::from_translation(Vec3::new(-start.x, -start.y, 0.0));
+        let to_origin = Pose::from_translation(Vec3::new(-start.x, -start.y, 0.0));
+        self.placement = match self.anchor {
+            None => Pose::from_rotation(Quat::from_rotation_z(yaw)) * to_origin,
+            Some((xy, heading)) => {
+                let turn = heading - heading_of(root.rotation);
+                Pose::from_translation(Vec3::new(xy[0], xy[1], 0.0))
+                    * Pose::from_rotation(Quat::from_rotation_z(turn))
+                    * to_origin
+            }
+        };
         self.failed = false;
         self.lost_by = None;
         (self.error_sum, self.steps) = (0.0, 0);
@@ -869,6 +888,27 @@ mod tests {
         let mut task = Track::new(TrackConfig::with_clips(clips).unwrap());
         let (world, rng) = world_for(&mut task);
         (world, task, rng)
+    }
+
+    /// An anchored reset starts the clip where asked, facing the way asked: the pelvis over the
+    /// anchor and its heading the anchor's, whichever way the clip's first frame faces.
+    #[test]
+    fn an_anchored_reset_starts_the_clip_at_the_anchor_facing_its_heading() {
+        let (mut world, mut task, mut rng) = world_and_task(&["kick"]);
+        task.anchor_at([3.0, -2.0], 1.2);
+        for _ in 0..3 {
+            task.reset(&mut world, &mut rng);
+            let pelvis = &world.body_states()[0];
+            let p = pos(pelvis);
+            assert!(
+                (p.x - 3.0).abs() < 1e-4 && (p.y + 2.0).abs() < 1e-4,
+                "pelvis at {p:?}"
+            );
+            let heading = heading_of(rot(pelvis));
+            let wrapped = (heading - 1.2 + std::f32::consts::PI).rem_euclid(std::f32::consts::TAU)
+                - std::f32::consts::PI;
+            assert!(wrapped.abs() < 1e-3, "heading {heading}");
+        }
     }
 
     /// The start layout cuts each clip's start span into cells; start chances given to one
