@@ -1,7 +1,8 @@
 //! The first command: one simulated humanoid driven by the bundled models through the runtime,
-//! switching tasks on a schedule (Direction, then Steering, then Reach). Prints the step latency
-//! of the runtime and each segment's outcome, and writes the motion as BVH, a PNG picture of the
-//! path and the raw recording (`tasktokens export` turns recordings into BVH/PNG).
+//! switching tasks on a schedule (Direction, then Steering, then Reach), then kicking as a
+//! motion-capture clip's prompt shows it, with no task encoder. Prints the step latency of the
+//! runtime and each segment's outcome, and writes the motion as BVH, a PNG picture of the path
+//! and the raw recording (`tasktokens export` turns recordings into BVH/PNG).
 //!
 //! Run: `cargo run --release --example demo [-- --models models --out demo_out --seconds 10]`
 //! (`--mjcf FILE`: another MJCF of the BFM's skeleton instead of the shipped humanoid)
