@@ -17,7 +17,9 @@ use tasktokens_runtime::{BfmFile, TaskEncoderFile};
 
 use crate::export::{trajectory_png, write_bvh, Recording};
 use crate::run_record::EncoderProvenance;
-use crate::sim::tasks::{heading_of, rot, DriftRule, Reach, ReachConfig, Task, TaskKind, Track};
+use crate::sim::tasks::{
+    heading_of, rot, DriftRule, Reach, ReachConfig, Task, TaskKind, Track, CONTROL_DT,
+};
 use crate::sim::vec_env::StartPose;
 use crate::sim::{SimConfig, World};
 use crate::track_score::WholeClip;
@@ -31,7 +33,8 @@ pub const SCHEDULE: [(&str, TaskKind); 3] = [
 
 /// The bundled clip the last segment plays from its prompt alone, with no task encoder: the
 /// BFM is shown the clip's future poses (every conditioning body), as a game would drive it
-/// from authored animation, and the segment succeeds where no body strays 0.5 m from the clip.
+/// from authored animation, and the segment succeeds where the character neither falls nor
+/// strays 0.5 m from the clip with any body.
 pub const PROMPTED_CLIP: &str = "kick";
 
 /// Settings of [`run_demo`].
@@ -71,8 +74,11 @@ pub struct SegmentReport {
 pub struct DemoReport {
     /// One entry per scheduled task.
     pub segments: Vec<SegmentReport>,
-    /// Runtime step latencies (ms), sorted.
+    /// Runtime step latencies (ms) of the task segments, sorted.
     pub latencies_ms: Vec<f64>,
+    /// Latencies (ms) of the prompted segment's steps, each `Controller::set_prompt` with the
+    /// step's new prompt and `Controller::step` (no task encoder), sorted.
+    pub prompted_latencies_ms: Vec<f64>,
     /// The BVH file written.
     pub bvh: PathBuf,
     /// The PNG written.
@@ -138,7 +144,7 @@ fn load_models(
             .unwrap_or_default();
         match &start {
             Some((first, q)) if *first != pose => anyhow::bail!(
-                "{} was trained from the {first:?} start pose and {} from the {pose:?} one: the demo's character starts in one pose",
+                "{} was trained from the {first:?} start pose and {} from the {pose:?} one: the demo's character starts in one pose (train every encoder with the same `train --start-pose`)",
                 q.display(),
                 p.display()
             ),
@@ -150,8 +156,8 @@ fn load_models(
     Ok((ctl, ids, start.map(|s| s.0).unwrap_or_default()))
 }
 
-/// Plays [`PROMPTED_CLIP`] from where the character stands, the BFM following its prompt alone;
-/// stops where the clip ends or the character loses it. Returns the segment's report.
+/// The prompted segment: [`PROMPTED_CLIP`] played from where the character stands, the BFM
+/// following its prompt alone.
 struct PromptedClip<'a> {
     ctl: &'a mut Controller,
     id: CharacterId,
@@ -162,7 +168,14 @@ struct PromptedClip<'a> {
     latencies: &'a mut Vec<f64>,
 }
 
+/// The pelvis's ground-plane distance between two positions (m).
+fn moved(start: [f32; 3], end: [f32; 3]) -> f32 {
+    (end[0] - start[0]).hypot(end[1] - start[1])
+}
+
 impl PromptedClip<'_> {
+    /// Plays the clip until it ends, the character loses it or falls; returns the segment's
+    /// report and a line saying how it went (tracked with its mean body error, or where lost).
     fn play(self) -> Result<(SegmentReport, String)> {
         let clip = crate::motion::bundled(PROMPTED_CLIP)?;
         let whole = WholeClip::new(Arc::new(clip), 1.0, 0.0, 1, 0, DriftRule::AnyBody);
@@ -181,14 +194,15 @@ impl PromptedClip<'_> {
         for _ in 0..whole.steps {
             let prompt = track.prompt(self.world).unwrap_or_default();
             let prompt = crate::sim_env::runtime_prompt(&config, TaskKind::Track, &prompt)?;
-            self.ctl.set_prompt(self.id, prompt)?;
             let input = CharacterInput {
                 id: self.id,
                 bodies: self.world.body_states(),
                 ground_height: self.world.ground_height(),
                 task_obs: &[],
             };
+            // A game streaming a prompt pays for setting it (checked as it is set) every step.
             let t0 = Instant::now();
+            self.ctl.set_prompt(self.id, prompt)?;
             self.ctl.step(&[input], self.means, None)?;
             self.latencies.push(t0.elapsed().as_secs_f64() * 1e3);
             self.world.step_control(self.means);
@@ -205,19 +219,18 @@ impl PromptedClip<'_> {
         let end = self.world.body_states()[0].position;
         let tracked = track.success() && !fell;
         let (body, drift) = track.furthest_body(self.world);
+        let seconds = steps as f32 * CONTROL_DT;
         let how = if tracked {
             format!(
-                "tracked to the clip's end ({:.1} s), mean body error {:.1} cm",
-                steps as f32 / 30.0,
-                100.0 * track_mean_error(&track)
+                "tracked to the clip's end ({seconds:.1} s), mean body error {:.1} cm",
+                100.0 * track.mean_error()
             )
+        } else if track.success() {
+            format!("fell after {seconds:.2} s of {:.2} s", whole.seconds)
         } else {
             format!(
-                "lost after {:.2} s of {:.2} s ({} {:.2} m from the clip)",
-                steps as f32 / 30.0,
-                whole.seconds,
-                self.world.model.mjcf.bodies[body].name,
-                drift
+                "lost after {seconds:.2} s of {:.2} s ({} {drift:.2} m from the clip)",
+                whole.seconds, self.world.model.mjcf.bodies[body].name
             )
         };
         let report = SegmentReport {
@@ -225,20 +238,11 @@ impl PromptedClip<'_> {
             success: tracked,
             mean_reward: reward / steps.max(1) as f64,
             falls: fell as usize,
-            moved: ((end[0] - start[0]).powi(2) + (end[1] - start[1]).powi(2)).sqrt(),
+            moved: moved(start, end),
             steps,
         };
         Ok((report, how))
     }
-}
-
-/// The mean over steps of the mean body position error a Track episode reports (m).
-fn track_mean_error(track: &Track) -> f32 {
-    track
-        .metrics()
-        .into_iter()
-        .find(|(k, _)| *k == "mean_body_error_m")
-        .map_or(f32::NAN, |(_, v)| v)
 }
 
 /// Runs the schedule and writes the motion; `progress` receives one line per event.
@@ -263,7 +267,8 @@ pub fn run_demo(o: &DemoOptions, mut progress: impl FnMut(&str)) -> Result<DemoR
     let steps = (o.seconds * 30.0).round().max(1.0) as usize;
     let mut means = vec![0f32; a];
     let mut obs = vec![0f32; 64];
-    let mut latencies = Vec::with_capacity(steps * (SCHEDULE.len() + 1));
+    let mut latencies = Vec::with_capacity(steps * SCHEDULE.len());
+    let mut prompted_latencies = Vec::new();
     let mut segments = Vec::new();
     progress(&format!(
         "{} with {} task encoders; {steps} control steps (30 Hz) per task, from the {start_pose:?} pose; then the {PROMPTED_CLIP} clip from its prompt alone",
@@ -309,7 +314,7 @@ pub fn run_demo(o: &DemoOptions, mut progress: impl FnMut(&str)) -> Result<DemoR
             success: active.task().success() && falls == 0,
             mean_reward: reward / steps as f64,
             falls,
-            moved: ((end[0] - start[0]).powi(2) + (end[1] - start[1]).powi(2)).sqrt(),
+            moved: moved(start, end),
             steps,
         };
         progress(&format!(
@@ -325,7 +330,7 @@ pub fn run_demo(o: &DemoOptions, mut progress: impl FnMut(&str)) -> Result<DemoR
         rng: &mut rng,
         rec: &mut rec,
         means: &mut means,
-        latencies: &mut latencies,
+        latencies: &mut prompted_latencies,
     }
     .play()?;
     progress(&format!(
@@ -334,16 +339,21 @@ pub fn run_demo(o: &DemoOptions, mut progress: impl FnMut(&str)) -> Result<DemoR
     ));
     segments.push(s);
     latencies.sort_by(|x, y| x.total_cmp(y));
+    prompted_latencies.sort_by(|x, y| x.total_cmp(y));
     progress(&format!(
-        "runtime step latency (1 character, {} steps): median {:.3} ms, p99 {:.3} ms",
+        "runtime step latency (1 character): {} task steps median {:.3} ms, p99 {:.3} ms; {} prompted steps (set_prompt + step) median {:.3} ms, p99 {:.3} ms",
         latencies.len(),
         percentile(&latencies, 0.5),
-        percentile(&latencies, 0.99)
+        percentile(&latencies, 0.99),
+        prompted_latencies.len(),
+        percentile(&prompted_latencies, 0.5),
+        percentile(&prompted_latencies, 0.99)
     ));
     std::fs::create_dir_all(&o.out).with_context(|| format!("creating {}", o.out.display()))?;
     let report = DemoReport {
         segments,
         latencies_ms: latencies,
+        prompted_latencies_ms: prompted_latencies,
         bvh: o.out.join("demo.bvh"),
         png: o.out.join("trajectory.png"),
         recording: o.out.join("demo.safetensors"),

@@ -24,12 +24,15 @@ fn demo_on_the_bundled_models_writes_a_bvh_that_parses_back() {
     let report = run_demo(&o, |l| lines.push(l.to_string())).expect("demo runs");
     // The scheduled tasks, 1 s each, then the prompted clip until it ends or is lost.
     assert_eq!(report.segments.len(), SCHEDULE.len() + 1);
-    assert!(report.segments[..3].iter().all(|s| s.steps == 30));
+    assert!(report.segments[..SCHEDULE.len()]
+        .iter()
+        .all(|s| s.steps == 30));
     let prompted = report.segments.last().unwrap();
     assert!(prompted.task.starts_with(PROMPTED_CLIP), "{prompted:?}");
     assert!(prompted.steps >= 1, "{prompted:?}");
     let steps: usize = report.segments.iter().map(|s| s.steps).sum();
-    assert_eq!(report.latencies_ms.len(), steps);
+    assert_eq!(report.latencies_ms.len(), 30 * SCHEDULE.len());
+    assert_eq!(report.prompted_latencies_ms.len(), prompted.steps);
     assert!(report
         .latencies_ms
         .iter()
@@ -153,12 +156,10 @@ fn demo_refuses_encoders_trained_from_different_start_poses() {
             .unwrap_or("rest")
             .to_string()
     };
-    let mut first = None;
     for (k, (stem, _)) in SCHEDULE.iter().enumerate() {
         let mut enc =
             TaskEncoderFile::load(bundled_models().join(format!("{stem}.safetensors"))).unwrap();
         let pose = pose_of(&enc);
-        first.get_or_insert(pose.clone());
         if k == 1 {
             let other = if pose == "stand" { "rest" } else { "stand" };
             enc.config

@@ -444,6 +444,12 @@ impl Track {
         self.placement
     }
 
+    /// The mean over this episode's steps of the mean body position error (m; the
+    /// `mean_body_error_m` metric).
+    pub fn mean_error(&self) -> f32 {
+        self.error_sum / self.steps.max(1) as f32
+    }
+
     /// The clip being tracked.
     pub fn clip(&self) -> &MotionClip {
         &self.cfg.clips[self.clip]
@@ -819,10 +825,7 @@ impl Task for Track {
         vec![
             ("speed_windows", self.windows as f32),
             ("speed_windows_matched", self.windows_matched as f32),
-            (
-                "mean_body_error_m",
-                self.error_sum / self.steps.max(1) as f32,
-            ),
+            ("mean_body_error_m", self.mean_error()),
             ("max_drift_m", self.worst_drift),
             ("max_mean_drift_m", self.worst_mean_drift),
             ("lost_body", self.lost_by.map_or(-1.0, |(b, _)| b as f32)),
@@ -891,7 +894,7 @@ mod tests {
     }
 
     /// An anchored reset starts the clip where asked, facing the way asked: the pelvis over the
-    /// anchor and its heading the anchor's, whichever way the clip's first frame faces.
+    /// anchor and its heading the anchor's, whichever way the clip faces at the drawn start.
     #[test]
     fn an_anchored_reset_starts_the_clip_at_the_anchor_facing_its_heading() {
         let (mut world, mut task, mut rng) = world_and_task(&["kick"]);
@@ -905,9 +908,10 @@ mod tests {
                 "pelvis at {p:?}"
             );
             let heading = heading_of(rot(pelvis));
-            let wrapped = (heading - 1.2 + std::f32::consts::PI).rem_euclid(std::f32::consts::TAU)
-                - std::f32::consts::PI;
-            assert!(wrapped.abs() < 1e-3, "heading {heading}");
+            assert!(
+                super::super::wrap(heading - 1.2).abs() < 1e-3,
+                "heading {heading}"
+            );
         }
     }
 
