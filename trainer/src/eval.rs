@@ -18,7 +18,7 @@
 //! `--prompt` also feeds the prompt (an encoder trained with `train --prompt`, the "+ J.C."
 //! rows).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use serde::Serialize;
@@ -96,10 +96,10 @@ pub struct EvalArgs {
     /// Seed of the episodes.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// The pose every episode starts in (see `train --start-pose`; give the one the encoder
-    /// was trained with).
-    #[arg(long, value_enum, default_value_t = StartPose::Rest)]
-    pub start_pose: StartPose,
+    /// The pose every episode starts in (see `train --start-pose`). Default: the one the
+    /// encoder was trained from (its provenance), else `rest`.
+    #[arg(long, value_enum)]
+    pub start_pose: Option<StartPose>,
     /// Direction's prompt turn rate (see `train --prompt-turn-rate`; degrees per second).
     #[arg(long, value_name = "DEG_PER_S")]
     pub prompt_turn_rate: Option<f32>,
@@ -446,6 +446,22 @@ fn print_result(r: &EvalResult) {
     );
 }
 
+/// The pose episodes start in: the one asked for, else the one `encoder` (its path, for the
+/// error) was trained from, else the rest pose.
+fn start_pose_for(
+    asked: Option<StartPose>,
+    encoder: Option<(&Path, &TaskEncoderFile)>,
+) -> Result<StartPose> {
+    Ok(match (asked, encoder) {
+        (Some(pose), _) => pose,
+        (None, Some((path, enc))) => EncoderProvenance::read(&enc.config.provenance)
+            .with_context(|| path.display().to_string())?
+            .start_pose
+            .unwrap_or_default(),
+        (None, None) => StartPose::default(),
+    })
+}
+
 /// Runs `tasktokens eval`.
 pub fn run(args: EvalArgs) -> Result<()> {
     let Some(task) = TaskKind::parse(&args.task) else {
@@ -493,6 +509,10 @@ pub fn run(args: EvalArgs) -> Result<()> {
     let pose_input = encoder
         .as_ref()
         .map_or(PoseInput::default(), |e| e.config.pose_input);
+    let start_pose = start_pose_for(
+        args.start_pose,
+        args.encoder.as_deref().zip(encoder.as_ref()),
+    )?;
     let (spec, action_size) = obs_spec(
         task,
         &bfm.config,
@@ -515,11 +535,10 @@ pub fn run(args: EvalArgs) -> Result<()> {
             }
         }
         let trained_pose = provenance.start_pose.unwrap_or_default();
-        if trained_pose != args.start_pose {
+        if trained_pose != start_pose {
             println!(
-                "note: {} was trained from the {trained_pose:?} start pose but is evaluated from {:?} (--start-pose)",
+                "note: {} was trained from the {trained_pose:?} start pose but is evaluated from {start_pose:?} (--start-pose)",
                 p.display(),
-                args.start_pose
             );
         }
         if TaskKind::parse(&enc.config.task) != Some(task) {
@@ -589,11 +608,11 @@ pub fn run(args: EvalArgs) -> Result<()> {
         text: text.clone(),
         ability,
         pose_input,
-        start_pose: args.start_pose,
+        start_pose,
         prompt_turn_rate: args.prompt_turn_rate.map(f32::to_radians),
     };
     println!(
-        "task {}: {} environments x {} episodes of {} steps, seed {}, deterministic actions{}{}",
+        "task {}: {} environments x {} episodes of {} steps from the {start_pose:?} pose, seed {}, deterministic actions{}{}",
         args.task,
         args.num_envs,
         args.games,
@@ -654,6 +673,39 @@ mod tests {
     use super::*;
     use crate::train::{checkpoint_path, TrainArgs};
     use tasktokens_runtime::BfmFile;
+
+    /// Without `--start-pose`, an encoder is evaluated from the pose it was trained from (an
+    /// encoder from before the provenance key: the rest pose); the flag wins.
+    #[test]
+    fn episodes_start_in_the_encoders_trained_pose_unless_asked_otherwise() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/steering.safetensors");
+        let mut enc = TaskEncoderFile::load(&path).unwrap();
+        let with =
+            |enc: &TaskEncoderFile, asked| start_pose_for(asked, Some((&path, enc))).unwrap();
+        for (key, pose) in [
+            (None, StartPose::Rest),
+            (Some("stand"), StartPose::Stand),
+            (Some("rest"), StartPose::Rest),
+        ] {
+            match key {
+                Some(k) => enc.config.provenance.insert("start_pose".into(), k.into()),
+                None => enc.config.provenance.remove("start_pose"),
+            };
+            assert_eq!(with(&enc, None), pose, "{key:?}");
+            for asked in [StartPose::Rest, StartPose::Stand] {
+                assert_eq!(with(&enc, Some(asked)), asked);
+            }
+        }
+        assert_eq!(start_pose_for(None, None).unwrap(), StartPose::Rest);
+        enc.config
+            .provenance
+            .insert("start_pose".into(), "sitting".into());
+        let e = format!(
+            "{:#}",
+            start_pose_for(None, Some((&path, &enc))).unwrap_err()
+        );
+        assert!(e.contains("steering.safetensors"), "{e}");
+    }
 
     #[test]
     fn wilson_intervals_match_hand_computed_values() {
