@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
-# Makes the bundled models in models/ with the project's own commands (docs/RESULTS.md, "Bundled
-# models", has the measured outcome). Long (hours on 2 cores): run it in the background. Each
-# step resumes where a killed run stopped (rerun the script).
+# Makes the bundled models in models/ with the project's own commands (docs/RESULTS.md, "Our own
+# BFM, bundled models and the demo", has the measured outcome). Long (hours on 2 cores): run it in
+# the background. Each step resumes where a killed run stopped (rerun the script).
 #
 # The BFM is the motion student `trainer/assets/students/track_student8.safetensors`: a
 # MaskedMimic-style student distilled (DAgger, `tasktokens pretrain distill`) from tracking
@@ -9,8 +9,9 @@
 # checkpoints are in `trainer/assets/students/README.md` and `trainer/assets/experts/README.md`
 # (`docs/RESULTS.md`, "The motion student"). This script copies it and trains one Task Tokens
 # encoder per task through it, frozen. The committed encoders stopped at the update their
-# metadata names (`tasktokens` writes the command and the update into each file); a rerun follows
-# the same recipe but is not bit-identical.
+# metadata names (`tasktokens` writes the command and the update into each file; they ran with
+# `--bfm` on a copy of the same file, `runs/bundle2/bfm.safetensors`, and were stopped and resumed
+# with `--resume`); a rerun follows the same recipe but is not bit-identical.
 #
 # The first bundled BFM, distilled from an expert on a procedural gait, was made by the recipe
 # in docs/journal/bundled-bfm.md.
