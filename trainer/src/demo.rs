@@ -140,8 +140,7 @@ fn load_models(
             .with_context(|| format!("loading the task encoder {}", p.display()))?;
         let pose = EncoderProvenance::read(&enc.config.provenance)
             .with_context(|| p.display().to_string())?
-            .start_pose
-            .unwrap_or_default();
+            .trained_start_pose();
         match &start {
             Some((first, q)) if *first != pose => anyhow::bail!(
                 "{} was trained from the {first:?} start pose and {} from the {pose:?} one: the demo's character starts in one pose (train every encoder with the same `train --start-pose`)",

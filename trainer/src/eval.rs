@@ -456,8 +456,7 @@ fn start_pose_for(
         (Some(pose), _) => pose,
         (None, Some((path, enc))) => EncoderProvenance::read(&enc.config.provenance)
             .with_context(|| path.display().to_string())?
-            .start_pose
-            .unwrap_or_default(),
+            .trained_start_pose(),
         (None, None) => StartPose::default(),
     })
 }
@@ -534,7 +533,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
                 );
             }
         }
-        let trained_pose = provenance.start_pose.unwrap_or_default();
+        let trained_pose = provenance.trained_start_pose();
         if trained_pose != start_pose {
             println!(
                 "note: {} was trained from the {trained_pose:?} start pose but is evaluated from {start_pose:?} (--start-pose)",

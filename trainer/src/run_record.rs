@@ -322,6 +322,12 @@ impl EncoderProvenance {
             .context("the task encoder's provenance")
     }
 
+    /// The pose the encoder was trained from (the rest pose for encoders written before the
+    /// key).
+    pub fn trained_start_pose(&self) -> StartPose {
+        self.start_pose.unwrap_or_default()
+    }
+
     /// The provenance as the encoder configuration holds it.
     pub fn to_map(&self) -> serde_json::Map<String, serde_json::Value> {
         match serde_json::to_value(self) {
