@@ -95,6 +95,8 @@ pub(crate) struct DirectionTarget {
 pub(crate) struct DirectionTerms {
     pub reward: f32,
     pub error: f32,
+    /// Root speed along the target direction (m/s).
+    pub along: f32,
 }
 
 impl Default for DirectionTarget {
@@ -161,7 +163,11 @@ impl DirectionTarget {
         } else {
             (-(cfg.error_weight * error * error + cfg.perpendicular_weight * s * s)).exp()
         };
-        DirectionTerms { reward, error }
+        DirectionTerms {
+            reward,
+            error,
+            along: v_par,
+        }
     }
 
     /// Root xy velocity by finite differences, and advance the previous position.
@@ -257,7 +263,11 @@ impl Task for Direction {
     fn step(&mut self, world: &World, rng: &mut ChaCha8Rng) -> TaskStep {
         let v = self.target.velocity(world);
         let t = self.target.terms(&self.cfg, v);
-        self.meter.record(t.error.abs() <= self.cfg.max_error);
+        self.meter.record_speed(
+            t.error.abs() <= self.cfg.max_error,
+            self.target.speed,
+            t.along,
+        );
         self.target.step += 1;
         if self.target.step.is_multiple_of(self.cfg.change_every) {
             self.meter.next_target();

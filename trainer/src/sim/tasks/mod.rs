@@ -19,7 +19,7 @@ pub use direction::{Direction, DirectionConfig};
 pub use goals::{Goals, GoalsConfig};
 pub use long_jump::{LongJump, LongJumpConfig};
 pub use reach::{Reach, ReachConfig};
-pub use segments::{Scoring, Segment, SegmentMeter};
+pub use segments::{Scoring, Segment, SegmentMeter, SegmentSpeed};
 pub use steering::{Steering, SteeringConfig};
 pub use strike::{Strike, StrikeConfig};
 pub use track::{
@@ -144,6 +144,7 @@ pub trait Task: Send {
             measured_steps: 0,
             last: true,
             scored: true,
+            speed: None,
         }]
     }
     /// The joint-conditioning prompt for the current state (`None` where the task has none).

@@ -10,8 +10,21 @@
 
 use serde::Serialize;
 
+/// The speed a Direction or Steering segment asked for and the speed the character kept over
+/// its measured steps: why a segment failed (off the speed on average, or in the band on
+/// average with some steps outside it).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct SegmentSpeed {
+    /// The target speed (m/s).
+    pub target: f32,
+    /// Mean root speed along the target direction over the measured steps (m/s).
+    pub mean: f32,
+    /// Standard deviation of that speed over the measured steps (m/s): the stride's swing.
+    pub std: f32,
+}
+
 /// The verdict on one closed target segment.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct Segment {
     /// No measured step failed.
     pub passed: bool,
@@ -22,6 +35,8 @@ pub struct Segment {
     /// The paper's protocol scores it. Every recorded segment, except for Steering, where the
     /// authors' bookkeeping records only the segment open at the episode's end.
     pub scored: bool,
+    /// Speed asked and kept (Direction and Steering), when the task records it.
+    pub speed: Option<SegmentSpeed>,
 }
 
 /// Which recorded segments the paper's protocol scores.
@@ -43,6 +58,8 @@ pub struct SegmentMeter {
     measured: usize,
     failed: bool,
     any_failed: bool,
+    /// Target speed and the sums of the measured steps' speeds and their squares.
+    speed: Option<(f32, f64, f64)>,
     closed: Vec<Segment>,
 }
 
@@ -58,6 +75,7 @@ impl SegmentMeter {
             measured: 0,
             failed: false,
             any_failed: false,
+            speed: None,
             closed: Vec::new(),
         }
     }
@@ -73,6 +91,7 @@ impl SegmentMeter {
         self.step = 0;
         self.measured = 0;
         self.failed = false;
+        self.speed = None;
     }
 
     /// One step of the open segment; `ok` whether it meets the success test (read only after the
@@ -88,6 +107,17 @@ impl SegmentMeter {
         self.step += 1;
     }
 
+    /// [`Self::record`] for a task with a target speed: also sums the root's speed `along` the
+    /// target direction on measured steps, for the segment's [`SegmentSpeed`].
+    pub fn record_speed(&mut self, ok: bool, target: f32, along: f32) {
+        if self.step >= self.grace {
+            let (_, sum, squares) = self.speed.get_or_insert((target, 0.0, 0.0));
+            *sum += along as f64;
+            *squares += (along as f64).powi(2);
+        }
+        self.record(ok);
+    }
+
     /// Steps taken in the open segment.
     pub fn segment_step(&self) -> usize {
         self.step
@@ -95,11 +125,21 @@ impl SegmentMeter {
 
     fn close(&mut self, last: bool) {
         if self.measured >= self.min_measured && self.measured > 0 {
+            let n = self.measured as f64;
+            let speed = self.speed.map(|(target, sum, squares)| {
+                let mean = sum / n;
+                SegmentSpeed {
+                    target,
+                    mean: mean as f32,
+                    std: (squares / n - mean * mean).max(0.0).sqrt() as f32,
+                }
+            });
             self.closed.push(Segment {
                 passed: !self.failed,
                 measured_steps: self.measured,
                 last,
                 scored: self.scoring == Scoring::Every || last,
+                speed,
             });
         }
     }
@@ -169,6 +209,31 @@ mod tests {
             s.iter().map(|s| s.passed).collect::<Vec<_>>(),
             [true, false]
         );
+    }
+
+    #[test]
+    fn a_segments_speed_is_summed_over_its_measured_steps_only() {
+        let mut m = SegmentMeter::new(2, 2, Scoring::Every);
+        m.begin_episode();
+        // Grace steps at 9 m/s are not counted; the measured ones swing 1 and 2 m/s.
+        for along in [9.0, 9.0, 1.0, 2.0, 1.0, 2.0] {
+            m.record_speed(true, 1.5, along);
+        }
+        m.next_target();
+        // A task without a speed records none.
+        for _ in 0..4 {
+            m.record(true);
+        }
+        let s = m.end_episode();
+        assert_eq!(
+            s[0].speed,
+            Some(SegmentSpeed {
+                target: 1.5,
+                mean: 1.5,
+                std: 0.5
+            })
+        );
+        assert_eq!(s[1].speed, None);
     }
 
     #[test]

@@ -131,9 +131,11 @@ impl Task for Steering {
         let v = self.target.velocity(world);
         let heading = heading_of(rot(&world.body_states()[PELVIS]));
         let (reward, error, facing_error) = self.terms(v, heading);
-        self.meter.record(
+        self.meter.record_speed(
             error.abs() <= self.cfg.direction.max_error
                 && facing_error <= self.cfg.max_facing_error,
+            self.target.speed,
+            v.dot(dir2(self.target.angle)),
         );
         self.target.step += 1;
         if self
