@@ -31,23 +31,49 @@ pub(crate) fn gemm(
     assert!(c.len() > (m - 1) * rsc + n - 1, "gemm: `c` too small");
     // SAFETY: the asserts above keep every index the strides reach inside the slices.
     unsafe {
-        matrixmultiply::sgemm(
-            m,
-            k,
-            n,
-            1.0,
-            a.as_ptr(),
-            rsa as isize,
-            1,
-            b.as_ptr(),
-            rsb as isize,
-            csb as isize,
-            if accumulate { 1.0 } else { 0.0 },
-            c.as_mut_ptr(),
-            rsc as isize,
-            1,
+        sgemm(
+            (m, k, n),
+            (a.as_ptr(), rsa as isize, 1),
+            (b.as_ptr(), rsb as isize, csb as isize),
+            (c.as_mut_ptr(), rsc as isize, 1),
+            accumulate,
         )
     }
+}
+
+/// `c (+)= a * b` for `[m, k] x [k, n]` with each matrix given as (pointer, row stride, column
+/// stride), one thread (the callers run in parallel already).
+///
+/// # Safety
+/// Every index the strides reach must lie inside the matrices' allocations.
+unsafe fn sgemm(
+    (m, k, n): (usize, usize, usize),
+    (a, rsa, csa): (*const f32, isize, isize),
+    (b, rsb, csb): (*const f32, isize, isize),
+    (c, rsc, csc): (*mut f32, isize, isize),
+    accumulate: bool,
+) {
+    gemm::gemm(
+        m,
+        n,
+        k,
+        c,
+        csc,
+        rsc,
+        accumulate,
+        a,
+        csa,
+        rsa,
+        b,
+        csb,
+        rsb,
+        1.0f32,
+        1.0f32,
+        false,
+        false,
+        false,
+        gemm::Parallelism::None,
+    )
 }
 
 /// `c[m, n] (+)= a[m, k] * w[n, k]^T`, `w` row-major with row stride `rsw` (a layer's forward).
@@ -102,21 +128,12 @@ pub(crate) fn gemm_tn(
     );
     // SAFETY: the assert above keeps every index inside the slices.
     unsafe {
-        matrixmultiply::sgemm(
-            k,
-            m,
-            n,
-            1.0,
-            x.as_ptr(),
-            1,
-            k as isize,
-            g.as_ptr(),
-            n as isize,
-            1,
-            if accumulate { 1.0 } else { 0.0 },
-            c.as_mut_ptr(),
-            n as isize,
-            1,
+        sgemm(
+            (k, m, n),
+            (x.as_ptr(), 1, k as isize),
+            (g.as_ptr(), n as isize, 1),
+            (c.as_mut_ptr(), n as isize, 1),
+            accumulate,
         )
     }
 }
