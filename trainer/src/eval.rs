@@ -27,6 +27,8 @@ use tasktokens_runtime::TaskEncoderFile;
 
 use crate::checkpoint;
 use crate::cli::args::{BfmArgs, CharacterArgs, PromptChoice, SolverArgs};
+use crate::export::Recording;
+use crate::motion::quality::{measure, PoseLibrary, Quality};
 use crate::ppo::{FrozenBfmPolicy, ObsSpec, Policy, TaskTokensPolicy, VecEnv as _};
 use crate::run_record::{EncoderProvenance, Method, RunRecord};
 use crate::sim::tasks::ceiling::{success_ceiling, Ability, Shape};
@@ -115,6 +117,15 @@ pub struct EvalArgs {
     /// Gravity scales to sweep (comma separated), friction unchanged.
     #[arg(long, value_delimiter = ',')]
     pub gravity_scale: Vec<f32>,
+    /// Environments whose episodes are recorded for the motion quality printed beside the
+    /// success (the first this many; 0: none): the distance of their poses to the nearest
+    /// motion-capture pose, pelvis height, foot skating and jerk (`tasktokens motion quality`).
+    #[arg(long, default_value_t = 8)]
+    pub quality_envs: usize,
+    /// Write the first environment's episodes as a recording (`tasktokens export --recording
+    /// FILE --sheet PNG` draws a contact sheet; needs `--quality-envs` >= 1; without sweeps).
+    #[arg(long)]
+    pub record: Option<PathBuf>,
     /// Also write every result as JSON to this file.
     #[arg(long)]
     pub json: Option<PathBuf>,
@@ -200,6 +211,11 @@ pub struct EvalResult {
     /// Direction and Steering: the scored segments by target speed, with the speed kept
     /// (empty for the other tasks).
     pub speeds: Vec<SpeedBand>,
+    /// Motion quality of the recorded environments' episodes (`EvalOptions::quality_envs`).
+    pub quality: Option<Quality>,
+    /// The first recorded environment's episodes, one label per episode.
+    #[serde(skip)]
+    pub recording: Option<Recording>,
 }
 
 /// The scored segments whose target speed lies in `[low, high)`, and how the character kept it.
@@ -319,6 +335,9 @@ pub struct EvalOptions {
     pub start_pose: StartPose,
     /// Direction's prompt turn rate (rad/s; `None`: the authors' prompt).
     pub prompt_turn_rate: Option<f32>,
+    /// Environments whose episodes are recorded and measured for motion quality (the first
+    /// this many, at most `num_envs`).
+    pub quality_envs: usize,
 }
 
 /// The observation layout the simulator gives `config`'s model on `task` with `character`
@@ -417,11 +436,22 @@ pub fn evaluate(policy: &dyn Policy, config: &BfmConfig, o: &EvalOptions) -> Res
     let spec = env.obs_spec();
     let mut counted = vec![0usize; n];
     let mut t = Tally::default();
+    let recorded = o.quality_envs.min(n);
+    let mut recordings: Vec<Recording> = (0..recorded)
+        .map(|i| Recording::for_world(env.sim().world(i)))
+        .collect();
     while counted.iter().any(|&c| c < o.games) {
         let obs = env.observe()?;
         let fields = spec.tensors(&obs)?;
         let mu: Vec<f32> = policy.mean(&fields)?.flatten_all()?.to_vec1()?;
         env.step(&mu)?;
+        // The state after the step (an ended episode's last step shows the next one's start).
+        for (i, rec) in recordings.iter_mut().enumerate() {
+            if counted[i] < o.games {
+                let label = format!("episode {}", counted[i] + 1);
+                rec.push_states(env.sim().world(i).body_states(), Some(&label), &[])?;
+            }
+        }
         for (i, end) in env.sim().episode_ends().iter().enumerate() {
             if let (Some(e), true) = (end, counted[i] < o.games) {
                 counted[i] += 1;
@@ -429,6 +459,7 @@ pub fn evaluate(policy: &dyn Policy, config: &BfmConfig, o: &EvalOptions) -> Res
             }
         }
     }
+    let quality = motion_quality(&o.character, &recordings)?;
     let c = t.episodes as f64;
     // The ceiling models the protocol's targets, so it is reported only under the protocol.
     let ceiling = o.ability.filter(|_| !o.early_termination).and_then(|a| {
@@ -464,7 +495,50 @@ pub fn evaluate(policy: &dyn Policy, config: &BfmConfig, o: &EvalOptions) -> Res
         rule_fired_rate: t.fired as f64 / c,
         terminated_rate: t.terminated as f64 / c,
         speeds: speed_bands(&t.segments, DirectionConfig::default().max_error),
+        quality,
+        recording: recordings.into_iter().next(),
     })
+}
+
+/// The motion quality of every frame of `recordings` together (each environment's frames
+/// measured apart, then pooled: frame-weighted means, and the medians' frame-weighted mean), or
+/// `None` without recordings.
+fn motion_quality(
+    model: &crate::sim::CharacterModel,
+    recordings: &[Recording],
+) -> Result<Option<Quality>> {
+    if recordings.iter().all(|r| r.num_frames() == 0) {
+        return Ok(None);
+    }
+    let library = PoseLibrary::bundled(model)?;
+    let mut rows = Vec::new();
+    for rec in recordings {
+        if let Some(all) = measure(model, &library, rec)?.into_iter().next() {
+            rows.push(all);
+        }
+    }
+    let frames: usize = rows.iter().map(|q| q.frames).sum();
+    let pooled = |f: &dyn Fn(&Quality) -> f32| {
+        let (sum, weight) = rows
+            .iter()
+            .map(|q| (f(q), q.frames as f64))
+            .filter(|(v, _)| v.is_finite())
+            .fold((0f64, 0f64), |(s, w), (v, n)| (s + v as f64 * n, w + n));
+        if weight > 0.0 {
+            (sum / weight) as f32
+        } else {
+            f32::NAN
+        }
+    };
+    Ok(Some(Quality {
+        label: format!("{} environments", rows.len()),
+        frames,
+        pose_distance: pooled(&|q| q.pose_distance),
+        pose_distance_median: pooled(&|q| q.pose_distance_median),
+        pelvis_height: pooled(&|q| q.pelvis_height),
+        skating: pooled(&|q| q.skating),
+        jerk: pooled(&|q| q.jerk),
+    }))
 }
 
 fn percent(r: &Rate) -> String {
@@ -492,6 +566,16 @@ fn print_table(parameter: &str, rows: &[SweepRow]) {
             100.0 * r.result.strict_episode.rate,
             r.result.mean_return,
             100.0 * r.result.rule_fired_rate
+        );
+    }
+}
+
+/// The motion-quality line under a result.
+fn print_quality(q: &Option<Quality>) {
+    if let Some(q) = q {
+        println!(
+            "motion quality ({}, {} frames): pose distance {:.1} deg (median {:.1}) to the nearest motion-capture pose, pelvis {:.3} m, foot skating {:.3} m/s, jerk {:.0} m/s^3",
+            q.label, q.frames, q.pose_distance, q.pose_distance_median, q.pelvis_height, q.skating, q.jerk
         );
     }
 }
@@ -720,6 +804,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         pose_input,
         start_pose,
         prompt_turn_rate: args.prompt_turn_rate.map(f32::to_radians),
+        quality_envs: args.quality_envs,
     };
     println!(
         "task {}: {} environments x {} episodes of {} steps from the {start_pose:?} pose, seed {}, deterministic actions{}{}",
@@ -735,11 +820,28 @@ pub fn run(args: EvalArgs) -> Result<()> {
             ""
         }
     );
+    let sweeps = !(args.friction_scale.is_empty() && args.gravity_scale.is_empty());
+    if sweeps && args.record.is_some() {
+        bail!("--record writes one evaluation's episodes: not with --friction-scale or --gravity-scale");
+    }
     let mut rows = Vec::new();
-    if args.friction_scale.is_empty() && args.gravity_scale.is_empty() {
+    if !sweeps {
         let r = evaluate(policy.as_ref(), &bfm.config, &opts(base.clone()))?;
         print_result(&r);
+        print_quality(&r.quality);
         print_speeds(&r.speeds);
+        if let Some(path) = &args.record {
+            let rec = r
+                .recording
+                .as_ref()
+                .context("--record needs --quality-envs 1 or more")?;
+            rec.save(path)?;
+            println!(
+                "the first environment's {} episodes: {}",
+                args.games,
+                path.display()
+            );
+        }
         rows.push(SweepRow {
             parameter: "none".into(),
             scale: 1.0,
@@ -1282,6 +1384,7 @@ mod tests {
             pose_input: PoseInput::default(),
             start_pose: StartPose::Rest,
             prompt_turn_rate: None,
+            quality_envs: 1,
         };
         let a = evaluate(&policy, &bfm.config, &o).unwrap();
         let b = evaluate(&policy, &bfm.config, &o).unwrap();
@@ -1293,5 +1396,14 @@ mod tests {
         // Without early termination every episode runs to its limit.
         assert_eq!(a.mean_length, 64.0);
         assert_eq!(a.terminated_rate, 0.0);
+        // The first environment's two episodes are recorded, a label each, and measured.
+        let rec = a.recording.as_ref().unwrap();
+        assert_eq!(rec.num_frames(), 128);
+        assert_eq!(rec.labels[0].as_deref(), Some("episode 1"));
+        assert_eq!(rec.labels[127].as_deref(), Some("episode 2"));
+        let q = a.quality.as_ref().unwrap();
+        assert_eq!(q.frames, 128);
+        assert!(q.pose_distance.is_finite() && q.pose_distance > 0.0);
+        assert!(q.pelvis_height > 0.0 && q.pelvis_height < 1.5);
     }
 }
