@@ -4,8 +4,11 @@
 //! ending when a body drifts more than 0.5 m from its reference, when a clip that does not loop
 //! ends, or after `max(clip length, --seconds)`. Prints per clip, as a Markdown table: the share
 //! of episodes that tracked to the end, the mean time tracked, the mean body position error,
-//! the mean largest drift, and the share of 1-s windows whose root speed was within 20% of the
-//! reference's.
+//! the mean largest drift, the share of 1-s windows whose root speed was within 20% of the
+//! reference's, and the share of 140-step blocks that pass Direction's per-step speed rule
+//! (`sim::tasks::speed_blocks`; `--seconds 10` gives two per episode) at the reference's mean
+//! speed and at the character's own: what a BFM that tracks the clip would pass of Direction
+//! at that speed, and how much of it the stride's speed swing costs.
 //!
 //! `--rule mean` ends an episode instead where the mean distance of the bodies from their
 //! references exceeds 0.5 m: ProtoMotions' success test of a tracker, looser than the body
@@ -247,10 +250,10 @@ fn main() -> Result<()> {
     };
     if drift_rule == DriftRule::MeanOfBodies {
         println!("episodes end where the bodies' mean distance from the reference exceeds 0.5 m (ProtoMotions' rule)");
-        println!("| clip | episode length (s) | tracked to the end, mean rule | of those, no body ever > 0.5 m | mean time tracked (s) | mean body error (cm) | mean largest drift (cm) | mean largest mean drift (cm) | speed windows within 20% |");
+        println!("| clip | episode length (s) | tracked to the end, mean rule | of those, no body ever > 0.5 m | mean time tracked (s) | mean body error (cm) | mean largest drift (cm) | mean largest mean drift (cm) | speed windows within 20% | 140-step blocks passing Direction's rule, at the reference's speed / its own |");
         println!("|---|---|---|---|---|---|---|---|---|");
     } else {
-        println!("| clip | episode length (s) | tracked to the end | mean time tracked (s) | mean body error (cm) | mean largest drift (cm) | speed windows within 20% |");
+        println!("| clip | episode length (s) | tracked to the end | mean time tracked (s) | mean body error (cm) | mean largest drift (cm) | speed windows within 20% | 140-step blocks passing Direction's rule, at the reference's speed / its own |");
         println!("|---|---|---|---|---|---|---|");
     }
     let (mut lost_lines, mut gap_lines) = (Vec::new(), Vec::new());
@@ -374,7 +377,7 @@ fn main() -> Result<()> {
             String::new()
         };
         println!(
-            "| {name} | {seconds:.2} | {tracked} |{strict} {:.2} | {:.2} | {:.1} |{mean_drift} {} |",
+            "| {name} | {seconds:.2} | {tracked} |{strict} {:.2} | {:.2} | {:.1} |{mean_drift} {} | {} |",
             sums.steps as f64 * CONTROL_DT as f64 / d,
             100.0 * sums.error / d,
             100.0 * sums.drift / d,
@@ -386,6 +389,10 @@ fn main() -> Result<()> {
                 )
             } else {
                 "-".into()
+            },
+            match sums.blocks {
+                [0.0, _, _] => "-".to_string(),
+                [n, r, o] => format!("{:.1}% / {:.1}% of {n}", 100.0 * r / n, 100.0 * o / n),
             }
         );
         if let Some(line) = gap

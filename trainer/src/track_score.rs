@@ -131,6 +131,9 @@ pub struct Tally {
     pub windows: f64,
     /// See `windows`.
     pub matched: f64,
+    /// 140-step blocks completed ([`crate::sim::tasks::speed_blocks`]), those that passed
+    /// Direction's per-step speed rule at the reference's speed, and at the character's own.
+    pub blocks: [f64; 3],
 }
 
 impl Tally {
@@ -159,6 +162,16 @@ impl Tally {
         }
         self.windows += metric("speed_windows");
         self.matched += metric("speed_windows_matched");
+        for (k, name) in [
+            "speed_blocks",
+            "speed_blocks_passed",
+            "speed_blocks_passed_own",
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            self.blocks[k] += metric(name);
+        }
     }
 
     /// The share of episodes tracked to the end.

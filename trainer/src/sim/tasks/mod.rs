@@ -11,6 +11,7 @@ mod goals;
 mod long_jump;
 mod reach;
 pub mod segments;
+pub mod speed_blocks;
 mod steering;
 mod strike;
 mod track;

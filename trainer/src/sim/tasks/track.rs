@@ -360,6 +360,8 @@ pub struct Track {
     window_steps: usize,
     windows: usize,
     windows_matched: usize,
+    /// Direction's per-step speed rule over the episode's blocks.
+    blocks: super::speed_blocks::SpeedBlocks,
 }
 
 /// Control steps of one speed window (1 s).
@@ -429,6 +431,7 @@ impl Track {
             window_steps: 0,
             windows: 0,
             windows_matched: 0,
+            blocks: Default::default(),
         }
     }
 
@@ -669,6 +672,10 @@ impl Task for Track {
         }
         (self.windows, self.windows_matched) = (0, 0);
         self.start_window(world);
+        self.blocks.start(
+            pos(&world.body_states()[0]).truncate(),
+            self.now.poses[0].translation.truncate(),
+        );
     }
 
     fn begin(&mut self, world: &mut World, rng: &mut ChaCha8Rng) {
@@ -711,6 +718,10 @@ impl Task for Track {
             self.windows_matched += ((speed - wanted).abs() <= tolerance) as usize;
             self.start_window(world);
         }
+        self.blocks.push(
+            pos(&states[0]).truncate(),
+            self.now.poses[0].translation.truncate(),
+        );
         let drift = furthest.1;
         let mean_drift = distance / n;
         self.error_sum += mean_drift;
@@ -820,11 +831,17 @@ impl Task for Track {
     /// furthest from its reference when the episode was lost and when (-1 when it was not);
     /// `speed_windows`: the 1-s
     /// windows completed, `speed_windows_matched`: those whose root speed (ground plane) was
-    /// within 20% of the reference's (or 0.1 m/s).
+    /// within 20% of the reference's (or 0.1 m/s); `speed_blocks`: the 140-step blocks
+    /// completed ([`super::speed_blocks`]), `speed_blocks_passed`: those that passed
+    /// Direction's per-step rule at the reference's mean speed, `speed_blocks_passed_own`: at
+    /// the character's own.
     fn metrics(&self) -> Vec<(&'static str, f32)> {
         vec![
             ("speed_windows", self.windows as f32),
             ("speed_windows_matched", self.windows_matched as f32),
+            ("speed_blocks", self.blocks.blocks as f32),
+            ("speed_blocks_passed", self.blocks.passed as f32),
+            ("speed_blocks_passed_own", self.blocks.passed_own as f32),
             ("mean_body_error_m", self.mean_error()),
             ("max_drift_m", self.worst_drift),
             ("max_mean_drift_m", self.worst_mean_drift),
@@ -1269,5 +1286,8 @@ mod tests {
         let metric = |k: &str| metrics.iter().find(|(m, _)| *m == k).unwrap().1;
         assert_eq!(metric("speed_windows"), 10.0);
         assert_eq!(metric("speed_windows_matched"), 10.0);
+        // Two 140-step blocks, standing within Direction's stop rule throughout.
+        assert_eq!(metric("speed_blocks"), 2.0);
+        assert_eq!(metric("speed_blocks_passed"), 2.0);
     }
 }
