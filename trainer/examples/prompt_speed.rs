@@ -8,8 +8,7 @@
 //! of the asked direction against those that start facing further away. `--start stand` starts
 //! the episodes in the standing clip's pose instead of the rest pose; `--turn-rate DEG` lets the
 //! prompt's pelvis face at most DEG degrees per second of look-ahead beyond the pelvis's own
-//! heading (`DirectionConfig::prompt_turn_rate`) instead of facing the direction at once;
-//! `--clips` prompts with the bundled walk and run clips (`DirectionConfig::prompt_clips`). The Direction ceiling at a top speed comes
+//! heading (`DirectionConfig::prompt_turn_rate`) instead of facing the direction at once. The Direction ceiling at a top speed comes
 //! from `examples/ceilings`.
 //!
 //! ```sh
@@ -29,7 +28,7 @@ use tasktokens_trainer::sim_env::SimTaskEnv;
 fn main() -> Result<()> {
     let mut args = std::env::args().skip(1);
     let path = args.next().context(
-        "usage: prompt_speed BFM [SPEEDS, e.g. 1,2,3,4] [--start rest|stand] [--turn-rate DEG] [--clips]",
+        "usage: prompt_speed BFM [SPEEDS, e.g. 1,2,3,4] [--start rest|stand] [--turn-rate DEG]",
     )?;
     let mut rest: Vec<String> = args.collect();
     // `--start stand` starts every episode in the standing clip's pose (default: the rest pose).
@@ -56,14 +55,6 @@ fn main() -> Result<()> {
         }
         None => None,
     };
-    // `--clips`: Direction's clip prompt (`DirectionConfig::prompt_clips`).
-    let prompt_clips = match rest.iter().position(|a| a == "--clips") {
-        Some(k) => {
-            rest.remove(k);
-            true
-        }
-        None => false,
-    };
     let speeds: Vec<f32> = rest
         .into_iter()
         .next()
@@ -86,7 +77,6 @@ fn main() -> Result<()> {
             // One target per episode.
             change_every: steps + 1,
             prompt_turn_rate: turn_rate,
-            prompt_clips,
             ..DirectionConfig::default()
         };
         let cfg = VecEnvConfig {

@@ -105,9 +105,6 @@ pub struct EvalArgs {
     /// Direction's prompt turn rate (see `train --prompt-turn-rate`; degrees per second).
     #[arg(long, value_name = "DEG_PER_S")]
     pub prompt_turn_rate: Option<f32>,
-    /// Direction's prompt from the bundled walk and run clips (see `train --prompt-clips`).
-    #[arg(long)]
-    pub prompt_clips: bool,
     /// Print the success ceiling of a BFM whose top speed is this (m/s) beside the result.
     #[arg(long)]
     pub top_speed: Option<f32>,
@@ -338,8 +335,6 @@ pub struct EvalOptions {
     pub start_pose: StartPose,
     /// Direction's prompt turn rate (rad/s; `None`: the authors' prompt).
     pub prompt_turn_rate: Option<f32>,
-    /// Direction's clip prompt (`train --prompt-clips`).
-    pub prompt_clips: bool,
     /// Environments whose episodes are recorded and measured for motion quality (the first
     /// this many, at most `num_envs`).
     pub quality_envs: usize,
@@ -433,7 +428,6 @@ pub fn evaluate(policy: &dyn Policy, config: &BfmConfig, o: &EvalOptions) -> Res
         randomization: Default::default(),
         start_pose: o.start_pose,
         prompt_turn_rate: o.prompt_turn_rate,
-        prompt_clips: o.prompt_clips,
         adaptive_starts: None,
     };
     let mut env = SimTaskEnv::new(env_cfg, config)?
@@ -810,7 +804,6 @@ pub fn run(args: EvalArgs) -> Result<()> {
         pose_input,
         start_pose,
         prompt_turn_rate: args.prompt_turn_rate.map(f32::to_radians),
-        prompt_clips: args.prompt_clips,
         quality_envs: args.quality_envs,
     };
     println!(
@@ -1391,7 +1384,6 @@ mod tests {
             pose_input: PoseInput::default(),
             start_pose: StartPose::Rest,
             prompt_turn_rate: None,
-            prompt_clips: false,
             quality_envs: 1,
         };
         let a = evaluate(&policy, &bfm.config, &o).unwrap();

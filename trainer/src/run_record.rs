@@ -149,9 +149,6 @@ pub struct RunRecord {
     /// `--prompt-turn-rate` (degrees per second; absent for the authors' prompt).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub prompt_turn_rate: Option<f32>,
-    /// `--prompt-clips` (absent for the authors' prompt).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub prompt_clips: Option<bool>,
     /// The clips of a Track run by name (mirror images aside), each with its
     /// [`crate::motion::MotionClip::content_hash`] (absent in runs from before the record).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -208,7 +205,6 @@ impl RunRecord {
             reference_lead: None,
             max_drift: None,
             prompt_turn_rate: None,
-            prompt_clips: None,
             adaptive_starts: None,
             path_starts: None,
             clip_hashes: None,
@@ -262,7 +258,6 @@ impl RunRecord {
             reference_lead => "reference_lead",
             max_drift => "max_drift",
             prompt_turn_rate => "prompt_turn_rate",
-            prompt_clips => "prompt_clips",
             adaptive_starts => "adaptive_starts",
             path_starts => "path_starts",
             init_actor => "init_actor",

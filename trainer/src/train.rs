@@ -623,13 +623,6 @@ pub fn run(args: TrainArgs) -> Result<()> {
         }
     }
     record.prompt_turn_rate = args.env.prompt_turn_rate;
-    if args.env.prompt_clips && task != TaskKind::Direction {
-        bail!(
-            "--prompt-clips shapes Direction's prompt; this run's task is {}",
-            args.task
-        );
-    }
-    record.prompt_clips = args.env.prompt_clips.then_some(true);
     if from_scratch {
         record.mlp_widths = Some(args.mlp_widths.clone());
     }
@@ -757,7 +750,6 @@ pub fn run(args: TrainArgs) -> Result<()> {
         randomization,
         start_pose: args.env.start_pose,
         prompt_turn_rate: args.env.prompt_turn_rate.map(f32::to_radians),
-        prompt_clips: args.env.prompt_clips,
         adaptive_starts: record.adaptive_starts.clone(),
     };
     if args.assist > 0.0 {

@@ -71,12 +71,6 @@ pub struct EnvArgs {
     /// `--token-start imitate` imitates. Recorded.
     #[arg(long, value_name = "DEG_PER_S")]
     pub prompt_turn_rate: Option<f32>,
-    /// Direction's prompt from the bundled walk and run clips: their future pelvis poses at
-    /// the target speed along the target direction (`sim::tasks::clip_prompt`), the prompt
-    /// language the motion student was distilled in, instead of the authors' two hand-made
-    /// pelvis targets. Recorded.
-    #[arg(long)]
-    pub prompt_clips: bool,
 }
 
 /// Whether the BFM's target-pose tokens are fed the task's joint-conditioning prompt

@@ -46,9 +46,6 @@ pub struct VecEnvConfig {
     /// Direction's prompt turn rate ([`super::tasks::DirectionConfig::prompt_turn_rate`],
     /// rad/s; `None`: the authors' prompt); the other tasks ignore it.
     pub prompt_turn_rate: Option<f32>,
-    /// Direction's clip prompt ([`super::tasks::DirectionConfig::prompt_clips`]); the other
-    /// tasks ignore it.
-    pub prompt_clips: bool,
     /// Start episodes more often just before where they fail ([`AdaptiveStarts`]; tasks with
     /// a start timeline, Track); `None` starts them as the task does.
     pub adaptive_starts: Option<AdaptiveStartsConfig>,
@@ -168,7 +165,6 @@ impl Default for VecEnvConfig {
             randomization: SimRandomization::default(),
             start_pose: StartPose::default(),
             prompt_turn_rate: None,
-            prompt_clips: false,
             adaptive_starts: None,
         }
     }

@@ -3,7 +3,6 @@
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rapier3d::glamx::{Vec2, Vec3};
-use rapier3d::prelude::Pose;
 
 use super::segments::{Scoring, Segment, SegmentMeter};
 use super::{
@@ -55,10 +54,6 @@ pub struct DirectionConfig {
     /// fast as it follows. A student that learnt its turns from walking turns falls when asked
     /// to face about on the spot (`examples/prompt_speed --turn-rate`).
     pub prompt_turn_rate: Option<f32>,
-    /// Prompt with the bundled walk or run clip's future pelvis poses at the target speed
-    /// ([`super::clip_prompt`]) instead of the authors' two hand-made pelvis targets; the turn
-    /// rate, when set, limits where they face as it does the authors' prompt.
-    pub prompt_clips: bool,
 }
 
 impl Default for DirectionConfig {
@@ -79,7 +74,6 @@ impl Default for DirectionConfig {
             prompt_near_steps: 10,
             prompt_far_seconds: 1.0,
             prompt_turn_rate: None,
-            prompt_clips: false,
         }
     }
 }
@@ -227,34 +221,16 @@ pub struct Direction {
     meter: SegmentMeter,
     /// The batch's shared draws, when a `VecEnv` runs the task (else it draws its own).
     draws: Option<BatchDraws>,
-    /// The clip prompt's clock and clips, with [`DirectionConfig::prompt_clips`].
-    clip_prompt: Option<super::clip_prompt::ClipPrompt>,
 }
 
 impl Direction {
     /// A Direction task with these numbers.
     pub fn new(cfg: DirectionConfig) -> Self {
-        let clip_prompt = cfg.prompt_clips.then(|| {
-            super::clip_prompt::ClipPrompt::bundled().expect("the bundled walk and run clips load")
-        });
         Direction {
             meter: SegmentMeter::new(cfg.grace_steps, 2, Scoring::Every),
             cfg,
             target: DirectionTarget::default(),
             draws: None,
-            clip_prompt,
-        }
-    }
-
-    /// The yaw a prompt pose `t` seconds ahead faces for a pelvis heading `heading`: the
-    /// target's, or with a turn rate the heading turned towards it by at most `rate t`.
-    fn prompt_angle(&self, heading: f32, t: f32) -> f32 {
-        match self.cfg.prompt_turn_rate {
-            None => self.target.angle,
-            Some(rate) => {
-                let d = self.target.angle - heading;
-                heading + d.sin().atan2(d.cos()).clamp(-rate * t, rate * t)
-            }
         }
     }
 
@@ -282,9 +258,6 @@ impl Task for Direction {
         let coin = coin(self.draws, 0, rng);
         self.target.begin_episode(world, &self.cfg, rng, coin);
         self.meter.begin_episode();
-        if let Some(p) = &mut self.clip_prompt {
-            p.restart();
-        }
     }
 
     fn step(&mut self, world: &World, rng: &mut ChaCha8Rng) -> TaskStep {
@@ -295,14 +268,6 @@ impl Task for Direction {
             self.target.speed,
             t.along,
         );
-        if let Some(p) = &mut self.clip_prompt {
-            let poses: Vec<Pose> = world
-                .body_states()
-                .iter()
-                .map(|b| Pose::from_parts(pos(b), rot(b)))
-                .collect();
-            p.follow(&world.model, &poses, self.target.speed);
-        }
         self.target.step += 1;
         if self.target.step.is_multiple_of(self.cfg.change_every) {
             self.meter.next_target();
@@ -331,14 +296,17 @@ impl Task for Direction {
         let pelvis = &world.body_states()[PELVIS];
         let root = pos(pelvis);
         let heading = heading_of(rot(pelvis));
-        if let Some(p) = &self.clip_prompt {
-            return Some(p.prompt(root, self.target.speed, |t| self.prompt_angle(heading, t)));
-        }
         let near = self.cfg.prompt_near_steps as f32 * CONTROL_DT;
         let targets = [near, self.cfg.prompt_far_seconds]
             .into_iter()
             .map(|t| {
-                let angle = self.prompt_angle(heading, t);
+                let angle = match self.cfg.prompt_turn_rate {
+                    None => self.target.angle,
+                    Some(rate) => {
+                        let d = self.target.angle - heading;
+                        heading + d.sin().atan2(d.cos()).clamp(-rate * t, rate * t)
+                    }
+                };
                 let v = dir2(angle) * self.target.speed;
                 let xy = root.truncate() + v * t;
                 PromptTarget {

@@ -6,7 +6,6 @@
 //! observation functions once those land (runtime/src/observation/).
 
 pub mod ceiling;
-pub mod clip_prompt;
 mod direction;
 mod goals;
 mod long_jump;
@@ -224,14 +223,12 @@ impl TaskKind {
         }
     }
 
-    /// [`Self::build`] with the task settings `cfg` holds (Direction's prompt turn rate and
-    /// clip prompt).
+    /// [`Self::build`] with the task settings `cfg` holds (Direction's prompt turn rate).
     pub fn build_for(self, cfg: &crate::sim::vec_env::VecEnvConfig) -> Box<dyn Task> {
         match self {
-            TaskKind::Direction if cfg.prompt_turn_rate.is_some() || cfg.prompt_clips => {
+            TaskKind::Direction if cfg.prompt_turn_rate.is_some() => {
                 Box::new(Direction::new(DirectionConfig {
                     prompt_turn_rate: cfg.prompt_turn_rate,
-                    prompt_clips: cfg.prompt_clips,
                     ..DirectionConfig::default()
                 }))
             }
