@@ -336,8 +336,11 @@ pub struct EvalOptions {
     /// Direction's prompt turn rate (rad/s; `None`: the authors' prompt).
     pub prompt_turn_rate: Option<f32>,
     /// Environments whose episodes are recorded and measured for motion quality (the first
-    /// this many, at most `num_envs`).
+    /// this many, at most `num_envs`), against this library of motion-capture poses (`None`:
+    /// recorded, not measured).
     pub quality_envs: usize,
+    /// See `quality_envs`.
+    pub pose_library: Option<std::sync::Arc<PoseLibrary>>,
 }
 
 /// The observation layout the simulator gives `config`'s model on `task` with `character`
@@ -459,7 +462,10 @@ pub fn evaluate(policy: &dyn Policy, config: &BfmConfig, o: &EvalOptions) -> Res
             }
         }
     }
-    let quality = motion_quality(&o.character, &recordings)?;
+    let quality = match &o.pose_library {
+        Some(library) => motion_quality(&o.character, library, &recordings)?,
+        None => None,
+    };
     let c = t.episodes as f64;
     // The ceiling models the protocol's targets, so it is reported only under the protocol.
     let ceiling = o.ability.filter(|_| !o.early_termination).and_then(|a| {
@@ -505,15 +511,15 @@ pub fn evaluate(policy: &dyn Policy, config: &BfmConfig, o: &EvalOptions) -> Res
 /// `None` without recordings.
 fn motion_quality(
     model: &crate::sim::CharacterModel,
+    library: &PoseLibrary,
     recordings: &[Recording],
 ) -> Result<Option<Quality>> {
     if recordings.iter().all(|r| r.num_frames() == 0) {
         return Ok(None);
     }
-    let library = PoseLibrary::bundled(model)?;
     let mut rows = Vec::new();
     for rec in recordings {
-        if let Some(all) = measure(model, &library, rec)?.into_iter().next() {
+        if let Some(all) = measure(model, library, rec)?.into_iter().next() {
             rows.push(all);
         }
     }
@@ -789,6 +795,17 @@ pub fn run(args: EvalArgs) -> Result<()> {
     };
     let mut base = SimConfig::default();
     args.solver.apply(&mut base);
+    // The motion quality's poses: the bundled clips, which fit the SMPL humanoid only.
+    let pose_library = match args.quality_envs {
+        0 => None,
+        _ => match PoseLibrary::bundled(&character) {
+            Ok(l) => Some(std::sync::Arc::new(l)),
+            Err(e) => {
+                println!("motion quality not measured: {e:#}");
+                None
+            }
+        },
+    };
     let opts = |sim: SimConfig| EvalOptions {
         task,
         num_envs: args.num_envs,
@@ -805,6 +822,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         start_pose,
         prompt_turn_rate: args.prompt_turn_rate.map(f32::to_radians),
         quality_envs: args.quality_envs,
+        pose_library: pose_library.clone(),
     };
     println!(
         "task {}: {} environments x {} episodes of {} steps from the {start_pose:?} pose, seed {}, deterministic actions{}{}",
@@ -1385,6 +1403,9 @@ mod tests {
             start_pose: StartPose::Rest,
             prompt_turn_rate: None,
             quality_envs: 1,
+            pose_library: Some(std::sync::Arc::new(
+                PoseLibrary::bundled(&crate::sim::CharacterModel::default_humanoid()).unwrap(),
+            )),
         };
         let a = evaluate(&policy, &bfm.config, &o).unwrap();
         let b = evaluate(&policy, &bfm.config, &o).unwrap();

@@ -53,11 +53,21 @@ pub struct PoseLibrary {
 }
 
 impl PoseLibrary {
-    /// Every frame of `clips` and of their mirror images.
+    /// Every frame of `clips` and of their mirror images; an error names a clip whose bodies
+    /// are not `model`'s.
     pub fn from_clips(model: &CharacterModel, clips: &[MotionClip]) -> anyhow::Result<Self> {
         let mut frames = Vec::new();
         let mut names = Vec::new();
+        let bodies: Vec<&str> = model.mjcf.bodies.iter().map(|b| b.name.as_str()).collect();
         for clip in clips {
+            if clip.bodies != bodies {
+                anyhow::bail!(
+                    "the clip {} is of another skeleton ({} bodies) than the character's ({} bodies)",
+                    clip.name,
+                    clip.bodies.len(),
+                    bodies.len()
+                );
+            }
             for c in [clip.clone(), clip.mirrored()?] {
                 for f in 0..c.num_frames() {
                     frames.push(features(model, &c.body_poses(model, f)));

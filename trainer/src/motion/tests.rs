@@ -823,3 +823,18 @@ fn smoothing_targets_takes_out_their_jitter() {
     let plain = bundled("walk").unwrap();
     assert_eq!(plain.with_smoothed_targets(5), plain);
 }
+
+/// A clip of another skeleton is refused by name instead of being measured against the wrong
+/// bodies.
+#[test]
+fn a_pose_library_refuses_a_clip_of_another_skeleton() {
+    use super::quality::PoseLibrary;
+    let model = CharacterModel::default_humanoid();
+    let mut clip = super::bundled("stand").unwrap();
+    clip.bodies[1] = "left_thigh".into();
+    let e = PoseLibrary::from_clips(&model, &[clip]).unwrap_err();
+    assert!(
+        format!("{e:#}").contains("the clip stand is of another skeleton"),
+        "{e:#}"
+    );
+}
