@@ -32,7 +32,7 @@ use crate::motion::quality::{measure, PoseLibrary, Quality};
 use crate::ppo::{FrozenBfmPolicy, ObsSpec, Policy, TaskTokensPolicy, VecEnv as _};
 use crate::run_record::{EncoderProvenance, Method, RunRecord};
 use crate::sim::tasks::ceiling::{success_ceiling, Ability, Shape};
-use crate::sim::tasks::{DirectionConfig, Segment, TaskKind};
+use crate::sim::tasks::{speed_error, DirectionConfig, Segment, TaskKind};
 use crate::sim::vec_env::{EpisodeEnd, StartPose, VecEnvConfig};
 use crate::sim::SimConfig;
 use crate::sim_env::SimTaskEnv;
@@ -272,12 +272,7 @@ pub fn speed_bands(segments: &[Segment], max_error: f32) -> Vec<SpeedBand> {
         b.mean_speed += v.mean as f64;
         b.mean_swing += v.std as f64;
         if !s.passed {
-            let miss = if v.target <= 1e-4 {
-                (v.target - v.mean).abs()
-            } else {
-                ((v.target - v.mean) / v.target).abs()
-            };
-            if miss > max_error {
+            if speed_error(v.target, v.mean).abs() > max_error {
                 b.failed_off_speed += 1;
             } else {
                 b.failed_in_band += 1;

@@ -151,11 +151,7 @@ impl DirectionTarget {
     pub fn terms(&self, cfg: &DirectionConfig, velocity: Vec2) -> DirectionTerms {
         let d = dir2(self.angle);
         let v_par = velocity.dot(d);
-        let error = if self.speed <= 1e-4 {
-            self.speed - v_par
-        } else {
-            (self.speed - v_par) / self.speed
-        };
+        let error = speed_error(self.speed, v_par);
         let perp = velocity - v_par * d;
         let s = perp.x + perp.y;
         let reward = if v_par < cfg.min_parallel_velocity {
@@ -194,6 +190,16 @@ impl DirectionTarget {
         out[0] = d.x;
         out[1] = d.y;
         out[2] = self.speed;
+    }
+}
+
+/// Direction's speed error of `speed` against `target` (m/s): relative, or absolute where the
+/// target is a stop (at most 1e-4 m/s), as the authors' `compute_heading_reward` takes it.
+pub fn speed_error(target: f32, speed: f32) -> f32 {
+    if target <= 1e-4 {
+        target - speed
+    } else {
+        (target - speed) / target
     }
 }
 

@@ -16,7 +16,7 @@ mod steering;
 mod strike;
 mod track;
 
-pub use direction::{Direction, DirectionConfig};
+pub use direction::{speed_error, Direction, DirectionConfig};
 pub use goals::{Goals, GoalsConfig};
 pub use long_jump::{LongJump, LongJumpConfig};
 pub use reach::{Reach, ReachConfig};

@@ -13,11 +13,12 @@ use super::CONTROL_DT;
 /// Control steps per block: the measured steps of Direction's first segment (60 to 199).
 pub const BLOCK_STEPS: usize = 140;
 
-/// The largest relative speed error a step may have (Direction's 20%); absolute (m/s) where the
-/// target speed is below [`STILL_SPEED`].
+/// The largest speed error a step may have ([`super::speed_error`]: Direction's 20%, absolute
+/// in m/s for a stop).
 pub const BLOCK_TOLERANCE: f32 = 0.2;
 
-/// Below this target speed (m/s) the rule is absolute, as Direction's is for a stop.
+/// Below this reference speed (m/s) a block has no direction and every step's ground speed
+/// counts.
 pub const STILL_SPEED: f32 = 1e-4;
 
 /// Counts the blocks of an episode and those that passed.
@@ -67,14 +68,9 @@ impl SpeedBlocks {
             .collect();
         let own = speeds.iter().sum::<f32>() / speeds.len() as f32;
         let holds = |v: f32| {
-            let ok = |s: f32| {
-                if v < STILL_SPEED {
-                    (s - v).abs() <= BLOCK_TOLERANCE
-                } else {
-                    ((s - v) / v).abs() <= BLOCK_TOLERANCE
-                }
-            };
-            speeds.iter().all(|&s| ok(s))
+            speeds
+                .iter()
+                .all(|&s| super::speed_error(v, s).abs() <= BLOCK_TOLERANCE)
         };
         self.blocks += 1;
         self.passed += holds(target) as usize;
