@@ -243,6 +243,10 @@ typedef struct tt_step_options {
 // session's character count.
 #define TT_ERROR_OUT_OF_MEMORY 14
 
+// The model file does not carry the optional part asked for (a standing pose,
+// `tt_bfm_standing_pose`); nothing was written.
+#define TT_ERROR_NOT_PRESENT 15
+
 // PD targets from the action means (deterministic control; the default).
 #define TT_PD_FROM_MEANS 0
 
@@ -389,6 +393,28 @@ tt_status tt_bfm_conditioning_body(const struct tt_bfm *bfm, uint32_t k, uint32_
 // # Safety
 // As for `tt_bfm_body_name`.
 tt_status tt_bfm_content_hash(const struct tt_bfm *bfm, char *buf, size_t buf_len, size_t *out_len);
+
+// The pose to place a character in before `tt_session_add_character` (and on a reset): the
+// pose the BFM was trained to start from. A BFM distilled from motion capture has seen people
+// stand, never the character file's rest pose (a T-pose for the SMPL humanoid), and may fall
+// from it.
+//
+// `joint_angles` receives `action_size` angles in radians, in action order (`len`, its length
+// in floats, at least `action_size`, else `TT_ERROR_BUFFER_TOO_SMALL`): the PD targets that
+// hold the pose and the hinge positions that make it; a body with hinges x, y, z takes the
+// rotation `Rx(a0) Ry(a1) Rz(a2)`, as a ball joint. `*out_pelvis_height` receives the height
+// of the pelvis (the root body's origin) above the ground in metres, the pelvis upright as in
+// the character file, its heading the caller's. A file without a standing pose returns
+// `TT_ERROR_NOT_PRESENT`: use the character file's rest pose. On failure nothing is written.
+// Thread-safety: any thread, concurrently with any other call on the BFM.
+//
+// # Safety
+// `bfm` is NULL or a live BFM; `joint_angles` is NULL or holds `len` writable floats;
+// `out_pelvis_height` is NULL or writable.
+tt_status tt_bfm_standing_pose(const struct tt_bfm *bfm,
+                               float *joint_angles,
+                               uint32_t len,
+                               float *out_pelvis_height);
 
 // --------------------------------------------------------------------------------------------
 // Task encoders

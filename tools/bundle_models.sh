@@ -28,6 +28,9 @@ resume_if() { [ -f "$1" ] && echo --resume || true; }
 #    under an empty prompt; it has seen the standing pose, never the T-pose, so every encoder
 #    trains from `--start-pose stand`).
 cp trainer/assets/students/track_student8.safetensors models/bfm.safetensors
+#    The pose its characters start from in an engine (`tt_bfm_standing_pose`; outside the
+#    content hash, so the encoders below are the same with or without it).
+$TT pretrain standing-pose models/bfm.safetensors
 
 # 2. One Task Tokens encoder per task through the frozen BFM. Direction's token first imitates
 #    Direction's prompt (the pelvis heading and velocity, turning at most 30 degrees per second

@@ -16,6 +16,11 @@
  * kp times the rotation vector of target * current^-1 (applied force) and the damping kd + kp h
  * (the joint's, implicit).
  *
+ * The start pose. Characters start, and restart after a fall, in the pose the BFM file names
+ * (`tt_bfm_standing_pose`: joint angles, pelvis height), at rest; a BFM distilled from motion
+ * capture has seen people stand, never the MJCF's T-pose. A file without one starts from the
+ * MJCF's rest pose.
+ *
  * Tasks, targets and success follow the trainer's rules (docs/TASKS.md): Direction (a target
  * direction and speed, new every 199 steps, passing steps within 20% of the speed along it),
  * Steering (Direction's rule plus facing within 45 degrees, grace 79), Reach (a point near the
@@ -35,7 +40,7 @@
  *   trainer's demo writes: every body's state per frame, the task as the frame's label, Reach
  *   targets as markers; `tasktokens export` turns it into BVH, tools/render/render.py into a
  *   video),
- *   --idle (PD targets of the rest pose instead of the model's: does the PD alone hold it?),
+ *   --idle (PD targets of the start pose instead of the model's: does the PD alone hold it?),
  *   --joints hinges|ball (default hinges; see the PD law above).
  */
 #ifndef _POSIX_C_SOURCE
@@ -195,6 +200,7 @@ typedef struct {
     int actuator[MAX_DOFS];   /* actuator of BFM dof k: body k/3 + 1, hinge "xyz"[k % 3] */
     int ball;                 /* ball joints instead of hinges (see load_model) */
     int qpos[MAX_BODIES], qvel[MAX_BODIES]; /* ball joint of BFM body i: qpos and dof address */
+    int hinge_qpos[MAX_DOFS]; /* hinge of BFM dof k: qpos address */
     double kp[MAX_BODIES];
     int pelvis, head, right_hand;
     int is_foot[MAX_BODIES];  /* by MuJoCo body id: ankles and toes may touch the ground */
@@ -235,6 +241,8 @@ static void map_model(const mjModel *m, const tt_bfm *bfm, const tt_bfm_info *in
             snprintf(act, sizeof act, "pd_%s_%c", name, "xyz"[k]);
             map->actuator[3 * (i - 1) + k] = mj_name2id(m, mjOBJ_ACTUATOR, act);
             if (map->actuator[3 * (i - 1) + k] < 0) die("the MJCF has no hinge for", act);
+            map->hinge_qpos[3 * (i - 1) + k] =
+                m->jnt_qposadr[m->actuator_trnid[2 * map->actuator[3 * (i - 1) + k]]];
         }
     }
     map->pelvis = map->body[0];
@@ -251,21 +259,25 @@ static void quat_mul(const double *a, const double *b, double *out) { /* w x y z
     memcpy(out, r, sizeof r);
 }
 
+/* The rotation Rx(t0) Ry(t1) Rz(t2) of a body's three hinge angles (w x y z). */
+static void hinge_rotation(const float *t, double *out) {
+    double qx[4] = {cos(t[0] / 2.0), sin(t[0] / 2.0), 0, 0};
+    double qy[4] = {cos(t[1] / 2.0), 0, sin(t[1] / 2.0), 0};
+    double qz[4] = {cos(t[2] / 2.0), 0, 0, sin(t[2] / 2.0)};
+    quat_mul(qx, qy, out);
+    quat_mul(out, qz, out);
+}
+
 /* The trainer's PD on a ball joint: the three targets of body i make the rotation
  * Rx(t0) Ry(t1) Rz(t2); the torque is kp times the rotation vector of target * current^-1 (in the
  * child's axes, as MuJoCo's ball dofs are); the joint's damping (kd + kp h) is implicit. */
 static void ball_pd(const mapping *map, mjData *d, const float *targets) {
     uint32_t i;
     for (i = 1; i < map->bodies; i++) {
-        const float *t = targets + 3 * (i - 1);
-        double qx[4] = {cos(t[0] / 2.0), sin(t[0] / 2.0), 0, 0};
-        double qy[4] = {cos(t[1] / 2.0), 0, sin(t[1] / 2.0), 0};
-        double qz[4] = {cos(t[2] / 2.0), 0, 0, sin(t[2] / 2.0)};
         double target[4], inv[4], e[4], local[4], tmp[4], v, angle, scale;
         const mjtNum *q = d->qpos + map->qpos[i];
         int k;
-        quat_mul(qx, qy, target);
-        quat_mul(target, qz, target);
+        hinge_rotation(targets + 3 * (i - 1), target);
         inv[0] = q[0];
         inv[1] = -q[1];
         inv[2] = -q[2];
@@ -308,15 +320,47 @@ static void read_bodies(const mjModel *m, mjData *d, const mapping *map, tt_body
     }
 }
 
-/* The rest pose at (x, y) facing yaw, standing on the ground as the MJCF places it. */
-static void place(const mjModel *m, mjData *d, double x, double y, double yaw) {
+/* The pose a character starts from and is reset to: the BFM's standing pose
+ * (`tt_bfm_standing_pose`), or the MJCF's rest pose for a BFM file without one. */
+typedef struct {
+    int standing;
+    float angles[MAX_DOFS]; /* joint angles in action order */
+    float pelvis_height;
+} start_pose;
+
+static void read_start_pose(const tt_bfm *bfm, start_pose *pose) {
+    tt_status s;
+    memset(pose, 0, sizeof *pose); /* the rest pose; a failed call writes nothing */
+    s = tt_bfm_standing_pose(bfm, pose->angles, MAX_DOFS, &pose->pelvis_height);
+    if (s == TT_OK) pose->standing = 1;
+    else if (s != TT_ERROR_NOT_PRESENT) check(s, "tt_bfm_standing_pose");
+}
+
+/* The start pose at (x, y) facing yaw, at rest: the standing pose's joint angles and pelvis
+ * height, or the rest pose standing on the ground as the MJCF places it. */
+static void place(const mjModel *m, mjData *d, const mapping *map, const start_pose *pose,
+                  double x, double y, double yaw) {
+    uint32_t i, k;
     mj_resetData(m, d);
     d->qpos[0] = x;
     d->qpos[1] = y;
+    if (pose->standing) d->qpos[2] = pose->pelvis_height;
     d->qpos[3] = cos(yaw / 2.0);
     d->qpos[4] = 0.0;
     d->qpos[5] = 0.0;
     d->qpos[6] = sin(yaw / 2.0);
+    if (pose->standing) {
+        for (i = 1; i < map->bodies; i++) {
+            if (map->ball) {
+                double q[4];
+                hinge_rotation(pose->angles + 3 * (i - 1), q);
+                for (k = 0; k < 4; k++) d->qpos[map->qpos[i] + k] = q[k];
+            } else {
+                for (k = 0; k < 3; k++)
+                    d->qpos[map->hinge_qpos[3 * (i - 1) + k]] = pose->angles[3 * (i - 1) + k];
+            }
+        }
+    }
     mj_forward(m, d);
 }
 
@@ -613,7 +657,7 @@ int main(int argc, char **argv) {
     const char *models = "models", *mjcf = "trainer/assets/humanoid.xml", *record = NULL;
     int characters = 4, i, c, idle = 0, ball = 0;
     ball_gains gains;
-    static const float zeros[MAX_DOFS];
+    start_pose pose;
     double seconds = 10.0;
     uint64_t seed = 1;
     char path[1024];
@@ -671,15 +715,16 @@ int main(int argc, char **argv) {
     memset(&gains, 0, sizeof gains);
     m = load_model(mjcf, CONTROL_DT / PHYSICS_STEPS, ball, &gains);
     map_model(m, bfm, &info, &gains, ball, &map);
-    printf("MuJoCo %s, %s: %d bodies, %s; %d characters, %.0f s per task\n",
+    read_start_pose(bfm, &pose);
+    printf("MuJoCo %s, %s: %d bodies, %s; %d characters, %.0f s per task, from %s\n",
            mj_versionString(), mjcf, (int)m->nbody,
            ball ? "ball joints, PD on the rotation" : "hinges, position actuators", characters,
-           seconds);
+           seconds, pose.standing ? "the BFM's standing pose" : "the MJCF's rest pose");
     for (c = 0; c < characters; c++) {
         uint64_t s = seed * 1000003u + (uint64_t)c;
         data[c] = mj_makeData(m);
         if (!data[c]) die("mj_makeData", "out of memory");
-        place(m, data[c], 0.0, 0.0, uniform(&s, -PI, PI));
+        place(m, data[c], &map, &pose, 0.0, 0.0, uniform(&s, -PI, PI));
         read_bodies(m, data[c], &map, bodies);
         check(tt_session_add_character(session, bodies, map.bodies, seed + (uint64_t)c,
                                        &slots[c]),
@@ -725,7 +770,7 @@ int main(int argc, char **argv) {
             const float *row = pd + (size_t)slots[c] * info.action_size;
             uint32_t k;
             int s;
-            if (idle) row = zeros;
+            if (idle) row = pose.angles;
             if (map.ball) {
                 for (s = 0; s < PHYSICS_STEPS; s++) {
                     ball_pd(&map, data[c], row);
@@ -750,7 +795,7 @@ int main(int argc, char **argv) {
             if (fallen(m, d, &map)) {
                 out[task].falls++;
                 close_segment(ts, &out[task]);
-                place(m, d, d->xpos[3 * map.pelvis], d->xpos[3 * map.pelvis + 1],
+                place(m, d, &map, &pose, d->xpos[3 * map.pelvis], d->xpos[3 * map.pelvis + 1],
                       heading(d, map.pelvis));
                 read_bodies(m, d, &map, bodies);
                 check(tt_session_reset_character(session, slots[c], bodies, map.bodies),

@@ -52,6 +52,9 @@ pub const TT_ERROR_NON_FINITE_OUTPUT: tt_status = 13;
 /// Memory could not be reserved for a buffer whose size comes from a model file and the
 /// session's character count.
 pub const TT_ERROR_OUT_OF_MEMORY: tt_status = 14;
+/// The model file does not carry the optional part asked for (a standing pose,
+/// `tt_bfm_standing_pose`); nothing was written.
+pub const TT_ERROR_NOT_PRESENT: tt_status = 15;
 
 /// An error on its way to the C caller: a status code and a message.
 #[derive(Debug)]
@@ -162,6 +165,7 @@ pub(crate) fn status_name_c(code: tt_status) -> &'static CStr {
         TT_ERROR_PANIC => c"TT_ERROR_PANIC",
         TT_ERROR_NON_FINITE_OUTPUT => c"TT_ERROR_NON_FINITE_OUTPUT",
         TT_ERROR_OUT_OF_MEMORY => c"TT_ERROR_OUT_OF_MEMORY",
+        TT_ERROR_NOT_PRESENT => c"TT_ERROR_NOT_PRESENT",
         _ => c"TT_UNKNOWN_STATUS",
     }
 }

@@ -7,8 +7,12 @@ use tasktokens_runtime::config::TokenKind;
 use tasktokens_runtime::controller::{LoadedBfm, LoadedTaskEncoder};
 use tasktokens_runtime::{BfmFile, TaskEncoderFile};
 
-use crate::args::{in_slice, in_str, out_ptr, write_sized, write_string, SizedStruct};
-use crate::error::{guard, tt_status, FfiError, FfiResult};
+use crate::args::{
+    in_slice, in_str, out_ptr, out_slice_opt, write_sized, write_string, SizedStruct,
+};
+use crate::error::{
+    guard, tt_status, FfiError, FfiResult, TT_ERROR_BUFFER_TOO_SMALL, TT_ERROR_NOT_PRESENT,
+};
 use crate::handle::{arc_free, arc_into_raw, arc_ref, Castable, OwnershipArc};
 
 /// A loaded behavior foundation model: immutable, reference-counted, safe to use from many
@@ -332,6 +336,54 @@ pub unsafe extern "C" fn tt_bfm_content_hash(
     guard("tt_bfm_content_hash", || {
         let bfm = unsafe { arc_ref(bfm, "bfm") }?;
         write_string(bfm.file().content_hash(), buf, buf_len, out_len, "buf")
+    })
+}
+
+/// The pose to place a character in before `tt_session_add_character` (and on a reset): the
+/// pose the BFM was trained to start from. A BFM distilled from motion capture has seen people
+/// stand, never the character file's rest pose (a T-pose for the SMPL humanoid), and may fall
+/// from it.
+///
+/// `joint_angles` receives `action_size` angles in radians, in action order (`len`, its length
+/// in floats, at least `action_size`, else `TT_ERROR_BUFFER_TOO_SMALL`): the PD targets that
+/// hold the pose and the hinge positions that make it; a body with hinges x, y, z takes the
+/// rotation `Rx(a0) Ry(a1) Rz(a2)`, as a ball joint. `*out_pelvis_height` receives the height
+/// of the pelvis (the root body's origin) above the ground in metres, the pelvis upright as in
+/// the character file, its heading the caller's. A file without a standing pose returns
+/// `TT_ERROR_NOT_PRESENT`: use the character file's rest pose. On failure nothing is written.
+/// Thread-safety: any thread, concurrently with any other call on the BFM.
+///
+/// # Safety
+/// `bfm` is NULL or a live BFM; `joint_angles` is NULL or holds `len` writable floats;
+/// `out_pelvis_height` is NULL or writable.
+#[no_mangle]
+pub unsafe extern "C" fn tt_bfm_standing_pose(
+    bfm: *const tt_bfm,
+    joint_angles: *mut f32,
+    len: u32,
+    out_pelvis_height: *mut f32,
+) -> tt_status {
+    guard("tt_bfm_standing_pose", || {
+        let bfm = unsafe { arc_ref(bfm, "bfm") }?;
+        let angles = out_slice_opt(joint_angles, len as usize, "joint_angles")?
+            .ok_or(FfiError::Null("joint_angles"))?;
+        let height = out_ptr(out_pelvis_height, "out_pelvis_height")?;
+        let pose = bfm.file().standing_pose().ok_or_else(|| {
+            FfiError::new(
+                TT_ERROR_NOT_PRESENT,
+                "the BFM file carries no standing pose: start from the character file's rest pose",
+            )
+        })?;
+        let n = pose.joint_angles.len();
+        if angles.len() < n {
+            return Err(FfiError::new(
+                TT_ERROR_BUFFER_TOO_SMALL,
+                format!("`len` is {len}, the pose has action_size = {n} angles"),
+            ));
+        }
+        angles[..n].copy_from_slice(&pose.joint_angles);
+        *height = pose.pelvis_height;
+        Ok(())
     })
 }
 

@@ -51,6 +51,7 @@ fn misuse_args(cmd: &mut Command) -> &mut Command {
         .arg(&m.truncated)
         .arg(&m.wrong_shape)
         .arg(&m.other_bfm)
+        .arg(&m.bare_bfm)
 }
 
 fn threads_args(cmd: &mut Command) -> &mut Command {

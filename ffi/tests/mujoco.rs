@@ -97,11 +97,23 @@ fn the_bundled_models_drive_the_humanoid_in_mujoco() {
         String::from_utf8_lossy(&run_ok(sanitizer_env(&mut cmd)).stdout).into_owned()
     };
 
-    // The PD alone holds the rest pose: no falls, always standing, still.
+    // The characters start in the bundled BFM's standing pose, and the PD alone holds it: no
+    // falls, always standing, still, the pelvis at the pose's height.
+    let bfm =
+        tasktokens_runtime::BfmFile::load(repo_root().join("models/bfm.safetensors")).unwrap();
+    let height = bfm
+        .standing_pose()
+        .expect("the bundled BFM names its standing pose")
+        .pelvis_height;
     let idle = run(&["--idle"]);
+    assert!(idle.contains("from the BFM's standing pose"), "{idle}");
     let rows = outcome_rows(&idle);
     assert_eq!(rows.len(), 3, "{idle}");
     for (task, n) in &rows {
+        assert!(
+            (n[5] - f64::from(height)).abs() < 0.01,
+            "{task}: the idle pelvis is not at the standing pose's {height} m\n{idle}"
+        );
         // segments, passed, passed %, falls/min, standing %, pelvis m, speed m/s
         assert_eq!(n[3], 0.0, "{task}: the idle character fell\n{idle}");
         assert_eq!(

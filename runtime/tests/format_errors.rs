@@ -5,7 +5,9 @@ mod common;
 use std::collections::HashMap;
 
 use safetensors::tensor::{Dtype, TensorView};
-use tasktokens_runtime::format::{read_safetensors, META_CONFIG, META_FORMAT, META_VERSION};
+use tasktokens_runtime::format::{
+    read_safetensors, StandingPose, META_CONFIG, META_FORMAT, META_STANDING_POSE, META_VERSION,
+};
 use tasktokens_runtime::{BfmFile, Error, TaskEncoderFile};
 
 /// The converted small fixture.
@@ -331,4 +333,79 @@ fn per_character_memory_is_bounded_at_load() {
     object.widths = vec![65_536, 512];
     let e = hostile.validate().unwrap_err().to_string();
     assert!(e.contains("per character") && e.contains("limit"), "{e}");
+}
+
+/// A standing pose for the fixture: every angle 0.1 rad, the pelvis at 0.9 m.
+fn standing_pose(bfm: &BfmFile) -> StandingPose {
+    StandingPose {
+        pelvis_height: 0.9,
+        joint_angles: vec![0.1; bfm.config.action_size],
+    }
+}
+
+#[test]
+fn a_standing_pose_survives_a_round_trip_and_keeps_the_hash() {
+    let Fixture {
+        mut bfm,
+        task_encoder,
+    } = fixture();
+    assert_eq!(bfm.standing_pose(), None);
+    let hash = bfm.content_hash().to_string();
+    let pose = standing_pose(&bfm);
+    bfm.set_standing_pose(Some(pose.clone())).unwrap();
+    let back = BfmFile::from_bytes(&bfm.to_bytes().unwrap()).unwrap();
+    assert_eq!(back.standing_pose(), Some(&pose));
+    assert_eq!(back.content_hash(), hash);
+    assert!(!back.extra_metadata.contains_key(META_STANDING_POSE));
+    task_encoder.check_compatible(&back).unwrap();
+    // Removing it removes the key.
+    let mut none = back.clone();
+    none.set_standing_pose(None).unwrap();
+    let (meta, _) = raw_parts(&none.to_bytes().unwrap());
+    assert!(!meta.contains_key(META_STANDING_POSE));
+}
+
+#[test]
+fn a_malformed_standing_pose_is_refused_naming_the_problem() {
+    let bfm = fixture().bfm;
+    let n = bfm.config.action_size;
+    let with = |json: String| {
+        bfm_error(|meta, _| {
+            meta.insert(META_STANDING_POSE.into(), json);
+        })
+    };
+    let m = with(format!(
+        r#"{{"pelvis_height":0.9,"joint_angles":{:?}}}"#,
+        vec![0.0f32; n - 1]
+    ));
+    assert_mentions(
+        &m,
+        &[
+            META_STANDING_POSE,
+            &format!("{} values", n - 1),
+            &format!("{n} actions"),
+        ],
+    );
+    let mut angles = vec![0.0f32; n];
+    angles[2] = 40.0;
+    let m = with(format!(
+        r#"{{"pelvis_height":0.9,"joint_angles":{angles:?}}}"#
+    ));
+    assert_mentions(&m, &["joint_angles[2]", "40"]);
+    let m = with(format!(
+        r#"{{"pelvis_height":-1,"joint_angles":{:?}}}"#,
+        vec![0.0f32; n]
+    ));
+    assert_mentions(&m, &["pelvis_height", "-1"]);
+    let m = with(r#"{"pelvis_height":0.9}"#.into());
+    assert_mentions(&m, &[META_STANDING_POSE, "joint_angles"]);
+    let m = with("[1, 2".into());
+    assert_mentions(&m, &[META_STANDING_POSE, "not a standing pose"]);
+    // Setting a bad one in memory is refused too.
+    let mut bfm = bfm;
+    let mut pose = standing_pose(&bfm);
+    pose.joint_angles[0] = f32::NAN;
+    let e = bfm.set_standing_pose(Some(pose)).unwrap_err().to_string();
+    assert_mentions(&e, &["joint_angles[0]", "NaN"]);
+    assert_eq!(bfm.standing_pose(), None);
 }

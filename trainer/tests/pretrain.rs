@@ -24,6 +24,12 @@ struct MotionCli {
 }
 
 #[derive(Parser)]
+struct PretrainCli {
+    #[command(subcommand)]
+    cmd: tasktokens_trainer::pretrain::PretrainCommand,
+}
+
+#[derive(Parser)]
 struct DistillCli {
     #[command(flatten)]
     args: DistillArgs,
@@ -397,6 +403,21 @@ fn an_imported_clip_trains_a_tracking_expert_that_distils_and_resumes() {
             .unwrap();
     assert_eq!(prov.experts, vec![ckpt.clone(), hop_ckpt.clone()]);
     assert!(prov.recipe.contains("2 Track experts"), "{}", prov.recipe);
+    // The student gets the standing pose it learnt to start from, in place; its hash (and so
+    // its encoders) and its provenance stay.
+    let student = both.join("bfm.safetensors");
+    tasktokens_trainer::pretrain::run(
+        PretrainCli::parse_from(["p", "standing-pose", student.to_str().unwrap()]).cmd,
+    )
+    .unwrap();
+    let posed = BfmFile::load(&student).unwrap();
+    let want = tasktokens_trainer::motion::standing::standing_pose(
+        &tasktokens_trainer::sim::CharacterModel::default_humanoid(),
+    )
+    .unwrap();
+    assert_eq!(posed.standing_pose(), Some(&want));
+    assert_eq!(posed.content_hash(), bfm.content_hash());
+    assert_eq!(posed.extra_metadata, bfm.extra_metadata);
     // Clip weights name the merged clips; an unknown one is named with the clips there are.
     let mut args = toy_distill_of(&[&ckpt, &hop_ckpt], &root.join("bfm3"), "1", false);
     args.clip_weights = vec![("skip".into(), 2.0)];

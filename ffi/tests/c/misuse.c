@@ -85,7 +85,7 @@ static void pose(tt_body_state *b, uint32_t n) {
 }
 
 int main(int argc, char **argv) {
-    const char *bfm_path, *dir_path, *trunc_path, *shape_path, *other_path;
+    const char *bfm_path, *dir_path, *trunc_path, *shape_path, *other_path, *bare_path;
     static int sentinel_storage;
     const tt_bfm *bfm = NULL, *b2 = NULL;
     const tt_task_encoder *enc = NULL, *e2 = NULL;
@@ -107,8 +107,9 @@ int main(int argc, char **argv) {
     tt_pose_target pt, many[64];
     int i;
 
-    if (argc < 6) {
-        fprintf(stderr, "usage: misuse BFM DIRECTION TRUNCATED WRONG_SHAPE OTHER_BFM\n");
+    if (argc < 7) {
+        fprintf(stderr,
+                "usage: misuse BFM DIRECTION TRUNCATED WRONG_SHAPE OTHER_BFM BARE_BFM\n");
         return 2;
     }
     bfm_path = argv[1];
@@ -116,6 +117,7 @@ int main(int argc, char **argv) {
     trunc_path = argv[3];
     shape_path = argv[4];
     other_path = argv[5];
+    bare_path = argv[6];
 
     /* ---- version, status names, messages ---- */
     CHECK(tt_version_number() == TT_VERSION_NUMBER);
@@ -198,6 +200,26 @@ int main(int argc, char **argv) {
     EXPECT(tt_bfm_content_hash(bfm, buf, 10, &len), TT_ERROR_BUFFER_TOO_SMALL);
     EXPECT(tt_bfm_content_hash(bfm, buf, sizeof buf, &len), TT_OK);
     CHECK(len == 64 && strlen(buf) == 64);
+
+    /* The standing pose (ffi/tests/common: angle k = k / 100, pelvis 0.93 m); nothing is written
+     * on failure, and a file without one says so. */
+    {
+        float angles[70], height = -1.0f;
+        const tt_bfm *bare = NULL;
+        for (i = 0; i < 70; i++) angles[i] = -7.0f;
+        EXPECT(tt_bfm_standing_pose(NULL, angles, a, &height), TT_ERROR_NULL_ARGUMENT);
+        EXPECT(tt_bfm_standing_pose(bfm, NULL, a, &height), TT_ERROR_NULL_ARGUMENT);
+        EXPECT(tt_bfm_standing_pose(bfm, angles, a, NULL), TT_ERROR_NULL_ARGUMENT);
+        EXPECT(tt_bfm_standing_pose(bfm, angles, a - 1, &height), TT_ERROR_BUFFER_TOO_SMALL);
+        CHECK(angles[0] == -7.0f && height == -1.0f);
+        EXPECT(tt_bfm_standing_pose(bfm, angles, 70, &height), TT_OK);
+        for (i = 0; i < (int)a; i++) CHECK(fabsf(angles[i] - (float)i / 100.0f) < 1e-6f);
+        CHECK(angles[a] == -7.0f && fabsf(height - 0.93f) < 1e-6f);
+        EXPECT(tt_bfm_load_file(bare_path, &bare), TT_OK);
+        EXPECT(tt_bfm_standing_pose(bare, angles, a, &height), TT_ERROR_NOT_PRESENT);
+        CHECK(strstr(last_msg, "no standing pose") != NULL);
+        tt_bfm_free(bare);
+    }
     EXPECT(tt_bfm_kernel_name(NULL, buf, sizeof buf, &len), TT_ERROR_NULL_ARGUMENT);
     EXPECT(tt_bfm_kernel_name(bfm, NULL, 10, &len), TT_ERROR_NULL_ARGUMENT);
     EXPECT(tt_bfm_kernel_name(bfm, NULL, 0, &len), TT_OK); /* size query */

@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 use tasktokens_runtime::config::BfmConfig;
+use tasktokens_runtime::format::StandingPose;
 use tasktokens_runtime::{BfmFile, TaskEncoderFile};
 
 /// The workspace root.
@@ -152,11 +153,24 @@ pub struct Models {
     pub wrong_shape: PathBuf,
     /// A `direction` encoder trained for another BFM.
     pub other_bfm: PathBuf,
+    /// `bfm` without its standing pose (the same content hash).
+    pub bare_bfm: PathBuf,
 }
 
 /// The BFM file the tests use (compact SMPL configuration, seeded).
 pub fn test_bfm() -> BfmFile {
     BfmFile::random(BfmConfig::compact_smpl(), 7).unwrap()
+}
+
+/// The standing pose of the test models' `bfm`: angle k is k / 100 rad, the pelvis at 0.93 m
+/// (`ffi/tests/c/misuse.c` checks these values).
+pub fn test_standing_pose(bfm: &BfmFile) -> StandingPose {
+    StandingPose {
+        pelvis_height: 0.93,
+        joint_angles: (0..bfm.config.action_size)
+            .map(|k| k as f32 / 100.0)
+            .collect(),
+    }
 }
 
 /// Writes the test models into `dir`.
@@ -171,8 +185,14 @@ pub fn write_models(dir: &Path) -> Models {
         truncated: dir.join("truncated.safetensors"),
         wrong_shape: dir.join("wrong_shape.safetensors"),
         other_bfm: dir.join("other_bfm.safetensors"),
+        bare_bfm: dir.join("bare_bfm.safetensors"),
     };
-    bfm.save(&m.bfm).unwrap();
+    bfm.save(&m.bare_bfm).unwrap();
+    let mut posed = bfm.clone();
+    posed
+        .set_standing_pose(Some(test_standing_pose(&bfm)))
+        .unwrap();
+    posed.save(&m.bfm).unwrap();
     direction.save(&m.direction).unwrap();
     reach.save(&m.reach).unwrap();
     let bytes = direction.to_bytes().unwrap();

@@ -3,10 +3,12 @@
 
 mod random;
 pub mod schema;
+mod standing;
 mod weights;
 
 pub(crate) use random::random_values;
 pub use random::Init;
+pub use standing::{StandingPose, META_STANDING_POSE};
 pub use weights::{
     read_safetensors, write_atomically, StorageType, Weight, WeightData, Weights, FORMAT_VERSION,
     META_CONFIG, META_FORMAT, META_VERSION,
@@ -43,8 +45,9 @@ pub struct BfmFile {
     pub config: BfmConfig,
     /// Every tensor, validated against `config`.
     pub weights: Weights,
-    /// Metadata other than the format keys (provenance), kept on save.
+    /// Metadata other than the format keys and the standing pose (provenance), kept on save.
     pub extra_metadata: HashMap<String, String>,
+    standing_pose: Option<StandingPose>,
     hash: String,
 }
 
@@ -58,6 +61,7 @@ impl BfmFile {
             config,
             weights,
             extra_metadata: HashMap::new(),
+            standing_pose: None,
             hash,
         })
     }
@@ -80,17 +84,42 @@ impl BfmFile {
         for k in [META_FORMAT, META_VERSION, META_CONFIG] {
             metadata.remove(k);
         }
+        let standing_pose = (metadata.remove(META_STANDING_POSE))
+            .map(|json| StandingPose::from_json(&json, &config))
+            .transpose()?;
         let mut file = Self::new(config, weights)?;
         file.extra_metadata = metadata;
+        file.standing_pose = standing_pose;
         Ok(file)
     }
 
     /// Serialises to safetensors bytes.
     pub fn to_bytes(&self) -> Result<Vec<u8>> {
+        let mut extra = self.extra_metadata.clone();
+        match &self.standing_pose {
+            Some(p) => extra.insert(META_STANDING_POSE.into(), p.to_json()?),
+            None => extra.remove(META_STANDING_POSE),
+        };
         to_safetensors(
             &self.weights,
-            metadata_for(KIND_BFM, config_json(&self.config)?, &self.extra_metadata),
+            metadata_for(KIND_BFM, config_json(&self.config)?, &extra),
         )
+    }
+
+    /// The pose the model's characters start from, if the file names one (see
+    /// [`StandingPose`]); without it, the character file's rest pose.
+    pub fn standing_pose(&self) -> Option<&StandingPose> {
+        self.standing_pose.as_ref()
+    }
+
+    /// Sets (or, with `None`, removes) the standing pose, validated against the configuration.
+    /// The content hash does not change: task encoders stay compatible.
+    pub fn set_standing_pose(&mut self, pose: Option<StandingPose>) -> Result<()> {
+        if let Some(p) = &pose {
+            p.validate(&self.config)?;
+        }
+        self.standing_pose = pose;
+        Ok(())
     }
 
     /// Writes the file atomically (temporary name, then rename).
@@ -107,8 +136,10 @@ impl BfmFile {
     pub fn with_storage(mut self, storage: StorageType) -> Result<Self> {
         self.weights.set_storage(storage);
         let extra = std::mem::take(&mut self.extra_metadata);
+        let pose = self.standing_pose.take();
         let mut f = Self::new(self.config, self.weights)?;
         f.extra_metadata = extra;
+        f.standing_pose = pose;
         Ok(f)
     }
 }

@@ -5,6 +5,8 @@
 use rapier3d::glamx::{Quat, Vec3};
 use rapier3d::prelude::Pose;
 
+use tasktokens_runtime::format::StandingPose;
+
 use super::{ground, kinematics, MotionClip};
 use crate::sim::CharacterModel;
 
@@ -51,4 +53,81 @@ pub fn standing_clip(model: &CharacterModel) -> MotionClip {
     };
     ground::settle_on_ground(model, &mut clip);
     clip
+}
+
+/// The standing clip's pose as a BFM file carries it ([`StandingPose`]): its joint angles in
+/// action order and its pelvis height. The error says why a character's standing pose cannot be
+/// given that way (a pelvis that is not upright, angles that do not make the pose back).
+pub fn standing_pose(model: &CharacterModel) -> anyhow::Result<StandingPose> {
+    let (root, local) = standing_clip(model).sample(0.0);
+    let tilt = root.rotation.angle_between(Quat::IDENTITY);
+    anyhow::ensure!(
+        tilt < 1e-4,
+        "the standing clip's pelvis is turned {tilt} rad from the character file's: a standing pose is upright"
+    );
+    let joint_angles = kinematics::joint_angles(model, &local);
+    // The angles must make the pose again (they are what a physics engine is given).
+    let mut k = 0;
+    for (j, joint) in model.joints.iter().enumerate() {
+        let mut q = [0.0; 3];
+        q[..joint.dofs].copy_from_slice(&joint_angles[k..k + joint.dofs]);
+        k += joint.dofs;
+        let want = kinematics::joint_rotation(model, j, local[j]);
+        let err = joint.rotation_from_angles(q).angle_between(want);
+        anyhow::ensure!(
+            err < 1e-3,
+            "joint {j}'s standing rotation is not made by its {} hinge angles ({err} rad off)",
+            joint.dofs
+        );
+    }
+    Ok(StandingPose {
+        pelvis_height: root.translation.z,
+        joint_angles,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_standing_pose_puts_the_feet_on_the_ground_and_lowers_only_the_arms() {
+        let model = CharacterModel::default_humanoid();
+        let pose = standing_pose(&model).unwrap();
+        assert_eq!(pose.joint_angles.len(), model.num_dofs());
+        // Rebuilt from the angles alone, the lowest body point is on the ground.
+        let mut local = Vec::new();
+        let mut k = 0;
+        for (j, joint) in model.joints.iter().enumerate() {
+            let mut q = [0.0; 3];
+            q[..joint.dofs].copy_from_slice(&pose.joint_angles[k..k + joint.dofs]);
+            k += joint.dofs;
+            local.push(kinematics::local_from_joint_rotation(
+                &model,
+                j,
+                joint.rotation_from_angles(q),
+            ));
+        }
+        let root = Pose::from_parts(Vec3::new(0.0, 0.0, pose.pelvis_height), Quat::IDENTITY);
+        let poses = kinematics::body_poses(&model, root, &local);
+        let low =
+            (kinematics::lowest_points(&model, &poses).into_iter()).fold(f32::INFINITY, f32::min);
+        assert!(low.abs() < 2e-3, "lowest point {low} m");
+        // Only the shoulders move; the arms hang down.
+        let bodies = &model.mjcf.bodies;
+        for (j, joint) in model.joints.iter().enumerate() {
+            let name = &bodies[j + 1].name;
+            let moved = (0..joint.dofs).any(|d| {
+                let k: usize = model.joints[..j].iter().map(|x| x.dofs).sum();
+                pose.joint_angles[k + d].abs() > 1e-6
+            });
+            assert_eq!(moved, name.ends_with("_Shoulder"), "{name}");
+        }
+        let hand = bodies.iter().position(|b| b.name == "R_Hand").unwrap();
+        let pelvis = poses[0].translation.z;
+        assert!(
+            poses[hand].translation.z < pelvis,
+            "the hand hangs below the pelvis"
+        );
+    }
 }

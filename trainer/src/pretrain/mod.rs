@@ -60,6 +60,23 @@ pub enum PretrainCommand {
     Expert(Box<ExpertArgs>),
     /// Stage 2: DAgger distillation of the expert into the masked-token BFM.
     Distill(Box<DistillArgs>),
+    /// Write the standing clip's pose into a BFM file as the pose its characters start from
+    /// (`tasktokens.standing_pose`, read by the runtime and `tt_bfm_standing_pose`). The
+    /// content hash does not change: its task encoders stay compatible.
+    StandingPose(StandingPoseArgs),
+}
+
+/// Arguments of `tasktokens pretrain standing-pose`.
+#[derive(clap::Args, Clone, Debug)]
+pub struct StandingPoseArgs {
+    /// The BFM file (rewritten in place, atomically, unless `--out` is given).
+    pub bfm: PathBuf,
+    /// Write the result here instead.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// The character whose standing pose is written (the BFM's skeleton).
+    #[command(flatten)]
+    pub character: CharacterArgs,
 }
 
 /// Arguments of `tasktokens pretrain expert`.
@@ -587,7 +604,28 @@ pub fn run(cmd: PretrainCommand) -> Result<()> {
     match cmd {
         PretrainCommand::Expert(a) => crate::train::run(a.train_args()),
         PretrainCommand::Distill(a) => distill(*a),
+        PretrainCommand::StandingPose(a) => write_standing_pose(&a),
     }
+}
+
+/// `pretrain standing-pose`: the standing clip's pose into the BFM file.
+fn write_standing_pose(args: &StandingPoseArgs) -> Result<()> {
+    let mut file = BfmFile::load(&args.bfm)?;
+    let character = args.character.load()?;
+    crate::sim_env::check_skeleton(&file.config.skeleton, &character)?;
+    let pose = crate::motion::standing::standing_pose(&character)?;
+    let height = pose.pelvis_height;
+    file.set_standing_pose(Some(pose))?;
+    let out = args.out.as_ref().unwrap_or(&args.bfm);
+    file.save(out)
+        .with_context(|| format!("writing {}", out.display()))?;
+    println!(
+        "{}: standing pose written (pelvis at {height:.4} m, {} joint angles); content hash {} unchanged",
+        out.display(),
+        file.config.action_size,
+        &file.content_hash()[..12]
+    );
+    Ok(())
 }
 
 /// Stage 2: DAgger distillation of the expert into the masked-token BFM.
