@@ -14,7 +14,7 @@ use std::sync::OnceLock;
 
 use tasktokens::*;
 use tasktokens_runtime::config::{BfmConfig, PoseInput, TokenKind, TransformerSpec};
-use tasktokens_runtime::format::{BfmFile, StorageType, TaskEncoderFile};
+use tasktokens_runtime::format::{BfmFile, StandingPose, StorageType, TaskEncoderFile};
 
 /// The task encoder seed's observation size (Direction's 3 values).
 const OBS_SIZE: usize = 3;
@@ -320,6 +320,44 @@ impl Drop for Game {
     }
 }
 
+/// A loaded BFM's standing pose is either absent or what the format allows: `action_size`
+/// finite angles within a full turn and a pelvis height in (0, 10] m, nothing written past them.
+fn check_standing_pose(bfm: *const tt_bfm) {
+    let mut info = tt_bfm_info {
+        size: size_of::<tt_bfm_info>() as u32,
+        ..Default::default()
+    };
+    // SAFETY: `bfm` is live; `info` is writable.
+    expect(
+        "tt_bfm_get_info",
+        unsafe { tt_bfm_get_info(bfm, &mut info) },
+        &[TT_OK],
+    );
+    let n = info.action_size as usize;
+    let mut angles = vec![f32::NAN; n + 1];
+    let mut height = f32::NAN;
+    // SAFETY: live BFM; `angles` holds `n + 1` floats; `height` is writable.
+    let st = unsafe { tt_bfm_standing_pose(bfm, angles.as_mut_ptr(), (n + 1) as u32, &mut height) };
+    expect("tt_bfm_standing_pose", st, &[TT_OK, TT_ERROR_NOT_PRESENT]);
+    if st == TT_OK {
+        let turn = std::f32::consts::TAU;
+        assert!(
+            angles[..n].iter().all(|a| a.is_finite() && a.abs() <= turn),
+            "a standing angle out of range"
+        );
+        assert!(
+            angles[n].is_nan(),
+            "tt_bfm_standing_pose wrote past action_size"
+        );
+        assert!(height > 0.0 && height <= 10.0, "standing height {height}");
+    } else {
+        assert!(
+            height.is_nan(),
+            "a failed tt_bfm_standing_pose wrote the height"
+        );
+    }
+}
+
 /// Loads `data` as a BFM file; if it loads, runs two steps, a save and a restore on it.
 pub fn bfm_file(data: &[u8]) {
     let mut bfm = ptr::null();
@@ -339,6 +377,7 @@ pub fn bfm_file(data: &[u8]) {
     // SAFETY: live BFM; `hash` holds 65 bytes.
     let st = unsafe { tt_bfm_content_hash(bfm, hash.as_mut_ptr(), hash.len(), &mut len) };
     expect("tt_bfm_content_hash", st, &[TT_OK]);
+    check_standing_pose(bfm);
     if let Some(mut game) = Game::new(bfm, None) {
         if game.step() {
             game.step();
@@ -416,7 +455,15 @@ pub fn seeds() -> Vec<(&'static str, String, Vec<u8>)> {
         "micro_f32.safetensors".into(),
         bfm.to_bytes().unwrap(),
     )];
-    let half = bfm.clone().with_storage(StorageType::F16).unwrap();
+    let mut half = bfm.clone().with_storage(StorageType::F16).unwrap();
+    // The f16 seed carries a standing pose, so that the fuzzer mutates one too.
+    let pose = StandingPose {
+        pelvis_height: 0.89,
+        joint_angles: (0..bfm.config.action_size)
+            .map(|k| (k as f32 * 0.37).sin())
+            .collect(),
+    };
+    half.set_standing_pose(Some(pose)).unwrap();
     out.push((
         "bfm_file",
         "micro_f16.safetensors".into(),
