@@ -89,20 +89,20 @@ pub struct DemoReport {
 
 /// The active task: any task through the trait, Reach kept concrete for its target marker.
 enum Active {
-    Reach(Reach),
+    Reach(Box<Reach>),
     Other(Box<dyn Task>),
 }
 
 impl Active {
     fn new(kind: TaskKind) -> Self {
         match kind {
-            TaskKind::Reach => Active::Reach(Reach::new(ReachConfig::default())),
+            TaskKind::Reach => Active::Reach(Box::new(Reach::new(ReachConfig::default()))),
             k => Active::Other(k.build()),
         }
     }
     fn task(&mut self) -> &mut dyn Task {
         match self {
-            Active::Reach(r) => r,
+            Active::Reach(r) => r.as_mut(),
             Active::Other(t) => t.as_mut(),
         }
     }

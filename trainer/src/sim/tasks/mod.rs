@@ -20,7 +20,7 @@ pub use direction::{speed_error, Direction, DirectionConfig};
 pub use goals::{Goals, GoalsConfig};
 pub use long_jump::{LongJump, LongJumpConfig};
 pub use reach::{Reach, ReachConfig};
-pub use segments::{Scoring, Segment, SegmentMeter, SegmentSpeed};
+pub use segments::{Scoring, Segment, SegmentMeter, SegmentReach, SegmentSpeed};
 pub use steering::{Steering, SteeringConfig};
 pub use strike::{Strike, StrikeConfig};
 pub use track::{
@@ -146,6 +146,7 @@ pub trait Task: Send {
             last: true,
             scored: true,
             speed: None,
+            reach: None,
         }]
     }
     /// The joint-conditioning prompt for the current state (`None` where the task has none).

@@ -114,8 +114,13 @@ impl Task for Reach {
     fn step(&mut self, world: &World, rng: &mut ChaCha8Rng) -> TaskStep {
         let hand = pos(&world.body_states()[world.model.body_of(BodyRole::RightHand)]);
         let reward = self.reward_at(hand);
-        self.meter
-            .record((hand - self.target).length() <= self.cfg.success_radius);
+        let distance = (hand - self.target).length();
+        self.meter.record_reach(
+            distance <= self.cfg.success_radius,
+            self.target.z,
+            distance,
+            hand.z,
+        );
         if self.meter.segment_step() >= self.segment_length {
             self.meter.next_target();
             self.sample(world, rng);

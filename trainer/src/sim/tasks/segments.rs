@@ -23,6 +23,20 @@ pub struct SegmentSpeed {
     pub std: f32,
 }
 
+/// Where a Reach segment's target was and how the hand kept to it over the measured steps:
+/// whether a segment failed because the hand never got there or got there and did not stay.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct SegmentReach {
+    /// Height of the target above the ground (m).
+    pub target_height: f32,
+    /// Mean distance from the hand to the target (m).
+    pub mean_distance: f32,
+    /// Measured steps with the hand within the success radius.
+    pub steps_within: usize,
+    /// Mean height of the hand (m).
+    pub mean_hand_height: f32,
+}
+
 /// The verdict on one closed target segment.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct Segment {
@@ -37,6 +51,8 @@ pub struct Segment {
     pub scored: bool,
     /// Speed asked and kept (Direction and Steering), when the task records it.
     pub speed: Option<SegmentSpeed>,
+    /// Target and hand (Reach), when the task records them.
+    pub reach: Option<SegmentReach>,
 }
 
 /// Which recorded segments the paper's protocol scores.
@@ -60,6 +76,9 @@ pub struct SegmentMeter {
     any_failed: bool,
     /// Target speed and the sums of the measured steps' speeds and their squares.
     speed: Option<(f32, f64, f64)>,
+    /// Target height and the measured steps' sums of hand distance, steps within the radius
+    /// and hand height.
+    reach: Option<(f32, f64, usize, f64)>,
     closed: Vec<Segment>,
 }
 
@@ -76,6 +95,7 @@ impl SegmentMeter {
             failed: false,
             any_failed: false,
             speed: None,
+            reach: None,
             closed: Vec::new(),
         }
     }
@@ -92,6 +112,7 @@ impl SegmentMeter {
         self.measured = 0;
         self.failed = false;
         self.speed = None;
+        self.reach = None;
     }
 
     /// One step of the open segment; `ok` whether it meets the success test (read only after the
@@ -118,6 +139,20 @@ impl SegmentMeter {
         self.record(ok);
     }
 
+    /// [`Self::record`] for Reach: `ok` is the hand within the success radius of a target at
+    /// `target_height`, `distance` away, the hand at `hand_height`; measured steps are summed
+    /// for the segment's [`SegmentReach`].
+    pub fn record_reach(&mut self, ok: bool, target_height: f32, distance: f32, hand_height: f32) {
+        if self.step >= self.grace {
+            let (_, dist, within, height) =
+                (self.reach).get_or_insert((target_height, 0.0, 0, 0.0));
+            *dist += distance as f64;
+            *within += ok as usize;
+            *height += hand_height as f64;
+        }
+        self.record(ok);
+    }
+
     /// Steps taken in the open segment.
     pub fn segment_step(&self) -> usize {
         self.step
@@ -134,12 +169,21 @@ impl SegmentMeter {
                     std: (squares / n - mean * mean).max(0.0).sqrt() as f32,
                 }
             });
+            let reach = self
+                .reach
+                .map(|(target_height, dist, within, height)| SegmentReach {
+                    target_height,
+                    mean_distance: (dist / n) as f32,
+                    steps_within: within,
+                    mean_hand_height: (height / n) as f32,
+                });
             self.closed.push(Segment {
                 passed: !self.failed,
                 measured_steps: self.measured,
                 last,
                 scored: self.scoring == Scoring::Every || last,
                 speed,
+                reach,
             });
         }
     }
@@ -234,6 +278,22 @@ mod tests {
             })
         );
         assert_eq!(s[1].speed, None);
+    }
+
+    #[test]
+    fn a_reach_segment_sums_its_measured_steps_only() {
+        let mut m = SegmentMeter::new(1, 1, Scoring::Every);
+        m.begin_episode();
+        // The grace step (far, low) is not counted; of the measured ones one is within.
+        for (ok, d, h) in [(false, 9.0, 0.0), (true, 0.1, 1.0), (false, 0.3, 0.8)] {
+            m.record_reach(ok, 0.9, d, h);
+        }
+        let s = m.end_episode();
+        let r = s[0].reach.unwrap();
+        assert_eq!((r.target_height, r.steps_within), (0.9, 1));
+        assert!((r.mean_distance - 0.2).abs() < 1e-6 && (r.mean_hand_height - 0.9).abs() < 1e-6);
+        assert!(!s[0].passed);
+        assert_eq!(s[0].speed, None);
     }
 
     #[test]

@@ -32,10 +32,14 @@ use crate::motion::quality::{measure, PoseLibrary, Quality};
 use crate::ppo::{FrozenBfmPolicy, ObsSpec, Policy, TaskTokensPolicy, VecEnv as _};
 use crate::run_record::{EncoderProvenance, Method, RunRecord};
 use crate::sim::tasks::ceiling::{success_ceiling, Ability, Shape};
-use crate::sim::tasks::{speed_error, DirectionConfig, Segment, TaskKind};
+use crate::sim::tasks::{DirectionConfig, Segment, TaskKind};
 use crate::sim::vec_env::{EpisodeEnd, StartPose, VecEnvConfig};
 use crate::sim::SimConfig;
 use crate::sim_env::SimTaskEnv;
+
+mod bands;
+use bands::{print_reaches, print_speeds};
+pub use bands::{reach_bands, speed_bands, ReachBand, SpeedBand};
 
 /// Name of the evaluation protocol the headline success follows.
 pub const PROTOCOL: &str = "task-tokens eval_checkpoints: per target segment (Direction, Steering, Reach) or episode (Strike, Long Jump), early rules off, persisting targets";
@@ -211,81 +215,14 @@ pub struct EvalResult {
     /// Direction and Steering: the scored segments by target speed, with the speed kept
     /// (empty for the other tasks).
     pub speeds: Vec<SpeedBand>,
+    /// Reach: the scored segments by target height, with how the hand kept to them (empty for
+    /// the other tasks).
+    pub reaches: Vec<ReachBand>,
     /// Motion quality of the recorded environments' episodes (`EvalOptions::quality_envs`).
     pub quality: Option<Quality>,
     /// The first recorded environment's episodes, one label per episode.
     #[serde(skip)]
     pub recording: Option<Recording>,
-}
-
-/// The scored segments whose target speed lies in `[low, high)`, and how the character kept it.
-#[derive(Clone, Debug, Default, PartialEq, Serialize)]
-pub struct SpeedBand {
-    /// Lowest target speed of the band (m/s).
-    pub low: f32,
-    /// Upper end of the band (m/s, exclusive).
-    pub high: f32,
-    /// Scored segments.
-    pub segments: usize,
-    /// Of them, passed.
-    pub passed: usize,
-    /// Mean target speed of the segments (m/s).
-    pub mean_target: f64,
-    /// Mean over the segments of their mean speed along the target (m/s).
-    pub mean_speed: f64,
-    /// Mean over the segments of the speed's standard deviation within a segment (m/s).
-    pub mean_swing: f64,
-    /// Failed segments whose mean speed was outside the success band (the speed was wrong).
-    pub failed_off_speed: usize,
-    /// Failed segments whose mean speed was inside the band (some steps strayed out of it:
-    /// the stride's swing, a turn, or Steering's facing rule).
-    pub failed_in_band: usize,
-}
-
-/// Edges of the target-speed bands [`speed_bands`] reports (m/s): stops, the authors' first
-/// target (1 m/s), then the draws' range [1.2, 6].
-const SPEED_EDGES: [f32; 8] = [0.0, 1e-3, 1.2, 1.5, 2.0, 3.0, 4.5, 6.01];
-
-/// The scored segments that carry a [`SegmentSpeed`](crate::sim::tasks::SegmentSpeed), by
-/// target speed; a segment fails "off speed" when its mean speed misses the target by more
-/// than `max_error` (relative; absolute for a stop). Empty bands are left out.
-pub fn speed_bands(segments: &[Segment], max_error: f32) -> Vec<SpeedBand> {
-    let mut bands: Vec<SpeedBand> = SPEED_EDGES
-        .windows(2)
-        .map(|w| SpeedBand {
-            low: w[0],
-            high: w[1],
-            ..SpeedBand::default()
-        })
-        .collect();
-    for s in segments.iter().filter(|s| s.scored) {
-        let Some(v) = s.speed else { continue };
-        let Some(b) = bands
-            .iter_mut()
-            .find(|b| v.target >= b.low && v.target < b.high)
-        else {
-            continue;
-        };
-        b.segments += 1;
-        b.passed += s.passed as usize;
-        b.mean_target += v.target as f64;
-        b.mean_speed += v.mean as f64;
-        b.mean_swing += v.std as f64;
-        if !s.passed {
-            if speed_error(v.target, v.mean).abs() > max_error {
-                b.failed_off_speed += 1;
-            } else {
-                b.failed_in_band += 1;
-            }
-        }
-    }
-    bands.retain(|b| b.segments > 0);
-    for b in &mut bands {
-        b.mean_target /= b.segments as f64;
-        b.mean_speed /= b.segments as f64;
-        b.mean_swing /= b.segments as f64;
-    }
-    bands
 }
 
 /// One row of a sweep.
@@ -366,6 +303,7 @@ pub fn obs_spec(
 /// Tallies of the episodes an evaluation counted.
 #[derive(Default)]
 struct Tally {
+    /// The segments that say what was asked and kept (speed or reach), for the band tables.
     segments: Vec<Segment>,
     scored: (usize, usize),
     every: (usize, usize),
@@ -388,7 +326,7 @@ impl Tally {
             }
         }
         self.segments
-            .extend(e.segments.iter().filter(|s| s.speed.is_some()));
+            .extend((e.segments.iter()).filter(|s| s.speed.is_some() || s.reach.is_some()));
         self.strict += e.success as usize;
         self.fired += e.rule_fired as usize;
         self.terminated += e.terminated as usize;
@@ -496,6 +434,7 @@ pub fn evaluate(policy: &dyn Policy, config: &BfmConfig, o: &EvalOptions) -> Res
         rule_fired_rate: t.fired as f64 / c,
         terminated_rate: t.terminated as f64 / c,
         speeds: speed_bands(&t.segments, DirectionConfig::default().max_error),
+        reaches: reach_bands(&t.segments),
         quality,
         recording: recordings.into_iter().next(),
     })
@@ -577,35 +516,6 @@ fn print_quality(q: &Option<Quality>) {
         println!(
             "motion quality ({}, {} frames): pose distance {:.1} deg (median {:.1}) to the nearest motion-capture pose, pelvis {:.3} m, foot skating {:.3} m/s, jerk {:.0} m/s^3",
             q.label, q.frames, q.pose_distance, q.pose_distance_median, q.pelvis_height, q.skating, q.jerk
-        );
-    }
-}
-
-/// The speed table under a Direction or Steering result.
-fn print_speeds(bands: &[SpeedBand]) {
-    if bands.is_empty() {
-        return;
-    }
-    println!("scored segments by target speed (speed: mean along the target over the measured steps; swing: its standard deviation within a segment):");
-    println!("| target (m/s) | segments | passed | mean target (m/s) | speed (m/s) | swing (m/s) | failed off speed | failed in band |");
-    println!("|---|---|---|---|---|---|---|---|");
-    for b in bands {
-        let target = if b.high <= 1e-3 {
-            "0 (stop)".to_string()
-        } else if b.high >= 6.0 {
-            format!("{:.1}-6.0", b.low)
-        } else {
-            format!("{:.1}-{:.1}", b.low, b.high)
-        };
-        println!(
-            "| {target} | {} | {} | {:.2} | {:.2} | {:.2} | {} | {} |",
-            b.segments,
-            b.passed,
-            b.mean_target,
-            b.mean_speed,
-            b.mean_swing,
-            b.failed_off_speed,
-            b.failed_in_band
         );
     }
 }
@@ -843,6 +753,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         print_result(&r);
         print_quality(&r.quality);
         print_speeds(&r.speeds);
+        print_reaches(&r.reaches);
         if let Some(path) = &args.record {
             let rec = r
                 .recording
@@ -899,57 +810,6 @@ mod tests {
     use super::*;
     use crate::train::{checkpoint_path, TrainArgs};
     use tasktokens_runtime::BfmFile;
-
-    /// Failed segments are told apart by their mean speed: off the target by more than the
-    /// success band (relative, absolute for a stop), or inside it with some steps outside.
-    #[test]
-    fn speed_bands_sort_failures_by_the_mean_speed() {
-        let seg = |passed, scored, target, mean| Segment {
-            passed,
-            measured_steps: 100,
-            last: true,
-            scored,
-            speed: Some(crate::sim::tasks::SegmentSpeed {
-                target,
-                mean,
-                std: 0.1,
-            }),
-        };
-        let bands = speed_bands(
-            &[
-                seg(true, true, 1.3, 1.3),
-                // 1.3 -> 1.6 is 23% off: off speed; 1.3 -> 1.45 is 11.5%: in the band.
-                seg(false, true, 1.3, 1.6),
-                seg(false, true, 1.3, 1.45),
-                // Not scored (a Steering segment closed by a target change): left out.
-                seg(false, false, 1.3, 0.0),
-                // A stop is judged in m/s: 0.15 m/s is inside 0.2, 0.75 outside.
-                seg(false, true, 0.0, 0.15),
-                seg(false, true, 0.0, 0.75),
-                seg(false, true, 5.0, 3.9),
-            ],
-            0.2,
-        );
-        let rows: Vec<_> = bands
-            .iter()
-            .map(|b| {
-                (
-                    b.low,
-                    b.segments,
-                    b.passed,
-                    b.failed_off_speed,
-                    b.failed_in_band,
-                )
-            })
-            .collect();
-        assert_eq!(
-            rows,
-            [(0.0, 2, 0, 1, 1), (1.2, 3, 1, 1, 1), (4.5, 1, 0, 1, 0)]
-        );
-        assert!((bands[1].mean_speed - (1.3 + 1.6 + 1.45) / 3.0).abs() < 1e-6);
-        assert!((bands[1].mean_target - 1.3).abs() < 1e-6);
-        assert!((bands[1].mean_swing - 0.1).abs() < 1e-6);
-    }
 
     /// Without `--start-pose`, an encoder is evaluated from the pose it was trained from (an
     /// encoder from before the provenance key: the rest pose); the flag wins.
