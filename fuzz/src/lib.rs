@@ -126,16 +126,7 @@ impl Game {
     /// Creates the session and its character; `None` when the library refuses for lack of
     /// memory (the one failure a valid model may meet here).
     fn new(bfm: *const tt_bfm, encoder: Option<*const tt_task_encoder>) -> Option<Game> {
-        let mut info = tt_bfm_info {
-            size: size_of::<tt_bfm_info>() as u32,
-            ..Default::default()
-        };
-        // SAFETY: `bfm` is live; `info` is writable.
-        expect(
-            "tt_bfm_get_info",
-            unsafe { tt_bfm_get_info(bfm, &mut info) },
-            &[TT_OK],
-        );
+        let info = bfm_info(bfm);
         let mut opts = tt_session_default_options();
         opts.max_characters = 2;
         let mut session = ptr::null_mut();
@@ -320,9 +311,8 @@ impl Drop for Game {
     }
 }
 
-/// A loaded BFM's standing pose is either absent or what the format allows: `action_size`
-/// finite angles within a full turn and a pelvis height in (0, 10] m, nothing written past them.
-fn check_standing_pose(bfm: *const tt_bfm) {
+/// A live BFM's sizes (`tt_bfm_get_info`, which cannot fail on one).
+fn bfm_info(bfm: *const tt_bfm) -> tt_bfm_info {
     let mut info = tt_bfm_info {
         size: size_of::<tt_bfm_info>() as u32,
         ..Default::default()
@@ -333,7 +323,13 @@ fn check_standing_pose(bfm: *const tt_bfm) {
         unsafe { tt_bfm_get_info(bfm, &mut info) },
         &[TT_OK],
     );
-    let n = info.action_size as usize;
+    info
+}
+
+/// A loaded BFM's standing pose is either absent or what the format allows: `action_size`
+/// finite angles within a full turn and a pelvis height in (0, 10] m, nothing written past them.
+fn check_standing_pose(bfm: *const tt_bfm) {
+    let n = bfm_info(bfm).action_size as usize;
     let mut angles = vec![f32::NAN; n + 1];
     let mut height = f32::NAN;
     // SAFETY: live BFM; `angles` holds `n + 1` floats; `height` is writable.
