@@ -76,6 +76,19 @@ pub fn joint_angles(model: &CharacterModel, local: &[Quat]) -> Vec<f32> {
     out
 }
 
+/// The local rotation of every joint for hinge angles in action order (inverse of
+/// [`joint_angles`] where the angles make a rotation back).
+pub fn local_from_angles(model: &CharacterModel, angles: &[f32]) -> Vec<Quat> {
+    (model.joints.iter().enumerate())
+        .map(|(j, joint)| {
+            let mut q = [0.0; 3];
+            q[..joint.dofs]
+                .copy_from_slice(&angles[joint.dof_offset..joint.dof_offset + joint.dofs]);
+            local_from_joint_rotation(model, j, joint.rotation_from_angles(q))
+        })
+        .collect()
+}
+
 /// The toes: the foot bodies without a foot child (`L_Toe`, `R_Toe` on SMPL).
 pub fn toes(model: &CharacterModel) -> Vec<usize> {
     let bodies = &model.mjcf.bodies;

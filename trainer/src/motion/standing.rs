@@ -67,17 +67,12 @@ pub fn standing_pose(model: &CharacterModel) -> anyhow::Result<StandingPose> {
     );
     let joint_angles = kinematics::joint_angles(model, &local);
     // The angles must make the pose again (they are what a physics engine is given).
-    let mut k = 0;
-    for (j, joint) in model.joints.iter().enumerate() {
-        let mut q = [0.0; 3];
-        q[..joint.dofs].copy_from_slice(&joint_angles[k..k + joint.dofs]);
-        k += joint.dofs;
-        let want = kinematics::joint_rotation(model, j, local[j]);
-        let err = joint.rotation_from_angles(q).angle_between(want);
+    let back = kinematics::local_from_angles(model, &joint_angles);
+    for (j, (made, want)) in back.iter().zip(&local).enumerate() {
+        let err = made.angle_between(*want);
         anyhow::ensure!(
             err < 1e-3,
-            "joint {j}'s standing rotation is not made by its {} hinge angles ({err} rad off)",
-            joint.dofs
+            "joint {j}'s standing rotation is not made by its hinge angles ({err} rad off)"
         );
     }
     Ok(StandingPose {
@@ -96,18 +91,7 @@ mod tests {
         let pose = standing_pose(&model).unwrap();
         assert_eq!(pose.joint_angles.len(), model.num_dofs());
         // Rebuilt from the angles alone, the lowest body point is on the ground.
-        let mut local = Vec::new();
-        let mut k = 0;
-        for (j, joint) in model.joints.iter().enumerate() {
-            let mut q = [0.0; 3];
-            q[..joint.dofs].copy_from_slice(&pose.joint_angles[k..k + joint.dofs]);
-            k += joint.dofs;
-            local.push(kinematics::local_from_joint_rotation(
-                &model,
-                j,
-                joint.rotation_from_angles(q),
-            ));
-        }
+        let local = kinematics::local_from_angles(&model, &pose.joint_angles);
         let root = Pose::from_parts(Vec3::new(0.0, 0.0, pose.pelvis_height), Quat::IDENTITY);
         let poses = kinematics::body_poses(&model, root, &local);
         let low =
@@ -117,10 +101,8 @@ mod tests {
         let bodies = &model.mjcf.bodies;
         for (j, joint) in model.joints.iter().enumerate() {
             let name = &bodies[j + 1].name;
-            let moved = (0..joint.dofs).any(|d| {
-                let k: usize = model.joints[..j].iter().map(|x| x.dofs).sum();
-                pose.joint_angles[k + d].abs() > 1e-6
-            });
+            let moved =
+                (0..joint.dofs).any(|d| pose.joint_angles[joint.dof_offset + d].abs() > 1e-6);
             assert_eq!(moved, name.ends_with("_Shoulder"), "{name}");
         }
         let hand = bodies.iter().position(|b| b.name == "R_Hand").unwrap();
