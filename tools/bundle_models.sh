@@ -43,7 +43,7 @@ train() {
     $(resume_if "$RUNS/tt-$task/checkpoint.safetensors")
   cp "$RUNS/tt-$task/encoder.safetensors" "models/$task.safetensors"
 }
-train direction "${DIRECTION_UPDATES:-5000}" --prompt-turn-rate 30 --token-start imitate --imitate-rounds 20
+train direction "${DIRECTION_UPDATES:-8000}" --prompt-turn-rate 30 --token-start imitate --imitate-rounds 20
 train steering "${STEERING_UPDATES:-4000}"
 train reach "${REACH_UPDATES:-4000}"
 train strike "${TT_UPDATES:-200}"
