@@ -19,6 +19,8 @@ use tasktokens_runtime::{BfmFile, TaskEncoderFile};
 
 use crate::checkpoint;
 use crate::cli::args::{BfmArgs, EnvArgs, PromptChoice};
+use crate::eval::curve::{CurveArgs, CurveWriter};
+use crate::eval::{EvalOptions, PROTOCOL_EPISODE_STEPS};
 use crate::ppo::imitate::{imitate_prompt, ImitateConfig};
 use crate::ppo::policy::mean_prompt_token;
 use crate::ppo::{
@@ -199,6 +201,9 @@ pub struct TrainArgs {
     /// The best checkpoint by a periodic whole-clip evaluation (`--keep-best`).
     #[command(flatten)]
     pub keep: KeepBestArgs,
+    /// The learning curve under the paper's protocol (`--eval-every`).
+    #[command(flatten)]
+    pub curve: CurveArgs,
     /// Output folder: `encoder.safetensors`, `checkpoint.safetensors` and `log.jsonl`.
     #[arg(long, default_value = "runs/train")]
     pub out: PathBuf,
@@ -272,6 +277,7 @@ fn run_loop<P: Policy>(
     env: &mut SimTaskEnv,
     args: &TrainArgs,
     record: RunRecord,
+    mut curve: Option<Learning<'_>>,
     mut after_update: impl FnMut(&Ppo<P>) -> Result<()>,
 ) -> Result<()> {
     std::fs::create_dir_all(&args.out)
@@ -313,7 +319,10 @@ fn run_loop<P: Policy>(
     let mut log = open_log(&log_path, args.resume)?;
     let start = Instant::now();
     let first_steps = ppo.env_steps;
-    let (mut sim_s, mut learn_s) = (0.0, 0.0);
+    let (mut sim_s, mut learn_s, mut eval_s) = (0.0, 0.0, 0.0);
+    if let Some(c) = curve.as_mut() {
+        eval_s += c.point(ppo, args.updates)?;
+    }
     while ppo.updates < args.updates {
         let s = ppo.iteration(env)?;
         sim_s += s.rollout_seconds;
@@ -321,6 +330,9 @@ fn run_loop<P: Policy>(
         log_line(&mut log, &s)?;
         after_update(ppo)?;
         checkpoint::save(ppo, &ckpt, record.to_json()?)?;
+        if let Some(c) = curve.as_mut() {
+            eval_s += c.point(ppo, args.updates)?;
+        }
         println!(
             "update {:4}  steps {:8}  {:6.0} steps/s  reward {:.4}  episodes {:4}  success {:.2}  kl {:.4}  clip {:.3}  ev {:.2}",
             s.update,
@@ -352,13 +364,13 @@ fn run_loop<P: Policy>(
         }
     }
     drop(log);
-    let curve = args.out.join("curve.png");
+    let curve_png = args.out.join("curve.png");
     let named = crate::export::NamedLog {
         name: args.task.clone(),
         path: log_path.clone(),
     };
-    crate::export::learning_curve_png(&[named], &curve)?;
-    println!("learning curve: {}", curve.display());
+    crate::export::learning_curve_png(&[named], &curve_png)?;
+    println!("learning curve: {}", curve_png.display());
     let total = start.elapsed().as_secs_f64();
     let imitated = record
         .imitate
@@ -366,14 +378,54 @@ fn run_loop<P: Policy>(
         .map_or(String::new(), |n| {
             format!(" after {n} steps of imitating the prompt")
         });
+    let evaluated = match curve {
+        Some(_) => format!(
+            ", evaluating the learning curve {eval_s:.1} s ({})",
+            args.out.join(crate::eval::curve::CURVE_FILE).display()
+        ),
+        None => String::new(),
+    };
     println!(
-        "done: {} updates, {} env steps{imitated} ({} this session in {total:.1} s); rollout (simulation + policy forward) {sim_s:.1} s, learning {learn_s:.1} s ({:.0}% of wall time)",
+        "done: {} updates, {} env steps{imitated} ({} this session in {total:.1} s); rollout (simulation + policy forward) {sim_s:.1} s, learning {learn_s:.1} s ({:.0}% of wall time){evaluated}",
         ppo.updates,
         ppo.env_steps,
         ppo.env_steps - first_steps,
         100.0 * learn_s / total.max(1e-9)
     );
     Ok(())
+}
+
+/// A run's learning curve ([`CurveWriter`]) with the BFM configuration it evaluates under.
+struct Learning<'a> {
+    writer: CurveWriter,
+    config: &'a BfmConfig,
+}
+
+impl Learning<'_> {
+    /// Scores the policy where the curve takes a point at its update (printing it); the
+    /// seconds it took.
+    fn point<P: Policy>(&mut self, ppo: &Ppo<P>, last_update: u64) -> Result<f64> {
+        if !self.writer.due(ppo.updates, last_update) {
+            return Ok(0.0);
+        }
+        let t = Instant::now();
+        let p = self
+            .writer
+            .record(&ppo.policy, self.config, ppo.updates, ppo.env_steps)?;
+        let s = t.elapsed().as_secs_f64();
+        println!(
+            "  protocol at update {}: success {:.1}% [{:.1}, {:.1}] of {} {}s, strict {:.1}%, return {:.1} ({s:.1} s)",
+            p.update,
+            100.0 * p.success.rate,
+            100.0 * p.success.interval[0],
+            100.0 * p.success.interval[1],
+            p.success.count,
+            p.unit,
+            100.0 * p.strict_episode.rate,
+            p.mean_return
+        );
+        Ok(s)
+    }
 }
 
 /// `--keep-best` of a tracking expert's run (`train`, `pretrain expert`) or a student's
@@ -556,23 +608,28 @@ pub fn run(args: TrainArgs) -> Result<()> {
     let character = args.env.character.load()?;
     let bfm = args.bfm.load(&character, args.ppo.seed, from_scratch)?;
     let ckpt = checkpoint_path(&args.out);
-    let env_seed = if args.resume {
-        let done = checkpoint::read_meta(&ckpt)
-            .with_context(|| format!("--resume needs {}", ckpt.display()))?
-            .updates;
-        if done >= args.updates {
-            println!(
-                "{} already holds {done} updates (--updates {}): nothing to do",
-                ckpt.display(),
-                args.updates
-            );
-            return Ok(());
+    let done = match args.resume {
+        true => {
+            checkpoint::read_meta(&ckpt)
+                .with_context(|| format!("--resume needs {}", ckpt.display()))?
+                .updates
         }
-        args.ppo
+        false => 0,
+    };
+    if args.resume && done >= args.updates {
+        println!(
+            "{} already holds {done} updates (--updates {}): nothing to do",
+            ckpt.display(),
+            args.updates
+        );
+        return Ok(());
+    }
+    let env_seed = match args.resume {
+        true => args
+            .ppo
             .seed
-            .wrapping_add(done.wrapping_mul(0x9E37_79B9_7F4A_7C15))
-    } else {
-        args.ppo.seed
+            .wrapping_add(done.wrapping_mul(0x9E37_79B9_7F4A_7C15)),
+        false => args.ppo.seed,
     };
     if args.init_actor.is_some() && !from_scratch {
         bail!("--init-actor starts the from-scratch MLP; give --method from-scratch too");
@@ -769,6 +826,31 @@ pub fn run(args: TrainArgs) -> Result<()> {
         .with_prompt(prompt)?
         .with_text(text.clone())?;
     let spec = env.obs_spec();
+    // The protocol's evaluation of the policy as trained: its prompt, text, pose input and
+    // start, on the simulator as configured (no randomisation, no assistant).
+    let curve_options = EvalOptions {
+        task,
+        num_envs: args.curve.eval_envs,
+        games: args.curve.eval_games,
+        episode_steps: PROTOCOL_EPISODE_STEPS,
+        early_termination: false,
+        seed: args.curve.eval_seed,
+        sim: crate::sim::SimConfig::default(),
+        character: character.clone(),
+        prompt,
+        text: text.clone(),
+        ability: None,
+        pose_input: args.pose_input,
+        start_pose: args.env.start_pose,
+        prompt_turn_rate: env_cfg.prompt_turn_rate,
+        quality_envs: 0,
+        pose_library: None,
+    };
+    let curve_writer = CurveWriter::new(&args.curve, curve_options, &args.out, args.resume, done)?;
+    let curve = curve_writer.map(|writer| Learning {
+        writer,
+        config: &bfm.config,
+    });
     let input = spec.fields[spec.index("task_input").expect("always provided")].1;
     println!(
         "task {} ({} envs, encoder input {input}), {} mode{}",
@@ -806,7 +888,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
             println!("best so far: {}", b.summary());
         }
         let record_json = record.to_json()?;
-        return run_loop(&mut ppo, &mut env, &args, record, |p| {
+        return run_loop(&mut ppo, &mut env, &args, record, curve, |p| {
             let Some(k) = keep.as_mut() else {
                 return Ok(());
             };
@@ -925,7 +1007,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
         );
     }
     let out = args.out.join("encoder.safetensors");
-    run_loop(&mut ppo, &mut env, &args, record, |p| {
+    run_loop(&mut ppo, &mut env, &args, record, curve, |p| {
         let mut f = p.policy.encoder_file(&template)?;
         f.config.provenance = EncoderProvenance {
             updates: Some(p.updates),

@@ -21,7 +21,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use tasktokens_runtime::config::{BfmConfig, PoseInput};
 use tasktokens_runtime::TaskEncoderFile;
 
@@ -38,11 +38,15 @@ use crate::sim::SimConfig;
 use crate::sim_env::SimTaskEnv;
 
 mod bands;
+pub mod curve;
 use bands::{print_reaches, print_speeds};
 pub use bands::{reach_bands, speed_bands, ReachBand, SpeedBand};
 
 /// Name of the evaluation protocol the headline success follows.
 pub const PROTOCOL: &str = "task-tokens eval_checkpoints: per target segment (Direction, Steering, Reach) or episode (Strike, Long Jump), early rules off, persisting targets";
+
+/// Steps of an episode under the protocol (the authors' 299).
+pub const PROTOCOL_EPISODE_STEPS: usize = 299;
 
 /// Arguments of `tasktokens eval`.
 #[derive(clap::Args, Clone, Debug)]
@@ -93,7 +97,7 @@ pub struct EvalArgs {
     #[arg(long, default_value_t = 4)]
     pub games: usize,
     /// Steps per episode (the authors: 299).
-    #[arg(long, default_value_t = 299)]
+    #[arg(long, default_value_t = PROTOCOL_EPISODE_STEPS)]
     pub episode_steps: usize,
     /// End an episode when the character falls or a task failure rule fires (the training
     /// rules; the authors' `termination=True`) instead of scoring the whole episode.
@@ -143,7 +147,7 @@ pub struct EvalArgs {
 }
 
 /// A success rate with its Wilson 95% interval.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Rate {
     /// Units that passed.
     pub passed: usize,
@@ -987,6 +991,98 @@ mod tests {
         // 8-step episodes never get past Steering's 79-step grace period: nothing is scored.
         assert_eq!(r["success"]["count"], 0);
         assert_eq!(r["strict_episode"]["count"], 4);
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn a_learning_curve_scores_as_eval_leaves_training_alone_and_resumes() {
+        use crate::eval::curve::read_curve;
+        let dir = std::env::temp_dir().join(format!("tt-curve-{}", std::process::id()));
+        let curve = ["--eval-envs", "1", "--eval-games", "1", "--eval-seed", "7"];
+        let (plain, curved, resumed) = (dir.join("plain"), dir.join("curved"), dir.join("resumed"));
+        toy_train("direction", &plain, "3", &[]).unwrap();
+        let mut every1 = vec!["--eval-every", "1"];
+        every1.extend_from_slice(&curve);
+        toy_train("direction", &curved, "3", &every1).unwrap();
+        // The evaluation does not change what is trained: the logs agree but for the timings.
+        let stats = |d: &std::path::Path| -> Vec<(u64, f64, f64)> {
+            std::fs::read_to_string(d.join("log.jsonl"))
+                .unwrap()
+                .lines()
+                .map(|l| serde_json::from_str::<crate::ppo::UpdateStats>(l).unwrap())
+                .map(|s| (s.env_steps, s.mean_reward, s.policy_loss))
+                .collect()
+        };
+        assert_eq!(stats(&plain), stats(&curved));
+        let points = read_curve(curved.join("curve.jsonl")).unwrap();
+        let updates: Vec<u64> = points.iter().map(|p| p.update).collect();
+        assert_eq!(updates, [0, 1, 2, 3]);
+        assert_eq!(points[0].env_steps, 0);
+        assert_eq!(points[3].env_steps, 3 * 2 * 2);
+        // Its points are what `eval` measures on the encoder the run saved.
+        let json = dir.join("eval.json");
+        let enc = curved.join("encoder.safetensors");
+        run(parse::<EvalArgs>(&[
+            "--random-bfm",
+            "--task",
+            "direction",
+            "--encoder",
+            enc.to_str().unwrap(),
+            "--num-envs",
+            "1",
+            "--games",
+            "1",
+            "--seed",
+            "7",
+            "--quality-envs",
+            "0",
+            "--json",
+            json.to_str().unwrap(),
+        ]))
+        .unwrap();
+        let rows: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+        let r = &rows[0]["result"];
+        let last = &points[3];
+        assert_eq!(r["mean_return"].as_f64().unwrap(), last.mean_return);
+        assert_eq!(
+            r["success"]["count"].as_u64().unwrap(),
+            last.success.count as u64
+        );
+        assert_eq!((last.seed, last.num_envs, last.games), (7, 1, 1));
+
+        // Every 2 updates and at the last; a point written past the checkpoint before a kill
+        // is dropped on --resume.
+        let mut every2 = vec!["--eval-every", "2"];
+        every2.extend_from_slice(&curve);
+        toy_train("direction", &resumed, "2", &every2).unwrap();
+        let path = resumed.join("curve.jsonl");
+        let mut text = std::fs::read_to_string(&path).unwrap();
+        let stale = text
+            .lines()
+            .last()
+            .unwrap()
+            .replace("\"update\":2", "\"update\":5");
+        text.push_str(&stale);
+        text.push('\n');
+        std::fs::write(&path, text).unwrap();
+        every2.push("--resume");
+        toy_train("direction", &resumed, "3", &every2).unwrap();
+        let updates: Vec<u64> = read_curve(&path)
+            .unwrap()
+            .iter()
+            .map(|p| p.update)
+            .collect();
+        assert_eq!(updates, [0, 2, 3]);
+
+        let e = toy_train(
+            "direction",
+            &dir.join("bad"),
+            "1",
+            &["--eval-every", "1", "--eval-envs", "0"],
+        )
+        .unwrap_err();
+        assert!(format!("{e:#}").contains("--eval-envs"), "{e:#}");
         std::fs::remove_dir_all(&dir).ok();
     }
 
