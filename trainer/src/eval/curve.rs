@@ -137,7 +137,7 @@ impl CurveWriter {
     /// Whether the curve takes a point at `update`: a multiple of `--eval-every` or the run's
     /// last (`last_update`), unless it holds one already.
     pub fn due(&self, update: u64, last_update: u64) -> bool {
-        (update % self.every == 0 || update == last_update) && self.last != Some(update)
+        (update.is_multiple_of(self.every) || update == last_update) && self.last != Some(update)
     }
 
     /// Scores `policy` and appends the point of `update` / `env_steps`.

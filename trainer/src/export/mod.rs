@@ -21,6 +21,7 @@
 
 pub mod bvh;
 pub mod plot;
+pub mod protocol_plot;
 pub mod recording;
 
 #[cfg(test)]
@@ -37,6 +38,10 @@ pub use bvh::{
 pub use plot::{
     learning_curve_png, learning_curve_png_bytes, pose_sheet_png, pose_sheet_png_bytes,
     read_training_log, trajectory_png, trajectory_png_bytes, LogPoint, NamedLog,
+};
+pub use protocol_plot::{
+    curve_band, protocol_curve_png, sweep_band, sweep_png, BandPoint, NamedRuns,
+    PROTOCOL_CURVE_SIZE, SWEEP_SIZE,
 };
 pub use recording::{Recording, Skeleton, RECORDING_FORMAT, RECORDING_VERSION};
 
@@ -88,13 +93,26 @@ pub fn run_export(args: ExportArgs) -> Result<()> {
     Ok(())
 }
 
-/// Arguments of `tasktokens plot`: learning curves of one or more training logs.
+/// Arguments of `tasktokens plot`: one kind of picture, of one or more runs.
 #[derive(clap::Args, Clone, Debug)]
+#[command(group(clap::ArgGroup::new("kind").required(true).args(["logs", "curves", "sweeps"])))]
 pub struct PlotArgs {
     /// A training log as NAME=PATH (e.g. `seed0=runs/seed0/log.jsonl`); a bare PATH is named
-    /// after its folder. Repeat to compare runs on one plot.
-    #[arg(long = "log", required = true)]
+    /// after its folder. Repeat to compare runs on one plot: the rollouts' mean reward and
+    /// success.
+    #[arg(long = "log")]
     pub logs: Vec<NamedLog>,
+    /// A method's learning curves under the paper's protocol as NAME=PATH[,PATH...], one
+    /// `curve.jsonl` of `train --eval-every` per run (seed): drawn as their mean with one
+    /// standard deviation (one run: its 95% interval) against environment steps, and printed.
+    /// Repeat per method.
+    #[arg(long = "curve", conflicts_with_all = ["logs", "sweeps"])]
+    pub curves: Vec<NamedRuns>,
+    /// A method's friction and gravity sweeps (the paper's Figure 4) as NAME=PATH[,PATH...],
+    /// one `eval --friction-scale ... --gravity-scale ... --json` file per run: drawn as
+    /// success against each scale, and printed. Repeat per method.
+    #[arg(long = "sweep", conflicts_with_all = ["logs", "curves"])]
+    pub sweeps: Vec<NamedRuns>,
     /// The PNG to write.
     #[arg(long)]
     pub out: PathBuf,
@@ -102,7 +120,46 @@ pub struct PlotArgs {
 
 /// Runs `tasktokens plot`.
 pub fn run_plot(args: PlotArgs) -> Result<()> {
-    learning_curve_png(&args.logs, &args.out)?;
+    if !args.curves.is_empty() {
+        for g in &args.curves {
+            print_band(&g.name, "env steps", &curve_band(g)?);
+        }
+        protocol_curve_png(&args.curves, &args.out)?;
+    } else if !args.sweeps.is_empty() {
+        for g in &args.sweeps {
+            for parameter in ["friction", "gravity"] {
+                print_band(&g.name, parameter, &sweep_band(g, parameter)?);
+            }
+        }
+        sweep_png(&args.sweeps, &args.out)?;
+    } else {
+        learning_curve_png(&args.logs, &args.out)?;
+    }
     println!("wrote {}", args.out.display());
     Ok(())
+}
+
+/// Prints a method's points: `x: success (band)`.
+fn print_band(name: &str, x: &str, band: &[BandPoint]) {
+    let Some(first) = band.first() else {
+        return;
+    };
+    let runs = match first.runs {
+        1 => "1 run; {x}: success %, 95% interval".replace("{x}", x),
+        n => format!("{n} runs; {x}: mean success %, +- 1 sd"),
+    };
+    println!("{name} ({runs}):");
+    for p in band {
+        println!(
+            "  {:>10}: {:5.1} [{:.1}, {:.1}]",
+            if x == "env steps" {
+                format!("{}", p.x as u64)
+            } else {
+                format!("x{:.2}", p.x)
+            },
+            100.0 * p.mean,
+            100.0 * p.low,
+            100.0 * p.high
+        );
+    }
 }

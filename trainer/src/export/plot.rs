@@ -1,5 +1,6 @@
 //! PNG pictures, pure Rust (plotters' bitmap backend, encoded with the `png` crate): the top-down
-//! path of a recording and learning curves of training logs.
+//! path of a recording and learning curves of training logs (the protocol's curves and sweeps
+//! are in `protocol_plot`).
 //!
 //! Text is drawn with an embedded subset of DejaVu Sans (printable ASCII; licence in
 //! `font/LICENSE`), so no system font library is needed.
@@ -24,7 +25,7 @@ pub const TRAJECTORY_SIZE: (u32, u32) = (900, 900);
 pub const LEARNING_CURVE_SIZE: (u32, u32) = (1000, 900);
 
 /// Distinct colours (the "tab10" set) for label segments and logs.
-const PALETTE: [RGBColor; 10] = [
+pub(super) const PALETTE: [RGBColor; 10] = [
     RGBColor(31, 119, 180),
     RGBColor(255, 127, 14),
     RGBColor(44, 160, 44),
@@ -54,12 +55,12 @@ fn register_font() -> Result<()> {
 /// Points `(x, y)` of one drawn line.
 type Line = Vec<(f64, f64)>;
 
-fn plot_err<E: std::fmt::Display>(e: E) -> anyhow::Error {
+pub(super) fn plot_err<E: std::fmt::Display>(e: E) -> anyhow::Error {
     anyhow!("drawing failed: {e}")
 }
 
 /// Draws on a white `w x h` RGB canvas and returns the PNG bytes.
-fn render_png(
+pub(super) fn render_png(
     (w, h): (u32, u32),
     draw: impl FnOnce(&DrawingArea<BitMapBackend<'_>, Shift>) -> Result<()>,
 ) -> Result<Vec<u8>> {
@@ -83,7 +84,7 @@ fn render_png(
     Ok(out)
 }
 
-fn save_png(path: &Path, bytes: &[u8]) -> Result<()> {
+pub(super) fn save_png(path: &Path, bytes: &[u8]) -> Result<()> {
     write_atomically(path, bytes)?;
     Ok(())
 }
@@ -322,7 +323,7 @@ pub fn read_training_log(path: impl AsRef<Path>) -> Result<Vec<LogPoint>> {
     Ok(out)
 }
 
-fn format_steps(v: f64) -> String {
+pub(super) fn format_steps(v: f64) -> String {
     let a = v.abs();
     if a >= 1e9 {
         format!("{:.1}G", v / 1e9)

@@ -595,6 +595,22 @@ fn export_and_plot_commands_parse_their_arguments() {
     assert_eq!(p.logs.len(), 2);
     assert_eq!(p.logs[1].name, "b");
     assert!(Cli::try_parse_from(["t", "plot", "--out", "c.png"]).is_err());
+    let Cli::Plot(p) = Cli::try_parse_from([
+        "t", "plot", "--curve", "tt=a,b", "--curve", "ft=c", "--out", "c.png",
+    ])
+    .unwrap() else {
+        panic!("plot")
+    };
+    assert_eq!((p.curves.len(), p.curves[0].paths.len()), (2, 2));
+    // One kind of picture at a time.
+    for kinds in [
+        ["--curve", "tt=a", "--log", "a"],
+        ["--sweep", "tt=a", "--curve", "tt=b"],
+    ] {
+        let mut a = vec!["t", "plot", "--out", "c.png"];
+        a.extend_from_slice(&kinds);
+        assert!(Cli::try_parse_from(a).is_err(), "{kinds:?}");
+    }
 }
 
 #[test]
@@ -624,5 +640,166 @@ fn export_command_writes_bvh_png_and_a_contact_sheet() {
     })
     .unwrap_err();
     assert!(e.to_string().contains("nothing to do"), "{e}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Writes a `curve.jsonl` with one point per `(update, passed of 100)`, scored with `seed`.
+fn write_curve(path: &std::path::Path, points: &[(u64, usize)], seed: u64) {
+    let mut text = String::new();
+    for &(update, passed) in points {
+        let p = crate::eval::curve::CurvePoint {
+            update,
+            env_steps: update * 2048,
+            unit: "segment".into(),
+            success: crate::eval::Rate::new(passed, 100),
+            strict_episode: crate::eval::Rate::new(0, 50),
+            mean_return: 1.0,
+            rule_fired_rate: 0.0,
+            seed,
+            num_envs: 50,
+            games: 1,
+        };
+        text.push_str(&serde_json::to_string(&p).unwrap());
+        text.push('\n');
+    }
+    std::fs::write(path, text).unwrap();
+}
+
+#[test]
+fn named_runs_parse_a_name_and_its_files() {
+    let r: NamedRuns = "Task Tokens=a/curve.jsonl,b/curve.jsonl".parse().unwrap();
+    assert_eq!(r.name, "Task Tokens");
+    assert_eq!(
+        r.paths,
+        [PathBuf::from("a/curve.jsonl"), "b/curve.jsonl".into()]
+    );
+    for bad in ["a/curve.jsonl", "=a", "tt=", "tt=a,,b"] {
+        let e = bad.parse::<NamedRuns>().unwrap_err();
+        assert!(e.contains("NAME=PATH"), "{bad}: {e}");
+    }
+}
+
+#[test]
+fn curve_band_averages_runs_at_their_common_updates() {
+    let dir = scratch("curveband");
+    let (a, b, c) = (
+        dir.join("a.jsonl"),
+        dir.join("b.jsonl"),
+        dir.join("c.jsonl"),
+    );
+    write_curve(&a, &[(0, 0), (50, 20), (100, 40)], 1000);
+    // Killed before its third point: the method's line ends at update 50.
+    write_curve(&b, &[(0, 10), (50, 30)], 1000);
+    let two = NamedRuns {
+        name: "tt".into(),
+        paths: vec![a.clone(), b.clone()],
+    };
+    let band = curve_band(&two).unwrap();
+    assert_eq!(band.len(), 2);
+    assert_eq!(band[1].x, 50.0 * 2048.0);
+    assert!((band[1].mean - 0.25).abs() < 1e-12);
+    // Sample deviation of 0.2 and 0.3.
+    let sd = (2.0 * 0.05f64 * 0.05).sqrt();
+    assert!((band[1].low - (0.25 - sd)).abs() < 1e-12);
+    assert!((band[1].high - (0.25 + sd)).abs() < 1e-12);
+    assert_eq!(band[0].low, 0.0, "clamped at 0");
+    // One run: its Wilson interval.
+    let one = curve_band(&NamedRuns {
+        name: "a".into(),
+        paths: vec![a.clone()],
+    })
+    .unwrap();
+    assert_eq!(one.len(), 3);
+    assert_eq!([one[2].low, one[2].high], crate::eval::wilson(40, 100));
+    // Runs scored on other episodes are not averaged.
+    write_curve(&c, &[(0, 0), (50, 20)], 1001);
+    let e = curve_band(&NamedRuns {
+        name: "mixed".into(),
+        paths: vec![a.clone(), c.clone()],
+    })
+    .unwrap_err();
+    let msg = format!("{e:#}");
+    assert!(
+        msg.contains("c.jsonl") && msg.contains("other episodes"),
+        "{msg}"
+    );
+
+    let out = dir.join("curve.png");
+    protocol_curve_png(
+        &[
+            two,
+            NamedRuns {
+                name: "c".into(),
+                paths: vec![c],
+            },
+        ],
+        &out,
+    )
+    .unwrap();
+    let (w, h, distinct) = decode_png(&std::fs::read(&out).unwrap());
+    assert_eq!((w, h), PROTOCOL_CURVE_SIZE);
+    assert!(distinct > 10, "only {distinct} distinct colours");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn sweep_band_reads_eval_json_and_shares_the_unscaled_point() {
+    let dir = scratch("sweepband");
+    let row = |parameter: &str, scale: f64, passed: usize| {
+        serde_json::json!({
+            "parameter": parameter,
+            "scale": scale,
+            "result": { "success": crate::eval::Rate::new(passed, 200), "episodes": 100 }
+        })
+    };
+    let a = dir.join("a.json");
+    let b = dir.join("b.json");
+    let rows_a = vec![
+        row("friction", 1.0, 100),
+        row("friction", 0.4, 50),
+        row("gravity", 1.5, 20),
+    ];
+    let rows_b = vec![
+        row("friction", 1.0, 120),
+        row("friction", 0.4, 70),
+        row("gravity", 1.5, 40),
+    ];
+    std::fs::write(&a, serde_json::to_vec(&rows_a).unwrap()).unwrap();
+    std::fs::write(&b, serde_json::to_vec(&rows_b).unwrap()).unwrap();
+    let runs = NamedRuns {
+        name: "tt".into(),
+        paths: vec![a.clone(), b],
+    };
+    let friction = sweep_band(&runs, "friction").unwrap();
+    let xs: Vec<f64> = friction.iter().map(|p| p.x).collect();
+    assert_eq!(xs, [0.4, 1.0]);
+    assert!((friction[0].mean - 0.3).abs() < 1e-12);
+    // Gravity x1 is the unscaled evaluation, friction x1.
+    let gravity = sweep_band(&runs, "gravity").unwrap();
+    assert_eq!(gravity.iter().map(|p| p.x).collect::<Vec<_>>(), [1.0, 1.5]);
+    assert!((gravity[0].mean - 0.55).abs() < 1e-12);
+    let out = dir.join("sweep.png");
+    sweep_png(&[runs], &out).unwrap();
+    let (w, h, distinct) = decode_png(&std::fs::read(&out).unwrap());
+    assert_eq!((w, h), SWEEP_SIZE);
+    assert!(distinct > 10, "only {distinct} distinct colours");
+    // An evaluation without sweeps has nothing to draw; a file that is not one is named.
+    std::fs::write(&a, serde_json::to_vec(&[row("none", 1.0, 100)]).unwrap()).unwrap();
+    let flat = NamedRuns {
+        name: "flat".into(),
+        paths: vec![a.clone()],
+    };
+    let e = sweep_png(&[flat], &out).unwrap_err();
+    assert!(format!("{e:#}").contains("no sweep"), "{e:#}");
+    std::fs::write(&a, "{}").unwrap();
+    let e = sweep_band(
+        &NamedRuns {
+            name: "bad".into(),
+            paths: vec![a],
+        },
+        "friction",
+    )
+    .unwrap_err();
+    assert!(format!("{e:#}").contains("a.json"), "{e:#}");
     let _ = std::fs::remove_dir_all(&dir);
 }
