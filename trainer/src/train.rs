@@ -147,7 +147,8 @@ pub struct TrainArgs {
     /// `random`: the freshly initialised MLP's output alone (the paper's start; our BFM nearly
     /// ignores such a token, docs/RESULTS.md "Where a task token starts"). `imitate`: the prompt
     /// start, then fitted so that the BFM acts under the token as it acts under the task's
-    /// prompt (`--imitate-*`; its environment steps come before PPO's and are reported apart).
+    /// prompt (`--imitate-*`; its environment steps come before PPO's and are reported apart;
+    /// with `--method fine-tune` the BFM is frozen while the token imitates, then trained).
     #[arg(long, value_enum, default_value_t = TokenStart::Prompt)]
     pub token_start: TokenStart,
     /// With `--token-start imitate`: rounds of imitating the prompt (each one rollout of
@@ -643,8 +644,8 @@ pub fn run(args: TrainArgs) -> Result<()> {
     if imitate_flags && !imitating {
         bail!("--imitate-rounds, --imitate-epochs and --imitate-lr set the imitating start: give --token-start imitate too");
     }
-    if imitating && (method != Method::TaskTokens || prompt || args.autograd) {
-        bail!("--token-start imitate fits a task token to replace the prompt through the hand-written pass: only with --method task-tokens, not with --prompt or --autograd");
+    if imitating && (from_scratch || prompt || args.autograd) {
+        bail!("--token-start imitate fits a task token to replace the prompt through the frozen BFM's hand-written pass: only with --method task-tokens or fine-tune (whose BFM then learns from the imitated token), not with --prompt or --autograd");
     }
     if prompt && from_scratch {
         bail!("--prompt feeds the BFM's target-pose tokens; the from-scratch MLP has no BFM");

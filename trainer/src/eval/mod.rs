@@ -1265,9 +1265,30 @@ mod tests {
         )
         .unwrap_err();
         assert!(
-            format!("{e:#}").contains("only with --method task-tokens, not with --prompt"),
+            format!("{e:#}").contains("only with --method task-tokens or fine-tune"),
             "{e:#}"
         );
+        // Fine-tuning starts from the imitated token too (the BFM frozen while it imitates).
+        let ft = dir.join("ft");
+        toy_train(
+            "direction",
+            &ft,
+            "1",
+            &[&flags[..], &["--method", "fine-tune"]].concat(),
+        )
+        .unwrap();
+        let meta = checkpoint::read_meta(&checkpoint_path(&ft)).unwrap();
+        let record = crate::run_record::RunRecord::of_checkpoint(&meta).unwrap();
+        assert_eq!(record.method, Method::FineTune);
+        assert_eq!(record.imitate.map(|i| i.env_steps), Some(3 * 2 * 2));
+        let e = toy_train(
+            "direction",
+            &dir.join("w"),
+            "1",
+            &[&flags[..], &["--method", "from-scratch"]].concat(),
+        )
+        .unwrap_err();
+        assert!(format!("{e:#}").contains("not with --prompt"), "{e:#}");
         let e = toy_train("long_jump", &dir.join("y"), "1", &flags).unwrap_err();
         assert!(
             format!("{e:#}").contains("no joint-conditioning prompt to imitate"),
