@@ -2,7 +2,9 @@
 //! fine-tune and from-scratch baselines), with a JSON-lines log and the encoder saved after every
 //! update in the runtime's task-encoder format, a learning-curve PNG (`curve.png`) at the end,
 //! plus a training checkpoint
-//! (`checkpoint.safetensors`, see [`crate::checkpoint`]) from which `--resume` continues.
+//! (`checkpoint.safetensors`, see [`crate::checkpoint`]) from which `--resume` continues. With
+//! `--eval-every N` the policy is also scored under the paper's protocol every `N` updates
+//! (`curve.jsonl`, [`crate::eval::curve`]).
 //!
 //! On resume the optimiser, critic, normalisers, generator and counts continue exactly; the
 //! simulator state is not checkpointed, so every environment starts a fresh episode (seeded from
@@ -205,7 +207,8 @@ pub struct TrainArgs {
     /// The learning curve under the paper's protocol (`--eval-every`).
     #[command(flatten)]
     pub curve: CurveArgs,
-    /// Output folder: `encoder.safetensors`, `checkpoint.safetensors` and `log.jsonl`.
+    /// Output folder: `encoder.safetensors`, `checkpoint.safetensors` and `log.jsonl` (and
+    /// `curve.jsonl` with `--eval-every`).
     #[arg(long, default_value = "runs/train")]
     pub out: PathBuf,
     /// Continue the run in `--out` from its `checkpoint.safetensors` until `--updates` updates
