@@ -115,6 +115,19 @@ impl CurveWriter {
                     .collect(),
                 false => Vec::new(),
             };
+            let on = (options.seed, options.num_envs, options.games);
+            if let Some(p) = kept.iter().find(|p| (p.seed, p.num_envs, p.games) != on) {
+                bail!(
+                    "{} was scored with --eval-seed {} --eval-envs {} --eval-games {}, this run asks for {} {} {}: give the same, so that its points stay comparable",
+                    path.display(),
+                    p.seed,
+                    p.num_envs,
+                    p.games,
+                    on.0,
+                    on.1,
+                    on.2
+                );
+            }
             last = kept.last().map(|p| p.update);
             let mut text = String::new();
             for p in &kept {

@@ -1074,6 +1074,13 @@ mod tests {
             .map(|p| p.update)
             .collect();
         assert_eq!(updates, [0, 2, 3]);
+        // A resume that would score on other episodes is refused, the curve kept.
+        let mut other = every2.clone();
+        let seed = other.iter().position(|a| *a == "--eval-seed").unwrap() + 1;
+        other[seed] = "8";
+        let e = toy_train("direction", &resumed, "4", &other).unwrap_err();
+        assert!(format!("{e:#}").contains("--eval-seed 7"), "{e:#}");
+        assert_eq!(read_curve(&path).unwrap().len(), 3);
 
         let e = toy_train(
             "direction",
