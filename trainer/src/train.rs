@@ -886,6 +886,8 @@ pub fn run(args: TrainArgs) -> Result<()> {
                 checkpoint::load_actor_grown(&policy.trainable(), p).context("--init-actor")?;
             }
         }
+        let trainable: usize = policy.trainable().iter().map(|v| v.elem_count()).sum();
+        println!("trainable actor parameters: {trainable}");
         let mut ppo = Ppo::new(policy, spec, args.ppo.clone())?;
         let mut keep = args.keep.keeper(motions.as_ref(), &args.out, args.resume)?;
         if let Some(b) = keep.as_ref().and_then(|k| k.best()) {
