@@ -4,21 +4,33 @@
 //! steps as the authors evaluate), and Reach's ceiling for a few hand-height envelopes.
 //!
 //! ```sh
-//! cargo run --release -p tasktokens-trainer --example ceilings [-- SPEED,SPEED,...]
+//! cargo run --release -p tasktokens-trainer --example ceilings [-- SPEED,SPEED,... [ENVS GAMES SEED]]
 //! ```
 //!
-//! The top speeds default to a range from standing to 4.8 m/s.
+//! The top speeds default to a range from standing to 4.8 m/s; the evaluation's shape to the
+//! authors' (1024 environments x 5 episodes, seed 0): give another to match an `eval` or a
+//! `train --eval-every` curve (e.g. `64 2 1000`).
 
 use tasktokens_trainer::sim::tasks::ceiling::{success_ceiling, Ability, Shape};
 use tasktokens_trainer::sim::tasks::TaskKind;
 
 fn main() {
-    let shape = Shape {
-        num_envs: 1024,
-        games: 5,
-        episode_steps: 299,
-        seed: 0,
+    let arg = |i: usize, default: u64| -> u64 {
+        std::env::args().nth(i).map_or(default, |v| {
+            v.parse()
+                .unwrap_or_else(|_| panic!("argument {i} `{v}`: a whole number"))
+        })
     };
+    let shape = Shape {
+        num_envs: arg(2, 1024) as usize,
+        games: arg(3, 5) as usize,
+        episode_steps: 299,
+        seed: arg(4, 0),
+    };
+    println!(
+        "{} environments x {} episodes, seed {}",
+        shape.num_envs, shape.games, shape.seed
+    );
     println!("| top speed m/s | Direction | Steering | Strike |");
     println!("|---|---|---|---|");
     let speeds: Vec<f32> = match std::env::args().nth(1) {
