@@ -40,7 +40,7 @@ pub use plot::{
     read_training_log, trajectory_png, trajectory_png_bytes, LogPoint, NamedLog,
 };
 pub use protocol_plot::{
-    curve_band, protocol_curve_png, sweep_band, sweep_png, BandPoint, NamedRuns,
+    curve_band, protocol_curve_png, sweep_band, sweep_png, BandPoint, CurveMetric, NamedRuns,
     PROTOCOL_CURVE_SIZE, SWEEP_SIZE,
 };
 pub use recording::{Recording, Skeleton, RECORDING_FORMAT, RECORDING_VERSION};
@@ -122,7 +122,7 @@ pub struct PlotArgs {
 pub fn run_plot(args: PlotArgs) -> Result<()> {
     if !args.curves.is_empty() {
         for g in &args.curves {
-            print_band(&g.name, "env steps", &curve_band(g)?);
+            print_band(&g.name, "env steps", &curve_band(g, CurveMetric::Success)?);
         }
         protocol_curve_png(&args.curves, &args.out)?;
     } else if !args.sweeps.is_empty() {

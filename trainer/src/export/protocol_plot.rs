@@ -12,11 +12,11 @@ use plotters::prelude::*;
 use serde::Deserialize;
 
 use super::plot::{format_steps, plot_err, render_png, save_png, PALETTE};
-use crate::eval::curve::read_curve;
+use crate::eval::curve::{read_curve, CurvePoint};
 use crate::eval::Rate;
 
 /// Size of a protocol learning-curve picture (pixels).
-pub const PROTOCOL_CURVE_SIZE: (u32, u32) = (1000, 600);
+pub const PROTOCOL_CURVE_SIZE: (u32, u32) = (1000, 900);
 /// Size of a sweep picture, friction and gravity side by side (pixels).
 pub const SWEEP_SIZE: (u32, u32) = (1400, 600);
 
@@ -85,11 +85,20 @@ fn band_point(x: f64, rates: &[Rate]) -> BandPoint {
     }
 }
 
-/// A method's learning curve: at each update every run has a point for (scored on the same
-/// episodes: the same evaluation seed, environments and games), the mean success over its runs
-/// against environment steps.
-pub fn curve_band(runs: &NamedRuns) -> Result<Vec<BandPoint>> {
-    let mut by_update: BTreeMap<u64, Vec<(u64, Rate)>> = BTreeMap::new();
+/// What a learning-curve line shows.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum CurveMetric {
+    /// The protocol's headline success (a fraction; one run's band is its Wilson interval).
+    Success,
+    /// The mean undiscounted return of the evaluation's episodes (one run: no band).
+    MeanReturn,
+}
+
+/// A method's learning curve of `metric`: at each update every run has a point for (scored on
+/// the same episodes: the same evaluation seed, environments and games), the mean over its
+/// runs against environment steps.
+pub fn curve_band(runs: &NamedRuns, metric: CurveMetric) -> Result<Vec<BandPoint>> {
+    let mut by_update: BTreeMap<u64, Vec<CurvePoint>> = BTreeMap::new();
     let mut scored_on = None;
     for p in &runs.paths {
         let points = read_curve(p)?;
@@ -109,10 +118,7 @@ pub fn curve_band(runs: &NamedRuns) -> Result<Vec<BandPoint>> {
                 ),
                 Some(_) => {}
             }
-            by_update
-                .entry(c.update)
-                .or_default()
-                .push((c.env_steps, c.success));
+            by_update.entry(c.update).or_default().push(c);
         }
     }
     let n = runs.paths.len();
@@ -120,20 +126,47 @@ pub fn curve_band(runs: &NamedRuns) -> Result<Vec<BandPoint>> {
         .into_iter()
         .filter(|(_, v)| v.len() == n)
         .map(|(update, v)| {
-            if v.iter().any(|(s, _)| *s != v[0].0) {
+            let x = v[0].env_steps;
+            if v.iter().any(|c| c.env_steps != x) {
                 bail!(
                     "{}: the runs differ in environment steps at update {update}",
                     runs.name
                 );
             }
-            let rates: Vec<Rate> = v.iter().map(|(_, r)| *r).collect();
-            Ok(band_point(v[0].0 as f64, &rates))
+            Ok(match metric {
+                CurveMetric::Success => {
+                    let rates: Vec<Rate> = v.iter().map(|c| c.success).collect();
+                    band_point(x as f64, &rates)
+                }
+                CurveMetric::MeanReturn => {
+                    let values: Vec<f64> = v.iter().map(|c| c.mean_return).collect();
+                    value_point(x as f64, &values)
+                }
+            })
         })
         .collect::<Result<_>>()?;
     if band.is_empty() {
         bail!("{}: its runs share no scored update", runs.name);
     }
     Ok(band)
+}
+
+/// The point of `values` (one per run, at the same x): their mean, one sample standard
+/// deviation either side (none for one run).
+fn value_point(x: f64, values: &[f64]) -> BandPoint {
+    let n = values.len();
+    let mean = values.iter().sum::<f64>() / n as f64;
+    let sd = match n {
+        1 => 0.0,
+        _ => (values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1) as f64).sqrt(),
+    };
+    BandPoint {
+        x,
+        mean,
+        low: mean - sd,
+        high: mean + sd,
+        runs: n,
+    }
 }
 
 /// One row of `eval --json`: the fields a sweep picture reads.
@@ -190,28 +223,68 @@ pub fn sweep_band(runs: &NamedRuns, parameter: &str) -> Result<Vec<BandPoint>> {
         .collect())
 }
 
-/// Learning curves under the protocol, one line per method ([`curve_band`]), written as a PNG
-/// of [`PROTOCOL_CURVE_SIZE`] (through a temporary file).
+/// Learning curves under the protocol, one line per method ([`curve_band`]): the success (top)
+/// and the mean return (bottom), written as a PNG of [`PROTOCOL_CURVE_SIZE`] (through a
+/// temporary file).
 pub fn protocol_curve_png(groups: &[NamedRuns], out: impl AsRef<Path>) -> Result<()> {
-    let bands = groups
-        .iter()
-        .map(|g| Ok((g.name.clone(), curve_band(g)?)))
-        .collect::<Result<Vec<_>>>()?;
-    let x_max = bands
+    let bands = |metric| {
+        groups
+            .iter()
+            .map(|g| Ok((g.name.clone(), curve_band(g, metric)?)))
+            .collect::<Result<Vec<_>>>()
+    };
+    let (success, returns) = (
+        bands(CurveMetric::Success)?,
+        bands(CurveMetric::MeanReturn)?,
+    );
+    let x_max = success
         .iter()
         .flat_map(|(_, b)| b.iter().map(|p| p.x))
         .fold(1.0, f64::max);
     let bytes = render_png(PROTOCOL_CURVE_SIZE, |root| {
-        draw_panel(
-            root,
-            "Success under the protocol",
-            "environment steps",
-            (0.0, x_max * 1.02),
-            &bands,
-            true,
-        )
+        let areas = root.split_evenly((2, 1));
+        let panels = [
+            (
+                Panel::percent("Success under the protocol", "environment steps"),
+                &success,
+            ),
+            (
+                Panel {
+                    title: "Mean return per episode under the protocol".into(),
+                    x_desc: "environment steps".into(),
+                    y_desc: "mean return",
+                    scale: 1.0,
+                },
+                &returns,
+            ),
+        ];
+        for (area, (panel, bands)) in areas.iter().zip(panels) {
+            draw_panel(area, &panel, (0.0, x_max * 1.02), bands, true)?;
+        }
+        Ok(())
     })?;
     save_png(out.as_ref(), &bytes)
+}
+
+/// Titles and the y scale of one chart.
+struct Panel {
+    title: String,
+    x_desc: String,
+    y_desc: &'static str,
+    /// Factor from the band's values to the drawn ones (100 for a percentage).
+    scale: f64,
+}
+
+impl Panel {
+    /// A chart of success in percent.
+    fn percent(title: &str, x_desc: &str) -> Self {
+        Panel {
+            title: title.into(),
+            x_desc: x_desc.into(),
+            y_desc: "success (%)",
+            scale: 100.0,
+        }
+    }
 }
 
 /// Success against ground friction (left) and gravity (right) scales, one line per method
@@ -239,14 +312,11 @@ pub fn sweep_png(groups: &[NamedRuns], out: impl AsRef<Path>) -> Result<()> {
                 .flat_map(|(_, b)| b.iter().map(|p| p.x))
                 .fold((1.0f64, 1.0f64), |(a, b), x| (a.min(x), b.max(x)));
             let pad = ((hi - lo) * 0.04).max(0.02);
-            draw_panel(
-                area,
+            let panel = Panel::percent(
                 &format!("Success under the protocol, {parameter} scaled"),
                 &format!("{parameter} scale"),
-                (lo - pad, hi + pad),
-                bands,
-                false,
-            )?;
+            );
+            draw_panel(area, &panel, (lo - pad, hi + pad), bands, false)?;
         }
         Ok(())
     })?;
@@ -256,18 +326,30 @@ pub fn sweep_png(groups: &[NamedRuns], out: impl AsRef<Path>) -> Result<()> {
 /// One chart: each method's band (filled), line and points, with a legend.
 fn draw_panel(
     area: &DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>,
-    title: &str,
-    x_desc: &str,
+    panel: &Panel,
     (x0, x1): (f64, f64),
     bands: &[(String, Vec<BandPoint>)],
     steps: bool,
 ) -> Result<()> {
+    let scale = panel.scale;
+    // From 0 up to the highest band edge, rounded up to a tenth of a power of ten (a
+    // percentage: to 10 points, at least 10, at most 100), so that low values stay readable.
+    let top = bands
+        .iter()
+        .flat_map(|(_, b)| b.iter().map(|p| scale * p.high))
+        .fold(0.0f64, f64::max);
+    let y1 = if scale == 100.0 {
+        ((top * 1.1 / 10.0).ceil() * 10.0).clamp(10.0, 100.0)
+    } else {
+        let step = 10f64.powf((top.max(1e-9) * 1.1).log10().floor()).max(1e-9);
+        ((top * 1.1 / step).ceil() * step).max(step)
+    };
     let mut chart = ChartBuilder::on(area)
-        .caption(title, ("sans-serif", 22))
+        .caption(&panel.title, ("sans-serif", 22))
         .margin(15)
         .x_label_area_size(45)
         .y_label_area_size(70)
-        .build_cartesian_2d(x0..x1, -2.0..102.0)
+        .build_cartesian_2d(x0..x1, -0.02 * y1..1.02 * y1)
         .map_err(plot_err)?;
     let fmt = |v: &f64| match steps {
         true => format_steps(*v),
@@ -275,8 +357,8 @@ fn draw_panel(
     };
     chart
         .configure_mesh()
-        .x_desc(x_desc)
-        .y_desc("success (%)")
+        .x_desc(&panel.x_desc)
+        .y_desc(panel.y_desc)
         .x_label_formatter(&fmt)
         .y_label_formatter(&|v| format!("{v:.0}"))
         .label_style(("sans-serif", 15))
@@ -287,8 +369,8 @@ fn draw_panel(
         .map_err(plot_err)?;
     for (k, (name, pts)) in bands.iter().enumerate() {
         let c = PALETTE[k % PALETTE.len()];
-        let mut outline: Vec<(f64, f64)> = pts.iter().map(|p| (p.x, 100.0 * p.high)).collect();
-        outline.extend(pts.iter().rev().map(|p| (p.x, 100.0 * p.low)));
+        let mut outline: Vec<(f64, f64)> = pts.iter().map(|p| (p.x, scale * p.high)).collect();
+        outline.extend(pts.iter().rev().map(|p| (p.x, scale * p.low)));
         chart
             .draw_series(std::iter::once(Polygon::new(outline, c.mix(0.18).filled())))
             .map_err(plot_err)?;
@@ -299,7 +381,7 @@ fn draw_panel(
         };
         chart
             .draw_series(LineSeries::new(
-                pts.iter().map(|p| (p.x, 100.0 * p.mean)),
+                pts.iter().map(|p| (p.x, scale * p.mean)),
                 c.stroke_width(2),
             ))
             .map_err(plot_err)?
@@ -308,7 +390,7 @@ fn draw_panel(
         chart
             .draw_series(
                 pts.iter()
-                    .map(|p| Circle::new((p.x, 100.0 * p.mean), 3, c.filled())),
+                    .map(|p| Circle::new((p.x, scale * p.mean), 3, c.filled())),
             )
             .map_err(plot_err)?;
     }

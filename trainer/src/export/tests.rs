@@ -694,7 +694,7 @@ fn curve_band_averages_runs_at_their_common_updates() {
         name: "tt".into(),
         paths: vec![a.clone(), b.clone()],
     };
-    let band = curve_band(&two).unwrap();
+    let band = curve_band(&two, CurveMetric::Success).unwrap();
     assert_eq!(band.len(), 2);
     assert_eq!(band[1].x, 50.0 * 2048.0);
     assert!((band[1].mean - 0.25).abs() < 1e-12);
@@ -704,19 +704,28 @@ fn curve_band_averages_runs_at_their_common_updates() {
     assert!((band[1].high - (0.25 + sd)).abs() < 1e-12);
     assert_eq!(band[0].low, 0.0, "clamped at 0");
     // One run: its Wilson interval.
-    let one = curve_band(&NamedRuns {
-        name: "a".into(),
-        paths: vec![a.clone()],
-    })
+    let one = curve_band(
+        &NamedRuns {
+            name: "a".into(),
+            paths: vec![a.clone()],
+        },
+        CurveMetric::Success,
+    )
     .unwrap();
+    // The mean return: the runs' mean, no band for one run.
+    let ret = curve_band(&two, CurveMetric::MeanReturn).unwrap();
+    assert_eq!((ret[1].mean, ret[1].low, ret[1].high), (1.0, 1.0, 1.0));
     assert_eq!(one.len(), 3);
     assert_eq!([one[2].low, one[2].high], crate::eval::wilson(40, 100));
     // Runs scored on other episodes are not averaged.
     write_curve(&c, &[(0, 0), (50, 20)], 1001);
-    let e = curve_band(&NamedRuns {
-        name: "mixed".into(),
-        paths: vec![a.clone(), c.clone()],
-    })
+    let e = curve_band(
+        &NamedRuns {
+            name: "mixed".into(),
+            paths: vec![a.clone(), c.clone()],
+        },
+        CurveMetric::Success,
+    )
     .unwrap_err();
     let msg = format!("{e:#}");
     assert!(
