@@ -7,6 +7,7 @@ pub mod convert_cmd;
 pub mod demo;
 pub mod eval;
 pub mod export;
+pub mod jsonl;
 pub mod motion;
 pub mod ppo;
 pub mod pretrain;

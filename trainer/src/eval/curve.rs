@@ -10,7 +10,7 @@
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
 
-use anyhow::{anyhow, bail, Context, Result};
+use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use tasktokens_runtime::config::BfmConfig;
 
@@ -188,22 +188,5 @@ impl CurveWriter {
 
 /// Reads a learning curve (`curve.jsonl`: one [`CurvePoint`] per line, blank lines skipped).
 pub fn read_curve(path: impl AsRef<Path>) -> Result<Vec<CurvePoint>> {
-    let path = path.as_ref();
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("cannot read learning curve {}", path.display()))?;
-    let mut out = Vec::new();
-    for (i, line) in text.lines().enumerate() {
-        if line.trim().is_empty() {
-            continue;
-        }
-        let p: CurvePoint = serde_json::from_str(line).map_err(|e| {
-            anyhow!(
-                "learning curve {} line {}: not a point of `train --eval-every`: {e}",
-                path.display(),
-                i + 1
-            )
-        })?;
-        out.push(p);
-    }
-    Ok(out)
+    crate::jsonl::read_json_lines(path, "learning curve", "a point of `train --eval-every`")
 }

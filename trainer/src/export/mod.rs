@@ -40,8 +40,8 @@ pub use plot::{
     read_training_log, trajectory_png, trajectory_png_bytes, LogPoint, NamedLog,
 };
 pub use protocol_plot::{
-    curve_band, protocol_curve_png, sweep_band, sweep_png, BandPoint, CurveMetric, NamedRuns,
-    PROTOCOL_CURVE_SIZE, SWEEP_SIZE,
+    curve_band, protocol_curve_png, sweep_band, sweep_png, BandPoint, Bands, CurveMetric,
+    NamedRuns, PROTOCOL_CURVE_SIZE, SWEEP_SIZE,
 };
 pub use recording::{Recording, Skeleton, RECORDING_FORMAT, RECORDING_VERSION};
 
@@ -121,17 +121,17 @@ pub struct PlotArgs {
 /// Runs `tasktokens plot`.
 pub fn run_plot(args: PlotArgs) -> Result<()> {
     if !args.curves.is_empty() {
-        for g in &args.curves {
-            print_band(&g.name, "env steps", &curve_band(g, CurveMetric::Success)?);
+        for (name, band) in protocol_curve_png(&args.curves, &args.out)? {
+            print_band(&name, "env steps", &band);
         }
-        protocol_curve_png(&args.curves, &args.out)?;
     } else if !args.sweeps.is_empty() {
-        for g in &args.sweeps {
-            for parameter in ["friction", "gravity"] {
-                print_band(&g.name, parameter, &sweep_band(g, parameter)?);
+        let panels = sweep_png(&args.sweeps, &args.out)?;
+        // Per method, its friction then its gravity sweep.
+        for k in 0..args.sweeps.len() {
+            for (parameter, bands) in &panels {
+                print_band(&bands[k].0, parameter, &bands[k].1);
             }
         }
-        sweep_png(&args.sweeps, &args.out)?;
     } else {
         learning_curve_png(&args.logs, &args.out)?;
     }

@@ -300,23 +300,11 @@ pub struct LogPoint {
 /// Reads a training log (JSON lines, one object per PPO update; blank lines skipped).
 pub fn read_training_log(path: impl AsRef<Path>) -> Result<Vec<LogPoint>> {
     let path = path.as_ref();
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("cannot read training log {}", path.display()))?;
-    let mut out = Vec::new();
-    for (i, line) in text.lines().enumerate() {
-        if line.trim().is_empty() {
-            continue;
-        }
-        let p: LogPoint = serde_json::from_str(line).map_err(|e| {
-            anyhow!(
-                "training log {} line {}: not an update record with env_steps, mean_reward and \
-                 success_rate: {e}",
-                path.display(),
-                i + 1
-            )
-        })?;
-        out.push(p);
-    }
+    let out: Vec<LogPoint> = crate::jsonl::read_json_lines(
+        path,
+        "training log",
+        "an update record with env_steps, mean_reward and success_rate",
+    )?;
     if out.is_empty() {
         bail!("training log {} has no updates", path.display());
     }

@@ -225,8 +225,8 @@ pub fn sweep_band(runs: &NamedRuns, parameter: &str) -> Result<Vec<BandPoint>> {
 
 /// Learning curves under the protocol, one line per method ([`curve_band`]): the success (top)
 /// and the mean return (bottom), written as a PNG of [`PROTOCOL_CURVE_SIZE`] (through a
-/// temporary file).
-pub fn protocol_curve_png(groups: &[NamedRuns], out: impl AsRef<Path>) -> Result<()> {
+/// temporary file). Returns the success lines it drew, per method.
+pub fn protocol_curve_png(groups: &[NamedRuns], out: impl AsRef<Path>) -> Result<Bands> {
     let bands = |metric| {
         groups
             .iter()
@@ -263,8 +263,12 @@ pub fn protocol_curve_png(groups: &[NamedRuns], out: impl AsRef<Path>) -> Result
         }
         Ok(())
     })?;
-    save_png(out.as_ref(), &bytes)
+    save_png(out.as_ref(), &bytes)?;
+    Ok(success)
 }
+
+/// Each method's name with its drawn line.
+pub type Bands = Vec<(String, Vec<BandPoint>)>;
 
 /// Titles and the y scale of one chart.
 struct Panel {
@@ -288,8 +292,12 @@ impl Panel {
 }
 
 /// Success against ground friction (left) and gravity (right) scales, one line per method
-/// ([`sweep_band`]), written as a PNG of [`SWEEP_SIZE`] (through a temporary file).
-pub fn sweep_png(groups: &[NamedRuns], out: impl AsRef<Path>) -> Result<()> {
+/// ([`sweep_band`]), written as a PNG of [`SWEEP_SIZE`] (through a temporary file). Returns
+/// the lines it drew, per parameter (`friction`, `gravity`) and method.
+pub fn sweep_png(
+    groups: &[NamedRuns],
+    out: impl AsRef<Path>,
+) -> Result<Vec<(&'static str, Bands)>> {
     let mut panels = Vec::new();
     for parameter in ["friction", "gravity"] {
         let bands = groups
@@ -320,7 +328,8 @@ pub fn sweep_png(groups: &[NamedRuns], out: impl AsRef<Path>) -> Result<()> {
         }
         Ok(())
     })?;
-    save_png(out.as_ref(), &bytes)
+    save_png(out.as_ref(), &bytes)?;
+    Ok(panels)
 }
 
 /// One chart: each method's band (filled), line and points, with a legend.
