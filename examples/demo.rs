@@ -1,5 +1,5 @@
 //! The first command: one simulated humanoid driven by the bundled models through the runtime,
-//! switching tasks on a schedule (Direction, then Steering, then Reach), then kicking as a
+//! switching tasks on a schedule (Direction, Steering, Reach, then Strike), then kicking as a
 //! motion-capture clip's prompt shows it, with no task encoder. Prints the step latency of the
 //! runtime and each segment's outcome, and writes the motion as BVH, a PNG picture of the path
 //! and the raw recording (`tasktokens export` turns recordings into BVH/PNG).
@@ -9,6 +9,8 @@
 //!
 //! The models in `models/` were made by the project's own commands (docs/RESULTS.md, "Our own
 //! BFM"); how well the character does is whatever those models can do, printed as measured.
+
+use std::io::Write;
 
 use anyhow::{bail, Context, Result};
 use tasktokens_trainer::demo::{run_demo, DemoOptions};
@@ -44,7 +46,11 @@ fn options() -> Result<DemoOptions> {
 
 fn main() -> Result<()> {
     let o = options()?;
-    run_demo(&o, |line| println!("{line}"))
-        .context("(run from the repository root, or pass --models DIR)")?;
+    // A closed stdout (`demo | head`) ends the printing, not the demo.
+    let mut stdout = std::io::stdout();
+    run_demo(&o, |line| {
+        let _ = writeln!(stdout, "{line}");
+    })
+    .context("(run from the repository root, or pass --models DIR)")?;
     Ok(())
 }

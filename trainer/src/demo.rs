@@ -1,6 +1,6 @@
 //! The demo behind the README's first command (`cargo run --release --example demo`): one
 //! simulated humanoid driven by BFM and task-encoder files through the runtime's
-//! [`Controller`], switching tasks on a schedule (Direction, then Steering, then Reach), then
+//! [`Controller`], switching tasks on a schedule (Direction, Steering, Reach, then Strike), then
 //! following a motion-capture kick from its prompt alone, with the step latency and each
 //! segment's outcome measured and the motion written as BVH, a PNG of the path and the raw
 //! recording.
@@ -21,15 +21,19 @@ use crate::sim::tasks::{
     heading_of, rot, DriftRule, Reach, ReachConfig, Task, TaskKind, Track, CONTROL_DT,
 };
 use crate::sim::vec_env::StartPose;
-use crate::sim::{SimConfig, World};
+use crate::sim::{SceneObject, SimConfig, World};
 use crate::track_score::WholeClip;
 
 /// The schedule: encoder file stem (`{models}/{stem}.safetensors`) and task, in order.
-pub const SCHEDULE: [(&str, TaskKind); 3] = [
+pub const SCHEDULE: [(&str, TaskKind); 4] = [
     ("direction", TaskKind::Direction),
     ("steering", TaskKind::Steering),
     ("reach", TaskKind::Reach),
+    ("strike", TaskKind::Strike),
 ];
+
+/// Where the scene objects of the tasks not running wait: far off the character's path (m).
+const PARKED_OBJECTS: [f32; 2] = [1000.0, 1000.0];
 
 /// The bundled clip the last segment plays from its prompt alone, with no task encoder: the
 /// BFM is shown the clip's future poses (every conditioning body), as a game would drive it
@@ -106,11 +110,47 @@ impl Active {
             Active::Other(t) => t.as_mut(),
         }
     }
-    fn marker(&self) -> Vec<[f32; 3]> {
+    /// The points to mark in the recording: Reach's target, or where the task's scene objects
+    /// are (Strike's box, as it stands or falls).
+    fn marker(&self, world: &World) -> Vec<[f32; 3]> {
         match self {
             Active::Reach(r) => vec![r.target()],
-            Active::Other(_) => Vec::new(),
+            Active::Other(t) => (0..t.scene().len())
+                .map(|k| world.object_state(k).body.position)
+                .collect(),
         }
+    }
+}
+
+/// The scene objects of every scheduled task, in one world. A task places its objects by index
+/// from 0, so at most one scheduled task may have any.
+fn schedule_scene() -> Vec<SceneObject> {
+    let scenes: Vec<Vec<SceneObject>> = SCHEDULE
+        .iter()
+        .map(|(_, kind)| kind.build().scene())
+        .filter(|s| !s.is_empty())
+        .collect();
+    assert!(
+        scenes.len() <= 1,
+        "two scheduled tasks have scene objects; they would share indices"
+    );
+    scenes.into_iter().flatten().collect()
+}
+
+/// Moves every scene object off the character's way (at rest on the ground, far away), so that
+/// the next task starts with the objects where it places them and the others out of reach.
+fn park_objects(world: &mut World) {
+    // Objects without a body (Long Jump's line) are not moved by `place_object`.
+    let heights: Vec<f32> = world
+        .objects()
+        .map(|o| match o {
+            SceneObject::Box { half_extents, .. } => half_extents[2],
+            SceneObject::Line { .. } => 0.0,
+        })
+        .collect();
+    for (k, z) in heights.into_iter().enumerate() {
+        let [x, y] = PARKED_OBJECTS;
+        world.place_object(k, [x + 10.0 * k as f32, y, z], 0.0);
     }
 }
 
@@ -257,7 +297,8 @@ pub fn run_demo(o: &DemoOptions, mut progress: impl FnMut(&str)) -> Result<DemoR
     }
     .load()?;
     crate::sim_env::check_skeleton(&ctl.bfm().config.skeleton, &character)?;
-    let mut world = World::new(character, SimConfig::default(), &[]);
+    let mut world = World::new(character, SimConfig::default(), &schedule_scene());
+    park_objects(&mut world);
     start_pose.apply(&mut world);
     world.reset([0.0, 0.0], 0.0);
     let id = ctl.add_character(world.body_states(), o.seed)?;
@@ -276,6 +317,7 @@ pub fn run_demo(o: &DemoOptions, mut progress: impl FnMut(&str)) -> Result<DemoR
     ));
     for (k, (stem, kind)) in SCHEDULE.into_iter().enumerate() {
         let mut active = Active::new(kind);
+        park_objects(&mut world);
         active.task().begin(&mut world, &mut rng);
         ctl.set_task(id, Some(task_ids[k]))?;
         let start = world.body_states()[0].position;
@@ -295,7 +337,7 @@ pub fn run_demo(o: &DemoOptions, mut progress: impl FnMut(&str)) -> Result<DemoR
             latencies.push(t0.elapsed().as_secs_f64() * 1e3);
             world.step_control(&means);
             reward += active.task().step(&world, &mut rng).reward as f64;
-            let marker = active.marker();
+            let marker = active.marker(&world);
             rec.push(&world, Some(stem), &marker);
             if world.has_fallen() {
                 // Stand the character up where it fell and carry on with the same task.
@@ -322,6 +364,7 @@ pub fn run_demo(o: &DemoOptions, mut progress: impl FnMut(&str)) -> Result<DemoR
         ));
         segments.push(s);
     }
+    park_objects(&mut world);
     let (s, how) = PromptedClip {
         ctl: &mut ctl,
         id,

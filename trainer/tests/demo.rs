@@ -61,6 +61,23 @@ fn demo_on_the_bundled_models_writes_a_bvh_that_parses_back() {
             );
         }
     }
+    // Strike's box is marked in its segment only, placed near the character (its task draws it
+    // 0.5-10 m away), not where it waits off the path during the other segments.
+    let strike: Vec<usize> = (0..steps)
+        .filter(|&f| rec.labels[f].as_deref() == Some("strike"))
+        .collect();
+    assert_eq!(strike.len(), 30);
+    let boxes: Vec<&(usize, [f32; 3])> = rec
+        .markers
+        .iter()
+        .filter(|(f, _)| strike.contains(f))
+        .collect();
+    assert_eq!(boxes.len(), strike.len(), "one box marker per Strike frame");
+    for (f, b) in boxes {
+        let p = rec.frames[*f][0].position;
+        let d = (b[0] - p[0]).hypot(b[1] - p[1]);
+        assert!(d < 11.0, "frame {f}: the box is {d} m from the pelvis");
+    }
     let png = std::fs::read(&report.png).unwrap();
     assert_eq!(&png[1..4], b"PNG");
     std::fs::remove_dir_all(out).ok();
