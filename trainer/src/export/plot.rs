@@ -443,7 +443,8 @@ pub const POSE_CELL_SIZE: (u32, u32) = (300, 340);
 /// A contact sheet of `poses` evenly spaced frames of a recording: per frame a side view
 /// (x forward to the right, z up; blue, the character's left side darker) and a front view (y to
 /// the left, z up; orange) of the skeleton's bones, each centred on the pelvis, with the ground
-/// line and the frame's time; written as a PNG (through a temporary file).
+/// line, the frame's time and (in a recording of several labels) its label; titled with the
+/// labels in order; written as a PNG (through a temporary file).
 pub fn pose_sheet_png(recording: &Recording, poses: usize, path: impl AsRef<Path>) -> Result<()> {
     save_png(path.as_ref(), &pose_sheet_png_bytes(recording, poses)?)
 }
@@ -471,9 +472,14 @@ pub fn pose_sheet_png_bytes(recording: &Recording, poses: usize) -> Result<Vec<u
     let skeleton = &recording.skeleton;
     let left = |name: &str| name.starts_with("L_");
     render_png(size, |root| {
+        let labels = recording.distinct_labels();
         let title = format!(
             "{}: {} of {} frames ({:.2} s); side view (blue) and front view (orange)",
-            recording.labels[0].as_deref().unwrap_or("motion"),
+            if labels.is_empty() {
+                "motion".to_string()
+            } else {
+                labels.join(", ")
+            },
             n,
             recording.num_frames(),
             recording.frame_time * (recording.num_frames() - 1) as f64
@@ -526,7 +532,12 @@ pub fn pose_sheet_png_bytes(recording: &Recording, poses: usize) -> Result<Vec<u
                 root.draw(&PathElement::new(front, front_colour.stroke_width(3)))
                     .map_err(plot_err)?;
             }
-            let label = format!("frame {f}, {:.2} s", f as f64 * recording.frame_time);
+            let mut label = format!("frame {f}, {:.2} s", f as f64 * recording.frame_time);
+            if labels.len() > 1 {
+                if let Some(l) = &recording.labels[f] {
+                    label = format!("{label}, {l}");
+                }
+            }
             root.draw(&Text::new(
                 label,
                 (cx + 10, ground_y + 10),
