@@ -233,16 +233,30 @@ pub fn trajectory_png_bytes(recording: &Recording) -> Result<Vec<u8>> {
             .map_err(plot_err)?
             .label("end")
             .legend(|(x, y)| Cross::new((x + 10, y), 6, END.stroke_width(3)));
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
-            .label_font(("sans-serif", 16))
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .draw()
-            .map_err(plot_err)?;
+        draw_legend(&mut chart, SeriesLabelPosition::UpperRight, 16)?;
         Ok(())
     })
+}
+
+/// Draws `chart`'s legend in the project's style: on white, with a black border, at `position`,
+/// in a `font_size` sans-serif.
+pub(crate) fn draw_legend<'a, DB, CT>(
+    chart: &mut ChartContext<'a, DB, CT>,
+    position: SeriesLabelPosition,
+    font_size: u32,
+) -> Result<()>
+where
+    DB: DrawingBackend + 'a,
+    CT: CoordTranslate,
+{
+    chart
+        .configure_series_labels()
+        .position(position)
+        .label_font(("sans-serif", font_size))
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .draw()
+        .map_err(plot_err)
 }
 
 /// A training log to plot, with the name its curves get in the legend.
@@ -424,14 +438,7 @@ pub fn learning_curve_png_bytes(logs: &[NamedLog]) -> Result<Vec<u8>> {
                         .map_err(plot_err)?;
                 }
             }
-            chart
-                .configure_series_labels()
-                .position(SeriesLabelPosition::LowerRight)
-                .label_font(("sans-serif", 15))
-                .background_style(WHITE.mix(0.85))
-                .border_style(BLACK)
-                .draw()
-                .map_err(plot_err)?;
+            draw_legend(&mut chart, SeriesLabelPosition::LowerRight, 15)?;
         }
         Ok(())
     })

@@ -11,7 +11,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use plotters::prelude::*;
 use serde::Deserialize;
 
-use super::plot::{format_steps, plot_err, render_png, save_png, PALETTE};
+use super::plot::{draw_legend, format_steps, plot_err, render_png, save_png, PALETTE};
 use crate::eval::curve::{read_curve, CurvePoint};
 use crate::eval::Rate;
 
@@ -403,13 +403,6 @@ fn draw_panel(
             )
             .map_err(plot_err)?;
     }
-    chart
-        .configure_series_labels()
-        .position(SeriesLabelPosition::UpperLeft)
-        .label_font(("sans-serif", 15))
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK)
-        .draw()
-        .map_err(plot_err)?;
+    draw_legend(&mut chart, SeriesLabelPosition::UpperLeft, 15)?;
     Ok(())
 }
