@@ -12,9 +12,11 @@
 #   tools/table1_equal_budget.sh train METHOD SEED UPDATES [RUNS_DIR]
 #   tools/table1_equal_budget.sh eval METHOD SEED [RUNS_DIR]
 #
-# METHOD: tt, ttjc, ft or scratch. Environment: TASK (direction, steering, reach or strike;
-# default direction), SEEDS (default "0 1 2"), EVAL_EVERY (default 50), EVAL_GAMES (episodes per
-# environment of each curve point, default 2), TASKTOKENS (the binary). RUNS_DIR defaults to
+# METHOD: tt, ttjc, ft, scratch, or tt64 (Task Tokens with a 64,64 encoder, under 2% of fine-tuning's
+# trainable parameters). Environment: TASK (direction, steering, reach or strike; default
+# direction), SEEDS (default "0 1 2"), METHODS (default "tt ft scratch ttjc"), EVAL_EVERY
+# (default 50), EVAL_GAMES (episodes per environment of each curve point, default 2),
+# TASKTOKENS (the binary). RUNS_DIR defaults to
 # runs/t1dir for Direction, runs/t1TASK otherwise.
 # Build first: cargo build --release -p tasktokens-trainer
 set -euo pipefail
@@ -24,7 +26,7 @@ TASK=${TASK:-direction}
 SEEDS=${SEEDS:-0 1 2}
 EVAL_EVERY=${EVAL_EVERY:-50}
 EVAL_GAMES=${EVAL_GAMES:-2}
-METHODS="tt ft scratch ttjc"
+METHODS=${METHODS:-tt ft scratch ttjc}
 case $TASK in
   direction) DEFAULT_DIR=runs/t1dir ;;
   steering | reach | strike) DEFAULT_DIR=runs/t1$TASK ;;
@@ -51,11 +53,12 @@ eval_flags() {
 train() { # METHOD SEED UPDATES DIR
   local m=$1 seed=$2 updates=$3 dir=$4 extra resume=""
   case $m in
-    tt) [ "$TASK" = direction ] && extra="--token-start imitate --imitate-rounds 20" || extra="" ;;
+    tt | tt64) [ "$TASK" = direction ] && extra="--token-start imitate --imitate-rounds 20" || extra=""
+      [ "$m" = tt64 ] && extra="$extra --encoder-widths 64,64" ;;
     ttjc) extra="--prompt task" ;;
     ft) extra="--method fine-tune --bfm-lr 1e-5" ;;
     scratch) extra="--method from-scratch" ;;
-    *) echo "unknown method $m (tt, ttjc, ft, scratch)" >&2; return 2 ;;
+    *) echo "unknown method $m (tt, tt64, ttjc, ft, scratch)" >&2; return 2 ;;
   esac
   [ -f "$dir/$m-s$seed/checkpoint.safetensors" ] && resume=--resume
   # shellcheck disable=SC2046,SC2086
@@ -68,11 +71,11 @@ train() { # METHOD SEED UPDATES DIR
 score() { # METHOD SEED DIR
   local m=$1 seed=$2 dir=$3 d="$3/$1-s$2" policy sweep=""
   case $m in
-    tt) policy="--encoder $d/encoder.safetensors" ;;
+    tt | tt64) policy="--encoder $d/encoder.safetensors" ;;
     ttjc) policy="--encoder $d/encoder.safetensors --prompt task" ;;
     ft) policy="--encoder $d/encoder.safetensors --finetune-checkpoint $d/checkpoint.safetensors" ;;
     scratch) policy="--mlp-checkpoint $d/checkpoint.safetensors" ;;
-    *) echo "unknown method $m (tt, ttjc, ft, scratch)" >&2; return 2 ;;
+    *) echo "unknown method $m (tt, tt64, ttjc, ft, scratch)" >&2; return 2 ;;
   esac
   case $TASK in direction | steering)
     [ "$seed" = 0 ] && sweep="--friction-scale 1.0,0.8,0.6,0.4 --gravity-scale 1.25,1.5" ;;
@@ -86,7 +89,7 @@ score() { # METHOD SEED DIR
 case ${1:-} in
   train) train "$2" "$3" "$4" "${5:-$DEFAULT_DIR}" ;;
   eval) score "$2" "$3" "${4:-$DEFAULT_DIR}" ;;
-  '' | -h | --help) sed -n 2,20p "$0"; exit 0 ;;
+  '' | -h | --help) sed -n 2,22p "$0"; exit 0 ;;
   *)
     updates=$1 dir=${2:-$DEFAULT_DIR}
     mkdir -p "$dir"
@@ -98,7 +101,7 @@ case ${1:-} in
       xargs -P 2 -L 1 bash -c 'score "$0" "$1" '"$dir"
     curves=() sweeps=()
     for m in $METHODS; do
-      name=$(case $m in tt) echo "Task Tokens" ;; ttjc) echo "Task Tokens + J.C." ;; ft) echo fine-tune ;; scratch) echo "PPO from scratch" ;; esac)
+      name=$(case $m in tt) echo "Task Tokens" ;; tt64) echo "Task Tokens, 64,64 encoder" ;; ttjc) echo "Task Tokens + J.C." ;; ft) echo fine-tune ;; scratch) echo "PPO from scratch" ;; esac)
       files=""
       for s in $SEEDS; do files="$files${files:+,}$dir/$m-s$s/curve.jsonl"; done
       curves+=(--curve "$name=$files")
