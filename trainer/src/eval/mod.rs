@@ -31,7 +31,7 @@ use crate::export::Recording;
 use crate::motion::quality::{measure, PoseLibrary, Quality};
 use crate::ppo::{FrozenBfmPolicy, ObsSpec, Policy, TaskTokensPolicy, VecEnv as _};
 use crate::run_record::{EncoderProvenance, Method, RunRecord};
-use crate::sim::tasks::ceiling::{success_ceiling, Ability, Shape};
+use crate::sim::tasks::ceiling::{segments_ceiling, success_ceiling, Ability, Shape};
 use crate::sim::tasks::{DirectionConfig, Segment, TaskKind};
 use crate::sim::vec_env::{EpisodeEnd, StartPose, VecEnvConfig};
 use crate::sim::SimConfig;
@@ -204,7 +204,9 @@ pub struct EvalResult {
     /// The strict per-episode rule: every measured step of every segment passed and no fall or
     /// task failure rule fired.
     pub strict_episode: Rate,
-    /// The most `success` a BFM of the `--top-speed` given could reach (if given).
+    /// The most `success` a BFM of the `--top-speed` given could reach (if given): the share of
+    /// this evaluation's scored segments whose target it could hold (Direction, Steering,
+    /// Reach); for Strike, on a draw of the box distances in this evaluation's shape.
     pub ceiling: Option<f64>,
     /// Episodes run.
     pub episodes: usize,
@@ -404,7 +406,9 @@ pub fn evaluate(policy: &dyn Policy, config: &BfmConfig, o: &EvalOptions) -> Res
         None => None,
     };
     let c = t.episodes as f64;
-    // The ceiling models the protocol's targets, so it is reported only under the protocol.
+    // The ceiling of the protocol's segments, so it is reported only under the protocol: on
+    // this evaluation's own segments where they record their targets, else (Strike) on a draw
+    // of the task's targets in this evaluation's shape.
     let ceiling = o.ability.filter(|_| !o.early_termination).and_then(|a| {
         let shape = Shape {
             num_envs: n,
@@ -412,7 +416,7 @@ pub fn evaluate(policy: &dyn Policy, config: &BfmConfig, o: &EvalOptions) -> Res
             episode_steps: o.episode_steps,
             seed: o.seed,
         };
-        success_ceiling(o.task, &a, &shape)
+        segments_ceiling(o.task, &a, &t.segments).or_else(|| success_ceiling(o.task, &a, &shape))
     });
     Ok(EvalResult {
         protocol: if o.early_termination {
@@ -1369,13 +1373,15 @@ mod tests {
             games: 2,
             episode_steps: 64,
             early_termination: false,
-            seed: 4,
+            seed: 2,
             sim: SimConfig::default(),
             character: crate::sim::CharacterModel::default_humanoid(),
             prompt: true,
             text: None,
+            // 1.2 m/s holds every target up to 1.5 m/s within Direction's 20%: the stops and the
+            // 1.2-1.5 m/s band.
             ability: Some(Ability {
-                top_speed: 1.0,
+                top_speed: 1.2,
                 hand_heights: [0.05, 1.6],
             }),
             pose_input: PoseInput::default(),
@@ -1392,7 +1398,15 @@ mod tests {
         assert_eq!(a.episodes, 4);
         // 64 steps: one segment per episode past its 59-step grace (5 measured steps).
         assert_eq!(a.success.count, 4);
-        assert!(a.ceiling.is_some());
+        // The ceiling is on the evaluation's own segments, those its speed bands count.
+        let band = |low: f32| {
+            a.speeds
+                .iter()
+                .find(|b| b.low == low)
+                .map_or(0, |b| b.segments)
+        };
+        let reachable = band(0.0) + band(1.2);
+        assert_eq!(a.ceiling, Some(reachable as f64 / 4.0), "{:?}", a.speeds);
         // Without early termination every episode runs to its limit.
         assert_eq!(a.mean_length, 64.0);
         assert_eq!(a.terminated_rate, 0.0);

@@ -1,10 +1,20 @@
 //! Success ceilings: the most success a BFM of limited ability could reach under the paper's
 //! evaluation protocol, however well its task token steered it.
 //!
-//! The targets are drawn by the tasks' own sampling code, in lock step with the batch-wide
-//! coins and persisting across episodes, exactly as an evaluation with the early rules off draws
-//! them (the character's own motion does not change the targets of Direction and Steering; for
-//! Reach and Strike only the relative geometry matters). A segment counts as reachable when:
+//! Two forms:
+//!
+//! - [`segments_ceiling`]: on an evaluation's own scored segments (Direction, Steering, Reach),
+//!   each judged by the target it asked. This is the ceiling `tasktokens eval --top-speed`
+//!   prints beside a success rate: the same segments, so the two compare.
+//! - [`success_ceiling`]: on targets drawn by the tasks' own sampling rules (the batch-wide
+//!   coins, the persisting random walk, the stops) in an evaluation's shape, without a
+//!   simulation. The draws follow the evaluation's distribution but not its random streams (an
+//!   evaluation's generators also place the character and draw every coin of both targets), so
+//!   for one evaluation this is an estimate: Direction's share of slow targets hangs on a few
+//!   coins. It serves for planning (which top speed is worth training for) and for Strike,
+//!   whose episodes do not record the box's distance.
+//!
+//! A segment (or episode) counts as reachable when:
 //!
 //! - Direction, Steering: its target speed is 0 or within the relative error of the top speed
 //!   (`v* (1 - max_error) <= top_speed`); facing is assumed always achievable;
@@ -19,7 +29,7 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
 use super::direction::DirectionTarget;
-use super::segments::{Scoring, SegmentMeter};
+use super::segments::{Scoring, Segment, SegmentMeter};
 use super::{DirectionConfig, ReachConfig, SteeringConfig, StrikeConfig, TaskKind, CONTROL_DT};
 use crate::sim::vec_env::stream_rng;
 
@@ -50,7 +60,9 @@ pub struct Shape {
 }
 
 /// The share of scored segments (or episodes) that `ability` could pass on `task` under the
-/// protocol; `None` for tasks without a ceiling model (Long Jump, Goals).
+/// protocol, on targets drawn in `shape` by the tasks' sampling rules (an estimate for any one
+/// evaluation; see the module's documentation); `None` for tasks without a ceiling model (Long
+/// Jump, Goals).
 pub fn success_ceiling(task: TaskKind, ability: &Ability, shape: &Shape) -> Option<f64> {
     match task {
         TaskKind::Direction => {
@@ -69,6 +81,41 @@ pub fn success_ceiling(task: TaskKind, ability: &Ability, shape: &Shape) -> Opti
     }
 }
 
+/// The share of `segments` the protocol scores that `ability` could pass, each judged by the
+/// target it recorded: Direction's and Steering's speed, Reach's height. `None` for tasks scored
+/// per episode, or when no scored segment recorded its target.
+pub fn segments_ceiling(task: TaskKind, ability: &Ability, segments: &[Segment]) -> Option<f64> {
+    let max_error = match task {
+        TaskKind::Direction => DirectionConfig::default().max_error,
+        TaskKind::Steering => SteeringConfig::default().direction.max_error,
+        TaskKind::Reach => 0.0,
+        _ => return None,
+    };
+    let verdicts: Vec<bool> = segments
+        .iter()
+        .filter(|s| s.scored)
+        .filter_map(|s| match (task, s.speed, s.reach) {
+            (TaskKind::Reach, _, Some(r)) => Some(height_reachable(ability, r.target_height)),
+            (TaskKind::Direction | TaskKind::Steering, Some(v), _) => {
+                Some(speed_reachable(max_error, ability, v.target))
+            }
+            _ => None,
+        })
+        .collect();
+    (!verdicts.is_empty())
+        .then(|| verdicts.iter().filter(|&&r| r).count() as f64 / verdicts.len() as f64)
+}
+
+/// Whether a BFM of top speed `a.top_speed` can hold target speed `v` within `max_error`.
+fn speed_reachable(max_error: f32, a: &Ability, v: f32) -> bool {
+    v <= 1e-4 || v * (1.0 - max_error) <= a.top_speed
+}
+
+/// Whether the hand can be at height `h`.
+fn height_reachable(a: &Ability, h: f32) -> bool {
+    a.hand_heights[0] <= h && h <= a.hand_heights[1]
+}
+
 /// The environments' generators and the batch-wide one, as a `VecEnv` of this shape seeds them.
 fn env_rngs(shape: &Shape) -> (Vec<ChaCha8Rng>, ChaCha8Rng) {
     let rng = |stream| stream_rng(shape.seed, stream);
@@ -76,7 +123,7 @@ fn env_rngs(shape: &Shape) -> (Vec<ChaCha8Rng>, ChaCha8Rng) {
 }
 
 fn speed_ceiling(cfg: &DirectionConfig, meter: SegmentMeter, a: &Ability, shape: &Shape) -> f64 {
-    let reachable = |v: f32| v <= 1e-4 || v * (1.0 - cfg.max_error) <= a.top_speed;
+    let reachable = |v: f32| speed_reachable(cfg.max_error, a, v);
     let (mut rngs, mut batch) = env_rngs(shape);
     let mut targets = vec![DirectionTarget::default(); shape.num_envs];
     let mut meters = vec![meter; shape.num_envs];
@@ -121,7 +168,7 @@ fn reach_ceiling(cfg: &ReachConfig, a: &Ability, shape: &Shape) -> f64 {
                 let len = rng.random_range(cfg.change_steps[0]..=cfg.change_steps[1]);
                 if shape.episode_steps - step > cfg.grace_steps {
                     scored += 1;
-                    passed += (a.hand_heights[0] <= h && h <= a.hand_heights[1]) as usize;
+                    passed += height_reachable(a, h) as usize;
                 }
                 step += len;
             }
@@ -194,6 +241,59 @@ mod tests {
             .sum::<f64>()
             / 8.0;
         assert!(walker > 0.3, "{walker}");
+    }
+
+    /// A recorded segment asking for `speed` (Direction, Steering) or a hand at `height` (Reach).
+    fn segment(scored: bool, speed: Option<f32>, height: Option<f32>) -> Segment {
+        Segment {
+            passed: false,
+            measured_steps: 10,
+            last: true,
+            scored,
+            speed: speed.map(|target| super::super::segments::SegmentSpeed {
+                target,
+                mean: 0.0,
+                std: 0.0,
+            }),
+            reach: height.map(|target_height| super::super::segments::SegmentReach {
+                target_height,
+                mean_distance: 1.0,
+                steps_within: 0,
+                mean_hand_height: 0.5,
+            }),
+        }
+    }
+
+    #[test]
+    fn segments_ceilings_judge_each_scored_segment_by_its_target() {
+        let walker = Ability {
+            top_speed: 1.6,
+            hand_heights: [0.6, 1.2],
+        };
+        // 1.6 m/s holds up to 2.0 m/s within 20%: the stop, 1.3 and 2.0 of the four scored.
+        let speeds = [
+            segment(true, Some(0.0), None),
+            segment(true, Some(1.3), None),
+            segment(true, Some(2.0), None),
+            segment(true, Some(2.1), None),
+            segment(false, Some(5.0), None),
+        ];
+        let c = |task| segments_ceiling(task, &walker, &speeds);
+        assert_eq!(c(TaskKind::Direction), Some(0.75));
+        assert_eq!(c(TaskKind::Steering), Some(0.75));
+        let heights = [
+            segment(true, None, Some(0.3)),
+            segment(true, None, Some(0.9)),
+            segment(false, None, Some(1.0)),
+        ];
+        assert_eq!(
+            segments_ceiling(TaskKind::Reach, &walker, &heights),
+            Some(0.5)
+        );
+        // Per-episode tasks, and segments that did not record their target, have none.
+        assert_eq!(segments_ceiling(TaskKind::Strike, &walker, &speeds), None);
+        assert_eq!(segments_ceiling(TaskKind::Reach, &walker, &speeds), None);
+        assert_eq!(segments_ceiling(TaskKind::Direction, &walker, &[]), None);
     }
 
     #[test]
