@@ -8,8 +8,10 @@
 //! ```
 //!
 //! The top speeds default to a range from standing to 4.8 m/s; the evaluation's shape to the
-//! authors' (1024 environments x 5 episodes, seed 0): give another to match an `eval` or a
-//! `train --eval-every` curve (e.g. `64 2 1000`).
+//! authors' (1024 environments x 5 episodes, seed 0). These are estimates for planning: the
+//! targets are drawn as the tasks draw them but not from an evaluation's random streams, and the
+//! batch-wide coins make one evaluation's share of slow targets vary widely. For the ceiling of
+//! one evaluation, on its own segments, pass `--top-speed` to `tasktokens eval`.
 
 use tasktokens_trainer::sim::tasks::ceiling::{success_ceiling, Ability, Shape};
 use tasktokens_trainer::sim::tasks::TaskKind;
