@@ -219,6 +219,7 @@ mod tests {
                 target,
                 mean,
                 std: 0.1,
+                facing_offset: None,
             }),
             reach: None,
         };

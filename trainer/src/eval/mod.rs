@@ -31,7 +31,9 @@ use crate::export::Recording;
 use crate::motion::quality::{measure, PoseLibrary, Quality};
 use crate::ppo::{FrozenBfmPolicy, ObsSpec, Policy, TaskTokensPolicy, VecEnv as _};
 use crate::run_record::{EncoderProvenance, Method, RunRecord};
-use crate::sim::tasks::ceiling::{segments_ceiling, success_ceiling, Ability, Shape};
+use crate::sim::tasks::ceiling::{
+    forward_walk_ceiling, segments_ceiling, success_ceiling, Ability, Shape,
+};
 use crate::sim::tasks::{DirectionConfig, Segment, TaskKind};
 use crate::sim::vec_env::{EpisodeEnd, StartPose, VecEnvConfig};
 use crate::sim::SimConfig;
@@ -208,6 +210,9 @@ pub struct EvalResult {
     /// this evaluation's scored segments whose target it could hold (Direction, Steering,
     /// Reach); for Strike, on a draw of the box distances in this evaluation's shape.
     pub ceiling: Option<f64>,
+    /// Steering: the ceiling of a BFM of that top speed that walks only forwards (facing where
+    /// it walks, as the bundled clips do), on the same segments.
+    pub forward_ceiling: Option<f64>,
     /// Episodes run.
     pub episodes: usize,
     /// Mean undiscounted return.
@@ -418,6 +423,9 @@ pub fn evaluate(policy: &dyn Policy, config: &BfmConfig, o: &EvalOptions) -> Res
         };
         segments_ceiling(o.task, &a, &t.segments).or_else(|| success_ceiling(o.task, &a, &shape))
     });
+    let forward_ceiling = (o.ability)
+        .filter(|_| !o.early_termination && o.task == TaskKind::Steering)
+        .and_then(|a| forward_walk_ceiling(&a, &t.segments));
     Ok(EvalResult {
         protocol: if o.early_termination {
             format!(
@@ -436,6 +444,7 @@ pub fn evaluate(policy: &dyn Policy, config: &BfmConfig, o: &EvalOptions) -> Res
         every_segment: Rate::new(t.every.0, t.every.1),
         strict_episode: Rate::new(t.strict, t.episodes),
         ceiling,
+        forward_ceiling,
         episodes: t.episodes,
         mean_return: t.ret / c,
         mean_length: t.len / c,
@@ -537,6 +546,9 @@ fn print_result(r: &EvalResult) {
         r.ceiling
             .map(|c| format!("; ceiling at this top speed {:.1}%", 100.0 * c))
             .unwrap_or_default()
+            + &r.forward_ceiling
+                .map(|c| format!(", walking forwards only {:.1}%", 100.0 * c))
+                .unwrap_or_default()
     );
     if r.unit == "segment" && r.every_segment.count != r.success.count {
         println!(

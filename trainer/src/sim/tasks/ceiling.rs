@@ -106,6 +106,29 @@ pub fn segments_ceiling(task: TaskKind, ability: &Ability, segments: &[Segment])
         .then(|| verdicts.iter().filter(|&&r| r).count() as f64 / verdicts.len() as f64)
 }
 
+/// Steering's ceiling for a BFM that walks only forwards (the bundled clips have no sidestep or
+/// backward walk): of the scored segments, the stops and those whose target speed it can hold
+/// and whose facing target lies within the facing tolerance (45 degrees) of the walking target.
+/// `None` when no scored segment recorded its facing.
+pub fn forward_walk_ceiling(ability: &Ability, segments: &[Segment]) -> Option<f64> {
+    let cfg = SteeringConfig::default();
+    let verdicts: Vec<bool> = segments
+        .iter()
+        .filter(|s| s.scored)
+        .filter_map(|s| s.speed)
+        .filter_map(|v| {
+            let offset = v.facing_offset?;
+            let stop = v.target <= 1e-4;
+            Some(
+                stop || (speed_reachable(cfg.direction.max_error, ability, v.target)
+                    && offset <= cfg.max_facing_error),
+            )
+        })
+        .collect();
+    (!verdicts.is_empty())
+        .then(|| verdicts.iter().filter(|&&r| r).count() as f64 / verdicts.len() as f64)
+}
+
 /// Whether a BFM of top speed `a.top_speed` can hold target speed `v` within `max_error`.
 fn speed_reachable(max_error: f32, a: &Ability, v: f32) -> bool {
     v <= 1e-4 || v * (1.0 - max_error) <= a.top_speed
@@ -254,6 +277,7 @@ mod tests {
                 target,
                 mean: 0.0,
                 std: 0.0,
+                facing_offset: None,
             }),
             reach: height.map(|target_height| super::super::segments::SegmentReach {
                 target_height,
@@ -294,6 +318,27 @@ mod tests {
         assert_eq!(segments_ceiling(TaskKind::Strike, &walker, &speeds), None);
         assert_eq!(segments_ceiling(TaskKind::Reach, &walker, &speeds), None);
         assert_eq!(segments_ceiling(TaskKind::Direction, &walker, &[]), None);
+    }
+
+    #[test]
+    fn a_forward_walker_passes_stops_and_segments_facing_its_way() {
+        let walker = ability(1.6);
+        let facing = |scored, target: f32, degrees: f32| {
+            let mut s = segment(scored, Some(target), None);
+            s.speed.as_mut().unwrap().facing_offset = Some(degrees.to_radians());
+            s
+        };
+        let segments = [
+            facing(true, 0.0, 170.0), // a stop: turn on the spot
+            facing(true, 1.3, 30.0),  // ahead, within 45 degrees
+            facing(true, 1.3, 90.0),  // sideways
+            facing(true, 2.5, 10.0),  // ahead, too fast
+            facing(false, 1.3, 0.0),  // not scored
+        ];
+        assert_eq!(forward_walk_ceiling(&walker, &segments), Some(0.5));
+        // Speeds alone (no facing recorded, Direction) give none.
+        let plain = [segment(true, Some(1.3), None)];
+        assert_eq!(forward_walk_ceiling(&walker, &plain), None);
     }
 
     #[test]

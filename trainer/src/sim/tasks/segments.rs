@@ -21,6 +21,9 @@ pub struct SegmentSpeed {
     pub mean: f32,
     /// Standard deviation of that speed over the measured steps (m/s): the stride's swing.
     pub std: f32,
+    /// Steering: the angle between the facing target and the walking target (rad, 0 to pi;
+    /// both are fixed within a segment). 0 asks for a forward walk, pi for a backward one.
+    pub facing_offset: Option<f32>,
 }
 
 /// Where a Reach segment's target was and how the hand kept to it over the measured steps:
@@ -76,6 +79,8 @@ pub struct SegmentMeter {
     any_failed: bool,
     /// Target speed and the sums of the measured steps' speeds and their squares.
     speed: Option<(f32, f64, f64)>,
+    /// Steering's facing target relative to the walking target, for [`SegmentSpeed`].
+    facing_offset: Option<f32>,
     /// Target height and the measured steps' sums of hand distance, steps within the radius
     /// and hand height.
     reach: Option<(f32, f64, usize, f64)>,
@@ -95,6 +100,7 @@ impl SegmentMeter {
             failed: false,
             any_failed: false,
             speed: None,
+            facing_offset: None,
             reach: None,
             closed: Vec::new(),
         }
@@ -112,6 +118,7 @@ impl SegmentMeter {
         self.measured = 0;
         self.failed = false;
         self.speed = None;
+        self.facing_offset = None;
         self.reach = None;
     }
 
@@ -137,6 +144,12 @@ impl SegmentMeter {
             *squares += (along as f64).powi(2);
         }
         self.record(ok);
+    }
+
+    /// Steering: the open segment's facing target lies `offset` (rad, 0 to pi) from its walking
+    /// target (kept in its [`SegmentSpeed`]).
+    pub fn set_facing_offset(&mut self, offset: f32) {
+        self.facing_offset = Some(offset);
     }
 
     /// [`Self::record`] for Reach: `ok` is the hand within the success radius of a target at
@@ -167,6 +180,7 @@ impl SegmentMeter {
                     target,
                     mean: mean as f32,
                     std: (squares / n - mean * mean).max(0.0).sqrt() as f32,
+                    facing_offset: self.facing_offset,
                 }
             });
             let reach = self
@@ -274,7 +288,8 @@ mod tests {
             Some(SegmentSpeed {
                 target: 1.5,
                 mean: 1.5,
-                std: 0.5
+                std: 0.5,
+                facing_offset: None,
             })
         );
         assert_eq!(s[1].speed, None);

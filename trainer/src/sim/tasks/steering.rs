@@ -131,6 +131,8 @@ impl Task for Steering {
         let v = self.target.velocity(world);
         let heading = heading_of(rot(&world.body_states()[PELVIS]));
         let (reward, error, facing_error) = self.terms(v, heading);
+        let offset = dir2(self.facing).dot(dir2(self.target.angle));
+        self.meter.set_facing_offset(offset.clamp(-1.0, 1.0).acos());
         self.meter.record_speed(
             error.abs() <= self.cfg.direction.max_error
                 && facing_error <= self.cfg.max_facing_error,
@@ -224,6 +226,21 @@ mod tests {
             std::f32::consts::FRAC_PI_2 - std::f32::consts::FRAC_PI_3,
         );
         assert!((r - (0.7 * (-10f32).exp() + 0.15)).abs() < 1e-5, "{r}");
+    }
+
+    #[test]
+    fn a_segment_records_how_far_its_facing_lies_from_its_walking_target() {
+        let mut s = Steering::new(SteeringConfig::default());
+        let (world, mut rng) = world_for(&mut s);
+        // Walk along +x, face 2 rad (115 degrees) to the left: a sideways-backward walk.
+        s.set_target(0.0, 1.3, 2.0);
+        for _ in 0..100 {
+            s.step(&world, &mut rng);
+        }
+        let segments = s.end_episode();
+        let speed = segments.last().and_then(|g| g.speed).expect("a measured segment");
+        assert!((speed.facing_offset.unwrap() - 2.0).abs() < 1e-5, "{speed:?}");
+        assert_eq!(speed.target, 1.3);
     }
 
     #[test]
