@@ -238,8 +238,14 @@ mod tests {
             s.step(&world, &mut rng);
         }
         let segments = s.end_episode();
-        let speed = segments.last().and_then(|g| g.speed).expect("a measured segment");
-        assert!((speed.facing_offset.unwrap() - 2.0).abs() < 1e-5, "{speed:?}");
+        let speed = segments
+            .last()
+            .and_then(|g| g.speed)
+            .expect("a measured segment");
+        assert!(
+            (speed.facing_offset.unwrap() - 2.0).abs() < 1e-5,
+            "{speed:?}"
+        );
         assert_eq!(speed.target, 1.3);
     }
 
