@@ -91,23 +91,28 @@ pub struct DemoReport {
     pub recording: PathBuf,
 }
 
-/// The active task: any task through the trait, Reach kept concrete for its target marker.
+/// The active task: any task through the trait, Reach kept concrete for its target marker;
+/// the others with the number of scene objects they place (marked in the recording).
 enum Active {
     Reach(Box<Reach>),
-    Other(Box<dyn Task>),
+    Other(Box<dyn Task>, usize),
 }
 
 impl Active {
     fn new(kind: TaskKind) -> Self {
         match kind {
             TaskKind::Reach => Active::Reach(Box::new(Reach::new(ReachConfig::default()))),
-            k => Active::Other(k.build()),
+            k => {
+                let task = k.build();
+                let objects = task.scene().len();
+                Active::Other(task, objects)
+            }
         }
     }
     fn task(&mut self) -> &mut dyn Task {
         match self {
             Active::Reach(r) => r.as_mut(),
-            Active::Other(t) => t.as_mut(),
+            Active::Other(t, _) => t.as_mut(),
         }
     }
     /// The points to mark in the recording: Reach's target, or where the task's scene objects
@@ -115,7 +120,7 @@ impl Active {
     fn marker(&self, world: &World) -> Vec<[f32; 3]> {
         match self {
             Active::Reach(r) => vec![r.target()],
-            Active::Other(t) => (0..t.scene().len())
+            Active::Other(_, objects) => (0..*objects)
                 .map(|k| world.object_state(k).body.position)
                 .collect(),
         }

@@ -102,8 +102,7 @@ pub fn segments_ceiling(task: TaskKind, ability: &Ability, segments: &[Segment])
             _ => None,
         })
         .collect();
-    (!verdicts.is_empty())
-        .then(|| verdicts.iter().filter(|&&r| r).count() as f64 / verdicts.len() as f64)
+    share_reachable(&verdicts)
 }
 
 /// Steering's ceiling for a BFM that walks only forwards (the bundled clips have no sidestep or
@@ -125,8 +124,13 @@ pub fn forward_walk_ceiling(ability: &Ability, segments: &[Segment]) -> Option<f
             )
         })
         .collect();
-    (!verdicts.is_empty())
-        .then(|| verdicts.iter().filter(|&&r| r).count() as f64 / verdicts.len() as f64)
+    share_reachable(&verdicts)
+}
+
+/// The share of `reachable` that is true; `None` for none at all.
+fn share_reachable(reachable: &[bool]) -> Option<f64> {
+    (!reachable.is_empty())
+        .then(|| reachable.iter().filter(|&&r| r).count() as f64 / reachable.len() as f64)
 }
 
 /// Whether a BFM of top speed `a.top_speed` can hold target speed `v` within `max_error`.
